@@ -1,0 +1,1 @@
+"""Application entry points: demo, estimate, predict."""

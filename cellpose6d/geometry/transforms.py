@@ -1,0 +1,67 @@
+"""Pose helpers (4x4 ``T_a_b``) and back-projection of depth to points.
+
+>>> import numpy as np
+>>> T = make_pose(np.eye(3), [0.1, 0.0, 0.0])
+>>> transform_points(T, np.zeros((1, 3)))
+array([[0.1, 0. , 0. ]])
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import CameraIntrinsics
+
+
+def make_pose(R: np.ndarray, t) -> np.ndarray:
+    """4x4 float64 pose from a 3x3 rotation and a 3-vector translation (metres)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64)
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 pose (or a batch (..., 4, 4)), exact for rotations."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    Ti = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    Ti[..., :3, :3] = Rt
+    Ti[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    Ti[..., 3, 3] = 1.0
+    return Ti
+
+
+def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 pose to (N, 3) points: returns ``pts @ R.T + t`` (same dtype as float64)."""
+    pts = np.asarray(pts, dtype=np.float64)
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None = None,
+                organised: bool = False) -> np.ndarray:
+    """Back-project a (H, W) depth map (metres, 0 = missing) to camera-frame points.
+
+    Returns (N, 3) float64 points of valid pixels (inside ``mask`` when given), in row-major
+    pixel order; with ``organised=True`` returns (H, W, 3) with zeros at missing pixels.
+    """
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    z = depth.astype(np.float64)
+    x = (u - K.cx) * z / K.fx
+    y = (v - K.cy) * z / K.fy
+    P = np.stack([x, y, z], axis=-1)
+    if organised:
+        return P
+    valid = z > 0
+    if mask is not None:
+        valid &= mask.astype(bool)
+    return P[valid]
+
+
+def project(K: CameraIntrinsics, pts: np.ndarray) -> np.ndarray:
+    """Project (N, 3) camera-frame points (z > 0) to (N, 2) pixel coordinates (u, v)."""
+    pts = np.asarray(pts, dtype=np.float64)
+    z = np.where(np.abs(pts[:, 2]) < 1e-12, 1e-12, pts[:, 2])
+    return np.stack([K.fx * pts[:, 0] / z + K.cx, K.fy * pts[:, 1] / z + K.cy], axis=1)

@@ -1,0 +1,71 @@
+"""Refiner interface: (Frame, [Instance], [Hypothesis]) -> [Hypothesis] with ``fit`` set.
+
+Point-based refiners (Open3D ICP, KISS-ICP) implement ``refine_points``: the observed
+camera-frame points of the instance against the object model. Learned refiners that need
+the image crop override ``refine`` (batched over a frame's hypotheses).
+"""
+from __future__ import annotations
+
+import copy
+import time
+from abc import ABC
+
+import numpy as np
+
+from ..geometry.transforms import backproject
+from ..objects.model import ObjectLibrary, ObjectModel
+from ..types import Frame, Hypothesis, Instance, RefineFit
+
+
+class Refiner(ABC):
+    name: str = "refiner"
+    # Fewer observed points than this and the refiner leaves the pose as it is (with a note).
+    min_points: int = 20
+
+    def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
+               library: ObjectLibrary) -> list[Hypothesis]:
+        by_id = {inst.instance_id: inst for inst in instances}
+        out = []
+        for h in hypotheses:
+            h = copy.copy(h)
+            h.notes = list(h.notes)
+            inst = by_id.get(h.instance_id)
+            t0 = time.perf_counter()
+            pts = (backproject(frame.depth, frame.intrinsics, inst.mask)
+                   if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+            if len(pts) < self.min_points:
+                h.fit = RefineFit(refiner=self.name, time_ms=(time.perf_counter() - t0) * 1e3)
+                h.notes.append(f"{self.name}: only {len(pts)} observed points (< {self.min_points}); pose not refined")
+            else:
+                T, fit = self.refine_points(pts, library[h.obj_id], h.T_cam_obj)
+                fit.time_ms = (time.perf_counter() - t0) * 1e3
+                fit.refiner = self.name
+                h.T_cam_obj, h.fit = T, fit
+            out.append(h)
+        return out
+
+    def refine_points(self, observed: np.ndarray, model: ObjectModel, T_init: np.ndarray
+                      ) -> tuple[np.ndarray, RefineFit]:
+        """Refine ``T_init`` (4x4 T_cam_obj) so that ``observed`` (N, 3) camera-frame points (m)
+        lie on ``model``. Returns (T_cam_obj, fit)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement refine_points or refine")
+
+
+class NoRefiner(Refiner):
+    """Leaves the poses as they are (the 'none' baseline); still reports the fit of the pose."""
+
+    name = "none"
+
+    def __init__(self, inlier_dist: float = 0.005) -> None:
+        self.inlier_dist = inlier_dist
+
+    def refine_points(self, observed, model, T_init):
+        from scipy.spatial import cKDTree
+
+        from ..geometry.transforms import invert, transform_points
+
+        pts_obj = transform_points(invert(T_init), observed)
+        d, _ = cKDTree(model.points).query(pts_obj, k=1)
+        inl = d < self.inlier_dist
+        rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
+        return T_init.copy(), RefineFit(fitness=float(inl.mean()), inlier_rmse=rmse, iterations=0)

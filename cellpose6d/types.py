@@ -1,0 +1,300 @@
+"""Core data types flowing through the pipeline.
+
+Data flows one way::
+
+    Frame -> [Instance] -> [Hypothesis] -> [Hypothesis (refined)] -> [PoseResult]
+
+Conventions: metres and radians; poses are 4x4 float64 ``T_a_b`` mapping points in
+frame ``b`` to frame ``a`` (``p_a = T_a_b @ p_b``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError, IntrinsicsError, UnitsError
+
+# A depth camera looking into a bin sees between ~5 cm and ~10 m. Values outside that
+# range after conversion to metres mean the caller used the wrong units/scale.
+DEPTH_MIN_PLAUSIBLE_M = 0.05
+DEPTH_MAX_PLAUSIBLE_M = 10.0
+
+
+def _as_pose(T: Any, name: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputError(f"{name}: expected a 4x4 pose matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: pose contains NaN/inf")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        raise InputError(f"{name}: last row must be [0, 0, 0, 1], got {T[3]}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise InputError(f"{name}: rotation block is not a proper rotation (R R^T != I or det < 0)")
+    return T
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of an image of ``width`` x ``height`` pixels.
+
+    ``fx, fy, cx, cy`` in pixels. A pixel (u, v) with depth z (m) back-projects to
+    ``((u - cx) z / fx, (v - cy) z / fy, z)`` in the camera frame (x right, y down, z forward).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        vals = [self.fx, self.fy, self.cx, self.cy]
+        if not all(np.isfinite(v) for v in vals):
+            raise IntrinsicsError(f"intrinsics must be finite, got fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise IntrinsicsError(f"focal lengths must be > 0 px, got fx={self.fx}, fy={self.fy}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise IntrinsicsError(f"image size must be positive, got {self.width}x{self.height}")
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise IntrinsicsError(
+                f"principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image"
+            )
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 camera matrix (float64, pixels)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_K(cls, K: Any, width: int, height: int) -> "CameraIntrinsics":
+        """From a 3x3 matrix (or 9 row-major numbers, BOP ``cam_K``)."""
+        K = np.asarray(K, dtype=np.float64).reshape(-1)
+        if K.size != 9:
+            raise IntrinsicsError(f"K must have 9 entries (3x3), got {K.size}")
+        K = K.reshape(3, 3)
+        if abs(K[0, 1]) > 1e-6 or abs(K[1, 0]) > 1e-9 or not np.allclose(K[2], [0, 0, 1]):
+            raise IntrinsicsError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew), got {K.tolist()}")
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    def scaled(self, s: float) -> "CameraIntrinsics":
+        """Intrinsics of the image resized by factor ``s``."""
+        return CameraIntrinsics(self.fx * s, self.fy * s, self.cx * s, self.cy * s,
+                                int(round(self.width * s)), int(round(self.height * s)))
+
+
+@dataclass
+class Frame:
+    """One synchronous camera observation.
+
+    Attributes:
+        depth: (H, W) float32 metres, 0 = missing. Required unless the estimator is RGB-only
+            (then pass ``None``).
+        rgb: optional (H, W, 3) uint8.
+        intrinsics: must match (H, W).
+        T_base_cam: optional 4x4 hand-eye calibration (camera pose in the robot base frame).
+        frame_id: free-form identifier carried into results.
+    """
+
+    depth: np.ndarray | None
+    intrinsics: CameraIntrinsics
+    rgb: np.ndarray | None = None
+    T_base_cam: np.ndarray | None = None
+    frame_id: str = ""
+
+    def __post_init__(self) -> None:
+        if self.depth is None and self.rgb is None:
+            raise InputError("Frame needs depth, rgb or both; got neither")
+        H, W = self.intrinsics.height, self.intrinsics.width
+        if self.depth is not None:
+            d = self.depth
+            if not isinstance(d, np.ndarray):
+                raise InputError(f"depth must be a numpy array, got {type(d).__name__}")
+            if d.dtype != np.float32:
+                raise InputError(
+                    f"depth must be float32 metres, got dtype {d.dtype}; use Frame.from_raw(depth_u16, depth_scale_m=...)"
+                    " for raw sensor values"
+                )
+            if d.ndim != 2:
+                raise InputError(f"depth must be (H, W), got shape {d.shape}")
+            if not np.all(np.isfinite(d)):
+                n = int((~np.isfinite(d)).sum())
+                raise InputError(f"depth contains {n} NaN/inf values; expected finite metres with 0 = missing")
+            if (d < 0).any():
+                raise InputError("depth has negative values; expected metres >= 0 with 0 = missing")
+            valid = d[d > 0]
+            if valid.size:
+                med = float(np.median(valid))
+                if med > DEPTH_MAX_PLAUSIBLE_M:
+                    raise UnitsError(
+                        f"median depth {med:.1f} 'm' is implausible (> {DEPTH_MAX_PLAUSIBLE_M} m): "
+                        "depth looks like millimetres; expected metres"
+                    )
+                if med < DEPTH_MIN_PLAUSIBLE_M:
+                    raise UnitsError(
+                        f"median depth {med:.4f} m is implausible (< {DEPTH_MIN_PLAUSIBLE_M} m): expected metres"
+                    )
+            if d.shape != (H, W):
+                raise IntrinsicsError(f"depth is {d.shape[1]}x{d.shape[0]} (WxH) but intrinsics are for {W}x{H}")
+        if self.rgb is not None:
+            c = self.rgb
+            if not isinstance(c, np.ndarray) or c.dtype != np.uint8 or c.ndim != 3 or c.shape[2] != 3:
+                raise InputError(
+                    f"rgb must be (H, W, 3) uint8, got {getattr(c, 'shape', None)} {getattr(c, 'dtype', type(c).__name__)}"
+                )
+            if c.shape[:2] != (H, W):
+                raise IntrinsicsError(f"rgb is {c.shape[1]}x{c.shape[0]} (WxH) but intrinsics are for {W}x{H}")
+        if self.T_base_cam is not None:
+            self.T_base_cam = _as_pose(self.T_base_cam, "T_base_cam")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.intrinsics.height, self.intrinsics.width)
+
+    @classmethod
+    def from_raw(
+        cls,
+        depth_raw: np.ndarray | None,
+        intrinsics: CameraIntrinsics,
+        depth_scale_m: float = 0.001,
+        rgb: np.ndarray | None = None,
+        T_base_cam: np.ndarray | None = None,
+        frame_id: str = "",
+    ) -> "Frame":
+        """From raw sensor depth (uint16 or float, ``value * depth_scale_m`` = metres).
+
+        BOP: ``depth_scale_m = scene_camera['depth_scale'] / 1000`` (depth_scale is in mm per unit).
+        """
+        depth = None
+        if depth_raw is not None:
+            depth_raw = np.asarray(depth_raw)
+            if depth_raw.dtype.kind not in "uif":
+                raise InputError(f"raw depth must be integer or float, got dtype {depth_raw.dtype}")
+            if not np.isfinite(depth_scale_m) or depth_scale_m <= 0:
+                raise InputError(f"depth_scale_m must be > 0 (metres per unit), got {depth_scale_m}")
+            depth = (depth_raw.astype(np.float64) * depth_scale_m).astype(np.float32)
+        return cls(depth=depth, intrinsics=intrinsics, rgb=rgb, T_base_cam=T_base_cam, frame_id=frame_id)
+
+
+@dataclass
+class Instance:
+    """One segmented object instance in a frame.
+
+    Attributes:
+        mask: (H, W) bool pixels of the instance.
+        obj_ids: candidate object names; one name when the segmenter knows the class,
+            several when the estimator/verifier must choose, empty = any library object.
+        score: segmentation confidence in [0, 1].
+        source: which segmenter made it ("gt", "classical", a user's detector, ...).
+    """
+
+    mask: np.ndarray
+    obj_ids: list[str] = field(default_factory=list)
+    score: float = 1.0
+    source: str = ""
+    instance_id: int = 0
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.mask)
+        if m.ndim != 2:
+            raise InputError(f"instance mask must be (H, W), got shape {m.shape}")
+        self.mask = m.astype(bool, copy=False)
+
+    @property
+    def bbox(self) -> tuple[int, int, int, int]:
+        """(u0, v0, u1, v1) inclusive-exclusive pixel box of the mask; zeros when empty."""
+        vs, us = np.nonzero(self.mask)
+        if us.size == 0:
+            return (0, 0, 0, 0)
+        return (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
+
+
+@dataclass
+class RefineFit:
+    """How well a refiner fit the observed points: fitness = inlier fraction of observed
+    points, inlier_rmse in metres, iterations run, time in ms."""
+
+    fitness: float = 0.0
+    inlier_rmse: float = float("inf")
+    iterations: int = 0
+    time_ms: float = 0.0
+    refiner: str = "none"
+
+
+@dataclass
+class Hypothesis:
+    """A pose hypothesis of one object for one instance.
+
+    ``T_cam_obj``: 4x4 float64 (object frame -> camera frame, metres). ``score`` in [0, 1]:
+    the estimator's confidence (later replaced by verification). ``notes`` carries reasons
+    (e.g. "too few points", "fallback to fpfh").
+    """
+
+    obj_id: str
+    T_cam_obj: np.ndarray
+    score: float
+    instance_id: int
+    estimator: str = ""
+    fit: RefineFit | None = None
+    notes: list[str] = field(default_factory=list)
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.T_cam_obj = np.asarray(self.T_cam_obj, dtype=np.float64)
+        if self.T_cam_obj.shape != (4, 4):
+            raise InputError(f"T_cam_obj must be 4x4, got {self.T_cam_obj.shape}")
+
+
+@dataclass
+class VerifyScores:
+    """Depth-consistency of a posed model against the observed depth.
+
+    inlier_fraction: rendered model pixels whose observed depth is within tolerance.
+    free_space_violation: fraction of rendered model pixels where the camera sees *behind*
+    the model surface (the model would occlude what the camera saw: impossible).
+    coverage: fraction of the instance's observed pixels explained by the rendered model.
+    score: combined in [0, 1].
+    """
+
+    inlier_fraction: float = 0.0
+    free_space_violation: float = 1.0
+    coverage: float = 0.0
+    score: float = 0.0
+
+
+@dataclass
+class Grasp:
+    """A feasible grasp: gripper TCP pose (4x4, metres) in camera and base frame, jaw opening
+    width (m), clearance (m, smallest distance to the scene; capped), approach angle (rad,
+    between the approach axis and the preferred approach direction), rank score."""
+
+    T_cam_tcp: np.ndarray
+    T_base_tcp: np.ndarray | None
+    width: float
+    clearance: float
+    approach_angle: float
+    score: float
+    grasp_index: int = -1
+
+
+@dataclass
+class PoseResult:
+    """What ``estimate_and_refine`` returns per part found."""
+
+    obj_id: str
+    T_cam_obj: np.ndarray
+    score: float
+    T_base_obj: np.ndarray | None = None
+    fit: RefineFit | None = None
+    verification: VerifyScores | None = None
+    collision_free: bool = True
+    penetration_m: float = 0.0
+    grasp_ready: bool = False
+    grasps: list[Grasp] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    instance_id: int = 0
+    estimator: str = ""
+    notes: list[str] = field(default_factory=list)
