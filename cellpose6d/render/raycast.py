@@ -1,0 +1,210 @@
+"""Depth / instance-id / normal rendering by ray casting (Open3D ``RaycastingScene``).
+
+One ray per pixel through the pixel centre convention of
+:func:`cellpose6d.geometry.transforms.backproject`: pixel (u, v) looks along
+``((u - cx) / fx, (v - cy) / fy, 1)`` in the camera frame. Directions keep z = 1, so
+Embree's hit distance ``t_hit`` (measured in units of the direction length) *is* the
+camera-frame z: no ray-length-to-z conversion can go wrong.
+
+Open3D scenes are static (no per-geometry transforms), so a scene is built from the
+posed vertices. :class:`Renderer` keeps the meshes as float32/uint32 arrays and caches the
+last built scene keyed by the poses, so several camera views of the same posed scene
+(``T_cam_world`` given, poses in the world frame) reuse one BVH.
+
+ids: ``k >= 0`` = index into ``meshes``; ``-1`` = background (no hit);
+``-2 - j`` = the j-th mesh of ``extra_static``.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import trimesh
+
+from ..errors import InputError, ModelError
+from ..types import CameraIntrinsics
+
+BACKGROUND_ID = -1
+
+
+@dataclass
+class RenderOutput:
+    """depth: (H, W) float32 camera-frame z in metres, 0 = no hit.
+    ids: (H, W) int32 (see module doc). normals: (H, W, 3) float32 unit triangle normals in
+    the camera frame (as wound in the mesh; outward for a consistently wound closed mesh),
+    zeros where there is no hit."""
+
+    depth: np.ndarray
+    ids: np.ndarray
+    normals: np.ndarray
+
+
+def _check_pose(T: np.ndarray, what: str) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{what}: expected a finite 4x4 pose, got shape {T.shape}")
+    return T
+
+
+def _mesh_arrays(m: trimesh.Trimesh, what: str) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(m, trimesh.Trimesh):
+        raise InputError(f"{what}: expected a trimesh.Trimesh, got {type(m).__name__}")
+    v = np.asarray(m.vertices, dtype=np.float64)
+    f = np.asarray(m.faces, dtype=np.uint32)
+    if v.size == 0 or f.size == 0:
+        raise ModelError(f"{what}: mesh is empty; expected a triangle mesh")
+    return v, f
+
+
+def pixel_rays_cam(K: CameraIntrinsics) -> np.ndarray:
+    """(H, W, 3) float64 camera-frame ray directions with z = 1 (pixel-centre convention)."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    d = np.empty((K.height, K.width, 3))
+    d[..., 0] = (u - K.cx) / K.fx
+    d[..., 1] = (v - K.cy) / K.fy
+    d[..., 2] = 1.0
+    return d
+
+
+class Renderer:
+    """Ray-casting renderer for a fixed list of meshes (metres, object frames).
+
+    ``render(poses, K)`` with ``poses[k] = T_cam_obj`` (or ``T_world_obj`` when
+    ``T_cam_world`` is given). ``len(poses)`` may be smaller than ``len(meshes)`` only if
+    ``visible`` selects which meshes to draw.
+    """
+
+    def __init__(self, meshes: list[trimesh.Trimesh], nthreads: int = 0) -> None:
+        self._arrays = [_mesh_arrays(m, f"meshes[{i}]") for i, m in enumerate(meshes)]
+        self.nthreads = int(nthreads)
+        self._scene_key: bytes | None = None
+        self._scene: o3d.t.geometry.RaycastingScene | None = None
+        self._geom_to_id: np.ndarray = np.zeros(0, dtype=np.int32)
+        self._rays_key: tuple | None = None
+        self._rays_cam: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self._arrays)
+
+    # -- scene ---------------------------------------------------------------------------
+    def _build_scene(self, poses: list[np.ndarray], extra_static: list[trimesh.Trimesh] | None,
+                     visible: list[int] | None) -> None:
+        idx = list(range(len(self._arrays))) if visible is None else [int(i) for i in visible]
+        if len(poses) != len(idx):
+            raise InputError(f"got {len(poses)} poses for {len(idx)} meshes; expected one T_cam_obj per mesh")
+        for i in idx:
+            if not 0 <= i < len(self._arrays):
+                raise InputError(f"visible index {i} outside 0..{len(self._arrays) - 1}")
+        poses = [_check_pose(T, f"poses[{j}]") for j, T in enumerate(poses)]
+        statics = [_mesh_arrays(m, f"extra_static[{j}]") for j, m in enumerate(extra_static or [])]
+        h = hashlib.sha1()
+        h.update(np.asarray(idx, dtype=np.int64).tobytes())
+        for T in poses:
+            h.update(T.tobytes())
+        for v, f in statics:
+            h.update(v.tobytes()); h.update(f.tobytes())
+        key = h.digest()
+        if key == self._scene_key:
+            return
+        scene = o3d.t.geometry.RaycastingScene()
+        gid_map: dict[int, int] = {}
+        for i, T in zip(idx, poses):
+            v, f = self._arrays[i]
+            vp = (v @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            g = scene.add_triangles(o3c.Tensor(vp), o3c.Tensor(f))
+            gid_map[int(g)] = i
+        for j, (v, f) in enumerate(statics):
+            g = scene.add_triangles(o3c.Tensor(v.astype(np.float32)), o3c.Tensor(f))
+            gid_map[int(g)] = -2 - j
+        lut = np.full(max(gid_map) + 1 if gid_map else 1, BACKGROUND_ID, dtype=np.int32)
+        for g, i in gid_map.items():
+            lut[g] = i
+        self._scene, self._scene_key, self._geom_to_id = scene, key, lut
+
+    def _rays(self, K: CameraIntrinsics) -> np.ndarray:
+        key = (K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+        if key != self._rays_key:
+            self._rays_cam, self._rays_key = pixel_rays_cam(K), key
+        return self._rays_cam  # type: ignore[return-value]
+
+    # -- casting -------------------------------------------------------------------------
+    def _cast(self, dirs_cam: np.ndarray, T_cam_world: np.ndarray) -> dict[str, np.ndarray]:
+        """Cast rays (..., 3) (camera frame, z = 1) into the scene expressed in ``world``."""
+        T_world_cam = np.linalg.inv(T_cam_world)
+        R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+        rays = np.empty(dirs_cam.shape[:-1] + (6,), dtype=np.float32)
+        rays[..., :3] = o
+        rays[..., 3:] = dirs_cam @ R.T
+        ans = self._scene.cast_rays(o3c.Tensor(rays), nthreads=self.nthreads)  # type: ignore[union-attr]
+        t = ans["t_hit"].numpy()
+        gid = ans["geometry_ids"].numpy()
+        hit = np.isfinite(t)
+        ids = np.full(t.shape, BACKGROUND_ID, dtype=np.int32)
+        ids[hit] = self._geom_to_id[gid[hit]]
+        depth = np.where(hit, t, 0.0).astype(np.float32)
+        n = ans["primitive_normals"].numpy().astype(np.float64) @ R  # world -> camera: R^T n
+        n[~hit] = 0.0
+        return {"depth": depth, "ids": ids, "normals": n.astype(np.float32)}
+
+    def render(self, poses: list[np.ndarray], K: CameraIntrinsics,
+               extra_static: list[trimesh.Trimesh] | None = None,
+               T_cam_world: np.ndarray | None = None,
+               visible: list[int] | None = None) -> RenderOutput:
+        """Render depth, ids and normals.
+
+        Args:
+            poses: one 4x4 pose per mesh (T_cam_obj; T_world_obj if ``T_cam_world`` given).
+            K: intrinsics (sets the image size).
+            extra_static: meshes already in the poses' frame (e.g. bin and table), ids -2, -3, ...
+            T_cam_world: 4x4 camera extrinsic; default identity (poses are camera-frame).
+            visible: indices of the meshes the poses belong to (default: all meshes).
+        """
+        if not isinstance(K, CameraIntrinsics):
+            raise InputError(f"K must be a CameraIntrinsics, got {type(K).__name__}")
+        self._build_scene(list(poses), extra_static, visible)
+        Tcw = np.eye(4) if T_cam_world is None else _check_pose(T_cam_world, "T_cam_world")
+        out = self._cast(self._rays(K), Tcw)
+        return RenderOutput(out["depth"], out["ids"], out["normals"])
+
+    def render_alone(self, index: int, pose: np.ndarray, K: CameraIntrinsics,
+                     T_cam_world: np.ndarray | None = None) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+        """Mask of mesh ``index`` rendered alone (no occluders).
+
+        Only the rays inside the projected bounding box of the posed mesh are cast, so this
+        is cheap for small parts. Returns ((h, w) bool mask of the box, (u0, v0, u1, v1)
+        box in pixels, exclusive end); an empty box when the part is out of view.
+        """
+        Tcw = np.eye(4) if T_cam_world is None else _check_pose(T_cam_world, "T_cam_world")
+        T = Tcw @ _check_pose(pose, "pose")
+        v, f = self._arrays[index]
+        pc = v @ T[:3, :3].T + T[:3, 3]
+        front = pc[:, 2] > 1e-6
+        if not front.any():
+            return np.zeros((0, 0), bool), (0, 0, 0, 0)
+        if not front.all():  # part straddles the camera plane: fall back to the full image
+            u0, v0, u1, v1 = 0, 0, K.width, K.height
+        else:
+            uu = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+            vv = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+            u0 = int(np.clip(np.floor(uu.min()) - 1, 0, K.width)); u1 = int(np.clip(np.ceil(uu.max()) + 2, 0, K.width))
+            v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
+        if u1 <= u0 or v1 <= v0:
+            return np.zeros((0, 0), bool), (0, 0, 0, 0)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3c.Tensor(pc.astype(np.float32)), o3c.Tensor(f))
+        d = self._rays(K)[v0:v1, u0:u1]
+        rays = np.zeros(d.shape[:-1] + (6,), dtype=np.float32)
+        rays[..., 3:] = d
+        t = scene.cast_rays(o3c.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()
+        return np.isfinite(t), (u0, v0, u1, v1)
+
+
+def render_depth(meshes: list[trimesh.Trimesh], poses: list[np.ndarray],
+                 K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H, W) float32 metres (z, 0 = no hit) and ids (H, W) int32 (index into
+    ``meshes``, -1 = background) of ``meshes`` at ``poses`` (T_cam_obj, 4x4, metres)."""
+    out = Renderer(meshes).render(poses, K)
+    return out.depth, out.ids
