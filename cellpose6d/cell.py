@@ -155,7 +155,7 @@ class Cell:
                 "finger_tip_past_tcp": self.gripper.finger_tip_past_tcp,
                 "max_opening": self.gripper.max_opening, "min_opening": self.gripper.min_opening,
                 "approach_dir_base": list(self.gripper.approach_dir_base),
-                "max_approach_angle_deg": float(np.rad2deg(self.gripper.max_approach_angle)),
+                "max_approach_angle_deg": round(float(np.rad2deg(self.gripper.max_approach_angle)), 6),
             },
         }
         if self.bin is not None:

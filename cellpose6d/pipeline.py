@@ -1,0 +1,237 @@
+"""Pipeline: wires the stages from a PipelineConfig. The only module that knows their order:
+
+    Frame -> segment -> estimate -> refine -> verify -> collide/grasps -> [PoseResult]
+
+``Pipeline`` loads everything once (object library, networks, cell geometry) for repeated
+synchronous calls from cell-controller code; ``estimate_and_refine`` is the one-shot form.
+"""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from . import registry
+from .cell import Cell
+from .config import PipelineConfig, StageConfig
+from .errors import InputError, IntrinsicsError, StageError
+from .objects.model import ObjectLibrary
+from .types import Frame, Hypothesis, Instance, PoseResult, VerifyScores
+
+
+def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
+    if isinstance(objects, ObjectLibrary):
+        return objects
+    from .objects.library import load_library
+
+    if isinstance(objects, (list, tuple)):  # names of built-in parts
+        return load_library("builtin").subset(list(objects))
+    return load_library(str(objects))
+
+
+class Pipeline:
+    """Segment, estimate, refine, verify and grasp-check the parts in a frame.
+
+    Args:
+        objects: an ObjectLibrary, "builtin", a BOP models dir / library dir, or a list of
+            built-in part names.
+        cell: a Cell, a cell YAML path, or None (no static geometry, no hand-eye: poses in
+            the camera frame only, no approach-cone check).
+        config: a PipelineConfig, a YAML path, or None for the defaults.
+    """
+
+    def __init__(self, objects: ObjectLibrary | str | Path | list = "builtin",
+                 cell: Cell | str | Path | None = None,
+                 config: PipelineConfig | str | Path | None = None) -> None:
+        self.library = _load_objects(objects)
+        if len(self.library) == 0:
+            raise InputError("object library is empty; expected at least one object")
+        self.cell = Cell.from_yaml(cell) if isinstance(cell, (str, Path)) else cell
+        if config is None:
+            config = PipelineConfig()
+        elif isinstance(config, (str, Path)):
+            config = PipelineConfig.from_yaml(config)
+        self.config = config
+        self._set_threads(config.num_threads)
+        self.segmenter = self._create("segmenter", config.segmenter)
+        self.estimator = self._create("estimator", config.estimator)
+        self.fallback = (self._create("estimator", config.fallback_estimator)
+                         if config.fallback_estimator is not None else None)
+        self.refiner = self._create("refiner", config.refiner)
+        self.verifier = None
+        if config.verify.enabled:
+            from .verify.depth import DepthVerifier
+
+            self.verifier = DepthVerifier(**config.verify.params)
+        self.grasp_filter = None
+        if config.collision.enabled or config.grasps.enabled:
+            from .collide.grasps import GraspFilter
+
+            self.grasp_filter = GraspFilter(penetration_tol=config.collision.penetration_tol,
+                                            max_grasps=config.grasps.max_grasps,
+                                            check_grasps=config.grasps.enabled,
+                                            check_plausibility=config.collision.enabled,
+                                            **{**config.collision.params, **config.grasps.params})
+        self.last_timings_ms: dict[str, float] = {}
+
+    def _create(self, kind: str, stage: StageConfig):
+        params = dict(stage.params)
+        factory = registry.resolve(kind, stage.name)
+        # Learned stages take the device from the pipeline config unless set per stage.
+        if getattr(factory, "accepts_device", False):
+            params.setdefault("device", self.config.device)
+        return factory(**params)
+
+    @staticmethod
+    def _set_threads(n: int) -> None:
+        import sys
+
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(max(1, int(n)))
+
+    # -- the call ---------------------------------------------------------------------------
+    def __call__(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
+        return self.run(frame, instances)
+
+    def run(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
+        """Poses, scores and collision-free grasps of the parts in ``frame``.
+
+        ``instances``: optional externally given masks (a user's detector or GT); used by the
+        ``given``/``gt`` segmenters, ignored by the classical one. Results are sorted
+        grasp-ready first, then by score.
+        """
+        frame = self._check_frame(frame)
+        T: dict[str, float] = {}
+        with _timer(T, "segment"):
+            insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
+        for i, inst in enumerate(insts):
+            if inst.mask.shape != frame.shape:
+                raise InputError(f"instance {i} mask is {inst.mask.shape}, frame is {frame.shape}")
+        if not insts:
+            self.last_timings_ms = T
+            return []
+        with _timer(T, "estimate"):
+            self._check_modalities(self.estimator, frame)
+            hyps = self.estimator.estimate(frame, insts, self.library)
+            hyps = self._fallback(frame, insts, hyps)
+        with _timer(T, "refine"):
+            hyps = self.refiner.refine(frame, insts, hyps, self.library)
+        with _timer(T, "verify"):
+            scores = (self.verifier.verify(frame, insts, hyps, self.library) if self.verifier is not None
+                      else [VerifyScores(score=h.score) for h in hyps])
+            chosen = self._choose_per_instance(hyps, scores)
+        results = []
+        with _timer(T, "collide"):
+            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell)
+                       if self.grasp_filter is not None else [None] * len(chosen))
+        n = max(1, len(chosen))
+        T_base_cam = self._T_base_cam(frame)
+        for (h, vs), rep in zip(chosen, reports):
+            r = PoseResult(
+                obj_id=h.obj_id, T_cam_obj=h.T_cam_obj, score=float(vs.score), fit=h.fit, verification=vs,
+                instance_id=h.instance_id, estimator=h.estimator, notes=list(h.notes),
+                T_base_obj=None if T_base_cam is None else T_base_cam @ h.T_cam_obj,
+            )
+            plausible_score = vs.score >= self.config.verify.min_score or self.verifier is None
+            if not plausible_score:
+                r.notes.append(f"verification score {vs.score:.2f} < min_score {self.config.verify.min_score}")
+            if rep is not None:
+                r.collision_free = rep.plausible
+                r.penetration_m = rep.penetration_m
+                r.grasps = rep.grasps
+                r.notes.extend(rep.notes)
+            r.grasp_ready = bool(plausible_score and r.collision_free and len(r.grasps) > 0)
+            r.timings_ms = {
+                "segment": T["segment"] / n, "estimate": T["estimate"] / n,
+                "refine": h.fit.time_ms if h.fit is not None else T["refine"] / n,
+                "verify": T["verify"] / n,
+                "collide": rep.time_ms if rep is not None else 0.0,
+            }
+            results.append(r)
+        self.last_timings_ms = T
+        results.sort(key=lambda r: (not r.grasp_ready, -r.score))
+        return results
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _check_frame(self, frame: Frame) -> Frame:
+        if not isinstance(frame, Frame):
+            raise InputError(f"expected a cellpose6d.Frame, got {type(frame).__name__}")
+        if self.cell is not None:
+            K, C = frame.intrinsics, self.cell.intrinsics
+            if (K.width, K.height) != (C.width, C.height):
+                raise IntrinsicsError(
+                    f"frame is {K.width}x{K.height} but the cell's camera is {C.width}x{C.height}; "
+                    "pass a frame from the cell's camera or a matching cell file")
+        return frame
+
+    def _T_base_cam(self, frame: Frame) -> np.ndarray | None:
+        if frame.T_base_cam is not None:
+            return frame.T_base_cam
+        return None if self.cell is None else self.cell.T_base_cam
+
+    @staticmethod
+    def _check_modalities(est, frame: Frame) -> None:
+        if getattr(est, "needs_depth", True) and frame.depth is None:
+            raise StageError(f"estimator {est.name!r} needs depth but the frame has none")
+        if getattr(est, "needs_rgb", False) and frame.rgb is None:
+            raise StageError(f"estimator {est.name!r} needs RGB but the frame has none")
+
+    def _fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis]) -> list[Hypothesis]:
+        """Re-run instances the main estimator could not handle (score 0) with the fallback."""
+        if self.fallback is None:
+            return hyps
+        failed = {h.instance_id for h in hyps if h.score <= 0.0}
+        have = {h.instance_id for h in hyps}
+        failed |= {i.instance_id for i in insts} - have
+        if not failed:
+            return hyps
+        redo = [i for i in insts if i.instance_id in failed]
+        extra = self.fallback.estimate(frame, redo, self.library)
+        for h in extra:
+            h.notes.append(f"fallback to {self.fallback.name} (main estimator {self.estimator.name} failed)")
+        return [h for h in hyps if h.instance_id not in failed] + extra
+
+    @staticmethod
+    def _choose_per_instance(hyps: list[Hypothesis], scores: list[VerifyScores]
+                             ) -> list[tuple[Hypothesis, VerifyScores]]:
+        """Highest verification score per instance (several candidates when the object class
+        was unknown). Every instance with a hypothesis is reported, however low its score."""
+        best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
+        for h, s in zip(hyps, scores):
+            cur = best.get(h.instance_id)
+            if cur is None or s.score > cur[1].score:
+                best[h.instance_id] = (h, s)
+        return [best[k] for k in sorted(best)]
+
+    def close(self) -> None:
+        """Release stage resources (nothing runs in the background; kept for symmetry)."""
+        for st in (self.segmenter, self.estimator, self.refiner, self.fallback):
+            if hasattr(st, "close"):
+                st.close()
+
+    def __enter__(self) -> "Pipeline":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@contextmanager
+def _timer(out: dict[str, float], key: str) -> Iterator[None]:
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        out[key] = out.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+def estimate_and_refine(frame: Frame, objects: ObjectLibrary | str | Path | list = "builtin",
+                        cell: Cell | str | Path | None = None,
+                        config: PipelineConfig | str | Path | None = None,
+                        instances: list[Instance] | None = None) -> list[PoseResult]:
+    """One-shot: build a Pipeline and run it on ``frame``. For repeated calls keep a Pipeline."""
+    with Pipeline(objects, cell, config) as p:
+        return p.run(frame, instances)
