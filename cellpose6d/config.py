@@ -69,6 +69,12 @@ class PipelineConfig:
     device: str = "cpu"
 
     @classmethod
+    def product_default(cls) -> "PipelineConfig":
+        """The default a cell gets: the shipped learned estimator + learned refiner when their
+        weights are present (see ``objects/weights/``), else the classical FPFH + ICP pipeline."""
+        return cls()
+
+    @classmethod
     def from_dict(cls, d: Any, where: str = "config") -> "PipelineConfig":
         if d is None:
             return cls()
