@@ -1,0 +1,408 @@
+"""Building, storing and loading object models.
+
+- :func:`build_model` turns a mesh (m) + metadata into an :class:`ObjectModel` (diameter,
+  surface samples + normals, FPS keypoints) after validating the mesh.
+- A *library dir* holds, per part, ``NAME.ply`` (mesh, metres), ``NAME.json`` (metadata) and
+  ``NAME_grasps.npz`` (grasp set), plus ``index.json`` listing the parts in id order. The
+  shipped built-in parts live in the repository's ``objects/builtin/`` (see objects/README.md);
+  ``cellpose6d objects build-builtin`` regenerates them.
+- BOP ``models/`` folders: :func:`load_bop_models`, :func:`export_bop` (cellpose6d.objects.bop_models).
+- :func:`load_library` resolves a spec string: "builtin", a BOP models dir, a library dir, or
+  several of these joined by "+".
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from ..errors import ModelError
+from ..geometry.sampling import farthest_point_sampling
+from .model import ContinuousSymmetry, GraspSet, ObjectLibrary, ObjectModel
+
+FORMAT_VERSION = 1
+# Largest plausible part extent (m). A bin-picking part bigger than this is a mesh in mm.
+MAX_EXTENT_M = 2.0
+MIN_EXTENT_M = 1e-3
+
+
+# ---------------------------------------------------------------- validation + derived data
+
+def validate_mesh(mesh: Any, name: str, check_watertight: bool = True) -> trimesh.Trimesh:
+    """Check that ``mesh`` is a usable triangle mesh in metres; returns it.
+
+    Raises ModelError when it is not a Trimesh, is empty, has NaN/inf vertices, is implausibly
+    large (> 2 m: probably millimetres passed as metres) or tiny (< 1 mm), or, with
+    ``check_watertight``, is not closed.
+    """
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ModelError(f"object {name!r}: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+        raise ModelError(f"object {name!r}: mesh is empty ({len(mesh.vertices)} vertices, "
+                         f"{len(mesh.faces)} faces); expected a triangle mesh")
+    v = np.asarray(mesh.vertices)
+    if not np.all(np.isfinite(v)):
+        raise ModelError(f"object {name!r}: mesh has {int((~np.isfinite(v)).any(1).sum())} NaN/inf vertices; "
+                         "expected finite coordinates in metres")
+    ext = float(np.max(v.max(0) - v.min(0)))
+    if ext > MAX_EXTENT_M:
+        raise ModelError(f"object {name!r}: mesh extent {ext:.3g} m is implausible for a part; is it in "
+                         f"millimetres? expected metres (import with units='mm' to convert)")
+    if ext < MIN_EXTENT_M:
+        raise ModelError(f"object {name!r}: mesh extent {ext * 1e3:.3g} mm is implausibly small; "
+                         "expected metres (was a metre mesh imported with units='mm'?)")
+    if check_watertight and not mesh.is_watertight:
+        raise ModelError(f"object {name!r}: mesh is not watertight (open boundary or non-manifold edges); "
+                         "expected a closed surface (pass check_watertight=False for scanned meshes)")
+    return mesh
+
+
+def mesh_diameter(mesh: trimesh.Trimesh) -> float:
+    """Largest distance between two vertices (m), BOP ``diameter``; uses the convex hull's
+    vertices (the extremes are hull vertices) and chunked pairwise distances."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    try:
+        h = np.asarray(mesh.convex_hull.vertices, dtype=np.float64)
+        if len(h) >= 2:
+            v = h
+    except Exception:  # degenerate (flat) meshes: qhull fails, fall back to all vertices
+        pass
+    best = 0.0
+    step = max(1, 4_000_000 // max(len(v), 1))
+    for i in range(0, len(v), step):
+        d = np.linalg.norm(v[i:i + step, None, :] - v[None, :, :], axis=2)
+        best = max(best, float(d.max()))
+    return best
+
+
+def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` area-weighted surface samples (n, 3) m and their unit face normals (n, 3);
+    deterministic given ``seed``."""
+    pts, fi = trimesh.sample.sample_surface(mesh, int(n), seed=seed)
+    nrm = np.asarray(mesh.face_normals[fi], dtype=np.float64)
+    return np.asarray(pts, dtype=np.float64), nrm
+
+
+def _as_sym_discrete(s: Any, name: str) -> np.ndarray:
+    if s is None:
+        return np.zeros((0, 4, 4))
+    a = np.asarray(s, dtype=np.float64)
+    if a.size == 0:
+        return np.zeros((0, 4, 4))
+    a = a.reshape(-1, 4, 4) if a.ndim != 3 else a
+    if a.shape[1:] != (4, 4) or not np.all(np.isfinite(a)):
+        raise ModelError(f"object {name!r}: symmetries_discrete must be (S, 4, 4) finite, got {a.shape}")
+    for T in a:
+        R = T[:3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+            raise ModelError(f"object {name!r}: a discrete symmetry is not a proper rotation "
+                             "(expected R orthonormal with det +1; reflections are not pose symmetries)")
+    # The identity is implicit: drop it if given.
+    keep = [T for T in a if np.abs(T - np.eye(4)).max() > 1e-9]
+    return np.array(keep).reshape(-1, 4, 4)
+
+
+def _as_sym_continuous(s: Any, name: str) -> list[ContinuousSymmetry]:
+    out = []
+    for c in s or []:
+        if isinstance(c, dict):
+            c = ContinuousSymmetry(np.asarray(c["axis"], float), np.asarray(c.get("offset", [0, 0, 0]), float))
+        ax = np.asarray(c.axis, dtype=np.float64).reshape(3)
+        nrm = np.linalg.norm(ax)
+        if not np.isfinite(nrm) or nrm < 1e-9:
+            raise ModelError(f"object {name!r}: continuous symmetry axis {ax} is not a non-zero 3-vector")
+        out.append(ContinuousSymmetry(ax / nrm, np.asarray(c.offset, dtype=np.float64).reshape(3)))
+    return out
+
+
+def build_model(name: str, obj_id: int, mesh: trimesh.Trimesh, *, symmetries_discrete=None,
+                symmetries_continuous=None, adds_symmetric: bool | None = None, color=None,
+                n_points: int = 2000, n_keypoints: int = 8, grasps: GraspSet | None = None,
+                check_watertight: bool = True, seed: int = 0, diameter: float | None = None,
+                keypoints: np.ndarray | None = None) -> ObjectModel:
+    """An ObjectModel from a mesh in metres (object frame).
+
+    Computes the diameter (unless given, e.g. from BOP models_info), ``n_points`` surface
+    samples + normals (deterministic given ``seed``) and ``n_keypoints`` FPS keypoints on those
+    samples (unless ``keypoints`` (K, 3) m are given, e.g. the shipped ones). ``adds_symmetric``
+    defaults to "has any symmetry". Raises ModelError on a bad mesh (see validate_mesh).
+    """
+    validate_mesh(mesh, name, check_watertight)
+    sd = _as_sym_discrete(symmetries_discrete, name)
+    sc = _as_sym_continuous(symmetries_continuous, name)
+    if diameter is None:
+        diameter = mesh_diameter(mesh)
+    pts, nrm = sample_surface(mesh, n_points, seed=seed)
+    if keypoints is None:
+        keypoints = pts[farthest_point_sampling(pts, n_keypoints)] if n_keypoints > 0 else np.zeros((0, 3))
+    keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 3)
+    if color is None:
+        color = _mesh_color(mesh)
+    color = np.clip(np.asarray(color, dtype=float).reshape(3), 0, 255).astype(np.uint8)
+    if adds_symmetric is None:
+        adds_symmetric = len(sd) > 0 or len(sc) > 0
+    return ObjectModel(name=name, obj_id=int(obj_id), mesh=mesh, diameter=float(diameter),
+                       symmetries_discrete=sd, symmetries_continuous=sc, keypoints=keypoints,
+                       grasps=grasps if grasps is not None else GraspSet.empty(), points=pts, normals=nrm,
+                       color=color, adds_symmetric=bool(adds_symmetric))
+
+
+def _mesh_color(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Mean vertex colour when the mesh carries real ones, else the default grey."""
+    try:
+        if mesh.visual.kind == "vertex":
+            c = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(float)
+            if len(c) and c.std() > 0:
+                return c.mean(0)
+    except Exception:
+        pass
+    return np.array([160, 160, 170], dtype=float)
+
+
+def symmetry_error(mesh: trimesh.Trimesh, T: np.ndarray, n: int = 500, seed: int = 0) -> float:
+    """Max distance (m) from ``T``-transformed surface samples to the untransformed surface:
+    ~0 when the 4x4 ``T`` is a symmetry of the mesh."""
+    pts, _ = sample_surface(mesh, n, seed=seed)
+    q = pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+    _, dist, _ = trimesh.proximity.closest_point(mesh, q)
+    return float(np.max(dist))
+
+
+def continuous_transform(sym: ContinuousSymmetry, angle: float) -> np.ndarray:
+    """4x4 rotation by ``angle`` rad about the continuous symmetry's axis through its offset."""
+    return trimesh.transformations.rotation_matrix(angle, sym.axis, point=sym.offset)
+
+
+# ---------------------------------------------------------------- library dirs (json + ply + npz)
+
+def model_metadata(model: ObjectModel) -> dict:
+    """JSON-ready metadata of a model (metres)."""
+    b = np.asarray(model.mesh.bounds)
+    return {
+        "format_version": FORMAT_VERSION,
+        "name": model.name,
+        "obj_id": int(model.obj_id),
+        "units": "m",
+        "diameter": float(model.diameter),
+        "bbox_min": b[0].tolist(),
+        "bbox_size": (b[1] - b[0]).tolist(),
+        "symmetries_discrete": [T.tolist() for T in model.symmetries_discrete],
+        "symmetries_continuous": [{"axis": c.axis.tolist(), "offset": c.offset.tolist()}
+                                  for c in model.symmetries_continuous],
+        "adds_symmetric": bool(model.adds_symmetric),
+        "keypoints": model.keypoints.tolist(),
+        "color": [int(c) for c in model.color],
+        "n_faces": int(len(model.mesh.faces)),
+        "watertight": bool(model.mesh.is_watertight),
+        "n_grasps": len(model.grasps),
+    }
+
+
+def save_model(model: ObjectModel, lib_dir: str | Path, extra: dict | None = None) -> None:
+    """Write NAME.ply / NAME.json / NAME_grasps.npz into ``lib_dir`` and update index.json."""
+    d = Path(lib_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    meta = model_metadata(model)
+    if extra:
+        meta.update(extra)
+    (d / f"{model.name}.ply").write_bytes(trimesh.exchange.ply.export_ply(model.mesh, encoding="binary",
+                                                                           include_attributes=False))
+    (d / f"{model.name}.json").write_text(json.dumps(meta, indent=1) + "\n")
+    save_grasps(model.grasps, d / f"{model.name}_grasps.npz")
+    _update_index(d, model.name, model.obj_id)
+
+
+def save_grasps(g: GraspSet, path: str | Path) -> None:
+    """GraspSet -> .npz of plain float arrays (readable with allow_pickle=False)."""
+    with open(path, "wb") as f:  # np.savez_compressed is deterministic given the arrays
+        np.savez_compressed(f, T_obj_grasp=np.asarray(g.T_obj_grasp, np.float64).reshape(-1, 4, 4),
+                            widths=np.asarray(g.widths, np.float64), scores=np.asarray(g.scores, np.float64))
+
+
+def load_grasps(path: str | Path) -> GraspSet:
+    p = Path(path)
+    if not p.is_file():
+        return GraspSet.empty()
+    with np.load(p, allow_pickle=False) as z:
+        T, w, s = z["T_obj_grasp"], z["widths"], z["scores"]
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(w) != len(T) or len(s) != len(T):
+        raise ModelError(f"{p}: grasp file is malformed (T_obj_grasp {T.shape}, widths {w.shape}, "
+                         f"scores {s.shape}); expected (G,4,4), (G,), (G,)")
+    return GraspSet(T, w, s)
+
+
+def _index_path(d: Path) -> Path:
+    return d / "index.json"
+
+
+def read_index(lib_dir: str | Path) -> list[dict]:
+    """[{"name", "obj_id"}] of a library dir, in id order (from index.json, else from *.json)."""
+    d = Path(lib_dir)
+    ip = _index_path(d)
+    if ip.is_file():
+        try:
+            entries = json.loads(ip.read_text())["objects"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise ModelError(f"{ip}: malformed library index ({e}); expected {{'objects': [{{name, obj_id}}]}}")
+    else:
+        entries = []
+        for jp in sorted(d.glob("*.json")):
+            try:
+                m = json.loads(jp.read_text())
+            except ValueError:
+                continue
+            if isinstance(m, dict) and "obj_id" in m and "name" in m:
+                entries.append({"name": m["name"], "obj_id": int(m["obj_id"])})
+    return sorted(entries, key=lambda e: int(e["obj_id"]))
+
+
+def _update_index(d: Path, name: str, obj_id: int) -> None:
+    entries = [e for e in read_index(d) if e["name"] != name] if _index_path(d).is_file() else []
+    entries.append({"name": name, "obj_id": int(obj_id)})
+    entries.sort(key=lambda e: int(e["obj_id"]))
+    _index_path(d).write_text(json.dumps({"format_version": FORMAT_VERSION, "objects": entries}, indent=1) + "\n")
+
+
+def load_model(lib_dir: str | Path, name: str, with_grasps: bool = True, n_points: int = 2000,
+               seed: int = 0) -> ObjectModel:
+    """One model of a library dir (metadata as stored: keypoints and diameter are not recomputed)."""
+    d = Path(lib_dir)
+    jp, mp = d / f"{name}.json", d / f"{name}.ply"
+    if not jp.is_file() or not mp.is_file():
+        raise ModelError(f"library {d}: {name}.json / {name}.ply missing; expected both")
+    try:
+        meta = json.loads(jp.read_text())
+    except ValueError as e:
+        raise ModelError(f"{jp}: not valid JSON: {e}") from e
+    for k in ("name", "obj_id", "diameter"):
+        if k not in meta:
+            raise ModelError(f"{jp}: missing key {k!r}")
+    mesh = trimesh.load(mp, force="mesh", process=True)
+    sc = [ContinuousSymmetry(np.asarray(c["axis"], float), np.asarray(c.get("offset", [0, 0, 0]), float))
+          for c in meta.get("symmetries_continuous", [])]
+    grasps = load_grasps(d / f"{name}_grasps.npz") if with_grasps else None
+    kp = meta.get("keypoints")
+    return build_model(meta["name"], int(meta["obj_id"]), mesh,
+                       symmetries_discrete=meta.get("symmetries_discrete"), symmetries_continuous=sc,
+                       adds_symmetric=meta.get("adds_symmetric"), color=meta.get("color"), n_points=n_points,
+                       grasps=grasps, check_watertight=bool(meta.get("watertight", True)), seed=seed,
+                       diameter=float(meta["diameter"]),
+                       keypoints=None if kp is None else np.asarray(kp, float))
+
+
+def load_library_dir(lib_dir: str | Path, with_grasps: bool = True, names: list[str] | None = None
+                     ) -> ObjectLibrary:
+    d = Path(lib_dir)
+    if not d.is_dir():
+        raise ModelError(f"library dir {d} does not exist")
+    entries = read_index(d)
+    if not entries:
+        raise ModelError(f"library dir {d} has no objects (expected index.json or NAME.json + NAME.ply)")
+    models = [load_model(d, e["name"], with_grasps=with_grasps) for e in entries
+              if names is None or e["name"] in names]
+    return ObjectLibrary(models, source=str(d))
+
+
+# ---------------------------------------------------------------- built-in library
+
+def repo_objects_dir() -> Path | None:
+    """The repository's top-level ``objects/`` folder, or None in an installed wheel."""
+    root = Path(__file__).resolve().parents[2]
+    d = root / "objects"
+    if d.is_dir() and (root / "pyproject.toml").is_file():
+        return d
+    return None
+
+
+def builtin_dir() -> Path:
+    """Where the built-in parts' files are: ``<repo>/objects/builtin`` in a checkout, else a
+    per-user cache dir (``$CELLPOSE6D_CACHE`` or ``~/.cache/cellpose6d``)."""
+    d = repo_objects_dir()
+    if d is not None:
+        return d / "builtin"
+    cache = Path(os.environ.get("CELLPOSE6D_CACHE", Path.home() / ".cache" / "cellpose6d"))
+    return cache / "objects" / "builtin"
+
+
+def user_library_dir() -> Path:
+    """Default user library: ``<repo>/objects/user`` in a checkout, else the cache dir."""
+    d = repo_objects_dir()
+    if d is not None:
+        return d / "user"
+    return builtin_dir().parent / "user"
+
+
+def build_builtin(out_dir: str | Path | None = None, with_grasps: bool = True, seed: int = 0,
+                  progress: bool = True) -> ObjectLibrary:
+    """Generate the built-in parts (mesh, metadata, grasps) into ``out_dir`` (default
+    :func:`builtin_dir`). Deterministic: same code + seed -> same files."""
+    from ..cell import GripperGeometry
+    from .parts import make_builtin_parts
+
+    out = Path(out_dir) if out_dir is not None else builtin_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    for p in out.glob("*"):
+        if p.suffix in (".ply", ".json", ".npz"):
+            p.unlink()
+    specs = make_builtin_parts()
+    it = specs
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(specs, desc="built-in parts", unit="part")
+    models = []
+    for spec in it:
+        m = build_model(spec.name, spec.obj_id, spec.mesh, symmetries_discrete=spec.symmetries_discrete,
+                        symmetries_continuous=spec.symmetries_continuous, color=spec.color, seed=seed)
+        if with_grasps:
+            from .grasps import sample_antipodal_grasps
+            m.grasps = sample_antipodal_grasps(m.mesh, GripperGeometry(), seed=seed)
+        save_model(m, out, extra={"description": spec.description})
+        models.append(m)
+    return ObjectLibrary(models, source=str(out))
+
+
+def load_builtin(with_grasps: bool = True) -> ObjectLibrary:
+    """The built-in industrial parts (objects/builtin/), generated first if the files are absent."""
+    d = builtin_dir()
+    if not _index_path(d).is_file():
+        build_builtin(d, with_grasps=True, progress=False)
+    lib = load_library_dir(d, with_grasps=with_grasps)
+    lib.source = "builtin"
+    return lib
+
+
+# ---------------------------------------------------------------- specs
+
+def load_library(spec: str, with_grasps: bool = True) -> ObjectLibrary:
+    """Resolve a library spec: "builtin", a BOP ``models/`` dir (has models_info.json), a library
+    dir (has index.json or NAME.json files), or several joined by "+" (ids must not clash)."""
+    parts = [s for s in str(spec).split("+") if s.strip()]
+    if not parts:
+        raise ModelError("empty object library spec; expected 'builtin', a BOP models dir or a library dir")
+    libs = [_load_one(s.strip(), with_grasps) for s in parts]
+    if len(libs) == 1:
+        return libs[0]
+    out = ObjectLibrary(source=spec)
+    for lib in libs:
+        for m in lib:
+            out.add(m)
+    return out
+
+
+def _load_one(spec: str, with_grasps: bool) -> ObjectLibrary:
+    if spec == "builtin":
+        return load_builtin(with_grasps=with_grasps)
+    p = Path(spec)
+    if not p.is_dir():
+        raise ModelError(f"object library {spec!r}: not 'builtin' and not a directory")
+    if (p / "models_info.json").is_file():
+        from .bop_models import load_bop_models
+        return load_bop_models(p)
+    if (p / "models").is_dir() and (p / "models" / "models_info.json").is_file():
+        from .bop_models import load_bop_models
+        return load_bop_models(p / "models")
+    return load_library_dir(p, with_grasps=with_grasps)
