@@ -1,0 +1,181 @@
+"""Pose metrics: hand-worked cases and cross-metric invariants."""
+import numpy as np
+import pytest
+import trimesh
+
+from cellpose6d.errors import InputError
+from cellpose6d.eval import metrics as M
+from cellpose6d.geometry.rotations import random_rotations, rotation_about_axis
+from cellpose6d.geometry.symmetry import symmetry_transforms
+from cellpose6d.geometry.transforms import make_pose
+from cellpose6d.objects.model import ObjectModel
+from cellpose6d.types import CameraIntrinsics
+
+I3, Z3 = np.eye(3), np.zeros(3)
+EXT = np.array([0.08, 0.05, 0.03])
+BOX = trimesh.creation.box(EXT)
+CORNERS = np.asarray(BOX.vertices)  # a point set invariant under the box's 180-degree flips
+K = CameraIntrinsics(500.0, 500.0, 32.0, 24.0, 64, 48)
+
+
+def box_model():
+    flips = [make_pose(rotation_about_axis(a, np.pi), Z3) for a in np.eye(3)]
+    return ObjectModel("box", 1, BOX, float(np.linalg.norm(EXT)), symmetries_discrete=np.stack(flips))
+
+
+def test_pure_translation():
+    t = np.array([0.003, -0.004, 0.0])  # |t| = 5 mm
+    assert np.isclose(M.add(I3, t, I3, Z3, CORNERS), 0.005)
+    assert np.isclose(M.mssd(I3, t, I3, Z3, CORNERS), 0.005)
+    assert M.adds(I3, t, I3, Z3, CORNERS) <= 0.005 + 1e-15
+    r, tr = M.re_te(I3, t, I3, Z3)
+    assert r == 0.0 and np.isclose(tr, 0.005)
+
+
+def test_flip_of_symmetric_model():
+    Rz = rotation_about_axis([0, 0, 1], np.pi)
+    t = np.array([0.0, 0.0, 0.6])
+    # every corner (x, y, z) -> (-x, -y, z): distance 2 sqrt(x^2 + y^2)
+    expected_add = 2 * np.hypot(0.04, 0.025)
+    assert np.isclose(M.add(Rz, t, I3, t, CORNERS), expected_add)
+    assert M.adds(Rz, t, I3, t, CORNERS) < 1e-12
+    assert M.add_or_adds(Rz, t, I3, t, CORNERS, symmetric=True) < 1e-12
+    assert np.isclose(M.add_or_adds(Rz, t, I3, t, CORNERS, symmetric=False), expected_add)
+    syms = symmetry_transforms(box_model())
+    assert M.mssd(Rz, t, I3, t, CORNERS, syms) < 1e-12
+    assert M.mspd(Rz, t, I3, t, CORNERS, K, syms) < 1e-9
+    assert M.mssd(Rz, t, I3, t, CORNERS) > 0.09  # without symmetries it is a large error
+    assert M.proj_2d(Rz, t, I3, t, CORNERS, K, syms) < 1e-9
+    assert np.isclose(M.re(Rz, I3), 180.0)
+
+
+def test_adds_le_add_and_mssd_ge_add_random():
+    pts = trimesh.sample.sample_surface(BOX, 300, seed=0)[0]
+    Rs = random_rotations(40, seed=1)
+    rng = np.random.default_rng(2)
+    for i in range(0, 40, 2):
+        te_, tg_ = rng.normal(0, 0.02, 3) + [0, 0, 0.5], rng.normal(0, 0.02, 3) + [0, 0, 0.5]
+        a = M.add(Rs[i], te_, Rs[i + 1], tg_, pts)
+        s = M.adds(Rs[i], te_, Rs[i + 1], tg_, pts)
+        assert s <= a + 1e-12
+        assert M.mssd(Rs[i], te_, Rs[i + 1], tg_, pts) >= a - 1e-12
+
+
+def test_mssd_rotation_hand_worked():
+    pts = np.array([[0.05, 0, 0], [0, 0.02, 0]])
+    th = np.deg2rad(30)
+    e = M.mssd(rotation_about_axis([0, 0, 1], th), Z3, I3, Z3, pts)
+    assert np.isclose(e, 2 * 0.05 * np.sin(th / 2))  # chord of the farthest point
+
+
+def test_projection_errors_hand_worked():
+    pts = np.array([[0.01, 0.0, 0.0], [-0.01, 0.02, 0.0], [0.0, -0.01, 0.0]])  # all at z = t_z
+    t_g = np.array([0.0, 0.0, 0.5])
+    t_e = t_g + [0.002, 0.0, 0.0]
+    px = 500.0 * 0.002 / 0.5  # 2 px
+    assert np.isclose(M.proj_2d(I3, t_e, I3, t_g, pts, K), px)
+    assert np.isclose(M.mspd(I3, t_e, I3, t_g, pts, K), px)
+    assert np.isclose(M.proj_2d(I3, t_e, I3, t_g, pts, K.K), px)  # 3x3 matrix works too
+
+
+def test_recall_at_strict_threshold():
+    errs = [0.005, 0.0099, 0.0101, np.inf, np.nan]
+    assert M.recall_at(errs, 0.1, frac=0.1) == pytest.approx(2 / 5)
+    assert M.recall_at([0.5], 1.0, frac=0.5) == 0.0  # strict <, as bop_toolkit
+    assert M.recall_at([0.01, 0.03], [0.2, 0.2], frac=0.1) == 0.5
+    assert np.isnan(M.recall_at([], 0.1))
+
+
+def test_auc_conventions():
+    for conv in ("vocap", "exact"):
+        assert M.auc(np.zeros(10), convention=conv) == 1.0
+        assert M.auc(np.full(10, 0.1), convention=conv) == 0.0
+        assert M.auc([0.2, np.inf, np.nan], convention=conv) == 0.0
+    # hand-worked: errors 2 and 4 cm
+    assert M.auc([0.02, 0.04]) == pytest.approx(0.9)            # VOCap step sampling
+    assert M.auc([0.02, 0.04], convention="exact") == pytest.approx(0.7)  # (0.8 + 0.6) / 2
+    e = np.random.default_rng(0).uniform(0, 0.12, 2000)
+    assert 0 <= M.auc(e) - M.auc(e, convention="exact") <= 1 / len(e) + 1e-12
+    with pytest.raises(InputError):
+        M.auc([0.0], convention="trapz")
+
+
+def test_accuracy_curve():
+    th, acc = M.accuracy_curve([0.0, 0.05, 0.2], 0.1, n=11)
+    assert acc[0] == pytest.approx(1 / 3) and acc[5] == pytest.approx(2 / 3) and acc[-1] == pytest.approx(2 / 3)
+    assert np.all(np.diff(acc) >= 0)
+
+
+def test_deg_cm():
+    assert M.within_deg_cm(4.9, 0.049) is True
+    assert M.within_deg_cm(5.1, 0.01) is False
+    assert M.within_deg_cm(1.9, 0.021, deg=2, cm=2) is False
+    np.testing.assert_array_equal(M.within_deg_cm([1, 6], [0.01, 0.01]), [True, False])
+
+
+def test_bop_average_recalls_hand_worked():
+    # MSSD thresholds 0.05..0.5 d: e = 0 -> 10/10, e = 0.1 d -> 8/10 (strict), missed -> 0
+    assert M.ar_mssd([0.0, 0.1, np.inf], 1.0) == pytest.approx((1 + 0.8 + 0) / 3)
+    # MSPD at 1280 px width: thresholds 10..100 px
+    assert M.ar_mspd([9.0, 10.0, 55.0], image_width=1280) == pytest.approx((10 + 9 + 5) / 30)
+    v = np.stack([np.zeros(10), np.ones(10)])
+    assert M.ar_vsd(v) == pytest.approx(0.5)
+    assert M.ar_bop(0.5, 0.6, 0.7) == pytest.approx(0.6)
+    assert len(M.VSD_TAUS) == 10 and M.VSD_TAUS[0] == 0.05 and M.VSD_TAUS[-1] == 0.5
+    assert M.VSD_DELTA_M == 0.015
+
+
+def test_vsd_hand_worked():
+    dg = np.array([[1.0, 1.0, 0.0, 0.0]])
+    de = np.array([[1.0, 0.0, 1.0, 0.0]])
+    dt = np.array([[1.0, 1.0, 1.0, 0.0]])
+    # visible: gt {0, 1}, est {0, 2}; union 3, intersection 1 (distance 0)
+    np.testing.assert_allclose(M.vsd(de, dg, dt, 1.0, taus=[0.1]), [2 / 3])
+    # estimate 5 cm behind, hidden by the test depth but visible in GT -> counted visible
+    e = M.vsd(np.array([[1.05]]), np.array([[1.0]]), np.array([[1.0]]), 0.1, taus=[0.3, 0.6])
+    np.testing.assert_allclose(e, [1.0, 0.0])
+    assert np.all(M.vsd(np.zeros((2, 2)), np.zeros((2, 2)), np.ones((2, 2)), 0.1) == 1.0)  # empty union
+
+
+def test_vsd_identical_renders_and_from_poses():
+    from cellpose6d.render.raycast import render_depth
+
+    T = make_pose(rotation_about_axis([1, 1, 0], 0.5), [0.0, 0.0, 0.5])
+    d_gt, _ = render_depth([BOX], [T], K)
+    assert (d_gt > 0).sum() > 100
+    diam = float(np.linalg.norm(EXT))
+    assert np.all(M.vsd(d_gt, d_gt, d_gt, diam) == 0.0)
+    assert np.all(M.vsd(d_gt, d_gt, d_gt, diam, K=K) == 0.0)
+    R, t = T[:3, :3], T[:3, 3]
+    assert np.all(M.vsd_from_poses(R, t, R, t, BOX, d_gt, K, diam) == 0.0)
+    # 1 cm deeper: |d_e - d_g| ~ 0.01 m = 0.105 d: wrong for tau <= 0.1, right above (z and ray
+    # distance differ slightly off-axis, so taus near 0.105 d are avoided)
+    e = M.vsd_from_poses(R, t + [0, 0, 0.01], R, t, BOX, d_gt, K, diam, taus=[0.05, 0.2, 0.3])
+    assert e[0] > 0.9 and e[2] < 0.1 and e[1] <= e[0]
+    # far off to the side: no overlap -> error 1
+    e = M.vsd_from_poses(R, t + [0.3, 0, 0], R, t, BOX, d_gt, K, diam)
+    np.testing.assert_allclose(e, 1.0)
+
+
+def test_pose_errors_dict():
+    T_g = make_pose(I3, [0, 0, 0.5])
+    T_e = make_pose(rotation_about_axis([0, 0, 1], np.pi), [0, 0, 0.5])
+    syms = symmetry_transforms(box_model())
+    out = M.pose_errors(T_e, T_g, CORNERS, 0.1, K=K, symmetric=True, syms=syms)
+    assert out["add_s"] < 1e-12 and out["add"] > 0.09 and out["mssd"] < 1e-12 and out["mspd"] < 1e-9
+    assert np.isclose(out["re_deg"], 180.0) and out["te_m"] == 0.0
+    out = M.pose_errors(T_e, T_g, CORNERS, 0.1, K=K, depth_test=np.zeros((48, 64)), mesh=BOX)
+    assert out["vsd"].shape == (10,)
+
+
+def test_bad_inputs():
+    with pytest.raises(InputError):
+        M.add(np.eye(4), Z3, I3, Z3, CORNERS)
+    with pytest.raises(InputError):
+        M.add(I3, Z3, I3, Z3, np.zeros((0, 3)))
+    with pytest.raises(InputError):
+        M.mssd(I3, Z3, I3, Z3, CORNERS, syms=np.eye(3))
+    with pytest.raises(InputError):
+        M.vsd(np.zeros((2, 2)), np.zeros((2, 3)), np.zeros((2, 2)), 0.1)
+    with pytest.raises(InputError):
+        M.vsd(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), 0.0)
