@@ -57,6 +57,9 @@ class BopSample:
     im_id: int
     frame: Frame
     gt: list[GTInstance]
+    # Optional side data. The synthetic generator puts "depth_clean" (H, W) float32 m (noise-free),
+    # "depth_raw" (H, W) uint16 as written, "depth_scale_mm", "px_count_all" and "bbox_obj" per GT here.
+    extras: dict[str, Any] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------------------
@@ -346,8 +349,13 @@ class BopSceneWriter:
     0.1 mm resolution, max 6.5535 m). Masks are 0/255 uint8 PNGs.
     """
 
-    def __init__(self, scene_dir: str | Path, depth_scale_mm: float = 0.1, rgb_ext: str = ".png") -> None:
+    def __init__(self, scene_dir: str | Path, depth_scale_mm: float = 0.1, rgb_ext: str = ".png",
+                 png_compression: int = 3) -> None:
         self.dir = Path(scene_dir)
+        # Huffman-only deflate: noisy sensor data barely compresses with LZ77 anyway, and it is
+        # 2x faster than the default strategy (measured on 640x480 noisy depth/RGB).
+        self._png = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression),
+                     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
         self.depth_scale_mm = float(depth_scale_mm)
         self.rgb_ext = rgb_ext
         for sub in ("rgb", "depth", "mask_visib"):
@@ -357,10 +365,11 @@ class BopSceneWriter:
         self.infos: dict[str, Any] = {}
 
     def add(self, im_id: int, frame: Frame, gt: list[GTInstance], px_count_all: list[int] | None = None,
-            bbox_obj: list[list[int]] | None = None) -> None:
+            bbox_obj: list[list[int]] | None = None, depth_raw: np.ndarray | None = None) -> None:
         """Write images of one frame and record its camera + GT. ``px_count_all[k]``: pixels of
         instance k rendered alone (for visib_fract). ``frame.depth`` is written in units of
-        depth_scale (values above 65535 units are clipped to 0 = missing)."""
+        depth_scale (values above 65535 units are clipped to 0 = missing), unless ``depth_raw``
+        (H, W) uint16 already in those units is given (written as is)."""
         stem = f"{im_id:06d}"
         K = frame.intrinsics
         cam: dict[str, Any] = {"cam_K": [float(x) for x in K.K.reshape(-1)], "depth_scale": self.depth_scale_mm}
@@ -369,22 +378,28 @@ class BopSceneWriter:
             cam["cam_R_w2c"], cam["cam_t_w2c"] = R, t
         self.cams[str(im_id)] = cam
         if frame.rgb is not None:
-            ok = cv2.imwrite(str(self.dir / "rgb" / f"{stem}{self.rgb_ext}"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            ok = cv2.imwrite(str(self.dir / "rgb" / f"{stem}{self.rgb_ext}"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR),
+                             self._png if self.rgb_ext == ".png" else [cv2.IMWRITE_JPEG_QUALITY, 95])
             if not ok:
                 raise DatasetError(f"{self.dir / 'rgb'}: could not write {stem}{self.rgb_ext}")
         valid = None
-        if frame.depth is not None:
+        if depth_raw is not None:
+            if depth_raw.dtype != np.uint16 or depth_raw.shape != frame.shape:
+                raise InputError(f"depth_raw must be {frame.shape} uint16, got {depth_raw.shape} {depth_raw.dtype}")
+            cv2.imwrite(str(self.dir / "depth" / f"{stem}.png"), depth_raw, self._png)
+            valid = depth_raw > 0
+        elif frame.depth is not None:
             units = np.round(frame.depth.astype(np.float64) * 1000.0 / self.depth_scale_mm)
             units[(units > 65535) | (units < 0)] = 0
             d16 = units.astype(np.uint16)
-            cv2.imwrite(str(self.dir / "depth" / f"{stem}.png"), d16)
+            cv2.imwrite(str(self.dir / "depth" / f"{stem}.png"), d16, self._png)
             valid = d16 > 0
         gts, infos = [], []
         for k, g in enumerate(gt):
             R, t = pose_to_bop(g.T_cam_obj)
             gts.append({"cam_R_m2c": R, "cam_t_m2c": t, "obj_id": int(g.obj_id)})
             m = g.mask_visib if g.mask_visib is not None else np.zeros(frame.shape, bool)
-            cv2.imwrite(str(self.dir / "mask_visib" / f"{stem}_{k:06d}.png"), m.astype(np.uint8) * 255)
+            cv2.imwrite(str(self.dir / "mask_visib" / f"{stem}_{k:06d}.png"), m.astype(np.uint8) * 255, self._png)
             n_vis = int(m.sum())
             n_all = int(px_count_all[k]) if px_count_all is not None else n_vis
             infos.append({

@@ -61,12 +61,17 @@ def _mesh_arrays(m: trimesh.Trimesh, what: str) -> tuple[np.ndarray, np.ndarray]
 
 def pixel_rays_cam(K: CameraIntrinsics) -> np.ndarray:
     """(H, W, 3) float64 camera-frame ray directions with z = 1 (pixel-centre convention)."""
-    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    xu, yv = pixel_xy(K)
     d = np.empty((K.height, K.width, 3))
-    d[..., 0] = (u - K.cx) / K.fx
-    d[..., 1] = (v - K.cy) / K.fy
+    d[..., 0] = xu[None, :]
+    d[..., 1] = yv[:, None]
     d[..., 2] = 1.0
     return d
+
+
+def pixel_xy(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Separable ray coordinates: x(u) = (u - cx) / fx  (W,), y(v) = (v - cy) / fy  (H,)."""
+    return (np.arange(K.width) - K.cx) / K.fx, (np.arange(K.height) - K.cy) / K.fy
 
 
 class Renderer:
@@ -83,8 +88,6 @@ class Renderer:
         self._scene_key: bytes | None = None
         self._scene: o3d.t.geometry.RaycastingScene | None = None
         self._geom_to_id: np.ndarray = np.zeros(0, dtype=np.int32)
-        self._rays_key: tuple | None = None
-        self._rays_cam: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self._arrays)
@@ -124,30 +127,31 @@ class Renderer:
             lut[g] = i
         self._scene, self._scene_key, self._geom_to_id = scene, key, lut
 
-    def _rays(self, K: CameraIntrinsics) -> np.ndarray:
-        key = (K.fx, K.fy, K.cx, K.cy, K.width, K.height)
-        if key != self._rays_key:
-            self._rays_cam, self._rays_key = pixel_rays_cam(K), key
-        return self._rays_cam  # type: ignore[return-value]
-
-    # -- casting -------------------------------------------------------------------------
-    def _cast(self, dirs_cam: np.ndarray, T_cam_world: np.ndarray) -> dict[str, np.ndarray]:
-        """Cast rays (..., 3) (camera frame, z = 1) into the scene expressed in ``world``."""
+    def _rays_world(self, K: CameraIntrinsics, T_cam_world: np.ndarray) -> np.ndarray:
+        """(H, W, 6) float32 rays in the world frame; direction = R_world_cam (x(u), y(v), 1)."""
         T_world_cam = np.linalg.inv(T_cam_world)
         R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        rays = np.empty(dirs_cam.shape[:-1] + (6,), dtype=np.float32)
+        xu, yv = pixel_xy(K)
+        rays = np.empty((K.height, K.width, 6), dtype=np.float32)
         rays[..., :3] = o
-        rays[..., 3:] = dirs_cam @ R.T
+        for i in range(3):  # separable: no (H, W, 3) @ R matmul needed
+            rays[..., 3 + i] = (R[i, 0] * xu)[None, :] + (R[i, 1] * yv + R[i, 2])[:, None]
+        return rays
+
+    # -- casting -------------------------------------------------------------------------
+    def _cast(self, rays: np.ndarray, T_cam_world: np.ndarray) -> dict[str, np.ndarray]:
+        """Cast world-frame rays (..., 6) whose camera-frame directions have z = 1."""
+        R_world_cam = np.linalg.inv(T_cam_world)[:3, :3]
         ans = self._scene.cast_rays(o3c.Tensor(rays), nthreads=self.nthreads)  # type: ignore[union-attr]
         t = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy()
         hit = np.isfinite(t)
-        ids = np.full(t.shape, BACKGROUND_ID, dtype=np.int32)
-        ids[hit] = self._geom_to_id[gid[hit]]
-        depth = np.where(hit, t, 0.0).astype(np.float32)
-        n = ans["primitive_normals"].numpy().astype(np.float64) @ R  # world -> camera: R^T n
+        ids = self._geom_to_id[np.where(hit, gid, 0)]
+        ids[~hit] = BACKGROUND_ID
+        depth = np.where(hit, t, np.float32(0.0)).astype(np.float32, copy=False)
+        n = ans["primitive_normals"].numpy() @ R_world_cam.astype(np.float32)  # world -> camera: R^T n
         n[~hit] = 0.0
-        return {"depth": depth, "ids": ids, "normals": n.astype(np.float32)}
+        return {"depth": depth, "ids": ids.astype(np.int32, copy=False), "normals": n}
 
     def render(self, poses: list[np.ndarray], K: CameraIntrinsics,
                extra_static: list[trimesh.Trimesh] | None = None,
@@ -166,7 +170,7 @@ class Renderer:
             raise InputError(f"K must be a CameraIntrinsics, got {type(K).__name__}")
         self._build_scene(list(poses), extra_static, visible)
         Tcw = np.eye(4) if T_cam_world is None else _check_pose(T_cam_world, "T_cam_world")
-        out = self._cast(self._rays(K), Tcw)
+        out = self._cast(self._rays_world(K, Tcw), Tcw)
         return RenderOutput(out["depth"], out["ids"], out["normals"])
 
     def render_alone(self, index: int, pose: np.ndarray, K: CameraIntrinsics,
@@ -195,9 +199,11 @@ class Renderer:
             return np.zeros((0, 0), bool), (0, 0, 0, 0)
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3c.Tensor(pc.astype(np.float32)), o3c.Tensor(f))
-        d = self._rays(K)[v0:v1, u0:u1]
-        rays = np.zeros(d.shape[:-1] + (6,), dtype=np.float32)
-        rays[..., 3:] = d
+        xu, yv = pixel_xy(K)
+        rays = np.zeros((v1 - v0, u1 - u0, 6), dtype=np.float32)
+        rays[..., 3] = xu[None, u0:u1]
+        rays[..., 4] = yv[v0:v1, None]
+        rays[..., 5] = 1.0
         t = scene.cast_rays(o3c.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()
         return np.isfinite(t), (u0, v0, u1, v1)
 

@@ -1,0 +1,81 @@
+"""``cellpose6d synth``: write a synthetic bin-picking dataset in BOP format.
+
+Example::
+
+    cellpose6d synth --objects builtin --frames 200 --seed 7 --out out/synth
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import yaml
+
+from ...errors import ConfigError
+from .config import SynthConfig
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--objects", default="builtin",
+                   help="object library: 'builtin', comma-separated built-in names, a BOP models dir or a library dir")
+    p.add_argument("--frames", type=int, required=True, help="number of images to generate")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed -> byte-identical output)")
+    p.add_argument("--out", required=True, help="output dataset directory (its split folder must be empty)")
+    p.add_argument("--min-parts", type=int, default=None, help="fewest parts per pile (default 1)")
+    p.add_argument("--max-parts", type=int, default=None, help="most parts per pile (default 8)")
+    p.add_argument("--views-per-scene", type=int, default=None, help="camera views of each dropped pile (default 4)")
+    p.add_argument("--width", type=int, default=None, help="image width in px (default 640)")
+    p.add_argument("--height", type=int, default=None, help="image height in px (default 480)")
+    p.add_argument("--no-noise", action="store_true", help="turn every depth-sensor noise effect off")
+    p.add_argument("--config", default=None, help="YAML file with SynthConfig fields (flags override it)")
+    p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry); default: the built-in default cell")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _library(spec: str):
+    """'builtin' / a path / 'a+b' -> load_library; otherwise comma-separated built-in names."""
+    from ...objects.library import load_builtin, load_library
+    if spec.startswith("builtin") or "+" in spec or Path(spec).exists():
+        return load_library(spec, with_grasps=False)
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    return load_builtin(with_grasps=False).subset(names)
+
+
+def build_config(args: argparse.Namespace) -> SynthConfig:
+    cfg = SynthConfig()
+    if args.config:
+        p = Path(args.config)
+        if not p.is_file():
+            raise ConfigError(f"synth config {p} does not exist")
+        try:
+            cfg = SynthConfig.from_dict(yaml.safe_load(p.read_text()) or {})
+        except yaml.YAMLError as e:
+            raise ConfigError(f"synth config {p} is not valid YAML: {e}") from e
+    over = {k: v for k, v in (("min_parts", args.min_parts), ("max_parts", args.max_parts),
+                               ("views_per_scene", args.views_per_scene)) if v is not None}
+    cfg = dataclasses.replace(cfg, **over)
+    cam = {k: v for k, v in (("width", args.width), ("height", args.height)) if v is not None}
+    if cam:
+        cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, **cam))
+    if args.no_noise:
+        cfg = cfg.noise_free()
+    return cfg.validate()
+
+
+def run(args: argparse.Namespace) -> int:
+    from ...cell import Cell, default_cell
+    from .generator import generate_dataset
+    if args.frames < 1:
+        raise ConfigError(f"--frames must be >= 1, got {args.frames}")
+    cfg = build_config(args)
+    cell = Cell.from_yaml(args.cell) if args.cell else default_cell()
+    lib = _library(args.objects)
+    t0 = time.perf_counter()
+    out = generate_dataset(lib, args.out, args.frames, seed=args.seed, config=cfg, cell=cell,
+                           progress=not args.no_progress)
+    dt = time.perf_counter() - t0
+    print(f"wrote {args.frames} frames of {len(lib)} objects to {out / cfg.split} "
+          f"in {dt:.1f} s ({args.frames / dt:.2f} frames/s)")
+    return 0

@@ -1,0 +1,193 @@
+"""Configuration of the synthetic bin-picking generator (typed dataclasses, YAML/dict friendly).
+
+Every sensor effect of :class:`DepthNoiseConfig` has its own switch so studies can turn
+effects on one at a time; ``SynthConfig.noise_free()`` turns them all off.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from ...errors import ConfigError
+
+
+@dataclass
+class DepthNoiseConfig:
+    """Depth sensor model, applied in this order (each effect switchable):
+
+    1. ``axial``: additive Gaussian noise along the ray, ``sigma(z) = axial_a + axial_b (z - axial_z0)^2``
+       (m). Defaults are the Kinect v1 fit of Nguyen, Izadi & Lovell (3DIMPVT 2012):
+       sigma = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2, i.e. 1.2 mm at 0.4 m, 1.5 mm at 0.8 m, 2.2 mm at 1.2 m.
+    2. ``disparity_quant``: a triangulating sensor measures disparity, so depth comes in steps
+       that grow with z^2: inverse depth is rounded to multiples of ``disparity_step`` (1/m),
+       step(z) = disparity_step * z^2 (defaults: 2.9 mm at 1 m, 0.46 mm at 0.4 m, Kinect-like
+       1/8 px disparity at f = 580 px, baseline 7.5 cm).
+    3. ``grazing``: pixels whose surface normal is more than ``grazing_max_deg`` from the
+       viewing ray return nothing (the projected pattern is too stretched).
+    4. ``edge_dropout``: pixels within ``edge_width_px`` of a depth jump larger than
+       ``edge_jump_m`` are dropped with probability ``edge_p`` (mixed pixels / shadowing at
+       object silhouettes).
+    5. ``holes``: ``holes_per_mpx`` random elliptical holes per megapixel (Poisson), radii
+       uniform in ``holes_radius_px``; plus isolated pixel dropouts with probability ``pixel_dropout_p``.
+    6. ``range``: depth outside [min_range_m, max_range_m] is missing.
+    Finally the writer's storage quantisation (``depth_scale_mm`` units, uint16) always applies
+    (0.1 mm, YCB-V convention), in memory too, so disk and memory frames are identical.
+    """
+
+    axial: bool = True
+    axial_a: float = 0.0012
+    axial_b: float = 0.0019
+    axial_z0: float = 0.4
+    disparity_quant: bool = True
+    disparity_step: float = 0.0029
+    grazing: bool = True
+    grazing_max_deg: float = 80.0
+    edge_dropout: bool = True
+    edge_jump_m: float = 0.01
+    edge_width_px: int = 1
+    edge_p: float = 0.5
+    holes: bool = True
+    holes_per_mpx: float = 15.0
+    holes_radius_px: tuple[float, float] = (1.5, 6.0)
+    pixel_dropout_p: float = 0.002
+    range_limits: bool = True
+    min_range_m: float = 0.25
+    max_range_m: float = 6.0
+
+    def sigma(self, z):
+        """Axial noise standard deviation (m) at depth z (m); 0 when axial noise is off."""
+        if not self.axial:
+            return 0.0 * z
+        return self.axial_a + self.axial_b * (z - self.axial_z0) ** 2
+
+    def all_off(self) -> "DepthNoiseConfig":
+        return dataclasses.replace(self, axial=False, disparity_quant=False, grazing=False, edge_dropout=False,
+                                   holes=False, range_limits=False)
+
+
+@dataclass
+class CameraConfig:
+    """Camera placement and intrinsics.
+
+    The camera looks at a target point on the bin floor (bin centre + uniform jitter of
+    ``target_jitter_m`` in x/y) from ``distance_m`` away, tilted up to ``max_tilt_deg`` from
+    vertical, rolled uniformly in ``roll_deg`` about its optical axis. Focal length is
+    uniform in ``fx_range`` at a 640 px wide image (scaled to ``width``), fy = fx (1 + N(0, aspect_jitter)),
+    principal point = image centre + N(0, pp_jitter_px)."""
+
+    width: int = 640
+    height: int = 480
+    fx_range: tuple[float, float] = (550.0, 650.0)
+    aspect_jitter: float = 0.003
+    pp_jitter_px: float = 4.0
+    distance_m: tuple[float, float] = (0.4, 1.2)
+    max_tilt_deg: float = 20.0
+    roll_deg: tuple[float, float] = (-180.0, 180.0)
+    target_jitter_m: float = 0.05
+
+
+@dataclass
+class PhysicsConfig:
+    """pybullet drop. Parts spawn above the bin at random orientations, staggered in height,
+    and fall under gravity until all are at rest (or ``max_steps``). Bodies collide as convex
+    hulls of their meshes (exact for resting on flat faces; conservative in piles: hulls
+    cannot interpenetrate, so the real, concave parts never overlap more than
+    ``max_penetration_m``, which is checked on the true meshes after settling)."""
+
+    time_step: float = 1.0 / 240.0
+    max_steps: int = 1200
+    min_steps: int = 120
+    rest_lin_vel: float = 0.005
+    rest_ang_vel: float = 0.05
+    friction: float = 0.6
+    restitution: float = 0.05
+    density: float = 2700.0
+    spawn_gap_m: float = 0.02
+    max_penetration_m: float = 0.003
+    retries: int = 3
+
+
+@dataclass
+class RgbConfig:
+    """Colour image: per-part base colour (ObjectModel.color, jittered per instance by
+    ``color_jitter``), Lambertian shading ``albedo * (ambient + diffuse * max(0, n.l))`` with a
+    random light direction within ``light_cone_deg`` of the vertical, per-frame brightness
+    jitter, Gaussian pixel noise ``noise_std`` (8-bit levels)."""
+
+    ambient: float = 0.35
+    diffuse: float = 0.65
+    light_cone_deg: float = 45.0
+    color_jitter: float = 0.08
+    brightness_jitter: float = 0.1
+    noise_std: float = 3.0
+    bin_color: tuple[int, int, int] = (70, 90, 120)
+    table_color: tuple[int, int, int] = (150, 140, 125)
+    background_color: tuple[int, int, int] = (40, 40, 40)
+
+
+@dataclass
+class SynthConfig:
+    """Whole generator config. ``views_per_scene`` camera views are rendered of each dropped
+    pile (one BOP scene folder per pile); parts per pile uniform in [min_parts, max_parts],
+    drawn from the library with replacement. ``depth_scale_mm``: written depth unit."""
+
+    min_parts: int = 1
+    max_parts: int = 8
+    views_per_scene: int = 4
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    rgb: RgbConfig = field(default_factory=RgbConfig)
+    rgb_enabled: bool = True
+    depth_scale_mm: float = 0.1
+    split: str = "train_synth"
+    png_compression: int = 1
+    rgb_ext: str = ".jpg"  # BOP train_pbr convention (JPEG q95, ~50x faster to encode than PNG); ".png" = lossless
+
+    def validate(self) -> "SynthConfig":
+        if not 1 <= self.min_parts <= self.max_parts:
+            raise ConfigError(f"parts per scene: need 1 <= min_parts <= max_parts, got {self.min_parts}..{self.max_parts}")
+        if self.views_per_scene < 1:
+            raise ConfigError(f"views_per_scene must be >= 1, got {self.views_per_scene}")
+        c = self.camera
+        if c.width < 8 or c.height < 8:
+            raise ConfigError(f"image size {c.width}x{c.height} too small; expected at least 8x8")
+        if not 0 < c.distance_m[0] <= c.distance_m[1]:
+            raise ConfigError(f"camera distance range must be positive and ordered, got {c.distance_m}")
+        if not 0 < c.fx_range[0] <= c.fx_range[1]:
+            raise ConfigError(f"fx_range must be positive and ordered, got {c.fx_range}")
+        if self.rgb_ext not in (".jpg", ".png"):
+            raise ConfigError(f"rgb_ext must be '.jpg' or '.png', got {self.rgb_ext!r}")
+        if self.depth_scale_mm <= 0:
+            raise ConfigError(f"depth_scale_mm must be > 0, got {self.depth_scale_mm}")
+        if self.camera.distance_m[1] * 1000.0 / self.depth_scale_mm > 65535 * 0.9:
+            raise ConfigError(f"depth_scale_mm {self.depth_scale_mm} cannot store depths up to "
+                              f"{self.camera.distance_m[1]} m in uint16")
+        return self
+
+    def noise_free(self) -> "SynthConfig":
+        return dataclasses.replace(self, noise=self.noise.all_off())
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SynthConfig":
+        """From a (YAML) mapping; unknown keys raise ConfigError."""
+        subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig}
+        if not isinstance(d, dict):
+            raise ConfigError(f"synth config: expected a mapping, got {type(d).__name__}")
+        kw: dict[str, Any] = {}
+        names = {f.name for f in dataclasses.fields(cls)}
+        for k, v in d.items():
+            if k not in names:
+                raise ConfigError(f"synth config: unknown key {k!r} (known: {sorted(names)})")
+            if k in subs:
+                sub_names = {f.name for f in dataclasses.fields(subs[k])}
+                bad = set(v or {}) - sub_names
+                if bad:
+                    raise ConfigError(f"synth config: unknown key(s) {sorted(bad)} in {k!r} (known: {sorted(sub_names)})")
+                v = subs[k](**{kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in (v or {}).items()})
+            kw[k] = v
+        return cls(**kw).validate()

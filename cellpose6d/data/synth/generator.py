@@ -1,0 +1,214 @@
+"""Synthetic bin-picking frames: physics drop -> camera views -> ray cast -> noise/shading -> BOP.
+
+Each *scene* is one pybullet drop of 1..N parts into the cell's bin; ``views_per_scene``
+cameras then look at the same pile (amortises physics; one BOP scene folder per pile,
+world = robot base, so every image has ``cam_R_w2c``/``cam_t_w2c``).
+
+Determinism: scene ``s`` draws everything from ``np.random.SeedSequence([seed, s])``, so a
+scene does not depend on how many frames are requested, and the same seed gives
+byte-identical files.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from ...cell import Cell, default_cell
+from ...errors import ConfigError, InputError
+from ...objects.model import ObjectLibrary, ObjectModel
+from ...render.raycast import Renderer
+from ...types import Frame
+from ..bop import BopSample, BopSceneWriter, GTInstance
+from .config import SynthConfig
+from .noise import apply_depth_noise
+from .physics import PhysicsDropper
+from .scene import sample_camera, sample_intrinsics, static_meshes
+from .shading import random_light_dir, shade_rgb
+
+
+def _invert(T: np.ndarray) -> np.ndarray:
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def _bbox_xywh(box: tuple[int, int, int, int], mask: np.ndarray) -> list[int]:
+    """BOP [x, y, w, h] of a mask given in a (u0, v0, u1, v1) window; [-1, -1, 0, 0] if empty."""
+    vs, us = np.nonzero(mask)
+    if us.size == 0:
+        return [-1, -1, 0, 0]
+    return [int(box[0] + us.min()), int(box[1] + vs.min()), int(us.max() - us.min() + 1), int(vs.max() - vs.min() + 1)]
+
+
+def _penetration_pairs(dropper: PhysicsDropper, models: list[ObjectModel], poses: list[np.ndarray],
+                       keep: list[int]) -> list[int]:
+    """Greedy subset of ``keep`` (drop order) with no pair penetrating beyond the tolerance."""
+    tol = dropper.cfg.max_penetration_m
+    out: list[int] = []
+    for i in keep:
+        ms = [models[j] for j in out] + [models[i]]
+        ps = [poses[j] for j in out] + [poses[i]]
+        if dropper.max_penetration(ms, ps) <= tol:
+            out.append(i)
+    return out
+
+
+class SceneSampler:
+    """Samples piles (object choice + physics) for a library in a cell."""
+
+    def __init__(self, library: ObjectLibrary, cell: Cell, config: SynthConfig) -> None:
+        if len(library) == 0:
+            raise InputError("object library is empty; expected at least one part to drop")
+        self.models = list(library)
+        self.cell, self.cfg = cell, config
+        self.dropper = PhysicsDropper(cell, config.physics)
+
+    def close(self) -> None:
+        self.dropper.close()
+
+    def sample(self, rng: np.random.Generator) -> tuple[list[ObjectModel], list[np.ndarray]]:
+        """(models, T_base_obj) of one settled pile; parts that left the bin are removed,
+        and piles whose true meshes interpenetrate are re-dropped (then thinned greedily)."""
+        c = self.cfg
+        n = int(rng.integers(c.min_parts, c.max_parts + 1))
+        models = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
+        best: tuple[list[ObjectModel], list[np.ndarray]] = ([], [])
+        for _ in range(c.physics.retries + 1):
+            poses = self.dropper.drop(models, rng)
+            keep = [i for i, (m, T) in enumerate(zip(models, poses)) if self.dropper.inside_bin(m, T)]
+            if not keep:
+                continue
+            ms, ps = [models[i] for i in keep], [poses[i] for i in keep]
+            if self.dropper.max_penetration(ms, ps) <= c.physics.max_penetration_m:
+                return ms, ps
+            ok = _penetration_pairs(self.dropper, models, poses, keep)
+            if len(ok) > len(best[0]):
+                best = ([models[i] for i in ok], [poses[i] for i in ok])
+        return best
+
+
+def iter_synth_frames(library: ObjectLibrary, n_frames: int, seed: int = 0, config: SynthConfig | None = None,
+                      cell: Cell | None = None, progress: bool = False) -> Iterator[BopSample]:
+    """Yield ``n_frames`` synthetic :class:`BopSample` frames (in memory, nothing on disk).
+
+    ``frame.depth`` is the noisy sensor depth exactly as the dataset writer stores it
+    (0.1 mm uint16 by default); ``extras`` has ``depth_clean`` (noise-free z, float32 m),
+    ``depth_raw`` (uint16), ``depth_scale_mm``, ``px_count_all`` and ``bbox_obj`` per GT, and
+    ``obj_names``. GT instances are in drop order; ``obj_id`` = ObjectModel.obj_id.
+    """
+    cfg = (config or SynthConfig()).validate()
+    if not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
+        raise InputError(f"n_frames must be a non-negative integer, got {n_frames!r}")
+    cell = cell or default_cell()
+    statics, static_names = static_meshes(cell)
+    static_ids = {name: -2 - j for j, name in enumerate(static_names)}
+    sampler = SceneSampler(library, cell, cfg)
+    bar = tqdm(total=n_frames, desc="synth", unit="frame", disable=not progress)
+    try:
+        produced, scene = 0, 0
+        while produced < n_frames:
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), scene]))
+            models, poses = sampler.sample(rng)
+            renderer = Renderer([m.mesh for m in models], nthreads=0)
+            n_views = min(cfg.views_per_scene, n_frames - produced)
+            palette_base = _palette(models, static_ids, cfg, rng)
+            light_base = random_light_dir(cfg.rgb.light_cone_deg, rng)
+            for im in range(n_views):
+                yield _render_view(scene, im, models, poses, renderer, statics, palette_base, light_base, cell, cfg, rng)
+                produced += 1
+                bar.update(1)
+            scene += 1
+    finally:
+        bar.close()
+        sampler.close()
+
+
+def _palette(models: list[ObjectModel], static_ids: dict[str, int], cfg: SynthConfig,
+             rng: np.random.Generator) -> dict[int, np.ndarray]:
+    pal: dict[int, np.ndarray] = {}
+    for k, m in enumerate(models):
+        base = np.asarray(m.color, np.float64).reshape(3)
+        pal[k] = np.clip(base * (1.0 + rng.uniform(-cfg.rgb.color_jitter, cfg.rgb.color_jitter, 3)), 0, 255)
+    if "bin" in static_ids:
+        pal[static_ids["bin"]] = np.asarray(cfg.rgb.bin_color, float) * (1 + rng.uniform(-0.1, 0.1))
+    if "table" in static_ids:
+        pal[static_ids["table"]] = np.asarray(cfg.rgb.table_color, float) * (1 + rng.uniform(-0.1, 0.1))
+    return pal
+
+
+def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.ndarray], renderer: Renderer,
+                 statics: list, palette: dict[int, np.ndarray], light_base: np.ndarray, cell: Cell,
+                 cfg: SynthConfig, rng: np.random.Generator) -> BopSample:
+    K = sample_intrinsics(cfg.camera, rng)
+    T_base_cam = sample_camera(cell, cfg.camera, rng)
+    T_cam_base = _invert(T_base_cam)
+    out = renderer.render(poses, K, extra_static=statics, T_cam_world=T_cam_base)
+    ids = out.ids
+    clean = out.depth
+    noisy = apply_depth_noise(clean, out.normals, K, cfg.noise, rng)
+    scale = cfg.depth_scale_mm
+    units = np.round(noisy * (1000.0 / scale))
+    units[(units < 0) | (units > 65535)] = 0
+    depth_raw = units.astype(np.uint16)
+    rgb = None
+    if cfg.rgb_enabled:
+        light_cam = T_cam_base[:3, :3] @ light_base
+        rgb = shade_rgb(ids, out.normals, palette, light_cam, cfg.rgb, rng)
+    frame = Frame.from_raw(depth_raw, K, depth_scale_m=scale / 1000.0, rgb=rgb, T_base_cam=T_base_cam,
+                           frame_id=f"{scene:06d}/{im:06d}")
+    gt, n_all, bboxes = [], [], []
+    for k, (m, T) in enumerate(zip(models, poses)):
+        mask = ids == k
+        alone, box = renderer.render_alone(k, T, K, T_cam_world=T_cam_base)
+        na = int(alone.sum())
+        nv = int(mask.sum())
+        gt.append(GTInstance(int(m.obj_id), T_cam_base @ T, mask, float(nv / na) if na > 0 else 0.0, k))
+        n_all.append(na)
+        bboxes.append(_bbox_xywh(box, alone))
+    extras = {"depth_clean": clean, "depth_raw": depth_raw, "depth_scale_mm": scale, "px_count_all": n_all,
+              "bbox_obj": bboxes, "obj_names": [m.name for m in models]}
+    return BopSample(scene, im, frame, gt, extras)
+
+
+def generate_dataset(library: ObjectLibrary, out_dir: str | Path, n_frames: int, seed: int = 0,
+                     config: SynthConfig | None = None, cell: Cell | None = None, progress: bool = True,
+                     write_models: bool = True) -> Path:
+    """Write ``n_frames`` frames as a BOP dataset under ``out_dir``; returns ``out_dir``.
+
+    Layout: ``out_dir/<config.split>/NNNNNN/{scene_camera,scene_gt,scene_gt_info}.json,
+    rgb/, depth/, mask_visib/`` (one scene folder per pile), ``out_dir/models/`` (the
+    library as BOP models, when ``write_models``), ``out_dir/synth_config.json``
+    (seed + config + object names, for provenance). Refuses a non-empty split folder.
+    """
+    cfg = (config or SynthConfig()).validate()
+    out = Path(out_dir)
+    split = out / cfg.split
+    if split.exists() and any(split.iterdir()):
+        raise ConfigError(f"{split} already contains files; choose an empty output directory")
+    split.mkdir(parents=True, exist_ok=True)
+    writer: BopSceneWriter | None = None
+    current = -1
+    for s in iter_synth_frames(library, n_frames, seed, cfg, cell, progress=progress):
+        if s.scene_id != current:
+            if writer is not None:
+                writer.close()
+            writer = BopSceneWriter(split / f"{s.scene_id:06d}", depth_scale_mm=cfg.depth_scale_mm,
+                                    png_compression=cfg.png_compression, rgb_ext=cfg.rgb_ext)
+            current = s.scene_id
+        writer.add(s.im_id, s.frame, s.gt, px_count_all=s.extras["px_count_all"], bbox_obj=s.extras["bbox_obj"],
+                   depth_raw=s.extras["depth_raw"])
+    if writer is not None:
+        writer.close()
+    if write_models:
+        from ...objects.library import export_bop
+        export_bop(library, out / "models")
+    meta = {"seed": int(seed), "n_frames": int(n_frames), "n_scenes": int(math.ceil(n_frames / cfg.views_per_scene)),
+            "objects": [[m.name, int(m.obj_id)] for m in library], "config": cfg.to_dict()}
+    (out / "synth_config.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return out
