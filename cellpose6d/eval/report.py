@@ -1,0 +1,485 @@
+"""Profiler outputs: ``summary.json``, ``per_instance.csv``, one BOP results CSV per
+combination, plots and a self-contained ``report.html`` (PNGs embedded as base64).
+
+summary.json schema ("cellpose6d.profile.summary", version 1)
+===========================================================
+Top level::
+
+    schema, schema_version        "cellpose6d.profile.summary", 1 (bumped on any breaking change)
+    created_utc, cellpose6d_version, engine ("serial" | "ray")
+    config                        the ProfileConfig as a dict (dataset, objects, estimators, ...)
+    dataset                       {root, name, split, n_frames_total, n_frames, frames: [index, ...],
+                                   n_gt_instances, n_gt_headline (visib_fract >= visib_min)}
+    headline                      {visib_min, metric: "add_s_recall_0.1", latency: "frame_total_median_ms"}
+    combinations                  [Combination, ...] in configured order (below)
+    skipped                       [{combination, reason}]: not built, or failed on every frame
+    pareto                        [key, ...] combinations on the accuracy/latency Pareto front
+    overhead                      {wall_s, frames_wall_s, load_s, stage_s, metrics_s, bookkeeping_s,
+                                   overhead_frac, instrumentation_frac, target_frac: 0.10}
+    peak_rss_mb                   max over worker processes (getrusage ru_maxrss)
+    files                         {summary, per_instance, report, bop_csv: {key: path}, plots: {name: path}}
+    study                         only for --study refine-basin (see cellpose6d.eval.study)
+
+Combination::
+
+    key ("est/ref" or "est/ref@N"), estimator, refiner, iterations (int | null)
+    status                        "ok" | "partial" (some frames failed) | "failed" | "skipped"
+    n_frames, n_frames_failed
+    accuracy                      Accuracy over GT instances with visib_fract >= visib_min
+    accuracy_all                  Accuracy over all GT instances
+    latency_ms                    {per_frame: {segment, estimate, refine, total},
+                                   per_object: {estimate, refine, total}}; each {median, p95, mean, n}
+                                   (per_object.estimate = the frame's estimate time / its instances)
+    memory                        {rss_max_mb (current RSS after this combination, max over frames)}
+    failures                      {reason: count} (digits in reasons folded to '#')
+    per_object                    {obj_id (str): Accuracy + {refine_median_ms}}
+    by_visib                      [{lo, hi, n, add_s_recall_0.1, add_s_auc, adds_auc}]
+
+Accuracy::
+
+    n, n_detected
+    add_s_recall                  {"0.02", "0.05", "0.1"}: ADD(-S) < k * diameter (ADD-S for objects
+                                  scored symmetric, ADD otherwise; misses count as failures)
+    adds_auc, add_s_auc           area under accuracy-threshold curve to 10 cm (YCB-V VOCap), [0, 1]
+    deg5cm5                       fraction with rotation error < 5 deg and translation error < 5 cm
+    proj2d_5px                    fraction with 2D projection error < 5 px
+    bop                           {ar_vsd, ar_mssd, ar_mspd, ar} (null unless BOP metrics were computed)
+
+All recalls / AUCs are fractions in [0, 1]; times in ms; memory in MiB.
+
+per_instance.csv: one row per (frame, combination, GT instance[, sample]); columns
+``INSTANCE_COLUMNS`` (errors in m / deg / px as suffixed; empty = not applicable).
+"""
+from __future__ import annotations
+
+import base64
+import csv
+import datetime as _dt
+import html
+import json
+import re
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+SCHEMA_NAME = "cellpose6d.profile.summary"
+SCHEMA_VERSION = 1
+RECALL_FRACS = ("0.02", "0.05", "0.1")
+VISIB_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+OVERHEAD_TARGET = 0.10
+INSTANCE_COLUMNS = [
+    "frame", "scene_id", "im_id", "combo", "estimator", "refiner", "iterations", "gt_index", "obj_id", "sample",
+    "visib_fract", "detected", "reason", "init_hash", "score", "diameter_m", "symmetric",
+    "add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m", "mspd_px", "vsd_mean",
+    "init_add_s_m", "init_re_deg", "init_te_m",
+    "estimate_ms", "refine_ms", "fit_fitness", "fit_rmse_m", "fit_iterations",
+]
+
+
+# ----------------------------------------------------------------------------------------
+# flattening
+# ----------------------------------------------------------------------------------------
+def instance_rows(records: Iterable[dict]) -> list[dict]:
+    """One flat dict per instance record (columns INSTANCE_COLUMNS, plus ``vsd`` list)."""
+    rows = []
+    for r in records:
+        if r.get("type") != "result":
+            continue
+        for i in r["instances"]:
+            e = i.get("errors") or {}
+            ie = i.get("init_errors") or {}
+            fit = i.get("fit") or {}
+            vsd = e.get("vsd")
+            rows.append({
+                "frame": r["frame"], "scene_id": r["scene_id"], "im_id": r["im_id"], "combo": r["combo"],
+                "estimator": r["estimator"], "refiner": r["refiner"], "iterations": r["iterations"],
+                "gt_index": i["gt_index"], "obj_id": i["obj_id"], "sample": i.get("sample", 0),
+                "visib_fract": i.get("visib_fract"), "detected": bool(i["detected"]), "reason": i.get("reason"),
+                "init_hash": i.get("init_hash"), "score": i.get("score"), "diameter_m": i.get("diameter_m"),
+                "symmetric": i.get("symmetric"),
+                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m",
+                                         "mspd_px")},
+                "vsd_mean": None if vsd is None else float(np.mean(vsd)), "vsd": vsd,
+                "init_add_s_m": ie.get("add_s_m"), "init_re_deg": ie.get("re_deg"), "init_te_m": ie.get("te_m"),
+                "estimate_ms": i.get("estimate_ms"), "refine_ms": i.get("refine_ms"),
+                "fit_fitness": fit.get("fitness"), "fit_rmse_m": fit.get("rmse_m"),
+                "fit_iterations": fit.get("iterations"),
+            })
+    return rows
+
+
+def _arr(rows: list[dict], key: str, missing: float = np.inf) -> np.ndarray:
+    """Errors of ``rows`` as float array; undetected / absent -> ``missing`` (inf = failure)."""
+    return np.array([missing if (not r["detected"] or r.get(key) is None) else float(r[key]) for r in rows],
+                    dtype=np.float64)
+
+
+def _visib(r: dict) -> float:
+    v = r.get("visib_fract")
+    return 1.0 if v is None else float(v)  # datasets without scene_gt_info: count as visible
+
+
+# ----------------------------------------------------------------------------------------
+# aggregation
+# ----------------------------------------------------------------------------------------
+def accuracy(rows: list[dict], image_width: int = 640) -> dict[str, Any]:
+    """Accuracy block (see module doc) of instance rows; NaNs where ``rows`` is empty."""
+    from . import metrics as M
+
+    n = len(rows)
+    out: dict[str, Any] = {"n": n, "n_detected": int(sum(r["detected"] for r in rows))}
+    diam = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
+    add_s = _arr(rows, "add_s_m")
+    out["add_s_recall"] = {f: _nan(M.recall_at(add_s, diam, float(f))) for f in RECALL_FRACS}
+    out["adds_auc"] = _nan(M.auc(_arr(rows, "adds_m")))
+    out["add_s_auc"] = _nan(M.auc(add_s))
+    re_, te_ = _arr(rows, "re_deg"), _arr(rows, "te_m")
+    out["deg5cm5"] = _nan(float(np.mean((re_ < 5.0) & (te_ < 0.05)))) if n else None
+    out["proj2d_5px"] = _nan(float(np.mean(_arr(rows, "proj_px") < 5.0))) if n else None
+    have_bop = n > 0 and any(r["detected"] and r.get("mssd_m") is not None for r in rows)
+    if have_bop:
+        T = len(M.VSD_TAUS)
+        vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T for r in rows])
+        a_vsd = M.ar_vsd(vsd)
+        a_mssd = M.ar_mssd(_arr(rows, "mssd_m"), diam)
+        a_mspd = M.ar_mspd(_arr(rows, "mspd_px"), image_width=image_width)
+        out["bop"] = {"ar_vsd": _nan(a_vsd), "ar_mssd": _nan(a_mssd), "ar_mspd": _nan(a_mspd),
+                      "ar": _nan(M.ar_bop(a_vsd, a_mssd, a_mspd))}
+    else:
+        out["bop"] = None
+    return out
+
+
+def _nan(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def stats(values: Iterable[float]) -> dict[str, Any]:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    if v.size == 0:
+        return {"median": None, "p95": None, "mean": None, "n": 0}
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "mean": float(v.mean()),
+            "n": int(v.size)}
+
+
+def latency(results: list[dict], rows: list[dict]) -> dict[str, Any]:
+    """Per-frame stage times of a combination's result records and per-object times of its rows."""
+    per_frame = {k: stats(r["stage_ms"].get(k, 0.0) for r in results) for k in ("segment", "estimate", "refine")}
+    per_frame["total"] = stats(sum(r["stage_ms"].get(k, 0.0) for k in ("segment", "estimate", "refine"))
+                               for r in results)
+    det = [r for r in rows if r["detected"] and r.get("sample", 0) == 0]
+    per_object = {"estimate": stats(r["estimate_ms"] for r in det), "refine": stats(r["refine_ms"] for r in det),
+                  "total": stats((r["estimate_ms"] or 0.0) + (r["refine_ms"] or 0.0) for r in det)}
+    return {"per_frame": per_frame, "per_object": per_object}
+
+
+def fold_reason(reason: str) -> str:
+    """Reason with numbers folded to '#', so counts group by kind ("only # observed points")."""
+    return re.sub(r"\d+(\.\d+)?", "#", reason)[:160]
+
+
+def by_visib(rows: list[dict], bins=VISIB_BINS) -> list[dict]:
+    from . import metrics as M
+
+    out = []
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        sel = [r for r in rows if lo <= _visib(r) < hi or (hi == bins[-1] and _visib(r) == hi)]
+        diam = np.array([float(r.get("diameter_m") or 1.0) for r in sel])
+        add_s = _arr(sel, "add_s_m")
+        out.append({"lo": lo, "hi": hi, "n": len(sel),
+                    "add_s_recall_0.1": _nan(M.recall_at(add_s, diam, 0.1)) if sel else None,
+                    "add_s_auc": _nan(M.auc(add_s)) if sel else None,
+                    "adds_auc": _nan(M.auc(_arr(sel, "adds_m"))) if sel else None})
+    return out
+
+
+def pareto_front(points: dict[str, tuple[float, float]]) -> list[str]:
+    """Keys not dominated in (lower latency, higher accuracy); points: key -> (latency, accuracy)."""
+    front = []
+    for k, (lat, acc) in points.items():
+        if lat is None or acc is None:
+            continue
+        dominated = any(l2 is not None and a2 is not None and l2 <= lat and a2 >= acc and (l2 < lat or a2 > acc)
+                        for k2, (l2, a2) in points.items() if k2 != k)
+        if not dominated:
+            front.append(k)
+    return sorted(front, key=lambda k: points[k][0])
+
+
+def summarize(run, image_width: int | None = None) -> dict[str, Any]:
+    """The summary dict (schema in the module doc) of a ProfileRun."""
+    import cellpose6d
+
+    cfg = run.config
+    results = [r for r in run.records if r["type"] == "result"]
+    frames_rec = [r for r in run.records if r["type"] == "frame"]
+    rows = instance_rows(results)
+    if image_width is None:
+        image_width = _image_width(cfg)
+    by_combo_res: dict[str, list[dict]] = defaultdict(list)
+    by_combo_rows: dict[str, list[dict]] = defaultdict(list)
+    for r in results:
+        by_combo_res[r["combo"]].append(r)
+    for r in rows:
+        by_combo_rows[r["combo"]].append(r)
+    combos = []
+    skipped = [{"combination": k, "reason": v} for k, v in run.skipped.items()]
+    for c in cfg.combinations():
+        res = by_combo_res.get(c.key, [])
+        crow = by_combo_rows.get(c.key, [])
+        n_fail = sum(1 for r in res if r.get("error"))
+        if c.key in run.skipped:
+            status = "skipped"
+        elif res and n_fail == len(res):
+            status = "failed"
+            reason = Counter(fold_reason(r["error"]) for r in res).most_common(1)[0][0]
+            skipped.append({"combination": c.key, "reason": f"failed on every frame: {reason}"})
+        elif n_fail:
+            status = "partial"
+        else:
+            status = "ok"
+        head = [r for r in crow if _visib(r) >= cfg.visib_min]
+        fails = Counter(fold_reason(r["reason"]) for r in crow if not r["detected"] and r.get("reason"))
+        per_obj = {}
+        for oid in sorted({r["obj_id"] for r in crow}):
+            sel = [r for r in head if r["obj_id"] == oid]
+            a = accuracy(sel, image_width)
+            a["refine_median_ms"] = stats(r["refine_ms"] for r in sel if r["detected"])["median"]
+            per_obj[str(oid)] = a
+        combos.append({
+            "key": c.key, "estimator": c.estimator, "refiner": c.refiner, "iterations": c.iterations,
+            "status": status, "n_frames": len(res), "n_frames_failed": n_fail,
+            "accuracy": accuracy(head, image_width), "accuracy_all": accuracy(crow, image_width),
+            "latency_ms": latency(res, crow),
+            "memory": {"rss_max_mb": max((r.get("rss_mb") or 0.0 for r in res), default=None)},
+            "failures": dict(fails.most_common()),
+            "per_object": per_obj,
+            "by_visib": by_visib(crow),
+        })
+    pts = {c["key"]: (c["latency_ms"]["per_frame"]["total"]["median"], c["accuracy"]["add_s_recall"]["0.1"])
+           for c in combos if c["status"] in ("ok", "partial")}
+    any_rows = by_combo_rows[next(iter(by_combo_rows))] if by_combo_rows else []
+    n_gt = len({(r["frame"], r["gt_index"]) for r in any_rows})
+    n_head = len({(r["frame"], r["gt_index"]) for r in any_rows if _visib(r) >= cfg.visib_min})
+    name, split = dataset_name_split(cfg.dataset)
+    return {
+        "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "cellpose6d_version": getattr(cellpose6d, "__version__", "?"), "engine": run.engine,
+        "config": cfg.to_dict(),
+        "dataset": {"root": cfg.dataset, "name": name, "split": split, "n_frames": len(run.frames),
+                    "frames": list(run.frames), "n_gt_instances": n_gt, "n_gt_headline": n_head},
+        "headline": {"visib_min": cfg.visib_min, "metric": "add_s_recall_0.1", "latency": "frame_total_median_ms"},
+        "combinations": combos, "skipped": skipped, "pareto": pareto_front(pts),
+        "overhead": overhead(frames_rec, run.wall_s),
+        "peak_rss_mb": max((r.get("peak_rss_mb") or 0.0 for r in frames_rec), default=None),
+        "files": {},
+    }
+
+
+def overhead(frames_rec: list[dict], wall_s: float) -> dict[str, Any]:
+    """Where the profiling time went. ``overhead_frac`` = (frame wall + load - pipeline stages) /
+    (frame wall + load): everything that is not the pipeline (data loading, metrics incl. VSD
+    renders, bookkeeping). ``instrumentation_frac`` = bookkeeping / frame wall: the timing /
+    copying / recording cost alone (excludes metrics and I/O)."""
+    fw = sum(r["wall_ms"] for r in frames_rec) / 1e3
+    st = sum(r["stage_ms"] for r in frames_rec) / 1e3
+    me = sum(r["metrics_ms"] for r in frames_rec) / 1e3
+    ld = sum(r.get("load_ms", 0.0) for r in frames_rec) / 1e3
+    book = max(0.0, fw - st - me)
+    tot = fw + ld
+    return {"wall_s": float(wall_s), "frames_wall_s": fw, "load_s": ld, "stage_s": st, "metrics_s": me,
+            "bookkeeping_s": book, "overhead_frac": (tot - st) / tot if tot > 0 else None,
+            "instrumentation_frac": book / fw if fw > 0 else None, "target_frac": OVERHEAD_TARGET}
+
+
+def _image_width(cfg) -> int:
+    try:
+        from ..data.bop import BopDataset
+
+        ds = BopDataset(cfg.dataset, load_rgb=False, load_masks=False)
+        return int(ds[0].frame.intrinsics.width) if len(ds) else 640
+    except Exception:  # noqa: BLE001 - only used for MSPD threshold scaling
+        return 640
+
+
+def dataset_name_split(root: str) -> tuple[str, str]:
+    """(dataset name, split) guessed from a BOP path, for bop_toolkit file names."""
+    from ..data.bop import SPLIT_PREFERENCE
+
+    p = Path(root).resolve()
+    if (p / "scene_camera.json").is_file():  # a scene folder
+        return p.parent.parent.name or "dataset", p.parent.name or "test"
+    if p.name in SPLIT_PREFERENCE or p.name.startswith(("test", "val", "train")):
+        return p.parent.name or "dataset", p.name
+    for s in SPLIT_PREFERENCE:
+        if (p / s).is_dir():
+            return p.name, s
+    return p.name or "dataset", "test"
+
+
+def _method_name(key: str) -> str:
+    """bop_toolkit parses METHOD_DATASET-SPLIT.csv: no '_' in METHOD."""
+    return re.sub(r"[^A-Za-z0-9.+-]", "-", key.replace("/", "+").replace("@", "-it"))
+
+
+# ----------------------------------------------------------------------------------------
+# files
+# ----------------------------------------------------------------------------------------
+def write_per_instance_csv(rows: list[dict], path: Path) -> Path:
+    with Path(path).open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=INSTANCE_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r[k]) for k in INSTANCE_COLUMNS})
+    return Path(path)
+
+
+def write_bop_csvs(run, out_dir: Path) -> dict[str, str]:
+    """One bop_toolkit results CSV per combination (estimates of detected instances, first
+    sample, plus unmatched hypotheses); ``time`` = that image's segment+estimate+refine seconds."""
+    from ..data.bop import ResultRow, write_results_csv
+
+    name, split = dataset_name_split(run.config.dataset)
+    by_combo: dict[str, list] = defaultdict(list)
+    for r in run.records:
+        if r["type"] != "result" or r.get("error"):
+            continue
+        t_s = sum(r["stage_ms"].get(k, 0.0) for k in ("segment", "estimate", "refine")) / 1e3
+        ests = [(i["obj_id"], i["score"], i["T_est"]) for i in r["instances"]
+                if i["detected"] and i.get("sample", 0) == 0]
+        ests += [(x["obj_id"], x["score"], x["T_est"]) for x in r.get("extra", [])]
+        for oid, score, T in ests:
+            T = np.asarray(T, dtype=np.float64).reshape(4, 4)
+            by_combo[r["combo"]].append(ResultRow(r["scene_id"], r["im_id"], int(oid), float(score),
+                                                  T[:3, :3], T[:3, 3], t_s))
+    out = {}
+    for c in run.config.combinations():
+        if c.key in run.skipped:
+            continue
+        p = out_dir / "bop" / f"{_method_name(c.key)}_{name}-{split}.csv"
+        write_results_csv(p, by_combo.get(c.key, []))
+        out[c.key] = str(p)
+    return out
+
+
+def _fmt(x: Any, pct: bool = False, nd: int = 1) -> str:
+    if x is None:
+        return "–"
+    return f"{100 * x:.{nd}f}" if pct else f"{x:.{nd}f}"
+
+
+def key_table(summary: dict) -> list[list[str]]:
+    """Rows of the key table (header first): accuracy at visib >= visib_min and latency."""
+    hdr = ["combination", "status", "n", "ADD(-S)@.02d", "@.05d", "@0.1d", "ADD-S AUC", "ADD(S) AUC", "5°5cm",
+           "2D@5px", "AR_BOP", "frame ms (med/p95)", "refine ms/obj (med/p95)", "RSS MiB"]
+    out = [hdr]
+    for c in summary["combinations"]:
+        a, L = c["accuracy"], c["latency_ms"]
+        bop = a.get("bop") or {}
+        f, o = L["per_frame"]["total"], L["per_object"]["refine"]
+        out.append([c["key"], c["status"], str(a["n"]),
+                    _fmt(a["add_s_recall"]["0.02"], True), _fmt(a["add_s_recall"]["0.05"], True),
+                    _fmt(a["add_s_recall"]["0.1"], True), _fmt(a["adds_auc"], True), _fmt(a["add_s_auc"], True),
+                    _fmt(a["deg5cm5"], True), _fmt(a["proj2d_5px"], True), _fmt(bop.get("ar"), True),
+                    f"{_fmt(f['median'])} / {_fmt(f['p95'])}", f"{_fmt(o['median'], nd=2)} / {_fmt(o['p95'], nd=2)}",
+                    _fmt(c["memory"]["rss_max_mb"], nd=0)])
+    return out
+
+
+def markdown_table(rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(rows[0])]
+    lines += ["| " + " | ".join(r) + " |" for r in rows[1:]]
+    return "\n".join(lines)
+
+
+def _html_table(rows: list[list[str]]) -> str:
+    h = "".join(f"<th>{html.escape(x)}</th>" for x in rows[0])
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(x)}</td>" for x in r) + "</tr>" for r in rows[1:])
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
+
+
+def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections: list[tuple[str, str]] = ()) -> Path:
+    """Self-contained report: tables + PNGs embedded as base64 data URIs."""
+    cfg = summary["config"]
+    ov = summary["overhead"]
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'><title>cellpose6d profile</title><style>",
+        "body{font-family:sans-serif;margin:2em;max-width:1300px}table{border-collapse:collapse;font-size:13px}",
+        "td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}td:first-child{text-align:left}",
+        "th{background:#eee}img{max-width:100%;border:1px solid #ddd;margin:6px 0}code{background:#f4f4f4}",
+        "</style></head><body>",
+        "<h1>cellpose6d profile</h1>",
+        f"<p>dataset <code>{html.escape(cfg['dataset'])}</code> ({summary['dataset']['n_frames']} frames, "
+        f"{summary['dataset']['n_gt_instances']} GT instances, {summary['dataset']['n_gt_headline']} with "
+        f"visib_fract &ge; {cfg['visib_min']}), objects <code>{html.escape(cfg['objects'])}</code>, masks "
+        f"<code>{cfg['masks']}</code>, seed {cfg['seed']}, engine {summary['engine']}; "
+        f"schema {summary['schema']} v{summary['schema_version']}.</p>",
+        f"<h2>Key table</h2><p>Accuracy over GT instances with visib_fract &ge; {cfg['visib_min']}; "
+        "latency = segment + estimate + refine per frame, refine per object.</p>",
+        _html_table(key_table(summary)),
+        f"<p>Pareto front (accuracy ADD(-S)@0.1d vs median frame latency): "
+        f"{html.escape(', '.join(summary['pareto']) or '–')}</p>",
+    ]
+    if summary["skipped"]:
+        parts.append("<h2>Skipped combinations</h2><ul>" + "".join(
+            f"<li><b>{html.escape(s['combination'])}</b>: {html.escape(s['reason'])}</li>"
+            for s in summary["skipped"]) + "</ul>")
+    parts.append(
+        "<h2>Profiler overhead</h2>"
+        f"<p>frames wall {ov['frames_wall_s']:.2f} s + loading {ov['load_s']:.2f} s; pipeline stages "
+        f"{ov['stage_s']:.2f} s, metrics {ov['metrics_s']:.2f} s, bookkeeping {ov['bookkeeping_s']:.3f} s. "
+        f"Non-pipeline share {_fmt(ov['overhead_frac'], True)} %, instrumentation alone "
+        f"{_fmt(ov['instrumentation_frac'], True, 2)} % (target &lt; {100 * ov['target_frac']:.0f} %). "
+        f"Peak RSS {_fmt(summary['peak_rss_mb'], nd=0)} MiB.</p>")
+    for title, body in extra_sections:
+        parts.append(f"<h2>{html.escape(title)}</h2>{body}")
+    for name, p in plots.items():
+        data = base64.b64encode(Path(p).read_bytes()).decode()
+        parts.append(f"<h3>{html.escape(name.replace('_', ' '))}</h3><img src='data:image/png;base64,{data}'>")
+    fails = [[c["key"], html.escape("; ".join(f"{k}: {v}" for k, v in list(c["failures"].items())[:6]) or "–")]
+             for c in summary["combinations"]]
+    parts.append("<h2>Failures by reason</h2>" + _html_table([["combination", "reasons (count)"]] + fails))
+    parts.append("</body></html>")
+    Path(path).write_text("\n".join(parts))
+    return Path(path)
+
+
+def write_report(run, out_dir: str | Path, study: str | None = None, plots: bool = True) -> dict:
+    """Write every output of ``run`` into ``out_dir``; returns the summary dict."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(run)
+    rows = instance_rows(run.records)
+    files: dict[str, Any] = {"summary": str(out_dir / "summary.json"),
+                             "per_instance": str(write_per_instance_csv(rows, out_dir / "per_instance.csv"))}
+    files["bop_csv"] = write_bop_csvs(run, out_dir)
+    extra: list[tuple[str, str]] = []
+    plot_paths: dict[str, str] = {}
+    if study == "refine-basin":
+        from .study import summarize_basin, basin_html
+
+        summary["study"] = summarize_basin(rows, run.config)
+        extra.append(("Refinement basin", basin_html(summary["study"])))
+    if plots:
+        from . import plots as P
+
+        plot_paths = P.profile_plots(summary, rows, out_dir / "plots")
+        if study == "refine-basin":
+            plot_paths.update(P.basin_plots(summary["study"], out_dir / "plots"))
+    files["plots"] = plot_paths
+    files["report"] = str(write_html(summary, plot_paths, out_dir / "report.html", extra))
+    summary["files"] = files
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False, default=_jd) + "\n")
+    (out_dir / "key_table.md").write_text(markdown_table(key_table(summary)) + "\n")
+    return summary
+
+
+def _jd(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,156 @@
+"""Refinement-basin study: every refiner on the *same* controlled initial errors.
+
+The ground-truth pose of each instance is perturbed (``gt-perturb`` oracle estimator in
+``cellpose6d.eval.profile``) by exactly ``rot_deg`` about a random axis (rotation sweep, no
+translation error) or by exactly ``trans_m`` in a random direction (translation sweep, no
+rotation error), ``samples`` random draws per instance and level, seeded. Each level is one
+"estimator" of the paired profiler, so all refiners x iteration budgets see identical
+perturbed poses. Outputs:
+
+- success rate (ADD(-S) < ``SUCCESS_FRAC`` x diameter after refinement) vs initial error,
+  per refiner at its largest iteration budget (the basin of convergence);
+- final error (median ADD(-S) / diameter) vs iterations and refine time vs iterations at one
+  perturbation level (``iterations_level``, default the 15 degree rotation level).
+
+``summarize_basin`` output (summary.json ``study``)::
+
+    {name: "refine-basin", success: "ADD(-S) < 0.1 d", iterations_level,
+     levels: [{label, kind: "rot"|"trans", value}],
+     curves: {refiner: {rot: [Point], trans: [Point]}},      # largest iteration budget
+     vs_iterations: {refiner: [{iterations, final_err_rel_median, refine_ms_median, success, n}]},
+     table: [{refiner, iterations, label, kind, value} + Point]}
+    Point = {level, n, success, final_err_rel_median, init_err_rel_median, refine_ms_median}
+"""
+from __future__ import annotations
+
+import dataclasses
+import html
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from .profile import ProfileConfig, StageSpec
+
+DEFAULT_ROT_DEG = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0)
+DEFAULT_TRANS_M = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)
+SUCCESS_FRAC = 0.1
+
+
+def level_label(kind: str, value: float) -> str:
+    return f"rot{value:g}" if kind == "rot" else f"trans{1000 * value:g}mm"
+
+
+def basin_config(base: ProfileConfig, rot_deg=DEFAULT_ROT_DEG, trans_m=DEFAULT_TRANS_M, samples: int = 3
+                 ) -> ProfileConfig:
+    """``base`` with its estimators replaced by the perturbation levels (BOP metrics off:
+    the study scores ADD(-S) only). Translation level 0 is the rotation level 0."""
+    if int(samples) < 1:
+        raise ConfigError(f"samples must be >= 1, got {samples}")
+    rot = sorted({float(r) for r in rot_deg})
+    trans = sorted({float(t) for t in trans_m if float(t) > 0})
+    if any(r < 0 for r in rot) or any(t < 0 for t in trans):
+        raise ConfigError("perturbation levels must be >= 0")
+    if not rot and not trans:
+        raise ConfigError("refine-basin needs at least one rotation or translation level")
+    specs = [StageSpec("gt-perturb", {"rot_deg": r, "trans_m": 0.0, "samples": int(samples)}, level_label("rot", r))
+             for r in rot]
+    specs += [StageSpec("gt-perturb", {"rot_deg": 0.0, "trans_m": t, "samples": int(samples)},
+                        level_label("trans", t)) for t in trans]
+    return dataclasses.replace(base, estimators=specs, bop_metrics=False)
+
+
+def _levels(cfg: ProfileConfig) -> dict[str, tuple[str, float]]:
+    out = {}
+    for s in cfg.estimators:
+        if s.name != "gt-perturb":
+            continue
+        r, t = float(s.params.get("rot_deg", 0.0)), float(s.params.get("trans_m", 0.0))
+        out[s.label] = ("trans", t) if (t > 0 and r == 0) else ("rot", r)
+    return out
+
+
+def _point(rows: list[dict], level: float) -> dict[str, Any]:
+    from .report import _arr
+
+    d = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
+    e = _arr(rows, "add_s_m") / d if rows else np.zeros(0)
+    e0 = np.array([np.inf if r.get("init_add_s_m") is None else r["init_add_s_m"] for r in rows]) / d \
+        if rows else np.zeros(0)
+    t = [r["refine_ms"] for r in rows if r["detected"] and r.get("refine_ms") is not None]
+    return {"level": level, "n": len(rows),
+            "success": float(np.mean(e < SUCCESS_FRAC)) if rows else None,
+            "final_err_rel_median": float(np.median(e)) if rows and np.isfinite(np.median(e)) else None,
+            "init_err_rel_median": float(np.median(e0)) if rows and np.isfinite(np.median(e0)) else None,
+            "refine_ms_median": float(np.median(t)) if t else None}
+
+
+def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str | None = None) -> dict[str, Any]:
+    """Aggregate the study's instance rows (``report.instance_rows``); see module doc."""
+    from .report import _visib
+
+    levels = _levels(cfg)
+    if not levels:
+        raise ConfigError("refine-basin summary needs gt-perturb estimators (use basin_config)")
+    if iterations_level is None:
+        iterations_level = "rot15" if "rot15" in levels else sorted(levels)[len(levels) // 2]
+    groups: dict[tuple[str, Any, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        if r["estimator"] in levels and _visib(r) >= cfg.visib_min:
+            groups[(r["refiner"], r["iterations"], r["estimator"])].append(r)
+    table = []
+    for (ref, it, lab), sel in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, levels[kv[0][2]])):
+        kind, val = levels[lab]
+        table.append({"refiner": ref, "iterations": it, "label": lab, "kind": kind, "value": val,
+                      **_point(sel, val)})
+    refs = list(dict.fromkeys(s.label for s in cfg.refiners))
+    curves, vs_it = {}, {}
+    for ref in refs:
+        its = sorted({t["iterations"] for t in table if t["refiner"] == ref}, key=lambda x: (x is None, x or 0))
+        if not its:
+            continue
+        top = its[-1] if None not in its else None
+        sel = [t for t in table if t["refiner"] == ref and t["iterations"] == top]
+        rot = sorted((t for t in sel if t["kind"] == "rot"), key=lambda t: t["value"])
+        zero = [t for t in rot if t["value"] == 0]
+        trans = zero + sorted((t for t in sel if t["kind"] == "trans"), key=lambda t: t["value"])
+        curves[ref] = {"rot": rot, "trans": trans, "iterations": top}
+        pts = [t for t in table if t["refiner"] == ref and t["label"] == iterations_level and t["iterations"]]
+        if pts:
+            vs_it[ref] = [{"iterations": t["iterations"], "final_err_rel_median": t["final_err_rel_median"],
+                           "refine_ms_median": t["refine_ms_median"], "success": t["success"], "n": t["n"]}
+                          for t in sorted(pts, key=lambda t: t["iterations"])]
+    return {"name": "refine-basin", "success": f"ADD(-S) < {SUCCESS_FRAC:g} d", "iterations_level": iterations_level,
+            "levels": [{"label": k, "kind": v[0], "value": v[1]} for k, v in levels.items()],
+            "curves": curves, "vs_iterations": vs_it, "table": table}
+
+
+def basin_table(study: dict) -> list[list[str]]:
+    """Success (%) per refiner (largest budget) x level, header first."""
+    labels = [lv["label"] for lv in sorted(study["levels"], key=lambda lv: (lv["kind"] != "rot", lv["value"]))]
+    out = [["refiner (iterations)"] + labels]
+    for ref, cv in study["curves"].items():
+        by = {t["label"]: t for t in cv["rot"] + cv["trans"]}
+        it = cv["iterations"]
+        out.append([f"{ref} ({'default' if it is None else it})"] +
+                   [("–" if by.get(lb, {}).get("success") is None else f"{100 * by[lb]['success']:.0f}")
+                    for lb in labels])
+    return out
+
+
+def basin_html(study: dict) -> str:
+    rows = basin_table(study)
+    h = "".join(f"<th>{html.escape(x)}</th>" for x in rows[0])
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(x)}</td>" for x in r) + "</tr>" for r in rows[1:])
+    return (f"<p>Success rate (%) = {html.escape(study['success'])} after refinement, from GT poses perturbed by "
+            "the given rotation (deg) or translation; largest iteration budget per refiner.</p>"
+            f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>")
+
+
+def run_basin_study(base: ProfileConfig, out_dir, rot_deg=DEFAULT_ROT_DEG, trans_m=DEFAULT_TRANS_M,
+                    samples: int = 3, **run_kw):
+    """Build the study config from ``base`` (its refiners / iterations / dataset) and run it."""
+    from .profile import run_profile
+
+    return run_profile(basin_config(base, rot_deg, trans_m, samples), out_dir, study="refine-basin", **run_kw)
