@@ -74,6 +74,7 @@ class Pipeline:
                                             max_grasps=config.grasps.max_grasps,
                                             check_grasps=config.grasps.enabled,
                                             check_plausibility=config.collision.enabled,
+                                            min_verify_score=config.verify.min_score,
                                             **{**config.collision.params, **config.grasps.params})
         self.last_timings_ms: dict[str, float] = {}
 
@@ -125,7 +126,7 @@ class Pipeline:
             chosen = self._choose_per_instance(hyps, scores)
         results = []
         with _timer(T, "collide"):
-            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell)
+            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, insts)
                        if self.grasp_filter is not None else [None] * len(chosen))
         n = max(1, len(chosen))
         T_base_cam = self._T_base_cam(frame)

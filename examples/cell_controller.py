@@ -14,7 +14,8 @@ import numpy as np
 
 import cellpose6d as cp
 from cellpose6d.cell import default_cell
-from cellpose6d.data.synth import SynthConfig, iter_synth_frames
+from cellpose6d.data.synth.config import SynthConfig
+from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.objects.library import load_builtin
 
 

@@ -23,7 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..cell import default_cell
-    from ..data.synth import SynthConfig, iter_synth_frames
+    from ..data.synth.config import SynthConfig
+    from ..data.synth.generator import iter_synth_frames
     from ..eval.metrics import add_or_adds
     from ..objects.library import load_builtin
     from ..pipeline import Pipeline
