@@ -193,3 +193,22 @@ def test_shipped_files_are_small_and_loadable_without_pickle(lib):
     for p in d.glob("*_grasps.npz"):
         with np.load(p, allow_pickle=False) as z:
             assert z["T_obj_grasp"].shape[1:] == (4, 4)
+
+
+def test_installed_wheel_generates_builtin_into_cache(tmp_path, monkeypatch, lib):
+    """Without the repo's objects/ folder, load_builtin builds the parts into the cache dir,
+    and the result equals the shipped files (they are up to date with the generator)."""
+    import cellpose6d.objects.library as L
+
+    monkeypatch.setattr(L, "repo_objects_dir", lambda: None)
+    monkeypatch.setenv("CELLPOSE6D_CACHE", str(tmp_path))
+    gen = L.load_builtin()
+    assert (tmp_path / "objects" / "builtin" / "index.json").is_file()
+    assert gen.names == lib.names
+    for m in lib:
+        g = gen[m.name]
+        np.testing.assert_allclose(g.mesh.vertices, m.mesh.vertices, atol=1e-9)
+        np.testing.assert_allclose(g.keypoints, m.keypoints, atol=1e-9)
+        assert g.diameter == pytest.approx(m.diameter, abs=1e-12)
+        assert len(g.grasps) == len(m.grasps)
+        np.testing.assert_allclose(g.grasps.T_obj_grasp, m.grasps.T_obj_grasp, atol=1e-6)

@@ -121,3 +121,16 @@ def test_cli_add_list_export(tmp_path, lib, capsys):
     info = json.loads((bop / "models_info.json").read_text())
     assert sorted(int(k) for k in info) == sorted(lib.ids + [101])
     assert (bop / "obj_000101.ply").is_file()
+
+
+def test_fast_ascii_ply_reader_matches_trimesh(tmp_path, lib):
+    from cellpose6d.objects.bop_models import read_ply
+
+    m = lib["pipe_tee"].mesh.copy()
+    m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=np.tile([10, 20, 30, 255], (len(m.vertices), 1)))
+    p = tmp_path / "a.ply"
+    p.write_bytes(trimesh.exchange.ply.export_ply(m, encoding="ascii"))
+    a, b = read_ply(p), trimesh.load(p, force="mesh", process=False)
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_array_equal(a.visual.vertex_colors[:, :3], 10 * np.arange(1, 4)[None].repeat(len(a.vertices), 0))

@@ -87,7 +87,7 @@ def load_bop_models(models_dir: str | Path, obj_ids: list[int] | None = None, *,
         mp = d / f"obj_{i:06d}.ply"
         if not mp.is_file():
             raise ModelError(f"{d}: mesh {mp.name} for obj_id {i} is missing")
-        mesh = trimesh.load(mp, force="mesh", process=False)
+        mesh = read_ply(mp)
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ModelError(f"{mp}: not a triangle mesh (or empty)")
         color = _color_of(mesh)
@@ -103,6 +103,52 @@ def load_bop_models(models_dir: str | Path, obj_ids: list[int] | None = None, *,
         for m in models:
             ensure_grasps(m, gripper, seed=seed)
     return ObjectLibrary(models, source=str(d))
+
+
+def read_ply(path: str | Path) -> trimesh.Trimesh:
+    """A PLY mesh as stored (no processing). ASCII triangle PLYs (LineMOD's) are parsed with a
+    single numpy pass, ~20x faster than trimesh's line-by-line ASCII reader; everything
+    else goes through trimesh."""
+    p = Path(path)
+    data = p.read_bytes()
+    end = data.find(b"end_header")
+    header = data[:end].decode("ascii", "replace").splitlines() if end > 0 else []
+    if "format ascii 1.0" not in header:
+        return trimesh.load(p, force="mesh", process=False)
+    nv = nf = 0
+    vprops: list[str] = []
+    face_ok, elem = True, None
+    for line in header:
+        t = line.split()
+        if t[:1] == ["element"]:
+            elem = t[1]
+            if elem == "vertex":
+                nv = int(t[2])
+            elif elem == "face":
+                nf = int(t[2])
+            else:
+                face_ok = False  # other elements: leave to trimesh
+        elif t[:1] == ["property"]:
+            if elem == "vertex":
+                vprops.append(t[-1])
+            elif elem == "face" and not (t[1] == "list" and t[-1] in ("vertex_indices", "vertex_index")):
+                face_ok = False
+    try:
+        tok = np.array(data[data.index(b"\n", end) + 1:].split(), dtype=np.float64)
+        nvp = len(vprops)
+        v = tok[:nv * nvp].reshape(nv, nvp)
+        f = tok[nv * nvp:nv * nvp + 4 * nf].reshape(nf, 4)
+        ok = face_ok and len(tok) == nv * nvp + 4 * nf and bool(np.all(f[:, 0] == 3))
+    except (ValueError, IndexError):
+        ok = False
+    if not ok:
+        return trimesh.load(p, force="mesh", process=False)
+    ix = [vprops.index(k) for k in ("x", "y", "z")]
+    mesh = trimesh.Trimesh(v[:, ix], f[:, 1:].astype(np.int64), process=False)
+    if all(k in vprops for k in ("red", "green", "blue")):
+        c = v[:, [vprops.index(k) for k in ("red", "green", "blue")]]
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.clip(c, 0, 255).astype(np.uint8))
+    return mesh
 
 
 def _color_of(mesh: trimesh.Trimesh) -> np.ndarray | None:

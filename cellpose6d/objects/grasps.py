@@ -65,24 +65,37 @@ def _perp_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(a, u)
 
 
+def _raycasting_scene(mesh: trimesh.Trimesh):
+    """Open3D RaycastingScene of the mesh (float32; Embree BVH, much faster than trimesh's rays)."""
+    import open3d as o3d
+
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                     o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    return sc
+
+
 def antipodal_pairs(mesh: trimesh.Trimesh, n_contacts: int, mu: float, max_width: float,
-                    min_width: float, seed: int) -> dict[str, np.ndarray]:
+                    min_width: float, seed: int, scene=None) -> dict[str, np.ndarray]:
     """Antipodal contact pairs: dict with p, q (M, 3) contacts (m), axis (M, 3) unit p->q,
     width (M,), angle (M,) angle between n_q and the axis (rad)."""
+    import open3d as o3d
+
     pts, fi = trimesh.sample.sample_surface(mesh, n_contacts, seed=seed)
-    nrm = mesh.face_normals[fi]
-    eps = 1e-6
-    ray = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
-    loc, ri, ti = ray.intersects_location(pts - eps * nrm, -nrm, multiple_hits=True)
-    if len(loc) == 0:
-        return {k: np.zeros((0, 3)) for k in ("p", "q", "axis")} | {"width": np.zeros(0), "angle": np.zeros(0)}
+    nrm = np.asarray(mesh.face_normals[fi], dtype=np.float64)
+    sc = scene if scene is not None else _raycasting_scene(mesh)
+    rays = np.hstack([pts - 1e-6 * nrm, -nrm]).astype(np.float32)
+    hits = sc.list_intersections(o3d.core.Tensor(rays))
+    ri = hits["ray_ids"].numpy().astype(np.int64)
+    ti = hits["primitive_ids"].numpy().astype(np.int64)
+    t = hits["t_hit"].numpy().astype(np.float64)
     p, a = pts[ri], -nrm[ri]
-    width = np.einsum("ij,ij->i", loc - p, a)
+    width = t + 1e-6
     cos_q = np.einsum("ij,ij->i", mesh.face_normals[ti], a)
     ok = (width > max(min_width, 1e-4)) & (width <= max_width) & (cos_q >= np.cos(np.arctan(mu)))
     order = np.lexsort((width[ok], ri[ok]))  # deterministic order: by ray, then distance
     idx = np.flatnonzero(ok)[order]
-    return {"p": p[idx], "q": loc[idx], "axis": a[idx], "width": width[idx],
+    return {"p": p[idx], "q": p[idx] + width[idx, None] * a[idx], "axis": a[idx], "width": width[idx],
             "angle": np.arccos(np.clip(cos_q[idx], -1, 1))}
 
 
@@ -102,7 +115,8 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
     """
     g = gripper or GripperGeometry()
     rng = np.random.default_rng(seed)
-    pr = antipodal_pairs(mesh, n_contacts, mu, g.max_opening - margin, g.min_opening, seed)
+    scene = _raycasting_scene(mesh)
+    pr = antipodal_pairs(mesh, n_contacts, mu, g.max_opening - margin, g.min_opening, seed, scene)
     m = len(pr["width"])
     if m == 0:
         return GraspSet.empty()
@@ -113,30 +127,25 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
     x = pr["axis"]
     centre = 0.5 * (pr["p"] + pr["q"])
     u, v = _perp_basis(x)
-    phase = rng.uniform(0, 2 * np.pi, size=m)
-    part = mesh_bvh(mesh)
+    th = rng.uniform(0, 2 * np.pi, size=(m, 1)) + 2 * np.pi * np.arange(n_approach)[None, :] / n_approach
+    z = (np.cos(th)[..., None] * u[:, None, :] + np.sin(th)[..., None] * v[:, None, :]).reshape(-1, 3)
+    xr = np.repeat(x, n_approach, axis=0)
+    T = np.tile(np.eye(4), (len(z), 1, 1))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = xr, np.cross(z, xr), z
+    T[:, :3, 3] = np.repeat(centre, n_approach, axis=0)
+    w = np.repeat(pr["width"], n_approach)
+    free = _collision_free(mesh_bvh(mesh), g, T, w + margin)
+    T, w = T[free], w[free]
+    if len(T) == 0:
+        return GraspSet.empty()
     com = np.asarray(mesh.center_mass if mesh.is_watertight else mesh.bounds.mean(0))
     half_d = 0.5 * float(np.linalg.norm(mesh.extents))
-    cone = np.arctan(mu)
-    Ts, ws, ss = [], [], []
-    for i in range(m):
-        for k in range(n_approach):
-            th = phase[i] + 2 * np.pi * k / n_approach
-            z = np.cos(th) * u[i] + np.sin(th) * v[i]
-            T = np.eye(4)
-            T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x[i], np.cross(z, x[i]), z, centre[i]
-            if gripper_collides(part, g, T, pr["width"][i] + margin):
-                continue
-            Ts.append(T)
-            ws.append(pr["width"][i])
-            r = com - centre[i]
-            d_axis = np.linalg.norm(r - (r @ x[i]) * x[i])
-            ss.append(0.6 * (1 - pr["angle"][i] / cone) + 0.4 * max(0.0, 1 - d_axis / half_d))
-    if not Ts:
-        return GraspSet.empty()
-    T = np.array(Ts)
-    w, s = np.array(ws), np.clip(np.array(ss), 0, 1)
-    inside = _boxes_inside(mesh, g, T, w + margin)
+    r = com - T[:, :3, 3]
+    xa = T[:, :3, 0]
+    d_axis = np.linalg.norm(r - np.einsum("ij,ij->i", r, xa)[:, None] * xa, axis=1)
+    ang = np.repeat(pr["angle"], n_approach)[free]
+    s = np.clip(0.6 * (1 - ang / np.arctan(mu)) + 0.4 * np.clip(1 - d_axis / half_d, 0, 1), 0, 1)
+    inside = _boxes_inside(mesh, g, T, w + margin, scene)
     T, w, s = T[~inside], w[~inside], s[~inside]
     if len(T) == 0:
         return GraspSet.empty()
@@ -149,6 +158,25 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
     return GraspSet(T[order], w[order], s[order])
 
 
+def _collision_free(part: fcl.CollisionObject, g: GripperGeometry, T: np.ndarray, opening: np.ndarray
+                    ) -> np.ndarray:
+    """(G,) True where the gripper at T (G,4,4) opened to ``opening`` (G,) misses the part.
+    Same boxes as ``gripper_objects``, but the fcl objects are reused (only moved) for speed."""
+    names = [nm for nm, _, _ in gripper_boxes(g, 0.0)]
+    probes = [fcl.CollisionObject(fcl.Box(*size), fcl.Transform()) for _, size, _ in gripper_boxes(g, 0.0)]
+    order = [names.index("finger_left"), names.index("finger_right"), names.index("palm")]
+    free = np.ones(len(T), dtype=bool)
+    for i in range(len(T)):
+        R = T[i, :3, :3]
+        boxes = gripper_boxes(g, float(opening[i]))
+        for j in order:
+            probes[j].setTransform(fcl.Transform(R, R @ boxes[j][2] + T[i, :3, 3]))
+            if fcl.collide(part, probes[j], fcl.CollisionRequest(), fcl.CollisionResult()) > 0:
+                free[i] = False
+                break
+    return free
+
+
 def canonical_grasps(T: np.ndarray) -> np.ndarray:
     """(G, 4, 4) grasps with the closing axis x turned (with y) to the fixed canonical sign:
     the same physical grasp, since the jaws are interchangeable."""
@@ -159,7 +187,8 @@ def canonical_grasps(T: np.ndarray) -> np.ndarray:
     return T
 
 
-def _boxes_inside(mesh: trimesh.Trimesh, g: GripperGeometry, T: np.ndarray, opening: np.ndarray) -> np.ndarray:
+def _boxes_inside(mesh: trimesh.Trimesh, g: GripperGeometry, T: np.ndarray, opening: np.ndarray,
+                  scene) -> np.ndarray:
     """(G,) True where a gripper box centre lies inside the (watertight) part."""
     if not mesh.is_watertight:
         return np.zeros(len(T), dtype=bool)
@@ -167,7 +196,10 @@ def _boxes_inside(mesh: trimesh.Trimesh, g: GripperGeometry, T: np.ndarray, open
     for i in range(len(T)):
         for _, _, c in gripper_boxes(g, float(opening[i])):
             pts.append(T[i, :3, :3] @ c + T[i, :3, 3])
-    inside = mesh.contains(np.array(pts)).reshape(len(T), -1)
+    import open3d as o3d
+
+    occ = scene.compute_occupancy(o3d.core.Tensor(np.array(pts, dtype=np.float32))).numpy()
+    inside = (occ > 0.5).reshape(len(T), -1)
     return inside.any(axis=1)
 
 
