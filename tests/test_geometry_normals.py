@@ -28,6 +28,18 @@ def test_normals_of_tilted_plane_equal_plane_normal():
     np.testing.assert_allclose(normals_from_depth(plane_depth(-n, [0, 0, 0.7]), K)[5, 5], n, atol=1e-5)
 
 
+def test_crop_intrinsics_match_full_image():
+    n = np.array([0.2, 0.3, -0.9])
+    n /= np.linalg.norm(n)
+    d = plane_depth(n, [0, 0, 0.7])
+    full = normals_from_depth(d, K, step=2)
+    u0, v0 = 50, 35  # crop whose principal point (40, 30) lies outside it
+    crop = normals_from_depth(d[v0:v0 + 20, u0:u0 + 25], (K.fx, K.fy, K.cx - u0, K.cy - v0), step=2)
+    np.testing.assert_allclose(crop[2:-2, 2:-2], full[v0 + 2:v0 + 18, u0 + 2:u0 + 23], atol=1e-6)
+    Km = np.array([[K.fx, 0, K.cx - u0], [0, K.fy, K.cy - v0], [0, 0, 1]])
+    np.testing.assert_array_equal(normals_from_depth(d[v0:v0 + 20, u0:u0 + 25], Km, step=2), crop)
+
+
 def test_missing_depth_and_discontinuities():
     d = np.full((60, 80), 0.8)
     d[:, 40:] = 0.5  # step: two fronto-parallel planes

@@ -26,7 +26,6 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import CameraIntrinsics
-from .transforms import backproject
 
 
 def _check_depth(depth, what: str = "depth") -> np.ndarray:
@@ -38,6 +37,23 @@ def _check_depth(depth, what: str = "depth") -> np.ndarray:
     if not np.all(np.isfinite(d)):
         raise InputError(f"{what}: contains NaN/inf; expected finite metres with 0 = missing")
     return d
+
+
+def _intrinsics(K, shape: tuple[int, int]) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) from CameraIntrinsics (size checked), a 3x3 matrix or a 4-tuple.
+
+    The last two allow crops, whose principal point may lie outside the crop.
+    """
+    if isinstance(K, CameraIntrinsics):
+        if (K.height, K.width) != tuple(shape):
+            raise InputError(f"depth is {shape[1]}x{shape[0]} (WxH) but intrinsics are for {K.width}x{K.height}")
+        return K.fx, K.fy, K.cx, K.cy
+    a = np.asarray(K, dtype=np.float64)
+    if a.shape == (3, 3):
+        return float(a[0, 0]), float(a[1, 1]), float(a[0, 2]), float(a[1, 2])
+    if a.shape == (4,):
+        return tuple(float(x) for x in a)  # type: ignore[return-value]
+    raise InputError(f"K: expected CameraIntrinsics, a 3x3 matrix or (fx, fy, cx, cy), got shape {a.shape}")
 
 
 def _tangent(P: np.ndarray, z: np.ndarray, valid: np.ndarray, axis: int, k: int,
@@ -62,13 +78,14 @@ def _tangent(P: np.ndarray, z: np.ndarray, valid: np.ndarray, axis: int, k: int,
     return acc / np.maximum(cnt, 1.0)[..., None], cnt > 0
 
 
-def normals_from_depth(depth: np.ndarray, K: CameraIntrinsics, step: int = 1,
+def normals_from_depth(depth: np.ndarray, K, step: int = 1,
                        max_jump_rel: float = 0.02) -> np.ndarray:
     """Per-pixel unit normals (H, W, 3) float32, camera frame, facing the camera.
 
     Args:
         depth: (H, W) float metres, 0 = missing.
-        K: intrinsics of the depth image.
+        K: CameraIntrinsics of the depth image, or for a crop a 3x3 matrix / (fx, fy, cx, cy)
+            in crop pixel coordinates (principal point shifted by the crop origin).
         step: pixel distance of the neighbours used for the tangents (larger = smoother,
             less sensitive to sensor noise, blurrier at edges).
         max_jump_rel: a neighbour whose depth differs by more than ``max_jump_rel`` times
@@ -80,13 +97,13 @@ def normals_from_depth(depth: np.ndarray, K: CameraIntrinsics, step: int = 1,
     without depth or without a usable neighbour in both directions get 0.
     """
     d = _check_depth(depth)
-    if (K.height, K.width) != d.shape:
-        raise InputError(f"depth is {d.shape[1]}x{d.shape[0]} (WxH) but intrinsics are for {K.width}x{K.height}")
+    fx, fy, cx, cy = _intrinsics(K, d.shape)
     if step < 1:
         raise InputError(f"step must be >= 1 pixel, got {step}")
     z = d.astype(np.float64)
     valid = z > 0
-    P = backproject(z, K, organised=True)
+    v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]]
+    P = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=-1)
     tu, ok_u = _tangent(P, z, valid, 1, step, max_jump_rel)
     tv, ok_v = _tangent(P, z, valid, 0, step, max_jump_rel)
     n = np.cross(tu, tv)
@@ -179,7 +196,7 @@ def fill_depth_holes(depth: np.ndarray, kernel_sizes: tuple[int, ...] = (3, 5, 9
     return res
 
 
-def depth_to_normal_angle_image(depth: np.ndarray, K: CameraIntrinsics, fill_holes: bool = True,
+def depth_to_normal_angle_image(depth: np.ndarray, K, fill_holes: bool = True,
                                 step: int = 1, max_jump_rel: float = 0.02,
                                 kernel_sizes: tuple[int, ...] = (3, 5, 9)) -> np.ndarray:
     """Depth (H, W) metres -> DMG6D normal-angle image (H, W, 3) uint8.
