@@ -1,0 +1,151 @@
+"""Grasp filter vs ground truth on generated bin scenes.
+
+Ground truth of a grasp: free when it passes width + approach cone and the gripper (same
+boxes, same opening) touches nothing in the *full* ground-truth scene: bin + table boxes and
+every dropped part's mesh at its true pose (hidden parts included), checked with exact fcl
+queries (CollisionScene without an observation). The filter decides from the observation:
+noisy depth (observed-surface BVH + camera-occluded space), the cell's static geometry and
+the visible parts at their ground-truth poses (GT masks) - i.e. it is scored with perfect
+poses, so the numbers isolate the collision model.
+
+Reported:
+- grasp level: precision / recall of "feasible" over all grasps of the evaluated parts;
+- part level, grasp-ready decision (pose plausible + verification score >= min + >= 1
+  feasible grasp): precision = among grasp-ready parts, the fraction whose *top-ranked*
+  grasp is free in the ground truth (what the robot would execute); also the looser
+  "any GT-free grasp" precision; recall = grasp-ready parts / parts with a GT-free grasp;
+- ms per part: verification and grasp filtering (scene build shared over the frame's parts),
+  medians over the frames.
+
+Usage::
+
+    python benchmarks/grasp_filter.py --frames 100 --seed 7
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=7, help="synth seed (development used 123)")
+    ap.add_argument("--min-visib", type=float, default=0.1, help="parts less visible are not instances")
+    ap.add_argument("--min-parts", type=int, default=3)
+    ap.add_argument("--max-parts", type=int, default=8)
+    ap.add_argument("--min-score", type=float, default=0.3, help="verification score of grasp-ready")
+    ap.add_argument("--json", default="", help="write the numbers here")
+    args = ap.parse_args(argv)
+
+    import torch  # noqa: F401  (keep thread use low on the shared machine)
+    torch.set_num_threads(1)
+    from cellpose6d.cell import default_cell
+    from cellpose6d.collide.grasps import GraspFilter, grasp_ready_decision
+    from cellpose6d.collide.scene import CollisionScene, ScenePart
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.objects.library import load_builtin
+    from cellpose6d.types import Hypothesis, Instance
+    from cellpose6d.verify.depth import DepthVerifier
+
+    print("command:", " ".join([sys.executable, *sys.argv]))
+    lib = load_builtin()
+    by_id = {m.obj_id: m for m in lib}
+    cell = default_cell()
+    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts)
+    gf = GraspFilter(min_verify_score=args.min_score)
+    ver = DepthVerifier()
+
+    tp = fp = fn = tn = 0
+    ready = ready_top_ok = ready_any_ok = gt_pos = ready_and_gt = 0
+    n_parts = 0
+    ms_verify, ms_grasp = [], []
+    reasons_fp: dict[str, int] = {}
+    for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
+                  total=args.frames, desc="frames"):
+        f = s.frame
+        names = [f"{by_id[g.obj_id].name}#{g.gt_index}" for g in s.gt]
+        gt_scene = CollisionScene(cell, [ScenePart(n, by_id[g.obj_id], g.T_cam_obj) for n, g in zip(names, s.gt)],
+                                  None, T_base_cam=f.T_base_cam)
+        vis = [g for g in s.gt if g.mask_visib is not None and g.visib_fract >= args.min_visib
+               and g.mask_visib.sum() > 0]
+        if not vis:
+            continue
+        insts = [Instance(g.mask_visib, [by_id[g.obj_id].name], instance_id=g.gt_index) for g in vis]
+        hyps = [Hypothesis(by_id[g.obj_id].name, g.T_cam_obj, 1.0, g.gt_index) for g in vis]
+        t0 = time.perf_counter()
+        scores = ver.verify(f, insts, hyps, lib)
+        ms_verify.append((time.perf_counter() - t0) * 1e3 / len(hyps))
+        t0 = time.perf_counter()
+        reps = gf.check(f, hyps, lib, cell, insts)
+        ms_grasp.append((time.perf_counter() - t0) * 1e3 / len(hyps))
+        for h, r, v in zip(hyps, reps, scores):
+            n_parts += 1
+            g = gf.evaluate(gt_scene, f"{h.obj_id}#{h.instance_id}")
+            obs, true = r.feasible, g.feasible
+            tp += int((obs & true).sum()); fp += int((obs & ~true).sum())
+            fn += int((~obs & true).sum()); tn += int((~obs & ~true).sum())
+            ok, _ = grasp_ready_decision(r.plausible, r.n_feasible, v.score, args.min_score)
+            has_free = bool(true.any())
+            gt_pos += has_free
+            if ok:
+                ready += 1
+                ready_any_ok += has_free
+                top = r.grasps[0].grasp_index
+                ready_top_ok += bool(true[top])
+                if not true[top]:
+                    # why is the executed grasp blocked in the ground truth?
+                    key = _gt_reason(gf, gt_scene, f"{h.obj_id}#{h.instance_id}", top)
+                    reasons_fp[key] = reasons_fp.get(key, 0) + 1
+            ready_and_gt += int(ok and has_free)
+
+    res = {
+        "frames": args.frames, "seed": args.seed, "parts": n_parts,
+        "grasp_precision": tp / max(tp + fp, 1), "grasp_recall": tp / max(tp + fn, 1),
+        "grasps": {"tp": tp, "fp": fp, "fn": fn, "tn": tn},
+        "ready_parts": ready, "gt_graspable_parts": gt_pos,
+        "ready_precision_top_grasp": ready_top_ok / max(ready, 1),
+        "ready_precision_any_grasp": ready_any_ok / max(ready, 1),
+        "ready_recall": ready_and_gt / max(gt_pos, 1),
+        "top_grasp_false_positive_causes": reasons_fp,
+        "ms_per_part_verify_median": float(np.median(ms_verify)) if ms_verify else 0.0,
+        "ms_per_part_grasp_filter_median": float(np.median(ms_grasp)) if ms_grasp else 0.0,
+        "ms_per_part_grasp_filter_p95": float(np.percentile(ms_grasp, 95)) if ms_grasp else 0.0,
+    }
+    print(json.dumps(res, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(res, fh, indent=2)
+    return 0
+
+
+def _gt_reason(gf, gt_scene, name: str, index: int) -> str:
+    """What blocks grasp ``index`` in the ground-truth scene (for the false-positive table)."""
+    from cellpose6d.collide.grasps import _gripper_fcl
+    import fcl
+
+    part = gt_scene.parts[name]
+    g = gf._gripper(gt_scene.cell)
+    T = part.T_cam_obj @ part.model.grasps.T_obj_grasp[index]
+    w = min(float(part.model.grasps.widths[index]) + gf.margin, g.max_opening)
+    hit = []
+    req = fcl.CollisionRequest()
+    for geom, o in _gripper_fcl(g, T, w):
+        for n, sz, Tb in gt_scene.static:
+            bo = fcl.CollisionObject(fcl.Box(*sz), fcl.Transform(Tb[:3, :3], Tb[:3, 3]))
+            if fcl.collide(o, bo, req, fcl.CollisionResult()):
+                hit.append("static")
+        for n, po in gt_scene.part_objs.items():
+            if fcl.collide(o, po, req, fcl.CollisionResult()):
+                hit.append("target" if n == name else "other part")
+    return "+".join(sorted(set(hit))) or "inside a part"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

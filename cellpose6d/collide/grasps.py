@@ -1,0 +1,379 @@
+"""Grasp filter: which grasps of a posed part the cell's parallel-jaw gripper can execute.
+
+For each grasp of the part's GraspSet (``T_obj_grasp``, TCP frame: z = approach, x =
+closing), ``T_cam_tcp = T_cam_obj @ T_obj_grasp`` and the jaw opening is
+``min(width + margin, max_opening)``. A grasp is dropped, in this order (cheapest first):
+
+1. ``width``:     the part needs more than the stroke (or less than ``min_opening``);
+2. ``cone``:      the approach axis (TCP z, in the base frame) is more than
+                  ``max_approach_angle`` from ``approach_dir_base`` (without ``T_base_cam``
+                  the camera's viewing direction +z stands in for it);
+3. ``collision``: a gripper box (palm, fingers; fcl primitives) intersects the scene
+                  without the target (static boxes, observed-surface BVH, other parts),
+                  batch-tested with fcl's ``DynamicAABBTreeCollisionManager``;
+4. ``target``:    a gripper box intersects the target's own mesh;
+5. ``inside``:    a gripper box centre lies inside a part mesh (BVHs are surfaces: a box
+                  entirely inside a mesh would otherwise pass);
+6. ``occluded``:  points sampled on the gripper boxes lie behind the observed depth (space
+                  the camera could not see: unknown, treated as occupied), except behind
+                  the target's own pixels.
+
+The rest are ranked by ``w_clearance * min(clearance, cap) / cap + w_angle * (1 - angle /
+max_angle) + w_score * grasp score``, clearance = fcl distance of the gripper to the scene
+without the target (capped at ``clearance_cap``).
+
+**Grasp-ready decision** (:func:`grasp_ready_decision`): a part is grasp-ready when its
+pose is plausible (no penetration beyond tolerance, see ``collide.scene``), its
+verification score is at least ``min_verify_score`` and at least one grasp survived.
+"""
+from __future__ import annotations
+
+import inspect
+import time
+from functools import lru_cache
+from dataclasses import dataclass, field
+
+import fcl
+import numpy as np
+
+from ..cell import Cell, GripperGeometry
+from ..errors import ConfigError, InputError
+from ..objects.model import ObjectLibrary
+from ..types import Frame, Grasp, Hypothesis, Instance, VerifyScores
+from .gripper import gripper_boxes
+from .scene import CollisionScene, Plausibility, ScenePart
+
+REASONS = ("width", "cone", "collision", "target", "inside", "occluded")
+
+
+@dataclass
+class GraspReport:
+    """Collision/grasp outcome of one posed part.
+
+    grasps: the best ``max_grasps`` feasible grasps, best first. feasible: (G,) bool per
+    grasp of the part's grasp set (the filter's decision). rejected: reason -> count.
+    """
+
+    name: str
+    obj_id: str
+    instance_id: int
+    plausible: bool = True
+    penetration_m: float = 0.0
+    plausibility: Plausibility | None = None
+    grasps: list[Grasp] = field(default_factory=list)
+    n_grasps: int = 0
+    n_feasible: int = 0
+    feasible: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    rejected: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    time_ms: float = 0.0
+
+
+def grasp_ready_decision(plausible: bool, n_feasible: int, verify_score: float | None,
+                         min_verify_score: float) -> tuple[bool, str]:
+    """The grasp-ready flag of a part and the reason when it is not.
+
+    ``verify_score`` None = verification disabled (not required)."""
+    if verify_score is not None and verify_score < min_verify_score:
+        return False, f"verification score {verify_score:.2f} < {min_verify_score:.2f}"
+    if not plausible:
+        return False, "pose implausible (penetrates the scene)"
+    if n_feasible <= 0:
+        return False, "no feasible grasp"
+    return True, ""
+
+
+@lru_cache(maxsize=64)
+def _box_face_points_cached(size: tuple[float, float, float], spacing: float) -> np.ndarray:
+    return _box_face_points(np.array(size), spacing)
+
+
+def _box_face_points(size: np.ndarray, spacing: float) -> np.ndarray:
+    """(P, 3) points on the 6 faces of a box of ``size`` centred at the origin."""
+    h = np.asarray(size, float) / 2
+    ax = [np.linspace(-h[i], h[i], max(2, int(np.ceil(2 * h[i] / spacing)) + 1)) for i in range(3)]
+    pts = []
+    for i in range(3):
+        j, k = [a for a in range(3) if a != i]
+        A, B = np.meshgrid(ax[j], ax[k], indexing="ij")
+        for s in (-h[i], h[i]):
+            P = np.zeros((A.size, 3))
+            P[:, i] = s
+            P[:, j] = A.ravel()
+            P[:, k] = B.ravel()
+            pts.append(P)
+    return np.concatenate(pts)
+
+
+_SCENE_KW = set(inspect.signature(CollisionScene.__init__).parameters) - {"self", "cell", "parts", "frame"}
+
+
+class GraspFilter:
+    """Pose plausibility + grasp filtering/ranking for the posed parts of a frame.
+
+    Args:
+        gripper: gripper geometry (default: the cell's, else ``GripperGeometry()``).
+        margin: extra jaw opening beyond the grasp width (m).
+        clearance_cap: clearances are capped here (m) for ranking.
+        w_clearance, w_angle, w_score: ranking weights.
+        penetration_tol / part_penetration_tol: plausibility tolerances (m), see scene.
+        max_grasps: grasps reported per part.
+        check_grasps / check_plausibility: switch the two checks.
+        min_verify_score: verification threshold of the grasp-ready decision.
+        occupancy_spacing_m: spacing of the points sampled on gripper boxes for the
+            occluded-space test; occupancy_min_points: how many must be behind to reject.
+        **scene_kw: passed to :class:`CollisionScene` (surface_spacing_m, mask_dilate_px, ...).
+    """
+
+    def __init__(self, gripper: GripperGeometry | None = None, *, margin: float = 0.01,
+                 clearance_cap: float = 0.02, w_clearance: float = 0.4, w_angle: float = 0.3,
+                 w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
+                 max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
+                 min_verify_score: float = 0.3, occupancy_spacing_m: float = 0.005,
+                 occupancy_min_points: int = 3, **scene_kw) -> None:
+        unknown = set(scene_kw) - _SCENE_KW
+        if unknown:
+            raise ConfigError(f"GraspFilter: unknown parameters {sorted(unknown)}; scene parameters are "
+                              f"{sorted(_SCENE_KW)}")
+        if margin < 0 or clearance_cap <= 0 or penetration_tol < 0:
+            raise ConfigError("GraspFilter: margin >= 0, clearance_cap > 0, penetration_tol >= 0 (metres)")
+        self.gripper = gripper
+        self.margin = float(margin)
+        self.clearance_cap = float(clearance_cap)
+        self.w = (float(w_clearance), float(w_angle), float(w_score))
+        self.penetration_tol = float(penetration_tol)
+        self.part_penetration_tol = part_penetration_tol
+        self.max_grasps = int(max_grasps)
+        self.check_grasps = bool(check_grasps)
+        self.check_plausibility = bool(check_plausibility)
+        self.min_verify_score = float(min_verify_score)
+        self.occupancy_spacing_m = float(occupancy_spacing_m)
+        self.occupancy_min_points = int(occupancy_min_points)
+        self.scene_kw = scene_kw
+
+    # -- pipeline entry ----------------------------------------------------------------------
+    def build_scene(self, frame: Frame | None, hypotheses: list[Hypothesis], library: ObjectLibrary,
+                    cell: Cell | None, instances: list[Instance] | None = None
+                    ) -> tuple[CollisionScene, list[str]]:
+        """The CollisionScene of the posed hypotheses (one per instance) and their scene names."""
+        masks = {i.instance_id: i.mask for i in (instances or [])}
+        parts, names = [], []
+        for k, h in enumerate(hypotheses):
+            n = f"{h.obj_id}#{h.instance_id}"
+            if n in names:
+                n = f"{n}.{k}"
+            names.append(n)
+            parts.append(ScenePart(n, library[h.obj_id], h.T_cam_obj, masks.get(h.instance_id)))
+        return CollisionScene(cell, parts, frame, **self.scene_kw), names
+
+    def check(self, frame: Frame | None, hypotheses: list[Hypothesis], library: ObjectLibrary,
+              cell: Cell | None, instances: list[Instance] | None = None) -> list[GraspReport]:
+        """One GraspReport per hypothesis (one chosen hypothesis per instance expected: every
+        hypothesis is a part in the scene)."""
+        t0 = time.perf_counter()
+        scene, names = self.build_scene(frame, hypotheses, library, cell, instances)
+        t_scene = (time.perf_counter() - t0) * 1e3 / max(1, len(names))
+        gripper = self._gripper(cell)
+        out = []
+        for h, n in zip(hypotheses, names):
+            rep = self.evaluate(scene, n, gripper)
+            rep.obj_id, rep.instance_id = h.obj_id, h.instance_id
+            rep.time_ms += t_scene
+            out.append(rep)
+        return out
+
+    def _gripper(self, cell: Cell | None) -> GripperGeometry:
+        if self.gripper is not None:
+            return self.gripper
+        return cell.gripper if cell is not None else GripperGeometry()
+
+    # -- one part ------------------------------------------------------------------------------
+    def evaluate(self, scene: CollisionScene, name: str, gripper: GripperGeometry | None = None) -> GraspReport:
+        """Plausibility and filtered, ranked grasps of scene part ``name``."""
+        t0 = time.perf_counter()
+        g = gripper or self._gripper(scene.cell)
+        part = scene.parts[name]
+        rep = GraspReport(name, part.model.name, -1, notes=list(scene.notes))
+        if self.check_plausibility:
+            pl = scene.plausibility(name, self.penetration_tol, self.part_penetration_tol)
+            rep.plausibility, rep.plausible, rep.penetration_m = pl, pl.plausible, pl.penetration_m
+            rep.notes += pl.notes
+        if self.check_grasps:
+            feas, grasps, rejected = self.filter_grasps(scene, name, g)
+            rep.feasible, rep.rejected = feas, rejected
+            rep.n_grasps, rep.n_feasible = int(len(feas)), int(feas.sum())
+            rep.grasps = grasps[: self.max_grasps]
+            if rep.n_grasps == 0:
+                rep.notes.append(f"object {part.model.name!r} has no grasps in its grasp set")
+            elif rep.n_feasible == 0:
+                rep.notes.append("no feasible grasp: " + ", ".join(f"{k} {v}" for k, v in rejected.items() if v))
+        rep.time_ms = (time.perf_counter() - t0) * 1e3
+        return rep
+
+    def grasp_ready(self, report: GraspReport, verify: VerifyScores | float | None) -> bool:
+        """The grasp-ready flag (see :func:`grasp_ready_decision`)."""
+        s = verify.score if isinstance(verify, VerifyScores) else verify
+        return grasp_ready_decision(report.plausible, report.n_feasible, s, self.min_verify_score)[0]
+
+    def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry
+                      ) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:
+        """(feasible (G,) bool, ranked feasible Grasps, rejection counts) for part ``name``."""
+        part = scene.parts[name]
+        gs = part.model.grasps
+        G = len(gs)
+        rejected = {r: 0 for r in REASONS}
+        feasible = np.zeros(G, bool)
+        if G == 0:
+            return feasible, [], rejected
+        T_cam_tcp = np.einsum("ij,gjk->gik", part.T_cam_obj, np.asarray(gs.T_obj_grasp, float))
+        widths = np.asarray(gs.widths, float)
+        alive = np.ones(G, bool)
+
+        def drop(mask: np.ndarray, reason: str) -> None:
+            rejected[reason] += int((alive & mask).sum())
+            alive[mask] = False
+
+        drop((widths > g.max_opening) | (widths < g.min_opening), "width")
+        angle = self._approach_angles(T_cam_tcp, scene.T_base_cam, g)
+        drop(angle > g.max_approach_angle, "cone")
+        openings = np.minimum(widths + self.margin, g.max_opening)
+
+        idx = np.nonzero(alive)[0]
+        objs: dict[int, list[fcl.CollisionObject]] = {}
+        owner: dict[int, int] = {}
+        keep: list = []  # geometries stay alive while their ids key ``owner``
+        for i in idx:
+            ob = _gripper_fcl(g, T_cam_tcp[i], float(openings[i]))
+            objs[int(i)] = [o for _, o in ob]
+            keep.extend(ob)
+            for geom, _ in ob:
+                owner[id(geom)] = int(i)
+        # 3. broad-phase batch against the scene without the target
+        hits = self._batch_collide(scene.manager(exclude=name), [o for i in idx for o in objs[int(i)]], owner)
+        drop(np.isin(np.arange(G), list(hits)), "collision")
+        # 4. the target's own mesh
+        tgt = scene.part_objs[name]
+        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        bad = np.zeros(G, bool)
+        for i in np.nonzero(alive)[0]:
+            bad[i] = any(fcl.collide(tgt, o, req, fcl.CollisionResult()) > 0 for o in objs[int(i)])
+        drop(bad, "target")
+        # 5. box centres inside any part mesh
+        idx = np.nonzero(alive)[0]
+        if idx.size:
+            centres = np.array([[o.getTranslation() for o in objs[int(i)]] for i in idx])  # (n, 3, 3)
+            inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
+            bad = np.zeros(G, bool)
+            bad[idx[inside]] = True
+            drop(bad, "inside")
+        # 6. camera-occluded space
+        idx = np.nonzero(alive)[0]
+        if idx.size and scene.frame is not None:
+            P = self._gripper_points(g, T_cam_tcp[idx], openings[idx])
+            n_behind = (scene.behind_observed(P, exclude=name) > 0).sum(axis=1)
+            bad = np.zeros(G, bool)
+            bad[idx[n_behind >= self.occupancy_min_points]] = True
+            drop(bad, "occluded")
+        feasible = alive.copy()
+        # rank
+        idx = np.nonzero(alive)[0]
+        mgr = scene.manager(exclude=name)
+        out = []
+        cap = self.clearance_cap
+        for i in idx:
+            c = self._clearance(mgr, objs[int(i)], cap)
+            s = float(gs.scores[i]) if len(gs.scores) else 0.0
+            rank = (self.w[0] * c / cap + self.w[1] * (1.0 - angle[i] / max(g.max_approach_angle, 1e-9))
+                    + self.w[2] * s)
+            T_base_tcp = None if scene.T_base_cam is None else scene.T_base_cam @ T_cam_tcp[i]
+            out.append(Grasp(T_cam_tcp=T_cam_tcp[i].copy(), T_base_tcp=T_base_tcp, width=float(openings[i]),
+                             clearance=float(c), approach_angle=float(angle[i]), score=float(rank),
+                             grasp_index=int(i)))
+        out.sort(key=lambda gr: -gr.score)
+        return feasible, out, rejected
+
+    # -- helpers ---------------------------------------------------------------------------------
+    @staticmethod
+    def _approach_angles(T_cam_tcp: np.ndarray, T_base_cam: np.ndarray | None, g: GripperGeometry) -> np.ndarray:
+        a = T_cam_tcp[:, :3, 2]
+        if T_base_cam is not None:
+            a = a @ T_base_cam[:3, :3].T
+            d = np.asarray(g.approach_dir_base, float)
+        else:  # no hand-eye: approach along the camera's viewing direction
+            d = np.array([0.0, 0.0, 1.0])
+        d = d / np.linalg.norm(d)
+        return np.arccos(np.clip(a @ d / np.linalg.norm(a, axis=1), -1.0, 1.0))
+
+    @staticmethod
+    def _batch_collide(mgr: fcl.DynamicAABBTreeCollisionManager, objs: list[fcl.CollisionObject],
+                       owner: dict[int, int]) -> set[int]:
+        """Grasp indices whose boxes collide with anything in ``mgr`` (fresh result per pair)."""
+        if not objs or mgr.size() == 0:
+            return set()
+        q = fcl.DynamicAABBTreeCollisionManager()
+        q.registerObjects(objs)
+        q.setup()
+        hits: set[int] = set()
+        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+
+        def cb(o1, o2, _data):
+            # Callback objects are fresh wrappers: identify boxes by the geometries in the contact.
+            res = fcl.CollisionResult()
+            fcl.collide(o1, o2, req, res)
+            if res.is_collision and res.contacts:
+                c = res.contacts[0]
+                gi = owner.get(id(c.o1), owner.get(id(c.o2)))
+                if gi is not None:
+                    hits.add(gi)
+            return False
+
+        mgr.collide(q, fcl.CollisionData(req), cb)
+        return hits
+
+    @staticmethod
+    def _clearance(mgr: fcl.DynamicAABBTreeCollisionManager, objs: list[fcl.CollisionObject], cap: float) -> float:
+        """Smallest fcl distance (m) of the boxes to the scene in ``mgr``, capped at ``cap``.
+        The callback hands the running minimum (starting at ``cap``) back to the broad phase,
+        which prunes every pair whose bounding boxes are farther apart."""
+        if mgr.size() == 0:
+            return cap
+        req = fcl.DistanceRequest()
+        best = [cap]
+
+        def cb(o1, o2, _data):
+            d = fcl.distance(o1, o2, req, fcl.DistanceResult())
+            if d < best[0]:
+                best[0] = max(d, 0.0)  # BVH pairs in contact report 0 or -1
+            return best[0] <= 0.0, best[0]
+
+        for o in objs:
+            mgr.distance(o, None, cb)
+            if best[0] <= 0.0:
+                break
+        return float(best[0])
+
+    def _gripper_points(self, g: GripperGeometry, T_cam_tcp: np.ndarray, openings: np.ndarray) -> np.ndarray:
+        """(n, P, 3) camera-frame points on the gripper boxes of each grasp."""
+        boxes = gripper_boxes(g, 0.0)
+        tpl = [_box_face_points_cached(tuple(float(x) for x in s), self.occupancy_spacing_m) for _, s, _ in boxes]
+        n = len(T_cam_tcp)
+        chunks = []
+        for (bname, _, c), P in zip(boxes, tpl):
+            C = np.broadcast_to(c, (n, 3)).copy()
+            if bname.startswith("finger"):
+                C[:, 0] = np.sign(c[0]) * (openings / 2 + g.finger_size[0] / 2)
+            chunks.append(P[None] + C[:, None, :])
+        Ptcp = np.concatenate(chunks, axis=1)
+        return np.einsum("nij,npj->npi", T_cam_tcp[:, :3, :3], Ptcp) + T_cam_tcp[:, None, :3, 3]
+
+
+def _gripper_fcl(g: GripperGeometry, T_ref_tcp: np.ndarray, opening: float
+                 ) -> list[tuple[fcl.Box, fcl.CollisionObject]]:
+    """Like ``gripper.gripper_objects`` (same boxes) but also returning each box geometry, whose
+    id names it in fcl contacts."""
+    R, t = T_ref_tcp[:3, :3], T_ref_tcp[:3, 3]
+    out = []
+    for _, size, c in gripper_boxes(g, opening):
+        geom = fcl.Box(*size)
+        out.append((geom, fcl.CollisionObject(geom, fcl.Transform(R, R @ c + t))))
+    return out

@@ -1,0 +1,512 @@
+"""Collision scene of one frame (python-fcl), in the camera frame, and pose plausibility.
+
+Contents:
+
+* **static geometry**: the bin's 5 boxes and the table box of the cell (base frame, moved
+  to the camera frame with ``T_base_cam``), as fcl ``Box`` primitives (solid volumes).
+  Without a ``T_base_cam`` the static geometry is skipped (note in ``notes``).
+* **observed surface**: a BVH mesh triangulated from the depth map sampled every
+  ``stride`` pixels. Removed before triangulation: the pixels of every part represented by
+  a posed mesh (its mask and its rendered silhouette, dilated by ``mask_dilate_px``) and the
+  pixels the static geometry explains (observed depth within ``static_explain_tol_m`` of
+  the ray-cast bin/table); quads spanning a depth jump larger than
+  ``max(jump_abs_m, jump_rel * pixel footprint)`` are skipped. What is left is the
+  unexplained clutter (hidden parts, unsegmented things), kept small so the BVH build
+  (about 5 us per triangle here) stays cheap.
+* **parts**: every posed part as a BVH of its mesh (one BVH per mesh, cached and shared
+  between instances: python-fcl never frees a geometry through its objects).
+
+fcl BVH meshes are surfaces, so two more checks make the scene volumetric where it matters:
+
+* :meth:`CollisionScene.behind_observed` tells for query points whether they lie behind the
+  observed depth (camera-occluded space: unknown, treated as occupied), except behind the
+  target's own pixels;
+* a box (gripper finger, palm) entirely inside a part mesh is caught by the signed
+  distance of its centre to that mesh (:meth:`CollisionScene.inside_parts`).
+
+**Penetration estimate (plausibility).** fcl gives no signed distance for BVH pairs, so the
+penetration depth of a posed part is estimated from its surface samples (``model.points``,
+``n_part_points`` of them):
+
+* static: analytic. For a part whose centre lies over the bin's inner footprint the free
+  space is the bin interior ``I`` (inner box, open to the top) united with everything above
+  the rim; a sample's penetration is its distance to that free space, so a sample 2 cm
+  below the inner floor or 2 cm into/through a wall counts 2 cm (thin walls do not cap the
+  estimate at half their thickness as a plain signed distance to the wall box would).
+  Otherwise: the depth inside any bin/table box, and nothing may be below the table top.
+* other parts: Open3D signed distance of each part's samples to the other's mesh (both
+  ways), for pairs whose bounding boxes overlap; the larger depth.
+* the observed surface is *not* used: every point of a posed part projects inside its own
+  rendered silhouette, whose pixels are removed from the surface, so the depth map holds no
+  evidence of penetration (only of the part being too deep or too shallow, which is the
+  verifier's free-space / coverage test). Without static geometry a part sunk into the
+  floor is therefore caught by verification (unexplained mask -> low score), not here.
+
+A pose is implausible when the static penetration exceeds ``tol`` or the part-part
+penetration exceeds ``part_tol`` (posed neighbours carry their own pose error).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import fcl
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import trimesh
+
+from ..cell import Cell
+from ..errors import InputError
+from ..geometry.transforms import invert, transform_points
+from ..objects.model import ObjectModel
+from ..types import CameraIntrinsics, Frame
+from ..verify.depth import _mesh_scene, render_model_crop
+
+# --------------------------------------------------------------------------------------
+# Small pure helpers
+# --------------------------------------------------------------------------------------
+
+
+def static_boxes_cam(cell: Cell, T_base_cam: np.ndarray) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The cell's static boxes in the camera frame: [(name, size (3,) m, T_cam_box 4x4)]."""
+    T_cam_base = invert(T_base_cam)
+    out = []
+    if cell.bin is not None:
+        names = ["bin_floor", "bin_wall_xpos", "bin_wall_xneg", "bin_wall_ypos", "bin_wall_yneg"]
+        for n, (s, T) in zip(names, cell.bin.boxes()):
+            out.append((n, np.asarray(s, float), T_cam_base @ T))
+    if cell.table is not None:
+        s, T = cell.table.box()
+        out.append(("table", np.asarray(s, float), T_cam_base @ T))
+    return out
+
+
+def static_meshes(cell: Cell, T_base_cam: np.ndarray) -> list[trimesh.Trimesh]:
+    """The static boxes as trimesh boxes in the camera frame (for rendering test scenes)."""
+    return [trimesh.creation.box(extents=s, transform=T) for _, s, T in static_boxes_cam(cell, T_base_cam)]
+
+
+def box_signed_distance(points: np.ndarray, size: np.ndarray, T_ref_box: np.ndarray) -> np.ndarray:
+    """Exact signed distance (m, < 0 inside) of (N, 3) points (frame ref) to a box of ``size``
+    centred at ``T_ref_box``."""
+    q = np.abs(transform_points(invert(T_ref_box), points)) - np.asarray(size) / 2
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(q.max(axis=1), 0.0)
+    return outside + inside
+
+
+def bvh_model(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
+    """fcl BVH (OBBRSS) of a triangle mesh; lists are passed because python-fcl iterates them."""
+    if len(faces) == 0:
+        raise InputError("cannot build an fcl BVH without triangles (points-only BVHs are unsupported)")
+    m = fcl.BVHModel()
+    m.beginModel(len(faces), len(vertices))
+    m.addSubModel(list(np.asarray(vertices, dtype=np.float64)), np.asarray(faces, dtype=np.int64).tolist())
+    m.endModel()
+    return m
+
+
+_BVH_CACHE: dict[int, tuple[trimesh.Trimesh, fcl.BVHModel]] = {}
+_STATIC_SCENE_CACHE: dict[tuple, o3d.t.geometry.RaycastingScene] = {}
+
+
+def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+    """BVH of ``mesh`` (object frame), built once per mesh object and shared."""
+    hit = _BVH_CACHE.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    b = bvh_model(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    if len(_BVH_CACHE) > 256:
+        _BVH_CACHE.clear()
+    _BVH_CACHE[id(mesh)] = (mesh, b)
+    return b
+
+
+def fcl_transform(T: np.ndarray) -> fcl.Transform:
+    return fcl.Transform(np.asarray(T[:3, :3], dtype=np.float64), np.asarray(T[:3, 3], dtype=np.float64))
+
+
+def grid_surface_mesh(depth: np.ndarray, K: CameraIntrinsics, keep: np.ndarray, stride: int,
+                      jump_abs_m: float = 0.01, jump_rel: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate the depth map on a grid of every ``stride``-th pixel.
+
+    ``keep``: (H, W) bool pixels allowed in the mesh (depth > 0 is also required). Returns
+    vertices (V, 3) camera frame (m) and faces (F, 3) int64; a quad becomes two triangles
+    when its 4 corners are kept and their depth range is below
+    ``max(jump_abs_m, jump_rel * z * stride / fx)`` (no triangles across discontinuities).
+    """
+    H, W = depth.shape
+    s = max(1, int(stride))
+    vs = np.arange(s // 2, H, s)
+    us = np.arange(s // 2, W, s)
+    z = depth[np.ix_(vs, us)].astype(np.float64)
+    ok = keep[np.ix_(vs, us)] & (z > 0)
+    gh, gw = z.shape
+    if gh < 2 or gw < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    c = [z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]]
+    o = [ok[:-1, :-1], ok[:-1, 1:], ok[1:, :-1], ok[1:, 1:]]
+    zmax = np.maximum.reduce(c)
+    zmin = np.minimum.reduce(c)
+    thr = np.maximum(jump_abs_m, jump_rel * zmax * s / K.fx)
+    quad = o[0] & o[1] & o[2] & o[3] & (zmax - zmin <= thr)
+    qi, qj = np.nonzero(quad)
+    if qi.size == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    idx = np.arange(gh * gw).reshape(gh, gw)
+    a, b = idx[qi, qj], idx[qi, qj + 1]
+    cc, d = idx[qi + 1, qj], idx[qi + 1, qj + 1]
+    F = np.concatenate([np.stack([a, cc, b], 1), np.stack([b, cc, d], 1)])
+    used, inv = np.unique(F.ravel(), return_inverse=True)
+    F = inv.reshape(-1, 3).astype(np.int64)
+    gv, gu = np.divmod(used, gw)
+    zz = z[gv, gu]
+    uu = us[gu].astype(np.float64)
+    vv = vs[gv].astype(np.float64)
+    V = np.stack([(uu - K.cx) * zz / K.fx, (vv - K.cy) * zz / K.fy, zz], axis=1)
+    return V, F
+
+
+def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0 or not mask.any():
+        return mask
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+
+
+# --------------------------------------------------------------------------------------
+# Scene
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class ScenePart:
+    """A posed part in the scene. ``name`` must be unique in the scene (e.g. "hex_nut#3");
+    ``mask``: (H, W) bool observed pixels of this part (optional; its rendered silhouette is
+    removed from the observed surface too)."""
+
+    name: str
+    model: ObjectModel
+    T_cam_obj: np.ndarray
+    mask: np.ndarray | None = None
+
+
+@dataclass
+class Plausibility:
+    """Penetration estimate of one posed part (metres, >= 0; see module doc)."""
+
+    plausible: bool
+    penetration_m: float
+    static_m: float = 0.0
+    parts_m: float = 0.0
+    worst: str = ""          # what it penetrates most ("static", a part name, "")
+    notes: list[str] = field(default_factory=list)
+
+
+class CollisionScene:
+    """fcl scene of a frame: static cell geometry + observed surface + posed parts (camera frame).
+
+    Args:
+        cell: the cell (None: no static geometry).
+        parts: posed parts (targets and neighbours).
+        frame: the observation (None: no observed surface, no occupancy test: an "exact"
+            scene from meshes alone, e.g. ground truth).
+        T_base_cam: hand-eye pose; default ``frame.T_base_cam`` then ``cell.T_base_cam``.
+        surface_spacing_m: grid spacing of the surface mesh at the median depth (sets the
+            stride unless ``surface_stride`` is given).
+        mask_dilate_px: dilation of part pixels removed from the surface / the occupancy test.
+        static_explain_tol_m: observed pixels this close to the ray-cast static geometry are
+            represented by the static boxes, not the surface mesh.
+        occupancy_tol_m: a point counts as behind the observed surface when deeper than
+            ``max(occupancy_tol_m, 3 sigma_1m z^2)``.
+        n_part_points: surface samples per part for the penetration estimate.
+    """
+
+    def __init__(self, cell: Cell | None, parts: list[ScenePart], frame: Frame | None = None, *,
+                 T_base_cam: np.ndarray | None = None, surface_spacing_m: float = 0.006,
+                 surface_stride: int | None = None, mask_dilate_px: int = 2,
+                 static_explain_tol_m: float = 0.006, jump_abs_m: float = 0.01, jump_rel: float = 3.0,
+                 occupancy_tol_m: float = 0.006, sigma_1m: float = 0.0015, n_part_points: int = 400) -> None:
+        names = [p.name for p in parts]
+        if len(set(names)) != len(names):
+            raise InputError(f"scene part names must be unique, got {names}")
+        self.cell = cell
+        self.frame = frame
+        self.notes: list[str] = []
+        if T_base_cam is None and frame is not None:
+            T_base_cam = frame.T_base_cam
+        if T_base_cam is None and cell is not None:
+            T_base_cam = cell.T_base_cam
+        self.T_base_cam = None if T_base_cam is None else np.asarray(T_base_cam, dtype=np.float64)
+        self.parts: dict[str, ScenePart] = {p.name: p for p in parts}
+        self.mask_dilate_px = int(mask_dilate_px)
+        self.occupancy_tol_m = float(occupancy_tol_m)
+        self.sigma_1m = float(sigma_1m)
+        self.n_part_points = int(n_part_points)
+        self.jump_abs_m, self.jump_rel = float(jump_abs_m), float(jump_rel)
+        self.static_explain_tol_m = float(static_explain_tol_m)
+
+        # names of fcl geometries (contacts report geometries, not objects)
+        self.geom_names: dict[int, str] = {}
+        self._keep: list = []   # keep python geometries alive while ids are in geom_names
+
+        # static boxes
+        self.static: list[tuple[str, np.ndarray, np.ndarray]] = []
+        if cell is not None and self.T_base_cam is not None:
+            self.static = static_boxes_cam(cell, self.T_base_cam)
+        elif cell is not None:
+            self.notes.append("no T_base_cam: static cell geometry (bin, table) skipped")
+        self.static_objs: list[fcl.CollisionObject] = []
+        for n, s, T in self.static:
+            g = fcl.Box(*s)
+            self._name(g, "static:" + n)
+            self.static_objs.append(fcl.CollisionObject(g, fcl_transform(T)))
+
+        # posed parts
+        self.part_objs: dict[str, fcl.CollisionObject] = {}
+        for p in parts:
+            g = mesh_bvh(p.model.mesh)
+            self.geom_names.setdefault(id(g), "part:" + p.model.name)
+            self.part_objs[p.name] = fcl.CollisionObject(g, fcl_transform(p.T_cam_obj))
+
+        # observed surface
+        self.surface_obj: fcl.CollisionObject | None = None
+        self.surface_triangles = 0
+        self.own_pixels: dict[str, np.ndarray] = {}
+        self._removed: np.ndarray | None = None
+        if frame is not None and frame.depth is not None:
+            self._build_surface(frame, surface_spacing_m, surface_stride)
+        self._managers: dict[str | None, fcl.DynamicAABBTreeCollisionManager] = {}
+        self._points: dict[str, np.ndarray] = {}
+
+    def _name(self, geom, name: str) -> None:
+        self.geom_names[id(geom)] = name
+        self._keep.append(geom)
+
+    # -- observed surface ------------------------------------------------------------------
+    def _build_surface(self, frame: Frame, spacing_m: float, stride: int | None) -> None:
+        D, K = frame.depth, frame.intrinsics
+        H, W = D.shape
+        removed = np.zeros((H, W), bool)
+        for p in self.parts.values():
+            own = np.zeros((H, W), bool)
+            if p.mask is not None:
+                if p.mask.shape != (H, W):
+                    raise InputError(f"part {p.name}: mask is {p.mask.shape}, depth is {(H, W)}")
+                own |= p.mask
+            r = render_model_crop(p.model.mesh, p.T_cam_obj, K)
+            if r is not None:
+                R, (u0, v0, u1, v1) = r
+                own[v0:v1, u0:u1] |= R > 0
+            own = _dilate(own, self.mask_dilate_px)
+            self.own_pixels[p.name] = own
+            removed |= own
+        self._removed = removed
+        valid = D[D > 0]
+        if valid.size == 0:
+            self.notes.append("depth has no valid pixels: no observed surface")
+            return
+        if stride is None:
+            stride = max(1, int(round(spacing_m * K.fx / float(np.median(valid)))))
+        self.surface_stride = int(stride)
+        keep = ~removed
+        if self.static:
+            # Static depth only at the grid pixels the surface mesh samples (1/stride^2 of the rays).
+            s = self.surface_stride
+            vs, us = np.arange(s // 2, H, s), np.arange(s // 2, W, s)
+            uu, vv = np.meshgrid(us, vs)
+            Sg = self.static_depth_at(uu, vv)
+            Dg = D[np.ix_(vs, us)]
+            explained = (Sg > 0) & (np.abs(Dg - Sg) <= self.static_explain_tol_m)
+            # observed points *behind* the static surface are mixed/noisy pixels: drop them too
+            behind = (Sg > 0) & (Dg > Sg + self.static_explain_tol_m)
+            sub = keep[np.ix_(vs, us)] & ~explained & ~behind
+            keep = np.zeros_like(keep)
+            keep[np.ix_(vs, us)] = sub
+        V, F = grid_surface_mesh(D, K, keep, stride, self.jump_abs_m, self.jump_rel)
+        self.surface_triangles = int(len(F))
+        if len(F) == 0:
+            return
+        g = bvh_model(V, F)
+        self._name(g, "surface")
+        self.surface_obj = fcl.CollisionObject(g, fcl.Transform())
+
+    def _static_scene(self) -> o3d.t.geometry.RaycastingScene:
+        """RaycastingScene of the static boxes in the camera frame (cached per geometry)."""
+        key = tuple((n, tuple(np.round(s, 9)), tuple(np.round(T, 9).ravel())) for n, s, T in self.static)
+        sc = _STATIC_SCENE_CACHE.get(key)
+        if sc is None:
+            sc = o3d.t.geometry.RaycastingScene()
+            for m in static_meshes(self.cell, self.T_base_cam):  # type: ignore[arg-type]
+                sc.add_triangles(o3c.Tensor(np.asarray(m.vertices, np.float32)),
+                                 o3c.Tensor(np.asarray(m.faces, np.uint32)))
+            if len(_STATIC_SCENE_CACHE) > 8:
+                _STATIC_SCENE_CACHE.clear()
+            _STATIC_SCENE_CACHE[key] = sc
+        return sc
+
+    def static_depth_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Ray-cast depth (camera z, m; 0 = no hit) of the static boxes at pixels (u, v) (any shape)."""
+        if not self.static or self.frame is None:
+            return np.zeros(np.shape(u), np.float32)
+        K = self.frame.intrinsics
+        u = np.asarray(u, np.float32)
+        v = np.asarray(v, np.float32)
+        rays = np.zeros(u.shape + (6,), np.float32)
+        rays[..., 3] = (u - K.cx) / K.fx
+        rays[..., 4] = (v - K.cy) / K.fy
+        rays[..., 5] = 1.0
+        t = self._static_scene().cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
+        return np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+
+    # -- managers ----------------------------------------------------------------------------
+    def manager(self, exclude: str | None = None) -> fcl.DynamicAABBTreeCollisionManager:
+        """Broad-phase manager over static + surface + parts except ``exclude`` (cached)."""
+        m = self._managers.get(exclude)
+        if m is None:
+            objs = list(self.static_objs)
+            if self.surface_obj is not None:
+                objs.append(self.surface_obj)
+            objs += [o for n, o in self.part_objs.items() if n != exclude]
+            m = fcl.DynamicAABBTreeCollisionManager()
+            if objs:
+                m.registerObjects(objs)
+            m.setup()
+            self._managers[exclude] = m
+        return m
+
+    def part_points(self, name: str) -> np.ndarray:
+        """(n_part_points, 3) surface samples of part ``name`` in the camera frame."""
+        P = self._points.get(name)
+        if P is None:
+            p = self.parts[name]
+            pts = p.model.points if len(p.model.points) else np.asarray(p.model.mesh.vertices)
+            step = max(1, len(pts) // max(1, self.n_part_points))
+            P = transform_points(p.T_cam_obj, pts[::step])
+            self._points[name] = P
+        return P
+
+    # -- queries -----------------------------------------------------------------------------
+    def noise_tol(self, z: np.ndarray) -> np.ndarray:
+        return np.maximum(self.occupancy_tol_m, 3.0 * self.sigma_1m * np.asarray(z, float) ** 2)
+
+    def behind_observed(self, points: np.ndarray, exclude: str | None = None) -> np.ndarray:
+        """Depth (m) by which camera-frame ``points`` (..., 3) lie behind the observed surface,
+        minus the noise tolerance (> 0 = in camera-occluded space); 0 outside the image, at
+        missing depth and behind ``exclude``'s own pixels. All zeros without an observation."""
+        shp = points.shape[:-1]
+        out = np.zeros(shp)
+        if self.frame is None or self.frame.depth is None:
+            return out
+        D, K = self.frame.depth, self.frame.intrinsics
+        P = points.reshape(-1, 3)
+        z = P[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.round(K.fx * P[:, 0] / zs + K.cx).astype(np.int64)
+        v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
+        ok = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        d = np.zeros(P.shape[0])
+        d[ok] = D[v[ok], u[ok]]
+        ok &= d > 0
+        if exclude is not None and exclude in self.own_pixels:
+            own = self.own_pixels[exclude]
+            ok[ok] &= ~own[v[ok], u[ok]]
+        b = np.zeros(P.shape[0])
+        b[ok] = z[ok] - d[ok] - self.noise_tol(d[ok])
+        return np.maximum(b, 0.0).reshape(shp)
+
+    def inside_parts(self, points: np.ndarray, exclude: str | None = None) -> np.ndarray:
+        """(N,) bool: camera-frame points lying inside a posed part's mesh (signed distance < 0),
+        skipping part ``exclude``. Catches boxes fully inside a mesh, which fcl's BVH misses."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        hit = np.zeros(len(points), bool)
+        for n, p in self.parts.items():
+            if n == exclude:
+                continue
+            q = transform_points(invert(p.T_cam_obj), points)
+            lo, hi = p.model.mesh.bounds
+            cand = np.all((q >= lo) & (q <= hi), axis=1)
+            if not cand.any():
+                continue
+            sd = _mesh_scene(p.model.mesh).compute_signed_distance(
+                o3c.Tensor(q[cand].astype(np.float32))).numpy()
+            hit[np.nonzero(cand)[0][sd < 0]] = True
+        return hit
+
+    def static_penetration(self, points_cam: np.ndarray, centre_cam: np.ndarray) -> float:
+        """Largest penetration (m) of camera-frame points into the static geometry (see module doc)."""
+        if self.T_base_cam is None or self.cell is None or not self.static:
+            return 0.0
+        Pb = transform_points(self.T_base_cam, points_cam)
+        pen = 0.0
+        if self.cell.table is not None:
+            pen = max(pen, float(np.max(self.cell.table.height - Pb[:, 2])))
+        b = self.cell.bin
+        if b is not None:
+            T_bin_cam = invert(b.T_base_bin) @ self.T_base_cam
+            P = transform_points(T_bin_cam, points_cam)
+            c = transform_points(T_bin_cam, centre_cam[None])[0]
+            L, Wd, Hh = b.inner_size
+            if abs(c[0]) < L / 2 and abs(c[1]) < Wd / 2:
+                dx = np.maximum(np.abs(P[:, 0]) - L / 2, 0.0)
+                dy = np.maximum(np.abs(P[:, 1]) - Wd / 2, 0.0)
+                dz = np.maximum(b.floor - P[:, 2], 0.0)
+                d_int = np.sqrt(dx ** 2 + dy ** 2 + dz ** 2)
+                d_above = np.maximum(b.floor + Hh - P[:, 2], 0.0)
+                pen = max(pen, float(np.max(np.minimum(d_int, d_above))))
+            else:
+                for n, s, T in self.static:
+                    if n.startswith("bin"):
+                        pen = max(pen, float(np.max(-box_signed_distance(points_cam, s, T))))
+        return max(pen, 0.0)
+
+    def part_penetration(self, name: str) -> tuple[float, str]:
+        """Largest mutual penetration (m) of part ``name`` with any other posed part, and which."""
+        p = self.parts[name]
+        A = self.part_points(name)
+        lo_a, hi_a = A.min(0), A.max(0)
+        best, who = 0.0, ""
+        for n, q in self.parts.items():
+            if n == name:
+                continue
+            B = self.part_points(n)
+            if np.any(B.min(0) > hi_a) or np.any(B.max(0) < lo_a):
+                continue
+            d1 = self._depth_inside(A, q)
+            d2 = self._depth_inside(B, p)
+            d = max(d1, d2)
+            if d > best:
+                best, who = d, n
+        return best, who
+
+    @staticmethod
+    def _depth_inside(points_cam: np.ndarray, part: ScenePart) -> float:
+        q = transform_points(invert(part.T_cam_obj), points_cam)
+        lo, hi = part.model.mesh.bounds
+        cand = np.all((q >= lo) & (q <= hi), axis=1)
+        if not cand.any():
+            return 0.0
+        sd = _mesh_scene(part.model.mesh).compute_signed_distance(o3c.Tensor(q[cand].astype(np.float32))).numpy()
+        return float(max(0.0, -sd.min()))
+
+    def plausibility(self, name: str, tol: float = 0.005, part_tol: float | None = None) -> Plausibility:
+        """Penetration estimate of part ``name`` and the plausible/implausible decision."""
+        if name not in self.parts:
+            raise InputError(f"part {name!r} not in the scene (parts: {sorted(self.parts)})")
+        part_tol = 1.6 * tol if part_tol is None else part_tol
+        p = self.parts[name]
+        P = self.part_points(name)
+        centre = transform_points(p.T_cam_obj, p.model.mesh.bounds.mean(axis=0)[None])[0]
+        s = self.static_penetration(P, centre)
+        pp, who = self.part_penetration(name)
+        notes = []
+        if s > tol:
+            notes.append(f"penetrates the static cell geometry by {s * 1e3:.1f} mm (tol {tol * 1e3:.1f} mm)")
+        if pp > part_tol:
+            notes.append(f"penetrates part {who} by {pp * 1e3:.1f} mm (tol {part_tol * 1e3:.1f} mm)")
+        plausible = s <= tol and pp <= part_tol
+        worst = "static" if s >= pp else who
+        return Plausibility(plausible, float(max(s, pp)), float(s), float(pp),
+                            worst if max(s, pp) > 0 else "", notes)

@@ -1,0 +1,258 @@
+"""Depth-consistency verification of pose hypotheses.
+
+Each hypothesis's model is ray-cast at its pose (only the rays of the pixels inside the
+projected bounding box; Open3D ``RaycastingScene`` of the mesh in its own frame, cached
+per mesh) and compared pixel by pixel with the observed depth ``D`` against the rendered
+depth ``R`` (both camera z, metres), with a tolerance
+
+    tau(z) = max(tau_min_m, tau_diam_frac * diameter, noise_k * sigma_1m * z**2)
+
+(the last term follows a structured-light/ToF noise model sigma(z) = sigma_1m * z^2).
+
+Per rendered pixel with an observed depth:
+
+* ``|D - R| <= tau``                : inlier (the model explains what the camera saw);
+* ``D > R + tau``                   : **free-space violation**: the camera saw *behind* the
+  model surface, i.e. its ray passed through space the model would occupy. Impossible if
+  the pose were right, whatever else is in the scene;
+* ``D < R - tau`` outside the mask  : occluded by something in front: no evidence, ignored;
+* ``D < R - tau`` inside the mask   : the instance's own surface is in front of the model
+  (pose too deep): an outlier.
+
+Inlier and violation fractions are taken over the non-occluded rendered pixels of the
+silhouette eroded by ``edge_px`` (silhouette-edge pixels are mixed and tell little).
+``coverage`` = fraction of the instance's observed mask pixels that the rendered model
+explains within tau. Combined score::
+
+    score = sqrt(inlier_fraction * coverage) * (1 - free_space_violation) ** violation_power
+
+Scores depend only on the rendered geometry, so symmetric poses of a symmetric part (same
+rendering) get the same score: the verifier is symmetry-aware by construction.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import trimesh
+
+from ..errors import InputError
+from ..objects.model import ObjectLibrary, ObjectModel
+from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores
+
+# --------------------------------------------------------------------------------------
+# Crop rendering (shared with cellpose6d.collide.scene)
+# --------------------------------------------------------------------------------------
+_SCENES: dict[int, tuple[trimesh.Trimesh, o3d.t.geometry.RaycastingScene]] = {}
+
+
+def _mesh_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
+    """Cached RaycastingScene of ``mesh`` in its own (object) frame; keyed by id(mesh) and
+    holding a reference to the mesh so the id is not reused while cached."""
+    hit = _SCENES.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3c.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    if len(_SCENES) > 256:  # bounded cache: libraries are small, but never grow without limit
+        _SCENES.clear()
+    _SCENES[id(mesh)] = (mesh, scene)
+    return scene
+
+
+def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                  margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """(u0, v0, u1, v1) pixel box (end exclusive) covering the posed mesh's bounding box;
+    the full image when the box straddles the camera plane; None when it is behind the
+    camera or out of view."""
+    lo, hi = mesh.bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    pc = corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    if np.all(pc[:, 2] <= 1e-6):
+        return None
+    if np.any(pc[:, 2] <= 1e-6):
+        return (0, 0, K.width, K.height)
+    u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+    v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+    u0 = int(np.clip(np.floor(u.min()) - margin_px, 0, K.width))
+    u1 = int(np.clip(np.ceil(u.max()) + margin_px + 1, 0, K.width))
+    v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, K.height))
+    v1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, K.height))
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return (u0, v0, u1, v1)
+
+
+def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                      box: tuple[int, int, int, int] | None = None
+                      ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
+    inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
+    are cast in the object frame so the cached per-mesh scene is reused for every pose.
+    Returns None when the part is out of view."""
+    if box is None:
+        box = projected_box(mesh, T_cam_obj, K)
+        if box is None:
+            return None
+    u0, v0, u1, v1 = box
+    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
+    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+    T_obj_cam_R = T_cam_obj[:3, :3].T
+    o = -T_obj_cam_R @ T_cam_obj[:3, 3]
+    rays = np.empty(d.shape[:-1] + (6,), dtype=np.float32)
+    rays[..., :3] = o
+    rays[..., 3:] = d @ T_obj_cam_R.T  # rotation keeps the length: t_hit stays camera z
+    t = _mesh_scene(mesh).cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
+    depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+    return depth, box
+
+
+# --------------------------------------------------------------------------------------
+# Scoring
+# --------------------------------------------------------------------------------------
+@dataclass
+class _PixelStats:
+    n_considered: int
+    n_inlier: int
+    n_violation: int
+    n_mask: int
+    n_mask_explained: int
+
+
+def _tolerance(z: np.ndarray, diameter: float, tau_min_m: float, tau_diam_frac: float,
+               noise_k: float, sigma_1m: float) -> np.ndarray:
+    return np.maximum(max(tau_min_m, tau_diam_frac * diameter), noise_k * sigma_1m * z.astype(np.float64) ** 2)
+
+
+def _erode(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0 or not mask.any():
+        return mask
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+
+
+class DepthVerifier:
+    """Scores pose hypotheses by depth consistency (see module doc).
+
+    Args:
+        tau_min_m: smallest depth tolerance (m).
+        tau_diam_frac: tolerance as a fraction of the part diameter.
+        sigma_1m: depth noise std at 1 m (m); noise grows with z^2.
+        noise_k: tolerance in noise sigmas.
+        edge_px: silhouette erosion (px) before counting inliers/violations.
+        min_pixels: fewer usable rendered pixels -> score 0 ("cannot be verified").
+        violation_power: exponent of (1 - free_space_violation) in the score.
+    """
+
+    name = "depth"
+
+    def __init__(self, tau_min_m: float = 0.005, tau_diam_frac: float = 0.02, sigma_1m: float = 0.0015,
+                 noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
+                 violation_power: float = 1.0) -> None:
+        if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
+            raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
+        self.tau_min_m = float(tau_min_m)
+        self.tau_diam_frac = float(tau_diam_frac)
+        self.sigma_1m = float(sigma_1m)
+        self.noise_k = float(noise_k)
+        self.edge_px = int(edge_px)
+        self.min_pixels = int(min_pixels)
+        self.violation_power = float(violation_power)
+
+    # -- one hypothesis -------------------------------------------------------------------
+    def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
+                   T_cam_obj: np.ndarray, mask: np.ndarray | None) -> VerifyScores:
+        """VerifyScores of ``model`` at ``T_cam_obj`` (4x4, m) against ``depth`` (H, W) float32 m
+        and the instance ``mask`` (H, W) bool (None: coverage is measured on the rendered
+        silhouette's own pixels instead)."""
+        box = None
+        if mask is not None and mask.any():
+            # Render over the union of the model's box and the mask's box so coverage sees every mask pixel.
+            mb = projected_box(model.mesh, T_cam_obj, K)
+            vs, us = np.nonzero(mask)
+            ub = (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
+            box = ub if mb is None else (min(mb[0], ub[0]), min(mb[1], ub[1]), max(mb[2], ub[2]), max(mb[3], ub[3]))
+        r = render_model_crop(model.mesh, T_cam_obj, K, box)
+        if r is None:
+            return VerifyScores(0.0, 1.0, 0.0, 0.0)
+        R, (u0, v0, u1, v1) = r
+        D = depth[v0:v1, u0:u1]
+        M = mask[v0:v1, u0:u1] if mask is not None else None
+        st = self._stats(R, D, M, model.diameter)
+        return self._combine(st)
+
+    def _stats(self, R: np.ndarray, D: np.ndarray, M: np.ndarray | None, diameter: float) -> _PixelStats:
+        rend = R > 0
+        tau = _tolerance(np.where(rend, R, D), diameter, self.tau_min_m, self.tau_diam_frac, self.noise_k,
+                         self.sigma_1m)
+        valid = rend & (D > 0)
+        diff = D.astype(np.float64) - R.astype(np.float64)
+        inside = M if M is not None else np.zeros_like(rend)
+        occluded = valid & (diff < -tau) & ~inside
+        considered = valid & _erode(rend, self.edge_px) & ~occluded
+        inl = considered & (np.abs(diff) <= tau)
+        viol = considered & (diff > tau)
+        if M is not None:
+            mv = M & (D > 0)
+            n_mask = int(mv.sum())
+            n_expl = int((mv & valid & (np.abs(diff) <= tau)).sum())
+        else:  # no mask: the rendered silhouette stands in for the instance
+            n_mask = int(valid.sum())
+            n_expl = int((valid & (np.abs(diff) <= tau)).sum())
+        return _PixelStats(int(considered.sum()), int(inl.sum()), int(viol.sum()), n_mask, n_expl)
+
+    def _combine(self, st: _PixelStats) -> VerifyScores:
+        if st.n_considered < self.min_pixels:
+            # Out of view, entirely occluded or no depth: cannot be verified -> low score.
+            return VerifyScores(0.0, 1.0, st.n_mask_explained / max(st.n_mask, 1), 0.0)
+        inl = st.n_inlier / st.n_considered
+        viol = st.n_violation / st.n_considered
+        cov = st.n_mask_explained / max(st.n_mask, 1)
+        score = float(np.sqrt(inl * cov) * (1.0 - viol) ** self.violation_power)
+        return VerifyScores(float(inl), float(viol), float(cov), float(np.clip(score, 0.0, 1.0)))
+
+    # -- stage API ------------------------------------------------------------------------
+    def verify(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
+               library: ObjectLibrary) -> list[VerifyScores]:
+        """One VerifyScores per hypothesis (same order). A hypothesis whose instance is not in
+        ``instances`` is scored without a mask; a frame without depth gives score 0 with a
+        note on the hypothesis (it is reported, not dropped)."""
+        if not isinstance(frame, Frame):
+            raise InputError(f"expected a cellpose6d.Frame, got {type(frame).__name__}")
+        masks = {inst.instance_id: inst.mask for inst in instances}
+        out: list[VerifyScores] = []
+        for h in hypotheses:
+            if frame.depth is None:
+                h.notes.append("not verified: the frame has no depth")
+                out.append(VerifyScores())
+                continue
+            m = masks.get(h.instance_id)
+            if m is not None and m.shape != frame.shape:
+                raise InputError(f"instance {h.instance_id} mask is {m.shape}, frame is {frame.shape}")
+            s = self.score_pose(frame.depth, frame.intrinsics, library[h.obj_id], h.T_cam_obj, m)
+            if s.score == 0.0 and s.inlier_fraction == 0.0:
+                h.notes.append("not verifiable: model out of view, fully occluded or no depth under it")
+            out.append(s)
+        return out
+
+    def choose_best(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
+                    library: ObjectLibrary, scores: list[VerifyScores] | None = None
+                    ) -> list[tuple[Hypothesis, VerifyScores]]:
+        """Best (hypothesis, scores) per instance, by verification score (ties: higher
+        estimator score), sorted by instance_id. Picks the object class as well as the pose
+        when an instance has hypotheses of several objects. Every instance with at least one
+        hypothesis is returned, however low its score."""
+        if scores is None:
+            scores = self.verify(frame, instances, hypotheses, library)
+        if len(scores) != len(hypotheses):
+            raise InputError(f"got {len(scores)} scores for {len(hypotheses)} hypotheses")
+        best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
+        for h, s in zip(hypotheses, scores):
+            cur = best.get(h.instance_id)
+            if cur is None or (s.score, h.score) > (cur[1].score, cur[0].score):
+                best[h.instance_id] = (h, s)
+        return [best[k] for k in sorted(best)]

@@ -1,0 +1,190 @@
+"""Collision scene, pose plausibility and grasp filter on rendered bin scenes (python-fcl, Open3D)."""
+import numpy as np
+import pytest
+import trimesh
+
+from cellpose6d.cell import default_cell
+from cellpose6d.collide.grasps import GraspFilter, grasp_ready_decision
+from cellpose6d.collide.scene import (CollisionScene, ScenePart, box_signed_distance, grid_surface_mesh,
+                                      static_meshes)
+from cellpose6d.errors import ConfigError
+from cellpose6d.geometry.transforms import invert, make_pose
+from cellpose6d.objects.library import build_model
+from cellpose6d.objects.model import GraspSet, ObjectLibrary
+from cellpose6d.render.raycast import Renderer
+from cellpose6d.types import CameraIntrinsics, Frame, Hypothesis, Instance
+
+CELL = default_cell()
+K = CELL.intrinsics
+T_BC = CELL.T_base_cam
+EXT = (0.06, 0.04, 0.03)          # block: x 6 cm, y 4 cm, z 3 cm
+Z_REST = 0.01 + EXT[2] / 2        # resting on the 1 cm bin floor (base z)
+
+
+def _grasp(x_axis, z_axis, p=(0.0, 0.0, 0.0)):
+    x, z = np.asarray(x_axis, float), np.asarray(z_axis, float)
+    return make_pose(np.stack([x, np.cross(z, x), z], 1), p)
+
+
+# g0: top-down, closing along y (4 cm); g1: top-down, closing along x (6 cm);
+# g2: from the side (approach along +x, 90 deg from vertical); g3: 45 deg tilted, closing along y.
+c45 = np.sqrt(0.5)
+GRASPS = GraspSet(np.stack([_grasp([0, 1, 0], [0, 0, -1]), _grasp([1, 0, 0], [0, 0, -1]),
+                            _grasp([0, 1, 0], [1, 0, 0]), _grasp([0, 1, 0], [c45, 0, -c45])]),
+                  np.array([0.04, 0.06, 0.04, 0.04]), np.array([0.9, 0.8, 0.7, 0.6]))
+BLOCK = build_model("block", 1, trimesh.creation.box(EXT), n_points=600, grasps=GRASPS)
+LIB = ObjectLibrary([BLOCK])
+
+
+def _T(x, y, z=Z_REST):
+    """T_cam_obj of a block at base (0.6 + x, y, z), axes aligned with the base."""
+    return invert(T_BC) @ make_pose(np.eye(3), [0.6 + x, y, z])
+
+
+def _frame(poses, T_base_cam=T_BC, noise=0.001, seed=0):
+    out = Renderer([BLOCK.mesh] * len(poses)).render(poses, K, extra_static=static_meshes(CELL, T_BC))
+    d = out.depth + np.random.default_rng(seed).normal(0, noise, out.depth.shape).astype(np.float32)
+    d[out.depth == 0] = 0
+    frame = Frame(depth=d.astype(np.float32), intrinsics=K, T_base_cam=T_base_cam)
+    insts = [Instance(out.ids == i, ["block"], instance_id=i) for i in range(len(poses))]
+    hyps = [Hypothesis("block", T, 1.0, i) for i, T in enumerate(poses)]
+    return frame, insts, hyps
+
+
+def _check(poses, hyps_poses=None, cell=CELL, **kw):
+    frame, insts, hyps = _frame(poses)
+    if hyps_poses is not None:
+        hyps = [Hypothesis("block", T, 1.0, i) for i, T in enumerate(hyps_poses)]
+    return GraspFilter(**kw).check(frame, hyps, LIB, cell, insts)
+
+
+def test_grasp_through_bin_wall_rejected_free_one_kept():
+    # 4 mm from the +x wall: the x-closing fingers reach 47 mm from the centre -> into the wall
+    rep = _check([_T(0.2 - 0.03 - 0.004, 0.0)])[0]
+    assert rep.plausible
+    assert rep.feasible.tolist() == [True, False, False, True]
+    assert rep.rejected["collision"] == 1 and rep.rejected["cone"] == 1
+    # the same part in the middle of the bin: both top-down grasps are free
+    rep = _check([_T(0.0, 0.0)])[0]
+    assert rep.feasible[:2].all()
+
+
+def test_grasp_through_neighbouring_part_rejected():
+    alone = _check([_T(0.0, 0.0)])[0]
+    assert alone.feasible[0]
+    rep = _check([_T(0.0, 0.0), _T(0.0, 0.045)])[0]   # neighbour 5 mm away along y
+    assert not rep.feasible[0] and rep.feasible[1]
+    assert rep.rejected["collision"] >= 1
+
+
+def test_grasp_outside_approach_cone_rejected():
+    rep = _check([_T(0.0, 0.0)])[0]
+    assert not rep.feasible[2] and rep.rejected["cone"] == 1
+    assert rep.feasible[3]  # 45 deg < 60 deg cone
+    angles = {g.grasp_index: g.approach_angle for g in rep.grasps}
+    assert angles[0] == pytest.approx(0.0, abs=1e-6) and angles[3] == pytest.approx(np.pi / 4, abs=1e-6)
+    narrow = CELL.gripper.__class__(max_approach_angle=np.deg2rad(30))
+    rep = GraspFilter(gripper=narrow).check(*_frame([_T(0.0, 0.0)])[:1], [Hypothesis("block", _T(0, 0), 1, 0)],
+                                            LIB, CELL)[0]
+    assert not rep.feasible[3] and rep.rejected["cone"] == 2
+
+
+def test_part_pushed_into_bin_floor_is_implausible():
+    T_ok = _T(0.0, 0.0)
+    T_sunk = _T(0.0, 0.0, Z_REST - 0.02)
+    rep = _check([T_ok], [T_sunk])[0]
+    assert not rep.plausible and rep.plausibility.static_m == pytest.approx(0.02, abs=1e-3)
+    assert any("static" in n for n in rep.notes)
+    ok = _check([T_ok])[0]
+    assert ok.plausible and ok.penetration_m < 1e-3
+
+
+def test_part_pushed_through_thin_wall_counts_full_depth():
+    # 2 cm past the inner face of a 1 cm wall: a signed distance to the wall box alone would say <= 5 mm
+    T = _T(0.2 - 0.03 + 0.02, 0.0)
+    rep = _check([_T(0.0, 0.0)], [T])[0]
+    assert not rep.plausible and rep.plausibility.static_m == pytest.approx(0.02, abs=1e-3)
+
+
+def test_interpenetrating_parts_are_implausible():
+    rep = _check([_T(0.0, 0.0), _T(0.0, 0.04)], [_T(0.0, 0.0), _T(0.0, 0.025)])
+    assert not rep[0].plausible and rep[0].plausibility.parts_m == pytest.approx(0.015, abs=2e-3)
+    ok = _check([_T(0.0, 0.0), _T(0.0, 0.045)])
+    assert ok[0].plausible and ok[1].plausible
+
+
+def test_ranked_grasps_carry_frames_width_and_clearance():
+    rep = _check([_T(0.0, 0.0)])[0]
+    scores = [g.score for g in rep.grasps]
+    assert scores == sorted(scores, reverse=True) and len(rep.grasps) == rep.n_feasible == 3
+    g = rep.grasps[0]
+    np.testing.assert_allclose(g.T_base_tcp, T_BC @ g.T_cam_tcp, atol=1e-12)
+    np.testing.assert_allclose(g.T_cam_tcp, _T(0, 0) @ GRASPS.T_obj_grasp[g.grasp_index], atol=1e-12)
+    assert g.width == pytest.approx(GRASPS.widths[g.grasp_index] + 0.01)
+    assert all(0.0 <= x.clearance <= 0.02 for x in rep.grasps)
+    assert GraspFilter(max_grasps=1).check(*_frame([_T(0, 0)])[:1], [Hypothesis("block", _T(0, 0), 1, 0)],
+                                           LIB, CELL)[0].grasps[0].grasp_index == g.grasp_index
+
+
+def test_box_entirely_inside_a_part_mesh_is_caught():
+    """fcl BVHs are surfaces: a gripper wholly inside a (huge) part mesh touches no triangle."""
+    huge = build_model("huge", 9, trimesh.creation.box((0.5, 0.5, 0.5)), n_points=200)
+    T_t = _T(0.0, 0.0)
+    parts = [ScenePart("block#0", BLOCK, T_t), ScenePart("huge#1", huge, T_t)]
+    scene = CollisionScene(None, parts, None)
+    rep = GraspFilter().evaluate(scene, "block#0")
+    assert rep.rejected["inside"] >= 1 and not rep.feasible[0]
+    assert scene.inside_parts(T_t[:3, 3][None]).tolist() == [True]
+
+
+def test_occluded_space_behind_observed_surface():
+    frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.1, 0.0)])
+    scene, names = GraspFilter().build_scene(frame, hyps, LIB, CELL, insts)
+    top = _T(0.1, 0.0)[:3, 3] + np.array([0, 0, 1.0]) * 0.0   # centre of the second block
+    below_floor = top + (T_BC[:3, :3].T @ np.array([0, 0, -1.0])) * 0.1  # 10 cm below, seen through nothing
+    b = scene.behind_observed(np.stack([top, below_floor]))
+    assert b[1] > 0.05 and b[0] > 0.0  # the block centre is 1.5 cm behind its own top face
+    assert scene.behind_observed(top[None], exclude=names[1])[0] == 0.0  # not behind its own pixels
+
+
+def test_no_hand_eye_skips_static_geometry_with_note():
+    frame, insts, hyps = _frame([_T(0.2 - 0.03 - 0.004, 0.0)], T_base_cam=None)
+    cell = CELL.with_camera(K, None)
+    rep = GraspFilter().check(frame, hyps, LIB, cell, insts)[0]
+    assert any("static" in n for n in rep.notes)
+    assert rep.grasps and rep.grasps[0].T_base_tcp is None
+    # the wall is now only known from the depth map: the x-closing fingers still hit it
+    # (its steep inner face is not triangulated, but lies in camera-occluded space)
+    assert rep.feasible[0] and not rep.feasible[1]
+    assert not rep.feasible[2]  # the side grasp is still outside the cone around the viewing direction
+
+
+def test_surface_mesh_skips_depth_discontinuities():
+    Ks = CameraIntrinsics(100.0, 100.0, 31.5, 31.5, 64, 64)
+    d = np.full((64, 64), 0.8, np.float32)
+    d[:, 32:] = 0.7
+    V, F = grid_surface_mesh(d, Ks, np.ones_like(d, bool), stride=4)
+    assert len(F) > 0
+    z = V[F][:, :, 2]
+    assert np.all(z.max(1) - z.min(1) < 1e-9)  # no triangle spans the 10 cm step
+    keep = np.ones_like(d, bool)
+    keep[:, :16] = False
+    V2, F2 = grid_surface_mesh(d, Ks, keep, stride=4)
+    assert len(F2) < len(F) and V2[:, 0].min() > (16 - Ks.cx) * 0.8 / Ks.fx - 1e-9
+
+
+def test_box_signed_distance_is_exact():
+    T = make_pose(np.eye(3), [1.0, 0, 0])
+    p = np.array([[1.0, 0, 0], [1.0, 0, 0.9], [1.0, 0, 0.4], [2.0, 1.0, 0]])
+    sd = box_signed_distance(p, np.array([1.0, 1.0, 1.0]), T)
+    np.testing.assert_allclose(sd, [-0.5, 0.4, -0.1, np.hypot(0.5, 0.5)], atol=1e-12)
+
+
+def test_grasp_ready_decision_and_bad_params():
+    assert grasp_ready_decision(True, 2, 0.9, 0.3) == (True, "")
+    assert not grasp_ready_decision(True, 0, 0.9, 0.3)[0]
+    assert not grasp_ready_decision(False, 3, 0.9, 0.3)[0]
+    assert not grasp_ready_decision(True, 3, 0.2, 0.3)[0]
+    assert grasp_ready_decision(True, 1, None, 0.3)[0]
+    with pytest.raises(ConfigError):
+        GraspFilter(surface_spacing=0.01)

@@ -1,0 +1,114 @@
+"""Depth-consistency verifier on rendered bin scenes (real Open3D ray casting, no mocks)."""
+import numpy as np
+import pytest
+import trimesh
+
+from cellpose6d.cell import default_cell
+from cellpose6d.collide.scene import static_meshes
+from cellpose6d.geometry.transforms import invert, make_pose
+from cellpose6d.objects.library import build_model
+from cellpose6d.objects.model import ObjectLibrary
+from cellpose6d.render.raycast import Renderer
+from cellpose6d.types import Frame, Hypothesis, Instance
+from cellpose6d.verify.depth import DepthVerifier, render_model_crop
+
+CELL = default_cell()
+K = CELL.intrinsics
+T_BC = CELL.T_base_cam
+EXT = (0.06, 0.04, 0.03)
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _T_cam(x, y, z, R=np.eye(3)):
+    return invert(T_BC) @ make_pose(R, [0.6 + x, y, z])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=500)
+    small = build_model("small", 2, trimesh.creation.box((0.03, 0.02, 0.03)), n_points=300)
+    cyl = build_model("cyl", 3, trimesh.creation.cylinder(radius=0.02, height=0.05, sections=48), n_points=500)
+    lib = ObjectLibrary([block, small, cyl])
+    poses = [_T_cam(0.0, 0.0, 0.01 + EXT[2] / 2, _rz(0.2)), _T_cam(0.1, 0.05, 0.01 + 0.025)]
+    out = Renderer([block.mesh, cyl.mesh]).render(poses, K, extra_static=static_meshes(CELL, T_BC))
+    rng = np.random.default_rng(0)
+    depth = out.depth + rng.normal(0, 0.0015, out.depth.shape).astype(np.float32)  # 1.5 mm sensor noise
+    depth[out.depth == 0] = 0
+    frame = Frame(depth=depth.astype(np.float32), intrinsics=K, T_base_cam=T_BC)
+    insts = [Instance(out.ids == 0, ["block"], instance_id=0), Instance(out.ids == 1, ["cyl"], instance_id=1)]
+    return frame, insts, lib, poses
+
+
+def _score(v, scene, T, obj="block", inst=0):
+    frame, insts, lib, _ = scene
+    return v.verify(frame, insts, [Hypothesis(obj, T, 1.0, inst)], lib)[0]
+
+
+def test_correct_pose_beats_shifted_and_rotated(scene):
+    v = DepthVerifier()
+    T = scene[3][0]
+    good = _score(v, scene, T)
+    assert good.score > 0.85 and good.inlier_fraction > 0.9 and good.coverage > 0.9
+    shifted = _score(v, scene, T @ make_pose(np.eye(3), [0.02, 0.0, 0.0]))
+    rotated = _score(v, scene, T @ make_pose(_rz(np.deg2rad(30)), [0, 0, 0]))
+    assert shifted.score < good.score - 0.2
+    assert rotated.score < good.score - 0.1
+    assert 0.0 <= shifted.score <= 1.0 and 0.0 <= rotated.score <= 1.0
+
+
+def test_free_space_violation_only_when_camera_sees_behind_the_model(scene):
+    """Floating 2 cm towards the camera: the camera saw the true (farther) surface *through*
+    the model: impossible -> violations. Sunk 2 cm away from the camera: the model would just
+    be hidden: no violation, but the observed surface is left unexplained (low coverage)."""
+    v = DepthVerifier()
+    T = scene[3][0]
+    z_cam = T[:3, :3].T @ np.array([0, 0, 1.0])  # camera viewing direction in the object frame
+    toward = _score(v, scene, T @ make_pose(np.eye(3), -0.02 * z_cam))
+    away = _score(v, scene, T @ make_pose(np.eye(3), 0.02 * z_cam))
+    assert toward.free_space_violation > 0.8 and toward.score < 0.1
+    assert away.free_space_violation < 0.05
+    assert away.coverage < 0.1 and away.score < 0.2
+
+
+def test_symmetric_poses_score_alike(scene):
+    v = DepthVerifier()
+    T = scene[3][1]
+    a = _score(v, scene, T, "cyl", 1)
+    b = _score(v, scene, T @ make_pose(trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3], [0, 0, 0]),
+               "cyl", 1)
+    assert a.score > 0.8
+    assert abs(a.score - b.score) < 0.03
+
+
+def test_out_of_view_and_missing_depth_give_low_score_with_note(scene):
+    frame, insts, lib, poses = scene
+    v = DepthVerifier()
+    h = Hypothesis("block", make_pose(np.eye(3), [5.0, 0, 0.8]), 1.0, 0)
+    s = v.verify(frame, insts, [h], lib)[0]
+    assert s.score == 0.0 and h.notes
+    blank = Frame(depth=np.zeros(frame.depth.shape, np.float32), intrinsics=K)
+    h2 = Hypothesis("block", poses[0], 1.0, 0)
+    assert v.verify(blank, insts, [h2], lib)[0].score == 0.0 and h2.notes
+
+
+def test_choose_best_picks_object_and_pose_per_instance(scene):
+    frame, insts, lib, poses = scene
+    v = DepthVerifier()
+    hyps = [Hypothesis("small", poses[0], 0.9, 0), Hypothesis("block", poses[0], 0.5, 0),
+            Hypothesis("block", poses[0] @ make_pose(np.eye(3), [0.02, 0, 0]), 0.99, 0),
+            Hypothesis("cyl", poses[1], 0.4, 1)]
+    best = v.choose_best(frame, insts, hyps, lib)
+    assert [h.instance_id for h, _ in best] == [0, 1]
+    assert best[0][0] is hyps[1] and best[1][0] is hyps[3]
+
+
+def test_crop_render_matches_full_renderer(scene):
+    lib, poses = scene[2], scene[3]
+    full = Renderer([lib["block"].mesh]).render([poses[0]], K).depth
+    d, (u0, v0, u1, v1) = render_model_crop(lib["block"].mesh, poses[0], K)
+    np.testing.assert_allclose(d, full[v0:v1, u0:u1], atol=1e-5)
+    assert (full > 0).sum() == (d > 0).sum()
