@@ -8,7 +8,7 @@ import trimesh
 from cellpose6d.cell import GripperGeometry
 from cellpose6d.collide.gripper import gripper_boxes
 from cellpose6d.objects import load_builtin
-from cellpose6d.objects.grasps import gripper_collides, mesh_bvh, sample_antipodal_grasps
+from cellpose6d.objects.grasps import CONTACT_OFFSETS, gripper_collides, mesh_bvh, sample_antipodal_grasps
 
 G = GripperGeometry()
 MU = 0.4
@@ -41,17 +41,27 @@ def test_grasps_collision_free_antipodal_and_enclosing(lib, name):
     for T, w in zip(gs.T_obj_grasp, gs.widths):
         # open (width + margin): no contact with the part
         assert not gripper_collides(part, G, T, w + 0.008)
-        # closed past the contacts: the fingers hit the part, so it really is between the jaws
+        # closed 2 mm past the contacts: the fingers hit the part, so it really is between the jaws
         assert gripper_collides(part, G, T, max(w - 0.002, 0.0))
-    # antipodal: contacts at TCP +/- x w/2 lie on the surface, with normals along -x / +x
-    x, c = gs.T_obj_grasp[:, :3, 0], gs.T_obj_grasp[:, :3, 3]
-    for sign in (-1.0, 1.0):
-        q = c + sign * 0.5 * gs.widths[:, None] * x
-        closest, dist, tri = trimesh.proximity.closest_point(m.mesh, q)
-        assert np.median(dist) < 1e-6 and dist.max() < 5e-4
-        cosang = np.einsum("ij,ij->i", m.mesh.face_normals[tri], sign * x)
-        on = dist < 1e-6  # where the contact is exactly on a face its normal must lie in the cone
-        assert np.all(cosang[on] >= np.cos(cone) - 1e-6)
+    # antipodal: contacts at TCP + d z +/- x w/2 (d one of CONTACT_OFFSETS) lie on the surface,
+    # with normals along -x / +x within the friction cone
+    x, z, c = gs.T_obj_grasp[:, :3, 0], gs.T_obj_grasp[:, :3, 2], gs.T_obj_grasp[:, :3, 3]
+    best = np.full(len(gs), np.inf)
+    cos_ok = np.zeros(len(gs), dtype=bool)
+    for d in CONTACT_OFFSETS:
+        dist_sum, cos_min = 0.0, np.inf
+        ds, cs = [], []
+        for sign in (-1.0, 1.0):
+            q = c + d * z + sign * 0.5 * gs.widths[:, None] * x
+            _, dist, tri = trimesh.proximity.closest_point(m.mesh, q)
+            ds.append(dist)
+            cs.append(np.einsum("ij,ij->i", m.mesh.face_normals[tri], sign * x))
+        dd = np.maximum(ds[0], ds[1])
+        better = dd < best
+        best[better] = dd[better]
+        cos_ok[better] = np.minimum(cs[0], cs[1])[better] >= np.cos(cone) - 1e-6
+    assert np.median(best) < 1e-6 and best.max() < 5e-4
+    assert np.mean(cos_ok[best < 1e-6]) > 0.99  # closest face may be a neighbour at an edge
     # approach directions vary (not all grasps from one side)
     z = gs.T_obj_grasp[:, :3, 2]
     assert np.linalg.norm(z.mean(0)) < 0.8

@@ -1,8 +1,9 @@
 """Antipodal parallel-jaw grasp sampling in the object frame, collision-checked with python-fcl.
 
 Grasp frame = the gripper TCP frame of ``cellpose6d.collide.gripper`` / ``GraspSet``: z is the
-approach direction (palm -> part), x the jaw closing direction, origin midway between the two
-contact points (the finger pads' centre line).
+approach direction (palm -> part), x the jaw closing direction, origin midway between the
+finger pads' centre lines. The two contacts of a grasp lie at TCP + d z +/- (width / 2) x, with d one
+of ``CONTACT_OFFSETS`` (where along the pads the part is held).
 
 Algorithm (documented in objects/README.md):
 1. ``n_contacts`` area-weighted surface samples p with outward normals n.
@@ -11,12 +12,13 @@ Algorithm (documented in objects/README.md):
    of the ray direction, half angle atan(mu)) makes an antipodal contact pair (p, q):
    closing along x = (q - p)/|q - p| pushes both contacts against their surface normals.
    Pairs of width |q - p| outside [min_opening, max_opening - margin] are dropped.
-3. For each pair, ``n_approach`` approach directions z evenly spaced (random phase) around x.
+3. For each pair, ``n_approach`` approach directions z evenly spaced (random phase) around x,
+   each with the contacts at the ``contact_offsets`` positions along the pads.
 4. A candidate is kept when the gripper opened to width + margin (palm and both fingers,
    ``gripper_objects``) does not touch the part's surface (fcl BVHModel) and no gripper box
    centre lies inside the part (a BVH is a surface only, so a box fully inside would pass).
 5. Score in [0, 1]: 0.6 * antipodal quality (1 - angle(n_q, x) / cone angle) + 0.4 * centring
-   (1 - distance of the centre of mass from the grasp axis / half the diameter).
+   (1 - distance of the centre of mass from the grasp axis / half the bbox diagonal).
 6. At most ``n`` grasps: farthest point sampling over (centre, approach, closing axis) for
    coverage, then sorted by score. Deterministic given ``seed``.
 """
@@ -34,6 +36,8 @@ from .model import GraspSet
 # A fixed generic direction to make a grasp's closing axis sign canonical: the parallel
 # gripper is symmetric under 180 deg about its approach axis, so (x, y) and (-x, -y) are one grasp.
 _CANON = np.array([0.5773, 0.5774, 0.5775])
+# Contact positions along the pads (m, TCP z): near the tips, at the pad centre line, deep.
+CONTACT_OFFSETS = (0.006, 0.0, -0.015)
 
 
 def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.CollisionObject:
@@ -101,7 +105,8 @@ def antipodal_pairs(mesh: trimesh.Trimesh, n_contacts: int, mu: float, max_width
 
 def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | None = None, n: int = 150,
                             seed: int = 0, *, n_contacts: int = 400, n_approach: int = 8, mu: float = 0.4,
-                            margin: float = 0.008, max_candidates: int = 4000) -> GraspSet:
+                            margin: float = 0.008, max_candidates: int = 9000,
+                            contact_offsets: tuple[float, ...] = CONTACT_OFFSETS) -> GraspSet:
     """Collision-free antipodal grasps of ``mesh`` (metres, object frame) for ``gripper``.
 
     Args:
@@ -110,7 +115,9 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
         n_approach: approach directions tried around each grasp axis.
         mu: friction coefficient; friction cone half angle atan(mu).
         margin: extra opening (m, total over both sides) at which collision is checked.
-        max_candidates: cap on contact pairs collision-checked (random, seeded subset).
+        max_candidates: cap on candidate poses collision-checked (random, seeded subset of pairs).
+        contact_offsets: where along the finger pads (m, TCP z) the contacts sit; one candidate
+            per offset, so that grasps near the finger tips or deep in the jaws are offered too.
     Returns a GraspSet: T_obj_grasp (G, 4, 4), widths (G,) contact distance (m), scores (G,).
     """
     g = gripper or GripperGeometry()
@@ -120,30 +127,37 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
     m = len(pr["width"])
     if m == 0:
         return GraspSet.empty()
-    if m * n_approach > max_candidates:
-        keep = np.sort(rng.choice(m, size=max(1, max_candidates // n_approach), replace=False))
+    offs = np.asarray(contact_offsets, dtype=np.float64)
+    per_pair = n_approach * len(offs)
+    if m * per_pair > max_candidates:
+        keep = np.sort(rng.choice(m, size=max(1, max_candidates // per_pair), replace=False))
         pr = {k: v[keep] for k, v in pr.items()}
         m = len(keep)
     x = pr["axis"]
     centre = 0.5 * (pr["p"] + pr["q"])
     u, v = _perp_basis(x)
+    # candidate (pair i, approach k, offset j) flattened in that order
     th = rng.uniform(0, 2 * np.pi, size=(m, 1)) + 2 * np.pi * np.arange(n_approach)[None, :] / n_approach
-    z = (np.cos(th)[..., None] * u[:, None, :] + np.sin(th)[..., None] * v[:, None, :]).reshape(-1, 3)
-    xr = np.repeat(x, n_approach, axis=0)
+    z = (np.cos(th)[..., None] * u[:, None, :] + np.sin(th)[..., None] * v[:, None, :])  # (m, k, 3)
+    z = np.repeat(z[:, :, None, :], len(offs), axis=2).reshape(-1, 3)
+    d = np.tile(offs, m * n_approach)
+    pair = np.repeat(np.arange(m), per_pair)
+    xr = x[pair]
     T = np.tile(np.eye(4), (len(z), 1, 1))
     T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = xr, np.cross(z, xr), z
-    T[:, :3, 3] = np.repeat(centre, n_approach, axis=0)
-    w = np.repeat(pr["width"], n_approach)
+    # contacts sit at TCP + d z on the pads: d > 0 towards the finger tips, d < 0 deeper
+    T[:, :3, 3] = centre[pair] - d[:, None] * z
+    w = pr["width"][pair]
     free = _collision_free(mesh_bvh(mesh), g, T, w + margin)
     T, w = T[free], w[free]
     if len(T) == 0:
         return GraspSet.empty()
     com = np.asarray(mesh.center_mass if mesh.is_watertight else mesh.bounds.mean(0))
     half_d = 0.5 * float(np.linalg.norm(mesh.extents))
-    r = com - T[:, :3, 3]
+    r = com - (T[:, :3, 3] + d[free, None] * T[:, :3, 2])  # from the contact midpoint
     xa = T[:, :3, 0]
     d_axis = np.linalg.norm(r - np.einsum("ij,ij->i", r, xa)[:, None] * xa, axis=1)
-    ang = np.repeat(pr["angle"], n_approach)[free]
+    ang = pr["angle"][pair][free]
     s = np.clip(0.6 * (1 - ang / np.arctan(mu)) + 0.4 * np.clip(1 - d_axis / half_d, 0, 1), 0, 1)
     inside = _boxes_inside(mesh, g, T, w + margin, scene)
     T, w, s = T[~inside], w[~inside], s[~inside]
