@@ -342,6 +342,14 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [int(us.min()), int(vs.min()), int(us.max() - us.min() + 1), int(vs.max() - vs.min() + 1)]
 
 
+def _png_params(level: int, strategy: str, filt: str) -> list[int]:
+    """cv2.imwrite PNG parameters; the filter flag only exists in newer OpenCV builds."""
+    p = [cv2.IMWRITE_PNG_COMPRESSION, level, cv2.IMWRITE_PNG_STRATEGY, getattr(cv2, strategy)]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER") and hasattr(cv2, filt):
+        p += [cv2.IMWRITE_PNG_FILTER, getattr(cv2, filt)]
+    return p
+
+
 class BopSceneWriter:
     """Write one BOP scene folder image by image; ``close()`` writes the three JSON files.
 
@@ -352,10 +360,13 @@ class BopSceneWriter:
     def __init__(self, scene_dir: str | Path, depth_scale_mm: float = 0.1, rgb_ext: str = ".png",
                  png_compression: int = 3) -> None:
         self.dir = Path(scene_dir)
-        # Huffman-only deflate: noisy sensor data barely compresses with LZ77 anyway, and it is
-        # 2x faster than the default strategy (measured on 640x480 noisy depth/RGB).
-        self._png = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression),
-                     cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+        # Encoder settings measured on 640x480 frames (CPU ms, see benchmarks/synth_throughput.py):
+        # noisy depth/RGB barely compress with LZ77, so Huffman-only + the cheap SUB filter costs
+        # 10 ms instead of 45 ms for a 3 % larger file; binary masks are runs: RLE without filter
+        # takes 0.6 ms instead of 3 ms. All still plain 8/16-bit PNGs any reader loads.
+        c = int(png_compression)
+        self._png = _png_params(c, "IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY", "IMWRITE_PNG_FILTER_SUB")
+        self._png_mask = _png_params(c, "IMWRITE_PNG_STRATEGY_RLE", "IMWRITE_PNG_FILTER_NONE")
         self.depth_scale_mm = float(depth_scale_mm)
         self.rgb_ext = rgb_ext
         for sub in ("rgb", "depth", "mask_visib"):
@@ -399,7 +410,7 @@ class BopSceneWriter:
             R, t = pose_to_bop(g.T_cam_obj)
             gts.append({"cam_R_m2c": R, "cam_t_m2c": t, "obj_id": int(g.obj_id)})
             m = g.mask_visib if g.mask_visib is not None else np.zeros(frame.shape, bool)
-            cv2.imwrite(str(self.dir / "mask_visib" / f"{stem}_{k:06d}.png"), m.astype(np.uint8) * 255, self._png)
+            cv2.imwrite(str(self.dir / "mask_visib" / f"{stem}_{k:06d}.png"), m.astype(np.uint8) * 255, self._png_mask)
             n_vis = int(m.sum())
             n_all = int(px_count_all[k]) if px_count_all is not None else n_vis
             infos.append({

@@ -88,6 +88,7 @@ class Renderer:
         self._scene_key: bytes | None = None
         self._scene: o3d.t.geometry.RaycastingScene | None = None
         self._geom_to_id: np.ndarray = np.zeros(0, dtype=np.int32)
+        self._alone: dict[int, tuple] = {}
 
     def __len__(self) -> int:
         return len(self._arrays)
@@ -178,13 +179,24 @@ class Renderer:
         """Mask of mesh ``index`` rendered alone (no occluders).
 
         Only the rays inside the projected bounding box of the posed mesh are cast, so this
-        is cheap for small parts. Returns ((h, w) bool mask of the box, (u0, v0, u1, v1)
-        box in pixels, exclusive end); an empty box when the part is out of view.
+        is cheap for small parts; the one-mesh scene is cached per (index, pose), so several
+        views of a world-frame pose reuse it. Returns ((h, w) bool mask of the box,
+        (u0, v0, u1, v1) box in pixels, exclusive end); an empty box when out of view.
         """
         Tcw = np.eye(4) if T_cam_world is None else _check_pose(T_cam_world, "T_cam_world")
-        T = Tcw @ _check_pose(pose, "pose")
+        pose = _check_pose(pose, "pose")
+        if not 0 <= int(index) < len(self._arrays):
+            raise InputError(f"mesh index {index} outside 0..{len(self._arrays) - 1}")
         v, f = self._arrays[index]
-        pc = v @ T[:3, :3].T + T[:3, 3]
+        key = pose.tobytes()
+        cached = self._alone.get(index)
+        if cached is None or cached[0] != key:
+            vw = v @ pose[:3, :3].T + pose[:3, 3]
+            sc = o3d.t.geometry.RaycastingScene()
+            sc.add_triangles(o3c.Tensor(vw.astype(np.float32)), o3c.Tensor(f))
+            cached = self._alone[index] = (key, sc, vw)
+        _, scene, vw = cached
+        pc = vw @ Tcw[:3, :3].T + Tcw[:3, 3]
         front = pc[:, 2] > 1e-6
         if not front.any():
             return np.zeros((0, 0), bool), (0, 0, 0, 0)
@@ -197,14 +209,16 @@ class Renderer:
             v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
         if u1 <= u0 or v1 <= v0:
             return np.zeros((0, 0), bool), (0, 0, 0, 0)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3c.Tensor(pc.astype(np.float32)), o3c.Tensor(f))
+        T_world_cam = np.linalg.inv(Tcw)
+        R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
         xu, yv = pixel_xy(K)
-        rays = np.zeros((v1 - v0, u1 - u0, 6), dtype=np.float32)
-        rays[..., 3] = xu[None, u0:u1]
-        rays[..., 4] = yv[v0:v1, None]
-        rays[..., 5] = 1.0
-        t = scene.cast_rays(o3c.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()
+        xu, yv = xu[u0:u1], yv[v0:v1]
+        rays = np.empty((v1 - v0, u1 - u0, 6), dtype=np.float32)
+        rays[..., :3] = o
+        for i in range(3):
+            rays[..., 3 + i] = (R[i, 0] * xu)[None, :] + (R[i, 1] * yv + R[i, 2])[:, None]
+        # a few thousand rays: one thread beats the thread-pool start-up
+        t = scene.cast_rays(o3c.Tensor(rays), nthreads=1)["t_hit"].numpy()
         return np.isfinite(t), (u0, v0, u1, v1)
 
 

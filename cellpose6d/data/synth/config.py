@@ -95,7 +95,7 @@ class PhysicsConfig:
     cannot interpenetrate, so the real, concave parts never overlap more than
     ``max_penetration_m``, which is checked on the true meshes after settling)."""
 
-    time_step: float = 1.0 / 240.0
+    time_step: float = 1.0 / 240.0  # at 120 Hz heavy piles pushed parts up to 10 mm into the floor
     max_steps: int = 1200
     min_steps: int = 120
     rest_lin_vel: float = 0.005
@@ -113,7 +113,7 @@ class RgbConfig:
     """Colour image: per-part base colour (ObjectModel.color, jittered per instance by
     ``color_jitter``), Lambertian shading ``albedo * (ambient + diffuse * max(0, n.l))`` with a
     random light direction within ``light_cone_deg`` of the vertical, per-frame brightness
-    jitter, Gaussian pixel noise ``noise_std`` (8-bit levels)."""
+    jitter, zero-mean uniform pixel noise of std ``noise_std`` (8-bit levels)."""
 
     ambient: float = 0.35
     diffuse: float = 0.65

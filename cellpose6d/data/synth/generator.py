@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator
 
@@ -192,19 +194,28 @@ def generate_dataset(library: ObjectLibrary, out_dir: str | Path, n_frames: int,
     if split.exists() and any(split.iterdir()):
         raise ConfigError(f"{split} already contains files; choose an empty output directory")
     split.mkdir(parents=True, exist_ok=True)
-    writer: BopSceneWriter | None = None
-    current = -1
-    for s in iter_synth_frames(library, n_frames, seed, cfg, cell, progress=progress):
-        if s.scene_id != current:
-            if writer is not None:
-                writer.close()
-            writer = BopSceneWriter(split / f"{s.scene_id:06d}", depth_scale_mm=cfg.depth_scale_mm,
-                                    png_compression=cfg.png_compression, rgb_ext=cfg.rgb_ext)
-            current = s.scene_id
-        writer.add(s.im_id, s.frame, s.gt, px_count_all=s.extras["px_count_all"], bbox_obj=s.extras["bbox_obj"],
-                   depth_raw=s.extras["depth_raw"])
-    if writer is not None:
-        writer.close()
+    # Image encoding (cv2 releases the GIL) runs on one writer thread, overlapping with the
+    # next frame's rendering. A single FIFO worker keeps the JSON order, so output is
+    # identical to serial writing; at most 2 frames wait in the queue (bounded memory).
+    pending: deque[Future] = deque()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="bop-writer") as pool:
+        writer: BopSceneWriter | None = None
+        current = -1
+        for s in iter_synth_frames(library, n_frames, seed, cfg, cell, progress=progress):
+            if s.scene_id != current:
+                if writer is not None:
+                    pending.append(pool.submit(writer.close))
+                writer = BopSceneWriter(split / f"{s.scene_id:06d}", depth_scale_mm=cfg.depth_scale_mm,
+                                        png_compression=cfg.png_compression, rgb_ext=cfg.rgb_ext)
+                current = s.scene_id
+            pending.append(pool.submit(writer.add, s.im_id, s.frame, s.gt, px_count_all=s.extras["px_count_all"],
+                                       bbox_obj=s.extras["bbox_obj"], depth_raw=s.extras["depth_raw"]))
+            while len(pending) > 2:
+                pending.popleft().result()  # re-raises a writer error here
+        if writer is not None:
+            pending.append(pool.submit(writer.close))
+        while pending:
+            pending.popleft().result()
     if write_models:
         from ...objects.library import export_bop
         export_bop(library, out / "models")

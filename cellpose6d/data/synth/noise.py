@@ -16,7 +16,7 @@ def axial_noise(z: np.ndarray, cfg: DepthNoiseConfig, rng: np.random.Generator) 
     out = z.astype(np.float64)
     valid = out > 0
     if cfg.axial:
-        e = rng.standard_normal(out.shape)
+        e = rng.standard_normal(out.shape, dtype=np.float32)
         out[valid] += e[valid] * cfg.sigma(out[valid])
     return out
 

@@ -94,8 +94,8 @@ class PhysicsDropper:
                           physicsClientId=cid)
 
     def drop(self, models: list[ObjectModel], rng: np.random.Generator) -> list[np.ndarray]:
-        """Simulate one drop; returns T_base_obj (4x4) per model, or raises nothing: parts
-        that left the bin get ``None``-free handling by the caller via :meth:`inside_bin`."""
+        """Simulate one drop; returns T_base_obj (4x4) per model, in the order given. Parts
+        that left the bin are still returned: filter them with :meth:`inside_bin`."""
         cid, cfg, b = self.client, self.cfg, self.cell.bin
         pb.resetSimulation(physicsClientId=cid)
         pb.setGravity(0, 0, -9.81, physicsClientId=cid)
@@ -144,12 +144,21 @@ class PhysicsDropper:
         return True
 
     def inside_bin(self, model: ObjectModel, T_base_obj: np.ndarray) -> bool:
-        """True when the part's centre lies within the bin's inner box (not fallen out)."""
+        """True when the part's centre lies within the bin's inner box (not fallen out) and its
+        hull has not sunk into the floor or walls by more than ``max_penetration_m`` (a
+        tunnelling body in the solver)."""
         b = self.cell.bin
         T_bin_obj = np.linalg.inv(b.T_base_bin) @ T_base_obj
-        c = T_bin_obj[:3, :3] @ self._shape(model).com + T_bin_obj[:3, 3]
+        s = self._shape(model)
+        c = T_bin_obj[:3, :3] @ s.com + T_bin_obj[:3, 3]
         L, W, H = b.inner_size
-        return bool(abs(c[0]) <= L / 2 and abs(c[1]) <= W / 2 and b.floor - 1e-3 <= c[2] <= b.floor + H + 0.2)
+        if not (abs(c[0]) <= L / 2 and abs(c[1]) <= W / 2 and b.floor <= c[2] <= b.floor + H + 0.2):
+            return False
+        v = (s.hull_vertices + s.com) @ T_bin_obj[:3, :3].T + T_bin_obj[:3, 3]
+        tol = self.cfg.max_penetration_m
+        outside = (np.abs(v[:, 0]) > L / 2 + tol) | (np.abs(v[:, 1]) > W / 2 + tol)
+        in_wall = outside & (v[:, 2] < b.floor + H)  # beyond a wall's inner face, below its rim
+        return bool(v[:, 2].min() >= b.floor - tol and not in_wall.any())
 
     # -- interpenetration of the true meshes ---------------------------------------------
     def _sdf_scene(self, model: ObjectModel) -> o3d.t.geometry.RaycastingScene:
