@@ -111,3 +111,12 @@ def test_gat_rejects_wrong_width():
     gat = GraphAttentionLayer(16, 8)
     with pytest.raises(InputError, match="16"):
         gat(torch.randn(1, 10, 15), knn_graph(_points(B=1, N=10), 4))
+
+
+def test_knn_kdtree_and_cdist_agree():
+    pts = _points(B=3, N=200, seed=3)
+    a = knn_graph(pts, 10, method="kdtree")
+    b = knn_graph(pts, 10, method="cdist")
+    assert torch.equal(a.sort(-1).values, b.sort(-1).values)
+    with pytest.raises(InputError, match="method"):
+        knn_graph(pts, 10, method="ball")

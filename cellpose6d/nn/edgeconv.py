@@ -11,18 +11,24 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 from ..errors import InputError
 
 
-def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the k nearest neighbours of each point (the point itself included, distance 0).
+def knn_graph(points: torch.Tensor, k: int, method: str = "auto") -> torch.Tensor:
+    """Indices of the k nearest neighbours of each point (the point itself included, distance 0),
+    sorted by increasing distance.
 
     Args:
         points: (B, N, 3) float coordinates (any unit).
         k: neighbours per point, 1 <= k <= N.
+        method: "cdist" (torch.cdist + topk, any device), "kdtree" (scipy cKDTree per batch
+            element, CPU) or "auto": kdtree on the CPU, cdist elsewhere. Both are exact; on a
+            busy 2-core CPU topk over an N x N matrix is slow and erratic for N ~ 500, a KD-tree
+            is ~1 ms.
     Returns:
         (B, N, k) int64 indices into the N points of the same batch element.
     """
@@ -31,17 +37,28 @@ def knn_graph(points: torch.Tensor, k: int) -> torch.Tensor:
     n = points.shape[1]
     if not 1 <= k <= n:
         raise InputError(f"knn_graph: need 1 <= k <= N, got k={k} with N={n} points")
-    with torch.no_grad():  # indices carry no gradient; skip cdist's backward graph
-        d = torch.cdist(points, points)
-        return d.topk(k, dim=-1, largest=False, sorted=True).indices
+    if method == "auto":
+        method = "kdtree" if points.device.type == "cpu" else "cdist"
+    with torch.no_grad():  # indices carry no gradient
+        if method == "cdist":
+            return torch.cdist(points, points).topk(k, dim=-1, largest=False, sorted=True).indices
+        if method == "kdtree":
+            from scipy.spatial import cKDTree
+
+            pts = points.detach().to(torch.float64).cpu().numpy()
+            out = np.stack([cKDTree(p).query(p, k=k)[1].reshape(n, k) for p in pts])
+            return torch.from_numpy(out.astype(np.int64)).to(points.device)
+    raise InputError(f"knn_graph: method must be 'auto', 'cdist' or 'kdtree', got {method!r}")
 
 
 def gather_neighbours(feats: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Neighbour features: (B, N, C) gathered by (B, N, k) indices -> (B, N, k, C)."""
     B, N, C = feats.shape
     k = idx.shape[-1]
-    flat = idx.reshape(B, N * k, 1).expand(B, N * k, C)
-    return feats.gather(1, flat).reshape(B, N, k, C)
+    # index_select on the flattened batch is ~20x faster on the CPU than gather with an expanded index.
+    offset = (torch.arange(B, device=idx.device) * N).view(B, 1, 1)
+    flat = (idx + offset).reshape(-1)
+    return feats.reshape(B * N, C).index_select(0, flat).view(B, N, k, C)
 
 
 class EdgeConv(nn.Module):

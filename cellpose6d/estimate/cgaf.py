@@ -1,0 +1,331 @@
+"""Seed 002, C/G-AF: colour/geometry features fused by graph attention (paper III-B to III-D).
+
+Network (one object crop per batch element, the crop-network contract of notes/CONTRACTS.md)::
+
+    img (B,C,S,S) --ColorEncoder (ResNet-18 encoder + 4 upsampling layers)--> (B,d_rgb,S,S)
+                                              gather at `choose` --> colour (B,N,d_rgb)
+    points (B,N,3) --EdgeConvGeometry (k=10 graph, MLP 3-64-64-64)--> geometry (B,N,64)
+    pixel-wise = [colour || geometry]                      (Fig. 4b, the GAT's node features)
+    attentional = GraphAttentionFusion(pixel-wise, same k-NN graph, 2 heads)     (Fig. 4c)
+    global = GlobalFeature(attentional): per-point MLP + max-pool, repeated to N (Fig. 4d)
+    fused = [pixel-wise || attentional || global]                                (Fig. 4e)
+    PoseHeads(fused, obj_idx) -> per point rotation (unit quaternion), translation, confidence
+
+The depth-only variant feeds the normal-angle image (DMG6D eq. 1) instead of colour into the
+same ColorEncoder. ``CGAFEstimator`` wraps the network with the generic crop estimator.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import InputError
+from ..nn.edgeconv import EdgeConvGeometry
+from ..nn.gat import GraphAttentionLayer
+from ..nn.resnet import ResNet18Trunk
+from .crops import CropPoseEstimator
+
+
+class UpsampleBlock(nn.Module):
+    """One decoder upsampling layer: 3x3 conv + ReLU at the current resolution, bilinear resize
+    to the next (x2) resolution, plus a 1x1 projection of the encoder feature there (if any).
+    (B, C_in, h, w) -> (B, C_out, H, W). Convolving before resizing keeps the convs at the
+    lower resolution and lets the last layer's resize be evaluated only at chosen pixels."""
+
+    def __init__(self, in_channels: int, out_channels: int, skip_channels: int = 0):
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, padding=1)
+        self.act = nn.ReLU(inplace=True)
+        self.skip = nn.Conv2d(skip_channels, out_channels, 1, bias=False) if skip_channels else None
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int], skip: torch.Tensor | None = None) -> torch.Tensor:
+        x = F.interpolate(self.act(self.conv(x)), size=size, mode="bilinear", align_corners=False)
+        if self.skip is not None and skip is not None:
+            x = x + self.skip(skip)
+        return x
+
+
+class ColorEncoder(nn.Module):
+    """ResNet-18 encoder followed by 4 upsampling layers (paper IV-A): per-pixel features.
+
+    Encoder: the ResNet-18-structured trunk of ``cellpose6d.nn.resnet`` without the dilated last
+    stage (output stride 16). Decoder: four x2 upsampling layers back to the crop size; the
+    first three add the encoder stage of the same resolution (stages 3, 2, 1), so per-pixel
+    features keep local detail on small crops. A 1x1 layer maps to ``out_channels``.
+
+    Args:
+        in_channels: 3 (RGB or normal-angle image).
+        trunk_widths: channels of the trunk's 4 stages (ResNet-18: 64-128-256-512; narrower is faster).
+        out_channels: d_rgb, the per-pixel feature width.
+        decoder_widths: output channels of the 4 upsampling layers.
+        skips: add encoder features in the decoder.
+    Forward: (B, in_channels, S, S) -> (B, out_channels, S, S).
+    """
+
+    def __init__(self, in_channels: int = 3, trunk_widths: Sequence[int] = (16, 32, 64, 128),
+                 out_channels: int = 32, decoder_widths: Sequence[int] = (64, 48, 32, 32), skips: bool = True):
+        super().__init__()
+        if len(decoder_widths) != 4:
+            raise InputError(f"ColorEncoder: the paper's decoder has 4 upsampling layers, got {len(decoder_widths)} widths")
+        self.trunk = ResNet18Trunk(in_channels=in_channels, widths=trunk_widths, dilate_last=False)
+        tw = [int(w) for w in trunk_widths]
+        # Skip for each upsampling layer's output resolution: s8 <- stage 3, s4 <- stage 2,
+        # s2 <- stage 1, full size <- none.
+        skip_ch = [tw[2], tw[1], tw[0], 0] if skips else [0, 0, 0, 0]
+        chans = [tw[3], *[int(w) for w in decoder_widths]]
+        self.up = nn.ModuleList(UpsampleBlock(chans[i], chans[i + 1], skip_ch[i]) for i in range(4))
+        self.head = nn.Conv2d(chans[-1], out_channels, 1)
+        self.out_channels = int(out_channels)
+        self.channels_last = False  # set by fuse_for_inference_(): oneDNN convs are ~2x faster on the CPU
+
+    @torch.no_grad()
+    def fuse_for_inference_(self) -> "ColorEncoder":
+        """In place, for inference only: fold the trunk's BatchNorms into its convs and switch
+        to channels-last memory. Outputs are unchanged (to float rounding); the state dict
+        no longer matches the training layout, so call this on a copy after loading weights."""
+        import warnings
+
+        with warnings.catch_warnings():  # the module's import trips torch.jit deprecation warnings
+            warnings.simplefilter("ignore", DeprecationWarning)
+            from torch.fx.experimental.optimization import fuse
+
+        self.eval()
+        t = self.trunk
+        for name in ("stem", "layer1", "layer2", "layer3", "layer4"):
+            setattr(t, name, fuse(getattr(t, name)))
+        self.to(memory_format=torch.channels_last)
+        self.channels_last = True
+        return self
+
+    def _decode(self, img: torch.Tensor) -> torch.Tensor:
+        """Input of the last upsampling layer's resize: (B, decoder_widths[-1], ~S/2, ~S/2)."""
+        t = self.trunk
+        if self.channels_last:
+            img = img.contiguous(memory_format=torch.channels_last)
+        s1 = t.layer1(t.stem(img))  # stride 2
+        s2 = t.layer2(s1)  # stride 4
+        s3 = t.layer3(s2)  # stride 8
+        x = t.layer4(s3)  # stride 16
+        for blk, skip in zip(self.up[:3], (s3, s2, s1)):
+            x = blk(x, skip.shape[-2:], skip)
+        return self.up[3].act(self.up[3].conv(x))
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        """Dense per-pixel features (B, out_channels, S, S)."""
+        x = F.interpolate(self._decode(img), size=img.shape[-2:], mode="bilinear", align_corners=False)
+        return self.head(x)
+
+    def sample(self, img: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
+        """Per-point features at flat pixel indices ``choose`` (B, N) -> (B, N, out_channels).
+
+        Equal to ``gather_pixels(self(img), choose)``, but the last layer's bilinear resize (and
+        the 1x1 head, which commutes with it) is evaluated only at the chosen pixels instead
+        of on all S*S pixels.
+        """
+        x = self._decode(img)
+        S_h, S_w = img.shape[-2:]
+        u = (choose % S_w).to(x.dtype)
+        v = torch.div(choose, S_w, rounding_mode="floor").to(x.dtype)
+        # Pixel centres in normalised [-1, 1] crop coordinates; with align_corners=False and
+        # border padding grid_sample reproduces F.interpolate's sampling exactly.
+        grid = torch.stack([(u + 0.5) / S_w * 2 - 1, (v + 0.5) / S_h * 2 - 1], dim=-1).unsqueeze(1)
+        f = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)  # (B, C, 1, N)
+        return F.linear(f.squeeze(2).transpose(1, 2), self.head.weight.flatten(1), self.head.bias)
+
+
+def gather_pixels(feat_map: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
+    """Per-point features: (B, D, S, S) map at flat pixel indices (B, N) -> (B, N, D)."""
+    B, D = feat_map.shape[:2]
+    flat = feat_map.reshape(B, D, -1)
+    idx = choose.unsqueeze(1).expand(B, D, choose.shape[1])
+    return flat.gather(2, idx).transpose(1, 2)
+
+
+class GraphAttentionFusion(nn.Module):
+    """Multi-feature fusion (III-C): GAT over the concatenated colour+geometry node features.
+    (B, N, F), (B, N, k) -> (B, N, heads * out_channels)."""
+
+    def __init__(self, in_channels: int, out_channels: int = 32, heads: int = 2):
+        super().__init__()
+        self.gat = GraphAttentionLayer(in_channels, out_channels, heads=heads)
+        self.out_channels = self.gat.out_width
+
+    def forward(self, nodes: torch.Tensor, idx: torch.Tensor, return_attention: bool = False):
+        return self.gat(nodes, idx, return_attention=return_attention)
+
+
+class GlobalFeature(nn.Module):
+    """Global feature (Fig. 4d): shared per-point layers on the attentional features, then a
+    max-pool over points. (B, N, F) -> (B, out_channels)."""
+
+    def __init__(self, in_channels: int, out_channels: int = 128):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(in_channels, out_channels), nn.ReLU(inplace=True),
+                                 nn.Linear(out_channels, out_channels), nn.ReLU(inplace=True))
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x).amax(dim=1)
+
+
+class PerObjectLinear(nn.Module):
+    """Last layer of a head with one weight set per object (DenseFusion-style per-object
+    outputs); only the selected object's weights are applied. (B, N, C), (B,) -> (B, N, out)."""
+
+    def __init__(self, num_objects: int, in_channels: int, out_channels: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_objects, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.zeros(num_objects, out_channels))
+        bound = in_channels ** -0.5
+        nn.init.uniform_(self.weight, -bound, bound)
+
+    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias[obj_idx].unsqueeze(1), x, self.weight[obj_idx])
+
+
+class PoseHead(nn.Module):
+    """Shared per-point MLP followed by a per-object output layer."""
+
+    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int], out_channels: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for h in hidden:
+            layers += [nn.Linear(c, h), nn.ReLU(inplace=True)]
+            c = h
+        self.mlp = nn.Sequential(*layers)
+        self.out = PerObjectLinear(num_objects, c, out_channels)
+
+    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
+        return self.out(self.mlp(x), obj_idx)
+
+
+class PoseHeads(nn.Module):
+    """Per-pixel pose and confidence (III-D): rotation (unit quaternion w,x,y,z), translation
+    offset and confidence for each fused point feature, with per-object output layers."""
+
+    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int] = (128, 64)):
+        super().__init__()
+        self.rot = PoseHead(num_objects, in_channels, hidden, 4)
+        self.trans = PoseHead(num_objects, in_channels, hidden, 3)
+        self.conf = PoseHead(num_objects, in_channels, hidden, 1)
+        with torch.no_grad():  # start near the identity rotation so normalisation is well conditioned
+            self.rot.out.bias[:, 0] = 1.0
+
+    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q = F.normalize(self.rot(x, obj_idx), dim=-1, eps=1e-8)
+        offset = self.trans(x, obj_idx)
+        conf = torch.sigmoid(self.conf(x, obj_idx).squeeze(-1))
+        return q, offset, conf
+
+
+class CGAFNet(nn.Module):
+    """C/G-AF pose network for object crops (seed 002), crop-network contract I/O.
+
+    Args:
+        num_objects: objects with their own output heads.
+        num_points: N points per crop the network is trained with (inputs may use any N >= k).
+        crop_size: S, the square crop side in pixels.
+        in_channels: image channels (3: RGB or normal-angle image).
+        trunk_widths: ResNet-18 stage widths (paper: 64-128-256-512); color_dim: d_rgb;
+            decoder_widths: the 4 upsampling layers' widths.
+        geo_widths: EdgeConv widths (paper: 64, 64, 64); k: graph neighbours (paper: 10).
+        gat_dim: per-head GAT width; gat_heads: K (paper: 2). global_dim: global feature width.
+        head_hidden: hidden widths of the pose heads.
+        point_scale: points are multiplied by this inside the network (m -> dm by default) so the
+            geometry branch sees O(1) coordinates; predicted offsets are divided by it.
+    forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
+        {"rot": (B,N,4) unit quaternions (w,x,y,z) R_cam_obj, "trans": (B,N,3) m (point + offset),
+         "conf": (B,N) in (0,1), "emb": (B,N,D) fused feature}.
+    """
+
+    def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
+                 trunk_widths: Sequence[int] = (16, 32, 64, 128), color_dim: int = 32, decoder_widths: Sequence[int] = (64, 48, 32, 32),
+                 geo_widths: Sequence[int] = (64, 64, 64), k: int = 10, gat_dim: int = 32, gat_heads: int = 2,
+                 global_dim: int = 128, head_hidden: Sequence[int] = (128, 64), point_scale: float = 10.0):
+        super().__init__()
+        if num_objects < 1:
+            raise InputError(f"CGAFNet: num_objects must be >= 1, got {num_objects}")
+        if num_points < k:
+            raise InputError(f"CGAFNet: num_points ({num_points}) must be >= k ({k}) neighbours")
+        self.num_objects = int(num_objects)
+        self.num_points = int(num_points)
+        self.crop_size = int(crop_size)
+        self.in_channels = int(in_channels)
+        self.k = int(k)
+        self.point_scale = float(point_scale)
+        self.color = ColorEncoder(in_channels, trunk_widths, color_dim, decoder_widths)
+        self.geometry = EdgeConvGeometry(3, geo_widths, k)
+        node_dim = color_dim + self.geometry.out_channels
+        self.fusion = GraphAttentionFusion(node_dim, gat_dim, gat_heads)
+        self.global_feat = GlobalFeature(self.fusion.out_channels, global_dim)
+        self.emb_dim = node_dim + self.fusion.out_channels + global_dim
+        self.heads = PoseHeads(num_objects, self.emb_dim, head_hidden)
+
+    def fused_for_inference(self) -> "CGAFNet":
+        """A copy for CPU inference (eval mode, BatchNorm folded, channels-last image branch):
+        same outputs to float rounding, ~1.5x faster image branch. Keep the original for
+        training and checkpoints."""
+        net = copy.deepcopy(self).eval()
+        net.color.fuse_for_inference_()
+        return net
+
+    def _check(self, img, points, choose, obj_idx) -> None:
+        S = self.crop_size
+        if img.ndim != 4 or img.shape[1] != self.in_channels or img.shape[2:] != (S, S):
+            raise InputError(f"CGAFNet: img must be (B, {self.in_channels}, {S}, {S}), got {tuple(img.shape)}")
+        B = img.shape[0]
+        if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
+            raise InputError(f"CGAFNet: points must be (B={B}, N, 3), got {tuple(points.shape)}")
+        N = points.shape[1]
+        if N < self.k:
+            raise InputError(f"CGAFNet: need at least k={self.k} points per crop, got {N}")
+        if choose.shape != (B, N) or choose.dtype != torch.int64:
+            raise InputError(f"CGAFNet: choose must be (B={B}, N={N}) int64, got {tuple(choose.shape)} {choose.dtype}")
+        if obj_idx.shape != (B,) or obj_idx.dtype != torch.int64:
+            raise InputError(f"CGAFNet: obj_idx must be (B={B},) int64, got {tuple(obj_idx.shape)} {obj_idx.dtype}")
+        if choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S):
+            raise InputError(f"CGAFNet: choose indices must lie in [0, {S * S}) for a {S}x{S} crop")
+        if obj_idx.numel() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.num_objects):
+            raise InputError(f"CGAFNet: obj_idx must lie in [0, {self.num_objects}), got {obj_idx.tolist()}")
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+                return_attention: bool = False) -> dict[str, torch.Tensor]:
+        self._check(img, points, choose, obj_idx)
+        N = points.shape[1]
+        colour = self.color.sample(img, choose)  # (B, N, d_rgb)
+        p = points * self.point_scale
+        geo, idx = self.geometry(p)  # (B, N, 64), graph (B, N, k)
+        pixelwise = torch.cat([colour, geo], dim=-1)
+        attn_out = self.fusion(pixelwise, idx, return_attention=return_attention)
+        attentional, att = attn_out if return_attention else (attn_out, None)
+        glob = self.global_feat(attentional).unsqueeze(1).expand(-1, N, -1)
+        emb = torch.cat([pixelwise, attentional, glob], dim=-1)
+        q, offset, conf = self.heads(emb, obj_idx)
+        out = {"rot": q, "trans": points + offset / self.point_scale, "conf": conf, "emb": emb}
+        if att is not None:
+            out["attention"] = att
+        return out
+
+
+class CGAFEstimator(CropPoseEstimator):
+    """Registry ``cgaf-rgbd`` / ``cgaf-depth``: the generic crop estimator with :class:`CGAFNet`.
+
+    Extra argument ``fuse``: run a :meth:`CGAFNet.fused_for_inference` copy (BatchNorm folded,
+    channels-last image branch; same outputs, faster on the CPU). None (default) fuses when
+    the network comes from a weights file and leaves a caller-supplied ``net`` (training,
+    validation during training) as it is, so later training steps stay visible.
+    """
+
+    network_cls = CGAFNet
+    arch_name = "cgaf"
+
+    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
+        from_weights = kw.get("net") is None
+        super().__init__(*args, **kw)
+        if fuse or (fuse is None and from_weights):
+            self.net = self.net.fused_for_inference().to(self.device)
