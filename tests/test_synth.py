@@ -140,7 +140,7 @@ def test_each_dropout_effect_is_switchable_and_local():
     strip = np.stack([np.ones(10), np.zeros(10), -xu], 1) / np.sqrt(1 + xu[:, None] ** 2)
     normals[:, :10] = strip[None].astype(np.float32)
     off = DepthNoiseConfig().all_off()
-    np.testing.assert_array_equal(apply_depth_noise(depth, normals, K, off, rng), depth.astype(np.float64))
+    np.testing.assert_array_equal(apply_depth_noise(depth, normals, K, off, rng), depth)
     edges = depth_edges(depth, off.edge_jump_m, off.edge_width_px)
     e = apply_depth_noise(depth, normals, K, dataclasses.replace(off, edge_dropout=True, edge_p=0.5), rng)
     assert not (e[~edges] == 0).any() and 0.35 < (e[edges] == 0).mean() < 0.65

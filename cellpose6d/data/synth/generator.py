@@ -95,9 +95,10 @@ class SceneSampler:
         return best
 
 
-def iter_synth_frames(library: ObjectLibrary, n_frames: int, seed: int = 0, config: SynthConfig | None = None,
+def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 0, config: SynthConfig | None = None,
                       cell: Cell | None = None, progress: bool = False) -> Iterator[BopSample]:
-    """Yield ``n_frames`` synthetic :class:`BopSample` frames (in memory, nothing on disk).
+    """Yield ``n_frames`` synthetic :class:`BopSample` frames (in memory, nothing on disk);
+    ``n_frames=None`` streams forever (on-the-fly training data).
 
     ``frame.depth`` is the noisy sensor depth exactly as the dataset writer stores it
     (0.1 mm uint16 by default); ``extras`` has ``depth_clean`` (noise-free z, float32 m),
@@ -105,8 +106,9 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int, seed: int = 0, conf
     ``obj_names``. GT instances are in drop order; ``obj_id`` = ObjectModel.obj_id.
     """
     cfg = (config or SynthConfig()).validate()
-    if not isinstance(n_frames, (int, np.integer)) or n_frames < 0:
-        raise InputError(f"n_frames must be a non-negative integer, got {n_frames!r}")
+    if n_frames is not None and (not isinstance(n_frames, (int, np.integer)) or n_frames < 0):
+        raise InputError(f"n_frames must be a non-negative integer or None (endless), got {n_frames!r}")
+    total = math.inf if n_frames is None else int(n_frames)
     cell = cell or default_cell()
     statics, static_names = static_meshes(cell)
     static_ids = {name: -2 - j for j, name in enumerate(static_names)}
@@ -114,11 +116,11 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int, seed: int = 0, conf
     bar = tqdm(total=n_frames, desc="synth", unit="frame", disable=not progress)
     try:
         produced, scene = 0, 0
-        while produced < n_frames:
+        while produced < total:
             rng = np.random.default_rng(np.random.SeedSequence([int(seed), scene]))
             models, poses = sampler.sample(rng)
             renderer = Renderer([m.mesh for m in models], nthreads=0)
-            n_views = min(cfg.views_per_scene, n_frames - produced)
+            n_views = int(min(cfg.views_per_scene, total - produced))
             palette_base = _palette(models, static_ids, cfg, rng)
             light_base = random_light_dir(cfg.rgb.light_cone_deg, rng)
             for im in range(n_views):
@@ -219,6 +221,12 @@ def generate_dataset(library: ObjectLibrary, out_dir: str | Path, n_frames: int,
     if write_models:
         from ...objects.library import export_bop
         export_bop(library, out / "models")
+    c = cfg.camera
+    fx = 0.5 * (c.fx_range[0] + c.fx_range[1]) * c.width / 640.0
+    # Dataset-level camera.json (BOP): nominal values; each image's own K is in scene_camera.json.
+    (out / "camera.json").write_text(json.dumps({"cx": (c.width - 1) / 2.0, "cy": (c.height - 1) / 2.0,
+                                                 "depth_scale": cfg.depth_scale_mm, "fx": fx, "fy": fx,
+                                                 "height": c.height, "width": c.width}, indent=2) + "\n")
     meta = {"seed": int(seed), "n_frames": int(n_frames), "n_scenes": int(math.ceil(n_frames / cfg.views_per_scene)),
             "objects": [[m.name, int(m.obj_id)] for m in library], "config": cfg.to_dict()}
     (out / "synth_config.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -12,23 +12,22 @@ from .config import DepthNoiseConfig
 
 
 def axial_noise(z: np.ndarray, cfg: DepthNoiseConfig, rng: np.random.Generator) -> np.ndarray:
-    """z + N(0, sigma(z)^2) on valid pixels (z > 0), float64 metres."""
-    out = z.astype(np.float64)
-    valid = out > 0
+    """z + N(0, sigma(z)^2) on valid pixels (z > 0); float32 metres (float32 resolves
+    0.1 um at 1 m, far below the noise)."""
+    out = z.astype(np.float32, copy=True)
     if cfg.axial:
         e = rng.standard_normal(out.shape, dtype=np.float32)
-        out[valid] += e[valid] * cfg.sigma(out[valid])
+        dz = out - np.float32(cfg.axial_z0)
+        sigma = np.float32(cfg.axial_a) + np.float32(cfg.axial_b) * dz * dz
+        out = np.where(out > 0, out + e * sigma, out)
     return out
 
 
 def disparity_quantise(z: np.ndarray, step: float) -> np.ndarray:
     """Round inverse depth to multiples of ``step`` (1/m): depth steps of ``step * z^2``."""
-    out = z.copy()
-    valid = out > 0
-    w = np.round((1.0 / out[valid]) / step)
-    w = np.maximum(w, 1.0)
-    out[valid] = 1.0 / (w * step)
-    return out
+    valid = z > 0
+    w = np.maximum(np.round(np.reciprocal(np.where(valid, z, 1.0), dtype=np.float64) / step), 1.0)
+    return np.where(valid, 1.0 / (w * step), 0.0).astype(z.dtype)
 
 
 def viewing_cos(normals: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
@@ -68,7 +67,7 @@ def random_holes(shape: tuple[int, int], cfg: DepthNoiseConfig, rng: np.random.G
 
 def apply_depth_noise(depth: np.ndarray, normals: np.ndarray, K: CameraIntrinsics, cfg: DepthNoiseConfig,
                       rng: np.random.Generator) -> np.ndarray:
-    """Noisy depth (H, W) float64 metres (0 = missing) from clean ray-cast depth (H, W) and
+    """Noisy depth (H, W) float32 metres (0 = missing) from clean ray-cast depth (H, W) and
     camera-frame normals (H, W, 3). Dropout masks are computed on the clean depth (the
     physical cause), the axial noise and quantisation act on the values."""
     z = axial_noise(depth, cfg, rng)
