@@ -329,9 +329,11 @@ def _invert(T: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------
 # scene writer
 # ----------------------------------------------------------------------------------------
-def _json_dump(obj: Any, path: Path) -> None:
-    # Fixed key order + repr floats -> byte-identical files for identical content.
-    path.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+def _json_dump(obj: dict[str, Any], path: Path) -> None:
+    """One image per line (bop_toolkit style, compact). Fixed key order + repr floats ->
+    byte-identical files for identical content."""
+    lines = [f"  {json.dumps(k)}: {json.dumps(v, separators=(', ', ': '))}" for k, v in obj.items()]
+    path.write_text("{\n" + ",\n".join(lines) + ("\n}\n" if lines else "}\n"))
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
