@@ -177,27 +177,35 @@ def test_gradients_reach_every_parameter():
 
 
 def test_training_on_toy_batch_reduces_add_loss():
+    """A few hundred Adam steps with the project's ADD + confidence loss (eqs. 3/6) on fixed crops."""
+    from cellpose6d.train.losses import pose_confidence_loss
+
     torch.manual_seed(0)
     net = CGAFNet(2, 128, 32, **SMALL)
     b = _toy_batch(B=4, N=128)
+    sym = torch.zeros(4, dtype=torch.bool)
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+
+    def loss_of(out):
+        return pose_confidence_loss(out, b["model"], b["R"], b["t"], sym)
+
     first = None
     for step in range(150):
-        out = net(b["img"], b["points"], b["choose"], b["obj_idx"])
-        loss, dist = _add_conf_loss(out, b)
+        loss, info = loss_of(net(b["img"], b["points"], b["choose"], b["obj_idx"]))
         if first is None:
-            first = dist.mean().item()
+            first = info["dis"].mean().item()
+            # the project's loss agrees with the plain per-point ADD written out here
+            assert torch.allclose(info["dis"], _add_conf_loss(net(b["img"], b["points"], b["choose"],
+                                                                  b["obj_idx"]), b)[1], atol=1e-6)
         opt.zero_grad()
         loss.backward()
         opt.step()
     net.eval()
     with torch.no_grad():
-        out = net(b["img"], b["points"], b["choose"], b["obj_idx"])
-        _, dist = _add_conf_loss(out, b)
-        best = dist.gather(1, out["conf"].argmax(1, keepdim=True)).squeeze(1)
-    assert dist.mean().item() < 0.2 * first, (first, dist.mean().item())
+        _, info = loss_of(net(b["img"], b["points"], b["choose"], b["obj_idx"]))
+    assert info["dis"].mean().item() < 0.2 * first, (first, info["dis"].mean().item())
     # the most confident point's pose is within a few mm on most training crops
-    assert best.median().item() < 0.01, best
+    assert info["dis_best"].median().item() < 0.01, info["dis_best"]
 
 
 def _box_library():
@@ -258,3 +266,28 @@ def test_estimator_wrapper_runs_through_registry(factory):
     assert est_f.net is not net
     hf = est_f.estimate(frame, insts, lib)[0]
     assert np.allclose(hf.T_cam_obj, h0.T_cam_obj, atol=1e-4)
+
+
+def test_train_smoke_run_and_checkpoint_roundtrip(tmp_path):
+    """`cellpose6d train --estimator cgaf-depth` path: a 1-epoch toy run writes a checkpoint
+    that CGAFEstimator.depth loads (fused copy) and runs on a toy frame."""
+    import numpy as np
+
+    from cellpose6d.estimate.cgaf import CGAFEstimator
+    from cellpose6d.estimate.crops import CropConfig
+    from cellpose6d.train.loop import TrainConfig
+    from cellpose6d.train.run import DataSpec, run_training
+    from cellpose6d.train.toy import toy_library, toy_samples
+    from cellpose6d.types import Instance
+
+    lib = toy_library()
+    cfg = TrainConfig(epochs=1, batch_size=4, max_steps_per_epoch=2, threads=1, progress=False)
+    m = run_training("cgaf-depth", lib, DataSpec(toy=3), tmp_path, cfg, CropConfig(crop_size=32, num_points=64),
+                     net_kwargs=SMALL, train_refiner_too=False, log_echo=False)
+    assert m["estimator_weights"] == "cgaf-depth.pt" and m["estimator_size_mb"] < 20
+    est = CGAFEstimator.depth(weights=tmp_path / "cgaf-depth.pt", num_threads=1)
+    assert est.net.color.channels_last  # loaded from weights -> fused inference copy
+    s = toy_samples(lib, 1, seed=99)[0]
+    g = s.gt[0]
+    h = est.estimate(s.frame, [Instance(g.mask_visib, [lib[g.obj_id].name])], lib)[0]
+    assert h.estimator == "cgaf-depth" and 0 < h.score < 1 and np.isfinite(h.T_cam_obj).all()
