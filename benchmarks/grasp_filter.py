@@ -40,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-parts", type=int, default=3)
     ap.add_argument("--max-parts", type=int, default=8)
     ap.add_argument("--min-score", type=float, default=0.3, help="verification score of grasp-ready")
+    ap.add_argument("--pose-noise-mm", type=float, default=0.0,
+                    help="perturb the observed poses (translation std per axis, mm) to mimic estimation error")
+    ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="rotation perturbation std (deg)")
+    ap.add_argument("--safety-mm", type=float, default=2.0, help="filter's gripper safety margin (mm)")
     ap.add_argument("--json", default="", help="write the numbers here")
     args = ap.parse_args(argv)
 
@@ -59,9 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     by_id = {m.obj_id: m for m in lib}
     cell = default_cell()
     cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts)
-    gf = GraspFilter(min_verify_score=args.min_score)
+    gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3)
+    gt_filter = GraspFilter(safety_margin_m=0.0)  # exact geometry for the ground truth
     ver = DepthVerifier()
 
+    rng = np.random.default_rng(args.seed + 1000)
     tp = fp = fn = tn = 0
     ready = ready_top_ok = ready_any_ok = gt_pos = ready_and_gt = 0
     n_parts = 0
@@ -78,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         if not vis:
             continue
         insts = [Instance(g.mask_visib, [by_id[g.obj_id].name], instance_id=g.gt_index) for g in vis]
-        hyps = [Hypothesis(by_id[g.obj_id].name, g.T_cam_obj, 1.0, g.gt_index) for g in vis]
+        hyps = [Hypothesis(by_id[g.obj_id].name, _perturb(g.T_cam_obj, args, rng), 1.0, g.gt_index) for g in vis]
         t0 = time.perf_counter()
         scores = ver.verify(f, insts, hyps, lib)
         ms_verify.append((time.perf_counter() - t0) * 1e3 / len(hyps))
@@ -87,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         ms_grasp.append((time.perf_counter() - t0) * 1e3 / len(hyps))
         for h, r, v in zip(hyps, reps, scores):
             n_parts += 1
-            g = gf.evaluate(gt_scene, f"{h.obj_id}#{h.instance_id}")
+            g = gt_filter.evaluate(gt_scene, f"{h.obj_id}#{h.instance_id}")
             obs, true = r.feasible, g.feasible
             tp += int((obs & true).sum()); fp += int((obs & ~true).sum())
             fn += int((~obs & true).sum()); tn += int((~obs & ~true).sum())
@@ -101,12 +107,13 @@ def main(argv: list[str] | None = None) -> int:
                 ready_top_ok += bool(true[top])
                 if not true[top]:
                     # why is the executed grasp blocked in the ground truth?
-                    key = _gt_reason(gf, gt_scene, f"{h.obj_id}#{h.instance_id}", top)
+                    key = _gt_reason(gt_filter, gt_scene, f"{h.obj_id}#{h.instance_id}", top)
                     reasons_fp[key] = reasons_fp.get(key, 0) + 1
             ready_and_gt += int(ok and has_free)
 
     res = {
         "frames": args.frames, "seed": args.seed, "parts": n_parts,
+        "pose_noise": {"mm": args.pose_noise_mm, "deg": args.pose_noise_deg}, "safety_mm": args.safety_mm,
         "grasp_precision": tp / max(tp + fp, 1), "grasp_recall": tp / max(tp + fn, 1),
         "grasps": {"tp": tp, "fp": fp, "fn": fn, "tn": tn},
         "ready_parts": ready, "gt_graspable_parts": gt_pos,
@@ -125,22 +132,34 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _perturb(T: np.ndarray, args, rng: np.random.Generator) -> np.ndarray:
+    """T with a random rotation about its origin and a random translation (camera frame)."""
+    if args.pose_noise_mm <= 0 and args.pose_noise_deg <= 0:
+        return T
+    from scipy.spatial.transform import Rotation
+
+    out = T.copy()
+    rv = rng.normal(0, np.deg2rad(args.pose_noise_deg), 3)
+    out[:3, :3] = Rotation.from_rotvec(rv).as_matrix() @ T[:3, :3]
+    out[:3, 3] += rng.normal(0, args.pose_noise_mm * 1e-3, 3)
+    return out
+
+
 def _gt_reason(gf, gt_scene, name: str, index: int) -> str:
     """What blocks grasp ``index`` in the ground-truth scene (for the false-positive table)."""
-    from cellpose6d.collide.grasps import _gripper_fcl
     import fcl
+
+    from cellpose6d.collide.grasps import _gripper_fcl_batch
 
     part = gt_scene.parts[name]
     g = gf._gripper(gt_scene.cell)
-    T = part.T_cam_obj @ part.model.grasps.T_obj_grasp[index]
+    T = gt_scene.T_world_cam @ part.T_cam_obj @ part.model.grasps.T_obj_grasp[index]
     w = min(float(part.model.grasps.widths[index]) + gf.margin, g.max_opening)
     hit = []
     req = fcl.CollisionRequest()
-    for geom, o in _gripper_fcl(g, T, w):
-        for n, sz, Tb in gt_scene.static:
-            bo = fcl.CollisionObject(fcl.Box(*sz), fcl.Transform(Tb[:3, :3], Tb[:3, 3]))
-            if fcl.collide(o, bo, req, fcl.CollisionResult()):
-                hit.append("static")
+    for _, o in _gripper_fcl_batch(g, T[None], np.array([w]))[0]:
+        if any(fcl.collide(o, so, req, fcl.CollisionResult()) for so in gt_scene.static_objs):
+            hit.append("static")
         for n, po in gt_scene.part_objs.items():
             if fcl.collide(o, po, req, fcl.CollisionResult()):
                 hit.append("target" if n == name else "other part")

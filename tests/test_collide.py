@@ -30,7 +30,7 @@ def _grasp(x_axis, z_axis, p=(0.0, 0.0, 0.0)):
 # g2: from the side (approach along +x, 90 deg from vertical); g3: 45 deg tilted, closing along y.
 c45 = np.sqrt(0.5)
 GRASPS = GraspSet(np.stack([_grasp([0, 1, 0], [0, 0, -1]), _grasp([1, 0, 0], [0, 0, -1]),
-                            _grasp([0, 1, 0], [1, 0, 0]), _grasp([0, 1, 0], [c45, 0, -c45])]),
+                            _grasp([0, 1, 0], [1, 0, 0]), _grasp([0, 1, 0], [c45, 0, -c45], (0, 0, 0.006))]),
                   np.array([0.04, 0.06, 0.04, 0.04]), np.array([0.9, 0.8, 0.7, 0.6]))
 BLOCK = build_model("block", 1, trimesh.creation.box(EXT), n_points=600, grasps=GRASPS)
 LIB = ObjectLibrary([BLOCK])

@@ -8,13 +8,14 @@ closing), ``T_cam_tcp = T_cam_obj @ T_obj_grasp`` and the jaw opening is
 2. ``cone``:      the approach axis (TCP z, in the base frame) is more than
                   ``max_approach_angle`` from ``approach_dir_base`` (without ``T_base_cam``
                   the camera's viewing direction +z stands in for it);
-3. ``collision``: a gripper box (palm, fingers; fcl primitives) intersects the scene
-                  without the target (static boxes, observed-surface BVH, other parts),
-                  batch-tested with fcl's ``DynamicAABBTreeCollisionManager``;
+3. ``collision``: a gripper box (palm, fingers; fcl primitives, grown by
+                  ``safety_margin_m``) intersects the scene without the target (static
+                  boxes, observed-surface BVH, other parts), batch-tested with fcl's
+                  ``DynamicAABBTreeCollisionManager``;
 4. ``target``:    a gripper box intersects the target's own mesh;
 5. ``inside``:    a gripper box centre lies inside a part mesh (BVHs are surfaces: a box
                   entirely inside a mesh would otherwise pass);
-6. ``occluded``:  points sampled on the gripper boxes lie behind the observed depth (space
+6. ``occluded``:  points sampled on the (grown) gripper boxes lie behind the observed depth (space
                   the camera could not see: unknown, treated as occupied), except behind
                   the target's own pixels.
 
@@ -41,7 +42,7 @@ from ..errors import ConfigError, InputError
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Grasp, Hypothesis, Instance, VerifyScores
 from .gripper import gripper_boxes
-from .scene import CollisionScene, Plausibility, ScenePart
+from .scene import CollisionScene, Plausibility, ScenePart, quat_wxyz
 
 REASONS = ("width", "cone", "collision", "target", "inside", "occluded")
 
@@ -130,7 +131,7 @@ class GraspFilter:
                  w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
                  max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
                  min_verify_score: float = 0.3, occupancy_spacing_m: float = 0.005,
-                 occupancy_min_points: int = 3, **scene_kw) -> None:
+                 occupancy_min_points: int = 3, safety_margin_m: float = 0.002, **scene_kw) -> None:
         unknown = set(scene_kw) - _SCENE_KW
         if unknown:
             raise ConfigError(f"GraspFilter: unknown parameters {sorted(unknown)}; scene parameters are "
@@ -149,6 +150,7 @@ class GraspFilter:
         self.min_verify_score = float(min_verify_score)
         self.occupancy_spacing_m = float(occupancy_spacing_m)
         self.occupancy_min_points = int(occupancy_min_points)
+        self.safety_margin_m = float(safety_margin_m)
         self.scene_kw = scene_kw
 
     # -- pipeline entry ----------------------------------------------------------------------
@@ -199,10 +201,10 @@ class GraspFilter:
             rep.plausibility, rep.plausible, rep.penetration_m = pl, pl.plausible, pl.penetration_m
             rep.notes += pl.notes
         if self.check_grasps:
-            feas, grasps, rejected = self.filter_grasps(scene, name, g)
+            feas, grasps, rejected = self.filter_grasps(scene, name, g, top_k=self.max_grasps)
             rep.feasible, rep.rejected = feas, rejected
             rep.n_grasps, rep.n_feasible = int(len(feas)), int(feas.sum())
-            rep.grasps = grasps[: self.max_grasps]
+            rep.grasps = grasps
             if rep.n_grasps == 0:
                 rep.notes.append(f"object {part.model.name!r} has no grasps in its grasp set")
             elif rep.n_feasible == 0:
@@ -215,9 +217,10 @@ class GraspFilter:
         s = verify.score if isinstance(verify, VerifyScores) else verify
         return grasp_ready_decision(report.plausible, report.n_feasible, s, self.min_verify_score)[0]
 
-    def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry
+    def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry, top_k: int | None = None
                       ) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:
-        """(feasible (G,) bool, ranked feasible Grasps, rejection counts) for part ``name``."""
+        """(feasible (G,) bool, the ``top_k`` best feasible Grasps ranked best first (all when
+        None), rejection counts by reason) for part ``name``."""
         part = scene.parts[name]
         gs = part.model.grasps
         G = len(gs)
@@ -238,30 +241,33 @@ class GraspFilter:
         drop(angle > g.max_approach_angle, "cone")
         openings = np.minimum(widths + self.margin, g.max_opening)
 
+        # 3. broad-phase batch against the scene without the target, boxes grown by the safety margin
         idx = np.nonzero(alive)[0]
-        objs: dict[int, list[fcl.CollisionObject]] = {}
+        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
+        grown = _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.safety_margin_m)
         owner: dict[int, int] = {}
-        keep: list = []  # geometries stay alive while their ids key ``owner``
-        for i in idx:
-            ob = _gripper_fcl(g, T_cam_tcp[i], float(openings[i]))
-            objs[int(i)] = [o for _, o in ob]
-            keep.extend(ob)
+        for i, ob in zip(idx, grown):
             for geom, _ in ob:
                 owner[id(geom)] = int(i)
-        # 3. broad-phase batch against the scene without the target
-        hits = self._batch_collide(scene.manager(exclude=name), [o for i in idx for o in objs[int(i)]], owner)
+        id_of_obj = {id(o): id(geom) for ob in grown for geom, o in ob}
+        hits = self._batch_collide(scene.manager(exclude=name), [o for ob in grown for _, o in ob], owner,
+                                   id_of_obj)
         drop(np.isin(np.arange(G), list(hits)), "collision")
-        # 4. the target's own mesh
+        # 4. the target's own mesh (exact boxes: the jaw opening margin already keeps the fingers off it)
+        idx = np.nonzero(alive)[0]
+        objs: dict[int, list[fcl.CollisionObject]] = {
+            int(i): [o for _, o in ob]
+            for i, ob in zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx]))}
         tgt = scene.part_objs[name]
         req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
         bad = np.zeros(G, bool)
-        for i in np.nonzero(alive)[0]:
+        for i in idx:
             bad[i] = any(fcl.collide(tgt, o, req, fcl.CollisionResult()) > 0 for o in objs[int(i)])
         drop(bad, "target")
         # 5. box centres inside any part mesh
         idx = np.nonzero(alive)[0]
         if idx.size:
-            centres = np.array([[o.getTranslation() for o in objs[int(i)]] for i in idx])  # (n, 3, 3)
+            centres = _box_centres(g, T_cam_tcp[idx], openings[idx])  # (n, 3 boxes, 3) camera frame
             inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
             bad = np.zeros(G, bool)
             bad[idx[inside]] = True
@@ -269,28 +275,43 @@ class GraspFilter:
         # 6. camera-occluded space
         idx = np.nonzero(alive)[0]
         if idx.size and scene.frame is not None:
-            P = self._gripper_points(g, T_cam_tcp[idx], openings[idx])
+            P = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=self.safety_margin_m)
             n_behind = (scene.behind_observed(P, exclude=name) > 0).sum(axis=1)
             bad = np.zeros(G, bool)
             bad[idx[n_behind >= self.occupancy_min_points]] = True
             drop(bad, "occluded")
         feasible = alive.copy()
-        # rank
-        idx = np.nonzero(alive)[0]
-        mgr = scene.manager(exclude=name)
-        out = []
+        return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, objs, feasible, top_k), rejected
+
+    def _rank(self, scene: CollisionScene, name: str, g: GripperGeometry, T_cam_tcp: np.ndarray,
+              openings: np.ndarray, angle: np.ndarray, objs: dict[int, list[fcl.CollisionObject]],
+              feasible: np.ndarray, top_k: int | None) -> list[Grasp]:
+        """The ``top_k`` best feasible grasps, exactly ranked, best first. Branch and bound:
+        candidates are visited by their score with clearance at its cap (an upper bound) and
+        fcl distances are computed only until no remaining candidate can enter the top k."""
+        gs = scene.parts[name].model.grasps
+        idx = np.nonzero(feasible)[0]
+        if idx.size == 0:
+            return []
+        k = idx.size if top_k is None else max(1, int(top_k))
         cap = self.clearance_cap
-        for i in idx:
-            c = self._clearance(mgr, objs[int(i)], cap)
-            s = float(gs.scores[i]) if len(gs.scores) else 0.0
-            rank = (self.w[0] * c / cap + self.w[1] * (1.0 - angle[i] / max(g.max_approach_angle, 1e-9))
-                    + self.w[2] * s)
+        sc = np.asarray(gs.scores, float)[idx] if len(gs.scores) else np.zeros(idx.size)
+        base = self.w[1] * (1.0 - angle[idx] / max(g.max_approach_angle, 1e-9)) + self.w[2] * sc
+        upper = base + self.w[0]
+        mgr = scene.manager(exclude=name)
+        done: list[tuple[float, int, float]] = []   # (rank score, grasp index, clearance)
+        for j in np.argsort(-upper, kind="stable"):
+            if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[j]:
+                break
+            c = self._clearance(mgr, objs[int(idx[j])], cap)
+            done.append((float(base[j] + self.w[0] * c / cap), int(idx[j]), c))
+        done.sort(key=lambda x: -x[0])
+        out = []
+        for rank, i, c in done[:k]:
             T_base_tcp = None if scene.T_base_cam is None else scene.T_base_cam @ T_cam_tcp[i]
             out.append(Grasp(T_cam_tcp=T_cam_tcp[i].copy(), T_base_tcp=T_base_tcp, width=float(openings[i]),
-                             clearance=float(c), approach_angle=float(angle[i]), score=float(rank),
-                             grasp_index=int(i)))
-        out.sort(key=lambda gr: -gr.score)
-        return feasible, out, rejected
+                             clearance=float(c), approach_angle=float(angle[i]), score=rank, grasp_index=i))
+        return out
 
     # -- helpers ---------------------------------------------------------------------------------
     @staticmethod
@@ -306,7 +327,7 @@ class GraspFilter:
 
     @staticmethod
     def _batch_collide(mgr: fcl.DynamicAABBTreeCollisionManager, objs: list[fcl.CollisionObject],
-                       owner: dict[int, int]) -> set[int]:
+                       owner: dict[int, int], id_of_obj: dict[int, int]) -> set[int]:
         """Grasp indices whose boxes collide with anything in ``mgr`` (fresh result per pair)."""
         if not objs or mgr.size() == 0:
             return set()
@@ -315,9 +336,18 @@ class GraspFilter:
         q.setup()
         hits: set[int] = set()
         req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        # Query boxes by exact translation, to skip pairs of grasps already known to collide
+        # (callback objects are fresh wrappers: the contact's geometry ids are the exact key).
+        by_t: dict[bytes, list[int]] = {}
+        for o in objs:
+            gi = owner.get(id_of_obj.get(id(o), -1))
+            if gi is not None:
+                by_t.setdefault(o.getTranslation().tobytes(), []).append(gi)
 
         def cb(o1, o2, _data):
-            # Callback objects are fresh wrappers: identify boxes by the geometries in the contact.
+            cand = by_t.get(o1.getTranslation().tobytes()) or by_t.get(o2.getTranslation().tobytes())
+            if cand is not None and all(c in hits for c in cand):
+                return False
             res = fcl.CollisionResult()
             fcl.collide(o1, o2, req, res)
             if res.is_collision and res.contacts:
@@ -337,7 +367,7 @@ class GraspFilter:
         which prunes every pair whose bounding boxes are farther apart."""
         if mgr.size() == 0:
             return cap
-        req = fcl.DistanceRequest()
+        req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
         best = [cap]
 
         def cb(o1, o2, _data):
@@ -352,10 +382,12 @@ class GraspFilter:
                 break
         return float(best[0])
 
-    def _gripper_points(self, g: GripperGeometry, T_cam_tcp: np.ndarray, openings: np.ndarray) -> np.ndarray:
-        """(n, P, 3) camera-frame points on the gripper boxes of each grasp."""
+    def _gripper_points(self, g: GripperGeometry, T_cam_tcp: np.ndarray, openings: np.ndarray,
+                        inflate: float = 0.0) -> np.ndarray:
+        """(n, P, 3) camera-frame points on the gripper boxes (grown by ``inflate`` m) of each grasp."""
         boxes = gripper_boxes(g, 0.0)
-        tpl = [_box_face_points_cached(tuple(float(x) for x in s), self.occupancy_spacing_m) for _, s, _ in boxes]
+        tpl = [_box_face_points_cached(tuple(float(x) + 2 * inflate for x in s), self.occupancy_spacing_m)
+               for _, s, _ in boxes]
         n = len(T_cam_tcp)
         chunks = []
         for (bname, _, c), P in zip(boxes, tpl):
@@ -364,16 +396,32 @@ class GraspFilter:
                 C[:, 0] = np.sign(c[0]) * (openings / 2 + g.finger_size[0] / 2)
             chunks.append(P[None] + C[:, None, :])
         Ptcp = np.concatenate(chunks, axis=1)
-        return np.einsum("nij,npj->npi", T_cam_tcp[:, :3, :3], Ptcp) + T_cam_tcp[:, None, :3, 3]
+        return Ptcp @ np.swapaxes(T_cam_tcp[:, :3, :3], 1, 2) + T_cam_tcp[:, None, :3, 3]
 
 
-def _gripper_fcl(g: GripperGeometry, T_ref_tcp: np.ndarray, opening: float
-                 ) -> list[tuple[fcl.Box, fcl.CollisionObject]]:
-    """Like ``gripper.gripper_objects`` (same boxes) but also returning each box geometry, whose
-    id names it in fcl contacts."""
-    R, t = T_ref_tcp[:3, :3], T_ref_tcp[:3, 3]
+def _box_centres(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) centres of palm, left and right finger (frame ref) of n grasps."""
+    c = np.stack([c for _, _, c in gripper_boxes(g, 0.0)])  # (3, 3) TCP frame at zero opening
+    C = np.broadcast_to(c, (len(openings), 3, 3)).copy()
+    half = np.asarray(openings) / 2 + g.finger_size[0] / 2
+    C[:, 1, 0] = -half
+    C[:, 2, 0] = half
+    return np.einsum("nij,nbj->nbi", T_ref_tcp[:, :3, :3], C) + T_ref_tcp[:, None, :3, 3]
+
+
+def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray, inflate: float = 0.0
+                       ) -> list[list[tuple[fcl.Box, fcl.CollisionObject]]]:
+    """The boxes of ``gripper.gripper_boxes`` (same geometry as ``gripper_objects``), grown by
+    ``inflate`` (m) on every side, for n grasps, each as (geometry, object): the geometry's id
+    names it in fcl contacts. Rotations go in as quaternions (python-fcl converts matrices slowly)."""
+    sizes = [np.asarray(s, float) + 2 * inflate for _, s, _ in gripper_boxes(g, 0.0)]
+    centres = _box_centres(g, T_ref_tcp, openings)
+    quats = quat_wxyz(T_ref_tcp[:, :3, :3])
     out = []
-    for _, size, c in gripper_boxes(g, opening):
-        geom = fcl.Box(*size)
-        out.append((geom, fcl.CollisionObject(geom, fcl.Transform(R, R @ c + t))))
+    for q, cs in zip(quats, centres):
+        row = []
+        for size, c in zip(sizes, cs):
+            geom = fcl.Box(*size)
+            row.append((geom, fcl.CollisionObject(geom, fcl.Transform(q, c))))
+        out.append(row)
     return out

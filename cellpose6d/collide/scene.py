@@ -55,6 +55,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from ..cell import Cell
 from ..errors import InputError
@@ -123,8 +124,17 @@ def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
     return b
 
 
+def quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z) of rotation matrices (..., 3, 3)."""
+    R = np.asarray(R, dtype=np.float64)
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()  # scipy: (x, y, z, w)
+    return q[:, [3, 0, 1, 2]].reshape(R.shape[:-2] + (4,))
+
+
 def fcl_transform(T: np.ndarray) -> fcl.Transform:
-    return fcl.Transform(np.asarray(T[:3, :3], dtype=np.float64), np.asarray(T[:3, 3], dtype=np.float64))
+    """fcl.Transform of a 4x4 pose. Built from a quaternion: python-fcl converts a rotation
+    matrix ~10x slower (about 50 us here)."""
+    return fcl.Transform(quat_wxyz(T[:3, :3]), np.asarray(T[:3, 3], dtype=np.float64))
 
 
 def grid_surface_mesh(depth: np.ndarray, K: CameraIntrinsics, keep: np.ndarray, stride: int,
@@ -205,7 +215,11 @@ class Plausibility:
 
 
 class CollisionScene:
-    """fcl scene of a frame: static cell geometry + observed surface + posed parts (camera frame).
+    """fcl scene of a frame: static cell geometry + observed surface + posed parts.
+
+    Poses and points in and out are in the camera frame; the fcl objects themselves are in
+    ``world`` = base frame when ``T_base_cam`` is known, else the camera frame
+    (``T_world_cam``): query objects must be placed with ``T_world_cam @ T_cam_x``.
 
     Args:
         cell: the cell (None: no static geometry).
@@ -239,6 +253,9 @@ class CollisionScene:
         if T_base_cam is None and cell is not None:
             T_base_cam = cell.T_base_cam
         self.T_base_cam = None if T_base_cam is None else np.asarray(T_base_cam, dtype=np.float64)
+        # fcl objects live in the base frame when known: the bin and table boxes are then
+        # axis-aligned, so their AABBs are tight and the broad phase passes far fewer pairs.
+        self.T_world_cam = np.eye(4) if self.T_base_cam is None else self.T_base_cam
         self.parts: dict[str, ScenePart] = {p.name: p for p in parts}
         self.mask_dilate_px = int(mask_dilate_px)
         self.occupancy_tol_m = float(occupancy_tol_m)
@@ -261,14 +278,14 @@ class CollisionScene:
         for n, s, T in self.static:
             g = fcl.Box(*s)
             self._name(g, "static:" + n)
-            self.static_objs.append(fcl.CollisionObject(g, fcl_transform(T)))
+            self.static_objs.append(fcl.CollisionObject(g, fcl_transform(self.T_world_cam @ T)))
 
         # posed parts
         self.part_objs: dict[str, fcl.CollisionObject] = {}
         for p in parts:
             g = mesh_bvh(p.model.mesh)
             self.geom_names.setdefault(id(g), "part:" + p.model.name)
-            self.part_objs[p.name] = fcl.CollisionObject(g, fcl_transform(p.T_cam_obj))
+            self.part_objs[p.name] = fcl.CollisionObject(g, fcl_transform(self.T_world_cam @ p.T_cam_obj))
 
         # observed surface
         self.surface_obj: fcl.CollisionObject | None = None
@@ -328,7 +345,7 @@ class CollisionScene:
         self.surface_triangles = int(len(F))
         if len(F) == 0:
             return
-        g = bvh_model(V, F)
+        g = bvh_model(transform_points(self.T_world_cam, V), F)
         self._name(g, "surface")
         self.surface_obj = fcl.CollisionObject(g, fcl.Transform())
 
