@@ -39,11 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-visib", type=float, default=0.1, help="parts less visible are not instances")
     ap.add_argument("--min-parts", type=int, default=3)
     ap.add_argument("--max-parts", type=int, default=8)
-    ap.add_argument("--min-score", type=float, default=0.3, help="verification score of grasp-ready")
+    ap.add_argument("--min-score", type=float, default=0.6, help="verification score of grasp-ready")
     ap.add_argument("--pose-noise-mm", type=float, default=0.0,
                     help="perturb the observed poses (translation std per axis, mm) to mimic estimation error")
     ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="rotation perturbation std (deg)")
     ap.add_argument("--safety-mm", type=float, default=2.0, help="filter's gripper safety margin (mm)")
+    ap.add_argument("--poses", choices=["gt", "pipeline"], default="gt",
+                    help="gt: the filter sees ground-truth poses; pipeline: the poses, scores and grasps of "
+                         "cellpose6d.Pipeline (GT masks, default estimator/refiner) are judged")
     ap.add_argument("--json", default="", help="write the numbers here")
     args = ap.parse_args(argv)
 
@@ -66,6 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3)
     gt_filter = GraspFilter(safety_margin_m=0.0)  # exact geometry for the ground truth
     ver = DepthVerifier()
+
+    if args.poses == "pipeline":
+        res = _pipeline_mode(args, lib, cell, cfg, gt_filter)
+        print(json.dumps(res, indent=2))
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(res, fh, indent=2)
+        return 0
 
     rng = np.random.default_rng(args.seed + 1000)
     tp = fp = fn = tn = 0
@@ -130,6 +141,55 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=2)
     return 0
+
+
+def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
+    """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
+    from cellpose6d import Pipeline
+    from cellpose6d.collide.scene import CollisionScene, ScenePart
+    from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig, VerifyConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+
+    by_id = {m.obj_id: m for m in lib}
+    pcfg = PipelineConfig(segmenter=StageConfig("gt"), verify=VerifyConfig(min_score=args.min_score),
+                          grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
+    ready = ok = gt_pos = ready_ok_gt = n = 0
+    terr_ready, ms_collide, ms_verify = [], [], []
+    with Pipeline(lib, cell, pcfg) as pipe:
+        for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
+                      total=args.frames, desc="frames"):
+            f = s.frame
+            names = {g.gt_index: f"{by_id[g.obj_id].name}#{g.gt_index}" for g in s.gt}
+            gt_scene = CollisionScene(cell, [ScenePart(names[g.gt_index], by_id[g.obj_id], g.T_cam_obj) for g in s.gt],
+                                      None, T_base_cam=f.T_base_cam)
+            vis = [g for g in s.gt if g.mask_visib is not None and g.visib_fract >= args.min_visib]
+            if not vis:
+                continue
+            gt_of = {g.gt_index: g for g in vis}
+            for r in pipe.run(f, vis):
+                g = gt_of.get(r.instance_id)
+                if g is None:
+                    continue
+                n += 1
+                ms_collide.append(r.timings_ms.get("collide", 0.0))
+                ms_verify.append(r.timings_ms.get("verify", 0.0))
+                has_free = gt_filter.evaluate(gt_scene, names[g.gt_index]).n_feasible > 0
+                gt_pos += has_free
+                if r.grasp_ready and r.grasps:
+                    ready += 1
+                    top = r.grasps[0]
+                    free = not gt_filter.gripper_collides(gt_scene, top.T_cam_tcp, top.width)
+                    ok += free
+                    ready_ok_gt += free and has_free
+                    terr_ready.append(float(np.linalg.norm(r.T_cam_obj[:3, 3] - g.T_cam_obj[:3, 3])))
+    return {
+        "mode": "pipeline", "frames": args.frames, "seed": args.seed, "parts": n, "safety_mm": args.safety_mm,
+        "min_score": args.min_score, "ready_parts": ready, "gt_graspable_parts": gt_pos,
+        "ready_precision_top_grasp": ok / max(ready, 1), "ready_recall": ready_ok_gt / max(gt_pos, 1),
+        "ready_translation_error_mm_median": float(np.median(terr_ready) * 1e3) if terr_ready else None,
+        "ms_per_part_collide_median": float(np.median(ms_collide)) if ms_collide else 0.0,
+        "ms_per_part_verify_median": float(np.median(ms_verify)) if ms_verify else 0.0,
+    }
 
 
 def _perturb(T: np.ndarray, args, rng: np.random.Generator) -> np.ndarray:

@@ -315,3 +315,50 @@ def test_ray_engine_missing_gives_clear_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(ConfigError, match=r"pip install 'cellpose6d\[ray\]'"):
         engines.get_engine("ray")
+
+
+def test_crop_render_matches_full_renderer(tiny):
+    """VSD renders: the object-frame scene with moved rays == the renderer's posed mesh, cropped."""
+    from cellpose6d.eval.profile import Stages, _crop_render, _proj_box
+
+    st = Stages(_cfg(tiny, estimators=["gt"]))
+    smp = BopDataset(tiny)[1]
+    for g in smp.gt:
+        m = st.library[g.obj_id]
+        box = _proj_box(np.asarray(m.mesh.vertices), g.T_cam_obj, K)
+        crop = _crop_render(st.raycast_scene(m), g.T_cam_obj, K, box)
+        full = Renderer([m.mesh]).render([g.T_cam_obj], K).depth
+        u0, v0, u1, v1 = box
+        assert full[:v0].max() == 0 and full[v1:].max() == 0 and full[:, :u0].max() == 0 and full[:, u1:].max() == 0
+        np.testing.assert_allclose(crop, full[v0:v1, u0:u1], atol=1e-5)
+        assert (crop > 0).sum() > 100
+
+
+def test_cropped_vsd_equals_full_image_vsd(tiny):
+    """The profiler's cropped VSD == metrics.vsd_from_poses on the full image; stride 2 is close."""
+    from cellpose6d.eval import metrics as M
+    from cellpose6d.eval.profile import Stages, _vsd, perturb_pose
+
+    st1 = Stages(_cfg(tiny, estimators=["gt"]))
+    st2 = Stages(_cfg(tiny, estimators=["gt"], vsd_stride=2))
+    rng = np.random.default_rng(3)
+    diffs = []
+    for smp in BopDataset(tiny):
+        for g in smp.gt:
+            m = st1.library[g.obj_id]
+            for rot, tr in ((3.0, 0.002), (15.0, 0.01)):
+                T = perturb_pose(g.T_cam_obj, rot, tr, rng)
+                ref = M.vsd_from_poses(T[:3, :3], T[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3], m.mesh,
+                                       smp.frame.depth, smp.frame.intrinsics, m.diameter)
+                np.testing.assert_allclose(_vsd(st1, m, T, g.T_cam_obj, smp.frame, {}), ref, atol=1e-9)
+                diffs.append(np.abs(np.asarray(_vsd(st2, m, T, g.T_cam_obj, smp.frame, {})) - ref).max())
+    assert max(diffs) < 0.05 and 0.0 < np.mean(ref) < 1.0
+
+
+def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
+    """Classical segmenter: its instances are matched to GT visible masks; GT poses on them are exact."""
+    run = run_profile(_cfg(tiny, estimators=["gt"], masks="auto"), tmp_path / "out", progress=False, plots=False)
+    rows = _rows(run, "gt/none")
+    assert len(rows) == 6
+    assert all(r["detected"] for r in rows), [r["reason"] for r in rows]
+    assert all(r["errors"]["add_m"] < 1e-9 for r in rows)

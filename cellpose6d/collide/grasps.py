@@ -130,7 +130,7 @@ class GraspFilter:
                  clearance_cap: float = 0.02, w_clearance: float = 0.4, w_angle: float = 0.3,
                  w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
                  max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
-                 min_verify_score: float = 0.3, occupancy_spacing_m: float = 0.005,
+                 min_verify_score: float = 0.6, occupancy_spacing_m: float = 0.005,
                  occupancy_min_points: int = 3, safety_margin_m: float = 0.002, **scene_kw) -> None:
         unknown = set(scene_kw) - _SCENE_KW
         if unknown:
@@ -216,6 +216,22 @@ class GraspFilter:
         """The grasp-ready flag (see :func:`grasp_ready_decision`)."""
         s = verify.score if isinstance(verify, VerifyScores) else verify
         return grasp_ready_decision(report.plausible, report.n_feasible, s, self.min_verify_score)[0]
+
+    def gripper_collides(self, scene: CollisionScene, T_cam_tcp: np.ndarray, opening: float,
+                         gripper: GripperGeometry | None = None, exclude: str | None = None) -> bool:
+        """Whether the gripper opened to ``opening`` (m) with its TCP at ``T_cam_tcp`` (4x4)
+        touches anything in ``scene`` (static boxes, surface, every part but ``exclude``,
+        boxes wholly inside a part) - exact geometry, no safety margin, no cone test."""
+        g = gripper or self._gripper(scene.cell)
+        T = np.asarray(T_cam_tcp, float)
+        mgr = scene.manager(exclude=exclude)
+        for _, o in _gripper_fcl_batch(g, (scene.T_world_cam @ T)[None], np.array([opening]))[0]:
+            data = fcl.CollisionData(fcl.CollisionRequest())  # fresh per query
+            mgr.collide(o, data, fcl.defaultCollisionCallback)
+            if data.result.is_collision:
+                return True
+        centres = _box_centres(g, T[None], np.array([opening]))[0]
+        return bool(scene.inside_parts(centres, exclude=exclude).any())
 
     def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry, top_k: int | None = None
                       ) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:

@@ -68,6 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--visib-min", type=float, default=0.3,
                    help="headline metrics over GT instances with visib_fract >= this (default 0.3)")
     p.add_argument("--no-bop", action="store_true", help="skip VSD/MSSD/MSPD (BOP AR); faster")
+    p.add_argument("--vsd-stride", type=int, default=1,
+                   help="VSD on every N-th pixel (1 = exact BOP, default; 2 = 4x fewer render rays)")
     p.add_argument("--params", default=None, help="YAML of stage parameters by label (see module doc)")
     p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry for --masks auto)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
@@ -134,8 +136,8 @@ def config_from_args(args: argparse.Namespace):
         dataset=args.dataset, objects=args.objects or default_objects(args.dataset),
         estimators=_specs(estimators, params), refiners=_specs(refiners, params), masks=args.masks,
         iterations=args.iterations, max_frames=args.max_frames, seed=args.seed, visib_min=args.visib_min,
-        bop_metrics=not args.no_bop, num_threads=args.threads, cell=args.cell, segmenter_params=seg,
-        device=args.device)
+        bop_metrics=not args.no_bop, vsd_stride=args.vsd_stride, num_threads=args.threads, cell=args.cell,
+        segmenter_params=seg, device=args.device)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -126,7 +126,6 @@ class RayEngine:
         return ray.get(self._actors[0].skipped.remote())
 
     def run(self, todo: dict[int, list[str]], sink: Sink, progress: bool = True) -> None:
-        import ray
         from ray.util import ActorPool
 
         if not self._actors:
@@ -137,7 +136,6 @@ class RayEngine:
             for recs in pool.map_unordered(lambda a, j: a.run.remote(*j), jobs):
                 sink(recs)
                 bar.update(1)
-        del ray
 
     def close(self) -> None:
         import ray

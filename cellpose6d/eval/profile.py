@@ -127,6 +127,7 @@ class ProfileConfig:
         seed: base seed of every random choice.
         visib_min: headline metrics use GT instances with visib_fract >= this.
         bop_metrics: compute VSD / MSSD / MSPD (BOP AR); VSD renders the model twice.
+        vsd_stride: VSD on every n-th pixel (1 = exact BOP; 2 = 4x fewer rays, ~1e-2 error).
         num_threads: torch / Open3D threads per worker process.
         cell: optional cell YAML (bin/table geometry for the classical segmenter).
         segmenter_params: parameters of the segmenter.
@@ -145,6 +146,7 @@ class ProfileConfig:
     seed: int = 0
     visib_min: float = 0.3
     bop_metrics: bool = True
+    vsd_stride: int = 1
     num_threads: int = 1
     cell: str | None = None
     segmenter_params: dict[str, Any] = field(default_factory=dict)
@@ -300,6 +302,7 @@ class Stages:
             self.refiners[key] = self._build("refiner", s, extra)
         self._syms: dict[str, np.ndarray] = {}
         self._mesh_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._scenes: dict[str, Any] = {}
 
     def _build(self, kind: str, spec: StageSpec, extra: dict[str, Any]) -> Any:
         if kind == "estimator" and spec.name in ORACLES:
@@ -336,6 +339,18 @@ class Stages:
                                              np.asarray(model.mesh.faces, dtype=np.uint32))
         return self._mesh_arrays[model.name]
 
+    def raycast_scene(self, model):
+        """Open3D RaycastingScene of the model in its object frame (BVH built once)."""
+        if model.name not in self._scenes:
+            import open3d as o3d
+            import open3d.core as o3c
+
+            v, f = self.mesh_arrays(model)
+            sc = o3d.t.geometry.RaycastingScene()
+            sc.add_triangles(o3c.Tensor(v.astype(np.float32)), o3c.Tensor(f))
+            self._scenes[model.name] = sc
+        return self._scenes[model.name]
+
 
 @dataclass
 class StageUnavailable:
@@ -361,16 +376,17 @@ class OracleEstimator:
                               f"{rot_deg}, {trans_m}, {samples}")
         self.name, self.rot_deg, self.trans_m, self.samples = name, float(rot_deg), float(trans_m), int(samples)
 
-    def hypotheses(self, gts: list, instances: list[Instance], library, rng: np.random.Generator
+    def hypotheses(self, gts: list, gt_to_inst: dict[int, int], library, rng: np.random.Generator
                    ) -> list[Hypothesis]:
-        inst_of_gt = {i.instance_id: i for i in instances}
+        """``samples`` hypotheses for every GT instance matched to a segmented instance
+        (``gt_to_inst``: GT index -> instance id)."""
         out = []
         for g in gts:
-            if g.gt_index not in inst_of_gt:
+            if g.gt_index not in gt_to_inst:
                 continue
             for _ in range(self.samples):
                 T = perturb_pose(g.T_cam_obj, self.rot_deg, self.trans_m, rng)
-                out.append(Hypothesis(library[g.obj_id].name, T, 1.0, g.gt_index, estimator=self.name))
+                out.append(Hypothesis(library[g.obj_id].name, T, 1.0, gt_to_inst[g.gt_index], estimator=self.name))
         return out
 
 
@@ -485,29 +501,29 @@ def match_instances(instances: list[Instance], gts: list, masks: str) -> dict[in
 # ----------------------------------------------------------------------------------------
 # errors of one estimate
 # ----------------------------------------------------------------------------------------
-def _crop_render(verts: np.ndarray, faces: np.ndarray, T: np.ndarray, K, box: tuple[int, int, int, int]
-                 ) -> np.ndarray:
-    """Depth (h, w) float32 m (0 = no hit) of the model alone at T (T_cam_obj) inside pixel box
-    (u0, v0, u1, v1) of image K. Casting only the box keeps VSD cheap."""
-    import open3d as o3d
+def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride: int = 1) -> np.ndarray:
+    """Depth float32 m (0 = no hit) of a model alone at T (T_cam_obj) on the pixels
+    ``v0:v1:stride, u0:u1:stride`` of image K. ``scene`` is the model's RaycastingScene in its
+    *object* frame (built once per model): rays are moved into the object frame instead of
+    moving the mesh, and only the box is cast, which keeps VSD cheap."""
     import open3d.core as o3c
 
     u0, v0, u1, v1 = box
-    if u1 <= u0 or v1 <= v0:
-        return np.zeros((max(v1 - v0, 0), max(u1 - u0, 0)), np.float32)
-    scene = o3d.t.geometry.RaycastingScene()
-    vp = (verts @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-    scene.add_triangles(o3c.Tensor(vp), o3c.Tensor(faces))
-    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-    rays = np.zeros((v1 - v0, u1 - u0, 6), np.float32)
-    rays[..., 3] = (u - K.cx) / K.fx
-    rays[..., 4] = (v - K.cy) / K.fy
-    rays[..., 5] = 1.0  # direction z = 1 -> t_hit is the camera-frame depth
-    t = scene.cast_rays(o3c.Tensor(rays), nthreads=1)["t_hit"].numpy()
-    return np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+    v, u = np.mgrid[v0:v1:stride, u0:u1:stride].astype(np.float64)
+    if u.size == 0:
+        return np.zeros(u.shape, np.float32)
+    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)  # camera frame, z = 1
+    R, t = T[:3, :3], T[:3, 3]
+    rays = np.empty(d.shape[:-1] + (6,), np.float32)
+    rays[..., :3] = -R.T @ t  # camera centre in the object frame
+    rays[..., 3:] = d @ R  # R^T d; rigid motion keeps |d|, so t_hit stays the camera-frame z
+    hit = scene.cast_rays(o3c.Tensor(rays), nthreads=0)["t_hit"].numpy()
+    return np.where(np.isfinite(hit), hit, 0.0).astype(np.float32)
 
 
-def _proj_box(verts: np.ndarray, T: np.ndarray, K) -> tuple[int, int, int, int]:
+def _proj_box(verts: np.ndarray, T: np.ndarray, K, stride: int = 1) -> tuple[int, int, int, int]:
+    """Pixel box (u0, v0, u1, v1), end exclusive, of the model projected at T; u0, v0 aligned
+    to multiples of ``stride`` so boxes of one image share a pixel grid."""
     pc = verts @ T[:3, :3].T + T[:3, 3]
     front = pc[:, 2] > 1e-6
     if not front.any():
@@ -518,6 +534,7 @@ def _proj_box(verts: np.ndarray, T: np.ndarray, K) -> tuple[int, int, int, int]:
     vv = K.fy * pc[:, 1] / pc[:, 2] + K.cy
     u0 = int(np.clip(np.floor(uu.min()) - 1, 0, K.width)); u1 = int(np.clip(np.ceil(uu.max()) + 2, 0, K.width))
     v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
+    u0, v0 = u0 - u0 % stride, v0 - v0 % stride
     return (u0, v0, u1, v1) if (u1 > u0 and v1 > v0) else (0, 0, 0, 0)
 
 
@@ -529,10 +546,15 @@ def _union(a: tuple, b: tuple) -> tuple[int, int, int, int]:
     return (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
 
 
-def _paste(d: np.ndarray, box: tuple, into: tuple) -> np.ndarray:
-    out = np.zeros((into[3] - into[1], into[2] - into[0]), np.float32)
+def _n(a: int, b: int, s: int) -> int:
+    return max(0, -(-(b - a) // s))  # len(range(a, b, s))
+
+
+def _paste(d: np.ndarray, box: tuple, into: tuple, s: int = 1) -> np.ndarray:
+    out = np.zeros((_n(into[1], into[3], s), _n(into[0], into[2], s)), np.float32)
     if d.size:
-        out[box[1] - into[1]:box[3] - into[1], box[0] - into[0]:box[2] - into[0]] = d
+        r, c = (box[1] - into[1]) // s, (box[0] - into[0]) // s
+        out[r:r + d.shape[0], c:c + d.shape[1]] = d
     return out
 
 
@@ -566,29 +588,31 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
 
 
 def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) -> list[float] | None:
+    """BOP VSD errors (one per metrics.VSD_TAUS) on the boxes around both poses; with
+    ``vsd_stride`` s > 1 on every s-th pixel of them (an s^2 cheaper estimate of the same ratio)."""
     from . import metrics as M
 
     if frame.depth is None:
         return None
-    verts, faces = stages.mesh_arrays(model)
+    s = max(1, int(stages.cfg.vsd_stride))
+    verts, _ = stages.mesh_arrays(model)
     K = frame.intrinsics
     if gt_render is not None and "box" in gt_render:
         box_g, d_g = gt_render["box"], gt_render["depth"]
     else:
-        box_g = _proj_box(verts, T_g, K)
-        d_g = _crop_render(verts, faces, T_g, K, box_g)
+        box_g = _proj_box(verts, T_g, K, s)
+        d_g = _crop_render(stages.raycast_scene(model), T_g, K, box_g, s)
         if gt_render is not None:
             gt_render.update(box=box_g, depth=d_g)
-    box_e = _proj_box(verts, T_e, K)
-    d_e = _crop_render(verts, faces, T_e, K, box_e)
+    box_e = _proj_box(verts, T_e, K, s)
+    d_e = _crop_render(stages.raycast_scene(model), T_e, K, box_e, s)
     box = _union(box_g, box_e)
     if box[2] <= box[0]:
         return [1.0] * len(M.VSD_TAUS)
-    test = frame.depth[box[1]:box[3], box[0]:box[2]]
-    K_crop = K.K.copy()
-    K_crop[0, 2] -= box[0]
-    K_crop[1, 2] -= box[1]  # crop-local principal point: VSD compares distances along the rays
-    errs = M.vsd(_paste(d_e, box_e, box), _paste(d_g, box_g, box), test, model.diameter,
+    test = frame.depth[box[1]:box[3]:s, box[0]:box[2]:s]
+    # Intrinsics of the (strided) crop: VSD compares distances along each pixel's ray.
+    K_crop = np.array([[K.fx / s, 0.0, (K.cx - box[0]) / s], [0.0, K.fy / s, (K.cy - box[1]) / s], [0, 0, 1.0]])
+    errs = M.vsd(_paste(d_e, box_e, box, s), _paste(d_g, box_g, box, s), test, model.diameter,
                  taus=M.VSD_TAUS, delta=M.VSD_DELTA_M, K=K_crop)
     return [float(x) for x in np.asarray(errs, dtype=np.float64).reshape(-1)]
 
@@ -671,7 +695,7 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
         try:
             _check_modalities(est, frame, est_label)
             if isinstance(est, OracleEstimator):
-                hyps = est.hypotheses(gts, insts, lib, np.random.default_rng(seed))
+                hyps = est.hypotheses(gts, gt_to_inst, lib, np.random.default_rng(seed))
             else:
                 hyps = list(est.estimate(frame, insts, lib)) if insts else []
             t_est["estimate"] = (time.perf_counter() - t0) * 1e3
@@ -683,6 +707,7 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
         stage_ms_total += t_est["estimate"]
         init_hashes = [pose_hash(h.T_cam_obj) for h in hyps]
         hyps_pristine = _copy_hyps(hyps)
+        init_cache: dict = {}
         for c in est_combos:
             ref = stages.refiners[(c.refiner, c.iterations)]
             t = dict(t_est)
@@ -709,7 +734,7 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
                 continue
             tm = time.perf_counter()
             results.append(_evaluate(stages, base, c, gts, gt_to_inst, hyps, refined, init_hashes, frame, t,
-                                     gt_renders, isinstance(est, OracleEstimator)))
+                                     gt_renders, isinstance(est, OracleEstimator), init_cache))
             metrics_ms += (time.perf_counter() - tm) * 1e3
     wall_ms = (time.perf_counter() - t_frame) * 1e3
     results.append({"type": "frame", **base, "wall_ms": wall_ms, "stage_ms": stage_ms_total,
@@ -737,7 +762,7 @@ def _miss(g, reason: str, diameter: float | None = None) -> dict:
 
 def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst: dict[int, int],
               hyps: list[Hypothesis], refined: list[Hypothesis], init_hashes: list[str], frame: Frame,
-              t: dict, gt_renders: dict[int, dict], keep_all_samples: bool) -> dict:
+              t: dict, gt_renders: dict[int, dict], keep_all_samples: bool, init_cache: dict) -> dict:
     """Assign refined hypotheses to GT instances and compute their errors."""
     lib = stages.library
     cfg = stages.cfg
@@ -748,17 +773,25 @@ def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst:
     for g in gts:
         iid = gt_to_inst.get(g.gt_index)
         name = lib[g.obj_id].name
-        cand = [k for k, h in enumerate(refined) if iid is not None and h.instance_id == iid and h.obj_id == name]
+        on_inst = [k for k, h in enumerate(refined) if iid is not None and h.instance_id == iid]
         if iid is None:
-            instances.append(_miss(g, "not segmented" if cfg.masks == "auto" else "mask missing or dropped by the segmenter",
-                                   lib[g.obj_id].diameter))
+            why = "not segmented" if cfg.masks == "auto" else "mask missing or dropped by the segmenter"
+            instances.append(_miss(g, why, lib[g.obj_id].diameter))
             continue
-        if not cand:
+        if not on_inst:
             notes = [n for h in hyps if h.instance_id == iid for n in h.notes]
             instances.append(_miss(g, "no hypothesis" + (f" ({notes[0]})" if notes else ""), lib[g.obj_id].diameter))
             continue
-        if not keep_all_samples:  # the estimate a pipeline would report: highest score
-            cand = [max(cand, key=lambda k: (refined[k].score, -k))]
+        if keep_all_samples:
+            cand = [k for k in on_inst if refined[k].obj_id == name]
+        else:
+            # What a pipeline would report for the instance: its highest-score hypothesis, over
+            # all candidate objects when the segmenter did not know the class.
+            best = max(on_inst, key=lambda k: (refined[k].score, -k))
+            if refined[best].obj_id != name:
+                instances.append(_miss(g, f"wrong object ({refined[best].obj_id} chosen)", lib[g.obj_id].diameter))
+                continue
+            cand = [best]
         model = lib[g.obj_id]
         for s, k in enumerate(cand):
             used.add(k)
@@ -777,13 +810,24 @@ def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst:
             try:
                 rec["errors"] = pose_errors(stages, model, h.T_cam_obj, g.T_cam_obj, frame,
                                             gt_renders.get(g.gt_index), cfg.bop_metrics)
-                init = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame, None, False)
-                rec["init_errors"] = {k2: init[k2] for k2 in ("add_s_m", "re_deg", "te_m")}
+                if (g.gt_index, k) not in init_cache:  # same initial pose for every refiner: once
+                    init = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame, None, False)
+                    init_cache[(g.gt_index, k)] = {k2: init[k2] for k2 in ("add_s_m", "re_deg", "te_m")}
+                rec["init_errors"] = init_cache[(g.gt_index, k)]
             except CellPoseError as e:
                 rec.update(detected=False, reason=f"metrics: {describe_error(e)}")
             instances.append(rec)
-    extra = [{"obj_id": int(lib[h.obj_id].obj_id), "score": float(h.score), "T_est": _pose_list(h.T_cam_obj)}
-             for k, h in enumerate(refined) if k not in used and h.obj_id in lib]
+    # Estimates not matched to a GT instance (wrong object, or an instance that is no GT
+    # part): the best hypothesis of each such instance, for the BOP CSV.
+    best_of: dict[int, int] = {}
+    for k, h in enumerate(refined):
+        b = best_of.get(h.instance_id)
+        if b is None or h.score > refined[b].score:
+            best_of[h.instance_id] = k
+    matched_insts = {refined[k].instance_id for k in used}
+    extra = [{"obj_id": int(lib[refined[k].obj_id].obj_id), "score": float(refined[k].score),
+              "T_est": _pose_list(refined[k].T_cam_obj)}
+             for iid, k in sorted(best_of.items()) if iid not in matched_insts and refined[k].obj_id in lib]
     return _result(base, c, gts, t, instances=instances, extra=extra)
 
 

@@ -1,0 +1,106 @@
+"""Profiler overhead: what does ``cellpose6d profile`` cost beyond the pipeline it measures?
+
+For the same frames and combinations, medians over ``--repeats`` runs of:
+  bare      a plain loop over freshly built stages: load frame, segment, estimate, refine
+            (every refiner on copies of the same hypotheses); no timing, no metrics, no records
+  profiler  ``run_profile`` (serial, report writing off), split into its recorded pipeline
+            stage time, metric time (ADD/ADD-S/MSSD/MSPD, VSD renders) and the rest
+            (instrumentation / copying / records / cache writes)
+
+Printed: profiler wall vs bare wall, and the instrumentation share = rest / frames wall (the
+target is < 10 %). Metric computation is reported separately: it is evaluation work, not
+profiling overhead, and it is the same whatever the pipeline.
+
+    python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve()
+DEFAULT_DATA = HERE.parents[2] / "shared" / "data" / "ycbv"
+
+
+def bare_loop(stages, ds, frames: list[int]) -> float:
+    """Seconds for the pipeline alone on ``frames`` (same stage objects as the profiler)."""
+    from cellpose6d.eval.profile import _copy_hyps, _gt_instances
+
+    cfg = stages.cfg
+    t0 = time.perf_counter()
+    for f in frames:
+        s = ds[f]
+        _, given = _gt_instances(s, stages.library, cfg.min_mask_px)
+        insts = stages.segmenter.segment(s.frame, stages.library, stages.cell, given=given)
+        for est_spec in cfg.estimators:
+            hyps = stages.estimators[est_spec.label].estimate(s.frame, insts, stages.library)
+            for (ref_label, it), ref in stages.refiners.items():
+                ref.refine(s.frame, insts, _copy_hyps(hyps), stages.library)
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", default=str(DEFAULT_DATA))
+    ap.add_argument("--objects", default=None, help="default: DATASET/models")
+    ap.add_argument("--estimators", default="fpfh")
+    ap.add_argument("--refiners", default="none,icp-p2l,kiss")
+    ap.add_argument("--max-frames", type=int, default=6)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-bop", action="store_true", help="profile without VSD/MSSD/MSPD")
+    ap.add_argument("--vsd-stride", type=int, default=1)
+    a = ap.parse_args(argv)
+    if not Path(a.dataset).is_dir():
+        print(f"dataset {a.dataset} not found; pass --dataset (a BOP folder)", file=sys.stderr)
+        return 2
+    from cellpose6d.data.bop import BopDataset
+    from cellpose6d.eval.profile import ProfileConfig, Stages, run_profile, select_frames
+
+    cfg = ProfileConfig(dataset=a.dataset, objects=a.objects or str(Path(a.dataset) / "models"),
+                        estimators=a.estimators.split(","), refiners=a.refiners.split(","),
+                        max_frames=a.max_frames, bop_metrics=not a.no_bop, vsd_stride=a.vsd_stride)
+    ds = BopDataset(cfg.dataset)
+    frames = select_frames(len(ds), cfg.max_frames)
+    bare_loop(Stages(cfg), ds, frames[:1])  # imports and one-time library loading out of the way
+    res = {k: [] for k in ("bare", "wall", "frames", "stage", "metrics", "rest", "load")}
+    for r in range(a.repeats):
+        # fresh stages each time, as run_profile builds them: both start with cold model caches
+        res["bare"].append(bare_loop(Stages(cfg), ds, frames))
+        with tempfile.TemporaryDirectory() as tmp:
+            run = run_profile(cfg, tmp, write_report=False, progress=False)
+        from cellpose6d.eval.report import overhead
+
+        ov = overhead([x for x in run.records if x["type"] == "frame"], run.wall_s)
+        res["wall"].append(ov["frames_wall_s"] + ov["load_s"])
+        res["frames"].append(ov["frames_wall_s"])
+        res["stage"].append(ov["stage_s"])
+        res["metrics"].append(ov["metrics_s"])
+        res["rest"].append(ov["bookkeeping_s"])
+        res["load"].append(ov["load_s"])
+    med = {k: statistics.median(v) for k, v in res.items()}
+    print("command: python benchmarks/profile_overhead.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(f"dataset {cfg.dataset}: {len(frames)} frames x {len(cfg.combinations())} combinations "
+          f"({', '.join(c.key for c in cfg.combinations())}); medians of {a.repeats} runs")
+    print(f"  bare pipeline loop (incl. frame loading)   {med['bare']:8.2f} s")
+    print(f"  profiler frames (incl. loading)            {med['wall']:8.2f} s")
+    print(f"    recorded pipeline stages                 {med['stage']:8.2f} s")
+    print(f"    metrics (ADD..MSPD, VSD renders)          {med['metrics']:8.2f} s")
+    print(f"    frame loading                            {med['load']:8.2f} s")
+    print(f"    instrumentation / records / cache        {med['rest']:8.3f} s")
+    inst = med["rest"] / med["frames"]
+    print(f"  instrumentation share of the frames' wall  {100 * inst:8.2f} %   (target < 10 %)")
+    no_metrics = (med["wall"] - med["metrics"] - med["bare"]) / med["bare"]
+    stage_sum = (med["stage"] + med["load"] - med["bare"]) / med["bare"]
+    print(f"  profiler minus metrics vs bare loop        {100 * no_metrics:+8.2f} %")
+    print(f"  stage sum vs bare loop                     {100 * stage_sum:+8.2f} %")
+    print(f"  non-pipeline share of the profiler's wall  {100 * (med['wall'] - med['stage']) / med['wall']:8.2f} %"
+          "   (metrics + loading + instrumentation)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
