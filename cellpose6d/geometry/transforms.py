@@ -47,6 +47,14 @@ def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None 
     pixel order; with ``organised=True`` returns (H, W, 3) with zeros at missing pixels.
     """
     H, W = depth.shape
+    if not organised:
+        # Only the selected pixels: a small instance mask costs microseconds, not a full-image grid.
+        valid = depth > 0
+        if mask is not None:
+            valid &= mask.astype(bool)
+        vs, us = np.nonzero(valid)
+        zs = depth[vs, us].astype(np.float64)
+        return np.stack([(us - K.cx) * zs / K.fx, (vs - K.cy) * zs / K.fy, zs], axis=1)
     v, u = np.mgrid[0:H, 0:W]
     z = depth.astype(np.float64)
     x = (u - K.cx) * z / K.fx

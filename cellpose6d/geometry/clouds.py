@@ -1,0 +1,60 @@
+"""Small point-cloud helpers shared by the point-based stages: input checks, voxel
+subsampling, and pinning Open3D's thread count (for run-to-run determinism)."""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def check_points(points: np.ndarray, what: str = "observed") -> np.ndarray:
+    """(N, 3) finite float64 points (m) or InputError."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"{what} points must be (N, 3) metres, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise InputError(f"{what} points contain NaN/inf")
+    return p
+
+
+def check_pose(T: np.ndarray, what: str = "T_init") -> np.ndarray:
+    """A finite 4x4 float64 pose or InputError."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{what}: expected a finite 4x4 pose, got shape {T.shape}")
+    return T
+
+
+def voxel_subsample(points: np.ndarray, voxel: float, max_points: int | None = None,
+                    seed: int = 0) -> np.ndarray:
+    """Voxel-grid subsample of (N, 3) points: one averaged point per occupied ``voxel``-sized
+    cell (m; <= 0 = off), then at most ``max_points`` of them at random (seeded)."""
+    if voxel > 0 and len(points) > 0:
+        import open3d as o3d
+
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+        points = np.asarray(pcd.voxel_down_sample(float(voxel)).points)
+    if max_points is not None and len(points) > max_points:
+        idx = np.random.default_rng(seed).choice(len(points), size=int(max_points), replace=False)
+        points = points[np.sort(idx)]
+    return points
+
+
+@contextmanager
+def open3d_threads(n: int | None) -> Iterator[None]:
+    """Limit Open3D (TBB) to ``n`` threads inside the block (None = leave as is). Open3D's
+    RANSAC draws its samples per thread, so one thread makes it repeatable given a seed."""
+    if n is None:
+        yield
+        return
+    import open3d as o3d
+
+    prev = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(int(n))
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(int(prev))

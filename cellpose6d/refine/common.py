@@ -1,0 +1,36 @@
+"""Fit statistics and visibility shared by the point-based refiners (Open3D ICP, KISS-ICP).
+
+All points in metres; poses 4x4 float64 ``T_cam_obj``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry.clouds import check_points, check_pose, voxel_subsample  # noqa: F401 (re-export)
+from ..geometry.transforms import invert, transform_points
+from ..objects.cache import dense_model_points, model_cache, model_points, model_tree  # noqa: F401
+from ..objects.model import ObjectModel
+
+
+def fit_stats(observed_cam: np.ndarray, model: ObjectModel, T_cam_obj: np.ndarray,
+              inlier_dist: float) -> tuple[float, float]:
+    """(fitness, inlier_rmse): fraction of (N, 3) observed camera-frame points within
+    ``inlier_dist`` (m) of the model's dense surface samples at ``T_cam_obj``, and the RMS
+    distance (m) of those inliers (inf when none). One definition for every refiner, so
+    fits are comparable."""
+    if len(observed_cam) == 0:
+        return 0.0, float("inf")
+    d, _ = model_tree(model).query(transform_points(invert(T_cam_obj), observed_cam), k=1,
+                                   distance_upper_bound=inlier_dist)
+    inl = np.isfinite(d)
+    rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
+    return float(inl.mean()), rmse
+
+
+def visible_model_mask(pts: np.ndarray, nrm: np.ndarray, T_cam_obj: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of the (N, 3) object-frame samples with normals ``nrm`` face the camera
+    at ``T_cam_obj`` (back-face culling; no self-occlusion test). Used to match a partial
+    view against the part's visible side only."""
+    p_cam = transform_points(T_cam_obj, pts)
+    n_cam = nrm @ T_cam_obj[:3, :3].T
+    return np.einsum("ij,ij->i", n_cam, -p_cam) > 0.0
