@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     n_parts = 0
     ms_verify, ms_grasp = [], []
     reasons_fp: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    implausible = 0
     for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
                   total=args.frames, desc="frames"):
         f = s.frame
@@ -104,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         ms_grasp.append((time.perf_counter() - t0) * 1e3 / len(hyps))
         for h, r, v in zip(hyps, reps, scores):
             n_parts += 1
+            implausible += not r.plausible
+            for k, c in r.rejected.items():
+                rejected[k] = rejected.get(k, 0) + c
             g = gt_filter.evaluate(gt_scene, f"{h.obj_id}#{h.instance_id}")
             obs, true = r.feasible, g.feasible
             tp += int((obs & true).sum()); fp += int((obs & ~true).sum())
@@ -132,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         "ready_precision_any_grasp": ready_any_ok / max(ready, 1),
         "ready_recall": ready_and_gt / max(gt_pos, 1),
         "top_grasp_false_positive_causes": reasons_fp,
+        "implausible_parts": implausible, "filter_rejections_by_reason": rejected,
         "ms_per_part_verify_median": float(np.median(ms_verify)) if ms_verify else 0.0,
         "ms_per_part_grasp_filter_median": float(np.median(ms_grasp)) if ms_grasp else 0.0,
         "ms_per_part_grasp_filter_p95": float(np.percentile(ms_grasp, 95)) if ms_grasp else 0.0,

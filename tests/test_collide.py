@@ -188,3 +188,15 @@ def test_grasp_ready_decision_and_bad_params():
     assert grasp_ready_decision(True, 1, None, 0.3)[0]
     with pytest.raises(ConfigError):
         GraspFilter(surface_spacing=0.01)
+
+
+def test_without_masks_the_rendered_silhouettes_stand_in():
+    """The pipeline may call check() without instances: the posed parts' rendered silhouettes
+    are then removed from the observed surface, which gives the same decisions here."""
+    poses = [_T(0.0, 0.0), _T(0.0, 0.045), _T(0.2 - 0.03 - 0.004, -0.08)]
+    frame, insts, hyps = _frame(poses)
+    gf = GraspFilter()
+    with_masks = gf.check(frame, hyps, LIB, CELL, insts)
+    without = gf.check(frame, hyps, LIB, CELL)
+    assert [r.feasible.tolist() for r in with_masks] == [r.feasible.tolist() for r in without]
+    assert gf.check(frame, [], LIB, CELL) == []

@@ -172,6 +172,8 @@ class GraspFilter:
               cell: Cell | None, instances: list[Instance] | None = None) -> list[GraspReport]:
         """One GraspReport per hypothesis (one chosen hypothesis per instance expected: every
         hypothesis is a part in the scene)."""
+        if not hypotheses:
+            return []
         t0 = time.perf_counter()
         scene, names = self.build_scene(frame, hypotheses, library, cell, instances)
         t_scene = (time.perf_counter() - t0) * 1e3 / max(1, len(names))

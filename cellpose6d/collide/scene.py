@@ -291,7 +291,7 @@ class CollisionScene:
         self.surface_obj: fcl.CollisionObject | None = None
         self.surface_triangles = 0
         self.own_pixels: dict[str, np.ndarray] = {}
-        self._removed: np.ndarray | None = None
+        self.removed_pixels: np.ndarray | None = None  # (H, W) posed parts' pixels (dilated), not in the surface
         if frame is not None and frame.depth is not None:
             self._build_surface(frame, surface_spacing_m, surface_stride)
         self._managers: dict[str | None, fcl.DynamicAABBTreeCollisionManager] = {}
@@ -319,7 +319,7 @@ class CollisionScene:
             own = _dilate(own, self.mask_dilate_px)
             self.own_pixels[p.name] = own
             removed |= own
-        self._removed = removed
+        self.removed_pixels = removed
         valid = D[D > 0]
         if valid.size == 0:
             self.notes.append("depth has no valid pixels: no observed surface")
