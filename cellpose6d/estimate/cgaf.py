@@ -34,7 +34,7 @@ class UpsampleBlock(nn.Module):
     """One decoder upsampling layer: 3x3 conv + ReLU at the current resolution, bilinear resize
     to the next (x2) resolution, plus a 1x1 projection of the encoder feature there (if any).
     (B, C_in, h, w) -> (B, C_out, H, W). Convolving before resizing keeps the convs at the
-    lower resolution and lets the last layer's resize be evaluated only at chosen pixels."""
+    lower resolution."""
 
     def __init__(self, in_channels: int, out_channels: int, skip_channels: int = 0):
         super().__init__()
@@ -52,10 +52,11 @@ class UpsampleBlock(nn.Module):
 class ColorEncoder(nn.Module):
     """ResNet-18 encoder followed by 4 upsampling layers (paper IV-A): per-pixel features.
 
-    Encoder: the ResNet-18-structured trunk of ``cellpose6d.nn.resnet`` without the dilated last
-    stage (output stride 16). Decoder: four x2 upsampling layers back to the crop size; the
-    first three add the encoder stage of the same resolution (stages 3, 2, 1), so per-pixel
-    features keep local detail on small crops. A 1x1 layer maps to ``out_channels``.
+    Encoder: the ResNet-18-structured trunk of ``cellpose6d.nn.resnet`` with ResNet-18's
+    strides (stem /2, max-pool /2, stages /1 /2 /2 /2: output stride 32). Decoder: four x2
+    upsampling layers back to stride 2, each adding the encoder feature of its output
+    resolution (stages 3, 2, 1 and the stem), so per-pixel features keep local detail; a final
+    bilinear resize to the crop size and a 1x1 layer give ``out_channels`` per pixel.
 
     Args:
         in_channels: 3 (RGB or normal-angle image).
@@ -70,12 +71,14 @@ class ColorEncoder(nn.Module):
                  out_channels: int = 32, decoder_widths: Sequence[int] = (64, 48, 32, 32), skips: bool = True):
         super().__init__()
         if len(decoder_widths) != 4:
-            raise InputError(f"ColorEncoder: the paper's decoder has 4 upsampling layers, got {len(decoder_widths)} widths")
+            raise InputError(f"ColorEncoder: the paper's decoder has 4 upsampling layers, "
+                             f"got {len(decoder_widths)} widths")
         self.trunk = ResNet18Trunk(in_channels=in_channels, widths=trunk_widths, dilate_last=False)
+        self.pool = nn.MaxPool2d(3, stride=2, padding=1)  # ResNet-18's stem pooling (the trunk omits it)
         tw = [int(w) for w in trunk_widths]
-        # Skip for each upsampling layer's output resolution: s8 <- stage 3, s4 <- stage 2,
-        # s2 <- stage 1, full size <- none.
-        skip_ch = [tw[2], tw[1], tw[0], 0] if skips else [0, 0, 0, 0]
+        # Skip for each upsampling layer's output: s16 <- stage 3, s8 <- stage 2, s4 <- stage 1,
+        # s2 <- stem (which has stage 1's width).
+        skip_ch = [tw[2], tw[1], tw[0], tw[0]] if skips else [0, 0, 0, 0]
         chans = [tw[3], *[int(w) for w in decoder_widths]]
         self.up = nn.ModuleList(UpsampleBlock(chans[i], chans[i + 1], skip_ch[i]) for i in range(4))
         self.head = nn.Conv2d(chans[-1], out_channels, 1)
@@ -102,17 +105,18 @@ class ColorEncoder(nn.Module):
         return self
 
     def _decode(self, img: torch.Tensor) -> torch.Tensor:
-        """Input of the last upsampling layer's resize: (B, decoder_widths[-1], ~S/2, ~S/2)."""
+        """Output of the 4th upsampling layer: (B, decoder_widths[-1], ~S/2, ~S/2)."""
         t = self.trunk
         if self.channels_last:
             img = img.contiguous(memory_format=torch.channels_last)
-        s1 = t.layer1(t.stem(img))  # stride 2
-        s2 = t.layer2(s1)  # stride 4
-        s3 = t.layer3(s2)  # stride 8
-        x = t.layer4(s3)  # stride 16
-        for blk, skip in zip(self.up[:3], (s3, s2, s1)):
+        s1 = t.stem(img)  # stride 2
+        s2 = t.layer1(self.pool(s1))  # stride 4
+        s3 = t.layer2(s2)  # stride 8
+        s4 = t.layer3(s3)  # stride 16
+        x = t.layer4(s4)  # stride 32
+        for blk, skip in zip(self.up, (s4, s3, s2, s1)):
             x = blk(x, skip.shape[-2:], skip)
-        return self.up[3].act(self.up[3].conv(x))
+        return x
 
     def forward(self, img: torch.Tensor) -> torch.Tensor:
         """Dense per-pixel features (B, out_channels, S, S)."""
@@ -122,9 +126,9 @@ class ColorEncoder(nn.Module):
     def sample(self, img: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
         """Per-point features at flat pixel indices ``choose`` (B, N) -> (B, N, out_channels).
 
-        Equal to ``gather_pixels(self(img), choose)``, but the last layer's bilinear resize (and
-        the 1x1 head, which commutes with it) is evaluated only at the chosen pixels instead
-        of on all S*S pixels.
+        Equal to ``gather_pixels(self(img), choose)``, but the final bilinear resize (and the
+        1x1 head, which commutes with it) is evaluated only at the chosen pixels instead of on
+        all S*S pixels.
         """
         x = self._decode(img)
         S_h, S_w = img.shape[-2:]
@@ -205,21 +209,29 @@ class PoseHead(nn.Module):
 
 
 class PoseHeads(nn.Module):
-    """Per-pixel pose and confidence (III-D): rotation (unit quaternion w,x,y,z), translation
-    offset and confidence for each fused point feature, with per-object output layers."""
+    """Per-pixel pose and confidence (III-D): an MLP on each fused point feature predicts the
+    rotation (unit quaternion w,x,y,z), the translation offset and the confidence, with
+    per-object output layers. The first layer is shared by the three outputs (a third of
+    the cost of three separate first layers); each output then has its own layers.
+    (B, N, D), (B,) -> q (B, N, 4), offset (B, N, 3), conf (B, N)."""
 
     def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int] = (128, 64)):
         super().__init__()
-        self.rot = PoseHead(num_objects, in_channels, hidden, 4)
-        self.trans = PoseHead(num_objects, in_channels, hidden, 3)
-        self.conf = PoseHead(num_objects, in_channels, hidden, 1)
+        if len(hidden) < 1:
+            raise InputError("PoseHeads: hidden needs at least one width (the shared layer)")
+        self.shared = nn.Sequential(nn.Linear(in_channels, int(hidden[0])), nn.ReLU(inplace=True))
+        rest = [int(h) for h in hidden[1:]]
+        self.rot = PoseHead(num_objects, int(hidden[0]), rest, 4)
+        self.trans = PoseHead(num_objects, int(hidden[0]), rest, 3)
+        self.conf = PoseHead(num_objects, int(hidden[0]), rest, 1)
         with torch.no_grad():  # start near the identity rotation so normalisation is well conditioned
             self.rot.out.bias[:, 0] = 1.0
 
     def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        q = F.normalize(self.rot(x, obj_idx), dim=-1, eps=1e-8)
-        offset = self.trans(x, obj_idx)
-        conf = torch.sigmoid(self.conf(x, obj_idx).squeeze(-1))
+        h = self.shared(x)
+        q = F.normalize(self.rot(h, obj_idx), dim=-1, eps=1e-8)
+        offset = self.trans(h, obj_idx)
+        conf = torch.sigmoid(self.conf(h, obj_idx).squeeze(-1))
         return q, offset, conf
 
 
@@ -244,7 +256,8 @@ class CGAFNet(nn.Module):
     """
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
-                 trunk_widths: Sequence[int] = (16, 32, 64, 128), color_dim: int = 32, decoder_widths: Sequence[int] = (64, 48, 32, 32),
+                 trunk_widths: Sequence[int] = (16, 32, 64, 128), color_dim: int = 32,
+                 decoder_widths: Sequence[int] = (64, 48, 32, 32),
                  geo_widths: Sequence[int] = (64, 64, 64), k: int = 10, gat_dim: int = 32, gat_heads: int = 2,
                  global_dim: int = 128, head_hidden: Sequence[int] = (128, 64), point_scale: float = 10.0):
         super().__init__()
