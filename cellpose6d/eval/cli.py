@@ -67,7 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="reuse OUT/cache.jsonl: compute only missing entries")
     p.add_argument("--visib-min", type=float, default=0.3,
                    help="headline metrics over GT instances with visib_fract >= this (default 0.3)")
-    p.add_argument("--no-bop", action="store_true", help="skip VSD/MSSD/MSPD (BOP AR); faster")
+    p.add_argument("--no-bop", action="store_true", help="skip VSD (the rendering metric; no AR_VSD / AR_BOP); faster")
     p.add_argument("--vsd-stride", type=int, default=1,
                    help="VSD on every N-th pixel (1 = exact BOP, default; 2 = 4x fewer render rays)")
     p.add_argument("--params", default=None, help="YAML of stage parameters by label (see module doc)")

@@ -194,7 +194,7 @@ def basin_plots(study: dict, out_dir: str | Path) -> dict[str, str]:
         its = [p["iterations"] for p in pts]
         a1.plot(its, [p["final_err_rel_median"] for p in pts], "o-", label=ref, ms=4)
         a2.plot(its, [p["refine_ms_median"] for p in pts], "o-", label=ref, ms=4)
-    a1.set_xlabel("iterations"); a1.set_ylabel("final ADD(-S) / diameter (median)")
+    a1.set_xlabel("iterations"); a1.set_ylabel(f"final {study['success'].split(' <')[0]} / diameter (median)")
     a1.set_title(f"final error vs iterations ({study['iterations_level']})")
     a1.set_yscale("log")
     a2.set_xlabel("iterations"); a2.set_ylabel("refine ms per object (median)"); a2.set_title("time vs iterations")

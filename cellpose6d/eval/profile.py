@@ -126,7 +126,8 @@ class ProfileConfig:
         max_frames: evenly spaced subset of at most this many frames (None = all).
         seed: base seed of every random choice.
         visib_min: headline metrics use GT instances with visib_fract >= this.
-        bop_metrics: compute VSD / MSSD / MSPD (BOP AR); VSD renders the model twice.
+        bop_metrics: compute VSD (renders the model twice) and so BOP AR; MSSD / MSPD are
+            always computed.
         vsd_stride: VSD on every n-th pixel (1 = exact BOP; 2 = 4x fewer rays, ~1e-2 error).
         num_threads: torch / Open3D threads per worker process.
         cell: optional cell YAML (bin/table geometry for the classical segmenter).
@@ -563,8 +564,10 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
     """All per-instance errors of estimate T_e against ground truth T_g (both T_cam_obj).
 
     Keys: add_m, adds_m, add_s_m (ADD-S if the object is ADD-S-scored, else ADD), re_deg,
-    te_m, proj_px, and with ``bop``: mssd_m, mspd_px, vsd (one error in [0, 1] per metrics.VSD_TAUS).
-    ``gt_render`` caches the GT-pose render of this instance across combinations."""
+    te_m, re_sym_deg / te_sym_m (to the closest symmetric GT pose; = re/te without
+    symmetries), proj_px, mssd_m, mspd_px, and with ``bop`` vsd (one error in [0, 1] per
+    metrics.VSD_TAUS; the only error that renders). ``gt_render`` caches the GT-pose render
+    of this instance across combinations."""
     from . import metrics as M
 
     pts = model.points if len(model.points) else np.asarray(model.mesh.vertices)
@@ -580,9 +583,16 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
         # symmetric objects: 2D projection error against the closest symmetric GT pose
         "proj_px": float(M.proj_2d(Re, te, Rg, tg, pts, K, syms if model.adds_symmetric else None)),
     }
+    if model.is_symmetric:  # rotation / translation error to the closest symmetric GT pose (for 5 deg 5 cm)
+        from ..geometry.symmetry import symmetric_pose_distance
+
+        r_sym, t_sym = symmetric_pose_distance(T_e, T_g, model)
+        out["re_sym_deg"], out["te_sym_m"] = float(np.rad2deg(r_sym)), float(t_sym)
+    else:
+        out["re_sym_deg"], out["te_sym_m"] = out["re_deg"], out["te_m"]
+    out["mssd_m"] = float(M.mssd(Re, te, Rg, tg, pts, syms))
+    out["mspd_px"] = float(M.mspd(Re, te, Rg, tg, pts, K, syms))
     if bop:
-        out["mssd_m"] = float(M.mssd(Re, te, Rg, tg, pts, syms))
-        out["mspd_px"] = float(M.mspd(Re, te, Rg, tg, pts, K, syms))
         out["vsd"] = _vsd(stages, model, T_e, T_g, frame, gt_render)
     return out
 
@@ -812,7 +822,7 @@ def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst:
                                             gt_renders.get(g.gt_index), cfg.bop_metrics)
                 if (g.gt_index, k) not in init_cache:  # same initial pose for every refiner: once
                     init = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame, None, False)
-                    init_cache[(g.gt_index, k)] = {k2: init[k2] for k2 in ("add_s_m", "re_deg", "te_m")}
+                    init_cache[(g.gt_index, k)] = {k2: init[k2] for k2 in ("add_s_m", "mssd_m", "re_deg", "te_m")}
                 rec["init_errors"] = init_cache[(g.gt_index, k)]
             except CellPoseError as e:
                 rec.update(detected=False, reason=f"metrics: {describe_error(e)}")

@@ -41,9 +41,11 @@ Accuracy::
     add_s_recall                  {"0.02", "0.05", "0.1"}: ADD(-S) < k * diameter (ADD-S for objects
                                   scored symmetric, ADD otherwise; misses count as failures)
     adds_auc, add_s_auc           area under accuracy-threshold curve to 10 cm (YCB-V VOCap), [0, 1]
-    deg5cm5                       fraction with rotation error < 5 deg and translation error < 5 cm
+    deg5cm5                       fraction with rotation error < 5 deg and translation error < 5 cm, both
+                                  to the closest symmetric GT pose (BOP symmetries of the model)
     proj2d_5px                    fraction with 2D projection error < 5 px
-    bop                           {ar_vsd, ar_mssd, ar_mspd, ar} (null unless BOP metrics were computed)
+    bop                           {ar_vsd, ar_mssd, ar_mspd, ar}; ar_vsd and ar (their mean) are null
+                                  when VSD was not computed (--no-bop)
 
 All recalls / AUCs are fractions in [0, 1]; times in ms; memory in MiB.
 
@@ -72,8 +74,9 @@ OVERHEAD_TARGET = 0.10
 INSTANCE_COLUMNS = [
     "frame", "scene_id", "im_id", "combo", "estimator", "refiner", "iterations", "gt_index", "obj_id", "sample",
     "visib_fract", "detected", "reason", "init_hash", "score", "diameter_m", "symmetric",
-    "add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m", "mspd_px", "vsd_mean",
-    "init_add_s_m", "init_re_deg", "init_te_m",
+    "add_m", "adds_m", "add_s_m", "re_deg", "te_m", "re_sym_deg", "te_sym_m", "proj_px", "mssd_m", "mspd_px",
+    "vsd_mean",
+    "init_add_s_m", "init_mssd_m", "init_re_deg", "init_te_m",
     "estimate_ms", "refine_ms", "fit_fitness", "fit_rmse_m", "fit_iterations",
 ]
 
@@ -99,10 +102,11 @@ def instance_rows(records: Iterable[dict]) -> list[dict]:
                 "visib_fract": i.get("visib_fract"), "detected": bool(i["detected"]), "reason": i.get("reason"),
                 "init_hash": i.get("init_hash"), "score": i.get("score"), "diameter_m": i.get("diameter_m"),
                 "symmetric": i.get("symmetric"),
-                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m",
-                                         "mspd_px")},
+                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "re_sym_deg", "te_sym_m",
+                                         "proj_px", "mssd_m", "mspd_px")},
                 "vsd_mean": None if vsd is None else float(np.mean(vsd)), "vsd": vsd,
-                "init_add_s_m": ie.get("add_s_m"), "init_re_deg": ie.get("re_deg"), "init_te_m": ie.get("te_m"),
+                "init_add_s_m": ie.get("add_s_m"), "init_mssd_m": ie.get("mssd_m"), "init_re_deg": ie.get("re_deg"),
+                "init_te_m": ie.get("te_m"),
                 "estimate_ms": i.get("estimate_ms"), "refine_ms": i.get("refine_ms"),
                 "fit_fitness": fit.get("fitness"), "fit_rmse_m": fit.get("rmse_m"),
                 "fit_iterations": fit.get("iterations"),
@@ -135,18 +139,20 @@ def accuracy(rows: list[dict], image_width: int = 640) -> dict[str, Any]:
     out["add_s_recall"] = {f: _nan(M.recall_at(add_s, diam, float(f))) for f in RECALL_FRACS}
     out["adds_auc"] = _nan(M.auc(_arr(rows, "adds_m")))
     out["add_s_auc"] = _nan(M.auc(add_s))
-    re_, te_ = _arr(rows, "re_deg"), _arr(rows, "te_m")
+    re_, te_ = _arr(rows, "re_sym_deg"), _arr(rows, "te_sym_m")  # symmetry-aware (parts like nuts, rings)
     out["deg5cm5"] = _nan(float(np.mean((re_ < 5.0) & (te_ < 0.05)))) if n else None
     out["proj2d_5px"] = _nan(float(np.mean(_arr(rows, "proj_px") < 5.0))) if n else None
-    have_bop = n > 0 and any(r["detected"] and r.get("mssd_m") is not None for r in rows)
-    if have_bop:
-        T = len(M.VSD_TAUS)
-        vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T for r in rows])
-        a_vsd = M.ar_vsd(vsd)
+    if n and any(r["detected"] and r.get("mssd_m") is not None for r in rows):
         a_mssd = M.ar_mssd(_arr(rows, "mssd_m"), diam)
         a_mspd = M.ar_mspd(_arr(rows, "mspd_px"), image_width=image_width)
+        a_vsd = None
+        if any(r["detected"] and r.get("vsd") is not None for r in rows):
+            T = len(M.VSD_TAUS)
+            vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T
+                            for r in rows])
+            a_vsd = M.ar_vsd(vsd)
         out["bop"] = {"ar_vsd": _nan(a_vsd), "ar_mssd": _nan(a_mssd), "ar_mspd": _nan(a_mspd),
-                      "ar": _nan(M.ar_bop(a_vsd, a_mssd, a_mspd))}
+                      "ar": None if a_vsd is None else _nan(M.ar_bop(a_vsd, a_mssd, a_mspd))}
     else:
         out["bop"] = None
     return out

@@ -7,19 +7,22 @@ rotation error), ``samples`` random draws per instance and level, seeded. Each l
 "estimator" of the paired profiler, so all refiners x iteration budgets see identical
 perturbed poses. Outputs:
 
-- success rate (ADD(-S) < ``SUCCESS_FRAC`` x diameter after refinement) vs initial error,
-  per refiner at its largest iteration budget (the basin of convergence);
-- final error (median ADD(-S) / diameter) vs iterations and refine time vs iterations at one
+- success rate (error < ``SUCCESS_FRAC`` x diameter after refinement; the error is MSSD by
+  default, the symmetry-aware *maximum* surface distance: ADD-S would call a 40 degree
+  rotation of a compact symmetric part a success) vs initial error, per refiner at its
+  largest iteration budget (the basin of convergence); ``success_add_s`` is kept too;
+- final error (median / diameter) vs iterations and refine time vs iterations at one
   perturbation level (``iterations_level``, default the 15 degree rotation level).
 
 ``summarize_basin`` output (summary.json ``study``)::
 
-    {name: "refine-basin", success: "ADD(-S) < 0.1 d", iterations_level,
+    {name: "refine-basin", success: "MSSD < 0.1 d", metric: "mssd" | "add_s", iterations_level,
      levels: [{label, kind: "rot"|"trans", value}],
      curves: {refiner: {rot: [Point], trans: [Point]}},      # largest iteration budget
      vs_iterations: {refiner: [{iterations, final_err_rel_median, refine_ms_median, success, n}]},
      table: [{refiner, iterations, label, kind, value} + Point]}
-    Point = {level, n, success, final_err_rel_median, init_err_rel_median, refine_ms_median}
+    Point = {level, n, success, success_add_s, success_mssd, final_err_rel_median,
+             init_err_rel_median, refine_ms_median}
 """
 from __future__ import annotations
 
@@ -44,8 +47,8 @@ def level_label(kind: str, value: float) -> str:
 
 def basin_config(base: ProfileConfig, rot_deg=DEFAULT_ROT_DEG, trans_m=DEFAULT_TRANS_M, samples: int = 3
                  ) -> ProfileConfig:
-    """``base`` with its estimators replaced by the perturbation levels (BOP metrics off:
-    the study scores ADD(-S) only). Translation level 0 is the rotation level 0."""
+    """``base`` with its estimators replaced by the perturbation levels (VSD off: the study
+    scores MSSD / ADD(-S)). Translation level 0 is the rotation level 0."""
     if int(samples) < 1:
         raise ConfigError(f"samples must be >= 1, got {samples}")
     rot = sorted({float(r) for r in rot_deg})
@@ -71,25 +74,39 @@ def _levels(cfg: ProfileConfig) -> dict[str, tuple[str, float]]:
     return out
 
 
-def _point(rows: list[dict], level: float) -> dict[str, Any]:
+METRICS = {"mssd": "MSSD", "add_s": "ADD(-S)"}
+
+
+def _point(rows: list[dict], level: float, metric: str) -> dict[str, Any]:
+    """Success rate, median final / initial error (fraction of the diameter) and median refine
+    time of instance rows at one level. ``metric``: "mssd" (symmetry-aware maximum surface
+    distance, strict) or "add_s" (ADD(-S), lenient for symmetric parts)."""
     from .report import _arr
 
+    if not rows:
+        return {"level": level, "n": 0, "success": None, "success_add_s": None, "success_mssd": None,
+                "final_err_rel_median": None, "init_err_rel_median": None, "refine_ms_median": None}
     d = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
-    e = _arr(rows, "add_s_m") / d if rows else np.zeros(0)
-    e0 = np.array([np.inf if r.get("init_add_s_m") is None else r["init_add_s_m"] for r in rows]) / d \
-        if rows else np.zeros(0)
+    rel = {m: _arr(rows, f"{m}_m") / d for m in METRICS}
+    e0 = np.array([np.inf if r.get(f"init_{metric}_m") is None else r[f"init_{metric}_m"] for r in rows]) / d
     t = [r["refine_ms"] for r in rows if r["detected"] and r.get("refine_ms") is not None]
+    med = float(np.median(rel[metric]))
     return {"level": level, "n": len(rows),
-            "success": float(np.mean(e < SUCCESS_FRAC)) if rows else None,
-            "final_err_rel_median": float(np.median(e)) if rows and np.isfinite(np.median(e)) else None,
-            "init_err_rel_median": float(np.median(e0)) if rows and np.isfinite(np.median(e0)) else None,
+            "success": float(np.mean(rel[metric] < SUCCESS_FRAC)),
+            "success_add_s": float(np.mean(rel["add_s"] < SUCCESS_FRAC)),
+            "success_mssd": float(np.mean(rel["mssd"] < SUCCESS_FRAC)),
+            "final_err_rel_median": med if np.isfinite(med) else None,
+            "init_err_rel_median": float(np.median(e0)) if np.isfinite(np.median(e0)) else None,
             "refine_ms_median": float(np.median(t)) if t else None}
 
 
-def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str | None = None) -> dict[str, Any]:
+def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str | None = None,
+                    metric: str = "mssd") -> dict[str, Any]:
     """Aggregate the study's instance rows (``report.instance_rows``); see module doc."""
     from .report import _visib
 
+    if metric not in METRICS:
+        raise ConfigError(f"basin success metric {metric!r}; expected one of {sorted(METRICS)}")
     levels = _levels(cfg)
     if not levels:
         raise ConfigError("refine-basin summary needs gt-perturb estimators (use basin_config)")
@@ -103,7 +120,7 @@ def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str 
     for (ref, it, lab), sel in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, levels[kv[0][2]])):
         kind, val = levels[lab]
         table.append({"refiner": ref, "iterations": it, "label": lab, "kind": kind, "value": val,
-                      **_point(sel, val)})
+                      **_point(sel, val, metric)})
     refs = list(dict.fromkeys(s.label for s in cfg.refiners))
     curves, vs_it = {}, {}
     for ref in refs:
@@ -121,7 +138,8 @@ def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str 
             vs_it[ref] = [{"iterations": t["iterations"], "final_err_rel_median": t["final_err_rel_median"],
                            "refine_ms_median": t["refine_ms_median"], "success": t["success"], "n": t["n"]}
                           for t in sorted(pts, key=lambda t: t["iterations"])]
-    return {"name": "refine-basin", "success": f"ADD(-S) < {SUCCESS_FRAC:g} d", "iterations_level": iterations_level,
+    return {"name": "refine-basin", "success": f"{METRICS[metric]} < {SUCCESS_FRAC:g} d", "metric": metric,
+            "iterations_level": iterations_level,
             "levels": [{"label": k, "kind": v[0], "value": v[1]} for k, v in levels.items()],
             "curves": curves, "vs_iterations": vs_it, "table": table}
 
