@@ -12,8 +12,11 @@ Reported:
 - grasp level: precision / recall of "feasible" over all grasps of the evaluated parts;
 - part level, grasp-ready decision (pose plausible + verification score >= min + >= 1
   feasible grasp): precision = among grasp-ready parts, the fraction whose *top-ranked*
-  grasp is free in the ground truth (what the robot would execute); also the looser
-  "any GT-free grasp" precision; recall = grasp-ready parts / parts with a GT-free grasp;
+  grasp, executed at the TCP the filter computed, touches nothing in the exact ground-truth
+  scene (what the robot would do); also the looser "the part has some GT-free grasp"
+  precision; recall = grasp-ready parts with a free top grasp / parts with a GT-free grasp;
+- ``--pose-noise-*`` perturbs the observed poses (estimation error), ``--poses pipeline``
+  judges the full pipeline's output (estimated poses; GT masks);
 - ms per part: verification and grasp filtering (scene build shared over the frame's parts),
   medians over the frames.
 
@@ -116,16 +119,19 @@ def main(argv: list[str] | None = None) -> int:
             ok, _ = grasp_ready_decision(r.plausible, r.n_feasible, v.score, args.min_score)
             has_free = bool(true.any())
             gt_pos += has_free
+            free = False
             if ok:
                 ready += 1
                 ready_any_ok += has_free
-                top = r.grasps[0].grasp_index
-                ready_top_ok += bool(true[top])
-                if not true[top]:
-                    # why is the executed grasp blocked in the ground truth?
+                # the executed grasp: the TCP the filter computed from the (possibly perturbed) pose,
+                # checked against the exact ground-truth scene
+                top = r.grasps[0]
+                free = not gt_filter.gripper_collides(gt_scene, top.T_cam_tcp, top.width)
+                ready_top_ok += free
+                if not free:
                     key = _gt_reason(gt_filter, gt_scene, f"{h.obj_id}#{h.instance_id}", top)
                     reasons_fp[key] = reasons_fp.get(key, 0) + 1
-            ready_and_gt += int(ok and has_free)
+            ready_and_gt += int(free and has_free)
 
     res = {
         "frames": args.frames, "seed": args.seed, "parts": n_parts,
@@ -211,25 +217,23 @@ def _perturb(T: np.ndarray, args, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def _gt_reason(gf, gt_scene, name: str, index: int) -> str:
-    """What blocks grasp ``index`` in the ground-truth scene (for the false-positive table)."""
+def _gt_reason(gf, gt_scene, name: str, grasp) -> str:
+    """What the executed grasp hits in the ground-truth scene (for the false-positive table)."""
     import fcl
 
     from cellpose6d.collide.grasps import _gripper_fcl_batch
 
-    part = gt_scene.parts[name]
     g = gf._gripper(gt_scene.cell)
-    T = gt_scene.T_world_cam @ part.T_cam_obj @ part.model.grasps.T_obj_grasp[index]
-    w = min(float(part.model.grasps.widths[index]) + gf.margin, g.max_opening)
+    T = gt_scene.T_world_cam @ grasp.T_cam_tcp
     hit = []
     req = fcl.CollisionRequest()
-    for _, o in _gripper_fcl_batch(g, T[None], np.array([w]))[0]:
+    for _, o in _gripper_fcl_batch(g, T[None], np.array([grasp.width]))[0]:
         if any(fcl.collide(o, so, req, fcl.CollisionResult()) for so in gt_scene.static_objs):
             hit.append("static")
         for n, po in gt_scene.part_objs.items():
             if fcl.collide(o, po, req, fcl.CollisionResult()):
                 hit.append("target" if n == name else "other part")
-    return "+".join(sorted(set(hit))) or "inside a part"
+    return "+".join(sorted(set(hit))) or "box inside a part"
 
 
 if __name__ == "__main__":

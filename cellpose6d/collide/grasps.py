@@ -12,7 +12,7 @@ closing), ``T_cam_tcp = T_cam_obj @ T_obj_grasp`` and the jaw opening is
                   ``safety_margin_m``) intersects the scene without the target (static
                   boxes, observed-surface BVH, other parts), batch-tested with fcl's
                   ``DynamicAABBTreeCollisionManager``;
-4. ``target``:    a gripper box intersects the target's own mesh;
+4. ``target``:    a gripper box (grown by ``target_margin_m``) intersects the target's own mesh;
 5. ``inside``:    a gripper box centre lies inside a part mesh (BVHs are surfaces: a box
                   entirely inside a mesh would otherwise pass);
 6. ``occluded``:  points sampled on the (grown) gripper boxes lie behind the observed depth (space
@@ -131,7 +131,8 @@ class GraspFilter:
                  w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
                  max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
                  min_verify_score: float = 0.6, occupancy_spacing_m: float = 0.005,
-                 occupancy_min_points: int = 3, safety_margin_m: float = 0.002, **scene_kw) -> None:
+                 occupancy_min_points: int = 3, safety_margin_m: float = 0.002,
+                 target_margin_m: float | None = None, **scene_kw) -> None:
         unknown = set(scene_kw) - _SCENE_KW
         if unknown:
             raise ConfigError(f"GraspFilter: unknown parameters {sorted(unknown)}; scene parameters are "
@@ -151,6 +152,7 @@ class GraspFilter:
         self.occupancy_spacing_m = float(occupancy_spacing_m)
         self.occupancy_min_points = int(occupancy_min_points)
         self.safety_margin_m = float(safety_margin_m)
+        self.target_margin_m = self.safety_margin_m if target_margin_m is None else float(target_margin_m)
         self.scene_kw = scene_kw
 
     # -- pipeline entry ----------------------------------------------------------------------
@@ -271,16 +273,20 @@ class GraspFilter:
         hits = self._batch_collide(scene.manager(exclude=name), [o for ob in grown for _, o in ob], owner,
                                    id_of_obj)
         drop(np.isin(np.arange(G), list(hits)), "collision")
-        # 4. the target's own mesh (exact boxes: the jaw opening margin already keeps the fingers off it)
+        # 4. the target's own mesh, boxes grown by the target margin (a palm that only just clears
+        #    the part at the estimated pose lands on it when the pose is a little off)
         idx = np.nonzero(alive)[0]
         objs: dict[int, list[fcl.CollisionObject]] = {
             int(i): [o for _, o in ob]
             for i, ob in zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx]))}
+        grown_t = (objs if self.target_margin_m <= 0 else
+                   {int(i): [o for _, o in ob] for i, ob in
+                    zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.target_margin_m))})
         tgt = scene.part_objs[name]
         req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
         bad = np.zeros(G, bool)
         for i in idx:
-            bad[i] = any(fcl.collide(tgt, o, req, fcl.CollisionResult()) > 0 for o in objs[int(i)])
+            bad[i] = any(fcl.collide(tgt, o, req, fcl.CollisionResult()) > 0 for o in grown_t[int(i)])
         drop(bad, "target")
         # 5. box centres inside any part mesh
         idx = np.nonzero(alive)[0]
