@@ -102,8 +102,9 @@ def instance_rows(records: Iterable[dict]) -> list[dict]:
                 "visib_fract": i.get("visib_fract"), "detected": bool(i["detected"]), "reason": i.get("reason"),
                 "init_hash": i.get("init_hash"), "score": i.get("score"), "diameter_m": i.get("diameter_m"),
                 "symmetric": i.get("symmetric"),
-                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "re_sym_deg", "te_sym_m",
-                                         "proj_px", "mssd_m", "mspd_px")},
+                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m",
+                                         "mspd_px")},
+                "re_sym_deg": e.get("re_sym_deg", e.get("re_deg")), "te_sym_m": e.get("te_sym_m", e.get("te_m")),
                 "vsd_mean": None if vsd is None else float(np.mean(vsd)), "vsd": vsd,
                 "init_add_s_m": ie.get("add_s_m"), "init_mssd_m": ie.get("mssd_m"), "init_re_deg": ie.get("re_deg"),
                 "init_te_m": ie.get("te_m"),
@@ -472,9 +473,10 @@ def write_report(run, out_dir: str | Path, study: str | None = None, plots: bool
     if plots:
         from . import plots as P
 
-        plot_paths = P.profile_plots(summary, rows, out_dir / "plots")
-        if study == "refine-basin":
-            plot_paths.update(P.basin_plots(summary["study"], out_dir / "plots"))
+        if study == "refine-basin":  # one "combination" per level x refiner: the study's own plots
+            plot_paths = P.basin_plots(summary["study"], out_dir / "plots")
+        else:
+            plot_paths = P.profile_plots(summary, rows, out_dir / "plots")
     files["plots"] = plot_paths
     files["report"] = str(write_html(summary, plot_paths, out_dir / "report.html", extra))
     summary["files"] = files

@@ -12,7 +12,7 @@ perturbed poses. Outputs:
   rotation of a compact symmetric part a success) vs initial error, per refiner at its
   largest iteration budget (the basin of convergence); ``success_add_s`` is kept too;
 - final error (median / diameter) vs iterations and refine time vs iterations at one
-  perturbation level (``iterations_level``, default the 15 degree rotation level).
+  perturbation level (``iterations_level``, default the rotation level closest to 15 degrees).
 
 ``summarize_basin`` output (summary.json ``study``)::
 
@@ -110,8 +110,9 @@ def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str 
     levels = _levels(cfg)
     if not levels:
         raise ConfigError("refine-basin summary needs gt-perturb estimators (use basin_config)")
-    if iterations_level is None:
-        iterations_level = "rot15" if "rot15" in levels else sorted(levels)[len(levels) // 2]
+    if iterations_level is None:  # the rotation level closest to 15 degrees (else any level)
+        rots = [(abs(v - 15.0), lab) for lab, (kind, v) in levels.items() if kind == "rot"]
+        iterations_level = min(rots)[1] if rots else next(iter(levels))
     groups: dict[tuple[str, Any, str], list[dict]] = defaultdict(list)
     for r in rows:
         if r["estimator"] in levels and _visib(r) >= cfg.visib_min:
