@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
-    from cellpose6d import Pipeline
+    from cellpose6d.pipeline import Pipeline
     from cellpose6d.collide.scene import CollisionScene, ScenePart
     from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig, VerifyConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
