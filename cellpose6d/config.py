@@ -5,7 +5,7 @@ Example YAML::
     segmenter: {name: classical}
     estimator: {name: fpfh, params: {voxel_frac: 0.05}}
     refiner: {name: icp-p2l, params: {max_iterations: 30}}
-    verify: {enabled: true, min_score: 0.3}
+    verify: {enabled: true, min_score: 0.6}
     collision: {enabled: true, penetration_tol: 0.005}
     grasps: {enabled: true, max_grasps: 5}
 """
@@ -32,8 +32,9 @@ class StageConfig:
 @dataclass
 class VerifyConfig:
     enabled: bool = True
-    # Below this verification score a part is reported but never grasp-ready.
-    min_score: float = 0.3
+    # Below this verification score a part is reported but never grasp-ready (0.6: measured, a
+    # 1 cm / 5 deg error scores ~0.27 and a 3 mm / 3 deg error ~0.83 on synthetic scenes).
+    min_score: float = 0.6
     params: dict[str, Any] = field(default_factory=dict)
 
 
