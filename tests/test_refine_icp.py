@@ -116,7 +116,7 @@ def test_scene_and_model_direction_both_work(view):
 def test_too_few_points_leaves_pose_with_note(view, lib):
     m, T, frame, mask = view
     tiny = np.zeros_like(mask)
-    tiny[np.argwhere(mask)[:5].T.tolist()] = True  # 5 pixels
+    tiny[tuple(np.argwhere(mask)[:5].T)] = True  # 5 pixels
     inst = Instance(mask=tiny, obj_ids=[m.name], instance_id=0)
     T0 = perturb(T, 10.0, 0.01, 0)
     for name in ("icp-p2p", "icp-p2l", "icp-multiscale", "kiss"):

@@ -36,7 +36,9 @@ def invert(T: np.ndarray) -> np.ndarray:
 def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Apply a 4x4 pose to (N, 3) points: returns ``pts @ R.T + t`` (same dtype as float64)."""
     pts = np.asarray(pts, dtype=np.float64)
-    return pts @ T[:3, :3].T + T[:3, 3]
+    # einsum, not ``pts @ R.T``: an (N, 3) x (3, 3) matmul goes through BLAS threads and was
+    # measured ~7x slower for 300k points on a busy 2-core machine (84 ms vs 12 ms).
+    return np.einsum("ij,nj->ni", T[:3, :3], pts) + T[:3, 3]
 
 
 def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None = None,
