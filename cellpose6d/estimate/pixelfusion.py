@@ -1,0 +1,149 @@
+"""Seed 001: pose estimation by pixel-level fusion of image and point-cloud features.
+
+Structure (seed 001, section 3, Figs. 2-4):
+
+- image branch ``PSPNet`` (ResNet-18 trunk + pyramid pooling + upsampling to the crop size):
+  one feature vector per crop pixel; the features at the pixels of the sampled points are
+  taken (``choose``).
+- geometry branch ``PointNetGeometry``: per-point MLP levels + hierarchical FPS grouping.
+- pixel-level fusion: image features are brought to the point-feature widths by 1x1 convs;
+  *fusion feature 1* = [geometry level 1 | image level 1], *fusion feature 2* =
+  [geometry level 2 (+ grouped local-shape features) | image level 2]; *fusion feature 3* =
+  an MLP on fusion feature 2, average-pooled over the points (a global feature) and repeated
+  per point. Their concatenation is the per-point fused feature ``emb``.
+- heads: per-point rotation (quaternion), translation (offset from the point to the object
+  origin) and confidence, one output group per object (DenseFusion style); the group of
+  ``obj_idx`` is selected.
+
+At inference the pose of the most confident point is the estimate (seed 001, after eq. 6).
+The I/O follows the crop-network contract (notes/CONTRACTS.md), shared with seed 002.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import InputError
+from ..nn.pointnet import PointNetGeometry, shared_mlp1d
+from ..nn.psp import PSPNet
+from .crops import CropPoseEstimator
+
+
+def gather_pixels(feat: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
+    """Per-point image features: feat (B, C, S, S), choose (B, N) flat pixel indices -> (B, C, N)."""
+    B, C = feat.shape[:2]
+    flat = feat.reshape(B, C, -1)
+    return flat.gather(2, choose.unsqueeze(1).expand(B, C, choose.shape[1]))
+
+
+def check_crop_inputs(img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+                      num_objects: int, crop_size: int, in_channels: int) -> None:
+    """Shape/range checks of the contract inputs; InputError says what was expected."""
+    if img.ndim != 4 or img.shape[1] != in_channels or img.shape[2] != crop_size or img.shape[3] != crop_size:
+        raise InputError(f"img must be (B, {in_channels}, {crop_size}, {crop_size}), got {tuple(img.shape)}")
+    B = img.shape[0]
+    if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
+        raise InputError(f"points must be (B={B}, N, 3), got {tuple(points.shape)}")
+    if choose.shape != points.shape[:2]:
+        raise InputError(f"choose must be (B, N) = {tuple(points.shape[:2])}, got {tuple(choose.shape)}")
+    if obj_idx.shape != (B,):
+        raise InputError(f"obj_idx must be (B,) = ({B},), got {tuple(obj_idx.shape)}")
+    if B and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= num_objects):
+        raise InputError(f"obj_idx must lie in 0..{num_objects - 1}, got {obj_idx.tolist()}")
+
+
+class PoseHeads(nn.Module):
+    """Per-point rotation / translation / confidence heads with one output group per object."""
+
+    def __init__(self, c_in: int, num_objects: int, widths: Sequence[int] = (64, 32), with_conf: bool = True) -> None:
+        super().__init__()
+        self.num_objects = int(num_objects)
+        self.rot = nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), 4 * num_objects, 1))
+        self.trans = nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), 3 * num_objects, 1))
+        self.conf = (nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), num_objects, 1))
+                     if with_conf else None)
+
+    @staticmethod
+    def _select(x: torch.Tensor, obj_idx: torch.Tensor, k: int) -> torch.Tensor:
+        B, _, N = x.shape
+        x = x.reshape(B, -1, k, N)
+        return x[torch.arange(B, device=x.device), obj_idx].transpose(1, 2)   # (B, N, k)
+
+    def forward(self, f: torch.Tensor, obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        q = self._select(self.rot(f), obj_idx, 4)
+        out = {"rot": q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8),
+               "offset": self._select(self.trans(f), obj_idx, 3)}
+        if self.conf is not None:
+            out["conf"] = torch.sigmoid(self._select(self.conf(f), obj_idx, 1)[..., 0])
+        return out
+
+
+class PixelFusionNet(nn.Module):
+    """Seed 001 crop network (see module doc); contract I/O.
+
+    Args:
+        num_objects: output groups (objects the network knows).
+        num_points: N points per crop (used for checks only; the layers accept any N).
+        crop_size: S.
+        in_channels: 3 (RGB or the normal-angle image).
+        trunk_widths, psp_bottleneck, up_widths, img_dim: image branch sizes.
+        point_widths, sa_centres, sa_k, sa_widths: geometry branch sizes.
+        global_widths: MLP producing fusion feature 3 (its last width is the global size).
+        head_widths: hidden widths of each pose head.
+        point_scale: points are multiplied by this before the geometry branch (m -> units of
+            ~5 cm) and predicted offsets divided by it: the layers see O(1) coordinates, so
+            the shape of a few-cm part is not drowned by the biases at initialisation.
+    forward(img (B,C,S,S), points (B,N,3), choose (B,N), obj_idx (B,)) ->
+        {"rot" (B,N,4), "trans" (B,N,3), "conf" (B,N), "emb" (B,N,D), "img_emb" (B,N,img_dim)}.
+    """
+
+    def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
+                 trunk_widths: Sequence[int] = (16, 32, 64, 64), psp_bottleneck: int = 64,
+                 up_widths: Sequence[int] = (32, 16, 16), img_dim: int = 32,
+                 point_widths: Sequence[int] = (32, 64), sa_centres: Sequence[int] = (64, 16),
+                 sa_k: Sequence[int] = (16, 8), sa_widths: Sequence[int] = (64, 64),
+                 global_widths: Sequence[int] = (96, 128), head_widths: Sequence[int] = (64, 32),
+                 point_scale: float = 20.0) -> None:
+        super().__init__()
+        self.point_scale = float(point_scale)
+        if num_objects < 1:
+            raise InputError(f"num_objects must be >= 1, got {num_objects}")
+        self.num_objects, self.num_points = int(num_objects), int(num_points)
+        self.crop_size, self.in_channels = int(crop_size), int(in_channels)
+        self.cnn = PSPNet(crop_size, in_channels, trunk_widths, psp_bottleneck, up_widths, img_dim)
+        self.geometry = PointNetGeometry(point_widths, sa_centres, sa_k, sa_widths)
+        w1, w2 = int(point_widths[0]), int(point_widths[1])
+        # Image features brought to the point-feature widths before concatenation.
+        self.img_conv1 = shared_mlp1d((img_dim, w1))
+        self.img_conv2 = shared_mlp1d((w1, w2))
+        c_f1 = self.geometry.out1 + w1
+        c_f2 = self.geometry.out2 + w2
+        self.global_mlp = shared_mlp1d((c_f2, *global_widths))
+        self.emb_dim = c_f1 + c_f2 + int(global_widths[-1])
+        self.heads = PoseHeads(self.emb_dim, num_objects, head_widths)
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels)
+        img_emb = gather_pixels(self.cnn(img), choose)                # (B, img_dim, N)
+        g1, g2 = self.geometry(points * self.point_scale)
+        i1 = self.img_conv1(img_emb)
+        i2 = self.img_conv2(i1)
+        fuse1 = torch.cat([g1, i1], dim=1)                             # fusion feature 1
+        fuse2 = torch.cat([g2, i2], dim=1)                             # fusion feature 2
+        glob = F.adaptive_avg_pool1d(self.global_mlp(fuse2), 1)        # fusion feature 3
+        emb = torch.cat([fuse1, fuse2, glob.expand(-1, -1, points.shape[1])], dim=1)
+        out = self.heads(emb, obj_idx)
+        return {"rot": out["rot"], "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
+                "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
+
+
+class PixelFusionEstimator(CropPoseEstimator):
+    """Registry ``pixelfusion-rgbd`` / ``pixelfusion-depth``: :class:`PixelFusionNet` behind the
+    generic crop estimator (cropping, batching, checkpoint checks, best-confidence pose)."""
+
+    network_cls = PixelFusionNet
+    arch_name = "pixelfusion"

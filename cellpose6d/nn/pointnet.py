@@ -1,0 +1,139 @@
+"""PointNet-style geometry branch with hierarchical FPS grouping (seed 001, 3.1).
+
+Per-point shared MLPs (1x1 convolutions) give the point-level features; on top, two
+PointNet++-style set-abstraction levels pick centres by farthest point sampling, group each
+centre's k nearest points (coordinates relative to the centre + their features), run a shared
+MLP and max-pool over the group. The centre features are propagated back to every input point
+by inverse-distance interpolation over the 3 nearest centres, so the fusion gets per-point
+local-shape features at several scales.
+
+Shapes: points (B, N, 3) float32 (metres, centred); features are channels-first (B, C, N).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+
+def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """(B, m) int64 indices of ``m`` farthest-point samples of each (N, 3) cloud in ``xyz``.
+
+    Starts at the point farthest from the centroid (deterministic, order-independent up to
+    ties). When m >= N the indices wrap around.
+    """
+    B, N, _ = xyz.shape
+    if m >= N:
+        return torch.arange(m, device=xyz.device).remainder(N).unsqueeze(0).expand(B, m).contiguous()
+    with torch.no_grad():
+        idx = torch.empty(B, m, dtype=torch.long, device=xyz.device)
+        ar = torch.arange(B, device=xyz.device)
+        far = (xyz - xyz.mean(1, keepdim=True)).pow(2).sum(-1).argmax(-1)
+        dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
+        for i in range(m):
+            idx[:, i] = far
+            d = (xyz - xyz[ar, far].unsqueeze(1)).pow(2).sum(-1)
+            dist = torch.minimum(dist, d)
+            far = dist.argmax(-1)
+    return idx
+
+
+def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather along the point axis: x (B, N, C), idx (B, ...) -> (B, ..., C)."""
+    B, _, C = x.shape
+    flat = idx.reshape(B, -1)
+    out = x.gather(1, flat.unsqueeze(-1).expand(B, flat.shape[1], C))
+    return out.reshape(*idx.shape, C)
+
+
+def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """k nearest ``ref`` points (B, M, 3) of each ``query`` point (B, Q, 3): (dist (B,Q,k), idx (B,Q,k))."""
+    k = min(int(k), ref.shape[1])
+    with torch.no_grad():
+        # Exact differences (not the matrix-product form): the self-distance must be 0.
+        d = torch.cdist(query, ref, compute_mode="donot_use_mm_for_euclid_dist")
+        dist, idx = d.topk(k, dim=-1, largest=False, sorted=True)
+    return dist, idx
+
+
+def shared_mlp1d(widths: Sequence[int]) -> nn.Sequential:
+    """1x1 Conv1d + ReLU stack over (B, C, N) features: widths = (c_in, c1, c2, ...)."""
+    layers: list[nn.Module] = []
+    for a, b in zip(widths[:-1], widths[1:]):
+        layers += [nn.Conv1d(int(a), int(b), 1), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+class SetAbstraction(nn.Module):
+    """FPS centres + kNN grouping + shared MLP + max-pool (a PointNet++ SA level).
+
+    forward(xyz (B, N, 3), feats (B, C, N) | None) -> (centres (B, m, 3), feats (B, C_out, m)).
+    """
+
+    def __init__(self, n_centres: int, k: int, c_in: int, widths: Sequence[int]) -> None:
+        super().__init__()
+        self.n_centres, self.k = int(n_centres), int(k)
+        layers: list[nn.Module] = []
+        c = c_in + 3
+        for w in widths:
+            layers += [nn.Conv2d(c, int(w), 1), nn.ReLU(inplace=True)]
+            c = int(w)
+        self.mlp = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        cidx = farthest_point_sample(xyz, self.n_centres)
+        centres = index_points(xyz, cidx)                              # (B, m, 3)
+        _, gidx = knn_indices(centres, xyz, self.k)                   # (B, m, k)
+        rel = index_points(xyz, gidx) - centres.unsqueeze(2)          # (B, m, k, 3)
+        parts = [rel]
+        if feats is not None:
+            parts.append(index_points(feats.transpose(1, 2), gidx))   # (B, m, k, C)
+        g = torch.cat(parts, dim=-1).permute(0, 3, 1, 2)              # (B, 3 + C, m, k)
+        return centres, self.mlp(g).max(dim=-1).values
+
+
+def propagate(xyz: torch.Tensor, centres: torch.Tensor, feats: torch.Tensor, k: int = 3) -> torch.Tensor:
+    """Feature propagation: interpolate centre features (B, C, m) at points (B, N, 3) by
+    inverse distance over the ``k`` nearest centres -> (B, C, N)."""
+    dist, idx = knn_indices(xyz, centres, k)
+    w = 1.0 / (dist + 1e-8)
+    w = w / w.sum(-1, keepdim=True)                                   # (B, N, k)
+    f = index_points(feats.transpose(1, 2), idx)                       # (B, N, k, C)
+    return (f * w.unsqueeze(-1)).sum(2).transpose(1, 2)
+
+
+class PointNetGeometry(nn.Module):
+    """Geometry branch: per-point MLP levels + hierarchical FPS grouping propagated back.
+
+    Args:
+        point_widths: per-point MLP widths (level 1, level 2), e.g. (32, 64).
+        sa_centres / sa_k / sa_widths: centres, group size and output width of each
+            set-abstraction level, e.g. (64, 16), (16, 8), (64, 64).
+    forward(points (B, N, 3)) -> (level1 (B, point_widths[0], N),
+                                  level2 (B, point_widths[1] + sum(sa_widths), N)).
+    """
+
+    def __init__(self, point_widths: Sequence[int] = (32, 64), sa_centres: Sequence[int] = (64, 16),
+                 sa_k: Sequence[int] = (16, 8), sa_widths: Sequence[int] = (64, 64)) -> None:
+        super().__init__()
+        w1, w2 = int(point_widths[0]), int(point_widths[1])
+        self.conv1 = shared_mlp1d((3, w1))
+        self.conv2 = shared_mlp1d((w1, w2))
+        self.sa = nn.ModuleList()
+        c = w1
+        for m, k, w in zip(sa_centres, sa_k, sa_widths):
+            self.sa.append(SetAbstraction(m, k, c, (w, w)))
+            c = int(w)
+        self.out1 = w1
+        self.out2 = w2 + sum(int(w) for w in sa_widths)
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f1 = self.conv1(points.transpose(1, 2))
+        f2 = self.conv2(f1)
+        xyz, feats, levels = points, f1, [f2]
+        for sa in self.sa:
+            xyz, feats = sa(xyz, feats)
+            levels.append(propagate(points, xyz, feats))
+        return f1, torch.cat(levels, dim=1)

@@ -1,0 +1,84 @@
+"""``cellpose6d train``: train a learned crop estimator (and then its refiner).
+
+Example (built-in parts, depth-only, 2000 synthetic frames)::
+
+    cellpose6d train --estimator pixelfusion-depth --objects builtin --synth 2000 --out runs/pf-depth \\
+        --epochs 40 --refiner-epochs 15 --seed 0
+
+Re-run with ``--resume`` to continue an interrupted run (patches, epochs and optimizer
+state are reloaded from OUT).
+"""
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+from ..errors import ConfigError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", required=True,
+                   help="learned estimator to train: pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth")
+    p.add_argument("--objects", required=True,
+                   help="object library: 'builtin', a BOP models dir, a library dir, or 'toy' (two test parts)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", metavar="BOP_DIR", help="train on the GT instances of a BOP dataset folder")
+    src.add_argument("--synth", type=int, metavar="N", help="render N synthetic bin-picking frames to train on")
+    src.add_argument("--toy", type=int, metavar="N", help="render N toy frames (with --objects toy; smoke runs)")
+    p.add_argument("--out", required=True, help="output folder (checkpoints, patches cache, log, manifest)")
+    p.add_argument("--epochs", type=int, default=40, help="estimator epochs (default 40)")
+    p.add_argument("--refiner-epochs", type=int, default=15, help="refiner epochs after the estimator (default 15)")
+    p.add_argument("--no-refiner", action="store_true", help="train the estimator only")
+    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    p.add_argument("--synth-seed", type=int, default=1000, help="seed of the rendered training frames (default 1000)")
+    p.add_argument("--resume", action="store_true", help="continue the run in OUT")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--crop-size", type=int, default=64)
+    p.add_argument("--num-points", type=int, default=256)
+    p.add_argument("--refine-iters", type=int, default=2, help="refiner iterations unrolled in training")
+    p.add_argument("--val-frac", type=float, default=0.1, help="fraction of scenes held out for validation")
+    p.add_argument("--min-visib", type=float, default=0.3, help="skip GT instances less visible than this")
+    p.add_argument("--max-steps", type=int, default=0, help="cap on batches per epoch (0 = all)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--tiny", action="store_true", help="very narrow networks (smoke runs and tests only)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..estimate.crops import CropConfig, resolve_device
+    from .loop import TrainConfig
+    from .run import DataSpec, run_training
+
+    if args.epochs < 0 or args.refiner_epochs < 0:
+        raise ConfigError("--epochs and --refiner-epochs must be >= 0")
+    resolve_device(args.device)
+    if args.objects == "toy":
+        from .toy import toy_library
+
+        library = toy_library()
+    else:
+        from ..objects.library import load_library
+
+        library = load_library(args.objects, with_grasps=False)
+    data = DataSpec(synth=args.synth or 0, synth_seed=args.synth_seed, bop=args.data, toy=args.toy or 0,
+                    min_visib=args.min_visib)
+    cfg = TrainConfig(epochs=args.epochs, refiner_epochs=args.refiner_epochs, batch_size=args.batch_size, lr=args.lr,
+                      refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
+                      val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
+    crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points)
+    command = "cellpose6d " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    net_kwargs = refiner_kwargs = None
+    if args.tiny:
+        from .toy import tiny_net_kwargs, tiny_refiner_kwargs
+
+        net_kwargs, refiner_kwargs = tiny_net_kwargs(args.estimator), tiny_refiner_kwargs()
+    m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
+                     refiner_kwargs=refiner_kwargs, resume=args.resume,
+                     train_refiner_too=not args.no_refiner, command=command)
+    v = m.get("estimator_val") or {}
+    print(f"trained {args.estimator}: {m['n_train_instances']} train / {m['n_val_instances']} val instances, "
+          f"val ADD(-S)@0.1d {v.get('recall_0.1d', float('nan')):.3f}; weights in {args.out}")
+    return 0

@@ -1,0 +1,76 @@
+"""Seed 001 losses (section 3.2, eqs. 4-6; seed 002 eq. 3 is the same per-point ADD).
+
+Per predicted point i with pose [R_i | t_i] and M model points x_j:
+
+- eq. 4 (ADD):   L_i = 1/M sum_j || (R x_j + t) - (R_i x_j + t_i) ||
+- eq. 5 (ADD-S, symmetric objects): L_i = 1/M sum_j min_k || (R x_j + t) - (R_i x_k + t_i) ||
+  (nearest neighbour in torch: the index under no_grad, the distance differentiable)
+- eq. 6 (with confidence c_i and weight w): L = 1/N sum_i (L_i c_i - w log c_i)
+
+The refiner is trained with eq. 4/5 on its single (global) pose, without confidence.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..geometry.rotations import quat_to_matrix_torch
+
+
+def transform(R: torch.Tensor, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Points x (B, M, 3) by poses R (B, [N,] 3, 3), t (B, [N,] 3) -> (B, [N,] M, 3)."""
+    if R.ndim == 4:
+        return torch.einsum("bnij,bmj->bnmi", R, x) + t.unsqueeze(2)
+    return torch.einsum("bij,bmj->bmi", R, x) + t.unsqueeze(1)
+
+
+def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """Mean point distance of predictions to the target, ADD or ADD-S per row.
+
+    pred_pts (B, N, M, 3) (or (B, M, 3)), target_pts (B, M, 3), symmetric (B,) bool ->
+    (B, N) (or (B,)) metres. ADD-S rows use the nearest target point of each predicted point.
+    """
+    single = pred_pts.ndim == 3
+    if single:
+        pred_pts = pred_pts.unsqueeze(1)
+    B, N, M, _ = pred_pts.shape
+    tgt = target_pts.unsqueeze(1).expand(B, N, M, 3)
+    if bool(symmetric.any()):
+        sym = symmetric.nonzero().flatten()
+        with torch.no_grad():
+            p = pred_pts[sym].reshape(len(sym), N * M, 3)
+            nn_idx = torch.cdist(p, target_pts[sym]).argmin(-1).reshape(len(sym), N, M)
+        matched = target_pts[sym].gather(1, nn_idx.reshape(len(sym), N * M, 1).expand(-1, -1, 3))
+        tgt = tgt.clone()
+        tgt[sym] = matched.reshape(len(sym), N, M, 3)
+    d = (pred_pts - tgt).norm(dim=-1).mean(-1)
+    return d[:, 0] if single else d
+
+
+def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, R_gt: torch.Tensor,
+                         t_gt: torch.Tensor, symmetric: torch.Tensor, w: float = 0.015
+                         ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Eq. 6 over a batch (mean over samples).
+
+    out: network outputs rot (B, N, 4), trans (B, N, 3) (centred frame), conf (B, N);
+    model_pts (B, M, 3) object-frame points (m); R_gt (B, 3, 3), t_gt (B, 3) centred frame;
+    symmetric (B,) bool. Returns (loss, {"dis": (B, N) per-point L_i, "dis_best": (B,) L of
+    the most confident point}).
+    """
+    R = quat_to_matrix_torch(out["rot"])
+    pred = transform(R, out["trans"], model_pts)               # (B, N, M, 3)
+    target = transform(R_gt, t_gt, model_pts)                  # (B, M, 3)
+    dis = add_distances(pred, target, symmetric)               # (B, N)
+    c = out["conf"].clamp(1e-6, 1.0)
+    loss = (dis * c - w * torch.log(c)).mean()
+    best = out["conf"].argmax(1)
+    dis_best = dis.gather(1, best.unsqueeze(1)).squeeze(1)
+    return loss, {"dis": dis.detach(), "dis_best": dis_best.detach()}
+
+
+def refine_loss(R_delta: torch.Tensor, t_delta: torch.Tensor, model_pts: torch.Tensor, R_target: torch.Tensor,
+                t_target: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """(B,) ADD/ADD-S of the refiner's residual pose against the target residual (both in the
+    current estimate's object frame: target = T_cur^-1 T_gt)."""
+    pred = transform(R_delta, t_delta, model_pts)
+    target = transform(R_target, t_target, model_pts)
+    return add_distances(pred, target, symmetric)

@@ -1,0 +1,176 @@
+"""End-to-end training of a learned estimator + its refiner (what ``cellpose6d train`` runs).
+
+Steps, all in ``out_dir``:
+
+1. ``patches.npz``: instance patches of the training frames (synthetic renders, a BOP
+   folder or the toy set); reused on ``resume``.
+2. ``{name}.pt``: the estimator (best validation epoch), ``{name}_last.pt`` resume state.
+3. ``{name}-refiner.pt``: the refiner trained on the frozen estimator's features.
+4. ``manifest.json``: command, seed, data, sizes, final validation figures; ``train.log``.
+
+The output names match the default weight names, so copying ``{name}.pt`` and
+``{name}-refiner.pt`` to ``objects/weights/`` makes them the shipped defaults.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .. import registry
+from ..errors import ConfigError, DatasetError
+from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator
+from ..objects.model import ObjectLibrary
+from ..refine.learned import LearnedRefiner, PoseRefineNet
+from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint
+from .data import AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group
+from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner
+
+
+def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
+    """(estimator class, modality) of a registered learned crop estimator name."""
+    factory = registry.resolve("estimator", name)
+    cls = getattr(factory, "__self__", None)
+    modality = getattr(factory, "__name__", "")
+    if not (isinstance(cls, type) and issubclass(cls, CropPoseEstimator) and modality in MODALITIES
+            and cls.network_cls is not None):
+        raise ConfigError(f"estimator {name!r} is not a trainable learned crop estimator; expected one of "
+                          f"pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth")
+    return cls, modality
+
+
+@dataclass
+class DataSpec:
+    """Where the training frames come from: ``synth`` frames rendered with ``synth_seed``, a
+    BOP folder ``bop``, or ``toy`` frames of the toy parts. ``min_visib``: GT instances less
+    visible than this are skipped."""
+
+    synth: int = 0
+    synth_seed: int = 1000
+    bop: str | None = None
+    toy: int = 0
+    min_visib: float = 0.3
+
+    def describe(self) -> str:
+        if self.bop:
+            return f"BOP folder {self.bop}"
+        if self.toy:
+            return f"{self.toy} toy frames (seed {self.synth_seed})"
+        return f"{self.synth} synthetic frames (iter_synth_frames, seed {self.synth_seed})"
+
+
+def build_patches(spec: DataSpec, library: ObjectLibrary, crop: CropConfig, keep_rgb: bool, progress: bool):
+    index = {m.obj_id: i for i, m in enumerate(library)}
+    if spec.bop:
+        from ..data.bop import BopDataset
+
+        ds = BopDataset(spec.bop, load_rgb=keep_rgb)
+        return patches_from_samples(ds.samples(), index, crop, spec.min_visib, keep_rgb, progress, len(ds))
+    if spec.toy:
+        from .toy import toy_samples
+
+        return patches_from_samples(toy_samples(library, spec.toy, spec.synth_seed), index, crop, spec.min_visib,
+                                    keep_rgb, progress, spec.toy)
+    if spec.synth <= 0:
+        raise ConfigError("no training data: give --data BOP_DIR or --synth N (N > 0)")
+    from ..data.synth.generator import iter_synth_frames
+
+    return patches_from_samples(iter_synth_frames(library, spec.synth, seed=spec.synth_seed), index, crop,
+                                spec.min_visib, keep_rgb, progress, spec.synth, desc="render+patch")
+
+
+def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir: str | Path,
+                 cfg: TrainConfig | None = None, crop: CropConfig | None = None,
+                 net_kwargs: dict[str, Any] | None = None, refiner_kwargs: dict[str, Any] | None = None,
+                 augment: AugmentConfig | None = None, resume: bool = False, train_refiner_too: bool = True,
+                 command: str = "", log_echo: bool = True) -> dict[str, Any]:
+    """Train ``estimator`` (a registry name) for ``library``'s objects; returns the manifest."""
+    cfg = cfg or TrainConfig()
+    crop = crop or CropConfig()
+    augment = augment or AugmentConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = Logger(out / "train.log", echo=log_echo)
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    cls, modality = estimator_class(estimator)
+    models = list(library)
+    if not models:
+        raise ConfigError("the object library is empty")
+    names = [m.name for m in models]
+    if crop.depth_window_m <= 0:
+        crop = CropConfig(**{**asdict(crop), "depth_window_m": float(max(m.diameter for m in models))})
+    t_start = time.time()
+    log(f"train {estimator} for {names} on {data.describe()} -> {out} (seed {cfg.seed})")
+
+    pfile = out / "patches.npz"
+    if resume and pfile.is_file():
+        patches = load_patches(pfile)
+        log(f"loaded {len(patches)} cached instance patches")
+    else:
+        patches = build_patches(data, library, crop, keep_rgb=modality == "rgbd", progress=cfg.progress)
+        if not patches:
+            raise DatasetError(f"{data.describe()} has no visible instance of {names}")
+        save_patches(pfile, patches)
+        log(f"{len(patches)} instance patches from {data.describe()}")
+    tr, va = split_by_group(patches, cfg.val_frac)
+    counts = {n: int(sum(p.obj_index == i for p in tr)) for i, n in enumerate(names)}
+    log(f"train {len(tr)} / val {len(va)} instances; per object {counts}")
+    train_ds = CropDataset(tr, crop, modality, augment, seed=cfg.seed)
+    val_ds = CropDataset(va, crop, modality, None) if va else None
+    objs = ObjectTensors.from_models(models)
+
+    torch.manual_seed(cfg.seed)
+    net_kwargs = {"num_objects": len(models), "num_points": crop.num_points, "crop_size": crop.crop_size,
+                  "in_channels": 3, **(net_kwargs or {})}
+    net = cls.network_cls(**net_kwargs)
+    meta = {"format": FORMAT_ESTIMATOR, "architecture": cls.arch_name, "network_class": cls.network_cls.__name__,
+            "estimator": estimator, "modality": modality, "objects": names, "object_ids": [m.obj_id for m in models],
+            "diameters": [float(m.diameter) for m in models], "net_kwargs": net_kwargs, "crop": asdict(crop),
+            "augment": asdict(augment), "data": asdict(data), "seed": cfg.seed, "command": command}
+    est_path = out / f"{estimator}.pt"
+    est_meta = train_estimator(net, meta, train_ds, val_ds, objs, cfg, est_path, resume=resume, log=log)
+    est = cls(weights=est_path, modality=modality, device=cfg.device, num_threads=None)
+    manifest: dict[str, Any] = {
+        "estimator": estimator, "command": command, "seed": cfg.seed, "data": data.describe(), "objects": names,
+        "n_train_instances": len(tr), "n_val_instances": len(va), "train_config": asdict(cfg), "crop": asdict(crop),
+        "estimator_weights": est_path.name, "estimator_sha256_16": est.key,
+        "estimator_size_mb": est_path.stat().st_size / 1e6,
+        "estimator_val": (est_meta.get("metrics") or {}).get("val"),
+        "torch": torch.__version__, "python": platform.python_version()}
+
+    if train_refiner_too:
+        torch.manual_seed(cfg.seed + 1)
+        rk = {"num_objects": len(models), "emb_dim": int(getattr(est.net, "emb_dim", 0) or _emb_dim(est, train_ds)),
+              **(refiner_kwargs or {})}
+        refnet = PoseRefineNet(**rk)
+        rmeta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": names,
+                 "base_estimator": estimator, "base_weights": est_path.name, "base_key": est.key, "net_kwargs": rk,
+                 "iterations": cfg.refine_iters, "seed": cfg.seed, "command": command}
+        ref_path = out / f"{estimator}-refiner.pt"
+        train_refiner(refnet, est.net, rmeta, train_ds, val_ds, objs, cfg, ref_path, resume=resume, log=log)
+        ref = LearnedRefiner(weights=ref_path, device=cfg.device, num_threads=None)
+        final = None
+        if val_ds is not None:
+            final = evaluate_refiner(ref.net, est.net, val_ds, objs, names, (0, 1, 2, 4), batch_size=cfg.batch_size,
+                                     device=cfg.device, seed=cfg.seed)
+            log("val ADD(-S)@0.1d after 0/1/2/4 refiner iterations: " +
+                " / ".join(f"{final[f'iters_{m}']['recall_0.1d']:.3f}" for m in (0, 1, 2, 4)))
+        manifest.update({"refiner_weights": ref_path.name, "refiner_size_mb": ref_path.stat().st_size / 1e6,
+                         "refiner_sha256_16": fingerprint(ref_path), "refiner_val": final})
+    manifest["train_time_s"] = time.time() - t_start
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    log(f"done in {manifest['train_time_s']:.0f} s; manifest {out / 'manifest.json'}")
+    return manifest
+
+
+def _emb_dim(est: CropPoseEstimator, ds: CropDataset) -> int:
+    """D of the network's ``emb`` output, from one forward pass (networks without ``emb_dim``)."""
+    b = torch.utils.data.default_collate([ds[0]])
+    with torch.no_grad():
+        out = est.net.eval()(b["img"], b["points"], b["choose"], b["obj_idx"])
+    return int(out["emb"].shape[-1])

@@ -1,0 +1,141 @@
+"""LearnedRefiner behaviour: interchangeable with the ICP refiners, batching, notes, checkpoint
+ties to its estimator. (Learning itself: test_train_learning.py.)"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+
+from cellpose6d import registry
+from cellpose6d.errors import CheckpointError
+from cellpose6d.estimate.crops import CropConfig
+from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
+from cellpose6d.geometry.kabsch import kabsch_torch
+from cellpose6d.geometry.rotations import perturb_pose, random_rotations
+from cellpose6d.refine.base import Refiner
+from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet, refine_iterations
+from cellpose6d.train.checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
+from cellpose6d.train.loop import ObjectTensors
+from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
+from cellpose6d.types import Hypothesis, Instance
+
+torch.set_num_threads(1)
+CROP = CropConfig(crop_size=32, num_points=64, min_points=16)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ref")
+    lib = toy_library()
+    kw = {"num_objects": 2, "num_points": 64, "crop_size": 32, **tiny_pixelfusion_kwargs()}
+    torch.manual_seed(0)
+    net = PixelFusionNet(**kw)
+    save_checkpoint(d / "est.pt", net.state_dict(),
+                    {"format": FORMAT_ESTIMATOR, "architecture": "pixelfusion", "network_class": "PixelFusionNet",
+                     "modality": "rgbd", "objects": lib.names, "diameters": [m.diameter for m in lib],
+                     "net_kwargs": kw, "crop": asdict(CROP)})
+    est = PixelFusionEstimator.rgbd(weights=d / "est.pt", num_threads=None)
+    rk = {"num_objects": 2, "emb_dim": net.emb_dim, **tiny_refiner_kwargs()}
+    refnet = PoseRefineNet(**rk)
+    refnet.set_model_points(ObjectTensors.from_models(list(lib)).points[:, :500])
+    meta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": lib.names,
+            "base_estimator": "pixelfusion-rgbd", "base_weights": "est.pt", "base_key": est.key, "net_kwargs": rk}
+    save_checkpoint(d / "ref.pt", refnet.state_dict(), meta)
+    return dict(d=d, lib=lib, est=est, refnet=refnet, meta=meta, samples=toy_samples(lib, 3, seed=11))
+
+
+def _hyps(sample, lib, rng, rot=math.radians(10), trans=0.005):
+    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(sample.gt)]
+    hyps = [Hypothesis(lib[g.obj_id].name, perturb_pose(g.T_cam_obj, rot, trans, rng), 0.5, k, estimator="x")
+            for k, g in enumerate(sample.gt)]
+    return insts, hyps
+
+
+def test_registry_and_interface(setup):
+    ref = registry.create("refiner", "learned", weights=setup["d"] / "ref.pt", num_threads=None)
+    assert isinstance(ref, Refiner) and ref.name == "learned" and ref.iterations == 2
+    assert registry.resolve("refiner", "learned").accepts_device
+
+
+def test_untrained_refiner_is_identity_and_reports_fit(setup):
+    lib = setup["lib"]
+    ref = LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None)
+    s = setup["samples"][0]
+    insts, hyps = _hyps(s, lib, np.random.default_rng(0))
+    out = ref.refine(s.frame, insts, hyps, lib)
+    assert len(out) == len(hyps)
+    for h0, h1 in zip(hyps, out):
+        assert h1 is not h0 and np.allclose(h0.T_cam_obj, h1.T_cam_obj, atol=1e-5)
+        assert h1.fit.refiner == "learned" and 0 <= h1.fit.fitness <= 1 and h1.fit.time_ms > 0
+
+
+def test_uses_estimator_cache_or_recomputes_features(setup):
+    """Hypotheses from the tied estimator carry its crop features; others (e.g. FPFH) get them
+    recomputed: both paths give the same refined pose for the same starting pose."""
+    lib, est = setup["lib"], setup["est"]
+    refnet = PoseRefineNet(**setup["meta"]["net_kwargs"])
+    refnet.load_state_dict(setup["refnet"].state_dict())
+    with torch.no_grad():
+        refnet.icp_gain.fill_(1.0)    # a refiner that moves poses (one robust ICP-like step)
+    ref = LearnedRefiner(net=refnet, estimator=est, meta=setup["meta"], num_threads=None)
+    s = setup["samples"][1]
+    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+    from_est = est.estimate(s.frame, insts, lib)
+    foreign = [Hypothesis(h.obj_id, h.T_cam_obj, h.score, h.instance_id, estimator="fpfh") for h in from_est]
+    a = ref.refine(s.frame, insts, from_est, lib)
+    b = ref.refine(s.frame, insts, foreign, lib)
+    for x, y, h in zip(a, b, from_est):
+        assert np.allclose(x.T_cam_obj, y.T_cam_obj, atol=1e-4)
+        assert not np.allclose(x.T_cam_obj, h.T_cam_obj, atol=1e-4)
+
+
+def test_unknown_object_and_missing_instance_are_noted(setup):
+    lib = setup["lib"]
+    ref = LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None)
+    s = setup["samples"][0]
+    insts, hyps = _hyps(s, lib, np.random.default_rng(1))
+    hyps[0].obj_id = "something_else"
+    hyps.append(Hypothesis(lib.names[0], np.eye(4), 0.3, 99))
+    out = ref.refine(s.frame, insts, hyps, lib)
+    assert "not in the refiner's objects" in out[0].notes[-1]
+    assert "no instance" in out[-1].notes[-1] and np.array_equal(out[-1].T_cam_obj, np.eye(4))
+
+
+def test_refiner_checkpoint_tied_to_its_estimator(setup, tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        LearnedRefiner(weights=tmp_path / "nope.pt")
+    other = tmp_path / "est2.pt"
+    blob = torch.load(setup["d"] / "est.pt", weights_only=True)
+    blob["state_dict"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in blob["state_dict"].items()}
+    torch.save(blob, other)
+    with pytest.raises(CheckpointError, match="trained on estimator weights"):
+        LearnedRefiner(weights=setup["d"] / "ref.pt", estimator_weights=other)
+    with pytest.raises(CheckpointError, match="format"):       # an estimator file is not a refiner
+        LearnedRefiner(weights=setup["d"] / "est.pt")
+
+
+def test_dense_head_with_exact_displacements_recovers_pose():
+    """The least-squares step: exact per-point displacements give exactly the residual pose."""
+    g = torch.Generator().manual_seed(0)
+    pts = torch.randn(2, 50, 3, generator=g) * 0.03
+    R = torch.from_numpy(random_rotations(2, 0).astype(np.float32))
+    t = torch.randn(2, 3, generator=g) * 0.01
+    model = torch.einsum("bji,bnj->bni", R, pts - t[:, None])      # T^-1 applied: model-frame coordinates
+    Re, te = kabsch_torch(model, pts)
+    assert torch.allclose(Re, R, atol=1e-4) and torch.allclose(te, t, atol=1e-5)
+
+
+def test_refine_iterations_composes_residuals():
+    """With a global head predicting a fixed residual, M iterations compose it M times (eq. 4)."""
+    net = PoseRefineNet(1, 8, head="global", **tiny_refiner_kwargs())
+    with torch.no_grad():
+        net.out.bias.copy_(torch.tensor([math.cos(0.05), 0, 0, math.sin(0.05), 0.01, 0, 0]))
+    R0, t0 = torch.eye(3)[None], torch.zeros(1, 3)
+    with torch.no_grad():
+        R, t = refine_iterations(net, torch.randn(1, 20, 3) * 0.02, torch.zeros(1, 20, 8), torch.tensor([0]), R0, t0, 3)
+    ang = math.atan2(float(R[0, 1, 0]), float(R[0, 0, 0]))
+    assert math.isclose(ang, 0.3, abs_tol=1e-4)        # 3 x 0.1 rad about z
+    assert 0.002 < float(t.norm()) < 0.0031      # 3 x 1 mm (0.01 / point_scale), rotated along

@@ -1,0 +1,57 @@
+"""`cellpose6d train` end to end on a tiny toy run: files, manifest, resume, loading the result."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cellpose6d import registry
+from cellpose6d.cli import main
+from cellpose6d.errors import ConfigError
+from cellpose6d.refine.learned import LearnedRefiner
+from cellpose6d.train.run import estimator_class
+from cellpose6d.train.toy import toy_library, toy_samples
+from cellpose6d.types import Instance
+
+torch.set_num_threads(1)
+ARGS = ["train", "--estimator", "pixelfusion-depth", "--objects", "toy", "--toy", "10", "--tiny", "--crop-size", "32",
+        "--num-points", "64", "--max-steps", "2", "--batch-size", "4", "--threads", "1", "--no-progress",
+        "--refiner-epochs", "1"]
+
+
+def test_train_command_end_to_end_and_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(ARGS + ["--out", str(out), "--epochs", "1"]) == 0
+    for f in ("pixelfusion-depth.pt", "pixelfusion-depth_last.pt", "pixelfusion-depth-refiner.pt", "patches.npz",
+              "manifest.json", "train.log"):
+        assert (out / f).is_file(), f
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["estimator"] == "pixelfusion-depth" and m["objects"] == ["toy_bracket", "toy_wedge"]
+    assert m["command"].startswith("cellpose6d ") and m["seed"] == 0 and m["n_train_instances"] > 0
+    assert m["estimator_size_mb"] < 20 and m["refiner_size_mb"] < 20
+    assert set(m["refiner_val"]) == {"iters_0", "iters_1", "iters_2", "iters_4"}
+    assert "trained pixelfusion-depth" in capsys.readouterr().out
+
+    # Resume: continues after epoch 1 instead of starting over.
+    assert main(ARGS + ["--out", str(out), "--epochs", "2", "--resume"]) == 0
+    log = (out / "train.log").read_text()
+    assert "loaded" in log and "resumed after epoch 1" in log and "estimator epoch 2/2" in log
+    assert "estimator epoch 1/2" not in log
+
+    # The outputs are what the registry loads by default names.
+    lib = toy_library()
+    est = registry.create("estimator", "pixelfusion-depth", weights=out / "pixelfusion-depth.pt", num_threads=None)
+    ref = LearnedRefiner(weights=out / "pixelfusion-depth-refiner.pt", num_threads=None)
+    s = toy_samples(lib, 1, seed=99)[0]
+    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+    hyps = ref.refine(s.frame, insts, est.estimate(s.frame, insts, lib), lib)
+    assert len(hyps) == len(insts) and all(np.isfinite(h.T_cam_obj).all() for h in hyps)
+
+
+def test_train_rejects_non_learned_estimators(tmp_path, capsys):
+    with pytest.raises(ConfigError, match="not a trainable"):
+        estimator_class("fpfh")
+    assert main(["train", "--estimator", "fpfh", "--objects", "toy", "--toy", "2", "--out", str(tmp_path)]) == 2
+    assert "not a trainable" in capsys.readouterr().err
