@@ -56,16 +56,15 @@ class NoRefiner(Refiner):
 
     name = "none"
 
-    def __init__(self, inlier_dist: float = 0.005) -> None:
+    def __init__(self, inlier_dist: float = 0.005, voxel_m: float = 0.003, max_points: int | None = 1000) -> None:
         self.inlier_dist = inlier_dist
+        # The fit is measured on the same voxel-subsampled points as the ICP refiners use,
+        # so 'none' costs ~1 ms rather than a KD query of every masked pixel.
+        self.voxel_m, self.max_points = voxel_m, max_points
 
     def refine_points(self, observed, model, T_init):
-        from scipy.spatial import cKDTree
+        from .common import fit_stats, voxel_subsample
 
-        from ..geometry.transforms import invert, transform_points
-
-        pts_obj = transform_points(invert(T_init), observed)
-        d, _ = cKDTree(model.points).query(pts_obj, k=1)
-        inl = d < self.inlier_dist
-        rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
-        return T_init.copy(), RefineFit(fitness=float(inl.mean()), inlier_rmse=rmse, iterations=0)
+        obs = voxel_subsample(np.asarray(observed, dtype=np.float64).reshape(-1, 3), self.voxel_m, self.max_points)
+        f, rmse = fit_stats(obs, model, T_init, self.inlier_dist)
+        return np.asarray(T_init, dtype=np.float64).copy(), RefineFit(fitness=f, inlier_rmse=rmse, iterations=0)

@@ -1,0 +1,188 @@
+"""FPFH + RANSAC global registration (Open3D): the classical initial-pose baseline.
+
+Per instance and candidate object: the observed points (mask pixels with depth) and the
+model's surface samples are voxel-subsampled at ``voxel_frac`` x the object diameter, FPFH
+features are computed on both (model features cached per object), and
+``registration_ransac_based_on_feature_matching`` finds the rigid transform.
+
+Direction: the observed points are registered onto the full model (scene -> model, source =
+observed) and the result inverted; on partial views that keeps more true poses than the
+tutorial's model -> scene direction (see LIBRARY_NOTES). Normals of the observed points are
+estimated and turned towards the camera; the model's come from the mesh (outward), so both
+sides' features agree.
+
+Deterministic: Open3D's global seed is set before each RANSAC and Open3D is limited to one
+thread during it (its RANSAC draws per thread).
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from ..errors import ConfigError
+from ..geometry.clouds import open3d_threads, voxel_subsample
+from ..geometry.transforms import backproject, invert, make_pose
+from ..objects.cache import dense_model_points, model_cache
+from ..objects.model import ObjectLibrary, ObjectModel
+from ..types import Frame, Hypothesis, Instance
+from .base import Estimator
+
+_reg = o3d.pipelines.registration
+DIRECTIONS = ("scene_to_model", "model_to_scene")
+
+
+class FPFHRansacEstimator(Estimator):
+    """Args (radii and distances are multiples of the voxel size, which is a fraction of the
+    object diameter):
+        voxel_frac: voxel = voxel_frac * diameter.
+        normal_radius_mult / feature_radius_mult: normal and FPFH search radii.
+        distance_mult: RANSAC inlier distance.
+        max_iterations / confidence: RANSAC stopping (Open3D stops early at the confidence).
+        edge_length_check: Open3D edge-length pruning ratio (0 = off).
+        mutual_filter: keep only mutual nearest feature matches.
+        direction: "scene_to_model" (default) or "model_to_scene".
+        min_points: fewer observed points than this -> a score-0 hypothesis with a note.
+        model_points_n: mesh samples the model features are computed from.
+        restarts: RANSAC runs per (instance, object) with seeds seed, seed + 1, ...; the one
+            explaining most observed points is kept.
+        polish: polish each RANSAC result by a short Open3D point-to-plane ICP against the
+            model's camera-facing samples and judge it by the fraction of observed points
+            within ``polish_inlier_mult`` x voxel (a tighter, fairer test than RANSAC's own
+            1.5-voxel inlier count, which near-symmetric plates pass in wrong poses too).
+        polish_iterations / polish_inlier_mult: that ICP's iterations and inlier distance.
+        seed: RANSAC seed; threads: Open3D threads during RANSAC (1 = repeatable).
+    """
+
+    name = "fpfh"
+    needs_depth = True
+
+    def __init__(self, voxel_frac: float = 0.05, normal_radius_mult: float = 2.0,
+                 feature_radius_mult: float = 5.0, distance_mult: float = 1.5,
+                 max_iterations: int = 3000, confidence: float = 0.999, edge_length_check: float = 0.9,
+                 mutual_filter: bool = False, direction: str = "scene_to_model", min_points: int = 30,
+                 model_points_n: int = 8000, restarts: int = 5, polish: bool = True, polish_iterations: int = 10,
+                 polish_inlier_mult: float = 0.6, seed: int = 0, threads: int | None = 1) -> None:
+        if not 0 < voxel_frac < 1:
+            raise ConfigError(f"voxel_frac must be in (0, 1) (fraction of the object diameter), got {voxel_frac}")
+        if direction not in DIRECTIONS:
+            raise ConfigError(f"fpfh direction {direction!r}; expected one of {DIRECTIONS}")
+        if max_iterations < 1 or not 0 < confidence <= 1:
+            raise ConfigError(f"need max_iterations >= 1 and 0 < confidence <= 1, got {max_iterations}, {confidence}")
+        self.voxel_frac = float(voxel_frac)
+        self.normal_radius_mult, self.feature_radius_mult = float(normal_radius_mult), float(feature_radius_mult)
+        self.distance_mult = float(distance_mult)
+        self.max_iterations, self.confidence = int(max_iterations), float(confidence)
+        self.edge_length_check, self.mutual_filter = float(edge_length_check), bool(mutual_filter)
+        self.direction, self.min_points = direction, int(min_points)
+        self.model_points_n, self.seed, self.threads = int(model_points_n), int(seed), threads
+        if restarts < 1:
+            raise ConfigError(f"restarts must be >= 1, got {restarts}")
+        self.restarts, self.polish, self.polish_iterations = int(restarts), bool(polish), int(polish_iterations)
+        self.polish_inlier_mult = float(polish_inlier_mult)
+
+    # -- features ------------------------------------------------------------------------------
+    def _features(self, pcd: o3d.geometry.PointCloud, voxel: float):
+        return _reg.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=self.feature_radius_mult * voxel, max_nn=100))
+
+    def model_features(self, model: ObjectModel):
+        """(voxel-subsampled model cloud with normals, its FPFH), cached per model."""
+        c = model_cache(model)
+        key = ("fpfh", self.voxel_frac, self.feature_radius_mult, self.model_points_n)
+        if key not in c:
+            voxel = self.voxel_frac * model.diameter
+            pts, nrm = dense_model_points(model, self.model_points_n)
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+            pcd.normals = o3d.utility.Vector3dVector(nrm)
+            pcd = pcd.voxel_down_sample(voxel)
+            pcd.normalize_normals()
+            c[key] = (pcd, self._features(pcd, voxel))
+        return c[key]
+
+    def scene_features(self, observed: np.ndarray, voxel: float):
+        """(voxel-subsampled observed cloud with camera-facing normals, its FPFH)."""
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(voxel_subsample(observed, voxel)))
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=self.normal_radius_mult * voxel, max_nn=30))
+        pcd.orient_normals_towards_camera_location(np.zeros(3))
+        return pcd, self._features(pcd, voxel)
+
+    # -- registration --------------------------------------------------------------------------
+    def register(self, observed: np.ndarray, model: ObjectModel) -> tuple[np.ndarray, float, int]:
+        """(T_cam_obj 4x4, fitness in [0, 1], RANSAC inlier correspondences) for (N, 3)
+        camera-frame observed points (m) against ``model``; the best of ``restarts`` runs."""
+        voxel = self.voxel_frac * model.diameter
+        mp, mf = self.model_features(model)
+        sp, sf = self.scene_features(observed, voxel)
+        best = None
+        for k in range(self.restarts):
+            T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, self.seed + k)
+            if self.polish and n_inl >= 3:
+                T, fit = self._polish(sp, model, T, voxel)
+            if best is None or fit > best[1]:
+                best = (T, fit, n_inl)
+        return best
+
+    def _ransac(self, sp, sf, mp, mf, voxel: float, seed: int) -> tuple[np.ndarray, float, int]:
+        dist = self.distance_mult * voxel
+        checkers = [_reg.CorrespondenceCheckerBasedOnDistance(dist)]
+        if self.edge_length_check > 0:
+            checkers.insert(0, _reg.CorrespondenceCheckerBasedOnEdgeLength(self.edge_length_check))
+        if self.direction == "scene_to_model":
+            src, dst, fs, fd = sp, mp, sf, mf
+        else:
+            src, dst, fs, fd = mp, sp, mf, sf
+        o3d.utility.random.seed(seed)
+        with open3d_threads(self.threads):
+            res = _reg.registration_ransac_based_on_feature_matching(
+                src, dst, fs, fd, self.mutual_filter, dist, _reg.TransformationEstimationPointToPoint(False), 3,
+                checkers, _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
+        T = np.asarray(res.transformation, dtype=np.float64)
+        T_cam_obj = invert(T) if self.direction == "scene_to_model" else T
+        n_inl = len(res.correspondence_set)
+        # Fitness as the fraction of observed points explained, whichever the direction.
+        fit = float(res.fitness) if self.direction == "scene_to_model" else n_inl / max(len(sp.points), 1)
+        return T_cam_obj, min(1.0, fit), n_inl
+
+    def _polish(self, sp, model: ObjectModel, T_cam_obj: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
+        """Short point-to-plane ICP of the subsampled observed points onto the model samples
+        facing the camera at the RANSAC pose; (T_cam_obj, fraction of observed points within
+        polish_inlier_mult x voxel)."""
+        pts, nrm = dense_model_points(model, None)
+        p_cam = pts @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+        vis = np.einsum("ij,ij->i", nrm @ T_cam_obj[:3, :3].T, -p_cam) > 0
+        if vis.sum() < 10:
+            vis[:] = True
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[vis]))
+        tgt.normals = o3d.utility.Vector3dVector(nrm[vis])
+        crit = _reg.ICPConvergenceCriteria(1e-6, 1e-6, self.polish_iterations)
+        res = _reg.registration_icp(sp, tgt, 2.0 * voxel, invert(T_cam_obj),
+                                    _reg.TransformationEstimationPointToPlane(), crit)
+        T = invert(np.asarray(res.transformation, dtype=np.float64))
+        ev = _reg.evaluate_registration(sp, tgt, self.polish_inlier_mult * voxel, res.transformation)
+        return T, float(ev.fitness)
+
+    def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
+        """One hypothesis per (instance, candidate object); ``obj_ids == []`` = every library
+        object. score = fraction of the observed points within the RANSAC inlier distance."""
+        out: list[Hypothesis] = []
+        for inst in instances:
+            names = list(inst.obj_ids) if inst.obj_ids else library.names
+            pts = backproject(frame.depth, frame.intrinsics, inst.mask) if frame.depth is not None else np.zeros((0, 3))
+            for name in names:
+                model = library[name]
+                if len(pts) < self.min_points:
+                    # No pose can be estimated; a placeholder at the observed centroid with score 0.
+                    t = pts.mean(axis=0) if len(pts) else np.zeros(3)
+                    out.append(Hypothesis(obj_id=model.name, T_cam_obj=make_pose(np.eye(3), t), score=0.0,
+                                          instance_id=inst.instance_id, estimator=self.name,
+                                          notes=[f"fpfh: only {len(pts)} observed points (< {self.min_points}); "
+                                                 "no pose estimated"]))
+                    continue
+                T, fit, n_inl = self.register(pts, model)
+                h = Hypothesis(obj_id=model.name, T_cam_obj=T, score=fit, instance_id=inst.instance_id,
+                               estimator=self.name, extras={"fpfh_inliers": n_inl})
+                if n_inl < 3:
+                    h.score = 0.0
+                    h.notes.append("fpfh: RANSAC found no consistent correspondences")
+                out.append(h)
+        return out
