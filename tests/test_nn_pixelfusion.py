@@ -116,3 +116,18 @@ def test_default_sizes_fit_the_budget():
     net = PixelFusionNet(8, 256, 64)
     n = sum(p.numel() for p in net.parameters())
     assert 1e5 < n < 2e6   # float32: < 8 MB
+
+
+def test_fused_inference_copy_matches():
+    net = PixelFusionNet(2, 64, 32, **tiny_pixelfusion_kwargs()).eval()
+    img, pts, choose, oi = _inputs()
+    with torch.no_grad():
+        # non-trivial BatchNorm statistics, so folding has something to fold
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+        a = net(img, pts, choose, oi)
+        b = net.fused_for_inference()(img, pts, choose, oi)
+    for k in ("rot", "trans", "conf", "emb"):
+        assert torch.allclose(a[k], b[k], atol=1e-4), k

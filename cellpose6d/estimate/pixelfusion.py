@@ -20,6 +20,7 @@ The I/O follows the crop-network contract (notes/CONTRACTS.md), shared with seed
 """
 from __future__ import annotations
 
+import copy
 from typing import Sequence
 
 import torch
@@ -125,6 +126,13 @@ class PixelFusionNet(nn.Module):
         self.emb_dim = c_f1 + c_f2 + int(global_widths[-1])
         self.heads = PoseHeads(self.emb_dim, num_objects, head_widths)
 
+    def fused_for_inference(self) -> "PixelFusionNet":
+        """A copy for CPU inference (eval mode, BatchNorm folded, channels-last image branch):
+        same outputs to float rounding. Keep the original for training and checkpoints."""
+        net = copy.deepcopy(self).eval()
+        net.cnn.fuse_for_inference_()
+        return net
+
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                 obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
         check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels)
@@ -147,3 +155,12 @@ class PixelFusionEstimator(CropPoseEstimator):
 
     network_cls = PixelFusionNet
     arch_name = "pixelfusion"
+
+    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
+        """``fuse``: run a :meth:`PixelFusionNet.fused_for_inference` copy; None = fuse when
+        the network comes from a weights file (a caller's ``net`` stays as it is, so that
+        training updates remain visible)."""
+        from_weights = kw.get("net") is None
+        super().__init__(*args, **kw)
+        if fuse or (fuse is None and from_weights):
+            self.net = self.net.fused_for_inference().to(self.device)

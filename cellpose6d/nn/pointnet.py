@@ -21,20 +21,21 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
     """(B, m) int64 indices of ``m`` farthest-point samples of each (N, 3) cloud in ``xyz``.
 
     Starts at the point farthest from the centroid (deterministic, order-independent up to
-    ties). When m >= N the indices wrap around.
+    ties). When m >= N the indices wrap around. The pairwise distances are computed once
+    (N <= a few hundred here), so each of the m steps is two small tensor ops.
     """
     B, N, _ = xyz.shape
     if m >= N:
         return torch.arange(m, device=xyz.device).remainder(N).unsqueeze(0).expand(B, m).contiguous()
     with torch.no_grad():
+        D = torch.cdist(xyz, xyz)
         idx = torch.empty(B, m, dtype=torch.long, device=xyz.device)
         ar = torch.arange(B, device=xyz.device)
         far = (xyz - xyz.mean(1, keepdim=True)).pow(2).sum(-1).argmax(-1)
         dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
         for i in range(m):
             idx[:, i] = far
-            d = (xyz - xyz[ar, far].unsqueeze(1)).pow(2).sum(-1)
-            dist = torch.minimum(dist, d)
+            dist = torch.minimum(dist, D[ar, far])
             far = dist.argmax(-1)
     return idx
 
@@ -96,12 +97,14 @@ class SetAbstraction(nn.Module):
 
 def propagate(xyz: torch.Tensor, centres: torch.Tensor, feats: torch.Tensor, k: int = 3) -> torch.Tensor:
     """Feature propagation: interpolate centre features (B, C, m) at points (B, N, 3) by
-    inverse distance over the ``k`` nearest centres -> (B, C, N)."""
+    inverse distance over the ``k`` nearest centres -> (B, C, N). (As a sparse (N, m) weight
+    matrix times the features: one batched matmul instead of a gather.)"""
     dist, idx = knn_indices(xyz, centres, k)
     w = 1.0 / (dist + 1e-8)
     w = w / w.sum(-1, keepdim=True)                                   # (B, N, k)
-    f = index_points(feats.transpose(1, 2), idx)                       # (B, N, k, C)
-    return (f * w.unsqueeze(-1)).sum(2).transpose(1, 2)
+    W = torch.zeros(xyz.shape[0], xyz.shape[1], centres.shape[1], device=xyz.device, dtype=feats.dtype)
+    W.scatter_(2, idx, w.to(feats.dtype))
+    return torch.bmm(feats, W.transpose(1, 2))
 
 
 class PointNetGeometry(nn.Module):

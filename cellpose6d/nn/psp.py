@@ -80,7 +80,30 @@ class PSPNet(nn.Module):
         self.head = nn.Conv2d(c, out_channels, 1)
         self.out_channels = int(out_channels)
 
+    @torch.no_grad()
+    def fuse_for_inference_(self) -> "PSPNet":
+        """In place, inference only: fold BatchNorms into the preceding convs (torch.fx) and
+        use channels-last memory (faster oneDNN convs on the CPU). Same outputs to float
+        rounding; the state dict no longer matches the training layout."""
+        import warnings
+
+        with warnings.catch_warnings():  # the module's import trips torch.jit deprecation warnings
+            warnings.simplefilter("ignore", DeprecationWarning)
+            from torch.fx.experimental.optimization import fuse
+
+        self.eval()
+        t = self.trunk
+        for name in ("stem", "layer1", "layer2", "layer3", "layer4"):
+            setattr(t, name, fuse(getattr(t, name)))
+        self.bottleneck = fuse(self.bottleneck)
+        self.up = nn.Sequential(*[fuse(u) for u in self.up])
+        self.to(memory_format=torch.channels_last)
+        self.channels_last = True
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if getattr(self, "channels_last", False):
+            x = x.contiguous(memory_format=torch.channels_last)
         f = self.bottleneck(self.ppm(self.trunk(x)))
         f = self.up(f)
         if f.shape[-1] != self.crop_size or f.shape[-2] != self.crop_size:
