@@ -1,4 +1,4 @@
-"""FPFH + each refiner on real YCB-Video frames with ground-truth masks.
+"""FPFH + each refiner on real YCB-Video frames (or generated bin scenes) with ground-truth masks.
 
 For every annotated instance (visib_fract >= --min-visib) of ``../shared/data/ycbv/test``:
 the GT mask (through GivenMasksSegmenter, optionally eroded) gives the observed points, the
@@ -9,6 +9,9 @@ started from the ground-truth pose (the accuracy the sensor allows). Prints ADD(
     /work/venv/bin/python benchmarks/refiners_ycbv.py [--max-frames 40] [--erode 0]
         [--refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss] [--cache /tmp/fpfh_init.npz]
         [--fpfh '{"voxel_frac": 0.05}'] [--params '{"icp-p2l": {"kernel": "tukey"}}']
+
+``--synth N --seed S`` runs on N generated bin-scene frames of the built-in parts instead
+(cellpose6d.data.synth, default noise), with the built-in library.
 
 ``--cache`` stores the FPFH initial poses so refiner variants can be compared without
 re-running RANSAC (the cache key includes the FPFH parameters and the erosion).
@@ -50,14 +53,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--no-gt-init", action="store_true")
     ap.add_argument("--per-object", action="store_true")
+    ap.add_argument("--synth", type=int, default=0, help="N generated frames of the built-in parts instead")
+    ap.add_argument("--seed", type=int, default=2024, help="--synth scene seed")
     a = ap.parse_args(argv)
-    if not a.data.is_dir():
+    if not a.synth and not a.data.is_dir():
         print(f"no data at {a.data}; nothing to do")
         return 0
     print("command:", " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])))
 
-    lib = load_bop_models(a.data / "models")
-    ds = BopDataset(a.data / "test", load_rgb=False)
+    if a.synth:
+        from cellpose6d.data.synth.generator import iter_synth_frames
+        from cellpose6d.objects.library import load_builtin
+
+        lib = load_builtin(with_grasps=False)
+        ds = list(iter_synth_frames(lib, a.synth, seed=a.seed))
+    else:
+        lib = load_bop_models(a.data / "models")
+        ds = BopDataset(a.data / "test", load_rgb=False)
     seg = GivenMasksSegmenter(erode_px=a.erode, source="gt")
     fpfh_kw = json.loads(a.fpfh)
     est = FPFHRansacEstimator(**fpfh_kw)
@@ -69,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     idx = list(range(0, len(ds), a.frame_step))
     if a.max_frames:
         idx = idx[: a.max_frames]
-    key = hashlib.sha1(json.dumps([fpfh_kw, a.erode, a.min_visib, idx]).encode()).hexdigest()[:12]
+    key = hashlib.sha1(json.dumps([fpfh_kw, a.erode, a.min_visib, idx, a.synth, a.seed]).encode()).hexdigest()[:12]
     cached = None
     if a.cache is not None and a.cache.is_file():
         z = np.load(a.cache, allow_pickle=False)
@@ -124,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         np.savez(a.cache, key=key, T=np.array(inits), ms=np.array(fpfh_ms))
 
     d = np.array(diam)
-    print(f"\n{len(d)} instances (visib_fract >= {a.min_visib}) in {len(idx)} frames; GT masks eroded {a.erode} px; "
+    src = f"generated frames (seed {a.seed}), built-in parts" if a.synth else f"{a.data}"
+    print(f"\n{src}: {len(d)} instances (visib_fract >= {a.min_visib}) in {len(idx)} frames; GT masks eroded {a.erode} px; "
           f"FPFH params {fpfh_kw or 'defaults'}")
     print(f"FPFH alone: ADD(-S)@0.1d {100 * recall_at(e_init, d):.1f} %, ADD-S AUC {100 * auc(s_init):.1f}, "
           f"{np.median(fpfh_ms):.0f} ms CPU/part median (p95 {np.percentile(fpfh_ms, 95):.0f})"

@@ -1,15 +1,23 @@
 """Open3D ICP refiners: point-to-point, point-to-plane (optionally with a robust kernel) and
 multi-scale (a coarse-to-fine schedule of correspondence distances).
 
-Direction: by default the observed points are registered onto the full model surface
-(scene -> model, source = observed, target = model samples with their exact normals) and the
-result inverted. On partial views this holds the pose far better than the usual model ->
-scene direction, where the model's hidden side pulls towards the visible surface (measured
-on real YCB-Video; see LIBRARY_NOTES). ``direction="model_to_scene"`` gives the usual one.
+Direction: by default the observed points are registered onto the model surface (scene ->
+model, source = observed, target = model samples with their exact normals) and the result
+inverted. On partial views this holds the pose far better than the usual model -> scene
+direction, where the model's hidden side pulls towards the visible surface (measured on real
+YCB-Video; see LIBRARY_NOTES). ``direction="model_to_scene"`` gives the usual one.
+
+Visible side: the target is the model samples facing the camera at the current estimate
+(back-face culling, re-selected between rounds/scales), after a first round against all
+samples. Without it the observed face of a thin plate snaps onto the plate's back face
+(6 mm bracket: 21/40 perturbed starts recovered without, 40/40 with); from the true pose on
+YCB-Video it keeps 99.3 % vs 97.9 % within 0.1 d (point-to-plane).
 
 API: Open3D's legacy ``o3d.pipelines.registration`` and tensor ``o3d.t.pipelines.registration``
-are both supported (``api=``); the default is the faster one on object-sized clouds as
-measured by ``benchmarks/icp_api.py``.
+are both supported (``api=``). Legacy is the default: on object-sized clouds (500-2000
+observed points, 2000-8000 model samples) it took 3-6x less CPU time than the tensor API
+for the same iterations (``benchmarks/icp_api.py``). Legacy does not report its iteration
+count, so ``RefineFit.iterations`` is the iteration budget there (tensor: the count run).
 """
 from __future__ import annotations
 
