@@ -16,7 +16,7 @@ from cellpose6d.train.toy import toy_library, toy_samples
 from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
-ARGS = ["train", "--estimator", "pixelfusion-depth", "--objects", "toy", "--toy", "10", "--tiny", "--crop-size", "32",
+ARGS = ["train", "--estimator", "pixelfusion-depth", "--objects", "toy", "--toy", "10", "--check-frames", "3", "--tiny", "--crop-size", "32",
         "--num-points", "64", "--max-steps", "2", "--batch-size", "4", "--threads", "1", "--no-progress",
         "--refiner-epochs", "1"]
 
@@ -32,6 +32,8 @@ def test_train_command_end_to_end_and_resume(tmp_path, capsys):
     assert m["command"].startswith("cellpose6d ") and m["seed"] == 0 and m["n_train_instances"] > 0
     assert m["estimator_size_mb"] < 20 and m["refiner_size_mb"] < 20
     assert set(m["refiner_val"]) == {"iters_0", "iters_1", "iters_2", "iters_4"}
+    assert m["check"]["frames"] == 3 and set(m["check"]["results"]) == {"initial", "learned"}
+    assert 0 <= m["check"]["results"]["learned"]["add(s)_0.1d"] <= 1
     assert "trained pixelfusion-depth" in capsys.readouterr().out
 
     # Resume: continues after epoch 1 instead of starting over.

@@ -43,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=0, help="cap on batches per epoch (0 = all)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--check-frames", type=int, default=12,
+                   help="frames generated with a never-trained seed to measure the result on (0 = skip)")
+    p.add_argument("--install", action="store_true",
+                   help="copy the weights + manifest into objects/weights/ (the shipped defaults)")
     p.add_argument("--tiny", action="store_true", help="very narrow networks (smoke runs and tests only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
 
@@ -77,7 +81,13 @@ def run(args: argparse.Namespace) -> int:
         net_kwargs, refiner_kwargs = tiny_net_kwargs(args.estimator), tiny_refiner_kwargs()
     m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
                      refiner_kwargs=refiner_kwargs, resume=args.resume,
-                     train_refiner_too=not args.no_refiner, command=command)
+                     train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames)
+    if args.install:
+        from pathlib import Path
+
+        from .run import install_weights
+
+        print(f"installed into {install_weights(Path(args.out), args.estimator)}")
     v = m.get("estimator_val") or {}
     print(f"trained {args.estimator}: {m['n_train_instances']} train / {m['n_val_instances']} val instances, "
           f"val ADD(-S)@0.1d {v.get('recall_0.1d', float('nan')):.3f}; weights in {args.out}")

@@ -24,12 +24,13 @@ import torch
 
 from .. import registry
 from ..errors import ConfigError, DatasetError
-from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator
+from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator, repo_weights_dir
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
 from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint
 from .data import AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group
 from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner
+from .validate import CHECK_SEED, evaluate_frames
 
 
 def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
@@ -84,12 +85,52 @@ def build_patches(spec: DataSpec, library: ObjectLibrary, crop: CropConfig, keep
                                 spec.min_visib, keep_rgb, progress, spec.synth, desc="render+patch")
 
 
+def check_samples(data: DataSpec, library: ObjectLibrary, n: int) -> list | None:
+    """The manifest's check frames: ``n`` frames of the training generator rendered with
+    CHECK_SEED (never a training seed); None for BOP folders (nothing to regenerate)."""
+    if n <= 0 or data.bop:
+        return None
+    if data.toy:
+        from .toy import toy_samples
+
+        return toy_samples(library, n, CHECK_SEED)
+    from ..data.synth.generator import iter_synth_frames
+
+    return list(iter_synth_frames(library, n, seed=CHECK_SEED))
+
+
+def run_check(est, ref, library: ObjectLibrary, data: DataSpec, n: int) -> dict[str, Any] | None:
+    """Frame-level ADD(-S) of the estimator (and refiner) on the check frames (GT masks)."""
+    samples = check_samples(data, library, n)
+    if samples is None:
+        return None
+    res = evaluate_frames(est, {"learned": ref} if ref is not None else {}, library, samples, data.min_visib)
+    return {"frames": n, "seed": CHECK_SEED, "source": "toy" if data.toy else "synth", "min_visib": data.min_visib,
+            "results": res}
+
+
+def install_weights(out_dir: Path, estimator: str, dest: Path | None = None) -> Path:
+    """Copy ``{estimator}.pt``, ``{estimator}-refiner.pt`` and the manifest (as
+    ``{estimator}.manifest.json``) into ``dest`` (default: the repo's objects/weights/)."""
+    import shutil
+
+    dest = Path(dest) if dest is not None else repo_weights_dir()
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in (f"{estimator}.pt", f"{estimator}-refiner.pt"):
+        if (out_dir / name).is_file():
+            shutil.copy2(out_dir / name, dest / name)
+    shutil.copy2(out_dir / "manifest.json", dest / f"{estimator}.manifest.json")
+    return dest
+
+
 def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir: str | Path,
                  cfg: TrainConfig | None = None, crop: CropConfig | None = None,
                  net_kwargs: dict[str, Any] | None = None, refiner_kwargs: dict[str, Any] | None = None,
                  augment: AugmentConfig | None = None, resume: bool = False, train_refiner_too: bool = True,
-                 command: str = "", log_echo: bool = True) -> dict[str, Any]:
-    """Train ``estimator`` (a registry name) for ``library``'s objects; returns the manifest."""
+                 command: str = "", log_echo: bool = True, check_frames: int = 12) -> dict[str, Any]:
+    """Train ``estimator`` (a registry name) for ``library``'s objects; returns the manifest
+    (also written to ``out_dir/manifest.json``). ``check_frames`` > 0: evaluate the result on
+    that many freshly generated frames (seed CHECK_SEED) through estimate()/refine()."""
     cfg = cfg or TrainConfig()
     crop = crop or CropConfig()
     augment = augment or AugmentConfig()
@@ -162,6 +203,13 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
                 " / ".join(f"{final[f'iters_{m}']['recall_0.1d']:.3f}" for m in (0, 1, 2, 4)))
         manifest.update({"refiner_weights": ref_path.name, "refiner_size_mb": ref_path.stat().st_size / 1e6,
                          "refiner_sha256_16": fingerprint(ref_path), "refiner_val": final})
+    else:
+        ref = None
+    check = run_check(est, ref, library, data, check_frames)
+    if check is not None:
+        manifest["check"] = check
+        log("check on %d fresh frames (seed %d): ADD(-S)@0.1d %s" % (
+            check_frames, CHECK_SEED, ", ".join(f"{k} {v['add(s)_0.1d']:.3f}" for k, v in check["results"].items())))
     manifest["train_time_s"] = time.time() - t_start
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     log(f"done in {manifest['train_time_s']:.0f} s; manifest {out / 'manifest.json'}")
