@@ -50,6 +50,11 @@ class FPFHRansacEstimator(Estimator):
             within ``polish_inlier_mult`` x voxel (a tighter, fairer test than RANSAC's own
             1.5-voxel inlier count, which near-symmetric plates pass in wrong poses too).
         polish_iterations / polish_inlier_mult: that ICP's iterations and inlier distance.
+        screen_top_k: when an instance has more candidate objects than this (classical
+            segmentation: every library object), each gets one RANSAC first and only the
+            best ``screen_top_k`` get the other restarts (None = all get all).
+        size_gate: with several candidates, an object whose diameter x size_gate is smaller
+            than the observed points' extent is skipped (score 0, with a note).
         seed: RANSAC seed; threads: Open3D threads during RANSAC (1 = repeatable).
     """
 
@@ -61,7 +66,8 @@ class FPFHRansacEstimator(Estimator):
                  max_iterations: int = 3000, confidence: float = 0.999, edge_length_check: float = 0.9,
                  mutual_filter: bool = False, direction: str = "scene_to_model", min_points: int = 30,
                  model_points_n: int = 8000, restarts: int = 5, polish: bool = True, polish_iterations: int = 10,
-                 polish_inlier_mult: float = 0.6, seed: int = 0, threads: int | None = 1) -> None:
+                 polish_inlier_mult: float = 0.6, screen_top_k: int | None = 2, size_gate: float | None = 1.3,
+                 seed: int = 0, threads: int | None = 1) -> None:
         if not 0 < voxel_frac < 1:
             raise ConfigError(f"voxel_frac must be in (0, 1) (fraction of the object diameter), got {voxel_frac}")
         if direction not in DIRECTIONS:
@@ -79,6 +85,8 @@ class FPFHRansacEstimator(Estimator):
             raise ConfigError(f"restarts must be >= 1, got {restarts}")
         self.restarts, self.polish, self.polish_iterations = int(restarts), bool(polish), int(polish_iterations)
         self.polish_inlier_mult = float(polish_inlier_mult)
+        self.screen_top_k = None if screen_top_k is None else max(1, int(screen_top_k))
+        self.size_gate = None if size_gate is None else float(size_gate)
 
     # -- features ------------------------------------------------------------------------------
     def _features(self, pcd: o3d.geometry.PointCloud, voxel: float):
@@ -107,15 +115,17 @@ class FPFHRansacEstimator(Estimator):
         return pcd, self._features(pcd, voxel)
 
     # -- registration --------------------------------------------------------------------------
-    def register(self, observed: np.ndarray, model: ObjectModel) -> tuple[np.ndarray, float, int]:
+    def register(self, observed: np.ndarray, model: ObjectModel, seeds: range | None = None,
+                 scene=None) -> tuple[np.ndarray, float, int]:
         """(T_cam_obj 4x4, fitness in [0, 1], RANSAC inlier correspondences) for (N, 3)
-        camera-frame observed points (m) against ``model``; the best of ``restarts`` runs."""
+        camera-frame observed points (m) against ``model``: the best of one RANSAC per seed
+        (default ``restarts`` seeds from ``seed``). ``scene``: precomputed scene_features."""
         voxel = self.voxel_frac * model.diameter
         mp, mf = self.model_features(model)
-        sp, sf = self.scene_features(observed, voxel)
+        sp, sf = scene if scene is not None else self.scene_features(observed, voxel)
         best = None
-        for k in range(self.restarts):
-            T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, self.seed + k)
+        for sd in (seeds if seeds is not None else range(self.seed, self.seed + self.restarts)):
+            T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, sd)
             if self.polish and n_inl >= 3:
                 T, fit = self._polish(sp, model, T, voxel)
             if best is None or fit > best[1]:
@@ -163,26 +173,59 @@ class FPFHRansacEstimator(Estimator):
 
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
         """One hypothesis per (instance, candidate object); ``obj_ids == []`` = every library
-        object. score = fraction of the observed points within the RANSAC inlier distance."""
+        object. score = fraction of the observed points the pose explains (after the polish:
+        within ``polish_inlier_mult`` x voxel; without: RANSAC's inlier distance)."""
         out: list[Hypothesis] = []
         for inst in instances:
             names = list(inst.obj_ids) if inst.obj_ids else library.names
             pts = backproject(frame.depth, frame.intrinsics, inst.mask) if frame.depth is not None else np.zeros((0, 3))
-            for name in names:
-                model = library[name]
-                if len(pts) < self.min_points:
-                    # No pose can be estimated; a placeholder at the observed centroid with score 0.
-                    t = pts.mean(axis=0) if len(pts) else np.zeros(3)
-                    out.append(Hypothesis(obj_id=model.name, T_cam_obj=make_pose(np.eye(3), t), score=0.0,
-                                          instance_id=inst.instance_id, estimator=self.name,
-                                          notes=[f"fpfh: only {len(pts)} observed points (< {self.min_points}); "
-                                                 "no pose estimated"]))
-                    continue
-                T, fit, n_inl = self.register(pts, model)
-                h = Hypothesis(obj_id=model.name, T_cam_obj=T, score=fit, instance_id=inst.instance_id,
-                               estimator=self.name, extras={"fpfh_inliers": n_inl})
-                if n_inl < 3:
-                    h.score = 0.0
-                    h.notes.append("fpfh: RANSAC found no consistent correspondences")
-                out.append(h)
+            out.extend(self._estimate_instance(inst, pts, [library[n] for n in names]))
         return out
+
+    def _estimate_instance(self, inst: Instance, pts: np.ndarray, models: list[ObjectModel]) -> list[Hypothesis]:
+        def placeholder(model: ObjectModel, note: str) -> Hypothesis:
+            # No pose can be estimated: a placeholder at the observed centroid with score 0.
+            t = pts.mean(axis=0) if len(pts) else np.zeros(3)
+            return Hypothesis(obj_id=model.name, T_cam_obj=make_pose(np.eye(3), t), score=0.0,
+                              instance_id=inst.instance_id, estimator=self.name, notes=[note])
+
+        if len(pts) < self.min_points:
+            return [placeholder(m, f"fpfh: only {len(pts)} observed points (< {self.min_points}); no pose estimated")
+                    for m in models]
+        ext = _extent(pts)
+        screening = self.screen_top_k is not None and len(models) > self.screen_top_k and self.restarts > 1
+        seeds_first = range(self.seed, self.seed + 1) if screening else None
+        res: dict[str, tuple] = {}
+        scenes: dict[float, tuple] = {}
+        hyps: dict[str, Hypothesis] = {}
+        for m in models:
+            if self.size_gate is not None and len(models) > 1 and ext > self.size_gate * m.diameter:
+                hyps[m.name] = placeholder(m, f"fpfh: observed extent {ext * 1e3:.0f} mm > {self.size_gate} x "
+                                              f"diameter {m.diameter * 1e3:.0f} mm; not this object")
+                continue
+            voxel = self.voxel_frac * m.diameter
+            if voxel not in scenes:
+                scenes[voxel] = self.scene_features(pts, voxel)
+            res[m.name] = (m, self.register(pts, m, seeds_first, scenes[voxel]))
+        if screening:
+            # The remaining restarts only for the objects that explained the points best.
+            top = sorted(res, key=lambda n: -res[n][1][1])[: self.screen_top_k]
+            for n in top:
+                m, first = res[n]
+                more = self.register(pts, m, range(self.seed + 1, self.seed + self.restarts),
+                                     scenes[self.voxel_frac * m.diameter])
+                res[n] = (m, more if more[1] > first[1] else first)
+        for n, (m, (T, fit, n_inl)) in res.items():
+            h = Hypothesis(obj_id=m.name, T_cam_obj=T, score=fit, instance_id=inst.instance_id,
+                           estimator=self.name, extras={"fpfh_inliers": n_inl})
+            if n_inl < 3:
+                h.score = 0.0
+                h.notes.append("fpfh: RANSAC found no consistent correspondences")
+            hyps[n] = h
+        return [hyps[m.name] for m in models]
+
+
+def _extent(pts: np.ndarray) -> float:
+    """Robust bounding-box diagonal (m) of (N, 3) points: 2nd to 98th percentile per axis."""
+    lo, hi = np.percentile(pts, [2, 98], axis=0)
+    return float(np.linalg.norm(hi - lo))
