@@ -20,6 +20,9 @@ import yaml
 
 from .errors import ConfigError
 
+# Shipped network weights + manifests (written by ``cellpose6d train ... --install``).
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "objects" / "weights"
+
 
 @dataclass
 class StageConfig:
@@ -72,7 +75,15 @@ class PipelineConfig:
     @classmethod
     def product_default(cls) -> "PipelineConfig":
         """The default a cell gets: the shipped learned estimator + learned refiner when their
-        weights are present (see ``objects/weights/``), else the classical FPFH + ICP pipeline."""
+        weights are present (see ``objects/weights/``), else the classical FPFH + ICP pipeline.
+        The learned refiner's coarse correction is followed by point-to-plane ICP: measured the
+        most accurate (README, learned-estimator figures)."""
+        est = "pixelfusion-rgbd"
+        if (WEIGHTS_DIR / f"{est}.pt").is_file() and (WEIGHTS_DIR / f"{est}-refiner.pt").is_file():
+            return cls(estimator=StageConfig(est),
+                       refiner=StageConfig("chain", {"stages": [{"name": "learned", "params": {"base": est}},
+                                                                "icp-p2l"]}),
+                       fallback_estimator=None)
         return cls()
 
     @classmethod

@@ -138,3 +138,18 @@ def test_registry_defaults_and_bad_params():
         KissICPRefiner(direction="sideways")
     with pytest.raises(InputError):
         Open3DICPRefiner.point_to_plane().refine_points(np.zeros((10, 2)), None, np.eye(4))
+
+
+def test_chain_runs_stages_in_order_and_sums_cost(view, lib):
+    m, T, frame, mask = view
+    inst = Instance(mask=mask, obj_ids=[m.name], instance_id=0)
+    h = Hypothesis(obj_id=m.name, T_cam_obj=perturb(T, 10.0, 0.01, 2), score=0.5, instance_id=0)
+    chain = registry.create("refiner", "chain", stages=["icp-p2p", {"name": "icp-p2l", "params": {}}])
+    assert chain.name == "icp-p2p+icp-p2l"
+    first = registry.create("refiner", "icp-p2p").refine(frame, [inst], [h], lib)[0]
+    out = chain.refine(frame, [inst], [h], lib)[0]
+    assert pose_err(out.T_cam_obj, T)[1] < 0.002
+    assert out.fit.refiner == "icp-p2p+icp-p2l"
+    assert out.fit.iterations > first.fit.iterations  # both stages' iterations counted
+    with pytest.raises(ConfigError):
+        registry.create("refiner", "chain", stages=[{"params": {}}])
