@@ -15,7 +15,7 @@ import numpy as np
 import trimesh
 
 from ..errors import ModelError
-from .library import build_model
+from .library import build_model, mesh_vertex_color
 from .model import ContinuousSymmetry, ObjectLibrary, ObjectModel
 
 
@@ -90,7 +90,7 @@ def load_bop_models(models_dir: str | Path, obj_ids: list[int] | None = None, *,
         mesh = read_ply(mp)
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ModelError(f"{mp}: not a triangle mesh (or empty)")
-        color = _color_of(mesh)
+        color = mesh_vertex_color(mesh)
         mesh = trimesh.Trimesh(np.asarray(mesh.vertices, np.float64) * 1e-3, mesh.faces, process=False)
         meta = parse_models_info_entry(info[str(i)], f"{ip} obj {i}")
         adds = None if adds_ids is None else (i in adds_ids)
@@ -151,15 +151,6 @@ def read_ply(path: str | Path) -> trimesh.Trimesh:
     return mesh
 
 
-def _color_of(mesh: trimesh.Trimesh) -> np.ndarray | None:
-    try:
-        if mesh.visual.kind == "vertex":
-            c = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(float)
-            if len(c) and c.std() > 0:
-                return c.mean(0)
-    except Exception:
-        pass
-    return None
 
 
 def models_info_entry(model: ObjectModel) -> dict:

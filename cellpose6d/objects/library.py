@@ -151,16 +151,22 @@ def build_model(name: str, obj_id: int, mesh: trimesh.Trimesh, *, symmetries_dis
                        color=color, adds_symmetric=bool(adds_symmetric))
 
 
-def _mesh_color(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Mean vertex colour when the mesh carries real ones, else the default grey."""
+def mesh_vertex_color(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(3,) mean vertex colour when the mesh carries real (non-constant) ones, else None."""
     try:
         if mesh.visual.kind == "vertex":
             c = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(float)
             if len(c) and c.std() > 0:
                 return c.mean(0)
-    except Exception:
+    except Exception:  # trimesh visuals of odd files can fail to resolve; colour is cosmetic
         pass
-    return np.array([160, 160, 170], dtype=float)
+    return None
+
+
+def _mesh_color(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Mean vertex colour when the mesh carries real ones, else the default grey."""
+    c = mesh_vertex_color(mesh)
+    return np.array([160, 160, 170], dtype=float) if c is None else c
 
 
 def symmetry_error(mesh: trimesh.Trimesh, T: np.ndarray, n: int = 500, seed: int = 0) -> float:
