@@ -57,3 +57,16 @@ def test_train_rejects_non_learned_estimators(tmp_path, capsys):
         estimator_class("fpfh")
     assert main(["train", "--estimator", "fpfh", "--objects", "toy", "--toy", "2", "--out", str(tmp_path)]) == 2
     assert "not a trainable" in capsys.readouterr().err
+
+
+def test_train_reuses_patches_of_another_run(tmp_path):
+    first = tmp_path / "a"
+    assert main(ARGS + ["--out", str(first), "--epochs", "1", "--no-refiner"]) == 0
+    second = tmp_path / "b"
+    args = [a if a != "pixelfusion-depth" else "pixelfusion-rgbd" for a in ARGS]
+    i = args.index("--toy")
+    args = args[:i] + ["--patches", str(first / "patches.npz")] + args[i + 2:]
+    assert main(args + ["--out", str(second), "--epochs", "1", "--no-refiner"]) == 0
+    m = json.loads((second / "manifest.json").read_text())
+    assert "reusing" in (second / "train.log").read_text() and "toy" in m["data"]
+    assert m["check"]["source"] == "toy"

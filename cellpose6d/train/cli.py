@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--data", metavar="BOP_DIR", help="train on the GT instances of a BOP dataset folder")
     src.add_argument("--synth", type=int, metavar="N", help="render N synthetic bin-picking frames to train on")
     src.add_argument("--toy", type=int, metavar="N", help="render N toy frames (with --objects toy; smoke runs)")
+    src.add_argument("--patches", metavar="NPZ", help="reuse the instance patches of an earlier run (its patches.npz; "
+                                                      "same objects and crop size): skips rendering")
     p.add_argument("--out", required=True, help="output folder (checkpoints, patches cache, log, manifest)")
     p.add_argument("--epochs", type=int, default=40, help="estimator epochs (default 40)")
     p.add_argument("--refiner-epochs", type=int, default=15, help="refiner epochs after the estimator (default 15)")
@@ -41,7 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-frac", type=float, default=0.1, help="fraction of scenes held out for validation")
     p.add_argument("--min-visib", type=float, default=0.3, help="skip GT instances less visible than this")
     p.add_argument("--max-steps", type=int, default=0, help="cap on batches per epoch (0 = all)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: on a shared 2-core machine two OpenMP threads can run "
+                        "many times slower than one; use 2 only when nothing else runs)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--check-frames", type=int, default=12,
                    help="frames generated with a never-trained seed to measure the result on (0 = skip)")
@@ -68,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
         library = load_library(args.objects, with_grasps=False)
     data = DataSpec(synth=args.synth or 0, synth_seed=args.synth_seed, bop=args.data, toy=args.toy or 0,
-                    min_visib=args.min_visib)
+                    min_visib=args.min_visib, patches=args.patches)
     cfg = TrainConfig(epochs=args.epochs, refiner_epochs=args.refiner_epochs, batch_size=args.batch_size, lr=args.lr,
                       refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
                       val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)

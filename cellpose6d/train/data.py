@@ -150,10 +150,11 @@ def load_patches(path: str | Path) -> list[InstancePatch]:
     if not path.is_file():
         raise DatasetError(f"patch cache {path} does not exist")
     with np.load(path, allow_pickle=False) as z:
-        rgb = z["rgb"] if "rgb" in z.files else None
-        return [InstancePatch(z["depth"][i], None if rgb is None else rgb[i], z["mask"][i], z["K"][i], z["box"][i],
-                              z["T_cam_obj"][i], int(z["obj_index"][i]), float(z["visib_fract"][i]), int(z["group"][i]))
-                for i in range(len(z["obj_index"]))]
+        a = {k: z[k] for k in z.files}   # each z[k] decompresses the whole array: read once
+    rgb = a.get("rgb")
+    return [InstancePatch(a["depth"][i], None if rgb is None else rgb[i], a["mask"][i], a["K"][i], a["box"][i],
+                          a["T_cam_obj"][i], int(a["obj_index"][i]), float(a["visib_fract"][i]), int(a["group"][i]))
+            for i in range(len(a["obj_index"]))]
 
 
 def split_by_group(patches: list[InstancePatch], val_frac: float) -> tuple[list[InstancePatch], list[InstancePatch]]:

@@ -323,7 +323,9 @@ def evaluate_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, ds: CropDa
             R0, t0 = perturb_gt(b, objs, perturb[0], perturb[1], gen)
         R, t, done = R0, t0, 0
         for m in sorted(iterations):
-            R, t = refine_iterations(refnet, b["points"], out["emb"], b["obj_idx"], R, t, m - done)
+            R, t = refine_iterations(refnet, b["points"].to(device), out["emb"].to(device), b["obj_idx"].to(device),
+                                     R.to(device), t.to(device), m - done)
+            R, t = R.cpu(), t.cpu()
             done = m
             errs[m].append(pose_errors(R, t, b, objs).numpy())
         oidx.append(b["obj_idx"].numpy())

@@ -56,8 +56,12 @@ class DataSpec:
     bop: str | None = None
     toy: int = 0
     min_visib: float = 0.3
+    patches: str | None = None   # an earlier run's patches.npz (its frames; rendering skipped)
+    source: str = ""             # what the reused patches were made from (filled from their manifest)
 
     def describe(self) -> str:
+        if self.patches:
+            return f"patches {self.patches}" + (f" ({self.source})" if self.source else "")
         if self.bop:
             return f"BOP folder {self.bop}"
         if self.toy:
@@ -88,9 +92,12 @@ def build_patches(spec: DataSpec, library: ObjectLibrary, crop: CropConfig, keep
 def check_samples(data: DataSpec, library: ObjectLibrary, n: int) -> list | None:
     """The manifest's check frames: ``n`` frames of the training generator rendered with
     CHECK_SEED (never a training seed); None for BOP folders (nothing to regenerate)."""
-    if n <= 0 or data.bop:
+    toy, synth = bool(data.toy), bool(data.synth)
+    if data.patches:   # reused patches: regenerate from the generator they were made with
+        toy, synth = "toy" in data.source, "synthetic" in data.source
+    if n <= 0 or data.bop or not (toy or synth):
         return None
-    if data.toy:
+    if toy:
         from .toy import toy_samples
 
         return toy_samples(library, n, CHECK_SEED)
@@ -105,7 +112,8 @@ def run_check(est, ref, library: ObjectLibrary, data: DataSpec, n: int) -> dict[
     if samples is None:
         return None
     res = evaluate_frames(est, {"learned": ref} if ref is not None else {}, library, samples, data.min_visib)
-    return {"frames": n, "seed": CHECK_SEED, "source": "toy" if data.toy else "synth", "min_visib": data.min_visib,
+    source = "toy" if (data.toy or "toy" in data.source) else "synth"
+    return {"frames": n, "seed": CHECK_SEED, "source": source, "min_visib": data.min_visib,
             "results": res}
 
 
@@ -149,11 +157,29 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
     log(f"train {estimator} for {names} on {data.describe()} -> {out} (seed {cfg.seed})")
 
     pfile = out / "patches.npz"
-    if resume and pfile.is_file():
+    if data.patches:
+        src = Path(data.patches)
+        man = src.parent / "manifest.json"
+        if man.is_file():
+            data.source = json.loads(man.read_text()).get("data", "")
+        patches = load_patches(src)
+        if any(p.obj_index >= len(models) for p in patches):
+            raise DatasetError(f"{src}: patches refer to more objects than the library's {len(models)}")
+        if modality == "rgbd" and patches[0].rgb is None:
+            raise DatasetError(f"{src}: patches have no RGB (made for a depth-only run); rgbd training needs RGB")
+        if resume and pfile.is_file():
+            pass
+        else:
+            import shutil
+
+            shutil.copy2(src, pfile)
+        log(f"reusing {len(patches)} instance patches from {src}")
+    elif resume and pfile.is_file():
         patches = load_patches(pfile)
         log(f"loaded {len(patches)} cached instance patches")
     else:
-        patches = build_patches(data, library, crop, keep_rgb=modality == "rgbd", progress=cfg.progress)
+        # RGB is kept for depth-only runs too, so that the other modality can reuse the patches.
+        patches = build_patches(data, library, crop, keep_rgb=True, progress=cfg.progress)
         if not patches:
             raise DatasetError(f"{data.describe()} has no visible instance of {names}")
         save_patches(pfile, patches)
