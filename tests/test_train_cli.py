@@ -11,7 +11,7 @@ from cellpose6d import registry
 from cellpose6d.cli import main
 from cellpose6d.errors import ConfigError
 from cellpose6d.refine.learned import LearnedRefiner
-from cellpose6d.train.run import estimator_class
+from cellpose6d.train.run import estimator_class, install_weights
 from cellpose6d.train.toy import toy_library, toy_samples
 from cellpose6d.types import Instance
 
@@ -70,3 +70,5 @@ def test_train_reuses_patches_of_another_run(tmp_path):
     m = json.loads((second / "manifest.json").read_text())
     assert "reusing" in (second / "train.log").read_text() and "toy" in m["data"]
     assert m["check"]["source"] == "toy"
+    dest = install_weights(second, "pixelfusion-rgbd", dest=tmp_path / "weights")
+    assert (dest / "pixelfusion-rgbd.pt").is_file() and (dest / "pixelfusion-rgbd.manifest.json").is_file()
