@@ -94,10 +94,14 @@ def _xf(pts: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def _project(P: np.ndarray, K: np.ndarray) -> np.ndarray:
-    z = P[..., 2:3]
+    """(..., 3) camera-frame points -> (..., 2) px (elementwise: no BLAS call on big stacks)."""
+    z = P[..., 2]
     z = np.where(np.abs(z) < 1e-12, 1e-12, z)
-    uv1 = (P / z) @ K.T
-    return uv1[..., :2]
+    x, y = P[..., 0] / z, P[..., 1] / z
+    out = np.empty(P.shape[:-1] + (2,))
+    out[..., 0] = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+    out[..., 1] = K[1, 0] * x + K[1, 1] * y + K[1, 2]
+    return out
 
 
 # ------------------------------------------------------------------ pose errors
@@ -152,13 +156,8 @@ def proj_2d(R_e, t_e, R_g, t_g, pts, K, syms=None) -> float:
     the minimum over symmetric GT poses is taken."""
     R_e, t_e = _Rt(R_e, t_e, "estimate")
     R_g, t_g = _Rt(R_g, t_g, "ground truth")
-    p, Km, S = _pts(pts), _K(K), _syms(syms)
-    uv_e = _project(_xf(p, R_e, t_e), Km)
-    best = np.inf
-    for s in S:
-        uv_g = _project(_xf(p, R_g @ s[:3, :3], R_g @ s[:3, 3] + t_g), Km)
-        best = min(best, float(np.linalg.norm(uv_e - uv_g, axis=1).mean()))
-    return best
+    pm = PreparedModel(pts, syms)
+    return pm.gt(R_g, t_g, K).proj_2d(R_e, t_e)
 
 
 def mssd(R_e, t_e, R_g, t_g, pts, syms=None) -> float:
@@ -166,15 +165,7 @@ def mssd(R_e, t_e, R_g, t_g, pts, syms=None) -> float:
     ``min_S max_p |(R_e p + t_e) - (R_g S p + t_g)|`` over symmetries (S, 4, 4) incl. identity."""
     R_e, t_e = _Rt(R_e, t_e, "estimate")
     R_g, t_g = _Rt(R_g, t_g, "ground truth")
-    p, S = _pts(pts), _syms(syms)
-    pe = _xf(p, R_e, t_e)
-    best = np.inf
-    for s0 in range(0, len(S), _SYM_CHUNK):  # chunks bound the (S, N, 3) temporary
-        Sc = S[s0:s0 + _SYM_CHUNK]
-        diff = p[None] @ np.swapaxes(R_g @ Sc[:, :3, :3], 1, 2) + (Sc[:, :3, 3] @ R_g.T + t_g)[:, None, :]
-        diff -= pe[None]
-        best = min(best, float(np.einsum("snk,snk->sn", diff, diff).max(axis=1).min()))
-    return float(np.sqrt(best))
+    return PreparedModel(pts, syms).gt(R_g, t_g).mssd(R_e, t_e)
 
 
 def mspd(R_e, t_e, R_g, t_g, pts, K, syms=None) -> float:
@@ -182,25 +173,198 @@ def mspd(R_e, t_e, R_g, t_g, pts, K, syms=None) -> float:
     ``min_S max_p |proj(R_e p + t_e) - proj(R_g S p + t_g)|``."""
     R_e, t_e = _Rt(R_e, t_e, "estimate")
     R_g, t_g = _Rt(R_g, t_g, "ground truth")
-    p, Km, S = _pts(pts), _K(K), _syms(syms)
-    uv_e = _project(_xf(p, R_e, t_e), Km)
-    best = np.inf
-    for s0 in range(0, len(S), _SYM_CHUNK):
-        Sc = S[s0:s0 + _SYM_CHUNK]
-        Pg = p[None] @ np.swapaxes(R_g @ Sc[:, :3, :3], 1, 2) + (Sc[:, :3, 3] @ R_g.T + t_g)[:, None, :]
-        diff = _project(Pg, Km) - uv_e[None]
-        best = min(best, float(np.einsum("snk,snk->sn", diff, diff).max(axis=1).min()))
-    return float(np.sqrt(best))
+    return PreparedModel(pts, syms).gt(R_g, t_g, K).mspd(R_e, t_e)
+
+
+# ------------------------------------------------------------------ repeated evaluation
+# The functions above are one-shot. An evaluation loop (the profiler) scores many estimates of
+# one object against one GT pose; PreparedModel / PreparedGT keep what does not depend on the
+# estimate (KD-tree, symmetric copies of the points, their GT-posed 3D points and projections)
+# and compute the symmetry minima with an exact branch and bound (see _min_sym_max_sq).
+_BOUND_POINTS = 64
+_BLOCKS = 32
+
+
+def _sq(d: np.ndarray) -> np.ndarray:
+    """Squared norms over the last axis (2 or 3), one fixed summation order: bounds computed
+    on a subset of points are then exactly <= the full values in floating point."""
+    out = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
+    if d.shape[-1] == 3:
+        out += d[..., 2] * d[..., 2]
+    return out
+
+
+def _min_sym_max_sq(E: np.ndarray, G: np.ndarray, sub: np.ndarray | None) -> tuple[float, int]:
+    """(``min_s max_n |G[s, n] - E[n]|^2``, the minimising s) for E (N, k), G (S, N, k), exactly.
+
+    Branch and bound over s: ``max`` over the point subset ``sub`` is a lower bound of the max
+    over all points, so symmetries are evaluated in full in increasing bound order until the
+    next bound is no smaller than the best full value; the skipped ones cannot be smaller.
+    The value equals the exhaustive minimum (same per-point arithmetic)."""
+    S = len(G)
+    best, arg = np.inf, 0
+    if S == 1 or sub is None:
+        for s0 in range(0, S, _SYM_CHUNK):  # chunks bound the (S, N, k) temporary
+            v = _sq(G[s0:s0 + _SYM_CHUNK] - E[None]).max(axis=1)
+            j = int(np.argmin(v))
+            if v[j] < best:
+                best, arg = float(v[j]), s0 + j
+        return best, arg
+    lb = _sq(G[:, sub] - E[sub][None]).max(axis=1)
+    order = np.argsort(lb, kind="stable")
+    for c0 in range(0, S, 4):
+        idx = order[c0:c0 + 4]
+        idx = idx[lb[idx] < best]
+        if len(idx) == 0:
+            break
+        v = _sq(G[idx] - E[None]).max(axis=1)
+        j = int(np.argmin(v))
+        if v[j] < best:
+            best, arg = float(v[j]), int(idx[j])
+    return best, arg
+
+
+class PreparedModel:
+    """Estimate-independent data of one object model for repeated pose errors.
+
+    pts: (N, 3) model points (m, object frame); syms: (S, 4, 4) symmetry transforms incl.
+    identity (None = identity only). Holds the points' KD-tree (object frame, for ADD-S),
+    the symmetric copies ``S p`` (S, N, 3) and a fixed subset of the points used only for
+    exact lower bounds (never changes a value, only skips work).
+    """
+
+    def __init__(self, pts, syms=None) -> None:
+        self.pts = _pts(pts)
+        self.syms = _syms(syms)
+        # stacked matmul: numpy loops over the small (3, 3) products without BLAS threading
+        self.sym_pts = np.matmul(self.pts[None], np.swapaxes(self.syms[:, :3, :3], 1, 2)) + self.syms[:, None, :3, 3]
+        self._tree: cKDTree | None = None
+        self._sub: np.ndarray | None = None
+        self._blocks: tuple[np.ndarray, np.ndarray] | None = None
+
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.pts)
+        return self._tree
+
+    @property
+    def sub(self) -> np.ndarray | None:
+        """Indices of the bound subset (None with a single symmetry: nothing to prune)."""
+        if self._sub is None and len(self.syms) > 1:
+            # evenly strided indices: any subset gives a valid bound; spread points give a tight one
+            self._sub = np.unique(np.linspace(0, len(self.pts) - 1, min(_BOUND_POINTS, len(self.pts))).astype(int))
+        return self._sub
+
+    @property
+    def blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """(point order (N,), block start offsets (B,)): a partition of the points into about
+        _BLOCKS spatially compact blocks (nearest bound-subset point), for proj_2d's bound."""
+        if self._blocks is None:
+            seeds = self.pts[np.unique(np.linspace(0, len(self.pts) - 1, min(_BLOCKS, len(self.pts))).astype(int))]
+            lab = cKDTree(seeds).query(self.pts, k=1)[1]
+            order = np.argsort(lab, kind="stable")
+            starts = np.searchsorted(lab[order], np.unique(lab))
+            self._blocks = (order, starts)
+        return self._blocks
+
+    def gt(self, R_g, t_g, K=None) -> "PreparedGT":
+        """GT-side data for ground-truth pose (R_g (3, 3), t_g (3,) m) and optional intrinsics."""
+        R_g, t_g = _Rt(R_g, t_g, "ground truth")
+        return PreparedGT(self, R_g, t_g, None if K is None else _K(K))
+
+    def add(self, R_e, t_e, R_g, t_g) -> float:
+        """ADD (m), as :func:`add`."""
+        return float(np.linalg.norm(_xf(self.pts, R_e, t_e) - _xf(self.pts, R_g, t_g), axis=1).mean())
+
+    def adds(self, R_e, t_e, R_g, t_g) -> float:
+        """ADD-S (m), as :func:`adds`: the GT-posed points are moved into the estimate's object
+        frame (a rigid motion keeps distances), q_n = R_e^T (R_g p_n + t_g - t_e), and looked
+        up in the model's cached KD-tree (built once instead of once per pose)."""
+        d, _ = self.tree.query((_xf(self.pts, R_g, t_g) - t_e) @ R_e, k=1)
+        return float(np.mean(d))
+
+
+class PreparedGT:
+    """One GT pose of a PreparedModel: GT-posed symmetric copies (S, N, 3) and, with K, their
+    projections (S, N, 2) px, computed once and shared by every estimate scored against it."""
+
+    def __init__(self, model: PreparedModel, R_g: np.ndarray, t_g: np.ndarray, K: np.ndarray | None) -> None:
+        self.model, self.R_g, self.t_g, self.K = model, R_g, t_g, K
+        self._P: np.ndarray | None = None
+        self._uv: np.ndarray | None = None
+        self._uv_blocks: np.ndarray | None = None
+
+    @property
+    def P(self) -> np.ndarray:
+        if self._P is None:
+            self._P = np.matmul(self.model.sym_pts, self.R_g.T[None]) + self.t_g
+        return self._P
+
+    @property
+    def uv(self) -> np.ndarray:
+        if self.K is None:
+            raise InputError("projection errors need intrinsics K")
+        if self._uv is None:
+            self._uv = _project(self.P, self.K)
+        return self._uv
+
+    def mssd(self, R_e, t_e) -> float:
+        """MSSD (m) of the estimate (R_e, t_e) against this GT, as :func:`mssd`."""
+        return self.mssd_sym(R_e, t_e)[0]
+
+    def mssd_sym(self, R_e, t_e) -> tuple[float, int]:
+        """(MSSD (m), index of the minimising symmetry in ``model.syms``)."""
+        E = _xf(self.model.pts, R_e, t_e)
+        v, s = _min_sym_max_sq(E, self.P, self.model.sub)
+        return float(np.sqrt(v)), s
+
+    def mspd(self, R_e, t_e) -> float:
+        """MSPD (px), as :func:`mspd` (needs K)."""
+        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K)
+        return float(np.sqrt(_min_sym_max_sq(uv_e, self.uv, self.model.sub)[0]))
+
+    def proj_2d(self, R_e, t_e, symmetric: bool = True) -> float:
+        """2D projection error (px), as :func:`proj_2d`; ``symmetric=False`` uses the identity only.
+
+        With several symmetries, an exact branch and bound: for blocks b of points (a fixed
+        partition), ``sum_n |d_n| >= sum_b |sum_{n in b} d_n|`` (triangle inequality), and the
+        block sums of the GT projections are per GT pose, so the bound costs O(S B) per estimate;
+        symmetries are evaluated in full in increasing bound order until the bound exceeds the
+        best mean found."""
+        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K)
+        if not symmetric:
+            G = _project(_xf(self.model.pts, self.R_g, self.t_g), self.K)
+            return float(np.sqrt(_sq(G - uv_e)).mean())
+        G = self.uv
+        if len(G) == 1:
+            return float(np.sqrt(_sq(G[0] - uv_e)).mean())
+        order, starts = self.model.blocks
+        if self._uv_blocks is None:
+            self._uv_blocks = np.add.reduceat(G[:, order], starts, axis=1)  # (S, B, 2)
+        be = np.add.reduceat(uv_e[order], starts, axis=0)  # (B, 2)
+        lb = np.sqrt(_sq(self._uv_blocks - be[None])).sum(axis=1) / len(uv_e) * (1.0 - 1e-9)
+        best = np.inf
+        for s in np.argsort(lb, kind="stable"):
+            if lb[s] >= best:
+                break
+            best = min(best, float(np.sqrt(_sq(G[s] - uv_e)).mean()))
+        return best
+
+
+def _ray_scale(shape: tuple[int, int], K) -> np.ndarray:
+    """(H, W) ratio of the distance along each pixel's ray to its z-depth."""
+    Km = _K(K)
+    H, W = shape
+    x = (np.arange(W) - Km[0, 2]) / Km[0, 0]
+    y = (np.arange(H) - Km[1, 2]) / Km[1, 1]
+    return np.sqrt(x[None, :] * x[None, :] + y[:, None] * y[:, None] + 1.0)
 
 
 def depth_to_distance(depth: np.ndarray, K) -> np.ndarray:
     """(H, W) z-depth -> (H, W) distance along each pixel's ray from the camera centre (same unit)."""
-    Km = _K(K)
-    H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W]
-    x = (u - Km[0, 2]) / Km[0, 0]
-    y = (v - Km[1, 2]) / Km[1, 1]
-    return depth * np.sqrt(x * x + y * y + 1.0)
+    return depth * _ray_scale(depth.shape, K)
 
 
 def _check_img(a, name: str) -> np.ndarray:
@@ -242,7 +406,8 @@ def vsd(depth_est_render, depth_gt_render, depth_test, diameter: float, taus=VSD
     if not np.isfinite(diameter) or diameter <= 0:
         raise InputError(f"vsd: diameter must be > 0 m, got {diameter}")
     if K is not None:
-        de, dg, dt = depth_to_distance(de, K), depth_to_distance(dg, K), depth_to_distance(dt, K)
+        f = _ray_scale(de.shape, K)  # one scale map for the three depth maps
+        de, dg, dt = de * f, dg * f, dt * f
     visib_gt = (dg > 0) & ((dg - dt <= delta) | (dt == 0))
     visib_est = (de > 0) & ((de - dt <= delta) | (dt == 0))
     visib_est |= visib_gt & (de > 0)

@@ -302,6 +302,7 @@ class Stages:
             extra = {} if c.iterations is None else {iteration_param(s): c.iterations}
             self.refiners[key] = self._build("refiner", s, extra)
         self._syms: dict[str, np.ndarray] = {}
+        self._prepared: dict[str, Any] = {}
         self._mesh_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._scenes: dict[str, Any] = {}
 
@@ -333,6 +334,16 @@ class Stages:
 
             self._syms[model.name] = symmetry_transforms(model)
         return self._syms[model.name]
+
+    def prepared(self, model):
+        """metrics.PreparedModel of the model's points and symmetries (KD-tree, symmetric copies),
+        built once per model and shared by every frame and combination."""
+        if model.name not in self._prepared:
+            from .metrics import PreparedModel
+
+            pts = model.points if len(model.points) else np.asarray(model.mesh.vertices)
+            self._prepared[model.name] = PreparedModel(pts, self.symmetries(model))
+        return self._prepared[model.name]
 
     def mesh_arrays(self, model) -> tuple[np.ndarray, np.ndarray]:
         if model.name not in self._mesh_arrays:
@@ -559,42 +570,75 @@ def _paste(d: np.ndarray, box: tuple, into: tuple, s: int = 1) -> np.ndarray:
     return out
 
 
+INIT_ERROR_KEYS = ("add_s_m", "mssd_m", "re_deg", "te_m")
+
+
 def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: Frame,
-                gt_render: dict | None, bop: bool) -> dict[str, Any]:
+                gt_render: dict | None, bop: bool, keys: Iterable[str] | None = None) -> dict[str, Any]:
     """All per-instance errors of estimate T_e against ground truth T_g (both T_cam_obj).
 
     Keys: add_m, adds_m, add_s_m (ADD-S if the object is ADD-S-scored, else ADD), re_deg,
     te_m, re_sym_deg / te_sym_m (to the closest symmetric GT pose; = re/te without
     symmetries), proj_px, mssd_m, mspd_px, and with ``bop`` vsd (one error in [0, 1] per
-    metrics.VSD_TAUS; the only error that renders). ``gt_render`` caches the GT-pose render
-    of this instance across combinations."""
+    metrics.VSD_TAUS; the only error that renders). ``keys``: compute only these (e.g.
+    INIT_ERROR_KEYS), default all.
+
+    ``gt_render`` (a per-frame dict of this GT instance, shared across combinations) caches
+    what depends only on the GT pose: its VSD render, the GT-posed symmetric model points and
+    their projections (metrics.PreparedGT), and the errors of every estimate already scored
+    (keyed by the exact pose bytes), so an estimate identical to an earlier one (the ``none``
+    refiner, a refiner that returned its input, the initial pose) is scored once. Errors are
+    deterministic functions of (T_e, T_g), so sharing changes no value."""
     from . import metrics as M
 
-    pts = model.points if len(model.points) else np.asarray(model.mesh.vertices)
-    Re, te, Rg, tg = T_e[:3, :3], T_e[:3, 3], T_g[:3, :3], T_g[:3, 3]
-    add = float(M.add(Re, te, Rg, tg, pts))
-    adds = float(M.adds(Re, te, Rg, tg, pts))
-    r_deg, t_m = M.re_te(Re, te, Rg, tg)
+    want = set(keys) if keys is not None else None
+    T_e = np.ascontiguousarray(T_e, dtype=np.float64)
+    T_g = np.asarray(T_g, dtype=np.float64)
+    memo = None
+    if gt_render is not None:
+        memo = gt_render.setdefault("errors", {})
+        hit = memo.get(T_e.tobytes())
+        # memo entries are full error sets (with "vsd" when computed with bop)
+        if hit is not None and (want is not None or not bop or "vsd" in hit):
+            return {k: (list(v) if isinstance(v, list) else v) for k, v in hit.items()
+                    if want is None or k in want}
+    pm = stages.prepared(model)
     K = frame.intrinsics
-    syms = stages.symmetries(model)
-    out: dict[str, Any] = {
+    if gt_render is not None and "prep" in gt_render:
+        gp = gt_render["prep"]
+    else:
+        gp = pm.gt(T_g[:3, :3], T_g[:3, 3], K)
+        if gt_render is not None:
+            gt_render["prep"] = gp
+    Re, te, Rg, tg = T_e[:3, :3], T_e[:3, 3], T_g[:3, :3], T_g[:3, 3]
+    r_deg, t_m = M.re_te(Re, te, Rg, tg)
+    out: dict[str, Any] = {"re_deg": float(r_deg), "te_m": float(t_m)}
+    if want is not None and not (want - set(INIT_ERROR_KEYS)):
+        # initial-pose errors: only what the refinement study needs
+        out["mssd_m"] = gp.mssd(Re, te)
+        out["add_s_m"] = pm.adds(Re, te, Rg, tg) if model.adds_symmetric else pm.add(Re, te, Rg, tg)
+        return {k: v for k, v in out.items() if k in want}
+    add = pm.add(Re, te, Rg, tg)
+    adds = pm.adds(Re, te, Rg, tg)
+    out.update({
         "add_m": add, "adds_m": adds, "add_s_m": adds if model.adds_symmetric else add,
-        "re_deg": float(r_deg), "te_m": float(t_m),
         # symmetric objects: 2D projection error against the closest symmetric GT pose
-        "proj_px": float(M.proj_2d(Re, te, Rg, tg, pts, K, syms if model.adds_symmetric else None)),
-    }
+        "proj_px": gp.proj_2d(Re, te, symmetric=bool(model.adds_symmetric)),
+    })
     if model.is_symmetric:  # rotation / translation error to the closest symmetric GT pose (for 5 deg 5 cm)
         from ..geometry.symmetry import symmetric_pose_distance
 
-        r_sym, t_sym = symmetric_pose_distance(T_e, T_g, model)
+        r_sym, t_sym = symmetric_pose_distance(T_e, T_g, model, syms=pm.syms)
         out["re_sym_deg"], out["te_sym_m"] = float(np.rad2deg(r_sym)), float(t_sym)
     else:
         out["re_sym_deg"], out["te_sym_m"] = out["re_deg"], out["te_m"]
-    out["mssd_m"] = float(M.mssd(Re, te, Rg, tg, pts, syms))
-    out["mspd_px"] = float(M.mspd(Re, te, Rg, tg, pts, K, syms))
+    out["mssd_m"] = gp.mssd(Re, te)
+    out["mspd_px"] = gp.mspd(Re, te)
     if bop:
         out["vsd"] = _vsd(stages, model, T_e, T_g, frame, gt_render)
-    return out
+    if memo is not None:
+        memo[T_e.tobytes()] = out
+    return {k: (list(v) if isinstance(v, list) else v) for k, v in out.items() if want is None or k in want}
 
 
 def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) -> list[float] | None:
@@ -821,8 +865,8 @@ def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst:
                 rec["errors"] = pose_errors(stages, model, h.T_cam_obj, g.T_cam_obj, frame,
                                             gt_renders.get(g.gt_index), cfg.bop_metrics)
                 if (g.gt_index, k) not in init_cache:  # same initial pose for every refiner: once
-                    init = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame, None, False)
-                    init_cache[(g.gt_index, k)] = {k2: init[k2] for k2 in ("add_s_m", "mssd_m", "re_deg", "te_m")}
+                    init_cache[(g.gt_index, k)] = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame,
+                                                              gt_renders.get(g.gt_index), False, INIT_ERROR_KEYS)
                 rec["init_errors"] = init_cache[(g.gt_index, k)]
             except CellPoseError as e:
                 rec.update(detected=False, reason=f"metrics: {describe_error(e)}")

@@ -37,8 +37,8 @@ def _discrete_with_identity(model) -> np.ndarray:
     if disc.size and disc.shape[1:] != (4, 4):
         raise InputError(f"symmetries_discrete must be (S, 4, 4), got {disc.shape}")
     disc = disc.reshape(-1, 4, 4)
-    keep = [T for T in disc if not np.allclose(T, np.eye(4), atol=1e-9)]
-    return np.concatenate([np.eye(4)[None], np.asarray(keep).reshape(-1, 4, 4)], 0)
+    is_id = np.all(np.isclose(disc, np.eye(4), atol=1e-9), axis=(1, 2))  # one vectorised test, not one per T
+    return np.concatenate([np.eye(4)[None], disc[~is_id]], 0)
 
 
 def symmetry_transforms(model, n_continuous: int = 36) -> np.ndarray:
@@ -75,14 +75,16 @@ def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rotation_about_axis(v / s, np.arctan2(s, c))
 
 
-def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, model, n_continuous: int = 36) -> np.ndarray:
+def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, model, n_continuous: int = 36,
+                           syms: np.ndarray | None = None) -> np.ndarray:
     """The pose ``T_gt @ S`` (S a symmetry of ``model``) closest in rotation to ``T_est``.
 
     Ties in rotation (within 1e-9 rad) go to the smaller translation distance. With one
     continuous symmetry axis the optimum over the axis angle is found in closed form
     (the minimal angle is the angle between the axis mapped by both poses), so the result
     is exact, not limited to the ``n_continuous`` grid; with several continuous axes the
-    grid of :func:`symmetry_transforms` is searched.
+    grid of :func:`symmetry_transforms` is searched. ``syms``: that grid, when the caller
+    already has it (``symmetry_transforms(model, n_continuous)``; saves rebuilding it per call).
     """
     T_est = np.asarray(T_est, dtype=np.float64)
     T_gt = np.asarray(T_gt, dtype=np.float64)
@@ -90,7 +92,7 @@ def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, model, n_continu
         raise InputError(f"expected 4x4 poses, got {T_est.shape} and {T_gt.shape}")
     conts = list(getattr(model, "symmetries_continuous", []) or [])
     if len(conts) != 1:
-        cands = T_gt @ symmetry_transforms(model, n_continuous)
+        cands = T_gt @ (symmetry_transforms(model, n_continuous) if syms is None else np.asarray(syms, float))
     else:
         axis = np.asarray(conts[0].axis, dtype=np.float64).reshape(3)
         axis = axis / np.linalg.norm(axis)
@@ -114,9 +116,11 @@ def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, model, n_continu
     return cands[best]
 
 
-def symmetric_pose_distance(T_a: np.ndarray, T_b: np.ndarray, model, n_continuous: int = 36) -> tuple[float, float]:
+def symmetric_pose_distance(T_a: np.ndarray, T_b: np.ndarray, model, n_continuous: int = 36,
+                            syms: np.ndarray | None = None) -> tuple[float, float]:
     """(rotation error rad, translation error m) between ``T_a`` and the closest symmetric
-    equivalent of ``T_b`` (see :func:`closest_symmetric_pose`). Both poses ``T_cam_obj``."""
-    Tb = closest_symmetric_pose(T_a, T_b, model, n_continuous)
+    equivalent of ``T_b`` (see :func:`closest_symmetric_pose`; ``syms`` as there). Both poses
+    ``T_cam_obj``."""
+    Tb = closest_symmetric_pose(T_a, T_b, model, n_continuous, syms)
     rot = float(geodesic_angle(np.asarray(T_a)[:3, :3], Tb[:3, :3]))
     return rot, float(np.linalg.norm(np.asarray(T_a)[:3, 3] - Tb[:3, 3]))
