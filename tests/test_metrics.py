@@ -179,3 +179,53 @@ def test_bad_inputs():
         M.vsd(np.zeros((2, 2)), np.zeros((2, 3)), np.zeros((2, 2)), 0.1)
     with pytest.raises(InputError):
         M.vsd(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), 0.0)
+
+
+def _brute(R_e, t_e, R_g, t_g, pts, Kmat, syms):
+    """Exhaustive reference: every symmetry, every point, a fresh KD-tree of the posed estimate."""
+    from scipy.spatial import cKDTree
+
+    pe = pts @ R_e.T + t_e
+    uv_e = pe[:, :2] / pe[:, 2:] * [Kmat[0, 0], Kmat[1, 1]] + Kmat[:2, 2]
+    mssd = mspd = proj = np.inf
+    for s in syms:
+        pg = pts @ (R_g @ s[:3, :3]).T + (R_g @ s[:3, 3] + t_g)
+        uv_g = pg[:, :2] / pg[:, 2:] * [Kmat[0, 0], Kmat[1, 1]] + Kmat[:2, 2]
+        mssd = min(mssd, np.linalg.norm(pe - pg, axis=1).max())
+        mspd = min(mspd, np.linalg.norm(uv_e - uv_g, axis=1).max())
+        proj = min(proj, np.linalg.norm(uv_e - uv_g, axis=1).mean())
+    adds = cKDTree(pe).query(pts @ R_g.T + t_g)[0].mean()
+    return mssd, mspd, proj, adds
+
+
+def test_prepared_model_equals_exhaustive_search():
+    """The profiler's cached / branch-and-bound evaluation gives the exhaustive values, for
+    estimates near and far from GT and exactly at a symmetric GT pose (72 symmetries)."""
+    from scipy.spatial.transform import Rotation
+
+    from cellpose6d.objects.model import ContinuousSymmetry
+
+    ring = trimesh.creation.annulus(0.02, 0.035, 0.015)
+    flip = make_pose(rotation_about_axis([1, 0, 0], np.pi), Z3)
+    model = ObjectModel("ring", 1, ring, 0.075, symmetries_discrete=flip[None],
+                        symmetries_continuous=[ContinuousSymmetry(np.array([0.0, 0, 1]))])
+    syms = symmetry_transforms(model)
+    assert len(syms) == 72
+    pts = trimesh.sample.sample_surface(ring, 500, seed=3)[0]
+    pm = M.PreparedModel(pts, syms)
+    Kc = CameraIntrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    rng = np.random.default_rng(4)
+    R_g, t_g = Rotation.random(random_state=5).as_matrix(), np.array([0.02, -0.01, 0.6])
+    gt = pm.gt(R_g, t_g, Kc)
+    cases = [(R_g @ Rotation.from_rotvec(rng.normal(size=3) * sc).as_matrix(), t_g + rng.normal(0, 0.01 * sc, 3))
+             for sc in (0.02, 0.2, 2.0, 0.02, 0.2, 2.0)]
+    cases.append((R_g @ syms[40][:3, :3], t_g + R_g @ syms[40][:3, 3]))  # exactly a symmetric pose
+    for R_e, t_e in cases:
+        mssd, mspd, proj, adds = _brute(R_e, t_e, R_g, t_g, pts, Kc.K, syms)
+        assert gt.mssd(R_e, t_e) == pytest.approx(mssd, abs=1e-12)
+        assert gt.mspd(R_e, t_e) == pytest.approx(mspd, abs=1e-8)
+        assert gt.proj_2d(R_e, t_e) == pytest.approx(proj, abs=1e-8)
+        assert pm.adds(R_e, t_e, R_g, t_g) == pytest.approx(adds, abs=1e-12)
+        assert M.adds(R_e, t_e, R_g, t_g, pts) == pytest.approx(adds, abs=1e-12)
+        assert M.mssd(R_e, t_e, R_g, t_g, pts, syms) == pytest.approx(mssd, abs=1e-12)
+    assert gt.mssd(*cases[-1]) < 1e-12 and gt.mspd(*cases[-1]) < 1e-8

@@ -362,3 +362,34 @@ def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
     assert len(rows) == 6
     assert all(r["detected"] for r in rows), [r["reason"] for r in rows]
     assert all(r["errors"]["add_m"] < 1e-9 for r in rows)
+
+
+def test_identical_poses_share_errors_and_match_direct_computation(tiny):
+    """The per-frame memo (errors of an estimate identical to one already scored, e.g. the
+    ``none`` refiner's output = the initial pose) returns what a fresh computation gives."""
+    from cellpose6d.eval import profile as P
+
+    cfg = _cfg(tiny, estimators=[StageSpec("gt-perturb", {"rot_deg": 8.0, "trans_m": 0.006}, "p")],
+               bop_metrics=True)
+    stages = P.Stages(cfg)
+    sample = BopDataset(tiny)[0]
+    recs = P.profile_sample(stages, sample, 0)
+    rows = [i for r in recs if r["type"] == "result" for i in r["instances"]]
+    assert rows and all(i["detected"] for i in rows)
+    fresh = P.Stages(cfg)
+    for i in rows:
+        g = next(x for x in sample.gt if x.gt_index == i["gt_index"])
+        model = stages.library[g.obj_id]
+        direct = P.pose_errors(fresh, model, np.reshape(i["T_est"], (4, 4)), g.T_cam_obj, sample.frame, None, True)
+        assert set(direct) == set(i["errors"])
+        for k, v in direct.items():
+            assert np.allclose(v, i["errors"][k], rtol=0, atol=1e-12), k
+        for k in P.INIT_ERROR_KEYS:  # refiner 'none': the initial pose is the estimate
+            assert i["init_errors"][k] == pytest.approx(i["errors"][k], abs=1e-12)
+    # a memo hit is a copy: changing a returned record does not change the next one
+    memo_dict: dict = {}
+    g, model = sample.gt[0], stages.library[sample.gt[0].obj_id]
+    a = P.pose_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
+    a["vsd"][0] = 99.0
+    b = P.pose_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
+    assert b["vsd"][0] == 0.0 and len(memo_dict["errors"]) == 1

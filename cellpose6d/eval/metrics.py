@@ -21,6 +21,10 @@ Conventions:
   * BOP 2019+: MSSD thresholds 0.05..0.5 x diameter, MSPD 5..50 x (w / 640) px, VSD
     delta 15 mm, tau 0.05..0.5 x diameter, correctness thresholds 0.05..0.5; AR = mean
     recall over the threshold grid; AR_BOP = mean(AR_VSD, AR_MSSD, AR_MSPD).
+  * Repeated evaluation (many estimates of one object, e.g. the profiler): ``PreparedModel`` /
+    ``PreparedGT`` cache the KD-tree and the GT-posed symmetric copies of the points and take
+    symmetry minima by an exact branch and bound; same values as the one-shot functions (all
+    points, all symmetries) up to floating-point rounding.
 
 >>> import numpy as np
 >>> pts = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.05, 0]])
