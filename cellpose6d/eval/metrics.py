@@ -299,6 +299,8 @@ class PreparedGT:
         self._P: np.ndarray | None = None
         self._uv: np.ndarray | None = None
         self._uv_blocks: np.ndarray | None = None
+        self._P0: np.ndarray | None = None
+        self._uv0: np.ndarray | None = None
 
     @property
     def P(self) -> np.ndarray:
@@ -314,22 +316,25 @@ class PreparedGT:
             self._uv = _project(self.P, self.K)
         return self._uv
 
-    def mssd(self, R_e, t_e) -> float:
-        """MSSD (m) of the estimate (R_e, t_e) against this GT, as :func:`mssd`."""
-        return self.mssd_sym(R_e, t_e)[0]
+    @property
+    def P0(self) -> np.ndarray:
+        """(N, 3) GT-posed model points (no symmetry), for ADD / ADD-S."""
+        if self._P0 is None:
+            self._P0 = _xf(self.model.pts, self.R_g, self.t_g)
+        return self._P0
 
-    def mssd_sym(self, R_e, t_e) -> tuple[float, int]:
-        """(MSSD (m), index of the minimising symmetry in ``model.syms``)."""
-        E = _xf(self.model.pts, R_e, t_e)
-        v, s = _min_sym_max_sq(E, self.P, self.model.sub)
-        return float(np.sqrt(v)), s
+    def mssd(self, R_e, t_e, E: np.ndarray | None = None) -> float:
+        """MSSD (m) of the estimate (R_e, t_e) against this GT, as :func:`mssd`.
+        ``E``: the estimate-posed points (N, 3) when the caller has them."""
+        E = _xf(self.model.pts, R_e, t_e) if E is None else E
+        return float(np.sqrt(_min_sym_max_sq(E, self.P, self.model.sub)[0]))
 
-    def mspd(self, R_e, t_e) -> float:
-        """MSPD (px), as :func:`mspd` (needs K)."""
-        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K)
+    def mspd(self, R_e, t_e, uv_e: np.ndarray | None = None) -> float:
+        """MSPD (px), as :func:`mspd` (needs K). ``uv_e``: the estimate's projections (N, 2)."""
+        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K) if uv_e is None else uv_e
         return float(np.sqrt(_min_sym_max_sq(uv_e, self.uv, self.model.sub)[0]))
 
-    def proj_2d(self, R_e, t_e, symmetric: bool = True) -> float:
+    def proj_2d(self, R_e, t_e, symmetric: bool = True, uv_e: np.ndarray | None = None) -> float:
         """2D projection error (px), as :func:`proj_2d`; ``symmetric=False`` uses the identity only.
 
         With several symmetries, an exact branch and bound: for blocks b of points (a fixed
@@ -337,10 +342,11 @@ class PreparedGT:
         block sums of the GT projections are per GT pose, so the bound costs O(S B) per estimate;
         symmetries are evaluated in full in increasing bound order until the bound exceeds the
         best mean found."""
-        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K)
+        uv_e = _project(_xf(self.model.pts, R_e, t_e), self.K) if uv_e is None else uv_e
         if not symmetric:
-            G = _project(_xf(self.model.pts, self.R_g, self.t_g), self.K)
-            return float(np.sqrt(_sq(G - uv_e)).mean())
+            if self._uv0 is None:
+                self._uv0 = _project(self.P0, self.K)
+            return float(np.sqrt(_sq(self._uv0 - uv_e)).mean())
         G = self.uv
         if len(G) == 1:
             return float(np.sqrt(_sq(G[0] - uv_e)).mean())
@@ -355,6 +361,23 @@ class PreparedGT:
                 break
             best = min(best, float(np.sqrt(_sq(G[s] - uv_e)).mean()))
         return best
+
+    def point_errors(self, R_e, t_e, symmetric_proj: bool, adds: bool = True) -> dict[str, float]:
+        """All point-based errors of one estimate, sharing its posed points and projections:
+        ``add_m, adds_m`` (if ``adds``), ``mssd_m``, and with K ``proj_px`` (over the symmetries
+        when ``symmetric_proj``) and ``mspd_px``."""
+        pts = self.model.pts
+        E = _xf(pts, R_e, t_e)
+        out = {"add_m": float(np.sqrt(_sq(E - self.P0)).mean())}
+        if adds:
+            d, _ = self.model.tree.query((self.P0 - t_e) @ R_e, k=1)
+            out["adds_m"] = float(np.mean(d))
+        out["mssd_m"] = self.mssd(R_e, t_e, E)
+        if self.K is not None:
+            uv_e = _project(E, self.K)
+            out["proj_px"] = self.proj_2d(R_e, t_e, symmetric_proj, uv_e)
+            out["mspd_px"] = self.mspd(R_e, t_e, uv_e)
+        return out
 
 
 def _ray_scale(shape: tuple[int, int], K) -> np.ndarray:

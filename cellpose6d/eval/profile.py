@@ -618,13 +618,9 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
         out["mssd_m"] = gp.mssd(Re, te)
         out["add_s_m"] = pm.adds(Re, te, Rg, tg) if model.adds_symmetric else pm.add(Re, te, Rg, tg)
         return {k: v for k, v in out.items() if k in want}
-    add = pm.add(Re, te, Rg, tg)
-    adds = pm.adds(Re, te, Rg, tg)
-    out.update({
-        "add_m": add, "adds_m": adds, "add_s_m": adds if model.adds_symmetric else add,
-        # symmetric objects: 2D projection error against the closest symmetric GT pose
-        "proj_px": gp.proj_2d(Re, te, symmetric=bool(model.adds_symmetric)),
-    })
+    # add, adds, mssd, and (symmetric objects: against the closest symmetric GT pose) proj, mspd
+    out.update(gp.point_errors(Re, te, symmetric_proj=bool(model.adds_symmetric)))
+    out["add_s_m"] = out["adds_m"] if model.adds_symmetric else out["add_m"]
     if model.is_symmetric:  # rotation / translation error to the closest symmetric GT pose (for 5 deg 5 cm)
         from ..geometry.symmetry import symmetric_pose_distance
 
@@ -632,8 +628,6 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
         out["re_sym_deg"], out["te_sym_m"] = float(np.rad2deg(r_sym)), float(t_sym)
     else:
         out["re_sym_deg"], out["te_sym_m"] = out["re_deg"], out["te_m"]
-    out["mssd_m"] = gp.mssd(Re, te)
-    out["mspd_px"] = gp.mspd(Re, te)
     if bop:
         out["vsd"] = _vsd(stages, model, T_e, T_g, frame, gt_render)
     if memo is not None:
