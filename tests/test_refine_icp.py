@@ -153,3 +153,13 @@ def test_chain_runs_stages_in_order_and_sums_cost(view, lib):
     assert out.fit.iterations > first.fit.iterations  # both stages' iterations counted
     with pytest.raises(ConfigError):
         registry.create("refiner", "chain", stages=[{"params": {}}])
+
+
+def test_kiss_survives_float32_rotation(view, lib):
+    """Network poses are orthogonal only to float32 precision; Sophus inside KISS-ICP would
+    abort the whole process on them unless the refiner re-projects onto SO(3)."""
+    m, T, frame, mask = view
+    T0 = perturb(T, 5.0, 0.005, 3)
+    T0[:3, :3] = T0[:3, :3].astype(np.float32).astype(np.float64) + 1e-7
+    Tr, fit = KissICPRefiner().refine_points(backproject(frame.depth, K, mask), m, T0)
+    assert pose_err(Tr, T)[1] < 0.002 and fit.iterations >= 1

@@ -22,6 +22,7 @@ from ..geometry.transforms import invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
 from .base import Refiner
+from ..geometry.rotations import project_to_so3
 from .common import (check_points, check_pose, dense_model_points, fit_stats, model_cache,
                      visible_model_mask, voxel_subsample)
 
@@ -136,6 +137,10 @@ class KissICPRefiner(Refiner):
         """Up to ``n`` Gauss-Newton steps of ``src`` onto ``vmap`` from ``T``; (T, steps)."""
         it = 0
         for it in range(1, n + 1):
+            # Sophus aborts the process (not an exception) on a rotation that is orthogonal
+            # only to float32 precision, as network outputs are: re-project onto SO(3) first.
+            T = T.copy()
+            T[:3, :3] = project_to_so3(T[:3, :3])
             T_new = np.asarray(self._step.align_points_to_map(src, vmap, T, corr, kernel), dtype=np.float64)
             dT = T_new @ invert(T)
             T = T_new
