@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The commands behind the README figures (run from the repo root with the venv active).
+# Each writes its report under out/; nothing here is needed by the tests.
+set -euo pipefail
+# 1. Benchmark data: 120 generated bin frames, 3-8 parts, noise on, seed 9001 (never used in
+#    development or training; training used seed 1000, development 0-7, 123, 321, 2024).
+cellpose6d synth --objects builtin --frames 120 --seed 9001 --min-parts 3 --max-parts 8 --out out/bench_synth
+# 2. Paired profile, GT masks: classical + learned estimators, every refiner, ICP from GT.
+cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --no-bop --max-frames 100 \
+  --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
+  --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_gt
+# 3. Same frames, classical segmenter (cell geometry from the frames' hand-eye pose).
+cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no-bop --max-frames 40 \
+  --cell calibration/example_cell.yaml --estimators fpfh,pixelfusion-rgbd --refiners none,icp-p2l,chain \
+  --out out/prof_synth_auto
+# 4. Real YCB-Video frames (GT masks, YCB meshes as the library).
+cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models --masks gt \
+  --estimators fpfh,gt --refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss --out out/prof_ycbv
+# 5. Learned estimators: initial / learned refiner M=1,2,4 / ICP, paired, vs FPFH (seed 777 frames).
+python benchmarks/learned_accuracy.py --estimators pixelfusion-rgbd pixelfusion-depth --frames 100 --seed 777 \
+  --fpfh --json out/learned_accuracy.json
+# 6. Grasp-ready precision/recall against exact fcl queries on GT poses.
+python benchmarks/grasp_filter.py --frames 100 --seed 7
