@@ -26,7 +26,7 @@ from torch import nn
 from ..errors import InputError
 from ..nn.edgeconv import EdgeConvGeometry
 from ..nn.gat import GraphAttentionLayer
-from ..nn.resnet import ResNet18Trunk
+from ..nn.resnet import ResNet18Trunk, fuse_trunk_
 from .crops import CropPoseEstimator
 
 
@@ -90,16 +90,8 @@ class ColorEncoder(nn.Module):
         """In place, for inference only: fold the trunk's BatchNorms into its convs and switch
         to channels-last memory. Outputs are unchanged (to float rounding); the state dict
         no longer matches the training layout, so call this on a copy after loading weights."""
-        import warnings
-
-        with warnings.catch_warnings():  # the module's import trips torch.jit deprecation warnings
-            warnings.simplefilter("ignore", DeprecationWarning)
-            from torch.fx.experimental.optimization import fuse
-
         self.eval()
-        t = self.trunk
-        for name in ("stem", "layer1", "layer2", "layer3", "layer4"):
-            setattr(t, name, fuse(getattr(t, name)))
+        fuse_trunk_(self.trunk)
         self.to(memory_format=torch.channels_last)
         self.channels_last = True
         return self

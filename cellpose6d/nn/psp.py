@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .resnet import ResNet18Trunk
+from .resnet import ResNet18Trunk, bn_fuser, fuse_trunk_
 
 
 class PyramidPooling(nn.Module):
@@ -85,16 +85,9 @@ class PSPNet(nn.Module):
         """In place, inference only: fold BatchNorms into the preceding convs (torch.fx) and
         use channels-last memory (faster oneDNN convs on the CPU). Same outputs to float
         rounding; the state dict no longer matches the training layout."""
-        import warnings
-
-        with warnings.catch_warnings():  # the module's import trips torch.jit deprecation warnings
-            warnings.simplefilter("ignore", DeprecationWarning)
-            from torch.fx.experimental.optimization import fuse
-
+        fuse = bn_fuser()
         self.eval()
-        t = self.trunk
-        for name in ("stem", "layer1", "layer2", "layer3", "layer4"):
-            setattr(t, name, fuse(getattr(t, name)))
+        fuse_trunk_(self.trunk)
         self.bottleneck = fuse(self.bottleneck)
         self.up = nn.Sequential(*[fuse(u) for u in self.up])
         self.to(memory_format=torch.channels_last)

@@ -85,3 +85,21 @@ class ResNet18Trunk(nn.Module):
         x = self.layer2(x)
         x = self.layer3(x)
         return self.layer4(x)
+
+
+def bn_fuser():
+    """torch.fx's Conv+BatchNorm folding function (its import trips deprecation warnings)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from torch.fx.experimental.optimization import fuse
+    return fuse
+
+
+def fuse_trunk_(trunk: "ResNet18Trunk") -> None:
+    """In place, inference only: fold the trunk's BatchNorms into its convs."""
+    fuse = bn_fuser()
+    trunk.eval()
+    for name in ("stem", "layer1", "layer2", "layer3", "layer4"):
+        setattr(trunk, name, fuse(getattr(trunk, name)))
