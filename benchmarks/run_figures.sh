@@ -10,8 +10,8 @@ cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --no-b
   --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
   --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_gt
 # 3. Same frames, classical segmenter (cell geometry from the frames' hand-eye pose).
-cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no-bop --max-frames 40 \
-  --cell calibration/example_cell.yaml --estimators fpfh,pixelfusion-rgbd --refiners none,icp-p2l,chain \
+cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no-bop --max-frames 30 \
+  --cell calibration/example_cell.yaml --estimators fpfh,pixelfusion-rgbd --refiners none,icp-p2l \
   --out out/prof_synth_auto
 # 4. Real YCB-Video frames (GT masks, YCB meshes as the library).
 cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models --masks gt \
