@@ -123,7 +123,9 @@ class Pipeline:
         with _timer(T, "verify"):
             scores = (self.verifier.verify(frame, insts, hyps, self.library) if self.verifier is not None
                       else [VerifyScores(score=h.score) for h in hyps])
-            chosen = self._choose_per_instance(hyps, scores)
+            from .verify.depth import best_per_instance
+
+            chosen = best_per_instance(hyps, scores)
         results = []
         with _timer(T, "collide"):
             reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, insts)
@@ -194,18 +196,6 @@ class Pipeline:
         for h in extra:
             h.notes.append(f"fallback to {self.fallback.name} (main estimator {self.estimator.name} failed)")
         return [h for h in hyps if h.instance_id not in failed] + extra
-
-    @staticmethod
-    def _choose_per_instance(hyps: list[Hypothesis], scores: list[VerifyScores]
-                             ) -> list[tuple[Hypothesis, VerifyScores]]:
-        """Highest verification score per instance (several candidates when the object class
-        was unknown). Every instance with a hypothesis is reported, however low its score."""
-        best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
-        for h, s in zip(hyps, scores):
-            cur = best.get(h.instance_id)
-            if cur is None or s.score > cur[1].score:
-                best[h.instance_id] = (h, s)
-        return [best[k] for k in sorted(best)]
 
     def close(self) -> None:
         """Release stage resources (nothing runs in the background; kept for symmetry)."""

@@ -250,9 +250,16 @@ class DepthVerifier:
             scores = self.verify(frame, instances, hypotheses, library)
         if len(scores) != len(hypotheses):
             raise InputError(f"got {len(scores)} scores for {len(hypotheses)} hypotheses")
-        best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
-        for h, s in zip(hypotheses, scores):
-            cur = best.get(h.instance_id)
-            if cur is None or (s.score, h.score) > (cur[1].score, cur[0].score):
-                best[h.instance_id] = (h, s)
-        return [best[k] for k in sorted(best)]
+        return best_per_instance(hypotheses, scores)
+
+
+def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores]
+                      ) -> list[tuple[Hypothesis, VerifyScores]]:
+    """Best (hypothesis, scores) per instance by verification score (ties: higher estimator
+    score), sorted by instance_id; every instance with a hypothesis is kept."""
+    best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
+    for h, s in zip(hypotheses, scores):
+        cur = best.get(h.instance_id)
+        if cur is None or (s.score, h.score) > (cur[1].score, cur[0].score):
+            best[h.instance_id] = (h, s)
+    return [best[k] for k in sorted(best)]

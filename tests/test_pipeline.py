@@ -1,0 +1,88 @@
+"""End to end: estimate_and_refine / Pipeline on a generated bin frame, and bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cellpose6d as cp
+from cellpose6d.cell import default_cell
+from cellpose6d.config import PipelineConfig, StageConfig
+from cellpose6d.data.synth.config import SynthConfig
+from cellpose6d.data.synth.generator import iter_synth_frames
+from cellpose6d.errors import InputError, IntrinsicsError, UnknownObjectError
+from cellpose6d.eval.metrics import add_or_adds
+from cellpose6d.objects.library import load_builtin
+
+CFG = PipelineConfig(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh"), refiner=StageConfig("icp-p2l"))
+
+
+@pytest.fixture(scope="module")
+def lib():
+    return load_builtin()
+
+
+@pytest.fixture(scope="module")
+def sample(lib):
+    return next(iter(iter_synth_frames(lib, n_frames=1, seed=11, config=SynthConfig(min_parts=3, max_parts=3))))
+
+
+def _given(sample, lib):
+    return [cp.Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=i)
+            for i, g in enumerate(sample.gt) if g.visib_fract >= 0.3]
+
+
+def test_pipeline_poses_grasps_and_frames(lib, sample):
+    cell = default_cell().with_camera(sample.frame.intrinsics, sample.frame.T_base_cam)
+    given = _given(sample, lib)
+    pipe = cp.Pipeline(lib, cell, CFG)
+    res = pipe(sample.frame, instances=given)
+    assert len(res) == len(given) >= 1
+    for r in res:
+        g = sample.gt[r.instance_id]
+        m = lib[r.obj_id]
+        err = add_or_adds(r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3],
+                          m.points, m.adds_symmetric)
+        assert err < 0.1 * m.diameter, (r.obj_id, err)
+        assert np.allclose(r.T_base_obj, sample.frame.T_base_cam @ r.T_cam_obj)
+        assert r.fit is not None and r.fit.refiner == "icp-p2l" and r.fit.fitness > 0.5
+        assert 0.0 <= r.score <= 1.0 and set(r.timings_ms) >= {"segment", "estimate", "refine", "verify", "collide"}
+        for gr in r.grasps:  # feasible grasps come with base-frame TCP poses
+            assert gr.T_base_tcp is not None and gr.width <= cell.gripper.max_opening
+        assert r.grasp_ready == (r.score >= CFG.verify.min_score and r.collision_free and len(r.grasps) > 0)
+    # grasp-ready parts first
+    flags = [r.grasp_ready for r in res]
+    assert flags == sorted(flags, reverse=True)
+    # the one-shot function gives the same poses (deterministic stages)
+    again = cp.estimate_and_refine(sample.frame, lib, cell, CFG, instances=given)
+    assert [r.obj_id for r in again] == [r.obj_id for r in res]
+    assert all(np.allclose(a.T_cam_obj, b.T_cam_obj, atol=1e-9) for a, b in zip(again, res))
+
+
+def test_empty_depth_gives_empty_result(lib, sample):
+    K = sample.frame.intrinsics
+    frame = cp.Frame(np.zeros((K.height, K.width), np.float32), K, T_base_cam=sample.frame.T_base_cam)
+    cfg = PipelineConfig(segmenter=StageConfig("classical"), estimator=StageConfig("fpfh"))
+    assert cp.Pipeline(lib, default_cell(), cfg)(frame) == []
+
+
+def test_bad_input_is_typed(lib, sample):
+    pipe = cp.Pipeline(lib, default_cell(), CFG)
+    with pytest.raises(InputError):
+        pipe("not a frame")  # type: ignore[arg-type]
+    with pytest.raises(UnknownObjectError):
+        pipe(sample.frame, instances=[cp.Instance(sample.gt[0].mask_visib, ["no_such_part"])])
+    small = cp.CameraIntrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+    with pytest.raises(IntrinsicsError):
+        pipe(cp.Frame(np.full((240, 320), 0.7, np.float32), small))
+    with pytest.raises(UnknownObjectError):
+        cp.Pipeline(["no_such_part"])
+
+
+def test_product_default_uses_shipped_weights_when_present():
+    from cellpose6d.config import WEIGHTS_DIR
+
+    cfg = PipelineConfig.product_default()
+    if (WEIGHTS_DIR / "pixelfusion-rgbd.pt").is_file():
+        assert cfg.estimator.name == "pixelfusion-rgbd" and cfg.refiner.name == "chain"
+    else:
+        assert cfg.estimator.name == "fpfh"
