@@ -69,6 +69,11 @@ class PipelineConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     grasps: GraspConfig = field(default_factory=GraspConfig)
+    # When the segmenter does not know the class, the estimator returns one hypothesis per
+    # library object; with max_candidates > 0 only the best few (by estimator score) are refined
+    # and verified. Off by default: on the demo scene the network's confidence ranked the right
+    # class outside its top 3 for 3 of 6 parts (5/6 correct unpruned, 2/6 with k = 3).
+    max_candidates: int = 0
     num_threads: int = 2
     device: str = "cpu"
 
@@ -103,6 +108,8 @@ class PipelineConfig:
         for key, typ in (("verify", VerifyConfig), ("collision", CollisionConfig), ("grasps", GraspConfig)):
             if key in d:
                 kw[key] = _sub(typ, d[key], f"{where}.{key}")
+        if "max_candidates" in d:
+            kw["max_candidates"] = int(d["max_candidates"])
         if "num_threads" in d:
             kw["num_threads"] = int(d["num_threads"])
         if "device" in d:

@@ -118,6 +118,7 @@ class Pipeline:
             self._check_modalities(self.estimator, frame)
             hyps = self.estimator.estimate(frame, insts, self.library)
             hyps = self._fallback(frame, insts, hyps)
+            hyps = top_candidates(hyps, self.config.max_candidates)
         with _timer(T, "refine"):
             hyps = self.refiner.refine(frame, insts, hyps, self.library)
         with _timer(T, "verify"):
@@ -208,6 +209,19 @@ class Pipeline:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def top_candidates(hyps: list[Hypothesis], k: int) -> list[Hypothesis]:
+    """At most ``k`` hypotheses per instance, the highest estimator scores, order kept."""
+    if k <= 0:
+        return hyps
+    by_inst: dict[int, list[int]] = {}
+    for i, h in enumerate(hyps):
+        by_inst.setdefault(h.instance_id, []).append(i)
+    keep = set()
+    for idx in by_inst.values():
+        keep.update(sorted(idx, key=lambda i: -hyps[i].score)[:k])
+    return [h for i, h in enumerate(hyps) if i in keep]
 
 
 @contextmanager

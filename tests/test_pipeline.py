@@ -86,3 +86,13 @@ def test_product_default_uses_shipped_weights_when_present():
         assert cfg.estimator.name == "pixelfusion-rgbd" and cfg.refiner.name == "chain"
     else:
         assert cfg.estimator.name == "fpfh"
+
+
+def test_top_candidates_keeps_best_per_instance():
+    from cellpose6d.pipeline import top_candidates
+
+    hs = [cp.Hypothesis(f"o{j}", np.eye(4), score=s, instance_id=i)
+          for i, scores in enumerate([[0.1, 0.9, 0.5, 0.7], [0.3]]) for j, s in enumerate(scores)]
+    out = top_candidates(hs, 2)
+    assert [(h.instance_id, h.obj_id) for h in out] == [(0, "o1"), (0, "o3"), (1, "o0")]
+    assert top_candidates(hs, 0) == hs
