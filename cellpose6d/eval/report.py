@@ -265,8 +265,11 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
             "per_object": per_obj,
             "by_visib": by_visib(crow),
         })
+    # Oracle estimators (GT poses) are references, not choices a cell can make: off the front.
+    from .profile import ORACLES
+
     pts = {c["key"]: (c["latency_ms"]["per_frame"]["total"]["median"], c["accuracy"]["add_s_recall"]["0.1"])
-           for c in combos if c["status"] in ("ok", "partial")}
+           for c in combos if c["status"] in ("ok", "partial") and c["estimator"].split("(")[0] not in ORACLES}
     any_rows = by_combo_rows[next(iter(by_combo_rows))] if by_combo_rows else []
     n_gt = len({(r["frame"], r["gt_index"]) for r in any_rows})
     n_head = len({(r["frame"], r["gt_index"]) for r in any_rows if _visib(r) >= cfg.visib_min})
