@@ -60,8 +60,10 @@ def test_fpfh_deterministic(lib):
     inst = [Instance(mask=mask, obj_ids=["housing"])]
     a = registry.create("estimator", "fpfh", restarts=2).estimate(frame, inst, lib)[0]
     b = registry.create("estimator", "fpfh", restarts=2).estimate(frame, inst, lib)[0]
-    np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
-    assert a.score == b.score
+    # Same RANSAC draws -> the same pose; the polishing ICP's parallel reductions may differ in
+    # the last bit between runs (seen: 5.6e-17 in a fresh venv), so compare to machine precision.
+    np.testing.assert_allclose(a.T_cam_obj, b.T_cam_obj, rtol=0, atol=1e-12)
+    assert a.score == pytest.approx(b.score, abs=1e-12)
 
 
 def test_fpfh_any_object_gives_one_hypothesis_each(lib):
