@@ -25,14 +25,19 @@ class Refiner(ABC):
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
         by_id = {inst.instance_id: inst for inst in instances}
+        # An instance of unknown class has one hypothesis per candidate object: back-project once.
+        observed: dict[int, np.ndarray] = {}
         out = []
         for h in hypotheses:
             h = copy.copy(h)
             h.notes = list(h.notes)
-            inst = by_id.get(h.instance_id)
             t0 = time.perf_counter()
-            pts = (backproject(frame.depth, frame.intrinsics, inst.mask)
-                   if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+            pts = observed.get(h.instance_id)
+            if pts is None:
+                inst = by_id.get(h.instance_id)
+                pts = (backproject(frame.depth, frame.intrinsics, inst.mask)
+                       if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+                observed[h.instance_id] = pts
             if len(pts) < self.min_points:
                 h.fit = RefineFit(refiner=self.name, time_ms=(time.perf_counter() - t0) * 1e3)
                 h.notes.append(f"{self.name}: only {len(pts)} observed points (< {self.min_points}); pose not refined")
