@@ -10,6 +10,7 @@ from ..geometry.clouds import check_points, check_pose, voxel_subsample  # noqa:
 from ..geometry.transforms import invert, transform_points
 from ..objects.cache import dense_model_points, model_cache, model_points, model_tree  # noqa: F401
 from ..objects.model import ObjectModel
+from ..types import RefineFit
 
 
 def fit_stats(observed_cam: np.ndarray, model: ObjectModel, T_cam_obj: np.ndarray,
@@ -34,3 +35,17 @@ def visible_model_mask(pts: np.ndarray, nrm: np.ndarray, T_cam_obj: np.ndarray) 
     p_cam = transform_points(T_cam_obj, pts)
     n_cam = nrm @ T_cam_obj[:3, :3].T
     return np.einsum("ij,ij->i", n_cam, -p_cam) > 0.0
+
+
+def prepare_observed(refiner, observed: np.ndarray, model: ObjectModel, T_init: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, RefineFit] | None]:
+    """Shared start of the point-based refiners: validate, voxel-subsample the (N, 3) observed
+    points with the refiner's ``voxel_m`` / ``max_points`` / ``seed``. Returns (points, T_init,
+    early): ``early`` is the unrefined (T, fit) when fewer than ``min_points`` remain, else None."""
+    obs = check_points(observed)
+    T_init = check_pose(T_init)
+    obs = voxel_subsample(obs, refiner.voxel_m, refiner.max_points, refiner.seed)
+    if len(obs) < refiner.min_points:
+        f, r = fit_stats(obs, model, T_init, refiner.fit_inlier_m)
+        return obs, T_init, (T_init.copy(), RefineFit(fitness=f, inlier_rmse=r, iterations=0))
+    return obs, T_init, None

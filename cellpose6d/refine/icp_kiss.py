@@ -23,8 +23,7 @@ from ..objects.model import ObjectModel
 from ..types import RefineFit
 from .base import Refiner
 from ..geometry.rotations import project_to_so3
-from .common import (check_points, check_pose, dense_model_points, fit_stats, model_cache,
-                     visible_model_mask, voxel_subsample)
+from .common import dense_model_points, fit_stats, model_cache, prepare_observed, visible_model_mask
 
 DIRECTIONS = ("scene_to_model", "model_to_scene")
 
@@ -104,12 +103,9 @@ class KissICPRefiner(Refiner):
     def refine_points(self, observed: np.ndarray, model: ObjectModel, T_init: np.ndarray
                       ) -> tuple[np.ndarray, RefineFit]:
         """``observed`` (N, 3) camera-frame points (m), ``T_init`` 4x4 T_cam_obj -> (T_cam_obj, fit)."""
-        obs = check_points(observed)
-        T_init = check_pose(T_init)
-        obs = voxel_subsample(obs, self.voxel_m, self.max_points, self.seed)
-        if len(obs) < self.min_points:
-            f, r = fit_stats(obs, model, T_init, self.fit_inlier_m)
-            return T_init.copy(), RefineFit(fitness=f, inlier_rmse=r, iterations=0)
+        obs, T_init, early = prepare_observed(self, observed, model, T_init)
+        if early is not None:
+            return early
         d = model.diameter
         corr, kernel = self.max_corr_rel * d, self.kernel_rel * d
         mpts, mnrm = dense_model_points(model, self.model_points_n)

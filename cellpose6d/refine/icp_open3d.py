@@ -29,8 +29,7 @@ from ..geometry.transforms import invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
 from .base import Refiner
-from .common import (check_points, check_pose, dense_model_points, fit_stats, model_cache,
-                     visible_model_mask, voxel_subsample)
+from .common import dense_model_points, fit_stats, model_cache, prepare_observed, visible_model_mask
 
 _reg = o3d.pipelines.registration
 _treg = o3d.t.pipelines.registration
@@ -165,12 +164,9 @@ class Open3DICPRefiner(Refiner):
         """``observed`` (N, 3) camera-frame points (m), ``T_init`` 4x4 T_cam_obj. Returns the
         refined T_cam_obj and a RefineFit (fitness at ``fit_inlier_m``, RMSE m, iterations;
         with the legacy API, which does not report its count, the iteration budget)."""
-        obs = check_points(observed)
-        T_init = check_pose(T_init)
-        obs = voxel_subsample(obs, self.voxel_m, self.max_points, self.seed)
-        if len(obs) < self.min_points:
-            f, r = fit_stats(obs, model, T_init, self.fit_inlier_m)
-            return T_init.copy(), RefineFit(fitness=f, inlier_rmse=r, iterations=0)
+        obs, T_init, early = prepare_observed(self, observed, model, T_init)
+        if early is not None:
+            return early
         mpts_all, mnrm_all = dense_model_points(model, self.model_points_n)
         T_cam_obj = T_init.copy()
         iters = 0
