@@ -183,6 +183,17 @@ def evaluate_estimator(net: torch.nn.Module, ds: CropDataset, objs: ObjectTensor
     return summarise(e, o, objs.diameters.numpy(), names) | {"mean_te_m": float(np.concatenate(te).mean())}
 
 
+def _resume_state(last: Path, net: torch.nn.Module, opt: torch.optim.Optimizer, resume: bool
+                  ) -> tuple[int, list, float]:
+    """(first epoch to run, history, best val) — restored from ``last`` into net/opt on resume."""
+    if not (resume and last.is_file()):
+        return 0, [], float("inf")
+    blob = load_checkpoint(last)
+    net.load_state_dict(blob["state_dict"])
+    opt.load_state_dict(blob["optim"])
+    return int(blob["epoch"]) + 1, list(blob["history"]), float(blob["best"])
+
+
 def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val_ds: CropDataset | None,
                     objs: ObjectTensors, cfg: TrainConfig, out_path: Path, resume: bool = False,
                     log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -192,12 +203,8 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
     net.to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     last = out_path.with_name(out_path.stem + "_last.pt")
-    start, history, best = 0, [], float("inf")
-    if resume and last.is_file():
-        blob = load_checkpoint(last)
-        net.load_state_dict(blob["state_dict"])
-        opt.load_state_dict(blob["optim"])
-        start, history, best = int(blob["epoch"]) + 1, list(blob["history"]), float(blob["best"])
+    start, history, best = _resume_state(last, net, opt, resume)
+    if start:
         log(f"estimator: resumed after epoch {start} (best val mean ADD {best:.4f} m)")
     names = list(meta["objects"])
     for epoch in range(start, cfg.epochs):
@@ -354,12 +361,8 @@ def train_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, meta: dict, t
     opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": gain, "lr_mult": cfg.gain_lr_mult}],
                            lr=cfg.refiner_lr)
     last = out_path.with_name(out_path.stem + "_last.pt")
-    start, history, best = 0, [], float("inf")
-    if resume and last.is_file():
-        blob = load_checkpoint(last)
-        refnet.load_state_dict(blob["state_dict"])
-        opt.load_state_dict(blob["optim"])
-        start, history, best = int(blob["epoch"]) + 1, list(blob["history"]), float(blob["best"])
+    start, history, best = _resume_state(last, refnet, opt, resume)
+    if start:
         log(f"refiner: resumed after epoch {start}")
     names = list(meta["objects"])
     rot = math.radians(cfg.perturb_rot_deg)
