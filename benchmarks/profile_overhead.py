@@ -7,9 +7,9 @@ For the same frames and combinations, medians over ``--repeats`` runs of:
             stage time, metric time (ADD/ADD-S/MSSD/MSPD, VSD renders) and the rest
             (instrumentation / copying / records / cache writes)
 
-Printed: profiler wall vs bare wall, and the instrumentation share = rest / frames wall (the
-target is < 10 %). Metric computation is reported separately: it is evaluation work, not
-profiling overhead, and it is the same whatever the pipeline.
+Printed: profiler wall vs bare wall, the instrumentation share = rest / frames wall, and the
+non-pipeline share = (profiler wall - recorded stages) / profiler wall, i.e. metrics + loading +
+instrumentation (summary.json ``overhead.overhead_frac``; the issue-5 target is < 10 %).
 
     python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6
 """
@@ -92,13 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"    frame loading                            {med['load']:8.2f} s")
     print(f"    instrumentation / records / cache        {med['rest']:8.3f} s")
     inst = med["rest"] / med["frames"]
-    print(f"  instrumentation share of the frames' wall  {100 * inst:8.2f} %   (target < 10 %)")
+    print(f"  instrumentation share of the frames' wall  {100 * inst:8.2f} %")
     no_metrics = (med["wall"] - med["metrics"] - med["bare"]) / med["bare"]
     stage_sum = (med["stage"] + med["load"] - med["bare"]) / med["bare"]
     print(f"  profiler minus metrics vs bare loop        {100 * no_metrics:+8.2f} %")
     print(f"  stage sum vs bare loop                     {100 * stage_sum:+8.2f} %")
     print(f"  non-pipeline share of the profiler's wall  {100 * (med['wall'] - med['stage']) / med['wall']:8.2f} %"
-          "   (metrics + loading + instrumentation)")
+          "   (metrics + loading + instrumentation; target < 10 %)")
     return 0
 
 

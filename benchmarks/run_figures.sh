@@ -9,6 +9,13 @@ cellpose6d synth --objects builtin --frames 120 --seed 9001 --min-parts 3 --max-
 cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --no-bop --max-frames 100 \
   --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
   --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_gt
+# 2b. Same frames and combinations with every metric (VSD on): the profiler-overhead figure.
+cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --max-frames 100 \
+  --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
+  --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_vsd
+# 2c. Profiler overhead on 6 YCB-Video frames, with and without VSD.
+python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --repeats 3
+python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --repeats 3 --no-bop
 # 3. Same frames, classical segmenter (cell geometry from the frames' hand-eye pose).
 cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no-bop --max-frames 30 \
   --cell calibration/example_cell.yaml --estimators fpfh,pixelfusion-rgbd --refiners none,icp-p2l \

@@ -355,6 +355,35 @@ def test_cropped_vsd_equals_full_image_vsd(tiny):
     assert max(diffs) < 0.05 and 0.0 < np.mean(ref) < 1.0
 
 
+def test_vsd_shortcuts_equal_full_image_vsd(tiny, monkeypatch):
+    """With the GT render shared across estimates (as per frame in the profiler): the estimate at
+    the GT pose reuses the GT render, boxes that do not overlap give 1 without rendering, and
+    every value equals metrics.vsd_from_poses on whole-image renders."""
+    from cellpose6d.eval import metrics as M
+    from cellpose6d.eval import profile as P
+
+    st = P.Stages(_cfg(tiny, estimators=["gt"]))
+    renders = []
+    real = P._crop_render
+    monkeypatch.setattr(P, "_crop_render", lambda *a, **kw: renders.append(a[1]) or real(*a, **kw))
+    rng = np.random.default_rng(5)
+    smp = BopDataset(tiny)[2]
+    for g in smp.gt:
+        m, Tg = st.library[g.obj_id], g.T_cam_obj
+        far = Tg.copy()
+        far[0, 3] += 0.25  # off to the side: its box does not meet the GT box
+        shared: dict = {}
+        for T, n_new in ((far, 0), (Tg, 1), (P.perturb_pose(Tg, 4.0, 0.003, rng), 1),
+                         (P.perturb_pose(Tg, 20.0, 0.02, rng), 1)):
+            n0 = len(renders)
+            got = P._vsd(st, m, T, Tg, smp.frame, shared)
+            assert len(renders) - n0 == n_new  # the GT render is cast once, with the first overlapping estimate
+            ref = M.vsd_from_poses(T[:3, :3], T[:3, 3], Tg[:3, :3], Tg[:3, 3], m.mesh, smp.frame.depth,
+                                   smp.frame.intrinsics, m.diameter)
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+        assert got != [1.0] * len(M.VSD_TAUS) and P._vsd(st, m, far, Tg, smp.frame, shared) == [1.0] * len(M.VSD_TAUS)
+
+
 def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
     """Classical segmenter: its instances are matched to GT visible masks; GT poses on them are exact."""
     run = run_profile(_cfg(tiny, estimators=["gt"], masks="auto"), tmp_path / "out", progress=False, plots=False)

@@ -435,6 +435,14 @@ def vsd(depth_est_render, depth_gt_render, depth_test, diameter: float, taus=VSD
     if K is not None:
         f = _ray_scale(de.shape, K)  # one scale map for the three depth maps
         de, dg, dt = de * f, dg * f, dt * f
+    return vsd_from_distances(de, dg, dt, diameter, taus, delta, normalized_by_diameter)
+
+
+def vsd_from_distances(de: np.ndarray, dg: np.ndarray, dt: np.ndarray, diameter: float, taus=VSD_TAUS,
+                       delta: float = VSD_DELTA_M, normalized_by_diameter: bool = True) -> np.ndarray:
+    """:func:`vsd` on float64 arrays of one shape: distances along the rays (or z-depths), m, of
+    the two renders and the test image. Pixels with no surface in either render count nowhere,
+    so callers may pass only the pixels where a render has one."""
     visib_gt = (dg > 0) & ((dg - dt <= delta) | (dt == 0))
     visib_est = (de > 0) & ((de - dt <= delta) | (dt == 0))
     visib_est |= visib_gt & (de > 0)

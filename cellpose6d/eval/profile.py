@@ -281,7 +281,6 @@ class Stages:
         from ..objects.library import load_library
 
         self.cfg = cfg
-        _set_threads(cfg.num_threads)
         self.library = load_library(cfg.objects)
         self.cell = None
         if cfg.cell:
@@ -301,9 +300,12 @@ class Stages:
             s = cfg.spec("refiner", c.refiner)
             extra = {} if c.iterations is None else {iteration_param(s): c.iterations}
             self.refiners[key] = self._build("refiner", s, extra)
+        # after the stages: torch-based factories set their own thread count (default 2)
+        _set_threads(cfg.num_threads)
         self._syms: dict[str, np.ndarray] = {}
         self._prepared: dict[str, Any] = {}
         self._mesh_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._box_verts: dict[str, np.ndarray] = {}
         self._scenes: dict[str, Any] = {}
 
     def _build(self, kind: str, spec: StageSpec, extra: dict[str, Any]) -> Any:
@@ -350,6 +352,20 @@ class Stages:
             self._mesh_arrays[model.name] = (np.asarray(model.mesh.vertices, dtype=np.float64),
                                              np.asarray(model.mesh.faces, dtype=np.uint32))
         return self._mesh_arrays[model.name]
+
+    def box_vertices(self, model) -> np.ndarray:
+        """The mesh vertices on its convex hull: the projected box of a model in front of the
+        camera is the same over these (a perspective projection of a convex polytope takes its
+        extremes at vertices) and costs a fraction of the full vertex set."""
+        if model.name not in self._box_verts:
+            from scipy.spatial import ConvexHull, QhullError
+
+            v, _ = self.mesh_arrays(model)
+            try:
+                self._box_verts[model.name] = v[ConvexHull(v).vertices]
+            except (QhullError, ValueError):  # flat or degenerate mesh: all vertices
+                self._box_verts[model.name] = v
+        return self._box_verts[model.name]
 
     def raycast_scene(self, model):
         """Open3D RaycastingScene of the model in its object frame (BVH built once)."""
@@ -513,24 +529,27 @@ def match_instances(instances: list[Instance], gts: list, masks: str) -> dict[in
 # ----------------------------------------------------------------------------------------
 # errors of one estimate
 # ----------------------------------------------------------------------------------------
-def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride: int = 1) -> np.ndarray:
+def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride: int = 1,
+                 nthreads: int = 0) -> np.ndarray:
     """Depth float32 m (0 = no hit) of a model alone at T (T_cam_obj) on the pixels
     ``v0:v1:stride, u0:u1:stride`` of image K. ``scene`` is the model's RaycastingScene in its
     *object* frame (built once per model): rays are moved into the object frame instead of
-    moving the mesh, and only the box is cast, which keeps VSD cheap."""
+    moving the mesh, and only the box is cast, which keeps VSD cheap. ``nthreads``: Open3D
+    ray-casting threads (0 = all cores)."""
     import open3d.core as o3c
 
     u0, v0, u1, v1 = box
-    v, u = np.mgrid[v0:v1:stride, u0:u1:stride].astype(np.float64)
-    if u.size == 0:
-        return np.zeros(u.shape, np.float32)
-    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)  # camera frame, z = 1
+    x = (np.arange(u0, u1, stride, dtype=np.float64) - K.cx) / K.fx  # camera-frame ray (x, y, 1)
+    y = (np.arange(v0, v1, stride, dtype=np.float64) - K.cy) / K.fy
+    if x.size == 0 or y.size == 0:
+        return np.zeros((y.size, x.size), np.float32)
     R, t = T[:3, :3], T[:3, 3]
-    rays = np.empty(d.shape[:-1] + (6,), np.float32)
+    rays = np.empty((y.size, x.size, 6), np.float32)
     rays[..., :3] = -R.T @ t  # camera centre in the object frame
-    rays[..., 3:] = d @ R  # R^T d; rigid motion keeps |d|, so t_hit stays the camera-frame z
-    hit = scene.cast_rays(o3c.Tensor(rays), nthreads=0)["t_hit"].numpy()
-    return np.where(np.isfinite(hit), hit, 0.0).astype(np.float32)
+    for j in range(3):  # R^T (x, y, 1); rigid motion keeps |d|, so t_hit stays the camera-frame z
+        rays[..., 3 + j] = (x[None, :] * R[0, j] + y[:, None] * R[1, j]) + R[2, j]
+    hit = scene.cast_rays(o3c.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()
+    return np.where(np.isfinite(hit), hit, np.float32(0.0))
 
 
 def _proj_box(verts: np.ndarray, T: np.ndarray, K, stride: int = 1) -> tuple[int, int, int, int]:
@@ -548,6 +567,10 @@ def _proj_box(verts: np.ndarray, T: np.ndarray, K, stride: int = 1) -> tuple[int
     v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
     u0, v0 = u0 - u0 % stride, v0 - v0 % stride
     return (u0, v0, u1, v1) if (u1 > u0 and v1 > v0) else (0, 0, 0, 0)
+
+
+def _overlap(a: tuple, b: tuple) -> bool:
+    return max(a[0], b[0]) < min(a[2], b[2]) and max(a[1], b[1]) < min(a[3], b[3])
 
 
 def _union(a: tuple, b: tuple) -> tuple[int, int, int, int]:
@@ -637,32 +660,44 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
 
 def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) -> list[float] | None:
     """BOP VSD errors (one per metrics.VSD_TAUS) on the boxes around both poses; with
-    ``vsd_stride`` s > 1 on every s-th pixel of them (an s^2 cheaper estimate of the same ratio)."""
+    ``vsd_stride`` s > 1 on every s-th pixel of them (an s^2 cheaper estimate of the same ratio).
+
+    Same values as metrics.vsd on whole-image renders, for less work: pixels outside both boxes
+    have no surface in either render; boxes that do not overlap leave no pixel visible in both,
+    so every error is 1 and nothing is rendered; the GT box and render are cached in
+    ``gt_render`` and stand in for an estimate exactly at the GT pose; only pixels with a surface
+    in either render are compared."""
     from . import metrics as M
 
     if frame.depth is None:
         return None
     s = max(1, int(stages.cfg.vsd_stride))
-    verts, _ = stages.mesh_arrays(model)
+    verts = stages.box_vertices(model)
     K = frame.intrinsics
-    if gt_render is not None and "box" in gt_render:
-        box_g, d_g = gt_render["box"], gt_render["depth"]
-    else:
-        box_g = _proj_box(verts, T_g, K, s)
-        d_g = _crop_render(stages.raycast_scene(model), T_g, K, box_g, s)
-        if gt_render is not None:
-            gt_render.update(box=box_g, depth=d_g)
+    gt_render = {} if gt_render is None else gt_render
+    if "box" not in gt_render:
+        gt_render["box"] = _proj_box(verts, T_g, K, s)
+    box_g = gt_render["box"]
     box_e = _proj_box(verts, T_e, K, s)
-    d_e = _crop_render(stages.raycast_scene(model), T_e, K, box_e, s)
-    box = _union(box_g, box_e)
-    if box[2] <= box[0]:
+    if not _overlap(box_g, box_e):
         return [1.0] * len(M.VSD_TAUS)
-    test = frame.depth[box[1]:box[3]:s, box[0]:box[2]:s]
-    # Intrinsics of the (strided) crop: VSD compares distances along each pixel's ray.
-    K_crop = np.array([[K.fx / s, 0.0, (K.cx - box[0]) / s], [0.0, K.fy / s, (K.cy - box[1]) / s], [0, 0, 1.0]])
-    errs = M.vsd(_paste(d_e, box_e, box, s), _paste(d_g, box_g, box, s), test, model.diameter,
-                 taus=M.VSD_TAUS, delta=M.VSD_DELTA_M, K=K_crop)
-    return [float(x) for x in np.asarray(errs, dtype=np.float64).reshape(-1)]
+    scene, nt = stages.raycast_scene(model), stages.cfg.num_threads
+    if "depth" not in gt_render:
+        gt_render["depth"] = _crop_render(scene, T_g, K, box_g, s, nt)
+    d_g = gt_render["depth"]
+    d_e = d_g if np.array_equal(T_e, T_g) else _crop_render(scene, T_e, K, box_e, s, nt)
+    box = _union(box_g, box_e)
+    d_e, d_g = _paste(d_e, box_e, box, s), _paste(d_g, box_g, box, s)
+    r, c = np.nonzero((d_e > 0) | (d_g > 0))
+    # distances along each pixel's ray, as metrics.vsd computes them with the (strided) crop's intrinsics
+    cx, cy = (K.cx - box[0]) / s, (K.cy - box[1]) / s
+    x = (np.arange(d_e.shape[1]) - cx) / (K.fx / s)
+    y = (np.arange(d_e.shape[0]) - cy) / (K.fy / s)
+    f = np.sqrt(x[c] * x[c] + y[r] * y[r] + 1.0)
+    test = frame.depth[box[1]:box[3]:s, box[0]:box[2]:s][r, c]
+    errs = M.vsd_from_distances(d_e[r, c].astype(np.float64) * f, d_g[r, c].astype(np.float64) * f,
+                                test.astype(np.float64) * f, model.diameter, M.VSD_TAUS, M.VSD_DELTA_M)
+    return [float(e) for e in errs]
 
 
 # ----------------------------------------------------------------------------------------
@@ -933,12 +968,12 @@ class ResultCache:
         return {(r["frame"], r["combo"]) for r in self.records if r.get("type") == "result"}
 
     def append(self, recs: list[dict]) -> None:
+        lines = [json.dumps(r, default=_json_default) for r in recs]
         with self.path.open("a") as fh:
-            for r in recs:
-                fh.write(json.dumps(r, default=_json_default) + "\n")
+            fh.write("".join(line + "\n" for line in lines))
             fh.flush()
             os.fsync(fh.fileno())
-        self.records.extend(json.loads(json.dumps(r, default=_json_default)) for r in recs)
+        self.records.extend(json.loads(line) for line in lines)  # as a resumed run reads them
 
 
 def _json_default(o: Any) -> Any:
