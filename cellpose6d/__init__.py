@@ -3,6 +3,13 @@
 >>> import cellpose6d as cp                                     # doctest: +SKIP
 >>> results = cp.estimate_and_refine(frame, objects="builtin", cell="calibration/example_cell.yaml")  # doctest: +SKIP
 """
+import os as _os
+
+# Before torch / Open3D load their OpenMP runtimes: idle OpenMP workers that spin-wait steal
+# the cores of the other processes of a small cell PC (measured: two 1-thread trainings on 2
+# cores took >240 s instead of 36 s for 50 steps with the default active wait). A user's own setting wins.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 from .cell import Cell
 from .config import PipelineConfig, StageConfig
 from .errors import (CellPoseError, CheckpointError, ConfigError, DatasetError, InputError, IntrinsicsError,

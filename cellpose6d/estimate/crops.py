@@ -237,7 +237,8 @@ def best_poses(out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor
     """Most confident per-point pose: (R (B, 3, 3), t (B, 3) in the centred frame, conf (B,))."""
     conf, i = out["conf"].max(dim=1)
     ar = torch.arange(conf.shape[0], device=conf.device)
-    return quat_to_matrix_torch(out["rot"][ar, i]), out["trans"][ar, i], conf
+    R = out["R"][ar, i] if "R" in out else quat_to_matrix_torch(out["rot"][ar, i])
+    return R, out["trans"][ar, i], conf
 
 
 def poses_to_numpy(R: torch.Tensor, t: torch.Tensor, centroid: torch.Tensor) -> np.ndarray:

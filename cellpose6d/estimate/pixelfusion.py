@@ -16,6 +16,15 @@ Structure (seed 001, section 3, Figs. 2-4):
   ``obj_idx`` is selected.
 
 At inference the pose of the most confident point is the estimate (seed 001, after eq. 6).
+
+Asymmetric parts (``coord_objects``): a per-point pose regressed from the crop converges very
+slowly for them on full-SO(3) bin data (measured: the L bracket stayed at 0 % ADD@0.1d with
+median rotation error 140 deg after 7 epochs, while the symmetric parts, scored by ADD-S,
+reached 85-100 %). For those objects the network also predicts, per point, the point's
+coordinates in the object frame (dense 3D-3D correspondences, as in seeds 000/003), and the
+pose of every point is the confidence-weighted least-squares (Kabsch) fit of those
+correspondences: still per-point pose + confidence at the output, so loss, inference and
+the refiner are unchanged.
 The I/O follows the crop-network contract (notes/CONTRACTS.md), shared with seed 002.
 """
 from __future__ import annotations
@@ -28,6 +37,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
+from ..geometry.kabsch import kabsch_torch
+from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.pointnet import PointNetGeometry, shared_mlp1d
 from ..nn.psp import PSPNet
 from .crops import CropPoseEstimator
@@ -98,7 +109,11 @@ class PixelFusionNet(nn.Module):
             ~5 cm) and predicted offsets divided by it: the layers see O(1) coordinates, so
             the shape of a few-cm part is not drowned by the biases at initialisation.
     forward(img (B,C,S,S), points (B,N,3), choose (B,N), obj_idx (B,)) ->
-        {"rot" (B,N,4), "trans" (B,N,3), "conf" (B,N), "emb" (B,N,D), "img_emb" (B,N,img_dim)}.
+        {"rot" (B,N,4) head quaternions, "R" (B,N,3,3) per-point rotations, "trans" (B,N,3),
+         "conf" (B,N), "emb" (B,N,D), "img_emb" (B,N,img_dim)} + for networks with
+        ``coord_objects``: "coords" (B,N,3) m, object-frame coordinates of each point, and
+        "coord_rows" (B,) bool, the rows whose poses are their Kabsch fits.
+        coord_objects: indices of the objects posed by correspondences (see module doc).
     """
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
@@ -107,7 +122,7 @@ class PixelFusionNet(nn.Module):
                  point_widths: Sequence[int] = (32, 64), sa_centres: Sequence[int] = (64, 16),
                  sa_k: Sequence[int] = (16, 8), sa_widths: Sequence[int] = (64, 64),
                  global_widths: Sequence[int] = (96, 128), head_widths: Sequence[int] = (64, 32),
-                 point_scale: float = 20.0) -> None:
+                 point_scale: float = 20.0, coord_objects: Sequence[int] = ()) -> None:
         super().__init__()
         self.point_scale = float(point_scale)
         if num_objects < 1:
@@ -125,6 +140,12 @@ class PixelFusionNet(nn.Module):
         self.global_mlp = shared_mlp1d((c_f2, *global_widths))
         self.emb_dim = c_f1 + c_f2 + int(global_widths[-1])
         self.heads = PoseHeads(self.emb_dim, num_objects, head_widths)
+        mask = torch.zeros(num_objects, dtype=torch.bool)
+        mask[list(coord_objects)] = True
+        self.register_buffer("coord_mask", mask, persistent=False)
+        self.coord_head = (nn.Sequential(shared_mlp1d((self.emb_dim, *head_widths)),
+                                         nn.Conv1d(int(head_widths[-1]), 3 * num_objects, 1))
+                           if len(coord_objects) else None)
 
     def fused_for_inference(self) -> "PixelFusionNet":
         """A copy for CPU inference (eval mode, BatchNorm folded, channels-last image branch):
@@ -145,8 +166,25 @@ class PixelFusionNet(nn.Module):
         glob = F.adaptive_avg_pool1d(self.global_mlp(fuse2), 1)        # fusion feature 3
         emb = torch.cat([fuse1, fuse2, glob.expand(-1, -1, points.shape[1])], dim=1)
         out = self.heads(emb, obj_idx)
-        return {"rot": out["rot"], "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
-                "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
+        res = {"rot": out["rot"], "R": quat_to_matrix_torch(out["rot"]),
+               "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
+               "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
+        if self.coord_head is not None:
+            self._correspondence_poses(res, emb, points, obj_idx)
+        return res
+
+    def _correspondence_poses(self, res: dict, emb: torch.Tensor, points: torch.Tensor, obj_idx: torch.Tensor) -> None:
+        """Replace the poses of ``coord_objects`` rows by the conf-weighted Kabsch fit of the
+        predicted object coordinates to the observed points (every point gets that pose)."""
+        B, N = points.shape[:2]
+        coords = PoseHeads._select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3)
+        rows = self.coord_mask[obj_idx]
+        res["coords"], res["coord_rows"] = coords, rows
+        idx = rows.nonzero().flatten()
+        if len(idx):
+            Rk, tk = kabsch_torch(coords[idx], points[idx], res["conf"][idx])
+            res["R"] = res["R"].index_put((idx,), Rk[:, None].expand(-1, N, 3, 3))
+            res["trans"] = res["trans"].index_put((idx,), tk[:, None].expand(-1, N, 3))
 
 
 class PixelFusionEstimator(CropPoseEstimator):

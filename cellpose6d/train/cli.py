@@ -28,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--toy", type=int, metavar="N", help="render N toy frames (with --objects toy; smoke runs)")
     src.add_argument("--patches", metavar="NPZ", help="reuse the instance patches of an earlier run (its patches.npz; "
                                                       "same objects and crop size): skips rendering")
+    p.add_argument("--init", metavar="WEIGHTS", help="warm-start the estimator from these weights (same architecture, "
+                   "modality, objects and crop; layers they lack start fresh)")
     p.add_argument("--out", required=True, help="output folder (checkpoints, patches cache, log, manifest)")
     p.add_argument("--epochs", type=int, default=40, help="estimator epochs (default 40)")
     p.add_argument("--refiner-epochs", type=int, default=15, help="refiner epochs after the estimator (default 15)")
@@ -42,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refine-iters", type=int, default=2, help="refiner iterations unrolled in training")
     p.add_argument("--val-frac", type=float, default=0.1, help="fraction of scenes held out for validation")
     p.add_argument("--min-visib", type=float, default=0.3, help="skip GT instances less visible than this")
+    p.add_argument("--oversample", default="", metavar="NAME=K[,NAME=K]",
+                   help="draw these objects' training samples K times as often (hard parts)")
     p.add_argument("--max-steps", type=int, default=0, help="cap on batches per epoch (0 = all)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: on a shared 2-core machine two OpenMP threads can run "
@@ -73,7 +77,16 @@ def run(args: argparse.Namespace) -> int:
         library = load_library(args.objects, with_grasps=False)
     data = DataSpec(synth=args.synth or 0, synth_seed=args.synth_seed, bop=args.data, toy=args.toy or 0,
                     min_visib=args.min_visib, patches=args.patches)
-    cfg = TrainConfig(epochs=args.epochs, refiner_epochs=args.refiner_epochs, batch_size=args.batch_size, lr=args.lr,
+    oversample = {}
+    for item in filter(None, args.oversample.split(",")):
+        name, _, k = item.partition("=")
+        try:
+            oversample[name.strip()] = float(k)
+        except ValueError:
+            raise ConfigError(f"--oversample wants NAME=K items, got {item!r}") from None
+        if name.strip() not in library or oversample[name.strip()] <= 0:
+            raise ConfigError(f"--oversample {item!r}: needs an object of the library and K > 0")
+    cfg = TrainConfig(epochs=args.epochs, oversample=oversample, refiner_epochs=args.refiner_epochs, batch_size=args.batch_size, lr=args.lr,
                       refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
                       val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
     crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points)
@@ -85,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
         net_kwargs, refiner_kwargs = tiny_net_kwargs(args.estimator), tiny_refiner_kwargs()
     m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
                      refiner_kwargs=refiner_kwargs, resume=args.resume,
-                     train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames)
+                     train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames,
+                     init_weights=args.init)
     if args.install:
         from pathlib import Path
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -36,7 +36,8 @@ class TrainConfig:
     random GT perturbations the refiner learns to undo; a ``refiner_est_frac`` share of each
     batch starts from the estimator's own poses instead, where those lie within
     ``refiner_max_init_frac`` * diameter (ADD) of the GT: poses outside the refiner's basin
-    teach it nothing but noise."""
+    teach it nothing but noise. oversample {object name: factor}: the estimator draws those
+    objects' samples factor times as often (hard parts; the refiner samples uniformly)."""
 
     epochs: int = 40
     batch_size: int = 16
@@ -59,6 +60,7 @@ class TrainConfig:
     val_frac: float = 0.1
     max_steps_per_epoch: int = 0
     progress: bool = True
+    oversample: dict[str, float] = field(default_factory=dict)
 
 
 class Logger:
@@ -133,13 +135,23 @@ def _epoch_seed(seed: int, epoch: int, salt: int) -> int:
     return int(np.random.SeedSequence([seed, epoch, salt]).generate_state(1)[0])
 
 
-def _loader(ds: CropDataset, batch_size: int, shuffle_seed: int | None) -> torch.utils.data.DataLoader:
+def _loader(ds: CropDataset, batch_size: int, shuffle_seed: int | None,
+            obj_repeat: dict[int, float] | None = None) -> torch.utils.data.DataLoader:
+    """Batches of ``ds``: in order (``shuffle_seed`` None), shuffled, or — with
+    ``obj_repeat`` {object index: factor} — drawn with replacement, each sample of those
+    objects ``factor`` times as likely (one epoch = len(ds) samples)."""
     gen = None
     if shuffle_seed is not None:
         gen = torch.Generator()
         gen.manual_seed(shuffle_seed)
+    drop_last = shuffle_seed is not None and len(ds) > batch_size
+    if obj_repeat and shuffle_seed is not None:
+        w = torch.tensor([float(obj_repeat.get(p.obj_index, 1.0)) for p in ds.patches], dtype=torch.double)
+        sampler = torch.utils.data.WeightedRandomSampler(w, len(ds), replacement=True, generator=gen)
+        return torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=0,
+                                           drop_last=drop_last)
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=shuffle_seed is not None, generator=gen,
-                                       num_workers=0, drop_last=shuffle_seed is not None and len(ds) > batch_size)
+                                       num_workers=0, drop_last=drop_last)
 
 
 def _lr(cfg_lr: float, frac: float, epoch: int, epochs: int) -> float:
@@ -216,9 +228,10 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
         gen.manual_seed(_epoch_seed(cfg.seed, epoch, 2))
         train_ds.set_epoch(epoch)
         net.train()
-        loader = _loader(train_ds, cfg.batch_size, _epoch_seed(cfg.seed, epoch, 3))
+        repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
+        loader = _loader(train_ds, cfg.batch_size, _epoch_seed(cfg.seed, epoch, 3), repeat)
         n_steps = len(loader) if not cfg.max_steps_per_epoch else min(len(loader), cfg.max_steps_per_epoch)
-        losses, dis = [], []
+        losses, dis, skipped = [], [], 0
         bar = tqdm(loader, total=n_steps, desc=f"estimator {epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not cfg.progress, leave=False)
         for step, b in enumerate(bar):
@@ -227,24 +240,32 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
             out = net(b["img"].to(dev), b["points"].to(dev), b["choose"].to(dev), b["obj_idx"].to(dev))
             mp = objs.sample(b["obj_idx"], cfg.loss_points, gen).to(dev)
             loss, info = pose_confidence_loss(out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev),
-                                              objs.symmetric[b["obj_idx"]].to(dev), cfg.conf_weight)
+                                              objs.symmetric[b["obj_idx"]].to(dev), cfg.conf_weight,
+                                              points=b["points"].to(dev))
             opt.zero_grad(set_to_none=True)
+            if not torch.isfinite(loss):  # a degenerate Kabsch fit (coincident singular values)
+                skipped += 1
+                continue
             loss.backward()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            if not all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None):
+                skipped += 1
+                continue
             opt.step()
             losses.append(float(loss.detach()))
             dis.append(float(info["dis"].mean()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", add=f"{np.mean(dis[-20:]) * 1000:.1f}mm")
         bar.close()
         rec: dict[str, Any] = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "train_add_m": float(np.mean(dis)),
+                               "skipped_steps": skipped,
                                "lr": opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t0}
         if val_ds is not None:
             rec["val"] = evaluate_estimator(net, val_ds, objs, names, cfg.batch_size, cfg.device)
         history.append(rec)
         score = rec["val"]["mean_add_m"] if val_ds is not None else rec["train_add_m"]
         msg = (f"estimator epoch {epoch + 1}/{cfg.epochs} loss {rec['loss']:.4f} train ADD {rec['train_add_m'] * 1e3:.1f} mm"
-               f" ({rec['time_s']:.0f} s)")
+               f" ({rec['time_s']:.0f} s{f', {skipped} non-finite steps skipped' if skipped else ''})")
         if val_ds is not None:
             msg += f" | val ADD(-S) {rec['val']['mean_add_m'] * 1e3:.1f} mm, <0.1d {rec['val']['recall_0.1d']:.3f}"
         log(msg)

@@ -47,7 +47,8 @@ def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: t
 
 
 def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, R_gt: torch.Tensor,
-                         t_gt: torch.Tensor, symmetric: torch.Tensor, w: float = 0.015
+                         t_gt: torch.Tensor, symmetric: torch.Tensor, w: float = 0.015,
+                         points: torch.Tensor | None = None
                          ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Eq. 6 over a batch (mean over samples).
 
@@ -55,13 +56,27 @@ def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, 
     model_pts (B, M, 3) object-frame points (m); R_gt (B, 3, 3), t_gt (B, 3) centred frame;
     symmetric (B,) bool. Returns (loss, {"dis": (B, N) per-point L_i, "dis_best": (B,) L of
     the most confident point}).
+
+    Rows posed by correspondences (``out["coord_rows"]``, needs the observed centred
+    ``points`` (B, N, 3)) share one Kabsch pose: their loss is that pose's ADD plus eq. 6
+    with L_i = the distance of point i's predicted object coordinates to its GT ones.
     """
-    R = quat_to_matrix_torch(out["rot"])
+    R = out["R"] if "R" in out else quat_to_matrix_torch(out["rot"])
     pred = transform(R, out["trans"], model_pts)               # (B, N, M, 3)
     target = transform(R_gt, t_gt, model_pts)                  # (B, M, 3)
     dis = add_distances(pred, target, symmetric)               # (B, N)
     c = out["conf"].clamp(1e-6, 1.0)
-    loss = (dis * c - w * torch.log(c)).mean()
+    per_point = dis
+    rows = out.get("coord_rows")
+    if rows is not None and bool(rows.any()):
+        if points is None:
+            raise ValueError("pose_confidence_loss: correspondence rows need the observed points")
+        gt_coords = torch.einsum("bji,bnj->bni", R_gt, points - t_gt.unsqueeze(1))    # R_gt^T (p - t_gt)
+        e = (out["coords"] - gt_coords).norm(dim=-1)                                  # (B, N)
+        per_point = torch.where(rows[:, None], e, dis)
+    loss = (per_point * c - w * torch.log(c)).mean()
+    if rows is not None and bool(rows.any()):
+        loss = loss + dis[rows, 0].sum() / len(dis)           # ADD of the Kabsch pose
     best = out["conf"].argmax(1)
     dis_best = dis.gather(1, best.unsqueeze(1)).squeeze(1)
     return loss, {"dis": dis.detach(), "dis_best": dis_best.detach()}

@@ -13,6 +13,7 @@ The output names match the default weight names, so copying ``{name}.pt`` and
 """
 from __future__ import annotations
 
+import inspect
 import json
 import platform
 import time
@@ -23,11 +24,11 @@ from typing import Any
 import torch
 
 from .. import registry
-from ..errors import ConfigError, DatasetError
+from ..errors import CheckpointError, ConfigError, DatasetError
 from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator, repo_weights_dir
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
-from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint
+from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
 from .data import AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group
 from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner
 from .validate import CHECK_SEED, evaluate_frames
@@ -135,10 +136,13 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
                  cfg: TrainConfig | None = None, crop: CropConfig | None = None,
                  net_kwargs: dict[str, Any] | None = None, refiner_kwargs: dict[str, Any] | None = None,
                  augment: AugmentConfig | None = None, resume: bool = False, train_refiner_too: bool = True,
-                 command: str = "", log_echo: bool = True, check_frames: int = 12) -> dict[str, Any]:
+                 command: str = "", log_echo: bool = True, check_frames: int = 12,
+                 init_weights: str | Path | None = None) -> dict[str, Any]:
     """Train ``estimator`` (a registry name) for ``library``'s objects; returns the manifest
     (also written to ``out_dir/manifest.json``). ``check_frames`` > 0: evaluate the result on
-    that many freshly generated frames (seed CHECK_SEED) through estimate()/refine()."""
+    that many freshly generated frames (seed CHECK_SEED) through estimate()/refine().
+    ``init_weights``: warm-start from an estimator checkpoint of the same architecture,
+    modality, objects and crop (layers it lacks, e.g. a new head, start fresh)."""
     cfg = cfg or TrainConfig()
     crop = crop or CropConfig()
     augment = augment or AugmentConfig()
@@ -193,8 +197,10 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
 
     torch.manual_seed(cfg.seed)
     net_kwargs = {"num_objects": len(models), "num_points": crop.num_points, "crop_size": crop.crop_size,
-                  "in_channels": 3, **(net_kwargs or {})}
+                  "in_channels": 3, **default_net_kwargs(cls.network_cls, models), **(net_kwargs or {})}
     net = cls.network_cls(**net_kwargs)
+    if init_weights is not None:
+        warm_start(net, Path(init_weights), cls.arch_name, modality, names, crop, log)
     meta = {"format": FORMAT_ESTIMATOR, "architecture": cls.arch_name, "network_class": cls.network_cls.__name__,
             "estimator": estimator, "modality": modality, "objects": names, "object_ids": [m.obj_id for m in models],
             "diameters": [float(m.diameter) for m in models], "net_kwargs": net_kwargs, "crop": asdict(crop),
@@ -208,6 +214,8 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
         "estimator_weights": est_path.name, "estimator_sha256_16": est.key,
         "estimator_size_mb": est_path.stat().st_size / 1e6,
         "estimator_val": (est_meta.get("metrics") or {}).get("val"),
+        "init_weights": None if init_weights is None else {"path": str(init_weights),
+                                                           "sha256_16": fingerprint(Path(init_weights))},
         "torch": torch.__version__, "python": platform.python_version()}
 
     if train_refiner_too:
@@ -240,6 +248,39 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     log(f"done in {manifest['train_time_s']:.0f} s; manifest {out / 'manifest.json'}")
     return manifest
+
+
+def default_net_kwargs(network_cls: type, models: list) -> dict[str, Any]:
+    """Library-dependent network defaults: networks with a correspondence head pose the
+    parts without symmetries by it (``coord_objects``)."""
+    if "coord_objects" in inspect.signature(network_cls.__init__).parameters:
+        return {"coord_objects": [i for i, m in enumerate(models) if not m.adds_symmetric]}
+    return {}
+
+
+def warm_start(net: torch.nn.Module, path: Path, arch: str, modality: str, names: list[str], crop: CropConfig,
+               log) -> None:
+    """Load ``path``'s estimator weights into ``net`` where the layers match (CheckpointError
+    when the checkpoint is for another architecture, modality, object list or crop)."""
+    blob = load_checkpoint(path)
+    meta = blob.get("meta") or {}
+    theirs = {"architecture": meta.get("architecture"), "modality": meta.get("modality"),
+              "objects": meta.get("objects"), "crop_size": (meta.get("crop") or {}).get("crop_size"),
+              "num_points": (meta.get("crop") or {}).get("num_points")}
+    ours = {"architecture": arch, "modality": modality, "objects": names, "crop_size": crop.crop_size,
+            "num_points": crop.num_points}
+    bad = {k: (theirs[k], ours[k]) for k in ours if theirs[k] != ours[k]}
+    if bad:
+        raise CheckpointError(f"{path}: cannot warm-start from it: " +
+                              "; ".join(f"{k} is {a!r}, this run needs {b!r}" for k, (a, b) in bad.items()))
+    try:
+        res = net.load_state_dict(blob["state_dict"], strict=False)
+    except RuntimeError as e:  # same names, other shapes (other widths)
+        raise CheckpointError(f"{path}: layer shapes differ from this network's: {e}") from None
+    if res.unexpected_keys:
+        raise CheckpointError(f"{path}: layers this network does not have: {res.unexpected_keys[:5]}")
+    log(f"warm start from {path}" + (f"; new layers: {sorted({k.split('.')[0] for k in res.missing_keys})}"
+                                     if res.missing_keys else ""))
 
 
 def _emb_dim(est: CropPoseEstimator, ds: CropDataset) -> int:
