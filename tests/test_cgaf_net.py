@@ -16,8 +16,7 @@ def quat_to_rotmat(q):
     return R.reshape(*q.shape[:-1], 3, 3)
 
 
-SMALL = dict(trunk_widths=(8, 16, 16, 32), color_dim=16, decoder_widths=(32, 16, 16, 16),
-             geo_widths=(32, 32, 32), gat_dim=16, global_dim=32, head_hidden=(64, 32))
+SMALL = CGAFNet.tiny_kwargs()
 
 
 def _random_rotations(n, g):

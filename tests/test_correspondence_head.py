@@ -7,6 +7,7 @@ import torch
 
 from cellpose6d.errors import CheckpointError
 from cellpose6d.estimate.crops import CropConfig
+from cellpose6d.estimate.cgaf import CGAFNet
 from cellpose6d.estimate.pixelfusion import PixelFusionNet
 from cellpose6d.geometry.kabsch import kabsch_torch
 from cellpose6d.geometry.rotations import quat_to_matrix_torch
@@ -19,9 +20,10 @@ from cellpose6d.train.toy import tiny_pixelfusion_kwargs
 torch.set_num_threads(1)
 
 
-def _net(coord_objects=(0,), seed=0):
+def _net(coord_objects=(0,), seed=0, cls=PixelFusionNet):
     torch.manual_seed(seed)
-    return PixelFusionNet(2, 64, 32, coord_objects=coord_objects, **tiny_pixelfusion_kwargs()).eval()
+    kw = tiny_pixelfusion_kwargs() if cls is PixelFusionNet else cls.tiny_kwargs()
+    return cls(2, 64, 32, coord_objects=coord_objects, **kw).eval()
 
 
 def _inputs(B=4, N=64, S=32):
@@ -30,10 +32,11 @@ def _inputs(B=4, N=64, S=32):
             torch.randint(0, S * S, (B, N), generator=g), torch.tensor([0, 1, 0, 1][:B]))
 
 
-def test_coord_rows_share_the_weighted_kabsch_pose_and_other_rows_keep_their_quaternions():
+@pytest.mark.parametrize("cls", [PixelFusionNet, CGAFNet])
+def test_coord_rows_share_the_weighted_kabsch_pose_and_other_rows_keep_their_quaternions(cls):
     img, pts, choose, oi = _inputs()
     with torch.no_grad():
-        out = _net()(img, pts, choose, oi)
+        out = _net(cls=cls)(img, pts, choose, oi)
     assert out["coord_rows"].tolist() == [True, False, True, False]
     for b in (0, 2):
         R, t = kabsch_torch(out["coords"][b], pts[b], out["conf"][b])
@@ -45,9 +48,10 @@ def test_coord_rows_share_the_weighted_kabsch_pose_and_other_rows_keep_their_qua
         assert not torch.allclose(out["R"][b, 0], out["R"][b, 1])   # per-point poses differ
 
 
-def test_a_network_without_coord_objects_has_no_coord_head():
-    net = _net(coord_objects=())
-    assert net.coord_head is None
+@pytest.mark.parametrize("cls", [PixelFusionNet, CGAFNet])
+def test_a_network_without_coord_objects_has_no_coord_head(cls):
+    net = _net(coord_objects=(), cls=cls)
+    assert not any("coord" in k for k in net.state_dict())
     img, pts, choose, oi = _inputs()
     with torch.no_grad():
         assert "coords" not in net(img, pts, choose, oi)

@@ -24,10 +24,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
+from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.edgeconv import EdgeConvGeometry
 from ..nn.gat import GraphAttentionLayer
 from ..nn.resnet import ResNet18Trunk, fuse_trunk_
-from .crops import CropPoseEstimator
+from .crops import CropPoseEstimator, coord_object_mask, correspondence_poses
 
 
 class UpsampleBlock(nn.Module):
@@ -207,7 +208,8 @@ class PoseHeads(nn.Module):
     the cost of three separate first layers); each output then has its own layers.
     (B, N, D), (B,) -> q (B, N, 4), offset (B, N, 3), conf (B, N)."""
 
-    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int] = (128, 64)):
+    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int] = (128, 64),
+                 with_coords: bool = False):
         super().__init__()
         if len(hidden) < 1:
             raise InputError("PoseHeads: hidden needs at least one width (the shared layer)")
@@ -216,15 +218,18 @@ class PoseHeads(nn.Module):
         self.rot = PoseHead(num_objects, int(hidden[0]), rest, 4)
         self.trans = PoseHead(num_objects, int(hidden[0]), rest, 3)
         self.conf = PoseHead(num_objects, int(hidden[0]), rest, 1)
+        # object-frame coordinates of each point (correspondence-posed objects; see crops.correspondence_poses)
+        self.coords = PoseHead(num_objects, int(hidden[0]), rest, 3) if with_coords else None
         with torch.no_grad():  # start near the identity rotation so normalisation is well conditioned
             self.rot.out.bias[:, 0] = 1.0
 
-    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         h = self.shared(x)
         q = F.normalize(self.rot(h, obj_idx), dim=-1, eps=1e-8)
         offset = self.trans(h, obj_idx)
         conf = torch.sigmoid(self.conf(h, obj_idx).squeeze(-1))
-        return q, offset, conf
+        return q, offset, conf, None if self.coords is None else self.coords(h, obj_idx)
 
 
 class CGAFNet(nn.Module):
@@ -242,16 +247,21 @@ class CGAFNet(nn.Module):
         head_hidden: hidden widths of the pose heads.
         point_scale: points are multiplied by this inside the network (m -> dm by default) so the
             geometry branch sees O(1) coordinates; predicted offsets are divided by it.
+        coord_objects: indices of the objects posed by dense correspondences + weighted
+            least squares instead of the regressed rotation (parts without symmetry; see
+            :func:`cellpose6d.estimate.crops.correspondence_poses`).
     forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
-        {"rot": (B,N,4) unit quaternions (w,x,y,z) R_cam_obj, "trans": (B,N,3) m (point + offset),
-         "conf": (B,N) in (0,1), "emb": (B,N,D) fused feature}.
+        {"rot": (B,N,4) unit quaternions (w,x,y,z) R_cam_obj, "R": (B,N,3,3) per-point rotations,
+         "trans": (B,N,3) m (point + offset), "conf": (B,N) in (0,1), "emb": (B,N,D) fused
+         feature} (+ "coords", "coord_rows" with ``coord_objects``).
     """
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), color_dim: int = 32,
                  decoder_widths: Sequence[int] = (64, 48, 32, 32),
                  geo_widths: Sequence[int] = (64, 64, 64), k: int = 10, gat_dim: int = 32, gat_heads: int = 2,
-                 global_dim: int = 128, head_hidden: Sequence[int] = (128, 64), point_scale: float = 10.0):
+                 global_dim: int = 128, head_hidden: Sequence[int] = (128, 64), point_scale: float = 10.0,
+                 coord_objects: Sequence[int] = ()):
         super().__init__()
         if num_objects < 1:
             raise InputError(f"CGAFNet: num_objects must be >= 1, got {num_objects}")
@@ -269,7 +279,14 @@ class CGAFNet(nn.Module):
         self.fusion = GraphAttentionFusion(node_dim, gat_dim, gat_heads)
         self.global_feat = GlobalFeature(self.fusion.out_channels, global_dim)
         self.emb_dim = node_dim + self.fusion.out_channels + global_dim
-        self.heads = PoseHeads(num_objects, self.emb_dim, head_hidden)
+        self.heads = PoseHeads(num_objects, self.emb_dim, head_hidden, with_coords=len(coord_objects) > 0)
+        self.register_buffer("coord_mask", coord_object_mask(num_objects, coord_objects), persistent=False)
+
+    @staticmethod
+    def tiny_kwargs() -> dict:
+        """Very narrow sizes for tests and smoke runs (``cellpose6d train --tiny``)."""
+        return dict(trunk_widths=(8, 16, 16, 32), color_dim=16, decoder_widths=(32, 16, 16, 16),
+                    geo_widths=(32, 32, 32), gat_dim=16, global_dim=32, head_hidden=(64, 32))
 
     def fused_for_inference(self) -> "CGAFNet":
         """A copy for CPU inference (eval mode, BatchNorm folded, channels-last image branch):
@@ -310,8 +327,11 @@ class CGAFNet(nn.Module):
         attentional, att = attn_out if return_attention else (attn_out, None)
         glob = self.global_feat(attentional).unsqueeze(1).expand(-1, N, -1)
         emb = torch.cat([pixelwise, attentional, glob], dim=-1)
-        q, offset, conf = self.heads(emb, obj_idx)
-        out = {"rot": q, "trans": points + offset / self.point_scale, "conf": conf, "emb": emb}
+        q, offset, conf, coords = self.heads(emb, obj_idx)
+        out = {"rot": q, "R": quat_to_matrix_torch(q), "trans": points + offset / self.point_scale, "conf": conf,
+               "emb": emb}
+        if coords is not None:
+            correspondence_poses(out, coords / self.point_scale, points, self.coord_mask[obj_idx])
         if att is not None:
             out["attention"] = att
         return out

@@ -27,6 +27,7 @@ import torch
 
 from ..errors import CheckpointError, ConfigError, StageError, UnknownObjectError
 from ..geometry.normals import normal_angle_image
+from ..geometry.kabsch import kabsch_torch
 from ..geometry.rotations import quat_to_matrix_torch
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Hypothesis, Instance
@@ -239,6 +240,29 @@ def best_poses(out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor
     ar = torch.arange(conf.shape[0], device=conf.device)
     R = out["R"][ar, i] if "R" in out else quat_to_matrix_torch(out["rot"][ar, i])
     return R, out["trans"][ar, i], conf
+
+
+def correspondence_poses(res: dict[str, torch.Tensor], coords: torch.Tensor, points: torch.Tensor,
+                         rows: torch.Tensor) -> None:
+    """Pose the ``rows`` (B,) bool of a network's output ``res`` by correspondences: the
+    conf-weighted Kabsch fit of the predicted object-frame coordinates ``coords`` (B, N, 3) m
+    to the observed centred ``points`` (B, N, 3) becomes every point's pose there ("R",
+    "trans"); "coords" and "coord_rows" are added for the loss. For parts without symmetry,
+    whose per-point regressed rotations converge very slowly (see pixelfusion's module doc)."""
+    B, N = points.shape[:2]
+    res["coords"], res["coord_rows"] = coords, rows
+    idx = rows.nonzero().flatten()
+    if len(idx):
+        Rk, tk = kabsch_torch(coords[idx], points[idx], res["conf"][idx])
+        res["R"] = res["R"].index_put((idx,), Rk[:, None].expand(-1, N, 3, 3))
+        res["trans"] = res["trans"].index_put((idx,), tk[:, None].expand(-1, N, 3))
+
+
+def coord_object_mask(num_objects: int, coord_objects) -> torch.Tensor:
+    """(num_objects,) bool, True for the objects posed by correspondences."""
+    mask = torch.zeros(int(num_objects), dtype=torch.bool)
+    mask[list(coord_objects)] = True
+    return mask
 
 
 def poses_to_numpy(R: torch.Tensor, t: torch.Tensor, centroid: torch.Tensor) -> np.ndarray:

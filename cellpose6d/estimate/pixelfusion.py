@@ -37,11 +37,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InputError
-from ..geometry.kabsch import kabsch_torch
 from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.pointnet import PointNetGeometry, shared_mlp1d
 from ..nn.psp import PSPNet
-from .crops import CropPoseEstimator
+from .crops import CropPoseEstimator, coord_object_mask, correspondence_poses
 
 
 def gather_pixels(feat: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
@@ -140,9 +139,7 @@ class PixelFusionNet(nn.Module):
         self.global_mlp = shared_mlp1d((c_f2, *global_widths))
         self.emb_dim = c_f1 + c_f2 + int(global_widths[-1])
         self.heads = PoseHeads(self.emb_dim, num_objects, head_widths)
-        mask = torch.zeros(num_objects, dtype=torch.bool)
-        mask[list(coord_objects)] = True
-        self.register_buffer("coord_mask", mask, persistent=False)
+        self.register_buffer("coord_mask", coord_object_mask(num_objects, coord_objects), persistent=False)
         self.coord_head = (nn.Sequential(shared_mlp1d((self.emb_dim, *head_widths)),
                                          nn.Conv1d(int(head_widths[-1]), 3 * num_objects, 1))
                            if len(coord_objects) else None)
@@ -174,17 +171,8 @@ class PixelFusionNet(nn.Module):
         return res
 
     def _correspondence_poses(self, res: dict, emb: torch.Tensor, points: torch.Tensor, obj_idx: torch.Tensor) -> None:
-        """Replace the poses of ``coord_objects`` rows by the conf-weighted Kabsch fit of the
-        predicted object coordinates to the observed points (every point gets that pose)."""
-        B, N = points.shape[:2]
         coords = PoseHeads._select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3)
-        rows = self.coord_mask[obj_idx]
-        res["coords"], res["coord_rows"] = coords, rows
-        idx = rows.nonzero().flatten()
-        if len(idx):
-            Rk, tk = kabsch_torch(coords[idx], points[idx], res["conf"][idx])
-            res["R"] = res["R"].index_put((idx,), Rk[:, None].expand(-1, N, 3, 3))
-            res["trans"] = res["trans"].index_put((idx,), tk[:, None].expand(-1, N, 3))
+        correspondence_poses(res, coords, points, self.coord_mask[obj_idx])
 
 
 class PixelFusionEstimator(CropPoseEstimator):
