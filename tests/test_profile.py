@@ -1,5 +1,6 @@
 """Paired profiler: metrics vs hand-computed values, pairing, resume, skipped combinations,
-Ray == serial, report files. A tiny BOP dataset (two boxes, ray-cast depth) is built per module."""
+Ray == serial, metric worker == in-process, report files. A tiny BOP dataset (two boxes,
+ray-cast depth) is built per module."""
 from __future__ import annotations
 
 import csv
@@ -70,7 +71,9 @@ def tiny(tmp_path_factory) -> Path:
 
 
 def _cfg(tiny: Path, **kw) -> ProfileConfig:
-    base = dict(dataset=str(tiny), objects=str(tiny / "models"), refiners=["none"], bop_metrics=False)
+    # metrics in-process unless a test asks for workers (each run would spawn one otherwise)
+    base = dict(dataset=str(tiny), objects=str(tiny / "models"), refiners=["none"], bop_metrics=False,
+                metric_workers=0)
     base.update(kw)
     return ProfileConfig(**base)
 
@@ -122,7 +125,7 @@ def test_metrics_in_report_match_hand_computed(tiny, tmp_path):
     gt = {(smp.im_id, g.obj_id): g.T_cam_obj for smp in BopDataset(tiny) for g in smp.gt}
     for b in bop:
         assert np.linalg.norm(b.t_m - gt[(b.im_id, b.obj_id)][:3, 3]) == pytest.approx(0.004, abs=1e-6)
-    assert s["schema"] == "cellpose6d.profile.summary" and s["schema_version"] == 1
+    assert s["schema"] == "cellpose6d.profile.summary" and (s["schema_version"], s["schema_minor"]) == (1, 1)
     json.dumps(s, allow_nan=False)
 
 
@@ -422,3 +425,116 @@ def test_identical_poses_share_errors_and_match_direct_computation(tiny):
     a["vsd"][0] = 99.0
     b = P.pose_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
     assert b["vsd"][0] == 0.0 and len(memo_dict["errors"]) == 1
+
+
+# ----------------------------------------------------------------------------------------
+# metric workers: frame k's metrics in another process while the pipeline runs frame k+1
+def _instances(run) -> dict[tuple, dict]:
+    return {(r["frame"], r["combo"], i["gt_index"], i["sample"]): i
+            for r in run.records if r["type"] == "result" for i in r["instances"]}
+
+
+TIMING_COLUMNS = ("estimate_ms", "refine_ms")
+
+
+def _csv_rows(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in csv.DictReader(fh)]
+
+
+def test_metric_worker_equals_in_process(tiny, tmp_path, monkeypatch):
+    """Metrics in a worker process are exactly those computed in the pipeline's process: every
+    per_instance.csv value (timings aside) and every summary accuracy, VSD included. ICP's
+    parallel reductions may change a pose's last bits between any two runs, so ICP rows are
+    compared where their poses are identical. Resuming with a worker computes only
+    the missing frames and ends with the same file. (test_metric_worker_process compares ICP
+    poses on identical tasks.)"""
+    est = [StageSpec("gt-perturb", {"rot_deg": 8.0, "trans_m": 0.006, "samples": 2}, "p"), "gt"]
+
+    def cfg(n: int, **kw) -> ProfileConfig:
+        return _cfg(tiny, estimators=est, refiners=["none", "icp-p2l"], bop_metrics=True, metric_workers=n, **kw)
+
+    runs = {n: run_profile(cfg(n), tmp_path / f"w{n}", progress=False, plots=False) for n in (0, 1)}
+    a, b = (_instances(runs[n]) for n in (0, 1))
+    assert a.keys() == b.keys() and len(a) == 4 * 6 + 2 * 6  # gt-perturb: 2 samples per instance
+    same_pose = [k for k in a if (a[k]["T_est"], a[k]["T_init"]) == (b[k]["T_est"], b[k]["T_init"])]
+    assert all(k[1].endswith("/icp-p2l") for k in a.keys() - set(same_pose)) and len(same_pose) > len(a) / 2
+    for k in same_pose:
+        assert a[k]["detected"] and a[k]["errors"]["vsd"] is not None
+        assert (a[k]["errors"], a[k]["init_errors"]) == (b[k]["errors"], b[k]["init_errors"]), k
+    rows0, rows1 = (_csv_rows(tmp_path / f"w{n}" / "per_instance.csv") for n in (0, 1))
+    assert [r for r in rows0 if r["refiner"] == "none"] == [r for r in rows1 if r["refiner"] == "none"]
+    for c0, c1 in zip(runs[0].summary["combinations"], runs[1].summary["combinations"]):
+        if c0["refiner"] == "none":
+            assert [c0[x] for x in ("accuracy", "accuracy_all", "by_visib")] == \
+                   [c1[x] for x in ("accuracy", "accuracy_all", "by_visib")]
+    ov0, ov1 = runs[0].summary["overhead"], runs[1].summary["overhead"]
+    assert (ov0["metric_workers"], ov0["metrics_wait_s"], ov1["metric_workers"]) == (0, 0.0, 1)
+    assert ov1["metrics_wait_s"] >= 0 and ov1["metrics_s"] > 0 and 0 < ov1["overhead_frac"] < 1
+    frames1 = [r for r in runs[1].records if r["type"] == "frame"]
+    assert all(r["metrics_in_worker"] and r["metrics_ms"] > 0 for r in frames1)
+    assert not any(r["metrics_in_worker"] for r in runs[0].records if r["type"] == "frame")
+
+    calls: list[int] = []
+    real = engines.pipeline_sample
+    monkeypatch.setattr(engines, "pipeline_sample",
+                        lambda st, smp, i, todo=None: calls.append(i) or real(st, smp, i, todo))
+    out = tmp_path / "resumed"
+    run_profile(cfg(1, max_frames=2), out, progress=False, plots=False)
+    with open(out / "cache.jsonl", "a") as fh:
+        fh.write('{"type": "result", "frame": 1, "com')  # a write torn by an interrupt
+    calls.clear()
+    resumed = run_profile(cfg(1), out, resume=True, progress=False, plots=False)
+    assert calls == [1] and resumed.summary["dataset"]["n_frames"] == 3
+    r = _instances(resumed)
+    assert r.keys() == a.keys()
+    assert all(r[k]["errors"] == a[k]["errors"] for k in same_pose
+               if (r[k]["T_est"], r[k]["T_init"]) == (a[k]["T_est"], a[k]["T_init"]))
+    none_rows = [x for x in _csv_rows(out / "per_instance.csv") if x["refiner"] == "none"]
+    assert none_rows == [x for x in rows0 if x["refiner"] == "none"]
+
+
+def test_metric_worker_process(tiny):
+    """The worker is niced, single-threaded, leaves this process's environment alone, and
+    scores a frame's task (ICP poses and VSD included) exactly as this process does."""
+    import os
+
+    from cellpose6d.eval import profile as P
+
+    cfg = _cfg(tiny, estimators=[StageSpec("gt-perturb", {"rot_deg": 8.0, "trans_m": 0.006}, "p")],
+               refiners=["none", "icp-p2l"], bop_metrics=True)
+    env_before = dict(os.environ)
+    pool = engines.start_metric_pool(cfg, 1)
+    try:
+        assert dict(os.environ) == env_before
+        assert pool.submit(os.nice, 0).result() == os.nice(0) + engines.WORKER_NICE
+        assert all(pool.submit(os.getenv, k).result() == "1" for k in engines.WORKER_ENV)
+        stages = P.Stages(cfg)
+        for smp_index, smp in enumerate(BopDataset(tiny)):
+            task = P.pipeline_sample(stages, smp, smp_index).task
+            assert len(task.jobs) == 4 and task.depth is not None
+            here, _ = P.score_task(stages, task)
+            there, _ = pool.submit(engines._score_in_worker, task).result()
+            assert there == here and all(x["errors"]["vsd"] is not None for x in here)
+    finally:
+        pool.shutdown()
+
+
+def test_metric_worker_options(tiny, monkeypatch):
+    import argparse
+
+    from cellpose6d.eval.cli import add_arguments, config_from_args
+
+    cfg = _cfg(tiny, metric_workers=None)
+    monkeypatch.setattr(engines.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert engines.metric_worker_count(cfg) == 1  # a CPU left over by the pipeline's one thread
+    assert engines.metric_worker_count(_cfg(tiny, metric_workers=None, num_threads=2)) == 0
+    assert engines.metric_worker_count(_cfg(tiny, metric_workers=3)) == 3
+    with pytest.raises(ConfigError, match="metric_workers"):
+        _cfg(tiny, metric_workers=-1)
+    assert cfg.fingerprint() == _cfg(tiny, metric_workers=1).fingerprint()  # a resume may change it
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--dataset", str(tiny), "--out", "x", "--metric-workers", "0"])
+    assert config_from_args(args).metric_workers == 0
+    assert config_from_args(parser.parse_args(["--dataset", str(tiny), "--out", "x"])).metric_workers is None

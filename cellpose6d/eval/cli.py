@@ -73,6 +73,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default=None, help="YAML of stage parameters by label (see module doc)")
     p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry for --masks auto)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
+    p.add_argument("--metric-workers", type=int, default=None,
+                   help="serial engine: processes computing frame k's metrics while the pipeline runs frame k+1 "
+                        "(0 = in the pipeline's process; default 1 if there are more CPUs than --threads, else 0)")
     p.add_argument("--device", default="cpu", help="torch device of learned stages")
     p.add_argument("--rot-levels", type=_floats, default=None, help="refine-basin rotation errors (deg)")
     p.add_argument("--trans-levels", type=_floats, default=None, help="refine-basin translation errors (m)")
@@ -137,12 +140,12 @@ def config_from_args(args: argparse.Namespace):
         estimators=_specs(estimators, params), refiners=_specs(refiners, params), masks=args.masks,
         iterations=args.iterations, max_frames=args.max_frames, seed=args.seed, visib_min=args.visib_min,
         bop_metrics=not args.no_bop, vsd_stride=args.vsd_stride, num_threads=args.threads, cell=args.cell,
-        segmenter_params=seg, device=args.device)
+        segmenter_params=seg, device=args.device, metric_workers=args.metric_workers)
 
 
 def run(args: argparse.Namespace) -> int:
     from .profile import run_profile
-    from .report import key_table, markdown_table
+    from .report import key_table, markdown_table, metrics_where
 
     cfg = config_from_args(args)
     kw = dict(engine=args.engine, address=args.address, workers=args.workers, resume=args.resume,
@@ -164,8 +167,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"skipped {sk['combination']}: {sk['reason']}")
     ov = s["overhead"]
     print(f"frames {s['dataset']['n_frames']}, wall {ov['wall_s']:.1f} s, pipeline {ov['stage_s']:.1f} s, "
-          f"metrics {ov['metrics_s']:.1f} s, load {ov['load_s']:.1f} s; instrumentation overhead "
-          f"{100 * (ov['instrumentation_frac'] or 0):.2f} %")
+          f"metrics {ov['metrics_s']:.1f} s ({metrics_where(ov['metric_workers'])}, waited for "
+          f"{ov['metrics_wait_s']:.1f} s), load {ov['load_s']:.1f} s; non-pipeline share "
+          f"{100 * (ov['overhead_frac'] or 0):.1f} %, instrumentation {100 * (ov['instrumentation_frac'] or 0):.2f} %")
     print(f"report: {s['files']['report']}")
     print(json.dumps({"summary": s["files"]["summary"]}))
     return 0

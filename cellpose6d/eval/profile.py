@@ -6,7 +6,12 @@ Per frame (``profile_sample``)::
     segment once (GT masks or the classical segmenter)
     for each estimator:   hypotheses H = estimate(frame)          (timed once)
         for each refiner (x iterations): refine(copy of H)        (timed per combination)
-            -> errors vs ground truth per GT instance, BOP CSV rows, failures
+            -> estimates assigned to GT instances, BOP CSV rows, failures
+    errors vs ground truth per GT instance (``score_task``)
+
+The errors are computed in this process, or (serial engine, ``metric_workers`` >= 1) in a
+metric worker process while this one runs the next frame's pipeline (``pipeline_sample``,
+``score_task`` there, ``finish_frame``); the values are the same.
 
 Pairing is checked, not assumed: each instance record carries ``init_hash``, a hash of the
 initial pose the refiner received (``pose_hash``); the estimator's hypotheses are re-hashed
@@ -19,8 +24,11 @@ combinations are run, on resuming or on the engine (serial or Ray).
 Records (plain JSON-able dicts, appended to ``cache.jsonl`` in the output folder, which makes a
 run resumable): one ``{"type": "result"}`` per (frame, combination) and one
 ``{"type": "frame"}`` per frame with its wall time split into pipeline stages, metric
-computation and the rest (the profiler's own bookkeeping). ``cellpose6d.eval.report``
-turns them into summary.json / per_instance.csv / BOP CSVs / report.html.
+computation and the rest (the profiler's own bookkeeping): ``wall_ms`` (this process's time
+on the frame, metrics included only when computed here), ``stage_ms``, ``metrics_ms`` (where
+they ran), ``metrics_in_worker``, ``metrics_wait_ms`` (time blocked on a metric worker),
+``load_ms``, ``rss_mb``, ``peak_rss_mb``, ``pid``. ``cellpose6d.eval.report`` turns them into
+summary.json / per_instance.csv / BOP CSVs / report.html.
 
 Stage names: registry names (``cellpose6d.registry``), a ``"module:attr"`` factory path, or
 the oracle estimators handled here: ``gt`` (ground-truth poses; "ICP from GT" = what the
@@ -42,12 +50,15 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
 from ..errors import CellPoseError, ConfigError, StageError
-from ..types import Frame, Hypothesis, Instance
+from ..types import CameraIntrinsics, Frame, Hypothesis, Instance
+
+if TYPE_CHECKING:
+    from ..objects.model import ObjectLibrary
 
 CACHE_VERSION = 1
 ORACLES = ("gt", "gt-perturb")
@@ -130,6 +141,9 @@ class ProfileConfig:
             always computed.
         vsd_stride: VSD on every n-th pixel (1 = exact BOP; 2 = 4x fewer rays, ~1e-2 error).
         num_threads: torch / Open3D threads per worker process.
+        metric_workers: serial engine: processes computing the metrics of frame k while the
+            pipeline runs frame k+1 (0 = in the pipeline's process; None = 1 when this process
+            may use more CPUs than ``num_threads``, else 0). Values do not depend on it.
         cell: optional cell YAML (bin/table geometry for the classical segmenter).
         segmenter_params: parameters of the segmenter.
         min_mask_px: GT instances with fewer visible pixels are not given to the pipeline
@@ -153,6 +167,7 @@ class ProfileConfig:
     segmenter_params: dict[str, Any] = field(default_factory=dict)
     min_mask_px: int = 1
     device: str = "cpu"
+    metric_workers: int | None = None
 
     def __post_init__(self) -> None:
         self.dataset, self.objects = str(self.dataset), str(self.objects)
@@ -173,6 +188,8 @@ class ProfileConfig:
             self.iterations = sorted(set(its))
         if self.max_frames is not None and int(self.max_frames) < 1:
             raise ConfigError(f"max_frames must be >= 1, got {self.max_frames}")
+        if self.metric_workers is not None and int(self.metric_workers) < 0:
+            raise ConfigError(f"metric_workers must be >= 0, got {self.metric_workers}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -187,10 +204,12 @@ class ProfileConfig:
 
     def fingerprint(self) -> str:
         """Hash of the settings shared by every (frame, combination) result. Stages, iterations,
-        max_frames, visib_min (summary only) and threads are left out: a resumed run may add
-        combinations or frames; stage parameters are checked per label (``stage_fingerprints``)."""
+        max_frames, visib_min (summary only), threads and metric workers are left out: a resumed
+        run may add combinations or frames; stage parameters are checked per label
+        (``stage_fingerprints``)."""
         d = self.to_dict()
-        for k in ("estimators", "refiners", "iterations", "max_frames", "num_threads", "visib_min"):
+        for k in ("estimators", "refiners", "iterations", "max_frames", "num_threads", "visib_min",
+                  "metric_workers"):
             d.pop(k)
         return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -273,62 +292,23 @@ def describe_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
-class Stages:
-    """Everything one worker process needs, built once: library, segmenter, estimators and
-    refiners (a stage that cannot be built is stored as its error string)."""
+class MetricContext:
+    """What the metrics need, built once per process: the config, the object library and, per
+    model on first use, its symmetries, metrics.PreparedModel, mesh arrays, hull vertices and
+    ray-casting scene. A metric worker process holds only this; ``Stages`` adds the pipeline.
 
-    def __init__(self, cfg: ProfileConfig) -> None:
+    library: the loaded library of ``cfg.objects`` (default: loaded here, without grasps)."""
+
+    def __init__(self, cfg: ProfileConfig, library: "ObjectLibrary | None" = None) -> None:
         from ..objects.library import load_library
 
         self.cfg = cfg
-        self.library = load_library(cfg.objects)
-        self.cell = None
-        if cfg.cell:
-            from ..cell import Cell
-
-            self.cell = Cell.from_yaml(cfg.cell)
-        seg_name = "gt" if cfg.masks == "gt" else "classical"
-        self.segmenter = resolve_factory("segmenter", seg_name)(**cfg.segmenter_params)
-        self.estimators: dict[str, Any] = {}
-        for s in cfg.estimators:
-            self.estimators[s.label] = self._build("estimator", s, {})
-        self.refiners: dict[tuple[str, int | None], Any] = {}
-        for c in cfg.combinations():
-            key = (c.refiner, c.iterations)
-            if key in self.refiners:
-                continue
-            s = cfg.spec("refiner", c.refiner)
-            extra = {} if c.iterations is None else {iteration_param(s): c.iterations}
-            self.refiners[key] = self._build("refiner", s, extra)
-        # after the stages: torch-based factories set their own thread count (default 2)
-        _set_threads(cfg.num_threads)
+        self.library = library if library is not None else load_library(cfg.objects, with_grasps=False)
         self._syms: dict[str, np.ndarray] = {}
         self._prepared: dict[str, Any] = {}
         self._mesh_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._box_verts: dict[str, np.ndarray] = {}
         self._scenes: dict[str, Any] = {}
-
-    def _build(self, kind: str, spec: StageSpec, extra: dict[str, Any]) -> Any:
-        if kind == "estimator" and spec.name in ORACLES:
-            return OracleEstimator(spec.name, **spec.params)
-        try:
-            factory = resolve_factory(kind, spec.name)
-            params = {**spec.params, **extra}
-            if getattr(factory, "accepts_device", False):
-                params.setdefault("device", self.cfg.device)
-            return factory(**params)
-        except Exception as e:  # noqa: BLE001 - a combination that cannot run is skipped, not fatal
-            return StageUnavailable(f"{kind} {spec.label!r}: {describe_error(e)}")
-
-    def skipped(self) -> dict[str, str]:
-        """Combination key -> reason, for combinations whose stages could not be built."""
-        out = {}
-        for c in self.cfg.combinations():
-            e, r = self.estimators[c.estimator], self.refiners[(c.refiner, c.iterations)]
-            bad = [x.reason for x in (e, r) if isinstance(x, StageUnavailable)]
-            if bad:
-                out[c.key] = "; ".join(bad)
-        return out
 
     def symmetries(self, model) -> np.ndarray:
         if model.name not in self._syms:
@@ -379,6 +359,58 @@ class Stages:
             self._scenes[model.name] = sc
         return self._scenes[model.name]
 
+
+class Stages(MetricContext):
+    """Everything one pipeline process needs, built once: the metric context (library, model
+    caches), segmenter, estimators and refiners (a stage that cannot be built is stored as its
+    error string)."""
+
+    def __init__(self, cfg: ProfileConfig) -> None:
+        from ..objects.library import load_library
+
+        super().__init__(cfg, load_library(cfg.objects))
+        self.cell = None
+        if cfg.cell:
+            from ..cell import Cell
+
+            self.cell = Cell.from_yaml(cfg.cell)
+        seg_name = "gt" if cfg.masks == "gt" else "classical"
+        self.segmenter = resolve_factory("segmenter", seg_name)(**cfg.segmenter_params)
+        self.estimators: dict[str, Any] = {}
+        for s in cfg.estimators:
+            self.estimators[s.label] = self._build("estimator", s, {})
+        self.refiners: dict[tuple[str, int | None], Any] = {}
+        for c in cfg.combinations():
+            key = (c.refiner, c.iterations)
+            if key in self.refiners:
+                continue
+            s = cfg.spec("refiner", c.refiner)
+            extra = {} if c.iterations is None else {iteration_param(s): c.iterations}
+            self.refiners[key] = self._build("refiner", s, extra)
+        # after the stages: torch-based factories set their own thread count (default 2)
+        _set_threads(cfg.num_threads)
+
+    def _build(self, kind: str, spec: StageSpec, extra: dict[str, Any]) -> Any:
+        if kind == "estimator" and spec.name in ORACLES:
+            return OracleEstimator(spec.name, **spec.params)
+        try:
+            factory = resolve_factory(kind, spec.name)
+            params = {**spec.params, **extra}
+            if getattr(factory, "accepts_device", False):
+                params.setdefault("device", self.cfg.device)
+            return factory(**params)
+        except Exception as e:  # noqa: BLE001 - a combination that cannot run is skipped, not fatal
+            return StageUnavailable(f"{kind} {spec.label!r}: {describe_error(e)}")
+
+    def skipped(self) -> dict[str, str]:
+        """Combination key -> reason, for combinations whose stages could not be built."""
+        out = {}
+        for c in self.cfg.combinations():
+            e, r = self.estimators[c.estimator], self.refiners[(c.refiner, c.iterations)]
+            bad = [x.reason for x in (e, r) if isinstance(x, StageUnavailable)]
+            if bad:
+                out[c.key] = "; ".join(bad)
+        return out
 
 @dataclass
 class StageUnavailable:
@@ -596,7 +628,7 @@ def _paste(d: np.ndarray, box: tuple, into: tuple, s: int = 1) -> np.ndarray:
 INIT_ERROR_KEYS = ("add_s_m", "mssd_m", "re_deg", "te_m")
 
 
-def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: Frame,
+def pose_errors(ctx: MetricContext, model, T_e: np.ndarray, T_g: np.ndarray, frame: "Frame | MetricTask",
                 gt_render: dict | None, bop: bool, keys: Iterable[str] | None = None) -> dict[str, Any]:
     """All per-instance errors of estimate T_e against ground truth T_g (both T_cam_obj).
 
@@ -625,7 +657,7 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
         if hit is not None and (want is not None or not bop or "vsd" in hit):
             return {k: (list(v) if isinstance(v, list) else v) for k, v in hit.items()
                     if want is None or k in want}
-    pm = stages.prepared(model)
+    pm = ctx.prepared(model)
     K = frame.intrinsics
     if gt_render is not None and "prep" in gt_render:
         gp = gt_render["prep"]
@@ -652,13 +684,14 @@ def pose_errors(stages: Stages, model, T_e: np.ndarray, T_g: np.ndarray, frame: 
     else:
         out["re_sym_deg"], out["te_sym_m"] = out["re_deg"], out["te_m"]
     if bop:
-        out["vsd"] = _vsd(stages, model, T_e, T_g, frame, gt_render)
+        out["vsd"] = _vsd(ctx, model, T_e, T_g, frame, gt_render)
     if memo is not None:
         memo[T_e.tobytes()] = out
     return {k: (list(v) if isinstance(v, list) else v) for k, v in out.items() if want is None or k in want}
 
 
-def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) -> list[float] | None:
+def _vsd(ctx: MetricContext, model, T_e, T_g, frame: "Frame | MetricTask", gt_render: dict | None
+         ) -> list[float] | None:
     """BOP VSD errors (one per metrics.VSD_TAUS) on the boxes around both poses; with
     ``vsd_stride`` s > 1 on every s-th pixel of them (an s^2 cheaper estimate of the same ratio).
 
@@ -671,8 +704,8 @@ def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) 
 
     if frame.depth is None:
         return None
-    s = max(1, int(stages.cfg.vsd_stride))
-    verts = stages.box_vertices(model)
+    s = max(1, int(ctx.cfg.vsd_stride))
+    verts = ctx.box_vertices(model)
     K = frame.intrinsics
     gt_render = {} if gt_render is None else gt_render
     if "box" not in gt_render:
@@ -681,7 +714,7 @@ def _vsd(stages: Stages, model, T_e, T_g, frame: Frame, gt_render: dict | None) 
     box_e = _proj_box(verts, T_e, K, s)
     if not _overlap(box_g, box_e):
         return [1.0] * len(M.VSD_TAUS)
-    scene, nt = stages.raycast_scene(model), stages.cfg.num_threads
+    scene, nt = ctx.raycast_scene(model), ctx.cfg.num_threads
     if "depth" not in gt_render:
         gt_render["depth"] = _crop_render(scene, T_g, K, box_g, s, nt)
     d_g = gt_render["depth"]
@@ -729,10 +762,96 @@ def _copy_hyps(hyps: list[Hypothesis]) -> list[Hypothesis]:
     return out
 
 
+@dataclass
+class MetricJob:
+    """The errors of one detected GT instance: estimate ``T_e`` and initial pose ``T_init``
+    ((4, 4) T_cam_obj, m) against GT instance ``gt_index``. ``init_key`` = (estimator label,
+    gt_index, hypothesis index) names the initial pose, scored once per frame."""
+
+    gt_index: int
+    T_e: np.ndarray
+    T_init: np.ndarray
+    init_key: tuple[str, int, int]
+
+
+@dataclass
+class MetricTask:
+    """Everything the metrics of one frame need, sent as is to a metric worker: ``depth``
+    (H, W) float32 m of the frame (None without VSD), its intrinsics, the GT instances
+    gt_index -> (obj_id, (4, 4) T_cam_obj) and the jobs in record order."""
+
+    depth: np.ndarray | None
+    intrinsics: CameraIntrinsics
+    gt: dict[int, tuple[int, np.ndarray]]
+    jobs: list[MetricJob] = field(default_factory=list)
+
+
+@dataclass
+class PendingFrame:
+    """A frame whose pipeline has run and whose metrics are still to compute: its records
+    (result records, the frame record last), the instance records waiting for errors and, in
+    the same order, ``task.jobs``."""
+
+    records: list[dict]
+    targets: list[dict]
+    task: MetricTask
+
+
+def score_task(ctx: MetricContext, task: MetricTask) -> tuple[list[dict], float]:
+    """Errors of every job of ``task``, in order, and the time they took (ms). Each outcome
+    has ``errors`` and ``init_errors`` (pose_errors dicts) or, when a metric raised a
+    CellPoseError, ``failure`` (the reason) and whatever was computed before. The same
+    function runs in the pipeline's process and in metric workers, so values are identical."""
+    t0 = time.perf_counter()
+    gt_renders: dict[int, dict] = {gi: {} for gi in task.gt}  # per GT instance, shared by its estimates
+    init_cache: dict[tuple[str, int, int], dict] = {}
+    out = []
+    for j in task.jobs:
+        obj_id, T_g = task.gt[j.gt_index]
+        model, cache = ctx.library[obj_id], gt_renders[j.gt_index]
+        res: dict[str, Any] = {}
+        try:
+            res["errors"] = pose_errors(ctx, model, j.T_e, T_g, task, cache, ctx.cfg.bop_metrics)
+            if j.init_key not in init_cache:  # same initial pose for every refiner: once
+                init_cache[j.init_key] = pose_errors(ctx, model, j.T_init, T_g, task, cache, False, INIT_ERROR_KEYS)
+            res["init_errors"] = init_cache[j.init_key]
+        except CellPoseError as e:
+            res["failure"] = f"metrics: {describe_error(e)}"
+        out.append(res)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def finish_frame(pending: PendingFrame, outcomes: list[dict], metrics_ms: float, wait_ms: float = 0.0,
+                 in_worker: bool = False) -> list[dict]:
+    """The records of ``pending`` with the ``score_task`` outcomes filled in. The frame record
+    gets the metric time ``metrics_ms``, the time this process waited for them ``wait_ms``,
+    where they ran, and this call's own time (plus ``metrics_ms`` when computed in this
+    process) added to its ``wall_ms``."""
+    t0 = time.perf_counter()
+    for rec, res in zip(pending.targets, outcomes, strict=True):
+        failure = res.pop("failure", None)
+        rec.update(res)
+        if failure is not None:
+            rec.update(detected=False, reason=failure)
+    fr = pending.records[-1]
+    fr.update(metrics_ms=metrics_ms, metrics_wait_ms=wait_ms, metrics_in_worker=in_worker,
+              rss_mb=rss_mb(), peak_rss_mb=peak_rss_mb())
+    fr["wall_ms"] += (time.perf_counter() - t0) * 1e3 + (0.0 if in_worker else metrics_ms)
+    return pending.records
+
+
 def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str] | None = None) -> list[dict]:
-    """Run the combinations ``todo`` (keys; default all runnable) on one BopSample.
+    """Run the combinations ``todo`` (keys; default all runnable) on one BopSample, metrics
+    in this process.
 
     Returns a list of records: one "result" per combination and one "frame" record."""
+    pending = pipeline_sample(stages, sample, frame_index, todo)
+    return finish_frame(pending, *score_task(stages, pending.task))
+
+
+def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str] | None = None) -> PendingFrame:
+    """``profile_sample`` up to the metrics: segment, estimate, refine, and assign estimates to
+    GT instances; the errors are left to ``score_task`` on the returned ``task``."""
     cfg = stages.cfg
     t_frame = time.perf_counter()
     skipped = stages.skipped()
@@ -745,8 +864,10 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
     base = {"frame": int(frame_index), "scene_id": int(sample.scene_id), "im_id": int(sample.im_id)}
     gts, given = _gt_instances(sample, lib, cfg.min_mask_px)
     stage_ms_total = 0.0
-    metrics_ms = 0.0
     results: list[dict] = []
+    task = MetricTask(frame.depth if cfg.bop_metrics else None, frame.intrinsics,
+                      {int(g.gt_index): (int(g.obj_id), np.array(g.T_cam_obj, dtype=np.float64)) for g in gts})
+    pending = PendingFrame(results, [], task)
 
     def fail_all(cs: list[Combination], where: str, e: BaseException | str, t: dict) -> None:
         reason = f"{where}: {e if isinstance(e, str) else describe_error(e)}"
@@ -767,7 +888,6 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
         insts = None
     stage_ms_total += t_seg["segment"]
     gt_to_inst = match_instances(insts or [], gts, cfg.masks) if insts is not None else {}
-    gt_renders: dict[int, dict] = {g.gt_index: {} for g in gts}
     for est_label in ([] if insts is None else list(dict.fromkeys(c.estimator for c in combos))):
         est = stages.estimators[est_label]
         est_combos = [c for c in combos if c.estimator == est_label]
@@ -790,7 +910,6 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
         stage_ms_total += t_est["estimate"]
         init_hashes = [pose_hash(h.T_cam_obj) for h in hyps]
         hyps_pristine = _copy_hyps(hyps)
-        init_cache: dict = {}
         for c in est_combos:
             ref = stages.refiners[(c.refiner, c.iterations)]
             t = dict(t_est)
@@ -815,15 +934,14 @@ def profile_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str]
             if len(refined) != len(hyps):
                 fail_all([c], "refine", f"StageError: refiner returned {len(refined)} hypotheses for {len(hyps)}", t)
                 continue
-            tm = time.perf_counter()
-            results.append(_evaluate(stages, base, c, gts, gt_to_inst, hyps, refined, init_hashes, frame, t,
-                                     gt_renders, isinstance(est, OracleEstimator), init_cache))
-            metrics_ms += (time.perf_counter() - tm) * 1e3
-    wall_ms = (time.perf_counter() - t_frame) * 1e3
-    results.append({"type": "frame", **base, "wall_ms": wall_ms, "stage_ms": stage_ms_total,
-                    "metrics_ms": metrics_ms, "combos": [c.key for c in combos],
-                    "rss_mb": rss_mb(), "peak_rss_mb": peak_rss_mb(), "pid": os.getpid()})
-    return results
+            results.append(_assign(lib, cfg, base, c, gts, gt_to_inst, hyps, refined, init_hashes, t,
+                                   isinstance(est, OracleEstimator), pending))
+    # rss / metric fields: set by finish_frame
+    results.append({"type": "frame", **base, "wall_ms": (time.perf_counter() - t_frame) * 1e3,
+                    "stage_ms": stage_ms_total, "metrics_ms": 0.0, "metrics_wait_ms": 0.0,
+                    "metrics_in_worker": False, "combos": [c.key for c in combos],
+                    "rss_mb": 0.0, "peak_rss_mb": 0.0, "pid": os.getpid()})
+    return pending
 
 
 def _result(base: dict, c: Combination, gts: list, t: dict, error: str | None = None,
@@ -843,12 +961,11 @@ def _miss(g, reason: str, diameter: float | None = None) -> dict:
             "diameter_m": None if diameter is None else float(diameter)}
 
 
-def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst: dict[int, int],
-              hyps: list[Hypothesis], refined: list[Hypothesis], init_hashes: list[str], frame: Frame,
-              t: dict, gt_renders: dict[int, dict], keep_all_samples: bool, init_cache: dict) -> dict:
-    """Assign refined hypotheses to GT instances and compute their errors."""
-    lib = stages.library
-    cfg = stages.cfg
+def _assign(lib: "ObjectLibrary", cfg: ProfileConfig, base: dict, c: Combination, gts: list,
+            gt_to_inst: dict[int, int], hyps: list[Hypothesis], refined: list[Hypothesis], init_hashes: list[str],
+            t: dict, keep_all_samples: bool, pending: PendingFrame) -> dict:
+    """Assign refined hypotheses to GT instances: the result record of combination ``c``; the
+    errors of its detected instances are queued on ``pending`` (copies of the poses)."""
     n_h = max(1, len(refined))
     per_obj_est = t.get("estimate", 0.0) / max(1, len({h.instance_id for h in hyps}))
     used: set[int] = set()
@@ -890,15 +1007,10 @@ def _evaluate(stages: Stages, base: dict, c: Combination, gts: list, gt_to_inst:
                                                      "rmse_m": _fin(h.fit.inlier_rmse),
                                                      "iterations": int(h.fit.iterations)},
                    "notes": list(h.notes)}
-            try:
-                rec["errors"] = pose_errors(stages, model, h.T_cam_obj, g.T_cam_obj, frame,
-                                            gt_renders.get(g.gt_index), cfg.bop_metrics)
-                if (g.gt_index, k) not in init_cache:  # same initial pose for every refiner: once
-                    init_cache[(g.gt_index, k)] = pose_errors(stages, model, h0.T_cam_obj, g.T_cam_obj, frame,
-                                                              gt_renders.get(g.gt_index), False, INIT_ERROR_KEYS)
-                rec["init_errors"] = init_cache[(g.gt_index, k)]
-            except CellPoseError as e:
-                rec.update(detected=False, reason=f"metrics: {describe_error(e)}")
+            pending.targets.append(rec)
+            pending.task.jobs.append(MetricJob(int(g.gt_index), np.array(h.T_cam_obj, dtype=np.float64),
+                                               np.array(h0.T_cam_obj, dtype=np.float64),
+                                               (c.estimator, int(g.gt_index), k)))
             instances.append(rec)
     # Estimates not matched to a GT instance (wrong object, or an instance that is no GT
     # part): the best hypothesis of each such instance, for the BOP CSV.
@@ -990,8 +1102,9 @@ def _json_default(o: Any) -> Any:
 @dataclass
 class ProfileRun:
     """What ``run_profile`` returns: the records of the selected frames and combinations,
-    skipped combinations (key -> reason), the selected frame indices, wall time (s), and the
-    report summary (None when ``write_report=False``)."""
+    skipped combinations (key -> reason), the selected frame indices, wall time (s), the
+    report summary (None when ``write_report=False``), and the number of metric worker
+    processes this run used (0 = metrics in the pipeline's process)."""
 
     config: ProfileConfig
     records: list[dict]
@@ -1001,6 +1114,7 @@ class ProfileRun:
     summary: dict | None = None
     out_dir: Path | None = None
     engine: str = "serial"
+    metric_workers: int = 0
 
 
 def plan(cfg: ProfileConfig, done: set[tuple[int, str]], n_total: int,
@@ -1025,6 +1139,7 @@ def run_profile(cfg: ProfileConfig, out_dir: str | Path, engine: str = "serial",
     of an existing cluster, else a local one with ``workers`` CPUs). ``resume`` reuses
     ``out_dir/cache.jsonl`` and computes only missing (frame, combination) entries.
     ``write_report`` / ``plots``: write the report files / its PNGs (plots cost a few seconds).
+    ``cfg.metric_workers``: serial engine only (see ``engines.SerialEngine``).
     Raises DatasetError when the dataset is not BOP; failing combinations are reported, not raised.
     """
     from ..data.bop import BopDataset
@@ -1038,6 +1153,7 @@ def run_profile(cfg: ProfileConfig, out_dir: str | Path, engine: str = "serial",
         skipped = eng.open(cfg)
         frames, todo = plan(cfg, cache.done(), n_total, skipped)
         eng.run(todo, cache.append, progress=progress)
+        metric_workers = eng.metric_workers
     keys = {c.key for c in cfg.combinations()}
     fset = set(frames)
     latest: dict[tuple, dict] = {}
@@ -1049,7 +1165,8 @@ def run_profile(cfg: ProfileConfig, out_dir: str | Path, engine: str = "serial",
         elif r["type"] == "frame":  # all kept: each is work done (a resumed frame has two)
             latest[("frame", r["frame"], str(n))] = r
     records = sorted(latest.values(), key=lambda r: (r["frame"], r["type"] != "result", r.get("combo") or ""))
-    run = ProfileRun(cfg, records, skipped, frames, time.perf_counter() - t_run, out_dir=out_dir, engine=engine)
+    run = ProfileRun(cfg, records, skipped, frames, time.perf_counter() - t_run, out_dir=out_dir, engine=engine,
+                     metric_workers=metric_workers)
     if write_report:
         from .report import write_report as _write
 

@@ -1,11 +1,13 @@
 """Profiler outputs: ``summary.json``, ``per_instance.csv``, one BOP results CSV per
 combination, plots and a self-contained ``report.html`` (PNGs embedded as base64).
 
-summary.json schema ("cellpose6d.profile.summary", version 1)
-===========================================================
+summary.json schema ("cellpose6d.profile.summary", version 1.1)
+=============================================================
 Top level::
 
     schema, schema_version        "cellpose6d.profile.summary", 1 (bumped on any breaking change)
+    schema_minor                  1 (bumped on additions; 1: overhead.metric_workers / metrics_wait_s;
+                                  absent = 0)
     created_utc, cellpose6d_version, engine ("serial" | "ray")
     config                        the ProfileConfig as a dict (dataset, objects, estimators, ...)
     dataset                       {root, name, split, n_frames_total, n_frames, frames: [index, ...],
@@ -14,8 +16,9 @@ Top level::
     combinations                  [Combination, ...] in configured order (below)
     skipped                       [{combination, reason}]: not built, or failed on every frame
     pareto                        [key, ...] combinations on the accuracy/latency Pareto front
-    overhead                      {wall_s, frames_wall_s, load_s, stage_s, metrics_s, bookkeeping_s,
-                                   overhead_frac, instrumentation_frac, target_frac: 0.10}
+    overhead                      {wall_s, frames_wall_s, load_s, stage_s, metrics_s, metrics_wait_s,
+                                   bookkeeping_s, overhead_frac, instrumentation_frac, target_frac: 0.10,
+                                   metric_workers} (see ``overhead``)
     peak_rss_mb                   max over worker processes (getrusage ru_maxrss)
     files                         {summary, per_instance, report, bop_csv: {key: path}, plots: {name: path}}
     study                         only for --study refine-basin (see cellpose6d.eval.study)
@@ -68,6 +71,7 @@ import numpy as np
 
 SCHEMA_NAME = "cellpose6d.profile.summary"
 SCHEMA_VERSION = 1
+SCHEMA_MINOR = 1
 RECALL_FRACS = ("0.02", "0.05", "0.1")
 VISIB_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
 OVERHEAD_TARGET = 0.10
@@ -275,7 +279,7 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
     n_head = len({(r["frame"], r["gt_index"]) for r in any_rows if _visib(r) >= cfg.visib_min})
     name, split = dataset_name_split(cfg.dataset)
     return {
-        "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION,
+        "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "schema_minor": SCHEMA_MINOR,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "cellpose6d_version": getattr(cellpose6d, "__version__", "?"), "engine": run.engine,
         "config": cfg.to_dict(),
@@ -283,26 +287,40 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
                     "frames": list(run.frames), "n_gt_instances": n_gt, "n_gt_headline": n_head},
         "headline": {"visib_min": cfg.visib_min, "metric": "add_s_recall_0.1", "latency": "frame_total_median_ms"},
         "combinations": combos, "skipped": skipped, "pareto": pareto_front(pts),
-        "overhead": overhead(frames_rec, run.wall_s),
+        "overhead": overhead(frames_rec, run.wall_s, run.metric_workers),
         "peak_rss_mb": max((r.get("peak_rss_mb") or 0.0 for r in frames_rec), default=None),
         "files": {},
     }
 
 
-def overhead(frames_rec: list[dict], wall_s: float) -> dict[str, Any]:
-    """Where the profiling time went. ``overhead_frac`` = (frame wall + load - pipeline stages) /
-    (frame wall + load): everything that is not the pipeline (data loading, metrics incl. VSD
-    renders, bookkeeping). ``instrumentation_frac`` = bookkeeping / frame wall: the timing /
-    copying / recording cost alone (excludes metrics and I/O)."""
+def overhead(frames_rec: list[dict], wall_s: float, metric_workers: int = 0) -> dict[str, Any]:
+    """Where the profiling time went (s). ``frames_wall_s``: the pipeline process's time on
+    the frames (stages, bookkeeping, and metrics computed in that process); ``metrics_s``:
+    metric computation (incl. VSD renders) wherever it ran: in a metric worker it overlaps the
+    next frame's pipeline and is not part of ``frames_wall_s``; ``metrics_wait_s``: the time
+    the pipeline process was blocked waiting for worker results (incl. the drain after the
+    last frame). ``overhead_frac`` = (total - pipeline stages) / total with total = frame wall
+    + load + wait: everything that is not the pipeline (data loading, metrics in-process or
+    waited for, bookkeeping). ``instrumentation_frac`` = bookkeeping / frame wall: the
+    timing / copying / recording cost alone (excludes metrics and I/O). ``metric_workers``:
+    metric worker processes of this run (0 = in-process)."""
     fw = sum(r["wall_ms"] for r in frames_rec) / 1e3
     st = sum(r["stage_ms"] for r in frames_rec) / 1e3
     me = sum(r["metrics_ms"] for r in frames_rec) / 1e3
+    me_inline = sum(r["metrics_ms"] for r in frames_rec if not r.get("metrics_in_worker")) / 1e3
+    wait = sum(r.get("metrics_wait_ms", 0.0) for r in frames_rec) / 1e3
     ld = sum(r.get("load_ms", 0.0) for r in frames_rec) / 1e3
-    book = max(0.0, fw - st - me)
-    tot = fw + ld
+    book = max(0.0, fw - st - me_inline)
+    tot = fw + ld + wait
     return {"wall_s": float(wall_s), "frames_wall_s": fw, "load_s": ld, "stage_s": st, "metrics_s": me,
-            "bookkeeping_s": book, "overhead_frac": (tot - st) / tot if tot > 0 else None,
-            "instrumentation_frac": book / fw if fw > 0 else None, "target_frac": OVERHEAD_TARGET}
+            "metrics_wait_s": wait, "bookkeeping_s": book, "overhead_frac": (tot - st) / tot if tot > 0 else None,
+            "instrumentation_frac": book / fw if fw > 0 else None, "target_frac": OVERHEAD_TARGET,
+            "metric_workers": int(metric_workers)}
+
+
+def metrics_where(n: int) -> str:
+    """Where the metrics of a run with ``n`` metric workers were computed, in words."""
+    return "in the pipeline's process" if n == 0 else f"in {n} worker process{'es' if n > 1 else ''}"
 
 
 def _image_width(cfg) -> int:
@@ -426,7 +444,7 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
         f"{summary['dataset']['n_gt_instances']} GT instances, {summary['dataset']['n_gt_headline']} with "
         f"visib_fract &ge; {cfg['visib_min']}), objects <code>{html.escape(cfg['objects'])}</code>, masks "
         f"<code>{cfg['masks']}</code>, seed {cfg['seed']}, engine {summary['engine']}; "
-        f"schema {summary['schema']} v{summary['schema_version']}.</p>",
+        f"schema {summary['schema']} v{summary['schema_version']}.{summary['schema_minor']}.</p>",
         f"<h2>Key table</h2><p>Accuracy over GT instances with visib_fract &ge; {cfg['visib_min']}; "
         "latency = segment + estimate + refine per frame, refine per object.</p>",
         _html_table(key_table(summary)),
@@ -439,8 +457,10 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
             for s in summary["skipped"]) + "</ul>")
     parts.append(
         "<h2>Profiler overhead</h2>"
-        f"<p>frames wall {ov['frames_wall_s']:.2f} s + loading {ov['load_s']:.2f} s; pipeline stages "
-        f"{ov['stage_s']:.2f} s, metrics {ov['metrics_s']:.2f} s, bookkeeping {ov['bookkeeping_s']:.3f} s. "
+        f"<p>frames wall {ov['frames_wall_s']:.2f} s + loading {ov['load_s']:.2f} s + waiting for metric "
+        f"workers {ov['metrics_wait_s']:.2f} s; pipeline stages {ov['stage_s']:.2f} s, metrics "
+        f"{ov['metrics_s']:.2f} s ({metrics_where(ov['metric_workers'])}), bookkeeping "
+        f"{ov['bookkeeping_s']:.3f} s. "
         f"Non-pipeline share {_fmt(ov['overhead_frac'], True)} %, instrumentation alone "
         f"{_fmt(ov['instrumentation_frac'], True, 2)} % (target &lt; {100 * ov['target_frac']:.0f} %). "
         f"Peak RSS {_fmt(summary['peak_rss_mb'], nd=0)} MiB.</p>")
