@@ -81,7 +81,8 @@ def main() -> int:
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     with torch.inference_mode():
         for S, N in [(64, 256), (64, 500), (80, 500)]:
-            net = CGAFNet(args.objects, N, S).eval()
+            # object 0 (every input's) is posed by correspondences, as the built-in L bracket: the slower path
+            net = CGAFNet(args.objects, N, S, coord_objects=[0]).eval()
             fused = net.fused_for_inference()
             print(f"S={S} N={N} ({sum(p.numel() for p in net.parameters()) / 1e6:.2f} M params, "
                   f"emb D={net.emb_dim})")

@@ -46,7 +46,9 @@ def main() -> int:
 
     lib = toy_library()
     crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points, depth_window_m=0.1)
-    kw = {"num_objects": 8, "num_points": crop.num_points, "crop_size": crop.crop_size}
+    # Both toy parts lack symmetries, so every instance takes the correspondence (Kabsch) path, as the
+    # built-in L bracket does: the slower of the two output paths is the one timed.
+    kw = {"num_objects": 8, "num_points": crop.num_points, "crop_size": crop.crop_size, "coord_objects": [0, 1]}
     net = PixelFusionNet(**kw)
     names = lib.names + [f"pad{i}" for i in range(6)]   # 8 output groups, like the built-in set
     meta = {"objects": names, "diameters": [m.diameter for m in lib] + [None] * 6, "crop": asdict(crop), "key": "bench"}
