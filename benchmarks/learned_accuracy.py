@@ -56,16 +56,24 @@ def main() -> int:
         refiners = {f"learned x{m}": LearnedRefiner(weights=wdir / f"{name}-refiner.pt", iterations=m,
                                                     num_threads=args.threads) for m in (1, 2, 4)}
         refiners[args.icp] = icp
+        # the product's chain: one learned iteration, then ICP
+        refiners[f"learned x1+{args.icp}"] = registry.create("refiner", "chain", stages=[
+            {"name": "learned", "params": {"weights": str(wdir / f"{name}-refiner.pt"), "iterations": 1,
+                                           "num_threads": args.threads}}, args.icp])
         table[name] = evaluate_frames(est, refiners, lib, samples, args.min_visib)
     if args.fpfh:
         table["fpfh"] = evaluate_frames(registry.create("estimator", "fpfh"), {args.icp: icp}, lib, samples,
                                         args.min_visib)
-    print(f"\n{'estimator':18s} {'stage':14s} {'n':>5s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'ADD(S) AUC':>10s} "
+    print(f"\n{'estimator':18s} {'stage':22s} {'n':>5s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'ADD(S) AUC':>10s} "
           f"{'ms/obj med':>10s} {'p95':>7s}")
     for name, stages in table.items():
         for stage, r in stages.items():
-            print(f"{name:18s} {stage:14s} {r['n']:5d} {r['add(s)_0.1d']:11.3f} {r['adds_auc']:9.3f} "
+            print(f"{name:18s} {stage:22s} {r['n']:5d} {r['add(s)_0.1d']:11.3f} {r['adds_auc']:9.3f} "
                   f"{r['add(s)_auc']:10.3f} {r['ms_per_object_median']:10.1f} {r['ms_per_object_p95']:7.1f}")
+    print("\nADD(S)<0.1d per object:")
+    for name, stages in table.items():
+        for stage, r in stages.items():
+            print(f"{name:18s} {stage:22s} " + " ".join(f"{o} {v:.2f}" for o, v in r["add(s)_0.1d_per_object"].items()))
     print(f"\npeak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "table": table}, indent=2))

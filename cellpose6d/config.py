@@ -79,16 +79,15 @@ class PipelineConfig:
 
     @classmethod
     def product_default(cls) -> "PipelineConfig":
-        """The default a cell gets: the shipped learned estimator + learned refiner when their
-        weights are present (see ``objects/weights/``), else the classical FPFH + ICP pipeline.
-        The learned refiner's coarse correction is followed by point-to-plane ICP: measured the
-        most accurate (README, learned-estimator figures)."""
+        """The default a cell gets: the shipped learned estimator (when its weights are in
+        ``objects/weights/``) refined by coarse-to-fine Open3D ICP, else the classical FPFH +
+        ICP pipeline. Measured on 100 held-out generated frames (README, learned-estimator
+        figures): pixelfusion-rgbd + icp-multiscale 94.7 % ADD(-S)@0.1d; with one learned
+        refiner iteration before the ICP 93.6 %; + point-to-plane ICP 92.1 %. The learned
+        refiner (registry ``learned``, ``chain``) is therefore not in the default."""
         est = "pixelfusion-rgbd"
-        if (WEIGHTS_DIR / f"{est}.pt").is_file() and (WEIGHTS_DIR / f"{est}-refiner.pt").is_file():
-            return cls(estimator=StageConfig(est),
-                       refiner=StageConfig("chain", {"stages": [{"name": "learned", "params": {"base": est}},
-                                                                "icp-p2l"]}),
-                       fallback_estimator=None)
+        if (WEIGHTS_DIR / f"{est}.pt").is_file():
+            return cls(estimator=StageConfig(est), refiner=StageConfig("icp-multiscale"), fallback_estimator=None)
         return cls()
 
     @classmethod
