@@ -5,17 +5,13 @@ set -euo pipefail
 # 1. Benchmark data: 120 generated bin frames, 3-8 parts, noise on, seed 9001 (never used in
 #    development or training; training used seed 1000, development 0-7, 123, 321, 2024).
 cellpose6d synth --objects builtin --frames 120 --seed 9001 --min-parts 3 --max-parts 8 --out out/bench_synth
-# 2. Paired profile, GT masks: classical + learned estimators, every refiner, ICP from GT.
-cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --no-bop --max-frames 100 \
-  --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
-  --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_gt
-# 2b. Same frames and combinations with every metric (VSD on): the profiler-overhead figure.
+# 2. Paired profile, GT masks, every metric (VSD on): classical + learned estimators, every
+#    refiner, ICP from GT; its summary.json `overhead` is the synthetic profiler-overhead figure.
 cellpose6d profile --dataset out/bench_synth --objects builtin --masks gt --max-frames 100 \
-  --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth \
-  --refiners none,icp-p2p,icp-p2l,kiss,learned,chain --out out/prof_synth_vsd
-# 2c. Profiler overhead on 6 YCB-Video frames, with and without VSD.
-python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --repeats 3
-python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --repeats 3 --no-bop
+  --estimators fpfh,gt,pixelfusion-rgbd,pixelfusion-depth,cgaf-rgbd \
+  --refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss,learned,chain --out out/prof_synth_v2
+# 2c. Profiler overhead on 6 YCB-Video frames, metrics in-process vs in a worker process.
+python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --repeats 3 --metric-workers 0,1
 # 3. Same frames, classical segmenter (cell geometry from the frames' hand-eye pose).
 cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no-bop --max-frames 30 \
   --cell calibration/example_cell.yaml --estimators fpfh,pixelfusion-rgbd --refiners none,icp-p2l \
@@ -24,7 +20,12 @@ cellpose6d profile --dataset out/bench_synth --objects builtin --masks auto --no
 cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models --masks gt \
   --estimators fpfh,gt --refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss --out out/prof_ycbv
 # 5. Learned estimators: initial / learned refiner M=1,2,4 / ICP, paired, vs FPFH (seed 777 frames).
-python benchmarks/learned_accuracy.py --estimators pixelfusion-rgbd pixelfusion-depth --frames 100 --seed 777 \
-  --fpfh --json out/learned_accuracy.json
+python benchmarks/learned_accuracy.py --estimators pixelfusion-rgbd pixelfusion-depth --icp icp-multiscale \
+  --frames 100 --seed 777 --fpfh --threads 1 --json out/learned_accuracy_pf.json
+python benchmarks/learned_accuracy.py --estimators cgaf-rgbd cgaf-depth --icp icp-multiscale \
+  --frames 100 --seed 777 --threads 1 --json out/learned_accuracy_cgaf.json
+# 5b. Latency of the networks and the learned refiner on the idle machine.
+python benchmarks/learned_latency.py --threads 2 --repeats 20
+python benchmarks/cgaf_latency.py --threads 2 --runs 30
 # 6. Grasp-ready precision/recall against exact fcl queries on GT poses.
 python benchmarks/grasp_filter.py --frames 100 --seed 7

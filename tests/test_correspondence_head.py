@@ -143,3 +143,20 @@ def test_oversampling_draws_the_named_object_k_times_as_often_and_is_seeded():
     assert len(a) == len(ds) and torch.equal(a, draw(5))
     share = float((torch.cat([draw(s) for s in range(10)]) == 0).float().mean())
     assert share == pytest.approx(0.75, abs=0.04)
+
+
+def test_patches_without_enough_usable_points_are_dropped():
+    from cellpose6d.train.data import InstancePatch, usable_patches
+
+    cfg = CropConfig(crop_size=32, num_points=64, min_points=32, depth_window_m=0.1)
+    P = 48
+    depth = np.full((P, P), 5000, np.uint16)                      # 0.5 m in 0.1 mm units
+
+    def patch(n_px):
+        mask = np.zeros((P, P), bool)
+        mask.flat[np.linspace(P * 10, P * 38, n_px).astype(int)] = True
+        return InstancePatch(depth, None, mask, np.array([500.0, 500.0, P / 2, P / 2]), np.array([P / 2, P / 2, 40.0]),
+                             np.eye(4), 0, 1.0)
+
+    kept, dropped = usable_patches([patch(200), patch(10), patch(40)], cfg)
+    assert dropped == 1 and [int(p.mask.sum()) for p in kept] == [200, 40]

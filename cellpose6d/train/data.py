@@ -157,6 +157,20 @@ def load_patches(path: str | Path) -> list[InstancePatch]:
             for i in range(len(a["obj_index"]))]
 
 
+def usable_patches(patches: list[InstancePatch], cfg: CropConfig) -> tuple[list[InstancePatch], int]:
+    """(patches whose un-augmented crop has enough points for the network, number dropped):
+    the frame-level pixel check of :func:`extract_patch` can pass while the resampled patch,
+    cut to the crop box and the depth window, keeps fewer (thin parts seen edge-on)."""
+    keep = []
+    for p in patches:
+        depth = p.depth.astype(np.float32) * np.float32(DEPTH_UNIT_M)
+        crop = build_crop(depth, *p.K, p.mask, p.box, cfg, "rgbd" if p.rgb is not None else "depth", rgb=p.rgb,
+                          rng=None)
+        if not isinstance(crop, str):
+            keep.append(p)
+    return keep, len(patches) - len(keep)
+
+
 def split_by_group(patches: list[InstancePatch], val_frac: float) -> tuple[list[InstancePatch], list[InstancePatch]]:
     """(train, val): the last ``val_frac`` of the scene groups (at least one when > 1 group) go to val."""
     groups = sorted({p.group for p in patches})

@@ -29,7 +29,8 @@ from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator, repo_wei
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
 from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
-from .data import AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group
+from .data import (AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group,
+                   usable_patches)
 from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner
 from .validate import CHECK_SEED, evaluate_frames
 
@@ -188,6 +189,11 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
             raise DatasetError(f"{data.describe()} has no visible instance of {names}")
         save_patches(pfile, patches)
         log(f"{len(patches)} instance patches from {data.describe()}")
+    patches, dropped = usable_patches(patches, crop)
+    if dropped:
+        log(f"dropped {dropped} patches with fewer than {crop.min_points} usable points")
+    if not patches:
+        raise DatasetError(f"{data.describe()}: no instance patch has {crop.min_points} usable points")
     tr, va = split_by_group(patches, cfg.val_frac)
     counts = {n: int(sum(p.obj_index == i for p in tr)) for i, n in enumerate(names)}
     log(f"train {len(tr)} / val {len(va)} instances; per object {counts}")
