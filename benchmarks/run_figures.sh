@@ -29,3 +29,8 @@ python benchmarks/learned_latency.py --threads 2 --repeats 20
 python benchmarks/cgaf_latency.py --threads 2 --runs 30
 # 6. Grasp-ready precision/recall against exact fcl queries on GT poses.
 python benchmarks/grasp_filter.py --frames 100 --seed 7
+# 7. Real-sensor check of the learned depth-only network: trained on synthetic renders of the YCB-V meshes only.
+cellpose6d train --estimator pixelfusion-depth --objects ../shared/data/ycbv/models --synth 400 --epochs 10 --no-refiner \
+  --threads 2 --check-frames 0 --seed 0 --out runs/ycbv-depth
+cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models --masks gt --no-bop \
+  --estimators ycbv-depth --params examples/ycbv_depth_params.yaml --refiners none,icp-multiscale,icp-p2p --out out/prof_ycbv_depth
