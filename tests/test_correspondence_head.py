@@ -15,15 +15,13 @@ from cellpose6d.train.checkpoint import save_checkpoint
 from cellpose6d.train.loop import _loader
 from cellpose6d.train.losses import pose_confidence_loss
 from cellpose6d.train.run import warm_start
-from cellpose6d.train.toy import tiny_pixelfusion_kwargs
 
 torch.set_num_threads(1)
 
 
 def _net(coord_objects=(0,), seed=0, cls=PixelFusionNet):
     torch.manual_seed(seed)
-    kw = tiny_pixelfusion_kwargs() if cls is PixelFusionNet else cls.tiny_kwargs()
-    return cls(2, 64, 32, coord_objects=coord_objects, **kw).eval()
+    return cls(2, 64, 32, coord_objects=coord_objects, **cls.tiny_kwargs()).eval()
 
 
 def _inputs(B=4, N=64, S=32):

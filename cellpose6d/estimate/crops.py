@@ -249,7 +249,7 @@ def correspondence_poses(res: dict[str, torch.Tensor], coords: torch.Tensor, poi
     to the observed centred ``points`` (B, N, 3) becomes every point's pose there ("R",
     "trans"); "coords" and "coord_rows" are added for the loss. For parts without symmetry,
     whose per-point regressed rotations converge very slowly (see pixelfusion's module doc)."""
-    B, N = points.shape[:2]
+    N = points.shape[1]
     res["coords"], res["coord_rows"] = coords, rows
     idx = rows.nonzero().flatten()
     if len(idx):

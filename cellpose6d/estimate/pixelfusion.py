@@ -144,6 +144,13 @@ class PixelFusionNet(nn.Module):
                                          nn.Conv1d(int(head_widths[-1]), 3 * num_objects, 1))
                            if len(coord_objects) else None)
 
+    @staticmethod
+    def tiny_kwargs() -> dict:
+        """Very narrow sizes (~80 k parameters) for tests and smoke runs (``cellpose6d train --tiny``)."""
+        return dict(trunk_widths=(8, 16, 16, 16), psp_bottleneck=16, up_widths=(16, 16), img_dim=16,
+                    point_widths=(16, 32), sa_centres=(16, 4), sa_k=(8, 4), sa_widths=(32, 32),
+                    global_widths=(64, 64), head_widths=(32, 32))
+
     def fused_for_inference(self) -> "PixelFusionNet":
         """A copy for CPU inference (eval mode, BatchNorm folded, channels-last image branch):
         same outputs to float rounding. Keep the original for training and checkpoints."""
@@ -167,12 +174,9 @@ class PixelFusionNet(nn.Module):
                "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
                "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
         if self.coord_head is not None:
-            self._correspondence_poses(res, emb, points, obj_idx)
+            coords = PoseHeads._select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3) m
+            correspondence_poses(res, coords, points, self.coord_mask[obj_idx])
         return res
-
-    def _correspondence_poses(self, res: dict, emb: torch.Tensor, points: torch.Tensor, obj_idx: torch.Tensor) -> None:
-        coords = PoseHeads._select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3)
-        correspondence_poses(res, coords, points, self.coord_mask[obj_idx])
 
 
 class PixelFusionEstimator(CropPoseEstimator):

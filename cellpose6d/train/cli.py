@@ -80,14 +80,15 @@ def run(args: argparse.Namespace) -> int:
     oversample = {}
     for item in filter(None, args.oversample.split(",")):
         name, _, k = item.partition("=")
+        name = name.strip()
         try:
-            oversample[name.strip()] = float(k)
+            oversample[name] = float(k)
         except ValueError:
             raise ConfigError(f"--oversample wants NAME=K items, got {item!r}") from None
-        if name.strip() not in library or oversample[name.strip()] <= 0:
+        if name not in library or oversample[name] <= 0:
             raise ConfigError(f"--oversample {item!r}: needs an object of the library and K > 0")
-    cfg = TrainConfig(epochs=args.epochs, oversample=oversample, refiner_epochs=args.refiner_epochs, batch_size=args.batch_size, lr=args.lr,
-                      refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
+    cfg = TrainConfig(epochs=args.epochs, oversample=oversample, refiner_epochs=args.refiner_epochs,
+                      batch_size=args.batch_size, lr=args.lr, refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
                       val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
     crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points)
     command = "cellpose6d " + " ".join(shlex.quote(a) for a in sys.argv[1:])

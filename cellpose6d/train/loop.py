@@ -219,6 +219,7 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
     if start:
         log(f"estimator: resumed after epoch {start} (best val mean ADD {best:.4f} m)")
     names = list(meta["objects"])
+    repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
         for g in opt.param_groups:
@@ -228,7 +229,6 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
         gen.manual_seed(_epoch_seed(cfg.seed, epoch, 2))
         train_ds.set_epoch(epoch)
         net.train()
-        repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
         loader = _loader(train_ds, cfg.batch_size, _epoch_seed(cfg.seed, epoch, 3), repeat)
         n_steps = len(loader) if not cfg.max_steps_per_epoch else min(len(loader), cfg.max_steps_per_epoch)
         losses, dis, skipped = [], [], 0

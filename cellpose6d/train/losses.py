@@ -66,7 +66,7 @@ def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, 
     target = transform(R_gt, t_gt, model_pts)                  # (B, M, 3)
     dis = add_distances(pred, target, symmetric)               # (B, N)
     c = out["conf"].clamp(1e-6, 1.0)
-    per_point = dis
+    per_point, fit_add = dis, 0.0
     rows = out.get("coord_rows")
     if rows is not None and bool(rows.any()):
         if points is None:
@@ -74,9 +74,8 @@ def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, 
         gt_coords = torch.einsum("bji,bnj->bni", R_gt, points - t_gt.unsqueeze(1))    # R_gt^T (p - t_gt)
         e = (out["coords"] - gt_coords).norm(dim=-1)                                  # (B, N)
         per_point = torch.where(rows[:, None], e, dis)
-    loss = (per_point * c - w * torch.log(c)).mean()
-    if rows is not None and bool(rows.any()):
-        loss = loss + dis[rows, 0].sum() / len(dis)           # ADD of the Kabsch pose
+        fit_add = dis[rows, 0].sum() / len(dis)               # ADD of the Kabsch pose
+    loss = (per_point * c - w * torch.log(c)).mean() + fit_add
     best = out["conf"].argmax(1)
     dis_best = dis.gather(1, best.unsqueeze(1)).squeeze(1)
     return loss, {"dis": dis.detach(), "dis_best": dis_best.detach()}

@@ -172,9 +172,7 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
             raise DatasetError(f"{src}: patches refer to more objects than the library's {len(models)}")
         if modality == "rgbd" and patches[0].rgb is None:
             raise DatasetError(f"{src}: patches have no RGB (made for a depth-only run); rgbd training needs RGB")
-        if resume and pfile.is_file():
-            pass
-        else:
+        if not (resume and pfile.is_file()):
             import shutil
 
             shutil.copy2(src, pfile)

@@ -85,9 +85,9 @@ def toy_samples(library: ObjectLibrary, n_frames: int, seed: int = 0, K: CameraI
 
 def tiny_pixelfusion_kwargs() -> dict:
     """Very narrow PixelFusionNet sizes (~80 k parameters) for tests and smoke runs."""
-    return dict(trunk_widths=(8, 16, 16, 16), psp_bottleneck=16, up_widths=(16, 16), img_dim=16,
-                point_widths=(16, 32), sa_centres=(16, 4), sa_k=(8, 4), sa_widths=(32, 32),
-                global_widths=(64, 64), head_widths=(32, 32))
+    from ..estimate.pixelfusion import PixelFusionNet
+
+    return PixelFusionNet.tiny_kwargs()
 
 
 def tiny_refiner_kwargs() -> dict:
@@ -96,12 +96,10 @@ def tiny_refiner_kwargs() -> dict:
 
 
 def tiny_net_kwargs(estimator: str) -> dict:
-    """Tiny sizes for a registered learned estimator: PixelFusionNet's here; other networks
-    may offer ``tiny_kwargs()`` on their class (else their defaults are used)."""
+    """Tiny sizes for a registered learned estimator: its network's ``tiny_kwargs()`` (the
+    network's defaults when it has none)."""
     from .run import estimator_class
 
     cls, _ = estimator_class(estimator)
-    if cls.network_cls.__name__ == "PixelFusionNet":
-        return tiny_pixelfusion_kwargs()
     f = getattr(cls.network_cls, "tiny_kwargs", None)
     return dict(f()) if callable(f) else {}
