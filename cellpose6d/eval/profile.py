@@ -570,9 +570,11 @@ def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride
     ray-casting threads (0 = all cores)."""
     import open3d.core as o3c
 
+    from ..render.raycast import pixel_xy
+
     u0, v0, u1, v1 = box
-    x = (np.arange(u0, u1, stride, dtype=np.float64) - K.cx) / K.fx  # camera-frame ray (x, y, 1)
-    y = (np.arange(v0, v1, stride, dtype=np.float64) - K.cy) / K.fy
+    xu, yv = pixel_xy(K)
+    x, y = xu[u0:u1:stride], yv[v0:v1:stride]  # camera-frame ray (x, y, 1)
     if x.size == 0 or y.size == 0:
         return np.zeros((y.size, x.size), np.float32)
     R, t = T[:3, :3], T[:3, 3]
