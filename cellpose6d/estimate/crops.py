@@ -231,6 +231,7 @@ def collate(crops: list[Crop], obj_idx: list[int], device: str | torch.device = 
         "choose": torch.from_numpy(np.stack([c.choose for c in crops])).to(device),
         "obj_idx": torch.as_tensor(obj_idx, dtype=torch.long, device=device),
         "centroid": torch.from_numpy(np.stack([c.centroid for c in crops])),
+        "K_crop": torch.from_numpy(np.stack([c.K_crop for c in crops])),
     }
 
 
@@ -240,6 +241,18 @@ def best_poses(out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor
     ar = torch.arange(conf.shape[0], device=conf.device)
     R = out["R"][ar, i] if "R" in out else quat_to_matrix_torch(out["rot"][ar, i])
     return R, out["trans"][ar, i], conf
+
+
+def network_poses(net: torch.nn.Module, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pose a network gives each crop: (R (B, 3, 3), t (B, 3) centred frame, score (B,)).
+
+    A network whose pose is not one of its per-point outputs (keypoint voting + least
+    squares, PnP on 2D-3D correspondences) defines ``select_poses(out, batch)``; the others
+    get the most confident point's pose (:func:`best_poses`). ``batch`` is the collated crop
+    batch (``collate`` / the training loader: img, points, choose, obj_idx, centroid, K_crop)."""
+    select = getattr(net, "select_poses", None)
+    return select(out, batch) if select is not None else best_poses(out)
 
 
 def correspondence_poses(res: dict[str, torch.Tensor], coords: torch.Tensor, points: torch.Tensor,
@@ -459,7 +472,7 @@ class CropPoseEstimator(Estimator):
         if jobs:
             batch = collate([j[3] for j in jobs], [self.obj_index[j[2]] for j in jobs], self.device)
             out = self.run_network(batch)
-            R, t, conf = best_poses(out)
+            R, t, conf = network_poses(self.net, out, batch)
             Ts = poses_to_numpy(R, t, batch["centroid"])
             emb = out["emb"].detach().cpu()
             for b, (k, inst, obj, crop) in enumerate(jobs):

@@ -232,8 +232,8 @@ class CropDataset(torch.utils.data.Dataset):
     """Crops of patches for training (``augment`` given) or validation (deterministic).
 
     Item: dict of tensors img (C, S, S), points (N, 3), choose (N,), obj_idx (), centroid (3,)
-    float64, R_gt (3, 3), t_gt (3,) (object origin in the centred camera frame), T_cam_obj (4, 4)
-    float64, index ().
+    float64, K_crop (4,) float64 crop intrinsics fx, fy, cx, cy (px), R_gt (3, 3), t_gt (3,)
+    (object origin in the centred camera frame), T_cam_obj (4, 4) float64, index ().
     """
 
     def __init__(self, patches: list[InstancePatch], cfg: CropConfig, modality: str,
@@ -269,7 +269,7 @@ class CropDataset(torch.utils.data.Dataset):
         T = p.T_cam_obj
         return {"img": torch.from_numpy(crop.img), "points": torch.from_numpy(crop.points),
                 "choose": torch.from_numpy(crop.choose), "obj_idx": torch.tensor(p.obj_index, dtype=torch.long),
-                "centroid": torch.from_numpy(crop.centroid),
+                "centroid": torch.from_numpy(crop.centroid), "K_crop": torch.from_numpy(crop.K_crop),
                 "R_gt": torch.from_numpy(T[:3, :3].astype(np.float32)),
                 "t_gt": torch.from_numpy((T[:3, 3] - crop.centroid).astype(np.float32)),
                 "T_cam_obj": torch.from_numpy(T), "index": torch.tensor(i)}

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..estimate.crops import best_poses
+from ..estimate.crops import network_poses
 from ..geometry.rotations import quat_to_matrix_torch
 from ..geometry.symmetry import symmetry_transforms
 from ..refine.learned import PoseRefineNet, refine_iterations
@@ -187,7 +187,7 @@ def evaluate_estimator(net: torch.nn.Module, ds: CropDataset, objs: ObjectTensor
     errs, oidx, te = [], [], []
     for b in _loader(ds, batch_size, None):
         out = net(b["img"].to(device), b["points"].to(device), b["choose"].to(device), b["obj_idx"].to(device))
-        R, t, _ = best_poses({k: v.cpu() for k, v in out.items()})
+        R, t, _ = network_poses(net, {k: v.cpu() for k, v in out.items()}, b)
         errs.append(pose_errors(R, t, b, objs).numpy())
         te.append((t.float() - b["t_gt"]).norm(dim=-1).numpy())
         oidx.append(b["obj_idx"].numpy())
@@ -220,6 +220,9 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
         log(f"estimator: resumed after epoch {start} (best val mean ADD {best:.4f} m)")
     names = list(meta["objects"])
     repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
+    # A network may bring its own loss: training_loss(out, batch, model_pts (B, M, 3), symmetric (B,),
+    # conf_weight) -> (loss, {"dis": per-sample or per-point ADD(-S) in m, for the log}).
+    loss_fn = getattr(net, "training_loss", None)
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
         for g in opt.param_groups:
@@ -239,9 +242,12 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
                 break
             out = net(b["img"].to(dev), b["points"].to(dev), b["choose"].to(dev), b["obj_idx"].to(dev))
             mp = objs.sample(b["obj_idx"], cfg.loss_points, gen).to(dev)
-            loss, info = pose_confidence_loss(out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev),
-                                              objs.symmetric[b["obj_idx"]].to(dev), cfg.conf_weight,
-                                              points=b["points"].to(dev))
+            sym = objs.symmetric[b["obj_idx"]].to(dev)
+            if loss_fn is not None:  # the network's own loss (keypoint voting, 2D-3D correspondences)
+                loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, mp, sym, cfg.conf_weight)
+            else:
+                loss, info = pose_confidence_loss(out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym,
+                                                  cfg.conf_weight, points=b["points"].to(dev))
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):  # a degenerate Kabsch fit (coincident singular values)
                 skipped += 1
@@ -346,7 +352,7 @@ def evaluate_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, ds: CropDa
         out = est_net(b["img"].to(device), b["points"].to(device), b["choose"].to(device), b["obj_idx"].to(device))
         out = {k: v.cpu() for k, v in out.items()}
         if perturb is None:
-            R0, t0, _ = best_poses(out)
+            R0, t0, _ = network_poses(est_net, out, b)
         else:
             R0, t0 = perturb_gt(b, objs, perturb[0], perturb[1], gen)
         R, t, done = R0, t0, 0
@@ -407,7 +413,7 @@ def train_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, meta: dict, t
             oi = b["obj_idx"].to(dev)
             with torch.no_grad():
                 out = est_net(b["img"].to(dev), b["points"].to(dev), b["choose"].to(dev), oi)
-                R_e, t_e, _ = best_poses(out)
+                R_e, t_e, _ = network_poses(est_net, out, b)
             R_p, t_p = perturb_gt(b, objs, rot, cfg.perturb_trans_frac, gen)
             use_est = torch.rand(len(oi), generator=gen) < cfg.refiner_est_frac
             if bool(use_est.any()):

@@ -42,8 +42,9 @@ def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
     modality = getattr(factory, "__name__", "")
     if not (isinstance(cls, type) and issubclass(cls, CropPoseEstimator) and modality in MODALITIES
             and cls.network_cls is not None):
+        trainable = [n for n in registry.ESTIMATORS if n.endswith(tuple(f"-{m}" for m in MODALITIES))]
         raise ConfigError(f"estimator {name!r} is not a trainable learned crop estimator; expected one of "
-                          f"pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth")
+                          f"{', '.join(trainable)}")
     return cls, modality
 
 
