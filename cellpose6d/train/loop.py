@@ -83,12 +83,15 @@ class Logger:
 @dataclass
 class ObjectTensors:
     """Per network object: model points (K, P, 3) float32 m, ADD-S flags (K,), diameters (K,) m,
-    symmetry transforms (K, S, 4, 4) float32 (identity first, padded with identities)."""
+    symmetry transforms (K, S, 4, 4) float32 (identity first, padded with identities), the
+    library's surface keypoints (K, Kp, 3) float32 m (zeros for objects without; Kp = the most
+    any object has, shorter lists padded by repeating their last keypoint)."""
 
     points: torch.Tensor
     symmetric: torch.Tensor
     diameters: torch.Tensor
     sym_T: torch.Tensor
+    keypoints: torch.Tensor
 
     @classmethod
     def from_models(cls, models: list, n_points: int = 1000) -> "ObjectTensors":
@@ -105,8 +108,13 @@ class ObjectTensors:
         sym_T = np.tile(np.eye(4, dtype=np.float32), (len(models), S, 1, 1))
         for k, x in enumerate(syms):
             sym_T[k, :len(x)] = x
+        n_kp = max([len(m.keypoints) for m in models] + [1])
+        kps = np.zeros((len(models), n_kp, 3), dtype=np.float32)
+        for k, m in enumerate(models):
+            if len(m.keypoints):
+                kps[k] = np.asarray(m.keypoints, dtype=np.float32)[np.minimum(np.arange(n_kp), len(m.keypoints) - 1)]
         return cls(torch.from_numpy(np.stack(pts)), torch.tensor([bool(m.adds_symmetric) for m in models]),
-                   torch.tensor([float(m.diameter) for m in models]), torch.from_numpy(sym_T))
+                   torch.tensor([float(m.diameter) for m in models]), torch.from_numpy(sym_T), torch.from_numpy(kps))
 
     def closest_symmetric(self, R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
                           obj_idx: torch.Tensor, n_points: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
@@ -220,7 +228,7 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
         log(f"estimator: resumed after epoch {start} (best val mean ADD {best:.4f} m)")
     names = list(meta["objects"])
     repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
-    # A network may bring its own loss: training_loss(out, batch, model_pts (B, M, 3), symmetric (B,),
+    # A network may bring its own loss: training_loss(out, batch, objs (ObjectTensors), model_pts (B, M, 3),
     # conf_weight) -> (loss, {"dis": per-sample or per-point ADD(-S) in m, for the log}).
     loss_fn = getattr(net, "training_loss", None)
     for epoch in range(start, cfg.epochs):
@@ -244,7 +252,7 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
             mp = objs.sample(b["obj_idx"], cfg.loss_points, gen).to(dev)
             sym = objs.symmetric[b["obj_idx"]].to(dev)
             if loss_fn is not None:  # the network's own loss (keypoint voting, 2D-3D correspondences)
-                loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, mp, sym, cfg.conf_weight)
+                loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, objs, mp, cfg.conf_weight)
             else:
                 loss, info = pose_confidence_loss(out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym,
                                                   cfg.conf_weight, points=b["points"].to(dev))
