@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-visib", type=float, default=0.3, help="skip GT instances less visible than this")
     p.add_argument("--oversample", default="", metavar="NAME=K[,NAME=K]",
                    help="draw these objects' training samples K times as often (hard parts)")
+    p.add_argument("--sym-loss", choices=("min-add", "adds"), default="min-add",
+                   help="loss of parts with only discrete symmetries: ADD to the closest symmetric GT pose "
+                        "(default) or ADD-S as in the papers")
     p.add_argument("--max-steps", type=int, default=0, help="cap on batches per epoch (0 = all)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: on a shared 2-core machine two OpenMP threads can run "
@@ -88,8 +91,8 @@ def run(args: argparse.Namespace) -> int:
         if name not in library or oversample[name] <= 0:
             raise ConfigError(f"--oversample {item!r}: needs an object of the library and K > 0")
     cfg = TrainConfig(epochs=args.epochs, oversample=oversample, refiner_epochs=args.refiner_epochs,
-                      batch_size=args.batch_size, lr=args.lr, refine_iters=args.refine_iters, seed=args.seed, threads=args.threads, device=args.device,
-                      val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
+                      batch_size=args.batch_size, lr=args.lr, refine_iters=args.refine_iters, seed=args.seed,
+                      threads=args.threads, device=args.device, discrete_sym_loss=args.sym_loss, val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
     crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points)
     command = "cellpose6d " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     net_kwargs = refiner_kwargs = None

@@ -23,6 +23,7 @@ from ..estimate.crops import network_poses
 from ..geometry.rotations import quat_to_matrix_torch
 from ..geometry.symmetry import symmetry_transforms
 from ..refine.learned import PoseRefineNet, refine_iterations
+from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import CropDataset
 from .losses import add_distances, pose_confidence_loss, refine_loss, transform
@@ -37,7 +38,9 @@ class TrainConfig:
     batch starts from the estimator's own poses instead, where those lie within
     ``refiner_max_init_frac`` * diameter (ADD) of the GT: poses outside the refiner's basin
     teach it nothing but noise. oversample {object name: factor}: the estimator draws those
-    objects' samples factor times as often (hard parts; the refiner samples uniformly)."""
+    objects' samples factor times as often (hard parts; the refiner samples uniformly).
+    discrete_sym_loss: "min-add" trains parts whose symmetries are all discrete with the ADD
+    to the closest symmetric GT variant (see losses.py), "adds" with ADD-S as the papers."""
 
     epochs: int = 40
     batch_size: int = 16
@@ -61,6 +64,11 @@ class TrainConfig:
     max_steps_per_epoch: int = 0
     progress: bool = True
     oversample: dict[str, float] = field(default_factory=dict)
+    discrete_sym_loss: str = "min-add"
+
+    def __post_init__(self) -> None:
+        if self.discrete_sym_loss not in ("min-add", "adds"):
+            raise ConfigError(f"discrete_sym_loss must be 'min-add' or 'adds', got {self.discrete_sym_loss!r}")
 
 
 class Logger:
@@ -83,7 +91,8 @@ class Logger:
 @dataclass
 class ObjectTensors:
     """Per network object: model points (K, P, 3) float32 m, ADD-S flags (K,), diameters (K,) m,
-    symmetry transforms (K, S, 4, 4) float32 (identity first, padded with identities), the
+    symmetry transforms (K, S, 4, 4) float32 (identity first, padded with identities),
+    discrete_only (K,) bool (symmetric, and every symmetry discrete), the
     library's surface keypoints (K, Kp, 3) float32 m (zeros for objects without; Kp = the most
     any object has, shorter lists padded by repeating their last keypoint)."""
 
@@ -92,6 +101,7 @@ class ObjectTensors:
     diameters: torch.Tensor
     sym_T: torch.Tensor
     keypoints: torch.Tensor
+    discrete_only: torch.Tensor
 
     @classmethod
     def from_models(cls, models: list, n_points: int = 1000) -> "ObjectTensors":
@@ -114,7 +124,8 @@ class ObjectTensors:
             if len(m.keypoints):
                 kps[k] = np.asarray(m.keypoints, dtype=np.float32)[np.minimum(np.arange(n_kp), len(m.keypoints) - 1)]
         return cls(torch.from_numpy(np.stack(pts)), torch.tensor([bool(m.adds_symmetric) for m in models]),
-                   torch.tensor([float(m.diameter) for m in models]), torch.from_numpy(sym_T), torch.from_numpy(kps))
+                   torch.tensor([float(m.diameter) for m in models]), torch.from_numpy(sym_T), torch.from_numpy(kps),
+                   torch.tensor([bool(m.adds_symmetric) and not m.symmetries_continuous for m in models]))
 
     def closest_symmetric(self, R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
                           obj_idx: torch.Tensor, n_points: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
@@ -254,8 +265,11 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
             if loss_fn is not None:  # the network's own loss (keypoint voting, 2D-3D correspondences)
                 loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, objs, mp, cfg.conf_weight)
             else:
-                loss, info = pose_confidence_loss(out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym,
-                                                  cfg.conf_weight, points=b["points"].to(dev))
+                oi = b["obj_idx"]
+                loss, info = pose_confidence_loss(
+                    out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym, cfg.conf_weight, points=b["points"].to(dev),
+                    sym_T=objs.sym_T[oi].to(dev),
+                    min_sym=objs.discrete_only[oi].to(dev) if cfg.discrete_sym_loss == "min-add" else None)
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):  # a degenerate Kabsch fit (coincident singular values)
                 skipped += 1

@@ -7,6 +7,12 @@ Per predicted point i with pose [R_i | t_i] and M model points x_j:
   (nearest neighbour in torch: the index under no_grad, the distance differentiable)
 - eq. 6 (with confidence c_i and weight w): L = 1/N sum_i (L_i c_i - w log c_i)
 
+Parts whose symmetries are all discrete may instead be trained with the ADD to the closest
+symmetric variant of the GT, L_i = min_s 1/M sum_j || (R S_s x_j + t + R s_s) - (R_i x_j + t_i) ||
+(``min_sym`` rows): ADD-S also accepts poses that merely lay the model surface over itself
+without being a symmetry (a box turned 90 degrees about its long side), and ICP then drifts
+from those; the min-over-symmetries ADD has its minima only at true symmetries.
+
 The refiner is trained with eq. 4/5 on its single (global) pose, without confidence.
 """
 from __future__ import annotations
@@ -46,9 +52,32 @@ def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: t
     return d[:, 0] if single else d
 
 
+def min_symmetric_add(pred_pts: torch.Tensor, model_pts: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
+                      sym_T: torch.Tensor) -> torch.Tensor:
+    """ADD to the closest symmetric variant of the GT pose.
+
+    pred_pts (B, N, M, 3) predicted model points; model_pts (B, M, 3) object frame; R_gt
+    (B, 3, 3), t_gt (B, 3); sym_T (B, S, 4, 4) symmetry transforms (identity included,
+    padding with identities is harmless). Returns (B, N) metres.
+
+    >>> x = torch.tensor([[[1.0, 0, 0], [-1.0, 0, 0]]])                # two points on the x axis
+    >>> flip = torch.eye(4); flip[0, 0] = flip[1, 1] = -1.0             # 180 deg about z
+    >>> S = torch.stack([torch.eye(4), flip])[None]
+    >>> pred = transform(flip[None, :3, :3], torch.zeros(1, 3), x)[:, None]   # predicted: flipped
+    >>> float(min_symmetric_add(pred, x, torch.eye(3)[None], torch.zeros(1, 3), S)[0, 0])
+    0.0
+    """
+    Rs = R_gt.unsqueeze(1) @ sym_T[..., :3, :3]                                  # (B, S, 3, 3)
+    ts = t_gt.unsqueeze(1) + torch.einsum("bij,bsj->bsi", R_gt, sym_T[..., :3, 3])
+    tgt = torch.einsum("bsij,bmj->bsmi", Rs, model_pts) + ts.unsqueeze(2)         # (B, S, M, 3)
+    d = (pred_pts.unsqueeze(2) - tgt.unsqueeze(1)).norm(dim=-1).mean(-1)         # (B, N, S)
+    return d.min(dim=-1).values
+
+
 def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, R_gt: torch.Tensor,
                          t_gt: torch.Tensor, symmetric: torch.Tensor, w: float = 0.015,
-                         points: torch.Tensor | None = None
+                         points: torch.Tensor | None = None, sym_T: torch.Tensor | None = None,
+                         min_sym: torch.Tensor | None = None
                          ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Eq. 6 over a batch (mean over samples).
 
@@ -60,11 +89,17 @@ def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, 
     Rows posed by correspondences (``out["coord_rows"]``, needs the observed centred
     ``points`` (B, N, 3)) share one Kabsch pose: their loss is that pose's ADD plus eq. 6
     with L_i = the distance of point i's predicted object coordinates to its GT ones.
+
+    ``min_sym`` (B,) bool with ``sym_T`` (B, S, 4, 4): those rows use
+    :func:`min_symmetric_add` instead of ADD-S (parts with only discrete symmetries).
     """
     R = out["R"] if "R" in out else quat_to_matrix_torch(out["rot"])
     pred = transform(R, out["trans"], model_pts)               # (B, N, M, 3)
     target = transform(R_gt, t_gt, model_pts)                  # (B, M, 3)
-    dis = add_distances(pred, target, symmetric)               # (B, N)
+    dis = add_distances(pred, target, symmetric & ~min_sym if min_sym is not None else symmetric)   # (B, N)
+    if min_sym is not None and bool(min_sym.any()):
+        k = min_sym.nonzero().flatten()
+        dis = dis.index_put((k,), min_symmetric_add(pred[k], model_pts[k], R_gt[k], t_gt[k], sym_T[k]))
     c = out["conf"].clamp(1e-6, 1.0)
     per_point, fit_add = dis, 0.0
     rows = out.get("coord_rows")
