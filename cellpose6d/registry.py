@@ -21,6 +21,7 @@ ESTIMATORS: dict[str, str] = {
     "pixelfusion-depth": "cellpose6d.estimate.pixelfusion:PixelFusionEstimator.depth",
     "cgaf-rgbd": "cellpose6d.estimate.cgaf:CGAFEstimator.rgbd",
     "cgaf-depth": "cellpose6d.estimate.cgaf:CGAFEstimator.depth",
+    "dmg6d-depth": "cellpose6d.estimate.dmg6d:DMG6DEstimator.depth",
 }
 REFINERS: dict[str, str] = {
     "none": "cellpose6d.refine.base:NoRefiner",

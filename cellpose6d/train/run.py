@@ -256,11 +256,31 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
 
 
 def default_net_kwargs(network_cls: type, models: list) -> dict[str, Any]:
-    """Library-dependent network defaults: networks with a correspondence head pose the
-    parts without symmetries by it (``coord_objects``)."""
-    if "coord_objects" in inspect.signature(network_cls.__init__).parameters:
-        return {"coord_objects": [i for i, m in enumerate(models) if not m.adds_symmetric]}
-    return {}
+    """Library-dependent network defaults (JSON-serialisable; they go into the checkpoint
+    meta): networks with a correspondence head pose the parts without symmetries by it
+    (``coord_objects``); keypoint-voting networks get each object's library keypoints
+    (``keypoints``: per object a (Kp, 3) list, m; objects without keypoints get 8 farthest
+    point samples of their surface points) and centre keypoints (``keypoint_centres``)."""
+    params = inspect.signature(network_cls.__init__).parameters
+    kw: dict[str, Any] = {}
+    if "coord_objects" in params:
+        kw["coord_objects"] = [i for i, m in enumerate(models) if not m.adds_symmetric]
+    if "keypoints" in params:
+        import numpy as np
+
+        from ..geometry.sampling import farthest_point_sampling
+
+        kps = []
+        for m in models:
+            k = np.asarray(m.keypoints, dtype=float).reshape(-1, 3)
+            if len(k) == 0:
+                pts = np.asarray(m.points if len(m.points) else m.mesh.vertices, dtype=float)
+                k = pts[farthest_point_sampling(pts, min(8, len(pts)))]
+            kps.append(k.tolist())
+        kw["keypoints"] = kps
+        if "keypoint_centres" in params:
+            kw["keypoint_centres"] = [np.asarray(m.keypoint_centre, dtype=float).tolist() for m in models]
+    return kw
 
 
 def warm_start(net: torch.nn.Module, path: Path, arch: str, modality: str, names: list[str], crop: CropConfig,

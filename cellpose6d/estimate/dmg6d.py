@@ -1,0 +1,574 @@
+"""Seed 000, DMG6D: depth-only pose by multi-flow global feature fusion + 3D keypoint voting.
+
+Three feature streams from one depth image (paper III-A, Fig. 2), CPU-scaled:
+
+- **depth image** (III-B): built inside the network from the crop's points
+  (:func:`depth_image_from_points`): each point's centred depth ``z - z_centroid`` (x
+  ``point_scale``) is scattered into its crop pixel and the holes are closed by a
+  multiscale normalised-average fill (the paper fills depth holes at several scales, III-C).
+  Three channels: filled depth, "filled" mask, "sampled" mask, so that the same image
+  encoder can take it and the normal-angle image.
+- **normal-vector-angle image** (III-B, eq. 1): the crop framework's ``img`` for modality
+  ``"depth"`` (:func:`cellpose6d.estimate.crops.normal_angle_crop`).
+- **point cloud** (III-C): the crop's N centred points (metres, x ``point_scale`` inside).
+
+Encoder-decoder with fusion at every stage (III-B to III-D)::
+
+    depth img, NV img --SharedImageEncoder (ResNet-18-structured, weights shared by both
+        images, stage outputs at strides 2/4/8/16; the paper's Swin-T)-------------+
+    points --PointEncoder (4 x local aggregation + 1/r subsampling; RandLA-Net's     |
+        LocFE + random sampling)--------------------------------------------------+
+    after each of the 4 encoder stages and each of the 3 decoder stages
+        GlobalFeatureFusion (eqs. 2-6) exchanges depth, angle and spatial features
+    UperDecoder (pyramid pooling + 3 x2 up-sampling stages with skips; UperNet) and
+        PointDecoder (nearest-neighbour up-sampling + skip + MLP) -> per-point features
+    emb = [depth feature || angle feature || point feature]  (B, N, D)
+    KeypointDetectionHead (CBAM-style channel + point attention, III-E): per point
+        offsets to the Kp model keypoints, offset to the centre, segmentation logit
+    vote_keypoints: confidence-weighted mean of the votes p_i + o_ik, then a few
+        mean-shift iterations (Gaussian kernel, bandwidth ``vote_bandwidth`` x the object's
+        keypoint radius) -> Kp + 1 keypoints in the centred camera frame
+    least squares (eq. 7, :func:`cellpose6d.geometry.kabsch.kabsch_torch`): model keypoints
+        -> voted keypoints = R, t; broadcast to every point's "R" / "trans".
+
+Deviations (CPU scale): a narrow ResNet-18-structured CNN stands in for Swin-T; the point
+stream keeps the crop's N points (not 19 200) and subsamples by taking every r-th point (the
+crop points are already a uniform random sample of the mask pixels, so this is RandLA-Net's
+random sampling, made deterministic); pixel-to-point kNN (eq. 2) uses image-plane
+distances (pixels and points of one depth image are aligned, paper III-D); the fusion
+updates are residual (``x + MLP(...)``), which trains from scratch more reliably.
+
+Loss (:meth:`DMG6DNet.training_loss`, paper IV-C): L1 of the keypoint and centre offsets
+on the points that lie on the object (as PVN3D), plus a focal loss on the segmentation
+(point within 0.1 diameter of the GT model surface). **Symmetric parts**: the keypoint
+target is ambiguous, so the keypoint loss is the minimum over the object's symmetry
+transforms (``ObjectTensors.sym_T``: discrete ones, or 36 samples of a continuous one) of
+the offset L1 against the keypoints of ``T_gt @ S``; the fitted pose then converges to one
+of the equivalent GT poses. The voted pose is not in the loss (no gradient through the
+SVD); "dis" for the log is its ADD(-S).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import InputError
+from ..geometry.kabsch import kabsch_torch
+from ..nn.pointnet import index_points, knn_indices
+from ..nn.psp import PyramidPooling
+from ..nn.resnet import ResNet18Trunk
+from .cgaf import PerObjectLinear
+from .crops import CropPoseEstimator
+
+
+# ------------------------------------------------------------------------------ depth stream
+
+def depth_image_from_points(points: torch.Tensor, choose: torch.Tensor, S: int, point_scale: float = 10.0,
+                            fill_sizes: Sequence[int] = (3, 5, 9, 17)) -> torch.Tensor:
+    """The depth-image stream (B, 3, S, S) of a crop from its points.
+
+    points (B, N, 3) centred camera-frame metres, choose (B, N) flat crop pixels. Channel 0:
+    centred depth ``z`` (m) x ``point_scale``, averaged where several points share a pixel,
+    holes filled by a multiscale normalised average: for each window size in ``fill_sizes``
+    the still-empty pixels take the mean of the filled pixels in that window. Channel 1: 1
+    where channel 0 is defined (sampled or filled), channel 2: 1 at sampled pixels. No
+    gradient (an input transform)."""
+    B, N, _ = points.shape
+    with torch.no_grad():
+        z = points[..., 2].float() * float(point_scale)
+        val = torch.zeros(B, S * S, dtype=z.dtype, device=z.device).scatter_add_(1, choose, z)
+        cnt = torch.zeros(B, S * S, dtype=z.dtype, device=z.device).scatter_add_(1, choose, torch.ones_like(z))
+        sampled = (cnt > 0).to(z.dtype)
+        val = (val / cnt.clamp_min(1.0)).view(B, 1, S, S)
+        have = sampled.view(B, 1, S, S).clone()
+        for k in fill_sizes:
+            k = int(k) | 1
+            num = F.avg_pool2d(val * have, k, stride=1, padding=k // 2, count_include_pad=False)
+            den = F.avg_pool2d(have, k, stride=1, padding=k // 2, count_include_pad=False)
+            new = (den > 0) & (have == 0)
+            val = torch.where(new, num / den.clamp_min(1e-12), val)
+            have = torch.where(new, torch.ones_like(have), have)
+        return torch.cat([val * have, have, sampled.view(B, 1, S, S)], dim=1)
+
+
+def point_grid(choose: torch.Tensor, S: int) -> torch.Tensor:
+    """Normalised [-1, 1] image coordinates (B, N, 2) (x, y) of flat crop pixels (B, N): pixel
+    centres, ``align_corners=False`` convention, valid for any feature-map resolution."""
+    u = (choose % S).float()
+    v = torch.div(choose, S, rounding_mode="floor").float()
+    return torch.stack([(u + 0.5) / S * 2 - 1, (v + 0.5) / S * 2 - 1], dim=-1)
+
+
+def sample_map(feat: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of a map (B, C, h, w) at normalised points (B, n, 2) -> (B, n, C)."""
+    f = F.grid_sample(feat, grid.unsqueeze(1).to(feat.dtype), mode="bilinear", padding_mode="border",
+                      align_corners=False)
+    return f.squeeze(2).transpose(1, 2)
+
+
+def map_grid(h: int, w: int, device: torch.device) -> torch.Tensor:
+    """Normalised coordinates (h * w, 2) of the pixel centres of an h x w map (row-major)."""
+    ys = (torch.arange(h, device=device, dtype=torch.float32) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=device, dtype=torch.float32) + 0.5) / w * 2 - 1
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)
+
+
+def conv_bn_relu(c_in: int, c_out: int, k: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, k, padding=k // 2, bias=False), nn.BatchNorm2d(c_out),
+                         nn.ReLU(inplace=True))
+
+
+def mlp(widths: Sequence[int]) -> nn.Sequential:
+    """Linear + ReLU stack on (..., C) features: widths = (c_in, c1, ...)."""
+    layers: list[nn.Module] = []
+    for a, b in zip(widths[:-1], widths[1:]):
+        layers += [nn.Linear(int(a), int(b)), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+# ------------------------------------------------------------------------------ image streams
+
+class SharedImageEncoder(nn.Module):
+    """Encoder of the depth image and the normal-angle image, weights shared by both (III-B).
+
+    A ResNet-18-structured trunk (``cellpose6d.nn.resnet``; the paper's Swin-T) run stage by
+    stage so that the fusion can act between stages: ``stage(i, x)`` maps the previous stage
+    output (or the (2B, C, S, S) image pair for i = 0) to stage i's output, at strides 2, 4, 8,
+    16 with ``widths[i]`` channels. Both images go through as one batch of 2B."""
+
+    def __init__(self, in_channels: int = 3, widths: Sequence[int] = (16, 32, 48, 64)):
+        super().__init__()
+        self.trunk = ResNet18Trunk(in_channels, widths, dilate_last=False, stem_pool=False)
+        self.widths = [int(w) for w in widths]
+
+    def stage(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        t = self.trunk
+        if i == 0:
+            return t.layer1(t.stem(x))
+        return (t.layer2, t.layer3, t.layer4)[i - 1](x)
+
+
+class UperDecoder(nn.Module):
+    """UperNet-style decoder (III-B): pyramid pooling on the last encoder stage, then 3 x2
+    up-sampling stages, each concatenating the encoder feature of its resolution and
+    applying a 3x3 conv-BN-ReLU. ``start(e4)`` -> (2B, widths[0], S/16, S/16);
+    ``up(i, x, skip)`` -> (2B, widths[i + 1], skip's size)."""
+
+    def __init__(self, enc_widths: Sequence[int], widths: Sequence[int] = (48, 32, 32, 32),
+                 bins: Sequence[int] = (1, 2, 4)):
+        super().__init__()
+        if len(widths) != 4:
+            raise InputError(f"UperDecoder: widths needs 4 entries (PPM + 3 up-sampling stages), got {widths}")
+        ew = [int(w) for w in enc_widths]
+        self.ppm = PyramidPooling(ew[3], bins)
+        self.ppm_out = conv_bn_relu(self.ppm.out_channels, int(widths[0]), 3)
+        self.ups = nn.ModuleList(conv_bn_relu(int(widths[i]) + ew[2 - i], int(widths[i + 1]), 3) for i in range(3))
+        self.widths = [int(w) for w in widths]
+
+    def start(self, e4: torch.Tensor) -> torch.Tensor:
+        return self.ppm_out(self.ppm(e4))
+
+    def up(self, i: int, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.ups[i](torch.cat([x, skip], dim=1))
+
+
+# ------------------------------------------------------------------------------ point stream
+
+class PointDown(nn.Module):
+    """RandLA-Net-style encoder layer (III-C): keep every ``ratio``-th point, aggregate each
+    kept point's k nearest neighbours among the previous points (relative xyz + features,
+    shared MLP, max-pool). xyz (B, n, 3), feats (B, n, C_in) -> (xyz (B, n / r, 3),
+    feats (B, n / r, C_out))."""
+
+    def __init__(self, c_in: int, c_out: int, k: int = 8, ratio: int = 2):
+        super().__init__()
+        self.k, self.ratio = int(k), max(1, int(ratio))
+        self.mlp = mlp((c_in + 3, c_out, c_out))
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        centres = xyz[:, ::self.ratio]
+        _, idx = knn_indices(centres, xyz, self.k)                       # (B, m, k)
+        rel = index_points(xyz, idx) - centres.unsqueeze(2)              # (B, m, k, 3)
+        g = torch.cat([rel, index_points(feats, idx)], dim=-1)
+        return centres, self.mlp(g).amax(dim=2)
+
+
+class PointUp(nn.Module):
+    """RandLA-Net-style decoder layer: each finer point takes the features of its nearest
+    coarser point, concatenated with its own encoder features, shared MLP.
+    (fine xyz (B, n, 3), coarse xyz (B, m, 3), coarse (B, m, C_c), skip (B, n, C_s)) -> (B, n, C_out)."""
+
+    def __init__(self, c_coarse: int, c_skip: int, c_out: int):
+        super().__init__()
+        self.mlp = mlp((c_coarse + c_skip, c_out))
+
+    def forward(self, xyz: torch.Tensor, coarse_xyz: torch.Tensor, coarse: torch.Tensor,
+                skip: torch.Tensor) -> torch.Tensor:
+        _, idx = knn_indices(xyz, coarse_xyz, 1)
+        return self.mlp(torch.cat([index_points(coarse, idx[..., 0]), skip], dim=-1))
+
+
+# ------------------------------------------------------------------------------ fusion
+
+class GlobalFeatureFusion(nn.Module):
+    """Global feature - pointwise fusion of the three streams at one stage (III-D, eqs. 2-6).
+
+    eq. 2  F_p2g: for every map pixel, its k nearest points (image-plane distance): their
+           features + their offset from the pixel, shared MLP, max over the k.
+    eq. 3  F_global = MLP(F_p2g || F_dpt || F_nv)                          (per pixel)
+    eq. 4  F_fp = MLP(Pool(F_global) || F_pts): F_global sampled at the points' pixels
+    eq. 5  F_fd = MLP(F_global || F_dpt);   eq. 6  F_fn = MLP(F_global || F_nv)
+    The fused features replace the streams as residual updates (x + MLP(...)).
+
+    forward(dpt (B, C_img, h, w), nv (B, C_img, h, w), pts (B, n, C_pts), grid (B, n, 2)
+    normalised point pixels) -> (dpt', nv', pts') with unchanged shapes.
+    """
+
+    def __init__(self, c_img: int, c_pts: int, c_global: int, k: int = 4):
+        super().__init__()
+        self.k = int(k)
+        self.p2g_feat = nn.Linear(c_pts, c_global)           # eq. 2, the neighbour-feature part
+        self.p2g_rel = nn.Linear(2, c_global, bias=False)    # eq. 2, the pixel-to-point offset part
+        self.fuse_global = conv_bn_relu(c_global + 2 * c_img, c_global)
+        self.fuse_pts = mlp((c_global + c_pts, c_pts))
+        self.fuse_dpt = conv_bn_relu(c_global + c_img, c_img)
+        self.fuse_nv = conv_bn_relu(c_global + c_img, c_img)
+
+    def forward(self, dpt: torch.Tensor, nv: torch.Tensor, pts: torch.Tensor, grid: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        B, _, h, w = dpt.shape
+        pix = map_grid(h, w, dpt.device).unsqueeze(0).expand(B, -1, -1)          # (B, hw, 2)
+        _, idx = knn_indices(pix, grid, self.k)                                   # (B, hw, k)
+        rel = (index_points(grid, idx) - pix.unsqueeze(2)) * torch.tensor([w / 2, h / 2], device=dpt.device)
+        e = index_points(self.p2g_feat(pts), idx) + self.p2g_rel(rel)            # (B, hw, k, C_g)
+        p2g = F.relu(e).amax(dim=2).transpose(1, 2).reshape(B, -1, h, w)          # eq. 2
+        glob = self.fuse_global(torch.cat([p2g, dpt, nv], dim=1))                 # eq. 3
+        pts = pts + self.fuse_pts(torch.cat([sample_map(glob, grid), pts], dim=-1))   # eq. 4
+        dpt = dpt + self.fuse_dpt(torch.cat([glob, dpt], dim=1))                  # eq. 5
+        nv = nv + self.fuse_nv(torch.cat([glob, nv], dim=1))                      # eq. 6
+        return dpt, nv, pts
+
+
+# ------------------------------------------------------------------------------ heads
+
+class PointCBAM(nn.Module):
+    """CBAM-style attention on per-point features (III-E): channel attention (shared MLP on
+    the average- and max-pooled features over the points) then point ("spatial") attention
+    (a linear map of each point's channel mean and max). (B, N, C) -> (B, N, C)."""
+
+    def __init__(self, c: int, reduction: int = 4):
+        super().__init__()
+        r = max(1, int(c) // int(reduction))
+        self.channel = nn.Sequential(nn.Linear(c, r), nn.ReLU(inplace=True), nn.Linear(r, c))
+        self.spatial = nn.Linear(2, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = torch.sigmoid(self.channel(x.mean(1)) + self.channel(x.amax(1))).unsqueeze(1)
+        x = x * a
+        s = torch.sigmoid(self.spatial(torch.stack([x.mean(-1), x.amax(-1)], dim=-1)))
+        return x * s
+
+
+class KeypointDetectionHead(nn.Module):
+    """One task head (III-E): CBAM attention, shared MLP, per-object output layer.
+    (B, N, C), (B,) -> (B, N, out_channels)."""
+
+    def __init__(self, num_objects: int, c_in: int, hidden: Sequence[int], out_channels: int):
+        super().__init__()
+        self.att = PointCBAM(c_in)
+        self.mlp = mlp((c_in, *hidden))
+        self.out = PerObjectLinear(num_objects, int(hidden[-1]) if len(hidden) else c_in, out_channels)
+
+    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
+        return self.out(self.mlp(self.att(x)), obj_idx)
+
+
+# ------------------------------------------------------------------------------ voting + least squares
+
+def vote_keypoints(votes: torch.Tensor, conf: torch.Tensor, bandwidth: torch.Tensor, iters: int = 3
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robust keypoints from per-point votes.
+
+    votes (B, N, K, 3) m: point i's vote for keypoint k (point + predicted offset); conf (B, N)
+    in [0, 1]; bandwidth (B,) m. Start: the conf-weighted mean of the votes; then ``iters``
+    mean-shift steps with weights ``conf_i * exp(-|v_ik - m_k|^2 / (2 bandwidth^2))``
+    (normalised in the log domain, so far-off starts do not underflow). Returns keypoints
+    (B, K, 3) m and each keypoint's agreement (B, K) in [0, 1]: the conf-weighted share of
+    kernel mass ``sum_i c_i exp(...) / sum_i c_i`` around the result."""
+    c = conf.clamp_min(1e-6)
+    w = c / c.sum(1, keepdim=True)
+    m = torch.einsum("bn,bnkd->bkd", w, votes)
+    s2 = (2.0 * bandwidth.to(votes.dtype) ** 2).view(-1, 1, 1)
+    logc = torch.log(c).unsqueeze(-1)
+    for _ in range(int(iters)):
+        d2 = (votes - m.unsqueeze(1)).pow(2).sum(-1)                     # (B, N, K)
+        wk = torch.softmax(logc - d2 / s2, dim=1)
+        m = torch.einsum("bnk,bnkd->bkd", wk, votes)
+    d2 = (votes - m.unsqueeze(1)).pow(2).sum(-1)
+    agree = (c.unsqueeze(-1) * torch.exp(-d2 / s2)).sum(1) / c.sum(1, keepdim=True)
+    return m, agree
+
+
+def fit_pose(model_kps: torch.Tensor, voted_kps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares rigid fit (eq. 7) of model keypoints (B, K, 3) m (object frame) onto
+    voted keypoints (B, K, 3) m (centred camera frame): R (B, 3, 3), t (B, 3) with
+    ``voted ~ R model + t``, i.e. T_cam_obj in the centred frame. Computed in float64."""
+    R, t = kabsch_torch(model_kps.double(), voted_kps.double())
+    return R.to(voted_kps.dtype), t.to(voted_kps.dtype)
+
+
+def focal_loss(logit: torch.Tensor, target: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+    """Binary focal loss (Lin et al.) of logits vs {0, 1} targets, mean over elements."""
+    p = torch.sigmoid(logit)
+    ce = F.binary_cross_entropy_with_logits(logit, target, reduction="none")
+    p_t = p * target + (1 - p) * (1 - target)
+    return ((1 - p_t) ** gamma * ce).mean()
+
+
+# ------------------------------------------------------------------------------ network
+
+class DMG6DNet(nn.Module):
+    """DMG6D crop network (seed 000), crop-network contract I/O (see module doc).
+
+    Args:
+        num_objects: objects with their own output layers.
+        num_points: N points per crop the network is trained with (checks only).
+        crop_size: S.
+        in_channels: channels of ``img``, the normal-angle image (3).
+        keypoints: per object a (Kp, 3) list of model keypoints (m, object frame); objects
+            with fewer are padded by repeating their last keypoint. Required: the least-squares
+            fit needs them (``train.run.default_net_kwargs`` passes the library's).
+        keypoint_centres: per object the (3,) centre keypoint (m); None = the keypoint mean.
+        img_widths: the shared image encoder's 4 stage widths; dec_widths: the decoder's PPM
+            + 3 up-sampling widths; img_dim: per-point width of each image stream at the end.
+        point_widths: point stream widths (input MLP, then the 4 encoder layers);
+            point_dec_widths: the 3 decoder layers + the final up-sampling to all N points.
+        point_k: neighbours of the point layers; point_ratio: subsampling per encoder layer.
+        global_widths: width of F_global at each of the 7 fusions (4 encoder, 3 decoder);
+            fusion_k: points per pixel in eq. 2.
+        head_hidden: hidden widths of each detection head.
+        point_scale: points x this inside the network (m -> dm); offsets are predicted in
+            these units and divided by it.
+        vote_bandwidth: mean-shift kernel width as a fraction of the object's keypoint
+            radius (max keypoint distance from the centre); vote_iters: mean-shift steps.
+        seg_weight: weight of the segmentation focal loss; seg_tol: a point is "on the
+            object" when within seg_tol x diameter of the GT model surface.
+    forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
+        {"R" (B,N,3,3) and "trans" (B,N,3) m: the fitted pose at every point, "conf" (B,N)
+         segmentation probability (the vote weights), "emb" (B,N,D), "kp_offsets" (B,N,Kp,3) m,
+         "ctr_offsets" (B,N,3) m, "seg_logit" (B,N), "keypoints" (B,Kp+1,3) m voted (centre
+         last), "agreement" (B,Kp+1), "pose_score" (B,) in (0,1)}.
+    """
+
+    def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
+                 keypoints: Sequence | None = None, keypoint_centres: Sequence | None = None,
+                 img_widths: Sequence[int] = (16, 32, 48, 64), dec_widths: Sequence[int] = (48, 32, 32, 32),
+                 img_dim: int = 32, point_widths: Sequence[int] = (16, 32, 48, 64, 64),
+                 point_dec_widths: Sequence[int] = (64, 48, 32, 32), point_k: int = 8, point_ratio: int = 2,
+                 global_widths: Sequence[int] = (32, 32, 48, 48, 48, 32, 32), fusion_k: int = 4,
+                 head_hidden: Sequence[int] = (64, 32), point_scale: float = 10.0, vote_bandwidth: float = 0.15,
+                 vote_iters: int = 3, seg_weight: float = 1.0, seg_tol: float = 0.1):
+        super().__init__()
+        if num_objects < 1:
+            raise InputError(f"DMG6DNet: num_objects must be >= 1, got {num_objects}")
+        if len(img_widths) != 4 or len(point_widths) != 5 or len(point_dec_widths) != 4 or len(global_widths) != 7:
+            raise InputError("DMG6DNet: need 4 img_widths, 5 point_widths (input + 4 layers), 4 point_dec_widths "
+                             f"and 7 global_widths, got {len(img_widths)}, {len(point_widths)}, "
+                             f"{len(point_dec_widths)}, {len(global_widths)}")
+        self.num_objects, self.num_points = int(num_objects), int(num_points)
+        self.crop_size, self.in_channels = int(crop_size), int(in_channels)
+        self.point_scale, self.vote_iters = float(point_scale), int(vote_iters)
+        self.vote_bandwidth, self.seg_weight, self.seg_tol = float(vote_bandwidth), float(seg_weight), float(seg_tol)
+        self.fill_sizes = (3, 5, 9, 17)
+        kp, ctr = self._keypoint_tensors(keypoints, keypoint_centres, num_objects)
+        self.register_buffer("model_keypoints", kp, persistent=False)        # (K_obj, Kp, 3) m
+        self.register_buffer("model_centres", ctr, persistent=False)         # (K_obj, 3) m
+        self.num_keypoints = kp.shape[1]
+        iw, dw = [int(w) for w in img_widths], [int(w) for w in dec_widths]
+        pw, pdw, gw = [int(w) for w in point_widths], [int(w) for w in point_dec_widths], [int(w) for w in global_widths]
+        self.image = SharedImageEncoder(in_channels, iw)
+        self.decoder = UperDecoder(iw, dw)
+        self.point_in = mlp((3, pw[0]))
+        self.point_down = nn.ModuleList(PointDown(pw[i], pw[i + 1], point_k, point_ratio) for i in range(4))
+        # decoder point layers: level 4 -> 3 -> 2 -> 1 (skips at levels 3, 2, 1), then -> 0 (all N points)
+        self.point_up = nn.ModuleList([PointUp(pw[4], pw[3], pdw[0]), PointUp(pdw[0], pw[2], pdw[1]),
+                                       PointUp(pdw[1], pw[1], pdw[2])])
+        self.point_final = PointUp(pdw[2], pw[0], pdw[3])
+        enc = [GlobalFeatureFusion(iw[i], pw[i + 1], gw[i], fusion_k) for i in range(4)]
+        dec = [GlobalFeatureFusion(dw[i + 1], pdw[i], gw[4 + i], fusion_k) for i in range(3)]
+        self.fusion = nn.ModuleList(enc + dec)
+        self.img_head = nn.Linear(dw[3], img_dim)
+        self.emb_dim = 2 * int(img_dim) + pdw[3]
+        K = self.num_keypoints
+        self.kp_head = KeypointDetectionHead(num_objects, self.emb_dim, head_hidden, 3 * K)
+        self.ctr_head = KeypointDetectionHead(num_objects, self.emb_dim, head_hidden, 3)
+        self.seg_head = KeypointDetectionHead(num_objects, self.emb_dim, head_hidden, 1)
+        with torch.no_grad():  # start confident that the crop's points are on the object
+            self.seg_head.out.bias.fill_(2.0)
+
+    @staticmethod
+    def _keypoint_tensors(keypoints, centres, num_objects: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if keypoints is None:
+            raise InputError("DMG6DNet: keypoints (per object a (Kp, 3) list, metres) are required; "
+                             "train.run.default_net_kwargs gives the library's")
+        kps = [torch.as_tensor(k, dtype=torch.float32).reshape(-1, 3) for k in keypoints]
+        if len(kps) != num_objects or any(len(k) < 3 for k in kps):
+            raise InputError(f"DMG6DNet: need one keypoint list of >= 3 keypoints per object ({num_objects}), "
+                             f"got {[len(k) for k in kps]}")
+        n = max(len(k) for k in kps)
+        kp = torch.stack([k[torch.clamp(torch.arange(n), max=len(k) - 1)] for k in kps])
+        if centres is None:
+            ctr = torch.stack([k.mean(0) for k in kps])
+        else:
+            ctr = torch.as_tensor(centres, dtype=torch.float32).reshape(-1, 3)
+            if len(ctr) != num_objects:
+                raise InputError(f"DMG6DNet: need one keypoint centre per object ({num_objects}), got {len(ctr)}")
+        return kp, ctr
+
+    @staticmethod
+    def tiny_kwargs() -> dict:
+        """Very narrow sizes for tests and smoke runs (``cellpose6d train --tiny``)."""
+        return dict(img_widths=(8, 16, 16, 16), dec_widths=(16, 16, 16, 16), img_dim=16,
+                    point_widths=(16, 16, 32, 32, 32), point_dec_widths=(32, 32, 32, 32),
+                    global_widths=(16, 16, 16, 16, 16, 16, 16), head_hidden=(32,))
+
+    # -- checks --------------------------------------------------------------------------------
+    def _check(self, img, points, choose, obj_idx) -> None:
+        S = self.crop_size
+        if img.ndim != 4 or img.shape[1] != self.in_channels or tuple(img.shape[2:]) != (S, S):
+            raise InputError(f"DMG6DNet: img must be (B, {self.in_channels}, {S}, {S}), got {tuple(img.shape)}")
+        B = img.shape[0]
+        if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
+            raise InputError(f"DMG6DNet: points must be (B={B}, N, 3) metres, got {tuple(points.shape)}")
+        N = points.shape[1]
+        if N < 3:
+            raise InputError(f"DMG6DNet: need at least 3 points per crop, got {N}")
+        if tuple(choose.shape) != (B, N) or choose.dtype != torch.int64:
+            raise InputError(f"DMG6DNet: choose must be (B={B}, N={N}) int64, got {tuple(choose.shape)} {choose.dtype}")
+        if tuple(obj_idx.shape) != (B,) or obj_idx.dtype != torch.int64:
+            raise InputError(f"DMG6DNet: obj_idx must be (B={B},) int64, got {tuple(obj_idx.shape)} {obj_idx.dtype}")
+        if choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S):
+            raise InputError(f"DMG6DNet: choose indices must lie in [0, {S * S}) for a {S}x{S} crop")
+        if obj_idx.numel() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.num_objects):
+            raise InputError(f"DMG6DNet: obj_idx must lie in [0, {self.num_objects}), got {obj_idx.tolist()}")
+
+    # -- voting + least squares ----------------------------------------------------------------
+    def object_keypoints(self, obj_idx: torch.Tensor) -> torch.Tensor:
+        """(B, Kp + 1, 3) model keypoints (m, object frame) of each crop's object, centre last."""
+        return torch.cat([self.model_keypoints[obj_idx], self.model_centres[obj_idx].unsqueeze(1)], dim=1)
+
+    def vote_and_fit(self, points: torch.Tensor, kp_offsets: torch.Tensor, ctr_offsets: torch.Tensor,
+                     conf: torch.Tensor, obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoint voting + least squares: points (B, N, 3) m, kp_offsets (B, N, Kp, 3) m,
+        ctr_offsets (B, N, 3) m, conf (B, N) -> {"R" (B,3,3), "t" (B,3) centred frame,
+        "keypoints" (B,Kp+1,3) m, "agreement" (B,Kp+1), "score" (B,)}."""
+        votes = points.unsqueeze(2) + torch.cat([kp_offsets, ctr_offsets.unsqueeze(2)], dim=2)
+        model = self.object_keypoints(obj_idx)
+        radius = (model - model[:, -1:]).norm(dim=-1).amax(-1).clamp_min(1e-3)
+        kps, agree = vote_keypoints(votes, conf, self.vote_bandwidth * radius, self.vote_iters)
+        R, t = fit_pose(model, kps)
+        score = (agree.mean(-1) * conf.mean(-1)).clamp(1e-6, 1 - 1e-6)
+        return {"R": R, "t": t, "keypoints": kps, "agreement": agree, "score": score}
+
+    def select_poses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor] | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The voted + fitted pose of each crop: (R (B, 3, 3), t (B, 3) centred frame, score (B,))."""
+        return out["R"][:, 0], out["trans"][:, 0], out["pose_score"]
+
+    # -- forward -------------------------------------------------------------------------------
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        self._check(img, points, choose, obj_idx)
+        B, N, _ = points.shape
+        S = self.crop_size
+        dimg = depth_image_from_points(points, choose, S, self.point_scale, self.fill_sizes).to(img.dtype)
+        p = points * self.point_scale
+        grid0 = point_grid(choose, S)                                         # (B, N, 2)
+        # point levels: xyz, features and image-plane positions of each level
+        xyz, grids, feats = [p], [grid0], [self.point_in(p)]
+        x = torch.cat([dimg, img], dim=0)                                     # depth | angle, shared encoder
+        skips = []
+        for i in range(4):
+            x = self.image.stage(i, x)
+            nx, nf = self.point_down[i](xyz[-1], feats[-1])
+            xyz.append(nx)
+            grids.append(grids[-1][:, ::self.point_down[i].ratio])
+            dpt, nv, nf = self.fusion[i](x[:B], x[B:], nf, grids[-1])
+            x = torch.cat([dpt, nv], dim=0)
+            feats.append(nf)
+            skips.append(x)
+        y = self.decoder.start(skips[3])
+        pf = feats[4]
+        for i in range(3):
+            lvl = 3 - i                                                       # point level 3, 2, 1
+            y = self.decoder.up(i, y, skips[2 - i])
+            pf = self.point_up[i](xyz[lvl], xyz[lvl + 1], pf, feats[lvl])
+            dpt, nv, pf = self.fusion[4 + i](y[:B], y[B:], pf, grids[lvl])
+            y = torch.cat([dpt, nv], dim=0)
+        pf = self.point_final(xyz[0], xyz[1], pf, feats[0])                    # (B, N, C)
+        f_img = self.img_head(sample_map(y, torch.cat([grid0, grid0], dim=0)))  # last bilinear up-sampling
+        emb = torch.cat([f_img[:B], f_img[B:], pf], dim=-1)                    # (B, N, D)
+        K = self.num_keypoints
+        kp_off = self.kp_head(emb, obj_idx).view(B, N, K, 3) / self.point_scale
+        ctr_off = self.ctr_head(emb, obj_idx) / self.point_scale
+        seg_logit = self.seg_head(emb, obj_idx).squeeze(-1)
+        conf = torch.sigmoid(seg_logit)
+        fit = self.vote_and_fit(points, kp_off, ctr_off, conf, obj_idx)
+        return {"R": fit["R"][:, None].expand(B, N, 3, 3), "trans": fit["t"][:, None].expand(B, N, 3),
+                "conf": conf, "emb": emb, "kp_offsets": kp_off, "ctr_offsets": ctr_off, "seg_logit": seg_logit,
+                "keypoints": fit["keypoints"], "agreement": fit["agreement"], "pose_score": fit["score"]}
+
+    # -- loss ----------------------------------------------------------------------------------
+    def training_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs,
+                      model_pts: torch.Tensor, conf_weight: float = 0.0
+                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Keypoint/centre offset L1 (min over symmetries) + seg_weight x focal segmentation loss.
+
+        out: this network's forward; batch: points (B,N,3), obj_idx (B,), R_gt (B,3,3), t_gt (B,3)
+        (centred frame); objs: ``train.loop.ObjectTensors`` (sym_T, points, diameters,
+        symmetric); model_pts (B,M,3) m for the logged ADD(-S). ``conf_weight`` (eq. 6 of the
+        per-point-pose networks) is not used. Offsets are compared in network units (x
+        point_scale). Returns (loss, {"dis": (B,) ADD(-S) m of the fitted pose, "kp": (B,)
+        offset L1, "seg": () focal loss})."""
+        from ..train.losses import add_distances, transform
+
+        pts, oi = batch["points"], batch["obj_idx"]
+        R_gt, t_gt = batch["R_gt"], batch["t_gt"]
+        B, N, _ = pts.shape
+        oic = oi.cpu()
+        # segmentation target: the point lies within seg_tol * diameter of the GT model surface
+        with torch.no_grad():
+            p_obj = torch.einsum("bji,bnj->bni", R_gt, pts - t_gt.unsqueeze(1))      # R_gt^T (p - t)
+            d = torch.cdist(p_obj, objs.points[oic].to(pts.device)).amin(-1)          # (B, N)
+            on = (d < self.seg_tol * objs.diameters[oic].to(pts.device).unsqueeze(1)).to(pts.dtype)
+        # keypoint targets under every symmetry S of the object: keypoints of T_gt @ S
+        Sym = objs.sym_T[oic].to(pts.device)                                          # (B, S, 4, 4)
+        model = self.object_keypoints(oi)                                             # (B, K, 3)
+        kp_s = torch.einsum("bsij,bkj->bski", Sym[..., :3, :3], model) + Sym[:, :, None, :3, 3]
+        kp_cam = torch.einsum("bij,bskj->bski", R_gt, kp_s) + t_gt[:, None, None]      # (B, S, K, 3)
+        target = (kp_cam.unsqueeze(2) - pts[:, None, :, None]) * self.point_scale    # (B, S, N, K, 3)
+        pred = torch.cat([out["kp_offsets"], out["ctr_offsets"].unsqueeze(2)], dim=2) * self.point_scale
+        w = on + 1e-3
+        w = w / w.sum(1, keepdim=True)
+        l1 = ((pred.unsqueeze(1) - target).abs().sum(-1).mean(-1) * w.unsqueeze(1)).sum(-1)   # (B, S)
+        kp_loss = l1.amin(1)
+        seg = focal_loss(out["seg_logit"], on)
+        loss = kp_loss.mean() + self.seg_weight * seg
+        with torch.no_grad():
+            pred_pts = transform(out["R"][:, 0].float(), out["trans"][:, 0].float(), model_pts)
+            dis = add_distances(pred_pts, transform(R_gt, t_gt, model_pts), objs.symmetric[oic].to(pts.device))
+        return loss, {"dis": dis, "kp": kp_loss.detach(), "seg": seg.detach()}
+
+
+class DMG6DEstimator(CropPoseEstimator):
+    """Registry ``dmg6d-depth``: :class:`DMG6DNet` behind the generic crop estimator (the pose
+    is the network's voted + least-squares keypoint fit, see :meth:`DMG6DNet.select_poses`).
+    Depth-only by design: use the ``.depth`` factory."""
+
+    network_cls = DMG6DNet
+    arch_name = "dmg6d"
