@@ -22,6 +22,7 @@ ESTIMATORS: dict[str, str] = {
     "cgaf-rgbd": "cellpose6d.estimate.cgaf:CGAFEstimator.rgbd",
     "cgaf-depth": "cellpose6d.estimate.cgaf:CGAFEstimator.depth",
     "dmg6d-depth": "cellpose6d.estimate.dmg6d:DMG6DEstimator.depth",
+    "gfanet-rgbd": "cellpose6d.estimate.gfanet:GFANetEstimator.rgbd",
 }
 REFINERS: dict[str, str] = {
     "none": "cellpose6d.refine.base:NoRefiner",

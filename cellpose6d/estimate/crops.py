@@ -250,7 +250,9 @@ def network_poses(net: torch.nn.Module, out: dict[str, torch.Tensor], batch: dic
     A network whose pose is not one of its per-point outputs (keypoint voting + least
     squares, PnP on 2D-3D correspondences) defines ``select_poses(out, batch)``; the others
     get the most confident point's pose (:func:`best_poses`). ``batch`` is the collated crop
-    batch (``collate`` / the training loader: img, points, choose, obj_idx, centroid, K_crop)."""
+    batch (``collate`` / the training loader: img, points, choose, obj_idx, centroid, K_crop).
+    ``select_poses`` may add ``out["pose_notes"]`` (B strings, "" = fine); estimate() puts the
+    non-empty ones in the hypotheses' notes (why that pose failed, e.g. PnP)."""
     select = getattr(net, "select_poses", None)
     return select(out, batch) if select is not None else best_poses(out)
 
@@ -475,10 +477,11 @@ class CropPoseEstimator(Estimator):
             R, t, conf = network_poses(self.net, out, batch)
             Ts = poses_to_numpy(R, t, batch["centroid"])
             emb = out["emb"].detach().cpu()
+            why = out.get("pose_notes") or [""] * len(jobs)  # select_poses' reasons for failed poses (PnP)
             for b, (k, inst, obj, crop) in enumerate(jobs):
                 slots[k] = Hypothesis(
                     obj_id=obj, T_cam_obj=Ts[b], score=float(conf[b]), instance_id=inst.instance_id,
-                    estimator=self.name,
+                    estimator=self.name, notes=[f"{self.name}: {why[b]}; no pose"] if why[b] else [],
                     extras={"conf": float(conf[b]), "n_valid_points": crop.n_valid,
                             # Reused by the learned refiner trained on this network (same key).
                             "learned_crop": {"key": self.key, "points": crop.points, "centroid": crop.centroid,

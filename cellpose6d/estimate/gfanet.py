@@ -1,0 +1,497 @@
+"""Seed 003, GFA-Net: RGB-only dense 2D-3D correspondences + per-pixel weights + weighted PnP.
+
+Paper parts (section 3) and what they are here, CPU-scaled::
+
+    img (B,3,S,S) RGB crop
+      --FeatureExtractor (3.2; HRNet in the paper, here the ResNet-18-structured trunk of
+        cellpose6d.nn.resnet, stage outputs at strides 4/8/16/32 = HRNet's 4 branches)-->
+        I_1..I_4 multi-scale maps
+      --PointwiseFeatureAttention on each I_i (3.3, eqs. 1-5: 1D pooling along W and H,
+        shared 1x1 conv F_r + BN + ReLU, split, F_h / F_w + sigmoid, O = I * f_h * f_w)-->
+      --GeometryFeatureAggregation (3.4, GFAM: I_2..I_4 resampled to I_1's scale and
+        concatenated, 1x1 fusion F_f -> F_in; query/key 1x1 convs (C -> C/2) give the
+        pixel-pixel weights w_ij = softmax(Q K); SE channel attention G_i of each scale,
+        concatenated to G_in; V = lambda(G_in * F_in); F_att = tau(V w^T); F_out = F_att + F_in)-->
+      --CoordinateWeightHead (the "separation" of F_out into M_GC and W_GA): x2 upsampling
+        with the stride-2 stem feature, sampled at the ``choose`` pixels, per-point MLP with
+        per-object outputs --> object coordinates M_GC (B,N,3) m (object frame) and
+        weights W_GA = sigmoid(logit) (B,N) in (0, 1)
+    select_poses: 2D crop pixels (choose % S, choose // S) + M_GC with the crop intrinsics
+      K_crop --> cv2.solvePnPRansac (EPnP) --> weighted Gauss-Newton / LM on the inliers'
+      reprojection error, each residual multiplied by its W_GA (EPro-PnP's weighting
+      convention, 3.5.2) --> camera-frame pose --> centred frame (t - centroid).
+
+RGB-only: the network reads the RGB crop only. The crop framework still samples the N pixels
+of the mask *that have depth* (``choose``), and in training the depth points give the GT
+object coordinates of those pixels, ``R_gt^T (p - t_gt)``; ``points`` never enter a layer
+(tested). Hence the modality name ``rgbd`` of the framework (registry ``gfanet-rgbd``):
+depth selects pixels and supervises training, it is no network input.
+
+Substitutions (CPU scale, documented): HRNet -> narrow ResNet-18 trunk; EPro-PnP (a
+probabilistic PnP trained end-to-end through a KL loss on the pose distribution) -> RANSAC
+EPnP + weighted LM at inference, with the weights trained by an eq.-6-style confidence loss
+(below); the paper's "f_ij up-sampled through stride-2 3x3 convolutions" is read as
+HRNet's low->high fusion: 1x1 conv + bilinear upsampling; softmax normalises w_ij (as in
+non-local blocks; the paper leaves the normalisation unstated).
+
+Loss (``GFANet.training_loss``): the paper's L1 on M_GC (3.5.1), per pixel, divided by the
+object diameter (so parts of all sizes weigh alike), plus the weight term
+``mean(e_i c_i - w log c_i)`` with the per-pixel error e_i detached (DenseFusion eq. 6 form,
+``w`` = TrainConfig.conf_weight): its optimum is ``c_i = min(1, w / e_i)``, a weight that
+falls with the pixel's expected coordinate error, which is what the PnP weights should be.
+Symmetric parts: their object coordinates are ambiguous; the coordinate loss of a sample is
+the minimum over the object's symmetry transforms ``objs.sym_T`` (discrete ones, continuous
+ones sampled in 36 steps) of the loss against ``S_k^-1 R_gt^T (p - t_gt)`` (the GT pose
+``T_gt S_k`` is as valid as ``T_gt``); one k per sample, so the target is one rigid map.
+
+Outputs "R" / "trans" (the per-point pose fields of the crop-network contract) are NaN:
+the pose needs PnP with the crop intrinsics, which ``forward`` does not get, so it exists
+only in :meth:`GFANet.select_poses` (used by ``crops.network_poses`` in estimate(),
+evaluation and refiner training). A caller that reads the per-point fields instead gets NaN,
+never a plausible-looking pose.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import ConfigError, InputError
+from ..nn.resnet import ResNet18Trunk
+from .cgaf import PerObjectLinear
+from .crops import CropPoseEstimator
+from .pixelfusion import check_crop_inputs
+
+PNP_MIN_POINTS = 6
+
+
+# ------------------------------------------------------------------------------ network parts
+
+class FeatureExtractor(nn.Module):
+    """Multi-scale features of an RGB crop (3.2; the paper's HRNet, here a narrow
+    ResNet-18-structured trunk). (B, 3, S, S) -> stem (B, w0, S/2, S/2) and
+    [I_1 .. I_4] at strides 4, 8, 16, 32 with ``widths`` channels."""
+
+    def __init__(self, in_channels: int = 3, widths: Sequence[int] = (16, 32, 64, 128)) -> None:
+        super().__init__()
+        self.trunk = ResNet18Trunk(in_channels, widths, dilate_last=False, stem_pool=True)
+        self.widths = [int(w) for w in widths]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        t = self.trunk
+        s = t.stem[:3](x)            # conv-BN-ReLU, stride 2
+        i1 = t.layer1(t.stem[3](s))  # max-pool: stride 4
+        i2 = t.layer2(i1)
+        i3 = t.layer3(i2)
+        i4 = t.layer4(i3)
+        return s, [i1, i2, i3, i4]
+
+
+class PointwiseFeatureAttention(nn.Module):
+    """PFA (3.3, eqs. 1-5): x_h = mean over W, x_w = mean over H (two 1D poolings instead of
+    one 2D global pooling, so the position along each axis survives), concatenated along the
+    spatial axis, shared 1x1 conv F_r to C/r + BN + ReLU (delta), split, 1x1 convs F_h, F_w
+    back to C + sigmoid (gamma); O = I * f_h * f_w. (B, C, H, W) -> (B, C, H, W)."""
+
+    def __init__(self, channels: int, reduction: int = 4, min_hidden: int = 8) -> None:
+        super().__init__()
+        hidden = max(int(min_hidden), int(channels) // int(reduction))
+        self.f_r = nn.Sequential(nn.Conv2d(channels, hidden, 1, bias=False), nn.BatchNorm2d(hidden),
+                                 nn.ReLU(inplace=True))
+        self.f_h = nn.Conv2d(hidden, channels, 1)
+        self.f_w = nn.Conv2d(hidden, channels, 1)
+
+    def attention(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(f_h (B, C, H, 1), f_w (B, C, 1, W)) in (0, 1)."""
+        H, W = x.shape[-2:]
+        x_h = x.mean(dim=3, keepdim=True)                       # (B, C, H, 1)  eq. 1
+        x_w = x.mean(dim=2, keepdim=True).transpose(2, 3)       # (B, C, W, 1)  eq. 2
+        y = self.f_r(torch.cat([x_h, x_w], dim=2))              # (B, C/r, H+W, 1)  eq. 3
+        y_h, y_w = torch.split(y, [H, W], dim=2)
+        return torch.sigmoid(self.f_h(y_h)), torch.sigmoid(self.f_w(y_w.transpose(2, 3)))  # eqs. 4-5
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f_h, f_w = self.attention(x)
+        return x * f_h * f_w
+
+
+class SqueezeExcitation(nn.Module):
+    """Channel attention of one scale (3.4, eqs. 10-11): G_i = sigmoid(W_1 ReLU(W_0 GAP(I_i))).
+    (B, C_in, H, W) -> (B, C_out, 1, 1) in (0, 1)."""
+
+    def __init__(self, c_in: int, c_out: int, reduction: int = 4) -> None:
+        super().__init__()
+        hidden = max(4, int(c_in) // int(reduction))
+        self.w0 = nn.Linear(c_in, hidden)
+        self.w1 = nn.Linear(hidden, c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        g = x.mean(dim=(2, 3))
+        return torch.sigmoid(self.w1(F.relu(self.w0(g))))[..., None, None]
+
+
+class GeometryFeatureAggregation(nn.Module):
+    """GFAM (3.4): multi-scale fusion + pixel-pixel attention + channel attention.
+
+    ``in_widths``: channels of I_1..I_4; each scale is projected by a 1x1 conv (+ BN + ReLU)
+    to ``scale_width`` and resampled to I_1's size (f_i1), the four are concatenated (I_c,
+    4 * scale_width channels) and fused by the 1x1 conv F_f into F_in (C = ``channels``).
+    Q = phi(F_in)^T, K = theta(F_in) (1x1 convs C -> C/2, flattened): w_ij = softmax_j(Q K /
+    sqrt(C/2)) (HW x HW). G_in = concat_i SE_i(I_i) (each C/4 channels: C in all). V =
+    lambda(G_in * F_in) (1x1, C -> C/2), F_att = tau(V w^T) (1x1, C/2 -> C), F_out = F_att + F_in.
+    forward([I_1..I_4]) -> F_out (B, C, H_1, W_1); ``return_attention``: also w (B, HW, HW)."""
+
+    def __init__(self, in_widths: Sequence[int], scale_width: int = 16, channels: int = 64) -> None:
+        super().__init__()
+        if len(in_widths) != 4:
+            raise InputError(f"GeometryFeatureAggregation: needs the 4 scales I_1..I_4, got {len(in_widths)} widths")
+        if channels % 4 or channels < 8:
+            raise InputError(f"GeometryFeatureAggregation: channels must be a multiple of 4 and >= 8, got {channels}")
+        self.proj = nn.ModuleList(nn.Sequential(nn.Conv2d(int(c), scale_width, 1, bias=False),
+                                                nn.BatchNorm2d(scale_width), nn.ReLU(inplace=True))
+                                  for c in in_widths)
+        self.f_f = nn.Sequential(nn.Conv2d(4 * scale_width, channels, 1, bias=False), nn.BatchNorm2d(channels),
+                                 nn.ReLU(inplace=True))
+        half = channels // 2
+        self.theta = nn.Conv2d(channels, half, 1)   # key
+        self.phi = nn.Conv2d(channels, half, 1)     # query
+        self.se = nn.ModuleList(SqueezeExcitation(int(c), channels // 4) for c in in_widths)
+        self.lam = nn.Conv2d(channels, half, 1)     # value
+        self.tau = nn.Conv2d(half, channels, 1)
+        self.channels = int(channels)
+
+    def forward(self, feats: list[torch.Tensor], return_attention: bool = False):
+        size = feats[0].shape[-2:]
+        scaled = [self.proj[0](feats[0])] + [
+            F.interpolate(p(f), size=size, mode="bilinear", align_corners=False) for p, f in zip(self.proj[1:], feats[1:])]
+        f_in = self.f_f(torch.cat(scaled, dim=1))                              # (B, C, H, W)
+        B, C, H, W = f_in.shape
+        q = self.phi(f_in).flatten(2).transpose(1, 2)                          # (B, HW, C/2)
+        k = self.theta(f_in).flatten(2)                                        # (B, C/2, HW)
+        w = torch.softmax(q @ k / math.sqrt(C // 2), dim=-1)                   # (B, HW, HW)
+        g_in = torch.cat([se(f) for se, f in zip(self.se, feats)], dim=1)      # (B, C, 1, 1)
+        v = self.lam(g_in * f_in).flatten(2)                                   # (B, C/2, HW)
+        f_att = self.tau((v @ w.transpose(1, 2)).reshape(B, C // 2, H, W))     # sum_j w_ij v_j
+        f_out = f_att + f_in
+        return (f_out, w) if return_attention else f_out
+
+
+class CoordinateWeightHead(nn.Module):
+    """Separates F_out into the geometry coordinate map M_GC and the geometry attention
+    weights W_GA at the sampled pixels. F_out (stride 4) is upsampled x2 and added to a 1x1
+    projection of the stride-2 stem feature, a 3x3 conv + BN + ReLU gives the per-pixel
+    feature, which is sampled bilinearly at the ``choose`` pixel centres (the point feature
+    ``emb``); a per-point MLP with one output layer per object gives 3 coordinates (units of
+    ``coord_scale`` m) and 1 weight logit.
+    forward(f_out (B,C,S/4,S/4), stem (B,w0,S/2,S/2), choose (B,N), S, obj_idx (B,)) ->
+        (coords (B,N,3) units, logit (B,N), emb (B,N,width))."""
+
+    def __init__(self, num_objects: int, c_in: int, stem_width: int, width: int = 32, hidden: int = 64) -> None:
+        super().__init__()
+        self.skip = nn.Conv2d(stem_width, c_in, 1, bias=False)
+        self.conv = nn.Sequential(nn.Conv2d(c_in, width, 3, padding=1, bias=False), nn.BatchNorm2d(width),
+                                  nn.ReLU(inplace=True))
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(inplace=True))
+        self.out = PerObjectLinear(num_objects, hidden, 4)
+        self.width = int(width)
+
+    def forward(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int, obj_idx: torch.Tensor):
+        x = F.interpolate(f_out, size=stem.shape[-2:], mode="bilinear", align_corners=False) + self.skip(stem)
+        x = self.conv(x)
+        u = (choose % S).to(x.dtype)
+        v = torch.div(choose, S, rounding_mode="floor").to(x.dtype)
+        # crop pixel centres in normalised coordinates (align_corners=False, like F.interpolate)
+        grid = torch.stack([(u + 0.5) / S * 2 - 1, (v + 0.5) / S * 2 - 1], dim=-1).unsqueeze(1)
+        emb = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        emb = emb.squeeze(2).transpose(1, 2)                                   # (B, N, width)
+        o = self.out(self.mlp(emb), obj_idx)
+        return o[..., :3], o[..., 3], emb
+
+
+# ------------------------------------------------------------------------------ weighted PnP
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """(n, 3) -> (n, 3, 3) cross-product matrices."""
+    z = np.zeros(len(a))
+    return np.stack([np.stack([z, -a[:, 2], a[:, 1]], -1), np.stack([a[:, 2], z, -a[:, 0]], -1),
+                     np.stack([-a[:, 1], a[:, 0], z], -1)], 1)
+
+
+def reprojection_residuals(obj: np.ndarray, img: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
+                           ) -> np.ndarray:
+    """(n, 2) pixel residuals pi(K, R x + t) - u for object points obj (n, 3) m, pixels img
+    (n, 2), K = (fx, fy, cx, cy); inf where a point lies at or behind the camera."""
+    p = obj @ R.T + t
+    z = p[:, 2]
+    good = z > 1e-9
+    zs = np.where(good, z, 1.0)
+    r = np.stack([K[0] * p[:, 0] / zs + K[2], K[1] * p[:, 1] / zs + K[3]], -1) - img
+    r[~good] = np.inf
+    return r
+
+
+def weighted_gauss_newton(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.ndarray, R: np.ndarray,
+                          t: np.ndarray, iters: int = 10, tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on the weighted reprojection cost sum_i || w_i r_i ||^2 (px^2),
+    each residual multiplied by its weight (EPro-PnP's convention). obj (n, 3) m object frame,
+    img (n, 2) px, weights (n,) >= 0, K (fx, fy, cx, cy), initial R (3, 3), t (3,) m camera
+    frame. Update: R <- exp([d_theta]x) R, t <- t + d_t (rad, m). Returns refined (R, t)."""
+    obj, img = np.asarray(obj, np.float64), np.asarray(img, np.float64)
+    w2 = np.asarray(weights, np.float64) ** 2
+    R, t = np.array(R, np.float64), np.array(t, np.float64)
+
+    def cost(R_, t_):
+        r = reprojection_residuals(obj, img, K, R_, t_)
+        return float(np.sum(w2[:, None] * r * r)) if np.isfinite(r).all() else np.inf
+
+    c0, lam = cost(R, t), 1e-3
+    for _ in range(int(iters)):
+        a = obj @ R.T                        # R x
+        p = a + t
+        z = p[:, 2]
+        if (z <= 1e-9).any():
+            break
+        r = np.stack([K[0] * p[:, 0] / z + K[2], K[1] * p[:, 1] / z + K[3]], -1) - img   # (n, 2)
+        Dpi = np.zeros((len(p), 2, 3))
+        Dpi[:, 0, 0] = K[0] / z
+        Dpi[:, 0, 2] = -K[0] * p[:, 0] / z ** 2
+        Dpi[:, 1, 1] = K[1] / z
+        Dpi[:, 1, 2] = -K[1] * p[:, 1] / z ** 2
+        J = np.concatenate([Dpi @ -_skew(a), Dpi], axis=2)          # (n, 2, 6): d r / d (theta, t)
+        H = np.einsum("n,nki,nkj->ij", w2, J, J)
+        g = np.einsum("n,nki,nk->i", w2, J, r)
+        improved = False
+        for _ in range(8):
+            try:
+                d = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            R1 = cv2.Rodrigues(d[:3].reshape(3, 1))[0] @ R
+            t1 = t + d[3:]
+            c1 = cost(R1, t1)
+            if c1 < c0:
+                R, t, improved = R1, t1, True
+                lam = max(lam / 10, 1e-9)
+                rel = (c0 - c1) / max(c0, 1e-300)
+                c0 = c1
+                break
+            lam *= 10
+        if not improved or rel < tol:
+            break
+    return R, t
+
+
+def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.ndarray, ransac_px: float = 2.0,
+                 ransac_iters: int = 100, refine_iters: int = 10, min_points: int = PNP_MIN_POINTS,
+                 ransac: bool = True) -> tuple[np.ndarray, np.ndarray, float, str]:
+    """Pose from weighted 2D-3D correspondences.
+
+    obj (n, 3) m object frame, img (n, 2) px, weights (n,) in [0, 1], K (fx, fy, cx, cy) px.
+    ``cv2.solvePnPRansac`` (EPnP, threshold ``ransac_px``) on the correspondences with positive
+    weight, then :func:`weighted_gauss_newton` on its inliers, then once more on the
+    inliers of the refined pose. ``ransac=False``: EPnP on all of them, no inlier selection.
+    Returns (R (3, 3), t (3,) m camera frame, score, reason): score = sum of the final
+    inliers' weights / n (in [0, 1]); a failed solve gives (I, 0, 0.0, reason).
+    """
+    obj = np.asarray(obj, np.float64)
+    img = np.asarray(img, np.float64)
+    w = np.asarray(weights, np.float64)
+    K = np.asarray(K, np.float64)
+    n = len(obj)
+    if obj.shape != (n, 3) or img.shape != (n, 2) or w.shape != (n,) or K.shape != (4,):
+        raise InputError(f"weighted_pnp: expected obj (n, 3), img (n, 2), weights (n,), K (4,); got "
+                         f"{obj.shape}, {img.shape}, {w.shape}, {K.shape}")
+    fail = (np.eye(3), np.zeros(3), 0.0)
+    ok = np.isfinite(obj).all(1) & np.isfinite(img).all(1) & np.isfinite(w) & (w > 0)
+    n_pix = len(np.unique(np.round(img[ok], 3), axis=0)) if ok.any() else 0
+    if n_pix < min_points:
+        return (*fail, f"PnP needs {min_points} distinct weighted pixels, got {n_pix}")
+    idx = np.nonzero(ok)[0]
+    Km = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
+    try:
+        if ransac:
+            good, rvec, tvec, inl = cv2.solvePnPRansac(obj[idx], img[idx], Km, None, iterationsCount=int(ransac_iters),
+                                                       reprojectionError=float(ransac_px), confidence=0.999,
+                                                       flags=cv2.SOLVEPNP_EPNP)
+            inl = None if inl is None else idx[inl.ravel()]
+        else:
+            good, rvec, tvec = cv2.solvePnP(obj[idx], img[idx], Km, None, flags=cv2.SOLVEPNP_EPNP)
+            inl = idx
+    except cv2.error as e:
+        return (*fail, f"PnP failed in OpenCV: {str(e).strip().splitlines()[-1]}")
+    if not good or inl is None or len(inl) < min_points:
+        return (*fail, f"PnP RANSAC found {0 if inl is None else len(inl)} inliers (< {min_points})")
+    R, t = cv2.Rodrigues(rvec)[0], tvec.ravel().astype(np.float64)
+    R, t = weighted_gauss_newton(obj[inl], img[inl], w[inl], K, R, t, refine_iters)
+    if ransac:
+        res = np.linalg.norm(reprojection_residuals(obj[idx], img[idx], K, R, t), axis=1)
+        inl2 = idx[res < ransac_px]
+        if len(inl2) >= min_points:
+            inl = inl2
+            R, t = weighted_gauss_newton(obj[inl], img[inl], w[inl], K, R, t, refine_iters)
+    if not (np.isfinite(R).all() and np.isfinite(t).all()) or t[2] <= 0:
+        return (*fail, "PnP gave a pose behind the camera or non-finite")
+    return R, t, float(w[inl].sum() / n), ""
+
+
+# ------------------------------------------------------------------------------ network
+
+class GFANet(nn.Module):
+    """GFA-Net crop network (seed 003, see module doc). RGB-only; crop-network contract I/O.
+
+    Args:
+        num_objects: objects with their own output layers.
+        num_points: N points per crop used in training (checks only; any N works).
+        crop_size: S (>= 32: the trunk's stride-32 stage needs >= 1 px).
+        in_channels: 3 (RGB).
+        trunk_widths: the 4 stage widths of the feature extractor.
+        pfa_reduction: r of the PFA modules.
+        scale_width, gfam_channels: GFAM's per-scale projection width and C.
+        head_width, head_hidden: the coordinate/weight head's pixel-feature width (= emb
+            width D) and MLP width.
+        coord_scale: metres per output unit of the coordinate head (O(1) outputs for ~5 cm parts).
+        pnp_ransac_px, pnp_ransac_iters, pnp_refine_iters: weighted-PnP settings (crop px).
+    forward(img (B,3,S,S), points (B,N,3) [shape checks only], choose (B,N) int64, obj_idx (B,)
+        int64) -> {"coords" (B,N,3) m object frame (M_GC), "conf" (B,N) in (0,1) (W_GA, the PnP
+        weights), "emb" (B,N,D) per-point features, "R" (B,N,3,3) and "trans" (B,N,3) NaN
+        (the pose comes from :meth:`select_poses`)}.
+    """
+
+    def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
+                 trunk_widths: Sequence[int] = (16, 32, 64, 128), pfa_reduction: int = 4, scale_width: int = 16,
+                 gfam_channels: int = 64, head_width: int = 32, head_hidden: int = 64, coord_scale: float = 0.05,
+                 pnp_ransac_px: float = 2.0, pnp_ransac_iters: int = 100, pnp_refine_iters: int = 10) -> None:
+        super().__init__()
+        if num_objects < 1:
+            raise InputError(f"GFANet: num_objects must be >= 1, got {num_objects}")
+        if crop_size < 32:
+            raise InputError(f"GFANet: crop_size must be >= 32 (stride-32 stage), got {crop_size}")
+        self.num_objects, self.num_points = int(num_objects), int(num_points)
+        self.crop_size, self.in_channels = int(crop_size), int(in_channels)
+        self.coord_scale = float(coord_scale)
+        self.pnp = dict(ransac_px=float(pnp_ransac_px), ransac_iters=int(pnp_ransac_iters),
+                        refine_iters=int(pnp_refine_iters))
+        self.features = FeatureExtractor(in_channels, trunk_widths)
+        self.pfa = nn.ModuleList(PointwiseFeatureAttention(w, pfa_reduction) for w in self.features.widths)
+        self.gfam = GeometryFeatureAggregation(self.features.widths, scale_width, gfam_channels)
+        self.head = CoordinateWeightHead(num_objects, gfam_channels, self.features.widths[0], head_width, head_hidden)
+        self.emb_dim = int(head_width)
+
+    @staticmethod
+    def tiny_kwargs() -> dict:
+        """Very narrow sizes for tests and smoke runs (``cellpose6d train --tiny``)."""
+        return dict(trunk_widths=(8, 16, 16, 32), pfa_reduction=4, scale_width=8, gfam_channels=32, head_width=16,
+                    head_hidden=32)
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+                return_attention: bool = False) -> dict[str, torch.Tensor]:
+        S = self.crop_size
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, S, self.in_channels)
+        if choose.dtype != torch.int64 or (choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S)):
+            raise InputError(f"GFANet: choose must be int64 flat pixel indices in [0, {S * S}), got {choose.dtype} "
+                             f"in [{int(choose.min()) if choose.numel() else 0}, "
+                             f"{int(choose.max()) if choose.numel() else 0}]")
+        B, N = choose.shape
+        stem, feats = self.features(img)
+        feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
+        g = self.gfam(feats, return_attention=return_attention)
+        f_out, att = g if return_attention else (g, None)
+        coords, logit, emb = self.head(f_out, stem, choose, S, obj_idx)
+        nan = float("nan")
+        out = {"coords": coords * self.coord_scale, "conf": torch.sigmoid(logit), "emb": emb,
+               "R": torch.full((B, N, 3, 3), nan, dtype=img.dtype, device=img.device),
+               "trans": torch.full((B, N, 3), nan, dtype=img.dtype, device=img.device)}
+        if att is not None:
+            out["attention"] = att
+        return out
+
+    # -- pose ------------------------------------------------------------------------------
+    def select_poses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Weighted PnP per crop (see :func:`weighted_pnp`): R (B,3,3), t (B,3) m in the centred
+        frame (camera frame minus ``batch["centroid"]``), score (B,) in [0, 1]. Rows whose PnP
+        fails get R = I, t = 0 (the crop centroid), score 0, and a reason in
+        ``out["pose_notes"]`` (a list of B strings, "" where PnP worked)."""
+        coords, conf = out["coords"], out["conf"]
+        choose, K, cen = batch["choose"], batch.get("K_crop"), batch["centroid"]
+        B = coords.shape[0]
+        if K is None or tuple(K.shape) != (B, 4):
+            raise InputError(f"GFANet.select_poses: batch needs K_crop (B={B}, 4) (fx, fy, cx, cy of the crop), got "
+                             f"{None if K is None else tuple(K.shape)}")
+        if coords.ndim != 3 or coords.shape[2] != 3 or tuple(conf.shape) != tuple(coords.shape[:2]) \
+                or tuple(choose.shape) != tuple(coords.shape[:2]) or tuple(cen.shape) != (B, 3):
+            raise InputError(f"GFANet.select_poses: expected coords (B, N, 3), conf/choose (B, N), centroid (B, 3); got "
+                             f"{tuple(coords.shape)}, {tuple(conf.shape)}, {tuple(choose.shape)}, {tuple(cen.shape)}")
+        S = self.crop_size
+        X = coords.detach().cpu().double().numpy()
+        W = conf.detach().cpu().double().numpy()
+        ch = choose.detach().cpu().numpy()
+        uv = np.stack([ch % S, ch // S], -1).astype(np.float64)
+        Kn, Cn = K.detach().cpu().double().numpy(), cen.detach().cpu().double().numpy()
+        Rs, ts, sc, notes = np.tile(np.eye(3), (B, 1, 1)), np.zeros((B, 3)), np.zeros(B), []
+        for b in range(B):
+            R, t, s, why = weighted_pnp(X[b], uv[b], W[b], Kn[b], **self.pnp)
+            if s > 0:
+                Rs[b], ts[b], sc[b] = R, t - Cn[b], s
+            notes.append(why)
+        out["pose_notes"] = notes
+        dev, dt = coords.device, coords.dtype
+        return (torch.as_tensor(Rs, dtype=dt, device=dev), torch.as_tensor(ts, dtype=dt, device=dev),
+                torch.as_tensor(sc, dtype=dt, device=dev))
+
+    # -- training --------------------------------------------------------------------------
+    @staticmethod
+    def coordinate_errors(coords: torch.Tensor, batch: dict[str, torch.Tensor], sym_T: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-pixel L1 coordinate error (B, N) m against the GT object coordinates
+        ``S_k^-1 R_gt^T (p - t_gt)`` of the symmetry k (one per sample, (B,) returned) that
+        minimises the sample's mean error. sym_T (B, K, 4, 4) the samples' symmetry transforms
+        (identity first; padding identities are harmless)."""
+        R_gt, t_gt, p = batch["R_gt"], batch["t_gt"], batch["points"]
+        gt = torch.einsum("bji,bnj->bni", R_gt, p - t_gt.unsqueeze(1))               # R_gt^T (p - t_gt)
+        Rk, tk = sym_T[..., :3, :3].to(gt), sym_T[..., :3, 3].to(gt)
+        gt_k = torch.einsum("bkji,bknj->bkni", Rk, gt.unsqueeze(1) - tk.unsqueeze(2))  # S_k^-1 x
+        e_k = (coords.unsqueeze(1) - gt_k).abs().sum(-1)                              # (B, K, N)
+        k = e_k.detach().mean(-1).argmin(1)
+        return e_k[torch.arange(len(k), device=k.device), k], k
+
+    def training_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs, model_pts: torch.Tensor,
+                      conf_weight: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Coordinate L1 / diameter + the weight term mean(e c - w log c) (e detached); see the
+        module doc. Returns (loss, {"dis": (B, N) per-pixel L1 coordinate error in m (a proxy
+        for the log; validation scores the PnP pose's ADD(-S)), "sym_k": (B,) symmetry used}).
+        ``model_pts`` is unused (the loss is on coordinates, not on a pose)."""
+        oi = batch["obj_idx"]
+        e, k = self.coordinate_errors(out["coords"], batch, objs.sym_T[oi.cpu()].to(out["coords"].device))
+        d = objs.diameters[oi.cpu()].to(e).unsqueeze(1)
+        e_rel = e / d
+        c = out["conf"].clamp(1e-6, 1.0)
+        loss = e_rel.mean() + (e_rel.detach() * c - float(conf_weight) * torch.log(c)).mean()
+        return loss, {"dis": e.detach(), "sym_k": k}
+
+
+class GFANetEstimator(CropPoseEstimator):
+    """Registry ``gfanet-rgbd``: GFA-Net (seed 003) in the generic crop estimator.
+
+    RGB-only network; the framework's modality name is "rgbd" because depth is still read,
+    only to pick the mask pixels with valid depth that the network samples (and, in
+    training, for their GT object coordinates). The pose is weighted PnP
+    (:meth:`GFANet.select_poses`); a crop whose PnP fails gets a score-0 hypothesis with the
+    reason in its notes. There is no depth-only variant (GFA-Net reads an RGB crop).
+    """
+
+    network_cls = GFANet
+    arch_name = "gfanet"
+
+    def __init__(self, *args, **kw) -> None:
+        modality = kw.get("modality", args[1] if len(args) > 1 else "rgbd")
+        if modality != "rgbd":
+            raise ConfigError(f"gfanet is RGB-only: modality must be 'rgbd' (RGB crop), got {modality!r}")
+        super().__init__(*args, **kw)
+        self.needs_rgb = True
