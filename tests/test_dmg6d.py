@@ -95,6 +95,15 @@ def test_gradients_reach_every_parameter():
                or p.grad.abs().sum() == 0]
     assert not missing, missing
     assert info["dis"].shape == (4,) and (info["dis"] > 0).all()
+    # the optional pose term adds the fitted pose's ADD(-S) and back-propagates through the fit
+    out = net(img, pts, choose, oi)
+    plain, _ = net.training_loss(out, batch, objs, objs.points[oi][:, ::10])
+    net.pose_weight = 0.5
+    with_pose, info2 = net.training_loss(out, batch, objs, objs.points[oi][:, ::10])
+    term = with_pose - plain
+    assert term.item() == pytest.approx(0.5 * net.point_scale * info2["dis"].mean().item(), rel=1e-4)
+    g = torch.autograd.grad(term, out["kp_offsets"])[0]
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
 # ------------------------------------------------------------------------------ depth stream

@@ -44,8 +44,10 @@ on the points that lie on the object (as PVN3D), plus a focal loss on the segmen
 target is ambiguous, so the keypoint loss is the minimum over the object's symmetry
 transforms (``ObjectTensors.sym_T``: discrete ones, or 36 samples of a continuous one) of
 the offset L1 against the keypoints of ``T_gt @ S``; the fitted pose then converges to one
-of the equivalent GT poses. The voted pose is not in the loss (no gradient through the
-SVD); "dis" for the log is its ADD(-S).
+of the equivalent GT poses. By default (``pose_weight=0``, as the paper) the voted pose is
+not in the loss; ``pose_weight > 0`` adds its ADD(-S) (x point_scale), back-propagated
+through the mean shift and the SVD of the fit (measured on the toy set: no better held-out
+error at 20 epochs). "dis" for the log is the fitted pose's ADD(-S) in metres.
 """
 from __future__ import annotations
 
@@ -358,6 +360,7 @@ class DMG6DNet(nn.Module):
             radius (max keypoint distance from the centre); vote_iters: mean-shift steps.
         seg_weight: weight of the segmentation focal loss; seg_tol: a point is "on the
             object" when within seg_tol x diameter of the GT model surface.
+        pose_weight: weight of the fitted pose's ADD(-S) in the loss (0 = the paper's loss).
     forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
         {"R" (B,N,3,3) and "trans" (B,N,3) m: the fitted pose at every point, "conf" (B,N)
          segmentation probability (the vote weights), "emb" (B,N,D), "kp_offsets" (B,N,Kp,3) m,
@@ -372,7 +375,7 @@ class DMG6DNet(nn.Module):
                  point_dec_widths: Sequence[int] = (64, 48, 32, 32), point_k: int = 8, point_ratio: int = 2,
                  global_widths: Sequence[int] = (32, 32, 48, 48, 48, 32, 32), fusion_k: int = 4,
                  head_hidden: Sequence[int] = (64, 32), point_scale: float = 10.0, vote_bandwidth: float = 0.15,
-                 vote_iters: int = 3, seg_weight: float = 1.0, seg_tol: float = 0.1):
+                 vote_iters: int = 3, seg_weight: float = 1.0, seg_tol: float = 0.1, pose_weight: float = 0.0):
         super().__init__()
         if num_objects < 1:
             raise InputError(f"DMG6DNet: num_objects must be >= 1, got {num_objects}")
@@ -384,6 +387,7 @@ class DMG6DNet(nn.Module):
         self.crop_size, self.in_channels = int(crop_size), int(in_channels)
         self.point_scale, self.vote_iters = float(point_scale), int(vote_iters)
         self.vote_bandwidth, self.seg_weight, self.seg_tol = float(vote_bandwidth), float(seg_weight), float(seg_tol)
+        self.pose_weight = float(pose_weight)
         self.fill_sizes = (3, 5, 9, 17)
         kp, ctr = self._keypoint_tensors(keypoints, keypoint_centres, num_objects)
         self.register_buffer("model_keypoints", kp, persistent=False)        # (K_obj, Kp, 3) m
@@ -534,7 +538,7 @@ class DMG6DNet(nn.Module):
         symmetric); model_pts (B,M,3) m for the logged ADD(-S). ``conf_weight`` (eq. 6 of the
         per-point-pose networks) is not used. Offsets are compared in network units (x
         point_scale). Returns (loss, {"dis": (B,) ADD(-S) m of the fitted pose, "kp": (B,)
-        offset L1, "seg": () focal loss})."""
+        offset L1, "seg": () focal loss}); + pose_weight x point_scale x ADD(-S) when set."""
         from ..train.losses import add_distances, transform
 
         pts, oi = batch["points"], batch["obj_idx"]
@@ -559,10 +563,11 @@ class DMG6DNet(nn.Module):
         kp_loss = l1.amin(1)
         seg = focal_loss(out["seg_logit"], on)
         loss = kp_loss.mean() + self.seg_weight * seg
-        with torch.no_grad():
-            pred_pts = transform(out["R"][:, 0].float(), out["trans"][:, 0].float(), model_pts)
-            dis = add_distances(pred_pts, transform(R_gt, t_gt, model_pts), objs.symmetric[oic].to(pts.device))
-        return loss, {"dis": dis, "kp": kp_loss.detach(), "seg": seg.detach()}
+        pred_pts = transform(out["R"][:, 0].float(), out["trans"][:, 0].float(), model_pts)
+        dis = add_distances(pred_pts, transform(R_gt, t_gt, model_pts), objs.symmetric[oic].to(pts.device))
+        if self.pose_weight > 0:   # through the voting and the SVD of the least-squares fit
+            loss = loss + self.pose_weight * self.point_scale * dis.mean()
+        return loss, {"dis": dis.detach(), "kp": kp_loss.detach(), "seg": seg.detach()}
 
 
 class DMG6DEstimator(CropPoseEstimator):
