@@ -66,6 +66,12 @@ class PipelineConfig:
     refiner: StageConfig = field(default_factory=lambda: StageConfig("icp-p2l"))
     # Estimator used for an instance the main estimator cannot handle (None = report low score).
     fallback_estimator: StageConfig | None = None
+    # Also re-estimate with the fallback (then refine and verify; the better verified pose is
+    # kept) an instance whose refined pose makes the camera see through the model on more than
+    # this fraction of its pixels (VerifyScores.free_space_violation). None = only on failure.
+    # A true pose stays under 0.02 on 90 % of generated instances; every wrong pose of the
+    # learned estimator + multiscale ICP measured was above 0.23 (README, hybrid figures).
+    fallback_max_violation: float | None = None
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
     grasps: GraspConfig = field(default_factory=GraspConfig)
@@ -109,6 +115,8 @@ class PipelineConfig:
                 kw[key] = _sub(typ, d[key], f"{where}.{key}")
         if "max_candidates" in d:
             kw["max_candidates"] = int(d["max_candidates"])
+        if d.get("fallback_max_violation") is not None:
+            kw["fallback_max_violation"] = float(d["fallback_max_violation"])
         if "num_threads" in d:
             kw["num_threads"] = int(d["num_threads"])
         if "device" in d:
@@ -124,6 +132,11 @@ class PipelineConfig:
             return cls.from_dict(yaml.safe_load(path.read_text()), where=str(path))
         except yaml.YAMLError as e:
             raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
+
+    def __post_init__(self) -> None:
+        v = self.fallback_max_violation
+        if v is not None and not 0.0 <= v < 1.0:
+            raise ConfigError(f"fallback_max_violation must be in [0, 1) (a fraction of pixels) or None, got {v}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -127,6 +127,9 @@ class Pipeline:
             from .verify.depth import best_per_instance
 
             chosen = best_per_instance(hyps, scores)
+        if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
+            with _timer(T, "fallback"):
+                chosen = self._verified_fallback(frame, insts, hyps, scores, chosen)
         results = []
         with _timer(T, "collide"):
             reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, insts)
@@ -151,7 +154,7 @@ class Pipeline:
             r.timings_ms = {
                 "segment": T["segment"] / n, "estimate": T["estimate"] / n,
                 "refine": h.fit.time_ms if h.fit is not None else T["refine"] / n,
-                "verify": T["verify"] / n,
+                "verify": T["verify"] / n, "fallback": T.get("fallback", 0.0) / n,
                 "collide": rep.time_ms if rep is not None else 0.0,
             }
             results.append(r)
@@ -197,6 +200,26 @@ class Pipeline:
         for h in extra:
             h.notes.append(f"fallback to {self.fallback.name} (main estimator {self.estimator.name} failed)")
         return [h for h in hyps if h.instance_id not in failed] + extra
+
+    def _verified_fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
+                           scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
+                           ) -> list[tuple[Hypothesis, VerifyScores]]:
+        """Second opinion for the instances whose chosen pose violates free space by more
+        than ``fallback_max_violation``: the fallback estimator's hypotheses, refined and
+        verified like the main ones; the better verified hypothesis per instance wins."""
+        tau = float(self.config.fallback_max_violation)
+        bad = {h.instance_id: vs.free_space_violation for h, vs in chosen if vs.free_space_violation > tau}
+        if not bad:
+            return chosen
+        from .verify.depth import best_per_instance
+
+        redo = [i for i in insts if i.instance_id in bad]
+        extra = self.refiner.refine(frame, redo, self.fallback.estimate(frame, redo, self.library), self.library)
+        for h in extra:
+            h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose saw through the model on "
+                           f"{bad[h.instance_id]:.0%} of its pixels (> {tau:.0%})")
+        extra_scores = self.verifier.verify(frame, insts, extra, self.library)
+        return best_per_instance(hyps + extra, list(scores) + extra_scores)
 
     def close(self) -> None:
         """Release stage resources (nothing runs in the background; kept for symmetry)."""

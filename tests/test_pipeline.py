@@ -6,7 +6,8 @@ import pytest
 
 import cellpose6d as cp
 from cellpose6d.cell import default_cell
-from cellpose6d.config import PipelineConfig, StageConfig
+from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
+from cellpose6d.estimate.base import Estimator
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.errors import InputError, IntrinsicsError, UnknownObjectError
@@ -96,3 +97,58 @@ def test_top_candidates_keeps_best_per_instance():
     out = top_candidates(hs, 2)
     assert [(h.instance_id, h.obj_id) for h in out] == [(0, "o1"), (0, "o3"), (1, "o0")]
     assert top_candidates(hs, 0) == hs
+
+
+class _TiltedGT(Estimator):
+    """Test estimator: the GT pose turned 90 deg about the object's x axis (a wrong pose that
+    ICP cannot undo), to exercise the verification-gated fallback."""
+
+    name = "tilted-gt"
+    needs_depth, needs_rgb = True, False
+
+    def __init__(self, sample):
+        self.sample = sample
+
+    def estimate(self, frame, instances, library):
+        Rx = np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]])
+        return [cp.Hypothesis(inst.obj_ids[0], self.sample.gt[inst.instance_id].T_cam_obj @ Rx, 0.9,
+                              inst.instance_id, estimator=self.name) for inst in instances]
+
+
+def test_verified_fallback_replaces_poses_that_see_through_the_model(lib, sample):
+    given = _given(sample, lib)
+    base = dict(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh"), refiner=StageConfig("icp-multiscale"),
+                fallback_estimator=StageConfig("fpfh"))
+    base["collision"] = CollisionConfig(enabled=False)
+    base["grasps"] = GraspConfig(enabled=False)
+
+    def run(tau):
+        pipe = cp.Pipeline(lib, None, PipelineConfig(**base, fallback_max_violation=tau))
+        pipe.estimator = _TiltedGT(sample)
+        return {r.instance_id: r for r in pipe(sample.frame, instances=given)}
+
+    def errs(res):
+        out = {}
+        for k, r in res.items():
+            g, m = sample.gt[k], lib[r.obj_id]
+            out[k] = add_or_adds(r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3],
+                                 m.points, m.adds_symmetric) / m.diameter
+        return out
+
+    off, on = run(None), run(0.2)
+    e_off, e_on = errs(off), errs(on)
+    assert len(on) == len(given)
+    # without the gate the tilted poses stay (only failures fall back); with it they are replaced
+    assert not any("fallback" in n for r in off.values() for n in r.notes)
+    assert sum(e > 0.1 for e in e_off.values()) >= 2
+    replaced = [k for k, r in on.items() if any("fallback to fpfh" in n for n in r.notes)]
+    assert replaced, "no instance was re-estimated"
+    assert all(e_on[k] < 0.1 for k in replaced)
+    assert sum(e < 0.1 for e in e_on.values()) > sum(e < 0.1 for e in e_off.values())
+    assert all(r.timings_ms["fallback"] >= 0.0 for r in on.values())
+
+
+def test_fallback_max_violation_is_checked():
+    with pytest.raises(cp.ConfigError):
+        PipelineConfig(fallback_max_violation=1.5)
+    assert PipelineConfig.from_dict({"fallback_max_violation": 0.25}).fallback_max_violation == 0.25
