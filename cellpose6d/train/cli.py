@@ -19,7 +19,8 @@ from ..errors import ConfigError
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", required=True,
-                   help="learned estimator to train: pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth")
+                   help="learned estimator to train: pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth, "
+                        "dmg6d-depth, gfanet-rgbd")
     p.add_argument("--objects", required=True,
                    help="object library: 'builtin', a BOP models dir, a library dir, or 'toy' (two test parts)")
     src = p.add_mutually_exclusive_group(required=True)

@@ -92,7 +92,8 @@ class Logger:
 class ObjectTensors:
     """Per network object: model points (K, P, 3) float32 m, ADD-S flags (K,), diameters (K,) m,
     symmetry transforms (K, S, 4, 4) float32 (identity first, padded with identities),
-    discrete_only (K,) bool (symmetric, and every symmetry discrete), the
+    n_sym (K,) int64 the number of real (unpadded) transforms, discrete_only (K,) bool
+    (symmetric, and every symmetry discrete), the
     library's surface keypoints (K, Kp, 3) float32 m (zeros for objects without; Kp = the most
     any object has, shorter lists padded by repeating their last keypoint)."""
 
@@ -102,6 +103,7 @@ class ObjectTensors:
     sym_T: torch.Tensor
     keypoints: torch.Tensor
     discrete_only: torch.Tensor
+    n_sym: torch.Tensor
 
     @classmethod
     def from_models(cls, models: list, n_points: int = 1000) -> "ObjectTensors":
@@ -125,7 +127,8 @@ class ObjectTensors:
                 kps[k] = np.asarray(m.keypoints, dtype=np.float32)[np.minimum(np.arange(n_kp), len(m.keypoints) - 1)]
         return cls(torch.from_numpy(np.stack(pts)), torch.tensor([bool(m.adds_symmetric) for m in models]),
                    torch.tensor([float(m.diameter) for m in models]), torch.from_numpy(sym_T), torch.from_numpy(kps),
-                   torch.tensor([bool(m.adds_symmetric) and not m.symmetries_continuous for m in models]))
+                   torch.tensor([bool(m.adds_symmetric) and not m.symmetries_continuous for m in models]),
+                   torch.tensor([len(x) for x in syms], dtype=torch.long))
 
     def closest_symmetric(self, R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
                           obj_idx: torch.Tensor, n_points: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
@@ -266,10 +269,13 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
                 loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, objs, mp, cfg.conf_weight)
             else:
                 oi = b["obj_idx"]
+                min_sym = objs.discrete_only[oi] if cfg.discrete_sym_loss == "min-add" else None
+                # only as many transforms as the batch's discrete parts have (the padding is up to
+                # 72 for a part with a continuous axis and a flip; the cost grows with it)
+                n_s = int(objs.n_sym[oi][min_sym].max()) if min_sym is not None and bool(min_sym.any()) else 1
                 loss, info = pose_confidence_loss(
                     out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym, cfg.conf_weight, points=b["points"].to(dev),
-                    sym_T=objs.sym_T[oi].to(dev),
-                    min_sym=objs.discrete_only[oi].to(dev) if cfg.discrete_sym_loss == "min-add" else None)
+                    sym_T=objs.sym_T[oi, :n_s].to(dev), min_sym=None if min_sym is None else min_sym.to(dev))
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):  # a degenerate Kabsch fit (coincident singular values)
                 skipped += 1

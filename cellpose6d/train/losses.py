@@ -54,7 +54,7 @@ def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: t
 
 def min_symmetric_add(pred_pts: torch.Tensor, model_pts: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
                       sym_T: torch.Tensor) -> torch.Tensor:
-    """ADD to the closest symmetric variant of the GT pose.
+    """ADD to the closest symmetric variant of the GT pose (chosen per predicted pose).
 
     pred_pts (B, N, M, 3) predicted model points; model_pts (B, M, 3) object frame; R_gt
     (B, 3, 3), t_gt (B, 3); sym_T (B, S, 4, 4) symmetry transforms (identity included,
@@ -70,8 +70,14 @@ def min_symmetric_add(pred_pts: torch.Tensor, model_pts: torch.Tensor, R_gt: tor
     Rs = R_gt.unsqueeze(1) @ sym_T[..., :3, :3]                                  # (B, S, 3, 3)
     ts = t_gt.unsqueeze(1) + torch.einsum("bij,bsj->bsi", R_gt, sym_T[..., :3, 3])
     tgt = torch.einsum("bsij,bmj->bsmi", Rs, model_pts) + ts.unsqueeze(2)         # (B, S, M, 3)
-    d = (pred_pts.unsqueeze(2) - tgt.unsqueeze(1)).norm(dim=-1).mean(-1)         # (B, N, S)
-    return d.min(dim=-1).values
+    # The variant is picked on every ``sub``-th model point without gradient (B*N*S*M/sub
+    # distances), then the ADD to it is taken on all M: the full (B, N, S, M) tensor would cost
+    # S times an ADD per step.
+    with torch.no_grad():
+        sub = max(1, model_pts.shape[1] // 16)
+        k = (pred_pts[:, :, None, ::sub] - tgt[:, None, :, ::sub]).norm(dim=-1).mean(-1).argmin(-1)   # (B, N)
+    chosen = tgt[torch.arange(len(k), device=k.device)[:, None], k]                 # (B, N, M, 3)
+    return (pred_pts - chosen).norm(dim=-1).mean(-1)
 
 
 def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, R_gt: torch.Tensor,
