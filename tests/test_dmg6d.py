@@ -18,10 +18,9 @@ from cellpose6d.estimate.dmg6d import (DMG6DEstimator, DMG6DNet, depth_image_fro
                                        vote_keypoints)
 from cellpose6d.eval.metrics import add_or_adds
 from cellpose6d.geometry.rotations import random_rotations
-from cellpose6d.train.data import AugmentConfig, CropDataset, patches_from_samples, split_by_group
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, evaluate_estimator, train_estimator
 from cellpose6d.train.run import default_net_kwargs
-from cellpose6d.train.toy import toy_library, toy_samples
+from cellpose6d.train.toy import crop_net_meta, toy_datasets, toy_library
 from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
@@ -199,7 +198,8 @@ def test_keypoint_loss_takes_the_closest_symmetric_target():
 
     def objs(sym_T, symmetric):
         return ObjectTensors(points=surface, symmetric=torch.tensor([symmetric]), diameters=torch.tensor([0.1]),
-                             sym_T=sym_T, keypoints=model[:, :8], discrete_only=torch.tensor([symmetric]))
+                             sym_T=sym_T, keypoints=model[:, :8], discrete_only=torch.tensor([symmetric]),
+                             n_sym=torch.tensor([sym_T.shape[1]]))
 
     sym = objs(torch.stack([torch.eye(4), Sz])[None], True)
     loss, info = net.training_loss(out, batch, sym, surface[:, ::4])
@@ -246,20 +246,13 @@ def test_default_net_kwargs_carry_the_library_keypoints():
 # ------------------------------------------------------------------------------ learning
 
 def _meta(lib, kw):
-    return {"format": "cellpose6d-crop-net/1", "architecture": "dmg6d", "network_class": "DMG6DNet",
-            "modality": "depth", "objects": lib.names, "diameters": [m.diameter for m in lib],
-            "net_kwargs": kw, "crop": CROP.__dict__.copy()}
+    return crop_net_meta(DMG6DNet, "dmg6d", "depth", lib, kw, CROP)
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    lib = toy_library()
-    samples = toy_samples(lib, 48, seed=0)
-    patches = patches_from_samples(samples, {m.obj_id: i for i, m in enumerate(lib)}, CROP)
-    tr, va = split_by_group(patches, 0.25)
-    train_ds = CropDataset(tr, CROP, "depth", AugmentConfig(), seed=0)
-    val_ds = CropDataset(va, CROP, "depth", None)
-    objs = ObjectTensors.from_models(list(lib))
+    ts = toy_datasets(CROP, "depth")
+    lib, samples, train_ds, val_ds, objs = ts.library, ts.samples, ts.train_ds, ts.val_ds, ts.objs
     kw = {"num_objects": 2, "num_points": CROP.num_points, "crop_size": CROP.crop_size,
           **default_net_kwargs(DMG6DNet, list(lib)), **TINY}
     torch.manual_seed(0)
@@ -269,7 +262,7 @@ def trained(tmp_path_factory):
     cfg = TrainConfig(epochs=20, batch_size=8, lr=3e-3, loss_points=64, progress=False)
     meta = train_estimator(net, _meta(lib, kw), train_ds, val_ds, objs, cfg, out / "est.pt", log=lambda m: None)
     est = DMG6DEstimator.depth(weights=out / "est.pt", num_threads=None)
-    return dict(lib=lib, samples=samples, val_ds=val_ds, objs=objs, before=before, meta=meta, est=est, n_val=len(va))
+    return dict(lib=lib, samples=samples, val_ds=val_ds, objs=objs, before=before, meta=meta, est=est, n_val=ts.n_val)
 
 
 def test_loss_falls_and_heldout_pose_error_shrinks(trained):

@@ -5,7 +5,6 @@ the symmetric coordinate loss, typed errors, and real learning on the toy set.""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +17,9 @@ from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.gfanet import (GFANet, GFANetEstimator, PointwiseFeatureAttention, weighted_gauss_newton,
                                         weighted_pnp)
 from cellpose6d.geometry.rotations import random_rotations, rotation_about_axis
-from cellpose6d.train.checkpoint import FORMAT_ESTIMATOR
-from cellpose6d.train.data import AugmentConfig, CropDataset, patches_from_samples, split_by_group
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, _loader, evaluate_estimator, train_estimator
 from cellpose6d.train.run import estimator_class
-from cellpose6d.train.toy import tiny_net_kwargs, toy_library, toy_samples
+from cellpose6d.train.toy import crop_net_meta, tiny_net_kwargs, toy_datasets, toy_library
 from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
@@ -248,8 +245,7 @@ def test_registry_and_training_hooks():
 # ------------------------------------------------------------------------------ learning
 
 def _meta(lib, kw):
-    return {"format": FORMAT_ESTIMATOR, "architecture": "gfanet", "network_class": "GFANet", "modality": "rgbd",
-            "objects": lib.names, "diameters": [m.diameter for m in lib], "net_kwargs": kw, "crop": asdict(CROP)}
+    return crop_net_meta(GFANet, "gfanet", "rgbd", lib, kw, CROP)
 
 
 def _heldout(net, ds, objs):
@@ -267,13 +263,8 @@ def _heldout(net, ds, objs):
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    lib = toy_library()
-    samples = toy_samples(lib, 48, seed=0)
-    patches = patches_from_samples(samples, {m.obj_id: i for i, m in enumerate(lib)}, CROP)
-    tr, va = split_by_group(patches, 0.25)
-    train_ds = CropDataset(tr, CROP, "rgbd", AugmentConfig(), seed=0)
-    val_ds = CropDataset(va, CROP, "rgbd", None)
-    objs = ObjectTensors.from_models(list(lib))
+    ts = toy_datasets(CROP, "rgbd")
+    lib, samples, train_ds, val_ds, objs = ts.library, ts.samples, ts.train_ds, ts.val_ds, ts.objs
     kw = {"num_objects": 2, "num_points": CROP.num_points, "crop_size": CROP.crop_size, **TINY}
     torch.manual_seed(0)
     net = GFANet(**kw)
@@ -285,7 +276,7 @@ def trained(tmp_path_factory):
     meta = train_estimator(net, _meta(lib, kw), train_ds, None, objs, cfg, out / "gfanet-rgbd.pt", log=lambda m: None)
     est = GFANetEstimator.rgbd(weights=out / "gfanet-rgbd.pt", num_threads=None)
     return dict(lib=lib, samples=samples, val_ds=val_ds, objs=objs, before=before, meta=meta, est=est,
-                untrained=GFANetEstimator.rgbd(net=GFANet(**kw), meta=_meta(lib, kw), num_threads=None), n_val=len(va))
+                untrained=GFANetEstimator.rgbd(net=GFANet(**kw), meta=_meta(lib, kw), num_threads=None), n_val=ts.n_val)
 
 
 def test_loss_falls_and_heldout_coordinate_and_pose_errors_shrink(trained):

@@ -15,9 +15,9 @@ from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
 from cellpose6d.eval.metrics import add_or_adds
 from cellpose6d.geometry.rotations import perturb_pose
 from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet
-from cellpose6d.train.data import AugmentConfig, CropDataset, patches_from_samples, split_by_group
+from cellpose6d.train.data import AugmentConfig, CropDataset, patches_from_samples
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, evaluate_estimator, evaluate_refiner, train_estimator, train_refiner
-from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
+from cellpose6d.train.toy import crop_net_meta, tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_datasets, toy_library, toy_samples
 from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
@@ -25,21 +25,14 @@ CROP = CropConfig(crop_size=32, num_points=64, min_points=16, depth_window_m=0.0
 
 
 def _meta(lib, net_kwargs):
-    return {"format": "cellpose6d-crop-net/1", "architecture": "pixelfusion", "network_class": "PixelFusionNet",
-            "modality": "rgbd", "objects": lib.names, "diameters": [m.diameter for m in lib],
-            "net_kwargs": net_kwargs, "crop": CROP.__dict__.copy()}
+    return crop_net_meta(PixelFusionNet, "pixelfusion", "rgbd", lib, net_kwargs, CROP)
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     """Toy library, train/val datasets, and an estimator trained for a few epochs."""
-    lib = toy_library()
-    samples = toy_samples(lib, 48, seed=0)
-    patches = patches_from_samples(samples, {m.obj_id: i for i, m in enumerate(lib)}, CROP)
-    tr, va = split_by_group(patches, 0.25)
-    train_ds = CropDataset(tr, CROP, "rgbd", AugmentConfig(), seed=0)
-    val_ds = CropDataset(va, CROP, "rgbd", None)
-    objs = ObjectTensors.from_models(list(lib))
+    ts = toy_datasets(CROP, "rgbd")
+    lib, samples, train_ds, val_ds, objs = ts.library, ts.samples, ts.train_ds, ts.val_ds, ts.objs
     kw = {"num_objects": 2, "num_points": CROP.num_points, "crop_size": CROP.crop_size,
           **tiny_pixelfusion_kwargs()}
     torch.manual_seed(0)
@@ -51,7 +44,7 @@ def toy(tmp_path_factory):
     meta = train_estimator(net, _meta(lib, kw), train_ds, val_ds, objs, cfg, out / "est.pt", log=lambda m: None)
     est = PixelFusionEstimator(weights=out / "est.pt", modality="rgbd", num_threads=None)
     return dict(lib=lib, samples=samples, train_ds=train_ds, val_ds=val_ds, objs=objs, before=before, meta=meta,
-                est=est, cfg=cfg, out=out, n_val=len(va))
+                est=est, cfg=cfg, out=out, n_val=ts.n_val)
 
 
 def test_estimator_loss_falls_and_heldout_error_shrinks(toy):

@@ -6,6 +6,9 @@ beyond Gaussian noise and dropouts); it exists so that learning can be shown in 
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+from typing import Any
+
 import numpy as np
 import trimesh
 
@@ -103,3 +106,41 @@ def tiny_net_kwargs(estimator: str) -> dict:
     cls, _ = estimator_class(estimator)
     f = getattr(cls.network_cls, "tiny_kwargs", None)
     return dict(f()) if callable(f) else {}
+
+
+@dataclass
+class ToySet:
+    """Toy training data of the learning tests: the toy library, its rendered frames, the
+    train (augmented) / validation (deterministic) crop datasets and the ObjectTensors."""
+
+    library: ObjectLibrary
+    samples: list
+    train_ds: Any
+    val_ds: Any
+    objs: Any
+    n_val: int
+
+
+def toy_datasets(crop, modality: str, n_frames: int = 48, seed: int = 0, val_frac: float = 0.25) -> ToySet:
+    """``n_frames`` toy frames (seed ``seed``) cut into instance crops (``crop``: a CropConfig)
+    of ``modality`` ("rgbd" / "depth"), split by frame into train / validation."""
+    from .data import AugmentConfig, CropDataset, patches_from_samples, split_by_group
+    from .loop import ObjectTensors
+
+    lib = toy_library()
+    samples = toy_samples(lib, n_frames, seed=seed)
+    patches = patches_from_samples(samples, {m.obj_id: i for i, m in enumerate(lib)}, crop)
+    tr, va = split_by_group(patches, val_frac)
+    return ToySet(lib, samples, CropDataset(tr, crop, modality, AugmentConfig(), seed=seed),
+                  CropDataset(va, crop, modality, None), ObjectTensors.from_models(list(lib)), len(va))
+
+
+def crop_net_meta(network_cls: type, architecture: str, modality: str, library: ObjectLibrary,
+                  net_kwargs: dict, crop) -> dict:
+    """The checkpoint meta a crop estimator needs to load a network trained outside
+    ``run_training`` (tests, notebooks)."""
+    from .checkpoint import FORMAT_ESTIMATOR
+
+    return {"format": FORMAT_ESTIMATOR, "architecture": architecture, "network_class": network_cls.__name__,
+            "modality": modality, "objects": library.names, "diameters": [m.diameter for m in library],
+            "net_kwargs": net_kwargs, "crop": asdict(crop)}
