@@ -24,6 +24,8 @@ python benchmarks/learned_accuracy.py --estimators pixelfusion-rgbd pixelfusion-
   --frames 100 --seed 777 --fpfh --threads 1 --json out/learned_accuracy_pf.json
 python benchmarks/learned_accuracy.py --estimators cgaf-rgbd cgaf-depth --icp icp-multiscale \
   --frames 100 --seed 777 --threads 1 --json out/learned_accuracy_cgaf.json
+# 5a. Whole pipelines (GT masks): learned + ICP with and without the verification-gated FPFH fallback, vs FPFH + ICP.
+python benchmarks/hybrid_accuracy.py --frames 100 --seed 777 --taus 0.1 0.2 0.3 0.5 --threads 1 --json out/hybrid_v3.json
 # 5b. Latency of the networks and the learned refiner on the idle machine.
 python benchmarks/learned_latency.py --threads 2 --repeats 20
 python benchmarks/cgaf_latency.py --threads 2 --runs 30
