@@ -86,14 +86,17 @@ class PipelineConfig:
     @classmethod
     def product_default(cls) -> "PipelineConfig":
         """The default a cell gets: the shipped learned estimator (when its weights are in
-        ``objects/weights/``) refined by coarse-to-fine Open3D ICP, else the classical FPFH +
-        ICP pipeline. Measured on 100 held-out generated frames (README, learned-estimator
-        figures): pixelfusion-rgbd + icp-multiscale 94.7 % ADD(-S)@0.1d; with one learned
-        refiner iteration before the ICP 93.6 %; + point-to-plane ICP 92.1 %. The learned
-        refiner (registry ``learned``, ``chain``) is therefore not in the default."""
+        ``objects/weights/``) refined by coarse-to-fine Open3D ICP, with FPFH + RANSAC as the
+        second opinion for parts whose refined pose sees through the model on > 30 % of its
+        pixels; else the classical FPFH + ICP pipeline. Measured on 100 held-out generated
+        frames (README, whole-pipeline figures): 98.5 % ADD(-S)@0.1d with 15 % of the parts
+        re-estimated, 97.9 % without the fallback, FPFH + ICP 96.0 % at 2.9x the time. The
+        learned refiner (registry ``learned``, ``chain``) is not in the default: one
+        iteration before the ICP gives 97.0 %."""
         est = "pixelfusion-rgbd"
         if (WEIGHTS_DIR / f"{est}.pt").is_file():
-            return cls(estimator=StageConfig(est), refiner=StageConfig("icp-multiscale"), fallback_estimator=None)
+            return cls(estimator=StageConfig(est), refiner=StageConfig("icp-multiscale"),
+                       fallback_estimator=StageConfig("fpfh"), fallback_max_violation=0.3)
         return cls()
 
     @classmethod

@@ -85,6 +85,7 @@ def test_product_default_uses_shipped_weights_when_present():
     cfg = PipelineConfig.product_default()
     if (WEIGHTS_DIR / "pixelfusion-rgbd.pt").is_file():
         assert cfg.estimator.name == "pixelfusion-rgbd" and cfg.refiner.name == "icp-multiscale"
+        assert cfg.fallback_estimator.name == "fpfh" and cfg.fallback_max_violation == 0.3
     else:
         assert cfg.estimator.name == "fpfh"
 
