@@ -1,6 +1,6 @@
 """Seed 002, C/G-AF: colour/geometry features fused by graph attention (paper III-B to III-D).
 
-Network (one object crop per batch element, the crop-network contract of notes/CONTRACTS.md)::
+Network (one object crop per batch element, the crop-network contract of estimate/crops.py)::
 
     img (B,C,S,S) --ColorEncoder (ResNet-18 encoder + 4 upsampling layers)--> (B,d_rgb,S,S)
                                               gather at `choose` --> colour (B,N,d_rgb)

@@ -1,12 +1,17 @@
-"""Generic crop-based learned pose estimator (seed 001 pixel fusion, seed 002 C/G-AF).
+"""Generic crop-based learned pose estimator (seed 001 pixel fusion, seed 002 C/G-AF, seed
+000 DMG6D, seed 003 GFA-Net).
 
 Per instance: a square crop around the mask's bounding box (jittered in training), N points
 sampled from the mask pixels that have depth, and the crop image: RGB, or for the
 depth-only variant the DMG6D normal-vector-angle image (eq. 1) computed from the depth.
 All instances of a frame go through the network as one batch; the pose of the most
-confident point is the estimate. The network class is a class attribute, so a subclass is
-one line (``PixelFusionEstimator``, ``CGAFEstimator``); all networks follow the crop-network
-contract in notes/CONTRACTS.md.
+confident point is the estimate, unless the network picks its own (``select_poses``, see
+:func:`network_poses`). The network class is a class attribute, so a subclass is a few lines
+(``PixelFusionEstimator``, ``CGAFEstimator``, ``DMG6DEstimator``, ``GFANetEstimator``).
+Network contract: ``forward(img (B, C, S, S), points (B, N, 3), choose (B, N), obj_idx (B,))``
+returns at least per-point "R" (B, N, 3, 3), "trans" (B, N, 3) (centred frame, m), "conf"
+(B, N) and features "emb" (B, N, D) for the learned refiner; optional ``select_poses(out,
+batch)`` and ``training_loss(out, batch, objs, model_pts, conf_weight)`` (train/loop.py).
 
 Crop geometry: a square box (centre (cu, cv), side ``side``, source pixels) maps to the
 S x S crop by ``x' = s u + b`` with ``s = S / side`` and ``b = -s (cu - side / 2) - 0.5``

@@ -25,7 +25,7 @@ coordinates in the object frame (dense 3D-3D correspondences, as in seeds 000/00
 pose of every point is the confidence-weighted least-squares (Kabsch) fit of those
 correspondences: still per-point pose + confidence at the output, so loss, inference and
 the refiner are unchanged.
-The I/O follows the crop-network contract (notes/CONTRACTS.md), shared with seed 002.
+The I/O follows the crop-network contract (estimate/crops.py), shared with the other seeds.
 """
 from __future__ import annotations
 
