@@ -36,3 +36,6 @@ cellpose6d train --estimator pixelfusion-depth --objects ../shared/data/ycbv/mod
   --threads 2 --check-frames 0 --seed 0 --out runs/ycbv-depth
 cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models --masks gt --no-bop \
   --estimators ycbv-depth --params examples/ycbv_depth_params.yaml --refiners none,icp-multiscale,icp-p2p --out out/prof_ycbv_depth
+# 7b. The same network continued on 1200 new frames (profile with a params file pointing at runs/ycbv-depth-v2).
+cellpose6d train --estimator pixelfusion-depth --objects ../shared/data/ycbv/models --synth 1200 --synth-seed 1001 \
+  --init runs/ycbv-depth/pixelfusion-depth.pt --epochs 4 --no-refiner --threads 1 --check-frames 0 --seed 0 --out runs/ycbv-depth-v2
