@@ -336,16 +336,20 @@ def perturb_gt(batch: dict[str, torch.Tensor], objs: ObjectTensors, rot_rad: flo
 
 def refine_step_losses(refnet: PoseRefineNet, emb: torch.Tensor, points: torch.Tensor, obj_idx: torch.Tensor,
                        R: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
-                       model_pts: torch.Tensor, objs: ObjectTensors, iters: int, dense_weight: float = 1.0
-                       ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+                       model_pts: torch.Tensor, objs: ObjectTensors, iters: int, dense_weight: float = 1.0,
+                       sym_loss: str = "min-add") -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
     """Unrolled iterations; each loss is on one residual with the incoming pose detached
     (DenseFusion's scheme): ADD (ADD-S for symmetric parts) of T_delta against the target
     residual T_cur^-1 T_gt, plus for the dense head the mean error of the per-point
     displacements (target from the symmetric GT closest to T_cur). Returns (per-iteration
-    mean losses, final R, final t)."""
+    mean losses, final R, final t). ``sym_loss="min-add"``: parts with only discrete
+    symmetries use plain ADD, the target being already the closest symmetric GT (ADD-S would
+    again accept surface overlays that are no symmetry)."""
     losses = []
     feat = refnet.embed(emb)
-    sym = objs.symmetric[obj_idx.cpu()].to(R.device)
+    oi = obj_idx.cpu()
+    sym = objs.symmetric[oi] & ~objs.discrete_only[oi] if sym_loss == "min-add" else objs.symmetric[oi]
+    sym = sym.to(R.device)
     for _ in range(iters):
         R, t = R.detach(), t.detach()
         Rg, tg = objs.closest_symmetric(R, t, R_gt, t_gt, obj_idx.cpu())
@@ -451,7 +455,8 @@ def train_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, meta: dict, t
             t0_ = torch.where(use_est.view(-1, 1).to(dev), t_e, t_p.to(dev))
             mp = objs.sample(b["obj_idx"], cfg.loss_points, gen).to(dev)
             losses, _, _ = refine_step_losses(refnet, out["emb"], b["points"].to(dev), oi, R0, t0_,
-                                              b["R_gt"].to(dev), b["t_gt"].to(dev), mp, objs, cfg.refine_iters)
+                                              b["R_gt"].to(dev), b["t_gt"].to(dev), mp, objs, cfg.refine_iters,
+                                              sym_loss=cfg.discrete_sym_loss)
             loss = torch.stack(losses).sum()
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):   # a degenerate SVD in the Kabsch fit; skip the batch
