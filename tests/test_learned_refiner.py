@@ -72,6 +72,29 @@ def test_untrained_refiner_is_identity_and_reports_fit(setup):
         assert h1.fit.refiner == "learned" and 0 <= h1.fit.fitness <= 1 and h1.fit.time_ms > 0
 
 
+def test_refined_pose_that_fits_worse_is_not_kept(setup):
+    """The fit guard: a refinement that moves the pose off the observed points (here a
+    refiner whose residual is a 3 cm shift) leaves the incoming pose, with a note; without
+    the guard the shifted pose is returned."""
+    lib, s = setup["lib"], setup["samples"][0]
+    insts, hyps = _hyps(s, lib, np.random.default_rng(1), rot=math.radians(2), trans=0.001)
+
+    def shifted(ref):
+        def refine_tensors(points, centroid, emb, obj_idx, T_init, iterations=None):
+            T = np.array(T_init, dtype=np.float64, copy=True)
+            T[:, :3, 3] += np.array([0.03, 0.0, 0.0])
+            return T
+        ref.refine_tensors = refine_tensors
+        return ref
+
+    guarded = shifted(LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None))
+    plain = shifted(LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None, keep_better_fit=False))
+    for h0, g, p in zip(hyps, guarded.refine(s.frame, insts, hyps, lib), plain.refine(s.frame, insts, hyps, lib)):
+        assert np.allclose(g.T_cam_obj, h0.T_cam_obj) and any("kept the incoming pose" in n for n in g.notes)
+        assert np.allclose(p.T_cam_obj[:3, 3] - h0.T_cam_obj[:3, 3], [0.03, 0.0, 0.0])
+        assert g.fit.fitness > p.fit.fitness
+
+
 def test_uses_estimator_cache_or_recomputes_features(setup):
     """Hypotheses from the tied estimator carry its crop features; others (e.g. FPFH) get them
     recomputed: both paths give the same refined pose for the same starting pose."""

@@ -178,6 +178,10 @@ class LearnedRefiner(Refiner):
         iterations: M (default 2).
         device, num_threads: as for the estimators.
         inlier_dist: distance (m) for the reported fit (fitness / inlier RMSE).
+        keep_better_fit: keep the incoming pose when the refined one fits the observed points
+            worse (lower fitness, or equal fitness and higher inlier RMSE); the hypothesis says
+            so in its notes. A refiner should never make a pose fit the data worse, and the
+            learned one sometimes turns a housing that was right.
         net, estimator, meta: in-memory construction (training, tests).
     """
 
@@ -187,7 +191,8 @@ class LearnedRefiner(Refiner):
     def __init__(self, weights: str | Path | None = None, base: str = "pixelfusion-rgbd",
                  estimator_weights: str | Path | None = None, iterations: int = 2, device: str = "cpu",
                  num_threads: int | None = 2, inlier_dist: float = 0.005, net: PoseRefineNet | None = None,
-                 estimator: CropPoseEstimator | None = None, meta: dict | None = None) -> None:
+                 estimator: CropPoseEstimator | None = None, meta: dict | None = None,
+                 keep_better_fit: bool = True) -> None:
         if int(iterations) < 0:
             raise ConfigError(f"iterations must be >= 0, got {iterations}")
         self.iterations = int(iterations)
@@ -195,6 +200,7 @@ class LearnedRefiner(Refiner):
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.inlier_dist = float(inlier_dist)
+        self.keep_better_fit = bool(keep_better_fit)
         if net is None:
             path = Path(weights) if weights is not None else repo_weights_dir() / f"{base}-refiner.pt"
             net, estimator, meta = self._load(path, estimator_weights, device)
@@ -306,8 +312,18 @@ class LearnedRefiner(Refiner):
             T_new = self.refine_tensors(pts, cen, emb, oi, T_init)
             for b, (k, p, c, _) in enumerate(ready):
                 h = out[k]
+                obs = p.astype(np.float64) + c
+                fit = self._fit(h.obj_id, library[h.obj_id].points, obs, T_new[b])
+                if self.keep_better_fit:
+                    before = self._fit(h.obj_id, library[h.obj_id].points, obs, T_init[b])
+                    if (before.fitness, -before.inlier_rmse) > (fit.fitness, -fit.inlier_rmse):
+                        h.notes.append(f"{self.name}: refined pose fit worse (fitness {fit.fitness:.2f} < "
+                                       f"{before.fitness:.2f}); kept the incoming pose")
+                        before.iterations = 0
+                        h.fit = before
+                        continue
                 h.T_cam_obj = T_new[b]
-                h.fit = self._fit(h.obj_id, library[h.obj_id].points, p.astype(np.float64) + c, T_new[b])
+                h.fit = fit
         dt = (time.perf_counter() - t0) * 1e3 / max(1, len(out))
         for h in out:
             if h.fit is None or h.fit.refiner != self.name:
