@@ -92,7 +92,7 @@ class PipelineConfig:
         frames (README, whole-pipeline figures): 98.5 % ADD(-S)@0.1d with 15 % of the parts
         re-estimated, 97.9 % without the fallback, FPFH + ICP 96.0 % at 2.9x the time. The
         learned refiner (registry ``learned``, ``chain``) is not in the default: one
-        iteration before the ICP gives 97.0 %."""
+        iteration before the ICP gives 97.7 %."""
         est = "pixelfusion-rgbd"
         if (WEIGHTS_DIR / f"{est}.pt").is_file():
             return cls(estimator=StageConfig(est), refiner=StageConfig("icp-multiscale"),

@@ -19,14 +19,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..errors import ConfigError
 from ..estimate.crops import network_poses
 from ..geometry.rotations import quat_to_matrix_torch
 from ..geometry.symmetry import symmetry_transforms
 from ..refine.learned import PoseRefineNet, refine_iterations
-from ..errors import ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import CropDataset
-from .losses import add_distances, pose_confidence_loss, refine_loss, transform
+from .losses import add_distances, pose_confidence_loss, refine_loss, symmetric_gt_poses, transform
 
 
 @dataclass
@@ -137,8 +137,7 @@ class ObjectTensors:
         S = self.sym_T[obj_idx].to(R.device)                                  # (B, S, 4, 4)
         if S.shape[1] == 1:
             return R_gt, t_gt
-        Rc = R_gt.unsqueeze(1) @ S[..., :3, :3]
-        tc = t_gt.unsqueeze(1) + torch.einsum("bij,bsj->bsi", R_gt, S[..., :3, 3])
+        Rc, tc = symmetric_gt_poses(R_gt, t_gt, S)
         x = self.points[obj_idx][:, :: max(1, self.points.shape[1] // n_points)].to(R.device)
         pc = torch.einsum("bsij,bmj->bsmi", Rc, x) + tc.unsqueeze(2)
         cur = transform(R, t, x).unsqueeze(1)
@@ -352,7 +351,7 @@ def refine_step_losses(refnet: PoseRefineNet, emb: torch.Tensor, points: torch.T
     sym = sym.to(R.device)
     for _ in range(iters):
         R, t = R.detach(), t.detach()
-        Rg, tg = objs.closest_symmetric(R, t, R_gt, t_gt, obj_idx.cpu())
+        Rg, tg = objs.closest_symmetric(R, t, R_gt, t_gt, oi)
         pts_obj = torch.einsum("bji,bnj->bni", R, points - t.unsqueeze(1))
         d = refnet(pts_obj, feat, obj_idx)
         R_tg = R.transpose(1, 2) @ Rg

@@ -52,6 +52,15 @@ def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: t
     return d[:, 0] if single else d
 
 
+def symmetric_gt_poses(R_gt: torch.Tensor, t_gt: torch.Tensor, sym_T: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The GT pose's symmetric variants T_gt @ S: R_gt (B, 3, 3), t_gt (B, 3), sym_T (B, S, 4, 4)
+    -> R (B, S, 3, 3), t (B, S, 3)."""
+    Rs = R_gt.unsqueeze(1) @ sym_T[..., :3, :3]
+    ts = t_gt.unsqueeze(1) + torch.einsum("bij,bsj->bsi", R_gt, sym_T[..., :3, 3])
+    return Rs, ts
+
+
 def min_symmetric_add(pred_pts: torch.Tensor, model_pts: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor,
                       sym_T: torch.Tensor) -> torch.Tensor:
     """ADD to the closest symmetric variant of the GT pose (chosen per predicted pose).
@@ -67,8 +76,7 @@ def min_symmetric_add(pred_pts: torch.Tensor, model_pts: torch.Tensor, R_gt: tor
     >>> float(min_symmetric_add(pred, x, torch.eye(3)[None], torch.zeros(1, 3), S)[0, 0])
     0.0
     """
-    Rs = R_gt.unsqueeze(1) @ sym_T[..., :3, :3]                                  # (B, S, 3, 3)
-    ts = t_gt.unsqueeze(1) + torch.einsum("bij,bsj->bsi", R_gt, sym_T[..., :3, 3])
+    Rs, ts = symmetric_gt_poses(R_gt, t_gt, sym_T)
     tgt = torch.einsum("bsij,bmj->bsmi", Rs, model_pts) + ts.unsqueeze(2)         # (B, S, M, 3)
     # The variant is picked on every ``sub``-th model point without gradient (B*N*S*M/sub
     # distances), then the ADD to it is taken on all M: the full (B, N, S, M) tensor would cost
