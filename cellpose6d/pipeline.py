@@ -1,8 +1,9 @@
 """Pipeline: wires the stages from a PipelineConfig. The only module that knows their order:
 
-    Frame -> segment -> estimate -> refine -> verify -> collide/grasps -> [PoseResult]
+    Frame -> segment -> estimate -> refine -> verify_and_choose -> collide -> [PoseResult]
 
-``Pipeline`` loads everything once (object library, networks, cell geometry) for repeated
+Each stage is a public method of ``Pipeline`` (timeable on its own; ``run`` is their
+composition), so the profiler measures the product's own stages. ``Pipeline`` loads everything once (object library, networks, cell geometry) for repeated
 synchronous calls from cell-controller code; ``estimate_and_refine`` is the one-shot form.
 """
 from __future__ import annotations
@@ -102,40 +103,77 @@ class Pipeline:
 
         ``instances``: optional externally given masks (a user's detector or GT); used by the
         ``given``/``gt`` segmenters, ignored by the classical one. Results are sorted
-        grasp-ready first, then by score.
+        grasp-ready first, then by score. The stages are the public methods below, in order;
+        their times (ms) are in ``last_timings_ms``.
         """
         frame = self._check_frame(frame)
         T: dict[str, float] = {}
-        with _timer(T, "segment"):
+        self.last_timings_ms = T
+        insts = self.segment(frame, instances, timings=T)
+        if not insts:
+            return []
+        hyps = self.estimate(frame, insts, timings=T)
+        hyps = self.refine(frame, insts, hyps, timings=T)
+        chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
+        return self.collide(frame, insts, chosen, timings=T)
+
+    # -- the stages (each adds its time in ms to ``timings`` under its name) ------------------
+    def segment(self, frame: Frame, instances: list[Instance] | None = None,
+                timings: dict[str, float] | None = None) -> list[Instance]:
+        """Instance masks of ``frame`` (each (H, W) bool, the frame's shape); ``instances`` are
+        given masks for the ``given``/``gt`` segmenters."""
+        with _timer(timings, "segment"):
             insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
         for i, inst in enumerate(insts):
             if inst.mask.shape != frame.shape:
                 raise InputError(f"instance {i} mask is {inst.mask.shape}, frame is {frame.shape}")
-        if not insts:
-            self.last_timings_ms = T
-            return []
-        with _timer(T, "estimate"):
-            self._check_modalities(self.estimator, frame)
-            hyps = self.estimator.estimate(frame, insts, self.library)
-            hyps = self._fallback(frame, insts, hyps)
-            hyps = top_candidates(hyps, self.config.max_candidates)
-        with _timer(T, "refine"):
-            hyps = self.refiner.refine(frame, insts, hyps, self.library)
-        with _timer(T, "verify"):
-            scores = (self.verifier.verify(frame, insts, hyps, self.library) if self.verifier is not None
-                      else [VerifyScores(score=h.score) for h in hyps])
-            from .verify.depth import best_per_instance
+        return insts
 
+    def estimate(self, frame: Frame, instances: list[Instance],
+                 timings: dict[str, float] | None = None) -> list[Hypothesis]:
+        """Initial pose hypotheses of ``instances``: the estimator's, the fallback estimator's
+        for instances it could not handle, at most ``max_candidates`` per instance."""
+        with _timer(timings, "estimate"):
+            self._check_modalities(self.estimator, frame)
+            hyps = self.estimator.estimate(frame, instances, self.library)
+            hyps = self._fallback(frame, instances, hyps)
+            return top_candidates(hyps, self.config.max_candidates)
+
+    def refine(self, frame: Frame, instances: list[Instance], hyps: list[Hypothesis],
+               timings: dict[str, float] | None = None) -> list[Hypothesis]:
+        """The refiner's hypotheses, one per input hypothesis, same order."""
+        with _timer(timings, "refine"):
+            return self.refiner.refine(frame, instances, hyps, self.library)
+
+    def verify_and_choose(self, frame: Frame, instances: list[Instance], hyps: list[Hypothesis],
+                          timings: dict[str, float] | None = None) -> list[tuple[Hypothesis, VerifyScores]]:
+        """One (hypothesis, verification) per instance: the best verified one (by estimator
+        score without a verifier); instances whose pose sees through the model on more than
+        ``fallback_max_violation`` of its pixels get the fallback's second opinion (timed as
+        ``fallback``)."""
+        from .verify.depth import best_per_instance
+
+        with _timer(timings, "verify"):
+            scores = (self.verifier.verify(frame, instances, hyps, self.library) if self.verifier is not None
+                      else [VerifyScores(score=h.score) for h in hyps])
             chosen = best_per_instance(hyps, scores)
         if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
-            with _timer(T, "fallback"):
-                chosen = self._verified_fallback(frame, insts, hyps, scores, chosen)
-        results = []
+            with _timer(timings, "fallback"):
+                chosen = self._verified_fallback(frame, instances, hyps, scores, chosen)
+        return chosen
+
+    def collide(self, frame: Frame, instances: list[Instance], chosen: list[tuple[Hypothesis, VerifyScores]],
+                timings: dict[str, float] | None = None) -> list[PoseResult]:
+        """Collision / grasp check of the chosen poses: the PoseResults, grasp-ready first,
+        then by score. ``timings`` (the frame's stage times so far) also gives each result's
+        share in ``timings_ms``."""
+        T = timings if timings is not None else {}
         with _timer(T, "collide"):
-            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, insts)
+            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, instances)
                        if self.grasp_filter is not None else [None] * len(chosen))
         n = max(1, len(chosen))
         T_base_cam = self._T_base_cam(frame)
+        results = []
         for (h, vs), rep in zip(chosen, reports):
             r = PoseResult(
                 obj_id=h.obj_id, T_cam_obj=h.T_cam_obj, score=float(vs.score), fit=h.fit, verification=vs,
@@ -152,15 +190,26 @@ class Pipeline:
                 r.notes.extend(rep.notes)
             r.grasp_ready = bool(plausible_score and r.collision_free and len(r.grasps) > 0)
             r.timings_ms = {
-                "segment": T["segment"] / n, "estimate": T["estimate"] / n,
-                "refine": h.fit.time_ms if h.fit is not None else T["refine"] / n,
-                "verify": T["verify"] / n, "fallback": T.get("fallback", 0.0) / n,
+                "segment": T.get("segment", 0.0) / n, "estimate": T.get("estimate", 0.0) / n,
+                "refine": h.fit.time_ms if h.fit is not None else T.get("refine", 0.0) / n,
+                "verify": T.get("verify", 0.0) / n, "fallback": T.get("fallback", 0.0) / n,
                 "collide": rep.time_ms if rep is not None else 0.0,
             }
             results.append(r)
-        self.last_timings_ms = T
         results.sort(key=lambda r: (not r.grasp_ready, -r.score))
         return results
+
+    def with_stages(self, estimator=None, refiner=None) -> "Pipeline":
+        """A Pipeline sharing this one's library, cell, segmenter, verifier, fallback and grasp
+        filter, with another estimator and/or refiner instance (None = keep this one's); builds
+        nothing (the profiler runs several combinations through one set of stages)."""
+        import copy
+
+        p = copy.copy(self)
+        p.estimator = self.estimator if estimator is None else estimator
+        p.refiner = self.refiner if refiner is None else refiner
+        p.last_timings_ms = {}
+        return p
 
     # -- helpers ----------------------------------------------------------------------------
     def _check_frame(self, frame: Frame) -> Frame:
@@ -248,12 +297,13 @@ def top_candidates(hyps: list[Hypothesis], k: int) -> list[Hypothesis]:
 
 
 @contextmanager
-def _timer(out: dict[str, float], key: str) -> Iterator[None]:
+def _timer(out: dict[str, float] | None, key: str) -> Iterator[None]:
     t0 = time.perf_counter()
     try:
         yield
     finally:
-        out[key] = out.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
+        if out is not None:
+            out[key] = out.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
 
 
 def estimate_and_refine(frame: Frame, objects: ObjectLibrary | str | Path | list = "builtin",
