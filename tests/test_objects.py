@@ -72,14 +72,32 @@ def test_symmetry_sets_are_complete_where_known(parts):
                                                                    np.pi / 6)) > 1e-3
 
 
+def _surface_gap(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 3000) -> float:
+    """Largest distance (m) from evenly sampled points of ``a`` to the surface of ``b``."""
+    pts, _ = trimesh.sample.sample_surface_even(a, n, seed=0)
+    _, d, _ = trimesh.proximity.closest_point(b, pts)
+    return float(d.max())
+
+
 def test_load_builtin_metadata_matches_generated(lib, parts):
+    """The shipped meshes and the generator describe the same solids: compared by geometry
+    (volume, area, bounds, two-way surface distance), not by vertex arrays, which depend on the
+    CSG library's triangulation."""
     assert len(lib) == len(parts)
     for p in parts:
         m = lib[p.name]
         assert lib[p.obj_id] is m
-        assert m.diameter == pytest.approx(mesh_diameter(p.mesh), abs=1e-9)
-        np.testing.assert_allclose(m.mesh.vertices, p.mesh.vertices, atol=1e-7)
+        assert m.mesh.volume == pytest.approx(p.mesh.volume, rel=1e-6), p.name
+        assert m.mesh.area == pytest.approx(p.mesh.area, rel=1e-6), p.name
+        np.testing.assert_allclose(m.mesh.bounds, p.mesh.bounds, atol=1e-9)
+        assert _surface_gap(m.mesh, p.mesh) < 1e-6 and _surface_gap(p.mesh, m.mesh) < 1e-6, p.name
+        assert m.diameter == pytest.approx(mesh_diameter(p.mesh), abs=1e-7)
+        np.testing.assert_allclose(m.symmetries_discrete.reshape(-1, 4, 4),
+                                   np.asarray(p.symmetries_discrete).reshape(-1, 4, 4), atol=1e-9)
         assert m.adds_symmetric == (len(p.symmetries_discrete) > 0 or len(p.symmetries_continuous) > 0)
+        # the shipped mesh keeps the declared symmetries of the generated solid
+        for T in m.symmetries_discrete.reshape(-1, 4, 4):
+            assert symmetry_error(m.mesh, T) < 1e-5, p.name
         assert m.keypoints.shape == (8, 3)
         assert m.points.shape == (2000, 3) and m.normals.shape == (2000, 3)
         np.testing.assert_allclose(np.linalg.norm(m.normals, axis=1), 1, atol=1e-6)
@@ -89,6 +107,15 @@ def test_load_builtin_metadata_matches_generated(lib, parts):
         assert len(m.grasps) >= 50
     with pytest.raises(UnknownObjectError):
         lib["no_such_part"]
+
+
+def test_surface_gap_detects_a_changed_solid(parts):
+    """The geometric comparison above can fail: a part scaled by 1 % is 0.3 mm or more away."""
+    m = parts[0].mesh
+    bigger = m.copy()
+    bigger.apply_scale(1.01)
+    assert _surface_gap(bigger, m) > 3e-4
+    assert bigger.volume != pytest.approx(m.volume, rel=1e-6)
 
 
 def test_build_model_deterministic_and_fps(lib):
@@ -195,20 +222,27 @@ def test_shipped_files_are_small_and_loadable_without_pickle(lib):
             assert z["T_obj_grasp"].shape[1:] == (4, 4)
 
 
-def test_installed_wheel_generates_builtin_into_cache(tmp_path, monkeypatch, lib):
-    """Without the repo's objects/ folder, load_builtin builds the parts into the cache dir,
-    and the result equals the shipped files (they are up to date with the generator)."""
+def test_builtin_ships_inside_the_package(monkeypatch, lib):
+    """The built-in parts load from package data, also without the repository around them
+    (an installed wheel): every file the index names is in the package and is package data."""
+    import tomllib
+    from pathlib import Path
+
+    import cellpose6d
     import cellpose6d.objects.library as L
 
+    pkg = Path(cellpose6d.__file__).resolve().parent
+    d = L.builtin_dir()
+    assert d.is_relative_to(pkg)
+    pyproject = tomllib.loads((pkg.parent / "pyproject.toml").read_text())
+    globs = pyproject["tool"]["setuptools"]["package-data"]["cellpose6d"]
+    shipped = {p for g in globs for p in pkg.glob(g)}
+    for e in json.loads((d / "index.json").read_text())["objects"]:
+        for suffix in (".ply", ".json", "_grasps.npz"):
+            f = d / f"{e['name']}{suffix}"
+            assert f.is_file() and f in shipped, f
     monkeypatch.setattr(L, "repo_objects_dir", lambda: None)
-    monkeypatch.setenv("CELLPOSE6D_CACHE", str(tmp_path))
-    gen = L.load_builtin()
-    assert (tmp_path / "objects" / "builtin" / "index.json").is_file()
-    assert gen.names == lib.names
+    again = L.load_builtin()
+    assert again.names == lib.names
     for m in lib:
-        g = gen[m.name]
-        np.testing.assert_allclose(g.mesh.vertices, m.mesh.vertices, atol=1e-9)
-        np.testing.assert_allclose(g.keypoints, m.keypoints, atol=1e-9)
-        assert g.diameter == pytest.approx(m.diameter, abs=1e-12)
-        assert len(g.grasps) == len(m.grasps)
-        np.testing.assert_allclose(g.grasps.T_obj_grasp, m.grasps.T_obj_grasp, atol=1e-6)
+        np.testing.assert_array_equal(again[m.name].mesh.vertices, m.mesh.vertices)

@@ -42,8 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument("dir")
     e.add_argument("--library", default="builtin")
 
-    b = sub.add_parser("build-builtin", help="regenerate the built-in parts' files (objects/builtin)")
-    b.add_argument("--out", default=None, help="output dir (default: the package's objects/builtin)")
+    b = sub.add_parser("build-builtin", help="regenerate the built-in parts' files from code into a folder")
+    b.add_argument("--out", required=True,
+                   help="output dir (the shipped files are cellpose6d/objects/builtin; the tests compare "
+                        "the generator with them by geometry)")
     b.add_argument("--no-grasps", action="store_true")
     b.add_argument("--seed", type=int, default=0)
 

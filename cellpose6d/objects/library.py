@@ -4,8 +4,9 @@
   surface samples + normals, FPS keypoints) after validating the mesh.
 - A *library dir* holds, per part, ``NAME.ply`` (mesh, metres), ``NAME.json`` (metadata) and
   ``NAME_grasps.npz`` (grasp set), plus ``index.json`` listing the parts in id order. The
-  shipped built-in parts live in the repository's ``objects/builtin/`` (see objects/README.md);
-  ``cellpose6d objects build-builtin`` regenerates them.
+  built-in parts ship as such a folder inside the package (``cellpose6d/objects/builtin/``),
+  so they never depend on the CSG library's triangulation at install time;
+  ``cellpose6d objects build-builtin --out DIR`` regenerates them from code.
 - BOP ``models/`` folders: :func:`load_bop_models`, :func:`export_bop` (cellpose6d.objects.bop_models).
 - :func:`load_library` resolves a spec string: "builtin", a BOP models dir, a library dir, or
   several of these joined by "+".
@@ -325,31 +326,30 @@ def repo_objects_dir() -> Path | None:
 
 
 def builtin_dir() -> Path:
-    """Where the built-in parts' files are: ``<repo>/objects/builtin`` in a checkout, else a
-    per-user cache dir (``$CELLPOSE6D_CACHE`` or ``~/.cache/cellpose6d``)."""
-    d = repo_objects_dir()
-    if d is not None:
-        return d / "builtin"
-    cache = Path(os.environ.get("CELLPOSE6D_CACHE", Path.home() / ".cache" / "cellpose6d"))
-    return cache / "objects" / "builtin"
+    """The shipped built-in parts' library folder (package data)."""
+    return Path(__file__).resolve().parent / "builtin"
 
 
 def user_library_dir() -> Path:
-    """Default user library: ``<repo>/objects/user`` in a checkout, else the cache dir."""
+    """Default user library: ``<repo>/objects/user`` in a checkout, else a per-user cache dir
+    (``$CELLPOSE6D_CACHE`` or ``~/.cache/cellpose6d``)."""
     d = repo_objects_dir()
     if d is not None:
         return d / "user"
-    return builtin_dir().parent / "user"
+    cache = Path(os.environ.get("CELLPOSE6D_CACHE", Path.home() / ".cache" / "cellpose6d"))
+    return cache / "objects" / "user"
 
 
-def build_builtin(out_dir: str | Path | None = None, with_grasps: bool = True, seed: int = 0,
+def build_builtin(out_dir: str | Path, with_grasps: bool = True, seed: int = 0,
                   progress: bool = True) -> ObjectLibrary:
-    """Generate the built-in parts (mesh, metadata, grasps) into ``out_dir`` (default
-    :func:`builtin_dir`). Deterministic: same code + seed -> same files."""
+    """Generate the built-in parts (mesh, metadata, grasps) into ``out_dir`` from code.
+    Deterministic for one CSG library version; another manifold3d version may triangulate
+    differently (same geometry, other vertices), which is why the shipped files are loaded,
+    not regenerated."""
     from ..cell import GripperGeometry
     from .parts import make_builtin_parts
 
-    out = Path(out_dir) if out_dir is not None else builtin_dir()
+    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for p in out.glob("*"):
         if p.suffix in (".ply", ".json", ".npz"):
@@ -372,10 +372,11 @@ def build_builtin(out_dir: str | Path | None = None, with_grasps: bool = True, s
 
 
 def load_builtin(with_grasps: bool = True) -> ObjectLibrary:
-    """The built-in industrial parts (objects/builtin/), generated first if the files are absent."""
+    """The built-in industrial parts, from the files shipped in the package."""
     d = builtin_dir()
     if not _index_path(d).is_file():
-        build_builtin(d, with_grasps=True, progress=False)
+        raise ModelError(f"the built-in parts' files are missing from {d}; reinstall cellpose6d "
+                         "or regenerate them with 'cellpose6d objects build-builtin --out DIR'")
     lib = load_library_dir(d, with_grasps=with_grasps)
     lib.source = "builtin"
     return lib
