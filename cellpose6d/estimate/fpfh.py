@@ -11,8 +11,9 @@ tutorial's model -> scene direction (see LIBRARY_NOTES). Normals of the observed
 estimated and turned towards the camera; the model's come from the mesh (outward), so both
 sides' features agree.
 
-Deterministic: Open3D's global seed is set before each RANSAC and Open3D is limited to one
-thread during it (its RANSAC draws per thread).
+Deterministic and thread-safe: each RANSAC and polish ICP runs under ``open3d_threads``
+(one Open3D thread, the seed set right before the RANSAC, the process-wide Open3D lock
+held), so results are bitwise repeatable across calls and across threads.
 """
 from __future__ import annotations
 
@@ -55,7 +56,8 @@ class FPFHRansacEstimator(Estimator):
             best ``screen_top_k`` get the other restarts (None = all get all).
         size_gate: with several candidates, an object whose diameter x size_gate is smaller
             than the observed points' extent is skipped (score 0, with a note).
-        seed: RANSAC seed; threads: Open3D threads during RANSAC (1 = repeatable).
+        seed: RANSAC seed; threads: Open3D threads during RANSAC and the polish (1 = bitwise
+            repeatable; None = Open3D's current count, faster but not repeatable).
     """
 
     name = "fpfh"
@@ -141,8 +143,7 @@ class FPFHRansacEstimator(Estimator):
             src, dst, fs, fd = sp, mp, sf, mf
         else:
             src, dst, fs, fd = mp, sp, mf, sf
-        o3d.utility.random.seed(seed)
-        with open3d_threads(self.threads):
+        with open3d_threads(self.threads, seed=seed):
             res = _reg.registration_ransac_based_on_feature_matching(
                 src, dst, fs, fd, self.mutual_filter, dist, _reg.TransformationEstimationPointToPoint(False), 3,
                 checkers, _reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
@@ -165,10 +166,11 @@ class FPFHRansacEstimator(Estimator):
         tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[vis]))
         tgt.normals = o3d.utility.Vector3dVector(nrm[vis])
         crit = _reg.ICPConvergenceCriteria(1e-6, 1e-6, self.polish_iterations)
-        res = _reg.registration_icp(sp, tgt, 2.0 * voxel, invert(T_cam_obj),
-                                    _reg.TransformationEstimationPointToPlane(), crit)
+        with open3d_threads(self.threads):
+            res = _reg.registration_icp(sp, tgt, 2.0 * voxel, invert(T_cam_obj),
+                                        _reg.TransformationEstimationPointToPlane(), crit)
+            ev = _reg.evaluate_registration(sp, tgt, self.polish_inlier_mult * voxel, res.transformation)
         T = invert(np.asarray(res.transformation, dtype=np.float64))
-        ev = _reg.evaluate_registration(sp, tgt, self.polish_inlier_mult * voxel, res.transformation)
         return T, float(ev.fitness)
 
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:

@@ -1,7 +1,8 @@
 """Small point-cloud helpers shared by the point-based stages: input checks, voxel
-subsampling, and pinning Open3D's thread count (for run-to-run determinism)."""
+subsampling, and pinning Open3D's thread count and seed (for run-to-run determinism)."""
 from __future__ import annotations
 
+import threading
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -43,18 +44,30 @@ def voxel_subsample(points: np.ndarray, voxel: float, max_points: int | None = N
     return points
 
 
+# Open3D's thread count and random generator are process-global; every block that sets
+# them holds this lock, so two pipelines in two threads cannot change each other's settings.
+_OPEN3D_LOCK = threading.RLock()
+
+
 @contextmanager
-def open3d_threads(n: int | None) -> Iterator[None]:
-    """Limit Open3D (TBB) to ``n`` threads inside the block (None = leave as is). Open3D's
-    RANSAC draws its samples per thread, so one thread makes it repeatable given a seed."""
-    if n is None:
-        yield
-        return
+def open3d_threads(n: int | None = 1, seed: int | None = None) -> Iterator[None]:
+    """Run the block with Open3D (OpenMP/TBB) limited to ``n`` threads and, when ``seed`` is
+    given, its global random generator seeded; the previous thread count is restored on exit.
+
+    Holds a process-wide re-entrant lock for the whole block. Open3D's multi-threaded ICP and
+    RANSAC reduce in a thread-dependent order (ICP results differ bitwise from run to run
+    with 2 threads), and RANSAC draws its samples per thread: one thread plus a seed set
+    right before the call is what makes them repeatable. ``n=None`` keeps the thread count."""
     import open3d as o3d
 
-    prev = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(int(n))
-    try:
-        yield
-    finally:
-        o3d.utility.set_max_threads(int(prev))
+    with _OPEN3D_LOCK:
+        prev = o3d.utility.get_max_threads()
+        if n is not None:
+            o3d.utility.set_max_threads(int(n))
+        try:
+            if seed is not None:
+                o3d.utility.random.seed(int(seed))
+            yield
+        finally:
+            if n is not None:
+                o3d.utility.set_max_threads(int(prev))

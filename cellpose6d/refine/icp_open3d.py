@@ -25,6 +25,7 @@ import numpy as np
 import open3d as o3d
 
 from ..errors import ConfigError
+from ..geometry.clouds import open3d_threads
 from ..geometry.transforms import invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
@@ -71,6 +72,9 @@ class Open3DICPRefiner(Refiner):
         fit_inlier_m: inlier distance (m) of the reported fitness / RMSE (all refiners use 5 mm).
         min_points: fewer observed points than this -> pose returned unchanged with a note.
         seed: subsampling seed.
+        threads: Open3D threads per ICP call (1 = bitwise repeatable: Open3D's multi-threaded
+            reductions sum in a run-dependent order; None = Open3D's current count). Each call
+            holds the process-wide Open3D lock while its thread count is pinned.
     """
 
     name = "icp"
@@ -83,7 +87,7 @@ class Open3DICPRefiner(Refiner):
                  direction: str = "scene_to_model", visible_only: bool = True,
                  visibility_rounds: int = 2, cull_first_stage: bool = False, model_points_n: int | None = None,
                  api: str = "legacy", fit_inlier_m: float = 0.005, min_points: int = 20,
-                 seed: int = 0, name: str | None = None) -> None:
+                 seed: int = 0, threads: int | None = 1, name: str | None = None) -> None:
         if method not in METHODS:
             raise ConfigError(f"icp method {method!r}; expected one of {METHODS}")
         if direction not in DIRECTIONS:
@@ -117,6 +121,7 @@ class Open3DICPRefiner(Refiner):
         self.model_points_n = None if model_points_n is None else int(model_points_n)
         self.visibility_rounds = max(1, int(visibility_rounds))
         self.cull_first_stage = bool(cull_first_stage)
+        self.threads = None if threads is None else max(1, int(threads))
         if name is not None:
             self.name = name
 
@@ -185,11 +190,12 @@ class Open3DICPRefiner(Refiner):
              cacheable: bool) -> tuple[np.ndarray, int]:
         """One ICP call at correspondence distance ``corr`` (m), ``n`` iterations."""
         run = self._run_legacy if self.api == "legacy" else self._run_tensor
-        if self.direction == "scene_to_model":
-            T, it = run(obs, mpts, mnrm, invert(T_cam_obj), corr, n, model,
-                        cache_target=cacheable)  # source = observed, T = T_obj_cam
-            return invert(T), it
-        return run(mpts, obs, None, T_cam_obj, corr, n, model, cache_target=False)
+        with open3d_threads(self.threads):
+            if self.direction == "scene_to_model":
+                T, it = run(obs, mpts, mnrm, invert(T_cam_obj), corr, n, model,
+                            cache_target=cacheable)  # source = observed, T = T_obj_cam
+                return invert(T), it
+            return run(mpts, obs, None, T_cam_obj, corr, n, model, cache_target=False)
 
     def _kernel_k(self, corr: float, d: float) -> float:
         return self.kernel_k_rel * d if self.kernel_k_rel is not None else 0.5 * corr

@@ -187,8 +187,7 @@ class ClassicalSegmenter(Segmenter):
         sub = pcd.voxel_down_sample(max(self.plane_dist_m, 0.003))
         if len(sub.points) < 3:
             return bg
-        o3d.utility.random.seed(self.seed)
-        with open3d_threads(1):
+        with open3d_threads(1, seed=self.seed):
             plane, inl = sub.segment_plane(self.plane_dist_m, 3, self.ransac_iters)
         a = np.asarray(plane[:3], dtype=np.float64)
         dval = float(plane[3])
