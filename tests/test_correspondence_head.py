@@ -11,7 +11,7 @@ from cellpose6d.estimate.cgaf import CGAFNet
 from cellpose6d.estimate.pixelfusion import PixelFusionNet
 from cellpose6d.geometry.kabsch import kabsch_torch
 from cellpose6d.geometry.rotations import quat_to_matrix_torch
-from cellpose6d.train.checkpoint import save_checkpoint
+from cellpose6d.weights import save_checkpoint
 from cellpose6d.train.loop import _loader
 from cellpose6d.train.losses import pose_confidence_loss
 from cellpose6d.train.run import warm_start

@@ -18,7 +18,7 @@ from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
 from cellpose6d.geometry.normals import normals_from_depth
 from cellpose6d.objects.library import build_model
 from cellpose6d.objects.model import ObjectLibrary
-from cellpose6d.train.checkpoint import FORMAT_ESTIMATOR, save_checkpoint
+from cellpose6d.weights import FORMAT_ESTIMATOR, save_checkpoint
 from cellpose6d.train.toy import TOY_K, tiny_pixelfusion_kwargs, toy_library, toy_samples
 from cellpose6d.types import Frame, Instance
 

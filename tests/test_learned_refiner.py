@@ -17,7 +17,7 @@ from cellpose6d.geometry.kabsch import kabsch_torch
 from cellpose6d.geometry.rotations import perturb_pose, random_rotations
 from cellpose6d.refine.base import Refiner
 from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet, refine_iterations
-from cellpose6d.train.checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
+from cellpose6d.weights import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
 from cellpose6d.train.loop import ObjectTensors
 from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
 from cellpose6d.types import Hypothesis, Instance

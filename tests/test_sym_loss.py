@@ -2,7 +2,8 @@
 import numpy as np
 import torch
 
-from cellpose6d.train.losses import add_distances, min_symmetric_add, pose_confidence_loss, transform
+from cellpose6d.nn.add import add_distances, transform
+from cellpose6d.train.losses import min_symmetric_add, pose_confidence_loss
 
 
 def _rz(a: float) -> torch.Tensor:

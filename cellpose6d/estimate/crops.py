@@ -383,7 +383,7 @@ class CropPoseEstimator(Estimator):
     def load_network(self, path: Path) -> tuple[torch.nn.Module, dict, str]:
         """Network + meta + fingerprint from a checkpoint; CheckpointError when the file is
         missing or is for another architecture / modality / network class."""
-        from ..train.checkpoint import FORMAT_ESTIMATOR, fingerprint, load_checkpoint, load_state_strict
+        from ..weights import FORMAT_ESTIMATOR, fingerprint, load_checkpoint, load_state_strict
 
         blob = load_checkpoint(path, fmt=FORMAT_ESTIMATOR, architecture=self.arch_name, modality=self.modality)
         meta = blob["meta"]

@@ -539,7 +539,7 @@ class DMG6DNet(nn.Module):
         per-point-pose networks) is not used. Offsets are compared in network units (x
         point_scale). Returns (loss, {"dis": (B,) ADD(-S) m of the fitted pose, "kp": (B,)
         offset L1, "seg": () focal loss}); + pose_weight x point_scale x ADD(-S) when set."""
-        from ..train.losses import add_distances, transform
+        from ..nn.add import add_distances, transform
 
         pts, oi = batch["points"], batch["obj_idx"]
         R_gt, t_gt = batch["R_gt"], batch["t_gt"]

@@ -217,7 +217,7 @@ class LearnedRefiner(Refiner):
     @staticmethod
     def _load(path: Path, estimator_weights, device) -> tuple[PoseRefineNet, CropPoseEstimator, dict]:
         from .. import registry
-        from ..train.checkpoint import FORMAT_REFINER, load_checkpoint, load_state_strict
+        from ..weights import FORMAT_REFINER, load_checkpoint, load_state_strict
 
         blob = load_checkpoint(path, fmt=FORMAT_REFINER, architecture="pose-refine-net")
         meta = blob["meta"]

@@ -23,10 +23,11 @@ from ..errors import ConfigError
 from ..estimate.crops import network_poses
 from ..geometry.rotations import quat_to_matrix_torch
 from ..geometry.symmetry import symmetry_transforms
+from ..nn.add import add_distances, transform
 from ..refine.learned import PoseRefineNet, refine_iterations
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..weights import load_checkpoint, save_checkpoint
 from .data import CropDataset
-from .losses import add_distances, pose_confidence_loss, refine_loss, symmetric_gt_poses, transform
+from .losses import pose_confidence_loss, refine_loss, symmetric_gt_poses
 
 
 @dataclass

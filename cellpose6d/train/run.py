@@ -28,7 +28,7 @@ from ..errors import CheckpointError, ConfigError, DatasetError
 from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator, repo_weights_dir
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
-from .checkpoint import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
+from ..weights import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
 from .data import (AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group,
                    usable_patches)
 from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner

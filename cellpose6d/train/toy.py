@@ -139,7 +139,7 @@ def crop_net_meta(network_cls: type, architecture: str, modality: str, library: 
                   net_kwargs: dict, crop) -> dict:
     """The checkpoint meta a crop estimator needs to load a network trained outside
     ``run_training`` (tests, notebooks)."""
-    from .checkpoint import FORMAT_ESTIMATOR
+    from ..weights import FORMAT_ESTIMATOR
 
     return {"format": FORMAT_ESTIMATOR, "architecture": architecture, "network_class": network_cls.__name__,
             "modality": modality, "objects": library.names, "diameters": [m.diameter for m in library],

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from ..errors import CheckpointError
+from .errors import CheckpointError
 
 FORMAT_ESTIMATOR = "cellpose6d-crop-net/1"
 FORMAT_REFINER = "cellpose6d-refiner/1"
