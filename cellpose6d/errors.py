@@ -43,3 +43,7 @@ class CheckpointError(CellPoseError, ValueError):
 
 class StageError(CellPoseError, RuntimeError):
     """A pipeline stage could not run (e.g. needs RGB but the frame has none)."""
+
+
+class ConcurrencyError(CellPoseError, RuntimeError):
+    """One Pipeline was called from two threads at once (use one Pipeline per thread)."""
