@@ -127,10 +127,61 @@ class RgbConfig:
 
 
 @dataclass
+class LookConfig:
+    """Randomised look (domain randomisation), drawn per pile (colours) and per view (the rest).
+    ``enabled=False`` (default) keeps the fixed look of :class:`RgbConfig` and :class:`DepthNoiseConfig`.
+
+    Colours: each part instance gets a random colour (uniform hue, saturation in ``saturation``,
+    value in ``value``) with probability ``p_random_part_color``, else its model colour; bin,
+    table and background colours are random (value in ``value``). Materials: Blinn-Phong
+    specular strength in ``specular`` and exponent in ``shininess`` per part; albedo texture:
+    a smooth multiplicative noise field of relative amplitude up to ``texture``. Lighting:
+    1..``max_lights`` lights within ``light_cone_deg`` of vertical, ambient and diffuse gains
+    in their ranges, pixel noise std in ``noise_std`` (8-bit levels). Depth sensor: axial
+    sigma scaled by a factor in ``depth_noise_scale``, hole density and isolated dropouts by
+    a factor in ``dropout_scale``, silhouette dropout probability in ``edge_p``, grazing cut-off
+    in ``grazing_max_deg``. Ranges are (low, high), uniform.
+    """
+
+    enabled: bool = False
+    p_random_part_color: float = 0.8
+    saturation: tuple[float, float] = (0.0, 0.9)
+    value: tuple[float, float] = (25.0, 245.0)
+    specular: tuple[float, float] = (0.0, 0.6)
+    shininess: tuple[float, float] = (4.0, 60.0)
+    texture: float = 0.25
+    max_lights: int = 2
+    light_cone_deg: float = 70.0
+    ambient: tuple[float, float] = (0.1, 0.6)
+    diffuse: tuple[float, float] = (0.3, 1.0)
+    noise_std: tuple[float, float] = (0.5, 8.0)
+    depth_noise_scale: tuple[float, float] = (0.3, 2.5)
+    dropout_scale: tuple[float, float] = (0.0, 3.0)
+    edge_p: tuple[float, float] = (0.1, 0.9)
+    grazing_max_deg: tuple[float, float] = (70.0, 88.0)
+
+    def validate(self) -> "LookConfig":
+        for name in ("saturation", "value", "specular", "shininess", "ambient", "diffuse", "noise_std",
+                     "depth_noise_scale", "dropout_scale", "edge_p", "grazing_max_deg"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"look.{name}: need 0 <= low <= high, got ({lo}, {hi})")
+        if not 0 <= self.p_random_part_color <= 1:
+            raise ConfigError(f"look.p_random_part_color must be in [0, 1], got {self.p_random_part_color}")
+        if self.max_lights < 1:
+            raise ConfigError(f"look.max_lights must be >= 1, got {self.max_lights}")
+        if self.value[1] > 255 or self.saturation[1] > 1 or self.edge_p[1] > 1:
+            raise ConfigError("look: value <= 255, saturation <= 1 and edge_p <= 1 expected")
+        return self
+
+
+@dataclass
 class SynthConfig:
     """Whole generator config. ``views_per_scene`` camera views are rendered of each dropped
     pile (one BOP scene folder per pile); parts per pile uniform in [min_parts, max_parts],
-    drawn from the library with replacement. ``depth_scale_mm``: written depth unit."""
+    drawn from the library with replacement. ``depth_scale_mm``: written depth unit.
+    ``look``: randomised colours, materials, lights and sensor strength (off by default;
+    :meth:`randomised` turns it on together with wider camera ranges)."""
 
     min_parts: int = 1
     max_parts: int = 8
@@ -139,6 +190,7 @@ class SynthConfig:
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     rgb: RgbConfig = field(default_factory=RgbConfig)
+    look: LookConfig = field(default_factory=LookConfig)
     rgb_enabled: bool = True
     depth_scale_mm: float = 0.1
     split: str = "train_synth"
@@ -164,7 +216,17 @@ class SynthConfig:
         if self.camera.distance_m[1] * 1000.0 / self.depth_scale_mm > 65535 * 0.9:
             raise ConfigError(f"depth_scale_mm {self.depth_scale_mm} cannot store depths up to "
                               f"{self.camera.distance_m[1]} m in uint16")
+        self.look.validate()
         return self
+
+    @classmethod
+    def randomised(cls, **kw: Any) -> "SynthConfig":
+        """Training preset: randomised look, focal lengths 480-720 px (at 640 px width), camera
+        0.35-1.3 m from the bin floor tilted up to 30 deg, piles of 1-12 parts."""
+        cam = CameraConfig(fx_range=(480.0, 720.0), distance_m=(0.35, 1.3), max_tilt_deg=30.0, pp_jitter_px=10.0)
+        base: dict[str, Any] = dict(camera=cam, look=LookConfig(enabled=True), max_parts=12)
+        base.update(kw)
+        return cls(**base).validate()
 
     def noise_free(self) -> "SynthConfig":
         return dataclasses.replace(self, noise=self.noise.all_off())
@@ -175,7 +237,8 @@ class SynthConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SynthConfig":
         """From a (YAML) mapping; unknown keys raise ConfigError."""
-        subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig}
+        subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig,
+                "look": LookConfig}
         if not isinstance(d, dict):
             raise ConfigError(f"synth config: expected a mapping, got {type(d).__name__}")
         kw: dict[str, Any] = {}

@@ -27,6 +27,7 @@ from ...render.raycast import Renderer
 from ...types import Frame
 from ..bop import BopSample, BopSceneWriter, GTInstance
 from .config import SynthConfig
+from .look import PileLook, look_rng, sample_pile_look, shade_look, view_noise
 from .noise import apply_depth_noise
 from .physics import PhysicsDropper
 from .scene import sample_camera, sample_intrinsics, static_meshes
@@ -123,8 +124,13 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 
             n_views = int(min(cfg.views_per_scene, total - produced))
             palette_base = _palette(models, static_ids, cfg, rng)
             light_base = random_light_dir(cfg.rgb.light_cone_deg, rng)
+            lrng = pile_look = None
+            if cfg.look.enabled:
+                lrng = look_rng(seed, scene)
+                pile_look = sample_pile_look([m.color for m in models], list(static_ids.values()), cfg.look, lrng)
             for im in range(n_views):
-                yield _render_view(scene, im, models, poses, renderer, statics, palette_base, light_base, cell, cfg, rng)
+                yield _render_view(scene, im, models, poses, renderer, statics, palette_base, light_base, cell, cfg, rng,
+                                   pile_look, lrng)
                 produced += 1
                 bar.update(1)
             scene += 1
@@ -148,20 +154,24 @@ def _palette(models: list[ObjectModel], static_ids: dict[str, int], cfg: SynthCo
 
 def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.ndarray], renderer: Renderer,
                  statics: list, palette: dict[int, np.ndarray], light_base: np.ndarray, cell: Cell,
-                 cfg: SynthConfig, rng: np.random.Generator) -> BopSample:
+                 cfg: SynthConfig, rng: np.random.Generator, pile_look: PileLook | None = None,
+                 lrng: np.random.Generator | None = None) -> BopSample:
     K = sample_intrinsics(cfg.camera, rng)
     T_base_cam = sample_camera(cell, cfg.camera, rng)
     T_cam_base = _invert(T_base_cam)
     out = renderer.render(poses, K, extra_static=statics, T_cam_world=T_cam_base)
     ids = out.ids
     clean = out.depth
-    noisy = apply_depth_noise(clean, out.normals, K, cfg.noise, rng)
+    noise = cfg.noise if pile_look is None else view_noise(cfg.noise, cfg.look, lrng)
+    noisy = apply_depth_noise(clean, out.normals, K, noise, rng)
     scale = cfg.depth_scale_mm
     units = np.round(noisy * (1000.0 / scale))
     units[(units < 0) | (units > 65535)] = 0
     depth_raw = units.astype(np.uint16)
     rgb = None
-    if cfg.rgb_enabled:
+    if cfg.rgb_enabled and pile_look is not None:
+        rgb = shade_look(ids, out.normals, K, pile_look, cfg.look, T_cam_base[:3, :3], lrng)
+    elif cfg.rgb_enabled:
         light_cam = T_cam_base[:3, :3] @ light_base
         rgb = shade_rgb(ids, out.normals, palette, light_cam, cfg.rgb, rng)
     frame = Frame.from_raw(depth_raw, K, depth_scale_m=scale / 1000.0, rgb=rgb, T_base_cam=T_base_cam,
