@@ -1,130 +1,166 @@
 """PipelineConfig: which stage runs under which name, with which parameters. YAML in/out.
 
-Example YAML::
+Typed (pydantic, strict): a wrong type, an out-of-range value or an unknown key raises
+:class:`~cellpose6d.errors.ConfigError` naming the field path (``config.verify.min_score``).
+``PipelineConfig()`` is the product default (see :meth:`PipelineConfig.product_default`);
+``PipelineConfig.classical()`` is the network-free pipeline.
 
-    segmenter: {name: classical}
+Example YAML (every key optional; a stage is a name or ``{name, params}``)::
+
+    segmenter: classical
     estimator: {name: fpfh, params: {voxel_frac: 0.05}}
     refiner: {name: icp-p2l, params: {max_iterations: 30}}
+    fallback_estimator: null
     verify: {enabled: true, min_score: 0.6}
     collision: {enabled: true, penetration_tol: 0.005}
     grasps: {enabled: true, max_grasps: 5}
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
 
 # Shipped network weights + manifests (written by ``cellpose6d train ... --install``).
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "objects" / "weights"
 
-
-@dataclass
-class StageConfig:
-    """A registered stage name (see ``cellpose6d.registry``) and its keyword parameters."""
-
-    name: str
-    params: dict[str, Any] = field(default_factory=dict)
+# The product default's learned stages; each is used when its weights are shipped.
+DEFAULT_ESTIMATOR = "pixelfusion-rgbd"
+DEFAULT_SEGMENTER = "centervote-rgbd"
 
 
-@dataclass
-class VerifyConfig:
+class _Strict(BaseModel):
+    # strict: "0.6" is not a float and "no" not a bool; forbid: a misspelled key is an error.
+    model_config = ConfigDict(extra="forbid", strict=True, validate_assignment=True)
+
+    def __init__(self, **kw: Any) -> None:
+        try:
+            super().__init__(**kw)
+        except ValidationError as e:
+            raise ConfigError(_explain(e, type(self).__name__)) from None
+
+
+class StageConfig(_Strict):
+    """A registered stage name (see ``cellpose6d.registry``) and its keyword parameters.
+
+    >>> StageConfig("icp-p2l", {"max_iterations": 30}).name
+    'icp-p2l'
+    """
+
+    name: str = Field(min_length=1)
+    params: dict[str, Any] = Field(default_factory=dict)
+
+    def __init__(self, name: str | None = None, params: dict[str, Any] | None = None, **kw: Any) -> None:
+        if name is not None:
+            kw["name"] = name
+        if params is not None:
+            kw["params"] = params
+        super().__init__(**kw)
+
+
+class VerifyConfig(_Strict):
     enabled: bool = True
-    # Below this verification score a part is reported but never grasp-ready (0.6: measured, a
-    # 1 cm / 5 deg error scores ~0.27 and a 3 mm / 3 deg error ~0.83 on synthetic scenes).
-    min_score: float = 0.6
-    params: dict[str, Any] = field(default_factory=dict)
+    # Below this verification score a part is reported but never grasp-ready (0.6: a 1 cm / 5 deg
+    # error scores ~0.27 and a 3 mm / 3 deg error ~0.83 on generated scenes).
+    min_score: float = Field(0.6, ge=0.0, le=1.0)
+    params: dict[str, Any] = Field(default_factory=dict)
 
 
-@dataclass
-class CollisionConfig:
+class CollisionConfig(_Strict):
     enabled: bool = True
     # A pose penetrating the static cell geometry or other parts deeper than this (m) is implausible.
-    penetration_tol: float = 0.005
-    params: dict[str, Any] = field(default_factory=dict)
+    penetration_tol: float = Field(0.005, ge=0.0, le=0.1)
+    params: dict[str, Any] = Field(default_factory=dict)
 
 
-@dataclass
-class GraspConfig:
+class GraspConfig(_Strict):
     enabled: bool = True
-    max_grasps: int = 5
-    params: dict[str, Any] = field(default_factory=dict)
+    max_grasps: int = Field(5, ge=1, le=1000)
+    params: dict[str, Any] = Field(default_factory=dict)
 
 
-@dataclass
-class PipelineConfig:
-    """All stage choices. Defaults: the classical pipeline (classical segmenter, FPFH + RANSAC,
-    point-to-plane ICP); ``PipelineConfig.learned()`` gives the learned default once weights exist."""
+def _weights_exist(name: str) -> bool:
+    return (WEIGHTS_DIR / f"{name}.pt").is_file()
 
-    segmenter: StageConfig = field(default_factory=lambda: StageConfig("classical"))
-    estimator: StageConfig = field(default_factory=lambda: StageConfig("fpfh"))
-    refiner: StageConfig = field(default_factory=lambda: StageConfig("icp-p2l"))
+
+def _default_segmenter() -> StageConfig:
+    return StageConfig(DEFAULT_SEGMENTER if _weights_exist(DEFAULT_SEGMENTER) else "classical")
+
+
+def _default_estimator() -> StageConfig:
+    return StageConfig(DEFAULT_ESTIMATOR if _weights_exist(DEFAULT_ESTIMATOR) else "fpfh")
+
+
+def _default_refiner() -> StageConfig:
+    return StageConfig("icp-multiscale" if _weights_exist(DEFAULT_ESTIMATOR) else "icp-p2l")
+
+
+def _default_fallback() -> StageConfig | None:
+    return StageConfig("fpfh") if _weights_exist(DEFAULT_ESTIMATOR) else None
+
+
+def _default_violation() -> float | None:
+    return 0.3 if _weights_exist(DEFAULT_ESTIMATOR) else None
+
+
+class PipelineConfig(_Strict):
+    """All stage choices. The defaults are the product default (:meth:`product_default`)."""
+
+    segmenter: StageConfig = Field(default_factory=_default_segmenter)
+    estimator: StageConfig = Field(default_factory=_default_estimator)
+    refiner: StageConfig = Field(default_factory=_default_refiner)
     # Estimator used for an instance the main estimator cannot handle (None = report low score).
-    fallback_estimator: StageConfig | None = None
+    fallback_estimator: StageConfig | None = Field(default_factory=_default_fallback)
     # Also re-estimate with the fallback (then refine and verify; the better verified pose is
     # kept) an instance whose refined pose makes the camera see through the model on more than
     # this fraction of its pixels (VerifyScores.free_space_violation). None = only on failure.
     # A true pose stays under 0.02 on 90 % of generated instances; every wrong pose of the
-    # learned estimator + multiscale ICP measured was above 0.23 (README, hybrid figures).
-    fallback_max_violation: float | None = None
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
-    collision: CollisionConfig = field(default_factory=CollisionConfig)
-    grasps: GraspConfig = field(default_factory=GraspConfig)
+    # learned estimator + multiscale ICP measured was above 0.23 (docs/benchmarks.md).
+    fallback_max_violation: float | None = Field(default_factory=_default_violation, ge=0.0, lt=1.0)
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
+    collision: CollisionConfig = Field(default_factory=CollisionConfig)
+    grasps: GraspConfig = Field(default_factory=GraspConfig)
     # When the segmenter does not know the class, the estimator returns one hypothesis per
     # library object; with max_candidates > 0 only the best few (by estimator score) are refined
-    # and verified. Off by default: on the demo scene the network's confidence ranked the right
-    # class outside its top 3 for 3 of 6 parts (5/6 correct unpruned, 2/6 with k = 3).
-    max_candidates: int = 0
-    num_threads: int = 2
-    device: str = "cpu"
+    # and verified. 0 = all.
+    max_candidates: int = Field(0, ge=0)
+    num_threads: int = Field(2, ge=1, le=256)
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
+
+    @field_validator("segmenter", "estimator", "refiner", "fallback_estimator", mode="before")
+    @classmethod
+    def _stage_from_name(cls, v: Any) -> Any:
+        # YAML and replace() may name a stage by its registry name alone.
+        return {"name": v} if isinstance(v, str) else v
 
     @classmethod
     def product_default(cls) -> "PipelineConfig":
-        """The default a cell gets: the shipped learned estimator (when its weights are in
-        ``objects/weights/``) refined by coarse-to-fine Open3D ICP, with FPFH + RANSAC as the
-        second opinion for parts whose refined pose sees through the model on > 30 % of its
-        pixels; else the classical FPFH + ICP pipeline. Measured on 100 held-out generated
-        frames (README, whole-pipeline figures): 98.5 % ADD(-S)@0.1d with 15 % of the parts
-        re-estimated, 97.9 % without the fallback, FPFH + ICP 96.0 % at 2.9x the time. The
-        learned refiner (registry ``learned``, ``chain``) is not in the default: one
-        iteration before the ICP gives 97.7 %."""
-        est = "pixelfusion-rgbd"
-        if (WEIGHTS_DIR / f"{est}.pt").is_file():
-            return cls(estimator=StageConfig(est), refiner=StageConfig("icp-multiscale"),
-                       fallback_estimator=StageConfig("fpfh"), fallback_max_violation=0.3)
+        """The default a cell gets (also ``PipelineConfig()``): the learned segmenter
+        (``centervote-rgbd``) and the pixel-wise fusion network (``pixelfusion-rgbd``) when
+        their weights are in ``objects/weights/``, refined by coarse-to-fine Open3D ICP, with
+        FPFH + RANSAC as the second opinion for parts whose refined pose sees through the model
+        on > 30 % of its pixels. Without the estimator's weights: :meth:`classical`.
+        Figures in docs/benchmarks.md (whole-pipeline table)."""
         return cls()
 
     @classmethod
+    def classical(cls) -> "PipelineConfig":
+        """The network-free pipeline: classical segmenter, FPFH + RANSAC, point-to-plane ICP."""
+        return cls(segmenter=StageConfig("classical"), estimator=StageConfig("fpfh"),
+                   refiner=StageConfig("icp-p2l"), fallback_estimator=None, fallback_max_violation=None)
+
+    @classmethod
     def from_dict(cls, d: Any, where: str = "config") -> "PipelineConfig":
+        """Validate a mapping (e.g. parsed YAML); keys not given take the product default."""
         if d is None:
             return cls()
         if not isinstance(d, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
-        kw: dict[str, Any] = {}
-        for key in ("segmenter", "estimator", "refiner", "fallback_estimator"):
-            if key in d:
-                kw[key] = None if d[key] is None else _stage(d[key], f"{where}.{key}")
-        for key, typ in (("verify", VerifyConfig), ("collision", CollisionConfig), ("grasps", GraspConfig)):
-            if key in d:
-                kw[key] = _sub(typ, d[key], f"{where}.{key}")
-        if "max_candidates" in d:
-            kw["max_candidates"] = int(d["max_candidates"])
-        if d.get("fallback_max_violation") is not None:
-            kw["fallback_max_violation"] = float(d["fallback_max_violation"])
-        if "num_threads" in d:
-            kw["num_threads"] = int(d["num_threads"])
-        if "device" in d:
-            kw["device"] = str(d["device"])
-        return cls(**kw)
+        return _validate(cls, d, where)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "PipelineConfig":
@@ -132,48 +168,43 @@ class PipelineConfig:
         if not path.is_file():
             raise ConfigError(f"config file {path} does not exist")
         try:
-            return cls.from_dict(yaml.safe_load(path.read_text()), where=str(path))
-        except yaml.YAMLError as e:
+            data = yaml.safe_load(path.read_text())
+        except (yaml.YAMLError, UnicodeDecodeError) as e:
             raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
-
-    def __post_init__(self) -> None:
-        v = self.fallback_max_violation
-        if v is not None and not 0.0 <= v < 1.0:
-            raise ConfigError(f"fallback_max_violation must be in [0, 1) (a fraction of pixels) or None, got {v}")
+        return cls.from_dict(data, where=str(path))
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return self.model_dump()
 
     def to_yaml(self, path: str | Path) -> None:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
 
-    def replace(self, **stages: str | StageConfig | None) -> "PipelineConfig":
-        """Copy with some stages swapped by name, e.g. ``cfg.replace(refiner="kiss")``."""
-        kw = {}
-        for k, v in stages.items():
-            kw[k] = StageConfig(v) if isinstance(v, str) else v
-        return dataclasses.replace(self, **kw)
+    def replace(self, **fields: Any) -> "PipelineConfig":
+        """Validated copy with some fields swapped; stages by name, e.g.
+        ``cfg.replace(refiner="kiss")``."""
+        return _validate(type(self), {**self.model_dump(), **fields}, "config")
 
 
-def _stage(v: Any, where: str) -> StageConfig:
-    if isinstance(v, str):
-        return StageConfig(v)
-    if not isinstance(v, dict) or "name" not in v:
-        raise ConfigError(f"{where}: expected a stage name or {{name: ..., params: {{...}}}}, got {v!r}")
-    params = v.get("params") or {}
-    if not isinstance(params, dict):
-        raise ConfigError(f"{where}.params: expected a mapping, got {type(params).__name__}")
-    extra = set(v) - {"name", "params"}
-    if extra:
-        raise ConfigError(f"{where}: unknown keys {sorted(extra)}; expected 'name' and 'params'")
-    return StageConfig(str(v["name"]), dict(params))
+def _validate(model: type[BaseModel], data: dict[str, Any], where: str) -> Any:
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_explain(e, where)) from None
 
 
-def _sub(typ: type, v: Any, where: str) -> Any:
-    if not isinstance(v, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(v).__name__}")
-    known = {f.name for f in dataclasses.fields(typ)}
-    unknown = set(v) - known
-    if unknown:
-        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
-    return typ(**v)
+def _explain(e: ValidationError, where: str) -> str:
+    lines = []
+    for err in e.errors():
+        path = ".".join([where, *(str(p) for p in err["loc"])])
+        if err["type"] == "extra_forbidden":
+            lines.append(f"{path}: unknown key")
+        else:
+            lines.append(f"{path}: {err['msg']} (got {err.get('input')!r})")
+    return "; ".join(lines)
+
+
+# Nested validation must not go through the converting __init__ above (it would wrap inner
+# errors and lose the outer field path): only direct construction converts errors.
+for _m in (StageConfig, VerifyConfig, CollisionConfig, GraspConfig, PipelineConfig):
+    _m.__pydantic_custom_init__ = False
+    _m.model_rebuild(force=True)

@@ -8,6 +8,8 @@ synchronous calls from cell-controller code; ``estimate_and_refine`` is the one-
 """
 from __future__ import annotations
 
+import functools
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,7 +20,7 @@ import numpy as np
 from . import registry
 from .cell import Cell
 from .config import PipelineConfig, StageConfig
-from .errors import InputError, IntrinsicsError, StageError
+from .errors import ConcurrencyError, ConfigError, InputError, IntrinsicsError, StageError
 from .objects.model import ObjectLibrary
 from .types import Frame, Hypothesis, Instance, PoseResult, VerifyScores
 
@@ -33,6 +35,22 @@ def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
     return load_library(str(objects))
 
 
+def _exclusive(method):
+    """Refuse a second concurrent call on the same Pipeline instead of mixing two frames'
+    stage state."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if not self._busy.acquire(blocking=False):
+            raise ConcurrencyError(
+                f"Pipeline.{method.__name__}: this Pipeline is already running in another thread; "
+                "expected one Pipeline per thread (construct one for each)")
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self._busy.release()
+    return wrapper
+
+
 class Pipeline:
     """Segment, estimate, refine, verify and grasp-check the parts in a frame.
 
@@ -41,7 +59,14 @@ class Pipeline:
             built-in part names.
         cell: a Cell, a cell YAML path, or None (no static geometry, no hand-eye: poses in
             the camera frame only, no approach-cone check).
-        config: a PipelineConfig, a YAML path, or None for the defaults.
+
+    Threads: results are bitwise repeatable from call to call and independent of other
+    Pipelines running in other threads (Open3D runs pinned and seeded under a process-wide
+    lock). One Pipeline is not shared between threads: its stages keep per-call state, so a
+    second thread calling ``run`` while one is running gets a ConcurrencyError. Use one
+    Pipeline per thread.
+        config: a PipelineConfig, a YAML path, or None for the product default
+            (``PipelineConfig()``: the learned path when its weights are shipped).
     """
 
     def __init__(self, objects: ObjectLibrary | str | Path | list = "builtin",
@@ -55,12 +80,15 @@ class Pipeline:
             config = PipelineConfig()
         elif isinstance(config, (str, Path)):
             config = PipelineConfig.from_yaml(config)
+        elif not isinstance(config, PipelineConfig):
+            raise ConfigError(f"config: expected a PipelineConfig, a YAML path or None, got {type(config).__name__}")
         self.config = config
         self._set_threads(config.num_threads)
         self.segmenter = self._create("segmenter", config.segmenter)
         self.estimator = self._create("estimator", config.estimator)
+        # A fallback identical to the main estimator would only repeat its hypotheses.
         self.fallback = (self._create("estimator", config.fallback_estimator)
-                         if config.fallback_estimator is not None else None)
+                         if config.fallback_estimator not in (None, config.estimator) else None)
         self.refiner = self._create("refiner", config.refiner)
         self.verifier = None
         if config.verify.enabled:
@@ -78,6 +106,7 @@ class Pipeline:
                                             min_verify_score=config.verify.min_score,
                                             **{**config.collision.params, **config.grasps.params})
         self.last_timings_ms: dict[str, float] = {}
+        self._busy = threading.Lock()
 
     def _create(self, kind: str, stage: StageConfig):
         params = dict(stage.params)
@@ -98,6 +127,7 @@ class Pipeline:
     def __call__(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
         return self.run(frame, instances)
 
+    @_exclusive
     def run(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
         """Poses, scores and collision-free grasps of the parts in ``frame``.
 
@@ -209,6 +239,7 @@ class Pipeline:
         p.estimator = self.estimator if estimator is None else estimator
         p.refiner = self.refiner if refiner is None else refiner
         p.last_timings_ms = {}
+        p._busy = threading.Lock()
         return p
 
     # -- helpers ----------------------------------------------------------------------------

@@ -46,7 +46,7 @@ def test_config_yaml_roundtrip(tmp_path):
 
 
 def test_config_errors():
-    with pytest.raises(ConfigError, match="unknown keys"):
+    with pytest.raises(ConfigError, match=r"config\.refinr: unknown key"):
         PipelineConfig.from_dict({"refinr": "icp-p2p"})
     with pytest.raises(ConfigError):
         PipelineConfig.from_dict({"refiner": {"params": {}}})
@@ -61,3 +61,54 @@ def test_bin_boxes_enclose_inner_volume():
     # The inner floor is the top of the floor box.
     size, T = b.boxes()[0]
     assert np.isclose(T[2, 3] + size[2] / 2, b.floor_height_base)
+
+
+@pytest.mark.parametrize("bad, path", [
+    ({"verify": {"min_score": "high"}}, "config.verify.min_score"),
+    ({"verify": {"min_score": 1.5}}, "config.verify.min_score"),
+    ({"verify": {"enabled": "no"}}, "config.verify.enabled"),
+    ({"grasps": {"max_grasps": "five"}}, "config.grasps.max_grasps"),
+    ({"grasps": {"max_grasps": 0}}, "config.grasps.max_grasps"),
+    ({"grasps": {"max_grasp": 3}}, "config.grasps.max_grasp"),
+    ({"collision": {"penetration_tol": -0.001}}, "config.collision.penetration_tol"),
+    ({"num_threads": "2.5"}, "config.num_threads"),
+    ({"num_threads": 2.5}, "config.num_threads"),
+    ({"num_threads": 0}, "config.num_threads"),
+    ({"max_candidates": -1}, "config.max_candidates"),
+    ({"fallback_max_violation": 1.5}, "config.fallback_max_violation"),
+    ({"device": "gpu"}, "config.device"),
+    ({"estimator": {"name": "fpfh", "parms": {}}}, "config.estimator.parms"),
+    ({"estimator": {"name": "fpfh", "params": [1, 2]}}, "config.estimator.params"),
+    ({"estimator": 3}, "config.estimator"),
+    ({"verify": "on"}, "config.verify"),
+])
+def test_config_bad_values_name_the_field(bad, path):
+    with pytest.raises(ConfigError) as e:
+        PipelineConfig.from_dict(bad)
+    assert str(e.value).startswith(path + ":"), str(e.value)
+
+
+def test_config_direct_construction_and_replace_are_validated():
+    with pytest.raises(ConfigError, match="fallback_max_violation"):
+        PipelineConfig(fallback_max_violation=1.5)
+    with pytest.raises(ConfigError, match="max_grasps"):
+        PipelineConfig().replace(grasps={"max_grasps": "five"})
+    with pytest.raises(ConfigError, match="name"):
+        StageConfig("")
+
+
+def test_default_config_is_the_product_default_and_the_pipeline_uses_it():
+    """One definition: PipelineConfig(), product_default() and Pipeline() without a config agree;
+    with the shipped estimator weights that is the learned path, else the classical one."""
+    import cellpose6d as cp
+    from cellpose6d.config import DEFAULT_ESTIMATOR, WEIGHTS_DIR
+
+    assert PipelineConfig() == PipelineConfig.product_default()
+    learned = (WEIGHTS_DIR / f"{DEFAULT_ESTIMATOR}.pt").is_file()
+    assert PipelineConfig().estimator.name == (DEFAULT_ESTIMATOR if learned else "fpfh")
+    with cp.Pipeline(["hex_nut"]) as p:
+        assert p.config == PipelineConfig()
+        assert p.estimator.name == PipelineConfig().estimator.name
+    classical = PipelineConfig.classical()
+    assert (classical.estimator.name, classical.segmenter.name, classical.fallback_estimator) == \
+        ("fpfh", "classical", None)

@@ -118,8 +118,9 @@ class _TiltedGT(Estimator):
 
 def test_verified_fallback_replaces_poses_that_see_through_the_model(lib, sample):
     given = _given(sample, lib)
-    base = dict(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh"), refiner=StageConfig("icp-multiscale"),
-                fallback_estimator=StageConfig("fpfh"))
+    # the main estimator is replaced below; its config only has to differ from the fallback's
+    base = dict(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh", {"restarts": 1}),
+                refiner=StageConfig("icp-multiscale"), fallback_estimator=StageConfig("fpfh"))
     base["collision"] = CollisionConfig(enabled=False)
     base["grasps"] = GraspConfig(enabled=False)
 
