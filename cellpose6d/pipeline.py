@@ -59,14 +59,14 @@ class Pipeline:
             built-in part names.
         cell: a Cell, a cell YAML path, or None (no static geometry, no hand-eye: poses in
             the camera frame only, no approach-cone check).
+        config: a PipelineConfig, a YAML path, or None for the product default
+            (``PipelineConfig()``: the learned path when its weights are shipped).
 
     Threads: results are bitwise repeatable from call to call and independent of other
     Pipelines running in other threads (Open3D runs pinned and seeded under a process-wide
     lock). One Pipeline is not shared between threads: its stages keep per-call state, so a
     second thread calling ``run`` while one is running gets a ConcurrencyError. Use one
     Pipeline per thread.
-        config: a PipelineConfig, a YAML path, or None for the product default
-            (``PipelineConfig()``: the learned path when its weights are shipped).
     """
 
     def __init__(self, objects: ObjectLibrary | str | Path | list = "builtin",
