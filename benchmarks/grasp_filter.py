@@ -163,8 +163,9 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     from cellpose6d.data.synth.generator import iter_synth_frames
 
     by_id = {m.obj_id: m for m in lib}
-    pcfg = PipelineConfig(segmenter=StageConfig("gt"), verify=VerifyConfig(min_score=args.min_score),
-                          grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
+    pcfg = PipelineConfig.classical().replace(
+        segmenter=StageConfig("gt"), verify=VerifyConfig(min_score=args.min_score),
+        grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
     ready = ok = gt_pos = ready_ok_gt = n = 0
     terr_ready, ms_collide, ms_verify = [], [], []
     with Pipeline(lib, cell, pcfg) as pipe:

@@ -51,9 +51,10 @@ def main() -> int:
     est_params = {"num_threads": args.threads} | ({"weights": args.weights} if args.weights else {})
     off = dict(segmenter=StageConfig("gt"), refiner=StageConfig(args.refiner), collision=CollisionConfig(enabled=False),
                grasps=GraspConfig(enabled=False), num_threads=args.threads)
-    configs = {f"fpfh + {args.refiner}": PipelineConfig(estimator=StageConfig("fpfh"), **off),
+    no_fb = dict(fallback_estimator=None, fallback_max_violation=None)
+    configs = {f"fpfh + {args.refiner}": PipelineConfig(estimator=StageConfig("fpfh"), **off, **no_fb),
                f"{args.estimator} + {args.refiner}": PipelineConfig(estimator=StageConfig(args.estimator, est_params),
-                                                                   **off)}
+                                                                   **off, **no_fb)}
     for tau in args.taus:
         configs[f"{args.estimator} + {args.refiner}, fallback fpfh @ viol > {tau:g}"] = PipelineConfig(
             estimator=StageConfig(args.estimator, est_params), fallback_estimator=StageConfig("fpfh"),
