@@ -189,6 +189,8 @@ class Instance:
             several when the estimator/verifier must choose, empty = any library object.
         score: segmentation confidence in [0, 1].
         source: which segmenter made it ("gt", "classical", a user's detector, ...).
+        obj_probs: the class probabilities of ``obj_ids`` (same order, ranked best first) when
+            the segmenter estimates them; empty = not given.
     """
 
     mask: np.ndarray
@@ -196,12 +198,16 @@ class Instance:
     score: float = 1.0
     source: str = ""
     instance_id: int = 0
+    obj_probs: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         m = np.asarray(self.mask)
         if m.ndim != 2:
             raise InputError(f"instance mask must be (H, W), got shape {m.shape}")
         self.mask = m.astype(bool, copy=False)
+        if self.obj_probs and len(self.obj_probs) != len(self.obj_ids):
+            raise InputError(f"obj_probs has {len(self.obj_probs)} entries for {len(self.obj_ids)} obj_ids; "
+                             "expected one probability per candidate (or none)")
 
     @property
     def bbox(self) -> tuple[int, int, int, int]:
