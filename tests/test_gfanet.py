@@ -18,7 +18,7 @@ from cellpose6d.estimate.gfanet import (GFANet, GFANetEstimator, PointwiseFeatur
                                         weighted_pnp)
 from cellpose6d.geometry.rotations import random_rotations, rotation_about_axis
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, _loader, evaluate_estimator, train_estimator
-from cellpose6d.train.run import estimator_class
+from cellpose6d.estimate.crops import estimator_class
 from cellpose6d.train.toy import crop_net_meta, tiny_net_kwargs, toy_datasets, toy_library
 from cellpose6d.types import Instance
 

@@ -6,7 +6,7 @@ import pytest
 import trimesh
 
 from cellpose6d.cell import GripperGeometry
-from cellpose6d.collide.gripper import gripper_boxes
+from cellpose6d.objects.gripper import gripper_boxes
 from cellpose6d.objects import load_builtin
 from cellpose6d.objects.grasps import CONTACT_OFFSETS, gripper_collides, mesh_bvh, sample_antipodal_grasps
 

@@ -11,7 +11,8 @@ from cellpose6d import registry
 from cellpose6d.cli import main
 from cellpose6d.errors import ConfigError
 from cellpose6d.refine.learned import LearnedRefiner
-from cellpose6d.train.run import estimator_class, install_weights
+from cellpose6d.estimate.crops import estimator_class
+from cellpose6d.train.run import install_weights
 from cellpose6d.train.toy import toy_library, toy_samples
 from cellpose6d.types import Instance
 

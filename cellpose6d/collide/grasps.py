@@ -41,7 +41,7 @@ from ..cell import Cell, GripperGeometry
 from ..errors import ConfigError, InputError
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Grasp, Hypothesis, Instance, VerifyScores
-from .gripper import gripper_boxes
+from ..objects.gripper import gripper_boxes
 from .scene import CollisionScene, Plausibility, ScenePart, quat_wxyz
 
 REASONS = ("width", "cone", "collision", "target", "inside", "occluded")

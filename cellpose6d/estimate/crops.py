@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import torch
 
+from .. import registry
 from ..errors import CheckpointError, ConfigError, StageError, UnknownObjectError
 from ..geometry.normals import normal_angle_image
 from ..geometry.kabsch import kabsch_torch
@@ -495,3 +496,16 @@ class CropPoseEstimator(Estimator):
         for h in slots:
             h.extras["estimate_ms"] = dt / max(1, len(slots))
         return [h for h in slots if h is not None]
+
+
+def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
+    """(estimator class, modality) of a registered learned crop estimator name."""
+    factory = registry.resolve("estimator", name)
+    cls = getattr(factory, "__self__", None)
+    modality = getattr(factory, "__name__", "")
+    if not (isinstance(cls, type) and issubclass(cls, CropPoseEstimator) and modality in MODALITIES
+            and cls.network_cls is not None):
+        trainable = [n for n in registry.ESTIMATORS if n.endswith(tuple(f"-{m}" for m in MODALITIES))]
+        raise ConfigError(f"estimator {name!r} is not a trainable learned crop estimator; expected one of "
+                          f"{', '.join(trainable)}")
+    return cls, modality

@@ -15,7 +15,7 @@ import numpy as np
 import trimesh
 
 from ..errors import ModelError
-from .library import build_model, mesh_vertex_color
+from .meshes import build_model, mesh_vertex_color
 from .model import ContinuousSymmetry, ObjectLibrary, ObjectModel
 
 

@@ -1,6 +1,6 @@
 """Antipodal parallel-jaw grasp sampling in the object frame, collision-checked with python-fcl.
 
-Grasp frame = the gripper TCP frame of ``cellpose6d.collide.gripper`` / ``GraspSet``: z is the
+Grasp frame = the gripper TCP frame of ``cellpose6d.objects.gripper`` / ``GraspSet``: z is the
 approach direction (palm -> part), x the jaw closing direction, origin midway between the
 finger pads' centre lines. The two contacts of a grasp lie at TCP + d z +/- (width / 2) x, with d one
 of ``CONTACT_OFFSETS`` (where along the pads the part is held).
@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 
 from ..cell import GripperGeometry
-from ..collide.gripper import gripper_boxes, gripper_objects
+from .gripper import gripper_boxes, gripper_objects
 from ..geometry.sampling import farthest_point_sampling
 from .model import GraspSet
 

@@ -23,9 +23,8 @@ from typing import Any
 
 import torch
 
-from .. import registry
 from ..errors import CheckpointError, ConfigError, DatasetError
-from ..estimate.crops import MODALITIES, CropConfig, CropPoseEstimator, repo_weights_dir
+from ..estimate.crops import CropConfig, CropPoseEstimator, estimator_class, repo_weights_dir
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
 from ..weights import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
@@ -33,19 +32,6 @@ from .data import (AugmentConfig, CropDataset, load_patches, patches_from_sample
                    usable_patches)
 from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_estimator, train_refiner
 from .validate import CHECK_SEED, evaluate_frames
-
-
-def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
-    """(estimator class, modality) of a registered learned crop estimator name."""
-    factory = registry.resolve("estimator", name)
-    cls = getattr(factory, "__self__", None)
-    modality = getattr(factory, "__name__", "")
-    if not (isinstance(cls, type) and issubclass(cls, CropPoseEstimator) and modality in MODALITIES
-            and cls.network_cls is not None):
-        trainable = [n for n in registry.ESTIMATORS if n.endswith(tuple(f"-{m}" for m in MODALITIES))]
-        raise ConfigError(f"estimator {name!r} is not a trainable learned crop estimator; expected one of "
-                          f"{', '.join(trainable)}")
-    return cls, modality
 
 
 @dataclass

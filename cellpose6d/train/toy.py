@@ -101,7 +101,7 @@ def tiny_refiner_kwargs() -> dict:
 def tiny_net_kwargs(estimator: str) -> dict:
     """Tiny sizes for a registered learned estimator: its network's ``tiny_kwargs()`` (the
     network's defaults when it has none)."""
-    from .run import estimator_class
+    from ..estimate.crops import estimator_class
 
     cls, _ = estimator_class(estimator)
     f = getattr(cls.network_cls, "tiny_kwargs", None)
