@@ -20,6 +20,9 @@ from .errors import InputError, IntrinsicsError, UnitsError
 # range after conversion to metres mean the caller used the wrong units/scale.
 DEPTH_MIN_PLAUSIBLE_M = 0.05
 DEPTH_MAX_PLAUSIBLE_M = 10.0
+# A pinhole focal length below this fraction of the image size (px/px) means a field of view
+# over 168 deg: not a pinhole camera, or focal given in other units (mm, normalised).
+MIN_FOCAL_PER_PX = 0.05
 
 
 def _as_pose(T: Any, name: str) -> np.ndarray:
@@ -52,6 +55,16 @@ class CameraIntrinsics:
     height: int
 
     def __post_init__(self) -> None:
+        for k in ("fx", "fy", "cx", "cy"):
+            v = getattr(self, k)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise IntrinsicsError(f"{k} must be a number (pixels), got {type(v).__name__} {v!r}")
+        for k in ("width", "height"):
+            v = getattr(self, k)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not float(v).is_integer():
+                raise IntrinsicsError(f"{k} must be a whole number of pixels, got {type(v).__name__} {v!r}")
+            object.__setattr__(self, k, int(v))
         vals = [self.fx, self.fy, self.cx, self.cy]
         if not all(np.isfinite(v) for v in vals):
             raise IntrinsicsError(f"intrinsics must be finite, got fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
@@ -59,6 +72,11 @@ class CameraIntrinsics:
             raise IntrinsicsError(f"focal lengths must be > 0 px, got fx={self.fx}, fy={self.fy}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise IntrinsicsError(f"image size must be positive, got {self.width}x{self.height}")
+        if self.fx < MIN_FOCAL_PER_PX * self.width or self.fy < MIN_FOCAL_PER_PX * self.height:
+            raise IntrinsicsError(
+                f"focal lengths fx={self.fx}, fy={self.fy} px are implausibly short for a "
+                f"{self.width}x{self.height} image (field of view > 168 deg); expected pixels, "
+                f"at least {MIN_FOCAL_PER_PX} x the image size (e.g. fx ~ 600 for 640 px)")
         if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
             raise IntrinsicsError(
                 f"principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image"
@@ -106,6 +124,9 @@ class Frame:
     frame_id: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.intrinsics, CameraIntrinsics):
+            raise IntrinsicsError(f"Frame intrinsics must be a CameraIntrinsics, got {type(self.intrinsics).__name__}; "
+                                  "use CameraIntrinsics.from_K(K, width, height)")
         if self.depth is None and self.rgb is None:
             raise InputError("Frame needs depth, rgb or both; got neither")
         H, W = self.intrinsics.height, self.intrinsics.width
@@ -203,8 +224,19 @@ class Instance:
     def __post_init__(self) -> None:
         m = np.asarray(self.mask)
         if m.ndim != 2:
-            raise InputError(f"instance mask must be (H, W), got shape {m.shape}")
+            raise InputError(f"instance mask must be (H, W), got shape {m.shape} (one Instance per mask, "
+                             "not a stack)")
+        if m.dtype != bool:
+            if m.dtype.kind not in "uif" or not np.isin(np.unique(m), (0, 1, 255)).all():
+                vals = np.unique(m)[:6] if m.dtype.kind in "uifb" else m.dtype
+                raise InputError(f"instance mask must be bool or 0/1 (0/255), got values {vals} (a label image? "
+                                 "pass one Instance per label)")
         self.mask = m.astype(bool, copy=False)
+        if isinstance(self.obj_ids, str) or not all(isinstance(o, str) for o in self.obj_ids):
+            raise InputError(f"obj_ids must be a list of object names, got {self.obj_ids!r}")
+        self.obj_ids = list(self.obj_ids)
+        if not isinstance(self.score, (int, float, np.integer, np.floating)) or not 0.0 <= float(self.score) <= 1.0:
+            raise InputError(f"instance score must be a number in [0, 1], got {self.score!r}")
         if self.obj_probs and len(self.obj_probs) != len(self.obj_ids):
             raise InputError(f"obj_probs has {len(self.obj_probs)} entries for {len(self.obj_ids)} obj_ids; "
                              "expected one probability per candidate (or none)")
