@@ -33,19 +33,21 @@ DEFAULT_DATA = HERE.parents[2] / "shared" / "data" / "ycbv"
 
 
 def bare_loop(stages, ds, frames: list[int]) -> float:
-    """Seconds for the pipeline alone on ``frames`` (same stage objects as the profiler)."""
-    from cellpose6d.eval.profile import _copy_hyps, _gt_instances
+    """Seconds for the pipeline's stages alone on ``frames`` (the profiler's Pipeline and stage
+    objects, in the profiler's order, without its bookkeeping and metrics)."""
+    from cellpose6d.eval.profiling.frame import copy_hyps, gt_instances
 
     cfg = stages.cfg
     t0 = time.perf_counter()
     for f in frames:
         s = ds[f]
-        _, given = _gt_instances(s, stages.library, cfg.min_mask_px)
-        insts = stages.segmenter.segment(s.frame, stages.library, stages.cell, given=given)
+        _, given = gt_instances(s, stages.library, cfg.min_mask_px)
+        insts = stages.pipeline.segment(s.frame, given)
         for est_spec in cfg.estimators:
-            hyps = stages.estimators[est_spec.label].estimate(s.frame, insts, stages.library)
-            for (ref_label, it), ref in stages.refiners.items():
-                ref.refine(s.frame, insts, _copy_hyps(hyps), stages.library)
+            hyps = stages.pipeline_for(est_spec.label).estimate(s.frame, insts)
+            for key in stages.refiners:
+                pipe = stages.pipeline_for(est_spec.label, key)
+                pipe.verify_and_choose(s.frame, insts, pipe.refine(s.frame, insts, copy_hyps(hyps)))
     return time.perf_counter() - t0
 
 
@@ -70,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     import dataclasses
 
     from cellpose6d.data.bop import BopDataset
-    from cellpose6d.eval.profile import ProfileConfig, Stages, run_profile, select_frames
+    from cellpose6d.eval.profiling.run import run_profile, select_frames
+    from cellpose6d.eval.profiling.spec import ProfileConfig
+    from cellpose6d.eval.profiling.stages import Stages
     from cellpose6d.eval.report import overhead
 
     cfg = ProfileConfig(dataset=a.dataset, objects=a.objects or str(Path(a.dataset) / "models"),

@@ -17,7 +17,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from cellpose6d.eval.profile import ProfileConfig, StageSpec, run_profile
+from cellpose6d.eval.profiling.run import run_profile
+from cellpose6d.eval.profiling.spec import ProfileConfig, StageSpec
 from cellpose6d.eval.report import key_table, markdown_table
 from cellpose6d.eval.study import basin_table, run_basin_study
 

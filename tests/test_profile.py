@@ -14,9 +14,12 @@ import trimesh
 
 from cellpose6d.data.bop import BopDataset, BopSceneWriter, GTInstance, read_results_csv
 from cellpose6d.errors import ConfigError, DatasetError
-from cellpose6d.eval import engines
-from cellpose6d.eval.profile import (Combination, ProfileConfig, StageSpec, pose_hash, run_profile,
-                                     select_frames)
+from cellpose6d.eval import scoring
+from cellpose6d.eval.profiling import engines
+from cellpose6d.eval.profiling.frame import pipeline_sample, pose_hash, profile_sample
+from cellpose6d.eval.profiling.run import run_profile, select_frames
+from cellpose6d.eval.profiling.spec import Combination, ProfileConfig, StageSpec
+from cellpose6d.eval.profiling.stages import Stages, perturb_pose
 from cellpose6d.geometry.transforms import make_pose
 from cellpose6d.render.raycast import Renderer
 from cellpose6d.types import CameraIntrinsics, Frame
@@ -125,7 +128,7 @@ def test_metrics_in_report_match_hand_computed(tiny, tmp_path):
     gt = {(smp.im_id, g.obj_id): g.T_cam_obj for smp in BopDataset(tiny) for g in smp.gt}
     for b in bop:
         assert np.linalg.norm(b.t_m - gt[(b.im_id, b.obj_id)][:3, 3]) == pytest.approx(0.004, abs=1e-6)
-    assert s["schema"] == "cellpose6d.profile.summary" and (s["schema_version"], s["schema_minor"]) == (1, 1)
+    assert s["schema"] == "cellpose6d.profile.summary" and (s["schema_version"], s["schema_minor"]) == (2, 0)
     json.dumps(s, allow_nan=False)
 
 
@@ -322,14 +325,12 @@ def test_ray_engine_missing_gives_clear_error(monkeypatch):
 
 def test_crop_render_matches_full_renderer(tiny):
     """VSD renders: the object-frame scene with moved rays == the renderer's posed mesh, cropped."""
-    from cellpose6d.eval.profile import Stages, _crop_render, _proj_box
-
     st = Stages(_cfg(tiny, estimators=["gt"]))
     smp = BopDataset(tiny)[1]
     for g in smp.gt:
         m = st.library[g.obj_id]
-        box = _proj_box(np.asarray(m.mesh.vertices), g.T_cam_obj, K)
-        crop = _crop_render(st.raycast_scene(m), g.T_cam_obj, K, box)
+        box = scoring._proj_box(np.asarray(m.mesh.vertices), g.T_cam_obj, K)
+        crop = scoring._crop_render(st.raycast_scene(m), g.T_cam_obj, K, box)
         full = Renderer([m.mesh]).render([g.T_cam_obj], K).depth
         u0, v0, u1, v1 = box
         assert full[:v0].max() == 0 and full[v1:].max() == 0 and full[:, :u0].max() == 0 and full[:, u1:].max() == 0
@@ -340,7 +341,6 @@ def test_crop_render_matches_full_renderer(tiny):
 def test_cropped_vsd_equals_full_image_vsd(tiny):
     """The profiler's cropped VSD == metrics.vsd_from_poses on the full image; stride 2 is close."""
     from cellpose6d.eval import metrics as M
-    from cellpose6d.eval.profile import Stages, _vsd, perturb_pose
 
     st1 = Stages(_cfg(tiny, estimators=["gt"]))
     st2 = Stages(_cfg(tiny, estimators=["gt"], vsd_stride=2))
@@ -353,8 +353,8 @@ def test_cropped_vsd_equals_full_image_vsd(tiny):
                 T = perturb_pose(g.T_cam_obj, rot, tr, rng)
                 ref = M.vsd_from_poses(T[:3, :3], T[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3], m.mesh,
                                        smp.frame.depth, smp.frame.intrinsics, m.diameter)
-                np.testing.assert_allclose(_vsd(st1, m, T, g.T_cam_obj, smp.frame, {}), ref, atol=1e-9)
-                diffs.append(np.abs(np.asarray(_vsd(st2, m, T, g.T_cam_obj, smp.frame, {})) - ref).max())
+                np.testing.assert_allclose(scoring._vsd(st1, m, T, g.T_cam_obj, smp.frame, {}), ref, atol=1e-9)
+                diffs.append(np.abs(np.asarray(scoring._vsd(st2, m, T, g.T_cam_obj, smp.frame, {})) - ref).max())
     assert max(diffs) < 0.05 and 0.0 < np.mean(ref) < 1.0
 
 
@@ -363,12 +363,11 @@ def test_vsd_shortcuts_equal_full_image_vsd(tiny, monkeypatch):
     the GT pose reuses the GT render, boxes that do not overlap give 1 without rendering, and
     every value equals metrics.vsd_from_poses on whole-image renders."""
     from cellpose6d.eval import metrics as M
-    from cellpose6d.eval import profile as P
 
-    st = P.Stages(_cfg(tiny, estimators=["gt"]))
+    st = Stages(_cfg(tiny, estimators=["gt"]))
     renders = []
-    real = P._crop_render
-    monkeypatch.setattr(P, "_crop_render", lambda *a, **kw: renders.append(a[1]) or real(*a, **kw))
+    real = scoring._crop_render
+    monkeypatch.setattr(scoring, "_crop_render", lambda *a, **kw: renders.append(a[1]) or real(*a, **kw))
     rng = np.random.default_rng(5)
     smp = BopDataset(tiny)[2]
     for g in smp.gt:
@@ -376,15 +375,15 @@ def test_vsd_shortcuts_equal_full_image_vsd(tiny, monkeypatch):
         far = Tg.copy()
         far[0, 3] += 0.25  # off to the side: its box does not meet the GT box
         shared: dict = {}
-        for T, n_new in ((far, 0), (Tg, 1), (P.perturb_pose(Tg, 4.0, 0.003, rng), 1),
-                         (P.perturb_pose(Tg, 20.0, 0.02, rng), 1)):
+        for T, n_new in ((far, 0), (Tg, 1), (perturb_pose(Tg, 4.0, 0.003, rng), 1),
+                         (perturb_pose(Tg, 20.0, 0.02, rng), 1)):
             n0 = len(renders)
-            got = P._vsd(st, m, T, Tg, smp.frame, shared)
+            got = scoring._vsd(st, m, T, Tg, smp.frame, shared)
             assert len(renders) - n0 == n_new  # the GT render is cast once, with the first overlapping estimate
             ref = M.vsd_from_poses(T[:3, :3], T[:3, 3], Tg[:3, :3], Tg[:3, 3], m.mesh, smp.frame.depth,
                                    smp.frame.intrinsics, m.diameter)
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
-        assert got != [1.0] * len(M.VSD_TAUS) and P._vsd(st, m, far, Tg, smp.frame, shared) == [1.0] * len(M.VSD_TAUS)
+        assert got != [1.0] * len(M.VSD_TAUS) and scoring._vsd(st, m, far, Tg, smp.frame, shared) == [1.0] * len(M.VSD_TAUS)
 
 
 def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
@@ -399,31 +398,29 @@ def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
 def test_identical_poses_share_errors_and_match_direct_computation(tiny):
     """The per-frame memo (errors of an estimate identical to one already scored, e.g. the
     ``none`` refiner's output = the initial pose) returns what a fresh computation gives."""
-    from cellpose6d.eval import profile as P
-
     cfg = _cfg(tiny, estimators=[StageSpec("gt-perturb", {"rot_deg": 8.0, "trans_m": 0.006}, "p")],
                bop_metrics=True)
-    stages = P.Stages(cfg)
+    stages = Stages(cfg)
     sample = BopDataset(tiny)[0]
-    recs = P.profile_sample(stages, sample, 0)
+    recs = profile_sample(stages, sample, 0)
     rows = [i for r in recs if r["type"] == "result" for i in r["instances"]]
     assert rows and all(i["detected"] for i in rows)
-    fresh = P.Stages(cfg)
+    fresh = Stages(cfg)
     for i in rows:
         g = next(x for x in sample.gt if x.gt_index == i["gt_index"])
         model = stages.library[g.obj_id]
-        direct = P.pose_errors(fresh, model, np.reshape(i["T_est"], (4, 4)), g.T_cam_obj, sample.frame, None, True)
+        direct = scoring.instance_errors(fresh, model, np.reshape(i["T_est"], (4, 4)), g.T_cam_obj, sample.frame, None, True)
         assert set(direct) == set(i["errors"])
         for k, v in direct.items():
             assert np.allclose(v, i["errors"][k], rtol=0, atol=1e-12), k
-        for k in P.INIT_ERROR_KEYS:  # refiner 'none': the initial pose is the estimate
+        for k in scoring.INIT_ERROR_KEYS:  # refiner 'none': the initial pose is the estimate
             assert i["init_errors"][k] == pytest.approx(i["errors"][k], abs=1e-12)
     # a memo hit is a copy: changing a returned record does not change the next one
     memo_dict: dict = {}
     g, model = sample.gt[0], stages.library[sample.gt[0].obj_id]
-    a = P.pose_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
+    a = scoring.instance_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
     a["vsd"][0] = 99.0
-    b = P.pose_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
+    b = scoring.instance_errors(stages, model, g.T_cam_obj, g.T_cam_obj, sample.frame, memo_dict, True)
     assert b["vsd"][0] == 0.0 and len(memo_dict["errors"]) == 1
 
 
@@ -499,21 +496,19 @@ def test_metric_worker_process(tiny):
     scores a frame's task (ICP poses and VSD included) exactly as this process does."""
     import os
 
-    from cellpose6d.eval import profile as P
-
     cfg = _cfg(tiny, estimators=[StageSpec("gt-perturb", {"rot_deg": 8.0, "trans_m": 0.006}, "p")],
                refiners=["none", "icp-p2l"], bop_metrics=True)
     env_before = dict(os.environ)
     pool = engines.start_metric_pool(cfg, 1)
     try:
         assert dict(os.environ) == env_before
-        assert pool.submit(os.nice, 0).result() == os.nice(0) + engines.WORKER_NICE
+        assert pool.submit(os.nice, 0).result() == min(19, os.nice(0) + engines.WORKER_NICE)  # 19: the cap
         assert all(pool.submit(os.getenv, k).result() == "1" for k in engines.WORKER_ENV)
-        stages = P.Stages(cfg)
+        stages = Stages(cfg)
         for smp_index, smp in enumerate(BopDataset(tiny)):
-            task = P.pipeline_sample(stages, smp, smp_index).task
+            task = pipeline_sample(stages, smp, smp_index).task
             assert len(task.jobs) == 4 and task.depth is not None
-            here, _ = P.score_task(stages, task)
+            here, _ = scoring.score_task(stages, task)
             there, _ = pool.submit(engines._score_in_worker, task).result()
             assert there == here and all(x["errors"]["vsd"] is not None for x in here)
     finally:

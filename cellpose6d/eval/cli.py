@@ -3,10 +3,10 @@ combinations on a BOP dataset, and the refinement-basin study (``--study refine-
 
 Examples::
 
-    cellpose6d profile --dataset ../shared/data/ycbv --objects ../shared/data/ycbv/models \\
-        --estimators fpfh --refiners none,icp-p2p,icp-p2l,kiss --masks gt --out runs/ycbv
+    cellpose6d profile --dataset DATA/ycbv --objects DATA/ycbv/models \\
+        --estimators fpfh --refiners none,icp-p2p,icp-p2l,kiss --masks gt --out out/ycbv
     cellpose6d profile --study refine-basin --dataset DATA --objects builtin \\
-        --refiners icp-p2p,icp-p2l,kiss --iterations 1,2,4,8,16,32 --max-frames 20 --out runs/basin
+        --refiners icp-p2p,icp-p2l,kiss --iterations 1,2,4,8,16,32 --max-frames 20 --out out/basin
 
 ``--params FILE.yaml`` sets stage parameters by label; a label may also define a variant of a
 registered stage (then list the label in --refiners / --estimators)::
@@ -71,7 +71,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vsd-stride", type=int, default=1,
                    help="VSD on every N-th pixel (1 = exact BOP, default; 2 = 4x fewer render rays)")
     p.add_argument("--params", default=None, help="YAML of stage parameters by label (see module doc)")
-    p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry for --masks auto)")
+    p.add_argument("--cell", default=None,
+                   help="cell YAML (bin/table geometry for --masks auto; with it the collision / grasp stage runs)")
+    p.add_argument("--config", default=None,
+                   help="pipeline config YAML around the profiled estimator and refiner (verification, fallback; "
+                        "default: the product default, as `cellpose6d predict`)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
     p.add_argument("--metric-workers", type=int, default=None,
                    help="serial engine: processes computing frame k's metrics while the pipeline runs frame k+1 "
@@ -107,7 +111,7 @@ def load_params(path: str | None) -> dict[str, dict]:
 
 
 def _specs(names: list[str], params: dict[str, dict]):
-    from .profile import StageSpec
+    from .profiling.spec import StageSpec
 
     out = []
     for n in names:
@@ -125,7 +129,7 @@ def default_objects(dataset: str) -> str:
 
 
 def config_from_args(args: argparse.Namespace):
-    from .profile import ProfileConfig
+    from .profiling.spec import ProfileConfig
 
     params = load_params(args.params)
     refiners = _csv(args.refiners)
@@ -140,11 +144,11 @@ def config_from_args(args: argparse.Namespace):
         estimators=_specs(estimators, params), refiners=_specs(refiners, params), masks=args.masks,
         iterations=args.iterations, max_frames=args.max_frames, seed=args.seed, visib_min=args.visib_min,
         bop_metrics=not args.no_bop, vsd_stride=args.vsd_stride, num_threads=args.threads, cell=args.cell,
-        segmenter_params=seg, device=args.device, metric_workers=args.metric_workers)
+        segmenter_params=seg, device=args.device, metric_workers=args.metric_workers, pipeline=args.config)
 
 
 def run(args: argparse.Namespace) -> int:
-    from .profile import run_profile
+    from .profiling.run import run_profile
     from .report import key_table, markdown_table, metrics_where
 
     cfg = config_from_args(args)

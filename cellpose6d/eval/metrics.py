@@ -18,9 +18,12 @@ Conventions:
     exact integral by ``max counted error / (n * max_m)`` < 1 / n (errors >= max_m are not
     counted; PoseCNN keeps errors exactly equal to max_m, a measure-zero difference). ``convention="exact"``
     integrates the empirical curve exactly: ``mean(max(0, 1 - e / max_m))``.
-  * BOP 2019+: MSSD thresholds 0.05..0.5 x diameter, MSPD 5..50 x (w / 640) px, VSD
-    delta 15 mm, tau 0.05..0.5 x diameter, correctness thresholds 0.05..0.5; AR = mean
-    recall over the threshold grid; AR_BOP = mean(AR_VSD, AR_MSSD, AR_MSPD).
+  * BOP 2019+ (bop_toolkit ``eval_bop19_pose``): MSSD thresholds 0.05..0.5 x diameter, MSPD
+    5..50 x (w / 640) px, VSD delta 15 mm (5 mm for ITODD, ``vsd_delta_m``), tau 0.05..0.5 x
+    diameter, correctness thresholds 0.05..0.5; errors over the model's vertices with
+    continuous symmetries in ``BOP_N_CONTINUOUS`` steps; targets: GT instances with
+    visib_fract >= ``BOP_VISIB_MIN``; AR = mean recall over the threshold grid; AR_BOP =
+    mean(AR_VSD, AR_MSSD, AR_MSPD).
   * Repeated evaluation (many estimates of one object, e.g. the profiler): ``PreparedModel`` /
     ``PreparedGT`` cache the KD-tree and the GT-posed symmetric copies of the points and take
     symmetry minima by an exact branch and bound; same values as the one-shot functions (all
@@ -47,16 +50,25 @@ from ..types import CameraIntrinsics
 
 # ------------------------------------------------------------------ BOP 2019+ constants
 VSD_DELTA_M = 0.015
+VSD_DELTA_M_BY_DATASET = {"itodd": 0.005}                       # all other BOP datasets: 15 mm
+BOP_VISIB_MIN = 0.1                                            # test_targets_bop19: visib_fract >= 0.1
 VSD_TAUS = np.round(np.arange(0.05, 0.51, 0.05), 2)            # x diameter
 VSD_THRESHOLDS = np.round(np.arange(0.05, 0.51, 0.05), 2)      # on the VSD error (unitless)
 MSSD_THRESHOLDS = np.round(np.arange(0.05, 0.51, 0.05), 2)     # x diameter
 MSPD_THRESHOLDS_PX = np.arange(5.0, 51.0, 5.0)                # x (image width / 640)
 AUC_MAX_M = 0.1
 # bop_toolkit discretises continuous symmetries with max_sym_disc_step = 0.01: ceil(pi / 0.01) steps.
-# Pass symmetry_transforms(model, n_continuous=BOP_N_CONTINUOUS) to mssd/mspd for BOP-comparable numbers
+# Pass symmetry_transforms(model, n_continuous=BOP_N_CONTINUOUS) to mssd/mspd for BOP's numbers
 # (36 steps leave up to ~4 % of the diameter of discretisation error).
 BOP_N_CONTINUOUS = 315
 _SYM_CHUNK = 64
+
+
+
+
+def vsd_delta_m(dataset: str) -> float:
+    """BOP's VSD visibility tolerance (m) for a dataset name ("ycbv", "itodd", ...)."""
+    return VSD_DELTA_M_BY_DATASET.get(str(dataset).lower(), VSD_DELTA_M)
 
 
 # ------------------------------------------------------------------ input checks
@@ -362,21 +374,23 @@ class PreparedGT:
             best = min(best, float(np.sqrt(_sq(G[s] - uv_e)).mean()))
         return best
 
-    def point_errors(self, R_e, t_e, symmetric_proj: bool, adds: bool = True) -> dict[str, float]:
+    def point_errors(self, R_e, t_e, symmetric_proj: bool, adds: bool = True, bop: bool = True) -> dict[str, float]:
         """All point-based errors of one estimate, sharing its posed points and projections:
-        ``add_m, adds_m`` (if ``adds``), ``mssd_m``, and with K ``proj_px`` (over the symmetries
-        when ``symmetric_proj``) and ``mspd_px``."""
+        ``add_m, adds_m`` (if ``adds``), with K ``proj_px`` (over the symmetries when
+        ``symmetric_proj``), and if ``bop`` ``mssd_m`` and with K ``mspd_px``."""
         pts = self.model.pts
         E = _xf(pts, R_e, t_e)
         out = {"add_m": float(np.sqrt(_sq(E - self.P0)).mean())}
         if adds:
             d, _ = self.model.tree.query((self.P0 - t_e) @ R_e, k=1)
             out["adds_m"] = float(np.mean(d))
-        out["mssd_m"] = self.mssd(R_e, t_e, E)
+        if bop:
+            out["mssd_m"] = self.mssd(R_e, t_e, E)
         if self.K is not None:
             uv_e = _project(E, self.K)
             out["proj_px"] = self.proj_2d(R_e, t_e, symmetric_proj, uv_e)
-            out["mspd_px"] = self.mspd(R_e, t_e, uv_e)
+            if bop:
+                out["mspd_px"] = self.mspd(R_e, t_e, uv_e)
         return out
 
 

@@ -12,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import metrics as M
+from .rows import values, visib
+
 
 def _plt():
     import matplotlib
@@ -57,7 +60,7 @@ def accuracy_vs_latency(summary: dict, path: Path) -> str:
         ax.legend(loc="lower right")
     if pts:
         ax.set_xscale("log")
-    ax.set_xlabel("latency per frame, median (ms; segment + estimate + refine)")
+    ax.set_xlabel("latency per frame, median (ms; all pipeline stages)")
     ax.set_ylabel(f"ADD(-S) < 0.1 d (%), visib ≥ {summary['headline']['visib_min']}")
     ax.set_title("accuracy vs latency")
     ax.grid(alpha=0.3, which="both")
@@ -66,24 +69,21 @@ def accuracy_vs_latency(summary: dict, path: Path) -> str:
 
 def threshold_curves(summary: dict, rows: list[dict], path: Path) -> str:
     """Accuracy vs threshold: ADD-S (absolute, 0-10 cm: the AUC curve) and ADD(-S) (fraction of d)."""
-    from . import metrics as M
-    from .report import _arr, _visib
-
     plt = _plt()
     vmin = summary["headline"]["visib_min"]
     by = defaultdict(list)
     for r in rows:
-        if _visib(r) >= vmin:
+        if visib(r) >= vmin:
             by[r["combo"]].append(r)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5))
     for c in _runnable(summary):
         sel = by.get(c["key"], [])
         if not sel:
             continue
-        th, acc = M.accuracy_curve(_arr(sel, "adds_m"), max_value=0.1)
+        th, acc = M.accuracy_curve(values(sel, "adds_m"), max_value=0.1)
         a1.plot(100 * th, 100 * acc, label=c["key"])
         d = np.array([float(r.get("diameter_m") or 1.0) for r in sel])
-        rel = _arr(sel, "add_s_m") / d
+        rel = values(sel, "add_s_m") / d
         th2, acc2 = M.accuracy_curve(rel, max_value=0.3)
         a2.plot(th2, 100 * acc2, label=c["key"])
     a1.set_xlabel("ADD-S threshold (cm)"); a1.set_ylabel("accuracy (%)"); a1.set_title("ADD-S (AUC curve)")
@@ -138,7 +138,8 @@ def latency_stacks(summary: dict, path: Path) -> str:
     combos = _runnable(summary)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(combos) + 2), 4.5))
     bottom = np.zeros(len(combos))
-    for stage, col in (("segment", "tab:gray"), ("estimate", "tab:blue"), ("refine", "tab:orange")):
+    for stage, col in (("segment", "tab:gray"), ("estimate", "tab:blue"), ("refine", "tab:orange"),
+                       ("verify", "tab:green"), ("fallback", "tab:purple"), ("collide", "tab:red")):
         v = np.array([c["latency_ms"]["per_frame"][stage]["median"] or 0.0 for c in combos])
         ax.bar(range(len(combos)), v, bottom=bottom, color=col, label=stage)
         bottom += v

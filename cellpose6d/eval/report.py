@@ -1,13 +1,14 @@
 """Profiler outputs: ``summary.json``, ``per_instance.csv``, one BOP results CSV per
 combination, plots and a self-contained ``report.html`` (PNGs embedded as base64).
 
-summary.json schema ("cellpose6d.profile.summary", version 1.1)
+summary.json schema ("cellpose6d.profile.summary", version 2.0)
 =============================================================
 Top level::
 
-    schema, schema_version        "cellpose6d.profile.summary", 1 (bumped on any breaking change)
-    schema_minor                  1 (bumped on additions; 1: overhead.metric_workers / metrics_wait_s;
-                                  absent = 0)
+    schema, schema_version        "cellpose6d.profile.summary", 2 (bumped on any breaking change; 2:
+                                  latency over the pipeline's own stages incl. verification, BOP
+                                  recalls over BOP targets)
+    schema_minor                  0 (bumped on additions)
     created_utc, cellpose6d_version, engine ("serial" | "ray")
     config                        the ProfileConfig as a dict (dataset, objects, estimators, ...)
     dataset                       {root, name, split, n_frames_total, n_frames, frames: [index, ...],
@@ -30,7 +31,8 @@ Combination::
     n_frames, n_frames_failed
     accuracy                      Accuracy over GT instances with visib_fract >= visib_min
     accuracy_all                  Accuracy over all GT instances
-    latency_ms                    {per_frame: {segment, estimate, refine, total},
+    latency_ms                    {per_frame: {segment, estimate, refine, verify, fallback, collide,
+                                   total},
                                    per_object: {estimate, refine, total}}; each {median, p95, mean, n}
                                    (per_object.estimate = the frame's estimate time / its instances)
     memory                        {rss_max_mb (current RSS after this combination, max over frames)}
@@ -47,8 +49,10 @@ Accuracy::
     deg5cm5                       fraction with rotation error < 5 deg and translation error < 5 cm, both
                                   to the closest symmetric GT pose (BOP symmetries of the model)
     proj2d_5px                    fraction with 2D projection error < 5 px
-    bop                           {ar_vsd, ar_mssd, ar_mspd, ar}; ar_vsd and ar (their mean) are null
-                                  when VSD was not computed (--no-bop)
+    bop                           {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} over BOP targets
+                                  (visib_fract >= 0.1, whatever visib_min; ``bop_recalls``);
+                                  ar_vsd and ar (their mean) are null when VSD was not computed
+                                  (--no-bop)
 
 All recalls / AUCs are fractions in [0, 1]; times in ms; memory in MiB.
 
@@ -69,98 +73,63 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from . import metrics as M
+from .profiling.spec import ORACLES
+from .rows import INSTANCE_COLUMNS, instance_rows, values, visib
+from .scoring import dataset_name_split
+
 SCHEMA_NAME = "cellpose6d.profile.summary"
-SCHEMA_VERSION = 1
-SCHEMA_MINOR = 1
+SCHEMA_VERSION = 2
+SCHEMA_MINOR = 0
 RECALL_FRACS = ("0.02", "0.05", "0.1")
 VISIB_BINS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
 OVERHEAD_TARGET = 0.10
-INSTANCE_COLUMNS = [
-    "frame", "scene_id", "im_id", "combo", "estimator", "refiner", "iterations", "gt_index", "obj_id", "sample",
-    "visib_fract", "detected", "reason", "init_hash", "score", "diameter_m", "symmetric",
-    "add_m", "adds_m", "add_s_m", "re_deg", "te_m", "re_sym_deg", "te_sym_m", "proj_px", "mssd_m", "mspd_px",
-    "vsd_mean",
-    "init_add_s_m", "init_mssd_m", "init_re_deg", "init_te_m",
-    "estimate_ms", "refine_ms", "fit_fitness", "fit_rmse_m", "fit_iterations",
-]
-
-
-# ----------------------------------------------------------------------------------------
-# flattening
-# ----------------------------------------------------------------------------------------
-def instance_rows(records: Iterable[dict]) -> list[dict]:
-    """One flat dict per instance record (columns INSTANCE_COLUMNS, plus ``vsd`` list)."""
-    rows = []
-    for r in records:
-        if r.get("type") != "result":
-            continue
-        for i in r["instances"]:
-            e = i.get("errors") or {}
-            ie = i.get("init_errors") or {}
-            fit = i.get("fit") or {}
-            vsd = e.get("vsd")
-            rows.append({
-                "frame": r["frame"], "scene_id": r["scene_id"], "im_id": r["im_id"], "combo": r["combo"],
-                "estimator": r["estimator"], "refiner": r["refiner"], "iterations": r["iterations"],
-                "gt_index": i["gt_index"], "obj_id": i["obj_id"], "sample": i.get("sample", 0),
-                "visib_fract": i.get("visib_fract"), "detected": bool(i["detected"]), "reason": i.get("reason"),
-                "init_hash": i.get("init_hash"), "score": i.get("score"), "diameter_m": i.get("diameter_m"),
-                "symmetric": i.get("symmetric"),
-                **{k: e.get(k) for k in ("add_m", "adds_m", "add_s_m", "re_deg", "te_m", "proj_px", "mssd_m",
-                                         "mspd_px")},
-                "re_sym_deg": e.get("re_sym_deg", e.get("re_deg")), "te_sym_m": e.get("te_sym_m", e.get("te_m")),
-                "vsd_mean": None if vsd is None else float(np.mean(vsd)), "vsd": vsd,
-                "init_add_s_m": ie.get("add_s_m"), "init_mssd_m": ie.get("mssd_m"), "init_re_deg": ie.get("re_deg"),
-                "init_te_m": ie.get("te_m"),
-                "estimate_ms": i.get("estimate_ms"), "refine_ms": i.get("refine_ms"),
-                "fit_fitness": fit.get("fitness"), "fit_rmse_m": fit.get("rmse_m"),
-                "fit_iterations": fit.get("iterations"),
-            })
-    return rows
-
-
-def _arr(rows: list[dict], key: str, missing: float = np.inf) -> np.ndarray:
-    """Errors of ``rows`` as float array; undetected / absent -> ``missing`` (inf = failure)."""
-    return np.array([missing if (not r["detected"] or r.get(key) is None) else float(r[key]) for r in rows],
-                    dtype=np.float64)
-
-
-def _visib(r: dict) -> float:
-    v = r.get("visib_fract")
-    return 1.0 if v is None else float(v)  # datasets without scene_gt_info: count as visible
-
+# The pipeline's stages as the profiler times them (Pipeline methods; "fallback" = the verified
+# second opinion, "collide" only with a cell): a frame's latency is their sum.
+STAGES = ("segment", "estimate", "refine", "verify", "fallback", "collide")
 
 # ----------------------------------------------------------------------------------------
 # aggregation
 # ----------------------------------------------------------------------------------------
 def accuracy(rows: list[dict], image_width: int = 640) -> dict[str, Any]:
-    """Accuracy block (see module doc) of instance rows; NaNs where ``rows`` is empty."""
-    from . import metrics as M
-
+    """Accuracy block (see module doc) of instance rows; NaNs where ``rows`` is empty. The
+    ``bop`` entry is over the rows' BOP targets only (``bop_recalls``)."""
     n = len(rows)
     out: dict[str, Any] = {"n": n, "n_detected": int(sum(r["detected"] for r in rows))}
     diam = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
-    add_s = _arr(rows, "add_s_m")
+    add_s = values(rows, "add_s_m")
     out["add_s_recall"] = {f: _nan(M.recall_at(add_s, diam, float(f))) for f in RECALL_FRACS}
-    out["adds_auc"] = _nan(M.auc(_arr(rows, "adds_m")))
+    out["adds_auc"] = _nan(M.auc(values(rows, "adds_m")))
     out["add_s_auc"] = _nan(M.auc(add_s))
-    re_, te_ = _arr(rows, "re_sym_deg"), _arr(rows, "te_sym_m")  # symmetry-aware (parts like nuts, rings)
+    re_, te_ = values(rows, "re_sym_deg"), values(rows, "te_sym_m")  # symmetry-aware (parts like nuts, rings)
     out["deg5cm5"] = _nan(float(np.mean((re_ < 5.0) & (te_ < 0.05)))) if n else None
-    out["proj2d_5px"] = _nan(float(np.mean(_arr(rows, "proj_px") < 5.0))) if n else None
-    if n and any(r["detected"] and r.get("mssd_m") is not None for r in rows):
-        a_mssd = M.ar_mssd(_arr(rows, "mssd_m"), diam)
-        a_mspd = M.ar_mspd(_arr(rows, "mspd_px"), image_width=image_width)
-        a_vsd = None
-        if any(r["detected"] and r.get("vsd") is not None for r in rows):
-            T = len(M.VSD_TAUS)
-            vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T
-                            for r in rows])
-            a_vsd = M.ar_vsd(vsd)
-        out["bop"] = {"ar_vsd": _nan(a_vsd), "ar_mssd": _nan(a_mssd), "ar_mspd": _nan(a_mspd),
-                      "ar": None if a_vsd is None else _nan(M.ar_bop(a_vsd, a_mssd, a_mspd))}
-    else:
-        out["bop"] = None
+    out["proj2d_5px"] = _nan(float(np.mean(values(rows, "proj_px") < 5.0))) if n else None
+    out["bop"] = bop_recalls(rows, image_width)
     return out
+
+
+def bop_recalls(rows: list[dict], image_width: int = 640) -> dict[str, Any] | None:
+    """BOP 2019 average recalls {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} over the rows whose GT
+    instance is a BOP target (visib_fract >= metrics.BOP_VISIB_MIN), whatever the headline
+    visibility; ar_vsd and ar are None without VSD (--no-bop); None without BOP errors.
+
+    Estimates are assigned to GT instances by their masks (``frame.match_instances``; the
+    identity with GT masks) where bop_toolkit matches each estimate to the GT instance of its
+    object with the lowest error; the two agree when every target has one estimate of its
+    object, as with GT masks and one instance of an object per image (YCB-V, LM-O)."""
+    rows = [r for r in rows if visib(r) >= M.BOP_VISIB_MIN]
+    if not rows or not any(r["detected"] and r.get("mssd_m") is not None for r in rows):
+        return None
+    diam = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
+    a_mssd = M.ar_mssd(values(rows, "mssd_m"), diam)
+    a_mspd = M.ar_mspd(values(rows, "mspd_px"), image_width=image_width)
+    a_vsd = None
+    if any(r["detected"] and r.get("vsd") is not None for r in rows):
+        T = len(M.VSD_TAUS)
+        vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T for r in rows])
+        a_vsd = M.ar_vsd(vsd)
+    return {"ar_vsd": _nan(a_vsd), "ar_mssd": _nan(a_mssd), "ar_mspd": _nan(a_mspd),
+            "ar": None if a_vsd is None else _nan(M.ar_bop(a_vsd, a_mssd, a_mspd)), "n_targets": len(rows)}
 
 
 def _nan(x: float | None) -> float | None:
@@ -177,8 +146,8 @@ def stats(values: Iterable[float]) -> dict[str, Any]:
 
 def latency(results: list[dict], rows: list[dict]) -> dict[str, Any]:
     """Per-frame stage times of a combination's result records and per-object times of its rows."""
-    per_frame = {k: stats(r["stage_ms"].get(k, 0.0) for r in results) for k in ("segment", "estimate", "refine")}
-    per_frame["total"] = stats(sum(r["stage_ms"].get(k, 0.0) for k in ("segment", "estimate", "refine"))
+    per_frame = {k: stats(r["stage_ms"].get(k, 0.0) for r in results) for k in STAGES}
+    per_frame["total"] = stats(sum(r["stage_ms"].get(k, 0.0) for k in STAGES)
                                for r in results)
     det = [r for r in rows if r["detected"] and r.get("sample", 0) == 0]
     per_object = {"estimate": stats(r["estimate_ms"] for r in det), "refine": stats(r["refine_ms"] for r in det),
@@ -191,18 +160,18 @@ def fold_reason(reason: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", reason)[:160]
 
 
-def by_visib(rows: list[dict], bins=VISIB_BINS) -> list[dict]:
+def byvisib(rows: list[dict], bins=VISIB_BINS) -> list[dict]:
     from . import metrics as M
 
     out = []
     for lo, hi in zip(bins[:-1], bins[1:]):
-        sel = [r for r in rows if lo <= _visib(r) < hi or (hi == bins[-1] and _visib(r) == hi)]
+        sel = [r for r in rows if lo <= visib(r) < hi or (hi == bins[-1] and visib(r) == hi)]
         diam = np.array([float(r.get("diameter_m") or 1.0) for r in sel])
-        add_s = _arr(sel, "add_s_m")
+        add_s = values(sel, "add_s_m")
         out.append({"lo": lo, "hi": hi, "n": len(sel),
                     "add_s_recall_0.1": _nan(M.recall_at(add_s, diam, 0.1)) if sel else None,
                     "add_s_auc": _nan(M.auc(add_s)) if sel else None,
-                    "adds_auc": _nan(M.auc(_arr(sel, "adds_m"))) if sel else None})
+                    "adds_auc": _nan(M.auc(values(sel, "adds_m"))) if sel else None})
     return out
 
 
@@ -251,7 +220,7 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
             status = "partial"
         else:
             status = "ok"
-        head = [r for r in crow if _visib(r) >= cfg.visib_min]
+        head = [r for r in crow if visib(r) >= cfg.visib_min]
         fails = Counter(fold_reason(r["reason"]) for r in crow if not r["detected"] and r.get("reason"))
         per_obj = {}
         for oid in sorted({r["obj_id"] for r in crow}):
@@ -267,16 +236,14 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
             "memory": {"rss_max_mb": max((r.get("rss_mb") or 0.0 for r in res), default=None)},
             "failures": dict(fails.most_common()),
             "per_object": per_obj,
-            "by_visib": by_visib(crow),
+            "by_visib": byvisib(crow),
         })
     # Oracle estimators (GT poses) are references, not choices a cell can make: off the front.
-    from .profile import ORACLES
-
     pts = {c["key"]: (c["latency_ms"]["per_frame"]["total"]["median"], c["accuracy"]["add_s_recall"]["0.1"])
            for c in combos if c["status"] in ("ok", "partial") and c["estimator"].split("(")[0] not in ORACLES}
     any_rows = by_combo_rows[next(iter(by_combo_rows))] if by_combo_rows else []
     n_gt = len({(r["frame"], r["gt_index"]) for r in any_rows})
-    n_head = len({(r["frame"], r["gt_index"]) for r in any_rows if _visib(r) >= cfg.visib_min})
+    n_head = len({(r["frame"], r["gt_index"]) for r in any_rows if visib(r) >= cfg.visib_min})
     name, split = dataset_name_split(cfg.dataset)
     return {
         "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "schema_minor": SCHEMA_MINOR,
@@ -333,20 +300,6 @@ def _image_width(cfg) -> int:
         return 640
 
 
-def dataset_name_split(root: str) -> tuple[str, str]:
-    """(dataset name, split) guessed from a BOP path, for bop_toolkit file names."""
-    from ..data.bop import SPLIT_PREFERENCE
-
-    p = Path(root).resolve()
-    if (p / "scene_camera.json").is_file():  # a scene folder
-        return p.parent.parent.name or "dataset", p.parent.name or "test"
-    if p.name in SPLIT_PREFERENCE or p.name.startswith(("test", "val", "train")):
-        return p.parent.name or "dataset", p.name
-    for s in SPLIT_PREFERENCE:
-        if (p / s).is_dir():
-            return p.name, s
-    return p.name or "dataset", "test"
-
 
 def _method_name(key: str) -> str:
     """bop_toolkit parses METHOD_DATASET-SPLIT.csv: no '_' in METHOD."""
@@ -367,7 +320,7 @@ def write_per_instance_csv(rows: list[dict], path: Path) -> Path:
 
 def write_bop_csvs(run, out_dir: Path) -> dict[str, str]:
     """One bop_toolkit results CSV per combination (estimates of detected instances, first
-    sample, plus unmatched hypotheses); ``time`` = that image's segment+estimate+refine seconds."""
+    sample, plus unmatched hypotheses); ``time`` = that image's pipeline seconds (all STAGES)."""
     from ..data.bop import ResultRow, write_results_csv
 
     name, split = dataset_name_split(run.config.dataset)
@@ -375,7 +328,7 @@ def write_bop_csvs(run, out_dir: Path) -> dict[str, str]:
     for r in run.records:
         if r["type"] != "result" or r.get("error"):
             continue
-        t_s = sum(r["stage_ms"].get(k, 0.0) for k in ("segment", "estimate", "refine")) / 1e3
+        t_s = sum(r["stage_ms"].get(k, 0.0) for k in STAGES) / 1e3
         ests = [(i["obj_id"], i["score"], i["T_est"]) for i in r["instances"]
                 if i["detected"] and i.get("sample", 0) == 0]
         ests += [(x["obj_id"], x["score"], x["T_est"]) for x in r.get("extra", [])]
@@ -446,7 +399,7 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
         f"<code>{cfg['masks']}</code>, seed {cfg['seed']}, engine {summary['engine']}; "
         f"schema {summary['schema']} v{summary['schema_version']}.{summary['schema_minor']}.</p>",
         f"<h2>Key table</h2><p>Accuracy over GT instances with visib_fract &ge; {cfg['visib_min']}; "
-        "latency = segment + estimate + refine per frame, refine per object.</p>",
+        "latency = the pipeline's stages per frame (segment to collide), refine per object.</p>",
         _html_table(key_table(summary)),
         f"<p>Pareto front (accuracy ADD(-S)@0.1d vs median frame latency): "
         f"{html.escape(', '.join(summary['pareto']) or '–')}</p>",
@@ -477,8 +430,14 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
     return Path(path)
 
 
-def write_report(run, out_dir: str | Path, study: str | None = None, plots: bool = True) -> dict:
-    """Write every output of ``run`` into ``out_dir``; returns the summary dict."""
+def write_report(run, out_dir: str | Path, plots: bool = True, extend=None) -> dict:
+    """Write every output of ``run`` into ``out_dir``; returns the summary dict.
+
+    ``extend(summary, rows, plot_dir)``: optional hook of a study (``study.run_basin_study``)
+    that adds its entries to the summary and returns (html sections [(title, html)], its plots
+    {name: PNG path} replacing the profile plots, or None to keep them); ``plot_dir`` is None
+    when ``plots`` is off. Instance-segmentation figures of the segment stage belong in the
+    same place: a hook reading the frame records."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(run)
@@ -487,21 +446,16 @@ def write_report(run, out_dir: str | Path, study: str | None = None, plots: bool
                              "per_instance": str(write_per_instance_csv(rows, out_dir / "per_instance.csv"))}
     files["bop_csv"] = write_bop_csvs(run, out_dir)
     extra: list[tuple[str, str]] = []
-    plot_paths: dict[str, str] = {}
-    if study == "refine-basin":
-        from .study import summarize_basin, basin_html
-
-        summary["study"] = summarize_basin(rows, run.config)
-        extra.append(("Refinement basin", basin_html(summary["study"])))
-    if plots:
+    plot_paths: dict[str, str] | None = None
+    plot_dir = out_dir / "plots" if plots else None
+    if extend is not None:
+        extra, plot_paths = extend(summary, rows, plot_dir)
+    if plots and plot_paths is None:
         from . import plots as P
 
-        if study == "refine-basin":  # one "combination" per level x refiner: the study's own plots
-            plot_paths = P.basin_plots(summary["study"], out_dir / "plots")
-        else:
-            plot_paths = P.profile_plots(summary, rows, out_dir / "plots")
-    files["plots"] = plot_paths
-    files["report"] = str(write_html(summary, plot_paths, out_dir / "report.html", extra))
+        plot_paths = P.profile_plots(summary, rows, plot_dir)
+    files["plots"] = plot_paths or {}
+    files["report"] = str(write_html(summary, files["plots"], out_dir / "report.html", extra))
     summary["files"] = files
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False, default=_jd) + "\n")
     (out_dir / "key_table.md").write_text(markdown_table(key_table(summary)) + "\n")

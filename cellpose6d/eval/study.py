@@ -1,7 +1,7 @@
 """Refinement-basin study: every refiner on the *same* controlled initial errors.
 
 The ground-truth pose of each instance is perturbed (``gt-perturb`` oracle estimator in
-``cellpose6d.eval.profile``) by exactly ``rot_deg`` about a random axis (rotation sweep, no
+``cellpose6d.eval.profiling.stages``) by exactly ``rot_deg`` about a random axis (rotation sweep, no
 translation error) or by exactly ``trans_m`` in a random direction (translation sweep, no
 rotation error), ``samples`` random draws per instance and level, seeded. Each level is one
 "estimator" of the paired profiler, so all refiners x iteration budgets see identical
@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
-from .profile import ProfileConfig, StageSpec
+from .profiling.spec import ProfileConfig, StageSpec
+from .rows import values, visib
 
 DEFAULT_ROT_DEG = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 45.0, 60.0, 90.0)
 DEFAULT_TRANS_M = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08)
@@ -81,13 +82,11 @@ def _point(rows: list[dict], level: float, metric: str) -> dict[str, Any]:
     """Success rate, median final / initial error (fraction of the diameter) and median refine
     time of instance rows at one level. ``metric``: "mssd" (symmetry-aware maximum surface
     distance, strict) or "add_s" (ADD(-S), lenient for symmetric parts)."""
-    from .report import _arr
-
     if not rows:
         return {"level": level, "n": 0, "success": None, "success_add_s": None, "success_mssd": None,
                 "final_err_rel_median": None, "init_err_rel_median": None, "refine_ms_median": None}
     d = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
-    rel = {m: _arr(rows, f"{m}_m") / d for m in METRICS}
+    rel = {m: values(rows, f"{m}_m") / d for m in METRICS}
     e0 = np.array([np.inf if r.get(f"init_{metric}_m") is None else r[f"init_{metric}_m"] for r in rows]) / d
     t = [r["refine_ms"] for r in rows if r["detected"] and r.get("refine_ms") is not None]
     med = float(np.median(rel[metric]))
@@ -103,8 +102,6 @@ def _point(rows: list[dict], level: float, metric: str) -> dict[str, Any]:
 def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str | None = None,
                     metric: str = "mssd") -> dict[str, Any]:
     """Aggregate the study's instance rows (``report.instance_rows``); see module doc."""
-    from .report import _visib
-
     if metric not in METRICS:
         raise ConfigError(f"basin success metric {metric!r}; expected one of {sorted(METRICS)}")
     levels = _levels(cfg)
@@ -115,7 +112,7 @@ def summarize_basin(rows: list[dict], cfg: ProfileConfig, iterations_level: str 
         iterations_level = min(rots)[1] if rots else next(iter(levels))
     groups: dict[tuple[str, Any, str], list[dict]] = defaultdict(list)
     for r in rows:
-        if r["estimator"] in levels and _visib(r) >= cfg.visib_min:
+        if r["estimator"] in levels and visib(r) >= cfg.visib_min:
             groups[(r["refiner"], r["iterations"], r["estimator"])].append(r)
     table = []
     for (ref, it, lab), sel in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, levels[kv[0][2]])):
@@ -168,8 +165,22 @@ def basin_html(study: dict) -> str:
 
 
 def run_basin_study(base: ProfileConfig, out_dir, rot_deg=DEFAULT_ROT_DEG, trans_m=DEFAULT_TRANS_M,
-                    samples: int = 3, **run_kw):
-    """Build the study config from ``base`` (its refiners / iterations / dataset) and run it."""
-    from .profile import run_profile
+                    samples: int = 3, plots: bool = True, **run_kw):
+    """Build the study config from ``base`` (its refiners / iterations / dataset), run it and
+    write its report (summary ``study`` entry, basin table and plots); ``run_kw`` go to
+    ``run_profile``. Returns the ProfileRun with its summary."""
+    from .profiling.run import run_profile
+    from .report import write_report
 
-    return run_profile(basin_config(base, rot_deg, trans_m, samples), out_dir, study="refine-basin", **run_kw)
+    def extend(summary: dict, rows: list[dict], plot_dir):
+        summary["study"] = summarize_basin(rows, run.config)
+        paths = None
+        if plot_dir is not None:  # one "combination" per level x refiner: the study's own plots
+            from .plots import basin_plots
+
+            paths = basin_plots(summary["study"], plot_dir)
+        return [("Refinement basin", basin_html(summary["study"]))], paths
+
+    run = run_profile(basin_config(base, rot_deg, trans_m, samples), out_dir, write_report=False, **run_kw)
+    run.summary = write_report(run, out_dir, plots=plots, extend=extend)
+    return run

@@ -34,9 +34,11 @@ from typing import Callable, Iterator
 
 from tqdm import tqdm
 
-from ..errors import ConfigError
-from .profile import (MetricContext, MetricTask, PendingFrame, ProfileConfig, Stages, finish_frame, pipeline_sample,
-                      profile_sample, score_task)
+from ...errors import ConfigError
+from ..scoring import MetricContext, MetricTask, score_task
+from .frame import PendingFrame, finish_frame, pipeline_sample, profile_sample
+from .spec import ProfileConfig
+from .stages import Stages
 
 Sink = Callable[[list[dict]], None]
 # Set in a metric worker's environment before it starts (so before numpy / Open3D / torch load
@@ -148,7 +150,7 @@ class SerialEngine:
         self.close()
 
     def open(self, cfg: ProfileConfig) -> dict[str, str]:
-        from ..data.bop import BopDataset
+        from ...data.bop import BopDataset
 
         self.stages = Stages(cfg)  # before any worker: a missing built-in library is generated here, once
         self._ds = BopDataset(cfg.dataset)
@@ -192,7 +194,7 @@ class _Worker:
     """Ray actor body: stages built once per actor process."""
 
     def __init__(self, cfg_dict: dict) -> None:
-        from ..data.bop import BopDataset
+        from ...data.bop import BopDataset
 
         self.stages = Stages(ProfileConfig.from_dict(cfg_dict))
         self.ds = BopDataset(self.stages.cfg.dataset)
