@@ -1,4 +1,4 @@
-"""Latency of the C/G-AF crop network (seed 002) per object on the CPU.
+"""Latency of the C/G-AF crop network per object on the CPU.
 
 Usage: python benchmarks/cgaf_latency.py [--threads 2] [--runs 50] [--breakdown]
 

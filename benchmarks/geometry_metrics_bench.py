@@ -1,6 +1,6 @@
 """Timings of geometry + metrics hot spots (medians over several runs).
 
-Run: /work/venv/bin/python benchmarks/geometry_metrics_bench.py
+Run: .venv/bin/python benchmarks/geometry_metrics_bench.py
 """
 import sys
 import time

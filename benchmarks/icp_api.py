@@ -7,7 +7,7 @@ samples (scene -> model, as the refiners do) from a 5 deg / 5 mm perturbation, w
 thresholds 0) so the per-call cost compares like for like. Median over --runs, wall and
 process-CPU time, for Open3D limited to 1 thread and unlimited.
 
-    /work/venv/bin/python benchmarks/icp_api.py [--runs 15] [--iterations 20]
+    .venv/bin/python benchmarks/icp_api.py [--runs 15] [--iterations 20]
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Latency of the seed 001 estimator (PixelFusionNet, default sizes) and the learned refiner.
+"""Latency of the pixel-wise fusion estimator (PixelFusionNet, default sizes) and the learned refiner.
 
 Per object = one frame's batch time / objects in the frame. Medians and p95 over repeats,
 network-only (crops prepared) and end-to-end ``estimate()`` / ``refine()`` (crop building

@@ -6,7 +6,7 @@ FPFH estimator the initial pose (object known), and each refiner refines it. Als
 started from the ground-truth pose (the accuracy the sensor allows). Prints ADD(-S) recall at
 0.1 d (ADD-S for the objects in adds_symmetric_obj_ids.json), ADD-S AUC and ms per part.
 
-    /work/venv/bin/python benchmarks/refiners_ycbv.py [--max-frames 40] [--erode 0]
+    .venv/bin/python benchmarks/refiners_ycbv.py [--max-frames 40] [--erode 0]
         [--refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss] [--cache /tmp/fpfh_init.npz]
         [--fpfh '{"voxel_frac": 0.05}'] [--params '{"icp-p2l": {"kernel": "tukey"}}']
 

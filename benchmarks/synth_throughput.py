@@ -1,6 +1,6 @@
 """Throughput of the synthetic generator (frames/s at 640x480 by default, writing BOP files).
 
-    /work/venv/bin/python benchmarks/synth_throughput.py [--frames 40] [--runs 3] [--width 640 --height 480]
+    .venv/bin/python benchmarks/synth_throughput.py [--frames 40] [--runs 3] [--width 640 --height 480]
 
 Prints the command, each run's wall-clock and CPU-time rate, and their medians. The wall
 rate is what a user sees; the CPU rate (frames per second of this process's CPU time)
