@@ -25,7 +25,8 @@ MAX_CELL_LENGTH_M = 10.0
 MAX_GRIPPER_LENGTH_M = 1.0
 
 # The keys a cell file may have, per section (anything else is a typo, e.g. T_base_camera).
-CELL_KEYS = ("name", "camera", "T_base_cam", "bin", "table", "gripper")
+CELL_KEYS = ("name", "camera", "T_base_cam", "T_tcp_cam", "bin", "table", "gripper",
+             "calibration", "depth_camera")  # the last two: calibration records, not read here
 CAMERA_KEYS = ("K", "width", "height", "dist")
 BIN_KEYS = ("inner_size", "wall", "floor", "T_base_bin")
 TABLE_KEYS = ("size", "centre_xy", "height")
@@ -131,12 +132,16 @@ class Cell:
     table: TableGeometry | None = field(default_factory=TableGeometry)
     gripper: GripperGeometry = field(default_factory=GripperGeometry)
     name: str = "cell"
+    # Eye-in-hand cells: camera pose on the tool; T_base_cam of a frame = T_base_tcp @ T_tcp_cam.
+    T_tcp_cam: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.intrinsics, CameraIntrinsics):
             raise ConfigError(f"cell intrinsics must be a CameraIntrinsics, got {type(self.intrinsics).__name__}")
         if self.T_base_cam is not None:
             self.T_base_cam = _metre_pose(self.T_base_cam, "T_base_cam")
+        if self.T_tcp_cam is not None:
+            self.T_tcp_cam = _metre_pose(self.T_tcp_cam, "T_tcp_cam")
 
     def plausible_depth_range(self, factor: float = 2.0) -> tuple[float, float] | None:
         """(lo, hi) m the median depth of a frame from this cell's camera must fall in: the
@@ -163,8 +168,6 @@ class Cell:
         if z.size == 0:
             return None
         return float(z.min() / factor), float(z.max() * factor)
-    # Eye-in-hand cells: camera pose on the tool; T_base_cam of a frame = T_base_tcp @ T_tcp_cam.
-    T_tcp_cam: np.ndarray | None = None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "Cell":

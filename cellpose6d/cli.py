@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("cellpose6d.apps.predict", "run the pipeline over a BOP dataset and write a BOP results CSV"),
     "train": ("cellpose6d.train.cli", "train a learned estimator (and its refiner) on synthetic data"),
     "profile": ("cellpose6d.eval.cli", "accuracy-vs-latency profiling and refinement studies"),
+    "calibrate": ("cellpose6d.calibrate.cli", "calibrate the cell: camera intrinsics, hand-eye, depth registration"),
 }
 
 

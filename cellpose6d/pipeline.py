@@ -134,9 +134,16 @@ class Pipeline:
         ``instances``: optional externally given masks (a user's detector or GT); used by the
         ``given``/``gt`` segmenters, ignored by the classical one. Results are sorted
         grasp-ready first, then by score. The stages are the public methods below, in order;
-        their times (ms) are in ``last_timings_ms``.
+        their times (ms) are in ``last_timings_ms``. A frame with lens distortion (its
+        intrinsics' or the cell camera's ``dist``) is undistorted first, given masks included
+        (:mod:`cellpose6d.calibrate.undistort`); the stages themselves expect pinhole frames.
         """
         frame = self._check_frame(frame)
+        from .calibrate.undistort import frame_distortion, undistort_frame
+
+        K_dist = frame_distortion(frame, None if self.cell is None else self.cell.intrinsics)
+        if K_dist is not None:  # every stage assumes a pinhole image
+            frame, instances = undistort_frame(frame, K_dist, instances)
         T: dict[str, float] = {}
         self.last_timings_ms = T
         insts = self.segment(frame, instances, timings=T)
