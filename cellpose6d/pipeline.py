@@ -20,9 +20,20 @@ import numpy as np
 from . import registry
 from .cell import Cell
 from .config import PipelineConfig, StageConfig
-from .errors import ConcurrencyError, ConfigError, InputError, IntrinsicsError, StageError
+from .errors import ConcurrencyError, ConfigError, InputError, IntrinsicsError, StageError, UnitsError
 from .objects.model import ObjectLibrary
 from .types import Frame, Hypothesis, Instance, PoseResult, VerifyScores
+
+
+# Without a cell the median depth of a frame (m) must lie in this range: a bin-picking camera
+# looks at parts from 10 cm to 4 m; a depth map 10x off (mm or cm read as m) falls outside.
+DEFAULT_DEPTH_RANGE_M = (0.1, 4.0)
+# Largest frame accepted (pixels): 2048 x 1536. Larger frames are refused before any stage
+# runs (downsample them with Frame.resized); the stages scale with the pixel count.
+MAX_FRAME_PIXELS = 2048 * 1536
+# The frame's focal lengths and principal point must match the cell camera's within this
+# fraction (of the focal length / of the image size).
+INTRINSICS_RTOL = 0.05
 
 
 def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
@@ -71,7 +82,8 @@ class Pipeline:
 
     def __init__(self, objects: ObjectLibrary | str | Path | list = "builtin",
                  cell: Cell | str | Path | None = None,
-                 config: PipelineConfig | str | Path | None = None) -> None:
+                 config: PipelineConfig | str | Path | None = None, *,
+                 depth_range_m: tuple[float, float] | None = None, max_pixels: int = MAX_FRAME_PIXELS) -> None:
         self.library = _load_objects(objects)
         if len(self.library) == 0:
             raise InputError("object library is empty; expected at least one object")
@@ -107,6 +119,15 @@ class Pipeline:
                                             **{**config.collision.params, **config.grasps.params})
         self.last_timings_ms: dict[str, float] = {}
         self._busy = threading.Lock()
+        if depth_range_m is not None:
+            lo, hi = (float(x) for x in depth_range_m)
+            if not 0 < lo < hi:
+                raise ConfigError(f"depth_range_m must be (lo, hi) metres with 0 < lo < hi, got {depth_range_m}")
+            depth_range_m = (lo, hi)
+        self.depth_range_m = depth_range_m
+        if int(max_pixels) < 1:
+            raise ConfigError(f"max_pixels must be >= 1, got {max_pixels}")
+        self.max_pixels = int(max_pixels)
 
     def _create(self, kind: str, stage: StageConfig):
         params = dict(stage.params)
@@ -114,7 +135,13 @@ class Pipeline:
         # Learned stages take the device from the pipeline config unless set per stage.
         if getattr(factory, "accepts_device", False):
             params.setdefault("device", self.config.device)
-        return factory(**params)
+        try:
+            return factory(**params)
+        except TypeError as e:  # a misspelled or missing parameter name
+            if "argument" not in str(e):
+                raise
+            raise ConfigError(f"{kind} {stage.name!r}: {e}; expected the parameters its class documents "
+                              f"(params: {sorted(params)})") from None
 
     @staticmethod
     def _set_threads(n: int) -> None:
@@ -159,6 +186,10 @@ class Pipeline:
                 timings: dict[str, float] | None = None) -> list[Instance]:
         """Instance masks of ``frame`` (each (H, W) bool, the frame's shape); ``instances`` are
         given masks for the ``given``/``gt`` segmenters."""
+        if instances is not None and not isinstance(instances, (list, tuple)):
+            raise InputError(f"instances must be a list of Instance / (mask, obj) / (H, W) masks, got "
+                             f"{type(instances).__name__}{getattr(instances, 'shape', '')}; a (K, H, W) stack is "
+                             "not taken as K masks: pass list(stack)")
         with _timer(timings, "segment"):
             insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
         for i, inst in enumerate(insts):
@@ -253,13 +284,58 @@ class Pipeline:
     def _check_frame(self, frame: Frame) -> Frame:
         if not isinstance(frame, Frame):
             raise InputError(f"expected a cellpose6d.Frame, got {type(frame).__name__}")
+        K = frame.intrinsics
+        if K.width * K.height > self.max_pixels:
+            raise InputError(f"frame is {K.width}x{K.height} = {K.width * K.height / 1e6:.1f} MP, more than "
+                             f"max_pixels {self.max_pixels / 1e6:.1f} MP; expected a downsampled frame "
+                             "(Frame.resized(s)) or a larger Pipeline(max_pixels=...)")
         if self.cell is not None:
-            K, C = frame.intrinsics, self.cell.intrinsics
+            C = self.cell.intrinsics
             if (K.width, K.height) != (C.width, C.height):
                 raise IntrinsicsError(
                     f"frame is {K.width}x{K.height} but the cell's camera is {C.width}x{C.height}; "
                     "pass a frame from the cell's camera or a matching cell file")
+            tol_f, tol_c = INTRINSICS_RTOL * max(C.fx, C.fy), INTRINSICS_RTOL * max(C.width, C.height)
+            if (abs(K.fx - C.fx) > tol_f or abs(K.fy - C.fy) > tol_f or abs(K.cx - C.cx) > tol_c
+                    or abs(K.cy - C.cy) > tol_c):
+                raise IntrinsicsError(
+                    f"frame intrinsics (fx {K.fx:.1f}, fy {K.fy:.1f}, cx {K.cx:.1f}, cy {K.cy:.1f}) differ from the "
+                    f"cell camera's (fx {C.fx:.1f}, fy {C.fy:.1f}, cx {C.cx:.1f}, cy {C.cy:.1f}) by more than "
+                    f"{INTRINSICS_RTOL:.0%}; expected a frame from the cell's camera or a matching cell file")
+        self._check_modalities(self.estimator, frame)
+        self._check_depth_units(frame)
         return frame
+
+    def plausible_depth_range(self, frame: Frame | None = None) -> tuple[float, float]:
+        """(lo, hi) m the median valid depth of a frame must lie in: ``depth_range_m`` when
+        given, else the cell's (bin floor / table top depth / 2 .. x 2, with the frame's
+        hand-eye pose when it carries one), else DEFAULT_DEPTH_RANGE_M."""
+        if self.depth_range_m is not None:
+            return self.depth_range_m
+        if self.cell is not None:
+            cell = self.cell
+            if frame is not None and frame.T_base_cam is not None:
+                cell = cell.with_camera(cell.intrinsics, frame.T_base_cam)
+            r = cell.plausible_depth_range()
+            if r is not None:
+                return r
+        return DEFAULT_DEPTH_RANGE_M
+
+    def _check_depth_units(self, frame: Frame) -> None:
+        if frame.depth is None:
+            return
+        sub = frame.depth[::4, ::4]  # the median of a 1/16 subsample: ~0.2 ms at 640x480
+        valid = sub[sub > 0]
+        if valid.size == 0:
+            return
+        med = float(np.median(valid))
+        lo, hi = self.plausible_depth_range(frame)
+        if not lo <= med <= hi:
+            guess = "millimetres or centimetres" if med > hi else "metres divided by 10 or more"
+            raise UnitsError(
+                f"median depth {med:.3f} m is implausible for this cell (expected {lo:.2f}-{hi:.2f} m from the "
+                f"camera to the bin / table); is the depth in {guess}? expected metres (Frame.from_raw(raw, "
+                "depth_scale_m=...)); without a cell pass Pipeline(depth_range_m=(lo, hi))")
 
     def _T_base_cam(self, frame: Frame) -> np.ndarray | None:
         if frame.T_base_cam is not None:

@@ -175,6 +175,20 @@ class Frame:
     def shape(self) -> tuple[int, int]:
         return (self.intrinsics.height, self.intrinsics.width)
 
+    def resized(self, s: float) -> "Frame":
+        """This frame resized by factor ``s`` (0 < s <= 1 to downsample a frame larger than the
+        Pipeline accepts): depth by nearest neighbour (no mixed-surface depths), RGB by area
+        averaging, intrinsics scaled (CameraIntrinsics.scaled). Poses in metres are unchanged."""
+        import cv2
+
+        if not np.isfinite(s) or not 0 < s <= 1:
+            raise InputError(f"resize factor must be in (0, 1], got {s}")
+        K = self.intrinsics.scaled(float(s))
+        size = (K.width, K.height)
+        depth = None if self.depth is None else cv2.resize(self.depth, size, interpolation=cv2.INTER_NEAREST)
+        rgb = None if self.rgb is None else cv2.resize(self.rgb, size, interpolation=cv2.INTER_AREA)
+        return Frame(depth=depth, intrinsics=K, rgb=rgb, T_base_cam=self.T_base_cam, frame_id=self.frame_id)
+
     @classmethod
     def from_raw(
         cls,

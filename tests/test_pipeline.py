@@ -63,11 +63,12 @@ def test_empty_depth_gives_empty_result(lib, sample):
     K = sample.frame.intrinsics
     frame = cp.Frame(np.zeros((K.height, K.width), np.float32), K, T_base_cam=sample.frame.T_base_cam)
     cfg = PipelineConfig(segmenter=StageConfig("classical"), estimator=StageConfig("fpfh"))
-    assert cp.Pipeline(lib, default_cell(), cfg)(frame) == []
+    cell = default_cell().with_camera(K, sample.frame.T_base_cam)  # the frame's own camera
+    assert cp.Pipeline(lib, cell, cfg)(frame) == []
 
 
 def test_bad_input_is_typed(lib, sample):
-    pipe = cp.Pipeline(lib, default_cell(), CFG)
+    pipe = cp.Pipeline(lib, default_cell().with_camera(sample.frame.intrinsics, sample.frame.T_base_cam), CFG)
     with pytest.raises(InputError):
         pipe("not a frame")  # type: ignore[arg-type]
     with pytest.raises(UnknownObjectError):
