@@ -87,7 +87,10 @@ def load_bop_models(models_dir: str | Path, obj_ids: list[int] | None = None, *,
         mp = d / f"obj_{i:06d}.ply"
         if not mp.is_file():
             raise ModelError(f"{d}: mesh {mp.name} for obj_id {i} is missing")
-        mesh = read_ply(mp)
+        try:
+            mesh = read_ply(mp)
+        except Exception as e:  # corrupt files raise UnicodeDecodeError, ValueError, ... inside trimesh
+            raise ModelError(f"{mp}: cannot read the mesh ({type(e).__name__}: {e}); expected a BOP PLY") from e
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ModelError(f"{mp}: not a triangle mesh (or empty)")
         color = mesh_vertex_color(mesh)

@@ -147,7 +147,10 @@ def load_model(lib_dir: str | Path, name: str, with_grasps: bool = True, n_point
     for k in ("name", "obj_id", "diameter"):
         if k not in meta:
             raise ModelError(f"{jp}: missing key {k!r}")
-    mesh = trimesh.load(mp, force="mesh", process=True)
+    try:
+        mesh = trimesh.load(mp, force="mesh", process=True)
+    except Exception as e:  # trimesh raises many types (UnicodeDecodeError, ValueError, ...) for corrupt files
+        raise ModelError(f"{mp}: cannot read the mesh ({type(e).__name__}: {e}); expected a valid PLY") from e
     sc = [ContinuousSymmetry(np.asarray(c["axis"], float), np.asarray(c.get("offset", [0, 0, 0]), float))
           for c in meta.get("symmetries_continuous", [])]
     grasps = load_grasps(d / f"{name}_grasps.npz") if with_grasps else None
