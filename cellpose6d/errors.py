@@ -47,3 +47,8 @@ class StageError(CellPoseError, RuntimeError):
 
 class ConcurrencyError(CellPoseError, RuntimeError):
     """One Pipeline was called from two threads at once (use one Pipeline per thread)."""
+
+
+class OutputError(CellPoseError, OSError):
+    """An output path cannot be written (exists already, is a folder where a file is expected,
+    or its parent is a file); checked before the work starts."""
