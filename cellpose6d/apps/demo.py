@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import Instance
-from .common import add_stage_arguments, config_from_args
+from .common import add_stage_arguments, check_output, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -22,6 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "dir")
     from ..cell import default_cell
     from ..data.synth.config import SynthConfig
     from ..data.synth.generator import iter_synth_frames

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from .common import add_stage_arguments, config_from_args
+from .common import add_stage_arguments, check_output, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from ..types import Frame
     from .draw import draw_results, write_png
 
+    if args.out:
+        check_output(args.out, "dir")
     cell = Cell.from_yaml(args.cell)
     depth = _read(args.depth, cv2.IMREAD_UNCHANGED)
     if depth.ndim != 2:

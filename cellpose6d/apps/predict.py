@@ -8,12 +8,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .common import add_stage_arguments, config_from_args
+from .common import add_stage_arguments, check_output, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, help="BOP dataset dir (or split / scene dir)")
-    p.add_argument("--out", required=True, help="results CSV path")
+    p.add_argument("--out", required=True, help="results CSV path (must not exist unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results CSV")
     p.add_argument("--masks", choices=["gt", "auto"], default="gt", help="gt masks or the classical segmenter")
     p.add_argument("--objects", default=None,
                    help="object library: 'builtin', a BOP models dir, a library dir (default: DATASET/models if present)")
@@ -28,7 +29,14 @@ def run(args: argparse.Namespace) -> int:
     from ..pipeline import Pipeline
     from ..types import Instance
 
+    from ..errors import DatasetError
+
+    check_output(args.out, "file", overwrite=args.overwrite)
     ds = BopDataset(args.dataset)
+    if args.masks == "gt" and not (ds.has_gt and ds.has_masks):
+        missing = "scene_gt.json" if not ds.has_gt else "mask_visib/"
+        raise DatasetError(f"{args.dataset}: --masks gt needs ground truth, but a scene has no {missing}; "
+                           "expected a BOP split with GT (or use --masks auto)")
     objects = args.objects
     if objects is None:
         guess = [Path(args.dataset) / "models", Path(args.dataset).parent / "models",

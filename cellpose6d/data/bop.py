@@ -218,6 +218,16 @@ class BopDataset:
     def scene_ids(self) -> list[int]:
         return [s.scene_id for s in self._scenes]
 
+    @property
+    def has_gt(self) -> bool:
+        """Every scene has ground-truth poses (``scene_gt.json``)."""
+        return all((s.dir / "scene_gt.json").is_file() for s in self._scenes)
+
+    @property
+    def has_masks(self) -> bool:
+        """Every scene has visible-part masks (``mask_visib/``)."""
+        return all(s.mask_dir is not None for s in self._scenes)
+
     def __len__(self) -> int:
         return len(self.index)
 
