@@ -1,0 +1,119 @@
+"""Alternative pose hypotheses of one part: 180-degree flips about its principal axes and
+the distinct modes of several registrations, for verification to choose between.
+
+A partial depth view of a box, a can or any elongated part fits almost equally well the
+right way round and turned half a turn about one of its principal axes: the visible surface
+maps nearly onto itself. Feature matching then picks one of these at random. Offering every
+such flip as its own hypothesis (refined, then judged against the depth by the verifier)
+turns a coin toss into a decision wherever the shape is not exactly symmetric (a mug's
+handle, a bottle's cap, a housing's pocket).
+
+Which flips are plausible is decided by geometry alone: a flip is kept when the flipped
+surface lies on average within ``max_mismatch`` x diameter of the unflipped one (the part
+then looks alike both ways round, so registration can land in either) and is dropped when
+it is one of the model's declared symmetries (the same pose for every purpose).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..objects.cache import dense_model_points, model_cache
+from ..objects.model import ObjectModel
+
+AXIS_NAMES = ("major", "middle", "minor")
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centroid (3,), axes (3, 3) with unit columns by decreasing spread, variances (3,)) of
+    (N, 3) surface points (m). Each axis is signed so its largest component is positive, so
+    the result does not depend on the eigen-solver's sign choice."""
+    p = np.asarray(points, dtype=np.float64)
+    c = p.mean(axis=0)
+    w, V = np.linalg.eigh(np.cov((p - c).T))
+    order = np.argsort(w)[::-1]
+    w, V = w[order], V[:, order]
+    for k in range(3):
+        if V[np.argmax(np.abs(V[:, k])), k] < 0:
+            V[:, k] = -V[:, k]
+    return c, V, w
+
+
+def flip_about(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """4x4 rotation by 180 degrees about the line through ``centre`` (3,) along ``axis`` (3,):
+    R = 2 a a^T - I, t = centre - R centre."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    R = 2.0 * np.outer(a, a) - np.eye(3)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(centre, dtype=np.float64) - R @ centre
+    return T
+
+
+def is_declared_symmetry(model: ObjectModel, F: np.ndarray, tol_deg: float = 10.0) -> bool:
+    """Whether object-frame transform ``F`` (4x4) is one of the model's symmetries: a listed
+    discrete one (rotation within ``tol_deg``), or, for a continuous symmetry about axis a,
+    any rotation about a (R a = a)."""
+    R = F[:3, :3]
+    cos_tol = np.cos(np.radians(tol_deg))
+    for S in model.symmetries_discrete:
+        if (np.trace(S[:3, :3].T @ R) - 1.0) / 2.0 >= cos_tol:
+            return True
+    for cs in model.symmetries_continuous:
+        a = np.asarray(cs.axis, dtype=np.float64)
+        a = a / np.linalg.norm(a)
+        if float(a @ R @ a) >= cos_tol:
+            return True
+    return False
+
+
+def flip_mismatch(points: np.ndarray, F: np.ndarray) -> float:
+    """Mean distance (m) from each flipped point F(p) to the nearest unflipped point of the
+    (N, 3) surface samples: 0 when the flip maps the surface onto itself."""
+    q = points @ F[:3, :3].T + F[:3, 3]
+    return float(cKDTree(points).query(q)[0].mean())
+
+
+def plausible_flips(model: ObjectModel, max_mismatch: float = 0.1, n_points: int = 4000
+                    ) -> list[tuple[str, np.ndarray]]:
+    """[(name, F 4x4 object-frame flip)] of the half-turns about the model's principal axes
+    (through its surface centroid) that look alike (mean mismatch < ``max_mismatch`` x
+    diameter) and are not declared symmetries; cached per model."""
+    c = model_cache(model)
+    key = ("flips", float(max_mismatch), int(n_points))
+    if key not in c:
+        pts, _ = dense_model_points(model, n_points)
+        centre, axes, _ = principal_axes(pts)
+        out = []
+        for k, name in enumerate(AXIS_NAMES):
+            F = flip_about(axes[:, k], centre)
+            if is_declared_symmetry(model, F):
+                continue
+            if flip_mismatch(pts, F) < max_mismatch * model.diameter:
+                out.append((f"flip-{name}", F))
+        c[key] = out
+    return c[key]
+
+
+def pose_distance(model: ObjectModel, Ta: np.ndarray, Tb: np.ndarray) -> float:
+    """Mean distance (m) between the model's samples placed at poses Ta and Tb (4x4): the
+    ADD between two hypotheses, which is how far apart they are for every later stage."""
+    p = model.points
+    pa = p @ Ta[:3, :3].T + Ta[:3, 3]
+    pb = p @ Tb[:3, :3].T + Tb[:3, 3]
+    return float(np.linalg.norm(pa - pb, axis=1).mean())
+
+
+def distinct(model: ObjectModel, poses: list[tuple[np.ndarray, float, str]], min_sep: float,
+             limit: int) -> list[tuple[np.ndarray, float, str]]:
+    """Greedy non-maximum suppression of (T_cam_obj, score, label) candidates, in the given
+    order: a candidate within ``min_sep`` x diameter (pose_distance) of one already kept is
+    dropped; at most ``limit`` are kept."""
+    kept: list[tuple[np.ndarray, float, str]] = []
+    for cand in poses:
+        if len(kept) >= limit:
+            break
+        if all(pose_distance(model, cand[0], k[0]) >= min_sep * model.diameter for k in kept):
+            kept.append(cand)
+    return kept
