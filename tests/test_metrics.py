@@ -229,3 +229,90 @@ def test_prepared_model_equals_exhaustive_search():
         assert M.adds(R_e, t_e, R_g, t_g, pts) == pytest.approx(adds, abs=1e-12)
         assert M.mssd(R_e, t_e, R_g, t_g, pts, syms) == pytest.approx(mssd, abs=1e-12)
     assert gt.mssd(*cases[-1]) < 1e-12 and gt.mspd(*cases[-1]) < 1e-8
+
+
+# ------------------------------------------------------------------ BOP definitions in the profiler
+def _ctx(dataset: str = "data/ycbv/test"):
+    """The profiler's metric context on a stand-in config (only the fields it reads)."""
+    from types import SimpleNamespace
+
+    from cellpose6d.eval.scoring import MetricContext
+    from cellpose6d.objects.model import ObjectLibrary
+
+    cfg = SimpleNamespace(dataset=dataset, objects="unused", bop_metrics=False, vsd_stride=1, num_threads=1)
+    return MetricContext(cfg, ObjectLibrary([]))
+
+
+def _errors(ctx, model, T_e, T_g):
+    from cellpose6d.eval.scoring import MetricTask, instance_errors
+
+    return instance_errors(ctx, model, T_e, T_g, MetricTask(None, K, {}), None, bop=False)
+
+
+def test_profiler_mssd_mspd_use_bop_symmetry_steps():
+    """A disc with a continuous symmetry about z, turned 5 degrees about z. BOP samples the
+    symmetry every 360/315 degrees, so the closest symmetric pose is 4 steps = 32/7 degrees
+    away and the residual turn is 3/7 degrees (36 steps would leave all 5 degrees): every rim
+    vertex (r = 50 mm) moves by the chord 2 r sin(3/14 deg) = 0.37400 mm, and the nearest rim
+    (z = 0.59 m, optical axis = symmetry axis) by f / z times that in the image."""
+    from cellpose6d.objects.model import ContinuousSymmetry
+
+    disc = trimesh.creation.cylinder(radius=0.05, height=0.02, sections=72)
+    model = ObjectModel("disc", 1, disc, float(2 * np.hypot(0.05, 0.01)),
+                        symmetries_continuous=[ContinuousSymmetry(np.array([0.0, 0.0, 1.0]))],
+                        points=trimesh.sample.sample_surface(disc, 300, seed=1)[0], adds_symmetric=True)
+    T_g = make_pose(I3, [0.0, 0.0, 0.6])
+    T_e = make_pose(rotation_about_axis([0, 0, 1], np.deg2rad(5.0)), [0.0, 0.0, 0.6])
+    e = _errors(_ctx(), model, T_e, T_g)
+    chord = 2 * 0.05 * np.sin(np.deg2rad(3 / 7) / 2)
+    assert chord == pytest.approx(3.7400e-4, abs=1e-8)
+    assert e["mssd_m"] == pytest.approx(chord, abs=1e-12)
+    assert e["mspd_px"] == pytest.approx(500.0 * chord / 0.59, abs=1e-9)  # 0.31695 px
+    assert M.BOP_N_CONTINUOUS == 315  # ceil(pi / 0.01), bop_toolkit max_sym_disc_step = 0.01
+
+
+def test_profiler_mssd_is_over_mesh_vertices():
+    """A box turned 10 degrees about z (its flips are farther): the largest displacement is a
+    corner's, at r = sqrt(40^2 + 25^2) mm from the axis: 2 r sin(5 deg) = 8.2223 mm. Surface
+    samples miss the corners and under-report it."""
+    model = ObjectModel("box", 1, BOX, float(np.linalg.norm(EXT)),
+                        symmetries_discrete=box_model().symmetries_discrete,
+                        points=trimesh.sample.sample_surface(BOX, 200, seed=2)[0])
+    T_g = make_pose(I3, [0.0, 0.0, 0.6])
+    T_e = make_pose(rotation_about_axis([0, 0, 1], np.deg2rad(10.0)), [0.0, 0.0, 0.6])
+    want = 2 * np.hypot(0.04, 0.025) * np.sin(np.deg2rad(5.0))
+    assert want == pytest.approx(8.2223e-3, abs=1e-7)
+    assert _errors(_ctx(), model, T_e, T_g)["mssd_m"] == pytest.approx(want, abs=1e-12)
+    assert M.mssd(I3 @ T_e[:3, :3], T_e[:3, 3], I3, T_g[:3, 3], model.points) < want - 1e-5
+
+
+def test_vsd_delta_per_dataset():
+    """bop_toolkit eval_bop19_pose: delta 15 mm, 5 mm for ITODD. A pixel whose model surface is
+    10 mm behind the test depth is visible with 15 mm (both renders agree: error 0) and hidden
+    with 5 mm (empty union: error 1)."""
+    from cellpose6d.eval.scoring import dataset_name_split
+
+    assert M.vsd_delta_m("itodd") == 0.005 and M.vsd_delta_m("ycbv") == M.vsd_delta_m("lmo") == 0.015
+    assert dataset_name_split("somewhere/itodd/test") == ("itodd", "test")
+    assert _ctx("somewhere/itodd/test").vsd_delta_m == 0.005 and _ctx().vsd_delta_m == 0.015
+    d, dt = np.array([[1.0]]), np.array([[0.99]])
+    assert M.vsd(d, d, dt, 0.1, taus=[0.1], delta=0.015)[0] == 0.0
+    assert M.vsd(d, d, dt, 0.1, taus=[0.1], delta=0.005)[0] == 1.0
+
+
+def test_bop_recalls_count_bop_targets_only():
+    """BOP targets are GT instances with visib_fract >= 0.1, whatever the headline visibility:
+    the 5 %-visible instance is left out; of the two targets one is missed. MSSD 0.12 d passes 8
+    of the 10 thresholds, MSPD 7 px 9 of 5..50 px, VSD 0.2 at every tau 6 of 0.05..0.5."""
+    from cellpose6d.eval.report import bop_recalls
+
+    def row(visib, detected, mssd=None, mspd=None, vsd=None):
+        return {"visib_fract": visib, "detected": detected, "diameter_m": 0.1, "mssd_m": mssd, "mspd_px": mspd,
+                "vsd": vsd}
+
+    rows = [row(0.05, True, 0.0, 0.0, [0.0] * 10), row(0.2, True, 0.012, 7.0, [0.2] * 10), row(0.9, False)]
+    b = bop_recalls(rows, image_width=640)
+    assert b["n_targets"] == 2
+    assert b["ar_mssd"] == pytest.approx(0.4) and b["ar_mspd"] == pytest.approx(0.45)
+    assert b["ar_vsd"] == pytest.approx(0.3) and b["ar"] == pytest.approx((0.3 + 0.4 + 0.45) / 3)
+    assert bop_recalls(rows[:1]) is None  # no target at all
