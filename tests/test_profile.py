@@ -393,6 +393,13 @@ def test_auto_masks_are_matched_to_gt_by_iou(tiny, tmp_path):
     assert len(rows) == 6
     assert all(r["detected"] for r in rows), [r["reason"] for r in rows]
     assert all(r["errors"]["add_m"] < 1e-9 for r in rows)
+    # the segment stage's own figures (eval.segmentation) against the GT visible masks
+    n_req = sum(g.visib_fract >= 0.3 for smp in BopDataset(tiny) for g in smp.gt)
+    sg = run.summary["segmentation"]
+    assert sg["n_required"] == n_req == 6 and sg["recall"] == sg["precision"] == 1.0 and sg["mean_iou"] > 0.99
+    assert sg["class_accuracy"] == 0.0  # the classical segmenter names no class (the estimator does)
+    assert run_profile(_cfg(tiny, estimators=["gt"]), tmp_path / "gt", progress=False,
+                       plots=False).summary["segmentation"] is None  # GT masks: nothing to score
 
 
 def test_identical_poses_share_errors_and_match_direct_computation(tiny):

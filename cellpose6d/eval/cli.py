@@ -174,6 +174,11 @@ def run(args: argparse.Namespace) -> int:
           f"metrics {ov['metrics_s']:.1f} s ({metrics_where(ov['metric_workers'])}, waited for "
           f"{ov['metrics_wait_s']:.1f} s), load {ov['load_s']:.1f} s; non-pipeline share "
           f"{100 * (ov['overhead_frac'] or 0):.1f} %, instrumentation {100 * (ov['instrumentation_frac'] or 0):.2f} %")
+    sg = s.get("segmentation")
+    if sg:
+        figs = ", ".join(f"{k.replace('_', ' ')} {'–' if sg[k] is None else format(sg[k], '.3f')}"
+                         for k in ("recall", "precision", "class_accuracy", "mean_iou"))
+        print(f"segmentation: {figs} ({sg['n_required']} required parts)")
     print(f"report: {s['files']['report']}")
     print(json.dumps({"summary": s["files"]["summary"]}))
     return 0

@@ -21,6 +21,10 @@ Top level::
                                    bookkeeping_s, overhead_frac, instrumentation_frac, target_frac: 0.10,
                                    metric_workers} (see ``overhead``)
     peak_rss_mb                   max over worker processes (getrusage ru_maxrss)
+    segmentation                  masks "auto" only (else null): the segment stage against the GT visible
+                                  masks, cellpose6d.eval.segmentation: {recall, precision,
+                                  class_accuracy, mean_iou, ms_median, ms_p95, n_required, n_matched,
+                                  n_pred, n_pred_ignored}
     files                         {summary, per_instance, report, bop_csv: {key: path}, plots: {name: path}}
     study                         only for --study refine-basin (see cellpose6d.eval.study)
 
@@ -255,9 +259,24 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
         "headline": {"visib_min": cfg.visib_min, "metric": "add_s_recall_0.1", "latency": "frame_total_median_ms"},
         "combinations": combos, "skipped": skipped, "pareto": pareto_front(pts),
         "overhead": overhead(frames_rec, run.wall_s, run.metric_workers),
+        "segmentation": segmentation(frames_rec),
         "peak_rss_mb": max((r.get("peak_rss_mb") or 0.0 for r in frames_rec), default=None),
         "files": {},
     }
+
+
+def segmentation(frames_rec: list[dict]) -> dict[str, Any] | None:
+    """The segment stage's instance-segmentation figures over the frames (``eval.segmentation``:
+    recall, precision, class accuracy, mean IoU, ms; NaN -> None), or None with GT masks."""
+    from .segmentation import SegCounts
+
+    latest = {r["frame"]: r["segmentation"] for r in frames_rec if r.get("segmentation")}
+    if not latest:
+        return None
+    total = SegCounts()
+    for d in latest.values():
+        total.add(SegCounts(**d))
+    return {k: (_nan(v) if isinstance(v, float) else v) for k, v in total.summary().items()}
 
 
 def overhead(frames_rec: list[dict], wall_s: float, metric_workers: int = 0) -> dict[str, Any]:
@@ -417,6 +436,13 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
         f"Non-pipeline share {_fmt(ov['overhead_frac'], True)} %, instrumentation alone "
         f"{_fmt(ov['instrumentation_frac'], True, 2)} % (target &lt; {100 * ov['target_frac']:.0f} %). "
         f"Peak RSS {_fmt(summary['peak_rss_mb'], nd=0)} MiB.</p>")
+    sg = summary.get("segmentation")
+    if sg:
+        parts.append(
+            "<h2>Segmentation</h2><p>Segment stage vs GT visible masks (IoU &ge; 0.5, parts with visib_fract "
+            f"&ge; 0.3 required): recall {_fmt(sg['recall'], True)} %, precision {_fmt(sg['precision'], True)} %, "
+            f"class accuracy {_fmt(sg['class_accuracy'], True)} %, mean IoU {_fmt(sg['mean_iou'], nd=3)}, "
+            f"{_fmt(sg['ms_median'])} ms per frame (median) over {sg['n_required']} required parts.</p>")
     for title, body in extra_sections:
         parts.append(f"<h2>{html.escape(title)}</h2>{body}")
     for name, p in plots.items():

@@ -25,11 +25,13 @@ wall time split into pipeline stages, metric computation and the rest (the profi
 bookkeeping): ``wall_ms`` (this process's time on the frame, metrics included only when
 computed here), ``stage_ms``, ``metrics_ms`` (where they ran), ``metrics_in_worker``,
 ``metrics_wait_ms`` (time blocked on a metric worker), ``load_ms``, ``rss_mb``,
-``peak_rss_mb``, ``pid``.
+``peak_rss_mb``, ``pid``, and with segmented masks (``masks="auto"``) ``segmentation``: the
+segment stage's instance-segmentation counts (``segmentation_counts``).
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import os
 import resource
@@ -207,6 +209,7 @@ def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str
         insts = None
     stage_ms_total += t_seg["segment"]
     gt_to_inst = match_instances(insts or [], gts, cfg.masks) if insts is not None else {}
+    seg = None if insts is None or cfg.masks == "gt" else segmentation_counts(insts, gts, lib, t_seg["segment"])
     for est_label in ([] if insts is None else list(dict.fromkeys(c.estimator for c in combos))):
         est = stages.estimators[est_label]
         oracle = isinstance(est, OracleEstimator)
@@ -264,9 +267,19 @@ def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str
     # rss / metric fields: set by finish_frame
     results.append({"type": "frame", **base, "wall_ms": (time.perf_counter() - t_frame) * 1e3,
                     "stage_ms": stage_ms_total, "metrics_ms": 0.0, "metrics_wait_ms": 0.0,
-                    "metrics_in_worker": False, "combos": [c.key for c in combos],
+                    "metrics_in_worker": False, "combos": [c.key for c in combos], "segmentation": seg,
                     "rss_mb": 0.0, "peak_rss_mb": 0.0, "pid": os.getpid()})
     return pending
+
+
+def segmentation_counts(insts: list[Instance], gts: list, lib: "ObjectLibrary", ms: float) -> dict:
+    """The segment stage's instance-segmentation counts of this frame against the GT visible
+    masks (``eval.segmentation.match_frame``), as a JSON-able dict of SegCounts fields."""
+    from ..segmentation import GTMask, match_frame
+
+    gt = [GTMask(g.mask_visib, lib[g.obj_id].name, 1.0 if g.visib_fract is None else float(g.visib_fract))
+          for g in gts if g.mask_visib is not None]
+    return dataclasses.asdict(match_frame(insts, gt, ms=ms))
 
 
 class _Unpaired(Exception):
