@@ -165,12 +165,8 @@ class Pipeline:
         intrinsics' or the cell camera's ``dist``) is undistorted first, given masks included
         (:mod:`cellpose6d.calibrate.undistort`); the stages themselves expect pinhole frames.
         """
-        frame = self._check_frame(frame)
-        from .calibrate.undistort import frame_distortion, undistort_frame
-
-        K_dist = frame_distortion(frame, None if self.cell is None else self.cell.intrinsics)
-        if K_dist is not None:  # every stage assumes a pinhole image
-            frame, instances = undistort_frame(frame, K_dist, instances)
+        frame, instances = self.prepare(frame, instances)
+        self._check_modalities(self.estimator, frame)  # before any stage runs
         T: dict[str, float] = {}
         self.last_timings_ms = T
         insts = self.segment(frame, instances, timings=T)
@@ -180,6 +176,19 @@ class Pipeline:
         hyps = self.refine(frame, insts, hyps, timings=T)
         chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
         return self.collide(frame, insts, chosen, timings=T)
+
+    def prepare(self, frame: Frame, instances: list[Instance] | None = None
+                ) -> tuple[Frame, list[Instance] | None]:
+        """What every frame goes through before the stages: size, intrinsics (against the cell
+        camera) and depth-unit checks, and lens undistortion (given masks too; the stages
+        expect pinhole frames). Returns the (frame, instances) the stages take."""
+        frame = self._check_frame(frame)
+        from .calibrate.undistort import frame_distortion, undistort_frame
+
+        K_dist = frame_distortion(frame, None if self.cell is None else self.cell.intrinsics)
+        if K_dist is not None:
+            frame, instances = undistort_frame(frame, K_dist, instances)
+        return frame, instances
 
     # -- the stages (each adds its time in ms to ``timings`` under its name) ------------------
     def segment(self, frame: Frame, instances: list[Instance] | None = None,
@@ -302,7 +311,6 @@ class Pipeline:
                     f"frame intrinsics (fx {K.fx:.1f}, fy {K.fy:.1f}, cx {K.cx:.1f}, cy {K.cy:.1f}) differ from the "
                     f"cell camera's (fx {C.fx:.1f}, fy {C.fy:.1f}, cx {C.cx:.1f}, cy {C.cy:.1f}) by more than "
                     f"{INTRINSICS_RTOL:.0%}; expected a frame from the cell's camera or a matching cell file")
-        self._check_modalities(self.estimator, frame)
         self._check_depth_units(frame)
         return frame
 
