@@ -117,6 +117,8 @@ def summary(rec: dict, lib) -> dict:
         sel = o == n
         out["per_object"][n] = {"n": int(sel.sum()), "metric": "ADD-S" if lib[n].adds_symmetric else "ADD",
                                 "add(s)_0.1d": 100 * recall_at(e[sel], d[sel]), "add(s)_auc": 100 * auc(e[sel])}
+    if "any_ok" in rec:
+        out["some_hypothesis_correct"] = 100 * float(np.mean(rec["any_ok"]))
     out["cpu_ms_per_part"] = {k: {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
                               for k, v in rec["ms"].items()}
     return out
@@ -250,12 +252,18 @@ def main(argv: list[str] | None = None) -> int:
                 else:  # dropped by the segmenter (too little depth): a miss
                     e = s = float("inf")
                 r["e"].append(e), r["s"].append(s), r["d"].append(m.diameter), r["obj"].append(m.name)
-            if len(hyps) > len(chosen):  # every refined hypothesis's verification, for the ROC
-                all_scores = pipe.verifier.verify(frame, seg, hyps, lib) if pipe.verifier is not None else []
-                for h, vs in zip(hyps, all_scores):
-                    g, m = by_id[h.instance_id], lib[by_id[h.instance_id].obj_id]
-                    e, _ = errors(h.T_cam_obj, g.T_cam_obj, m)
-                    ver["all hypotheses"][0].append(vs.score), ver["all hypotheses"][1].append(e < 0.1 * m.diameter)
+            # Every refined hypothesis: its verification (for the ROC) and whether any of an
+            # instance's hypotheses is correct (what a perfect chooser would reach).
+            all_scores = pipe.verifier.verify(frame, seg, hyps, lib) if pipe.verifier is not None else []
+            any_ok = {inst.instance_id: False for inst in insts}
+            for k, h in enumerate(hyps):
+                g, m = by_id[h.instance_id], lib[by_id[h.instance_id].obj_id]
+                e, _ = errors(h.T_cam_obj, g.T_cam_obj, m)
+                any_ok[h.instance_id] |= bool(e < 0.1 * m.diameter)
+                if all_scores and len(hyps) > len(chosen):
+                    ver["all hypotheses"][0].append(all_scores[k].score)
+                    ver["all hypotheses"][1].append(e < 0.1 * m.diameter)
+            r.setdefault("any_ok", []).extend(any_ok[inst.instance_id] for inst in insts)
 
     src = f"generated frames (seed {a.seed}), built-in parts" if a.synth else str(a.data)
     out = {"command": "python benchmarks/classical_ycbv.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -270,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
                        if p != "hypotheses")
         hy = v["cpu_ms_per_part"].get("hypotheses")
         print(f"{k:<10} {v['n']:4d} {v['add(s)_0.1d']:12.1f} {v['add(s)_auc']:10.1f} {v['adds_auc']:9.1f}   {ms}"
-              + (f"; {hy['median']:.1f} hypotheses/part" if hy else ""))
+              + (f"; {hy['median']:.1f} hypotheses/part, one of them correct for {v['some_hypothesis_correct']:.1f} %"
+                 if hy else ""))
     names = sorted({n for v in out["rows"].values() for n in v["per_object"]})
     print("per object ADD(-S)@0.1d: " + " / ".join(out["rows"]))
     for n in names:

@@ -38,7 +38,9 @@ def test_fpfh_within_tenth_diameter(lib, name, seed):
     T, frame, mask = view(m, seed)
     est = registry.create("estimator", "fpfh")
     hs = est.estimate(frame, [Instance(mask=mask, obj_ids=[name], instance_id=4)], lib)
-    assert len(hs) == 1 and hs[0].obj_id == name and hs[0].instance_id == 4
+    # the best first, then its alternatives (distinct modes, flips), all of this instance and object
+    assert hs and all(h.obj_id == name and h.instance_id == 4 for h in hs)
+    assert [h.score for h in hs[1:]] == sorted((h.score for h in hs[1:]), reverse=True)
     assert err_d(m, hs[0].T_cam_obj, T) < 0.1
     assert 0.5 < hs[0].score <= 1.0
     R = hs[0].T_cam_obj[:3, :3]
@@ -70,7 +72,8 @@ def test_fpfh_any_object_gives_one_hypothesis_each(lib):
     m = lib["pipe_tee"]
     T, frame, mask = view(m, 0)
     sub = lib.subset(["pipe_tee", "hex_nut", "flange"])
-    hs = registry.create("estimator", "fpfh", restarts=1).estimate(frame, [Instance(mask=mask, obj_ids=[])], sub)
+    hs = registry.create("estimator", "fpfh", restarts=1, hypotheses=1).estimate(
+        frame, [Instance(mask=mask, obj_ids=[])], sub)
     assert [h.obj_id for h in hs] == ["pipe_tee", "hex_nut", "flange"]
     # the right object explains the observed points at least as well as a wrong one
     by = {h.obj_id: h for h in hs}

@@ -11,6 +11,14 @@ tutorial's model -> scene direction (see LIBRARY_NOTES). Normals of the observed
 estimated and turned towards the camera; the model's come from the mesh (outward), so both
 sides' features agree.
 
+Several hypotheses per part: the distinct modes of the RANSAC restarts and the 180-degree
+flips of the best one about the part's principal axes (those that look alike both ways
+round, see ``estimate.hypotheses``), each polished, at most ``hypotheses`` per (instance,
+object) and best first. Partial views of boxes, cans and elongated parts fit a flipped pose
+almost as well as the right one, so which of them is right is left to the depth verifier
+after refinement (the Pipeline refines and verifies every hypothesis) rather than to the
+feature-matching fitness.
+
 Deterministic and thread-safe: each RANSAC and polish ICP runs under ``open3d_threads``
 (one Open3D thread, the seed set right before the RANSAC, the process-wide Open3D lock
 held), so results are bitwise repeatable across calls and across threads.
@@ -27,6 +35,7 @@ from ..objects.cache import dense_model_points, model_cache
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance
 from .base import Estimator
+from .hypotheses import distinct, plausible_flips
 
 _reg = o3d.pipelines.registration
 DIRECTIONS = ("scene_to_model", "model_to_scene")
@@ -56,6 +65,13 @@ class FPFHRansacEstimator(Estimator):
             best ``screen_top_k`` get the other restarts (None = all get all).
         size_gate: with several candidates, an object whose diameter x size_gate is smaller
             than the observed points' extent is skipped (score 0, with a note).
+        hypotheses: at most this many hypotheses per (instance, object): the best RANSAC
+            result, then the other distinct restart modes and the flips of the best, by
+            fitness (1 = the single best, as a plain RANSAC estimator).
+        flips: offer the 180-degree flips about the principal axes whose flipped surface
+            lies within ``flip_max_mismatch`` x diameter of the unflipped one on average.
+        mode_min_sep: hypotheses closer than this x diameter (mean model-point distance,
+            i.e. the ADD between them) are one hypothesis; 0.1 = the accuracy criterion.
         seed: RANSAC seed; threads: Open3D threads during RANSAC and the polish (1 = bitwise
             repeatable; None = Open3D's current count, faster but not repeatable).
     """
@@ -69,7 +85,8 @@ class FPFHRansacEstimator(Estimator):
                  mutual_filter: bool = False, direction: str = "scene_to_model", min_points: int = 30,
                  model_points_n: int = 8000, restarts: int = 5, polish: bool = True, polish_iterations: int = 10,
                  polish_inlier_mult: float = 0.6, screen_top_k: int | None = 2, size_gate: float | None = 1.3,
-                 seed: int = 0, threads: int | None = 1) -> None:
+                 hypotheses: int = 6, flips: bool = True, flip_max_mismatch: float = 0.1,
+                 mode_min_sep: float = 0.1, seed: int = 0, threads: int | None = 1) -> None:
         if not 0 < voxel_frac < 1:
             raise ConfigError(f"voxel_frac must be in (0, 1) (fraction of the object diameter), got {voxel_frac}")
         if direction not in DIRECTIONS:
@@ -89,6 +106,13 @@ class FPFHRansacEstimator(Estimator):
         self.polish_inlier_mult = float(polish_inlier_mult)
         self.screen_top_k = None if screen_top_k is None else max(1, int(screen_top_k))
         self.size_gate = None if size_gate is None else float(size_gate)
+        if hypotheses < 1:
+            raise ConfigError(f"hypotheses must be >= 1 (per instance and object), got {hypotheses}")
+        if not 0 < flip_max_mismatch < 1 or not 0 <= mode_min_sep < 1:
+            raise ConfigError(f"need 0 < flip_max_mismatch < 1 and 0 <= mode_min_sep < 1 (fractions of the "
+                              f"diameter), got {flip_max_mismatch}, {mode_min_sep}")
+        self.hypotheses, self.flips = int(hypotheses), bool(flips)
+        self.flip_max_mismatch, self.mode_min_sep = float(flip_max_mismatch), float(mode_min_sep)
 
     # -- features ------------------------------------------------------------------------------
     def _features(self, pcd: o3d.geometry.PointCloud, voxel: float):
@@ -122,17 +146,44 @@ class FPFHRansacEstimator(Estimator):
         """(T_cam_obj 4x4, fitness in [0, 1], RANSAC inlier correspondences) for (N, 3)
         camera-frame observed points (m) against ``model``: the best of one RANSAC per seed
         (default ``restarts`` seeds from ``seed``). ``scene``: precomputed scene_features."""
+        return max(self.register_all(observed, model, seeds, scene), key=lambda r: r[1])
+
+    def register_all(self, observed: np.ndarray, model: ObjectModel, seeds: range | None = None,
+                     scene=None) -> list[tuple[np.ndarray, float, int]]:
+        """[(T_cam_obj, fitness, RANSAC inliers)], one per seed in seed order (see register)."""
         voxel = self.voxel_frac * model.diameter
         mp, mf = self.model_features(model)
         sp, sf = scene if scene is not None else self.scene_features(observed, voxel)
-        best = None
+        out = []
         for sd in (seeds if seeds is not None else range(self.seed, self.seed + self.restarts)):
             T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, sd)
             if self.polish and n_inl >= 3:
                 T, fit = self._polish(sp, model, T, voxel)
-            if best is None or fit > best[1]:
-                best = (T, fit, n_inl)
-        return best
+            out.append((T, fit, n_inl))
+        return out
+
+    def alternatives(self, runs: list[tuple[np.ndarray, float, int]], model: ObjectModel, scene
+                     ) -> list[tuple[np.ndarray, float, int, str]]:
+        """The hypotheses of one (instance, object) from its RANSAC ``runs`` (register_all):
+        [(T_cam_obj, fitness, inliers, label)], best fitness first, pairwise at least
+        ``mode_min_sep`` x diameter apart, at most ``hypotheses``. Flips of the best run are
+        polished like the runs (their fitness is then comparable)."""
+        order = sorted(range(len(runs)), key=lambda i: -runs[i][1])  # stable: ties keep seed order
+        best = runs[order[0]]
+        cands = [(runs[i][0], runs[i][1], runs[i][2], f"ransac-{i}") for i in order]
+        if self.hypotheses > 1 and self.flips and best[2] >= 3:
+            sp = scene[0]
+            voxel = self.voxel_frac * model.diameter
+            for name, F in plausible_flips(model, self.flip_max_mismatch):
+                T = best[0] @ F
+                fit = best[1]
+                if self.polish:
+                    T, fit = self._polish(sp, model, T, voxel)
+                cands.append((T, fit, best[2], name))
+        head, rest = cands[0], sorted(cands[1:], key=lambda c: -c[1])
+        kept = distinct(model, [(c[0], c[1], c[3]) for c in [head] + rest], self.mode_min_sep, self.hypotheses)
+        inl = {c[3]: c[2] for c in cands}
+        return [(T, fit, inl[lbl], lbl) for T, fit, lbl in kept]
 
     def _ransac(self, sp, sf, mp, mf, voxel: float, seed: int) -> tuple[np.ndarray, float, int]:
         dist = self.distance_mult * voxel
@@ -174,9 +225,10 @@ class FPFHRansacEstimator(Estimator):
         return T, float(ev.fitness)
 
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
-        """One hypothesis per (instance, candidate object); ``obj_ids == []`` = every library
-        object. score = fraction of the observed points the pose explains (after the polish:
-        within ``polish_inlier_mult`` x voxel; without: RANSAC's inlier distance)."""
+        """Up to ``hypotheses`` hypotheses per (instance, candidate object), best first;
+        ``obj_ids == []`` = every library object. score = fraction of the observed points the
+        pose explains (after the polish: within ``polish_inlier_mult`` x voxel; without:
+        RANSAC's inlier distance)."""
         out: list[Hypothesis] = []
         for inst in instances:
             names = list(inst.obj_ids) if inst.obj_ids else library.names
@@ -197,34 +249,44 @@ class FPFHRansacEstimator(Estimator):
         ext = _extent(pts)
         screening = self.screen_top_k is not None and len(models) > self.screen_top_k and self.restarts > 1
         seeds_first = range(self.seed, self.seed + 1) if screening else None
-        res: dict[str, tuple] = {}
+        res: dict[str, tuple] = {}  # name -> (model, [RANSAC runs])
         scenes: dict[float, tuple] = {}
-        hyps: dict[str, Hypothesis] = {}
+        hyps: dict[str, list[Hypothesis]] = {}
         for m in models:
             if self.size_gate is not None and len(models) > 1 and ext > self.size_gate * m.diameter:
-                hyps[m.name] = placeholder(m, f"fpfh: observed extent {ext * 1e3:.0f} mm > {self.size_gate} x "
-                                              f"diameter {m.diameter * 1e3:.0f} mm; not this object")
+                hyps[m.name] = [placeholder(m, f"fpfh: observed extent {ext * 1e3:.0f} mm > {self.size_gate} x "
+                                              f"diameter {m.diameter * 1e3:.0f} mm; not this object")]
                 continue
             voxel = self.voxel_frac * m.diameter
             if voxel not in scenes:
                 scenes[voxel] = self.scene_features(pts, voxel)
-            res[m.name] = (m, self.register(pts, m, seeds_first, scenes[voxel]))
+            res[m.name] = (m, self.register_all(pts, m, seeds_first, scenes[voxel]))
+        top = set(res)
         if screening:
-            # The remaining restarts only for the objects that explained the points best.
-            top = sorted(res, key=lambda n: -res[n][1][1])[: self.screen_top_k]
-            for n in top:
+            # The remaining restarts (and alternative hypotheses) only for the objects that
+            # explained the points best.
+            top = set(sorted(res, key=lambda n: -max(r[1] for r in res[n][1]))[: self.screen_top_k])
+            for n in sorted(top):
                 m, first = res[n]
-                more = self.register(pts, m, range(self.seed + 1, self.seed + self.restarts),
-                                     scenes[self.voxel_frac * m.diameter])
-                res[n] = (m, more if more[1] > first[1] else first)
-        for n, (m, (T, fit, n_inl)) in res.items():
-            h = Hypothesis(obj_id=m.name, T_cam_obj=T, score=fit, instance_id=inst.instance_id,
-                           estimator=self.name, extras={"fpfh_inliers": n_inl})
-            if n_inl < 3:
-                h.score = 0.0
-                h.notes.append("fpfh: RANSAC found no consistent correspondences")
-            hyps[n] = h
-        return [hyps[m.name] for m in models]
+                more = self.register_all(pts, m, range(self.seed + 1, self.seed + self.restarts),
+                                         scenes[self.voxel_frac * m.diameter])
+                res[n] = (m, first + more)
+        for n, (m, runs) in res.items():
+            if n in top:
+                alts = self.alternatives(runs, m, scenes[self.voxel_frac * m.diameter])
+            else:
+                T, fit, n_inl = max(runs, key=lambda r: r[1])
+                alts = [(T, fit, n_inl, "ransac")]
+            out = []
+            for T, fit, n_inl, label in alts:
+                h = Hypothesis(obj_id=m.name, T_cam_obj=T, score=fit, instance_id=inst.instance_id,
+                               estimator=self.name, extras={"fpfh_inliers": n_inl, "fpfh_hypothesis": label})
+                if n_inl < 3:
+                    h.score = 0.0
+                    h.notes.append("fpfh: RANSAC found no consistent correspondences")
+                out.append(h)
+            hyps[n] = out
+        return [h for m in models for h in hyps[m.name]]
 
 
 def _extent(pts: np.ndarray) -> float:
