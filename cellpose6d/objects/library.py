@@ -93,8 +93,12 @@ def load_grasps(path: str | Path) -> GraspSet:
     p = Path(path)
     if not p.is_file():
         return GraspSet.empty()
-    with np.load(p, allow_pickle=False) as z:
-        T, w, s = z["T_obj_grasp"], z["widths"], z["scores"]
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            T, w, s = z["T_obj_grasp"], z["widths"], z["scores"]
+    except (OSError, ValueError, KeyError, EOFError) as e:  # not an npz, pickled data, missing arrays
+        raise ModelError(f"{p}: not a readable grasp file ({type(e).__name__}: {e}); expected an npz with "
+                         "T_obj_grasp, widths, scores") from e
     if T.ndim != 3 or T.shape[1:] != (4, 4) or len(w) != len(T) or len(s) != len(T):
         raise ModelError(f"{p}: grasp file is malformed (T_obj_grasp {T.shape}, widths {w.shape}, "
                          f"scores {s.shape}); expected (G,4,4), (G,), (G,)")
