@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--cell", required=True, help="cell YAML holding the calibrated camera; the result is merged into it")
     h.add_argument("--intrinsics", default=None, help="read the camera from this cell YAML instead of --cell")
     h.add_argument("--force", action="store_true", help="replace a T_base_cam / T_tcp_cam already in the cell file")
+    h.add_argument("--robot-repeatability", nargs=2, type=float, default=(0.1, 0.02), metavar=("MM", "DEG"),
+                   help="robot pose repeatability (translation mm, rotation deg) for the maximum-likelihood "
+                        "refinement (default 0.1 0.02)")
     h.add_argument("--report-dir", default=None, help="folder for handeye.json (default <cell>_calibration/)")
 
     r = sub.add_parser("register", help="depth -> colour registration and depth-scale check against the board")
@@ -79,7 +82,7 @@ def _command(args: argparse.Namespace) -> str:
         if k in skip or v is None or v is False:
             continue
         flag = "--" + k.replace("_", "-")
-        parts += [flag] if v is True else [flag, str(v)]
+        parts += [flag] if v is True else [flag, *map(str, v)] if isinstance(v, (list, tuple)) else [flag, str(v)]
     if getattr(args, "out", None) is not None and args.calib_cmd == "simulate":
         parts.append(args.out)
     parts += list(getattr(args, "images", []) or [])
@@ -154,7 +157,9 @@ def _handeye(args: argparse.Namespace) -> int:
     dets, missing = detect_views(imgs, BoardDetector(args.board), progress=True)
     for n in missing:
         print(f"board not found, skipped (with its robot pose): {n}")
-    res = solve_handeye(poses, board_poses(dets, K), dets, K, eye_in_hand=args.eye_in_hand)
+    res = solve_handeye(poses, board_poses(dets, K), dets, K, eye_in_hand=args.eye_in_hand,
+                        robot_trans_sigma_m=args.robot_repeatability[0] / 1000.0,
+                        robot_rot_sigma_deg=args.robot_repeatability[1])
     print(f"{'method':<18} {'rot deg':>9} {'trans mm':>9} {'reproj px':>10}")
     for c in sorted(res.candidates, key=lambda c: c.reproj_px):
         print(f"{c.method:<18} {c.rot_deg:9.4f} {c.trans_mm:9.3f} {c.reproj_px:10.4f}" + ("  <- chosen" if c.method == res.method else ""))

@@ -13,8 +13,10 @@ serves both. Candidates: ``cv2.calibrateHandEye`` (Tsai, Park, Horaud, Andreff, 
 ``Y`` then the rotation-averaged ``A_i X B_i``) and ``cv2.calibrateRobotWorldHandEye``
 (Shah, Li; ``X`` and ``Y`` jointly). Each candidate is scored by the RMS reprojection error
 (px) of the board corners at the pose it predicts, ``inv(A_i X) Y``, against the detected
-corners; the best is then refined by Levenberg-Marquardt on that same reprojection error
-over ``X`` and ``Y`` (``reprojection-lm``), and the lowest-residual candidate is chosen.
+corners. The best is then refined to the maximum-likelihood solution (``ml-refined``):
+corner reprojection error plus the robot's repeatability as a prior on each view's actual
+tool pose (the poses the robot reports are off by that much). The candidate with the lowest
+reprojection RMS is chosen.
 Views whose residual stands out are rejected and the solve repeated.
 """
 from __future__ import annotations
@@ -172,34 +174,63 @@ def _closed_form(A: list[np.ndarray], B: list[np.ndarray]) -> dict[str, tuple[np
     return out
 
 
-def _refine(A: list[np.ndarray], dets: list[Detection], X: np.ndarray, Y: np.ndarray,
-            K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Levenberg-Marquardt on the corners' reprojection error over X and Y (12 parameters)."""
+def _refine_ml(T_base_tcp: list[np.ndarray], dets: list[Detection], K: CameraIntrinsics, eye_in_hand: bool,
+               X: np.ndarray, Y: np.ndarray, sigma_px: float, sigma_rot: float,
+               sigma_trans: float) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum-likelihood X, Y: the corners' reprojection error (noise ``sigma_px``) with each
+    view's actual tool pose ``T_base_tcp_i @ exp(d_i)`` free within the robot's repeatability
+    (``sigma_rot`` rad, ``sigma_trans`` m, Gaussian priors on ``d_i``). 12 + 6 n parameters,
+    sparse Jacobian (each view's residuals depend on X, Y and its own d_i)."""
     from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
 
     dist = np.zeros(5) if K.dist is None else np.asarray(K.dist)
+    n = len(dets)
 
-    def unpack(p):
-        return (_pose(cv2.Rodrigues(p[0:3])[0], p[3:6]), _pose(cv2.Rodrigues(p[6:9])[0], p[9:12]))
+    def pose6(p):
+        return _pose(cv2.Rodrigues(np.asarray(p[:3], dtype=np.float64))[0], p[3:6])
 
     def fun(p):
-        Xp, Yp = unpack(p)
+        Xp, Yp = pose6(p[0:6]), pose6(p[6:12])
         res = []
-        for a, d in zip(A, dets):
-            P = _inv(a @ Xp) @ Yp
+        for i, (T, d) in enumerate(zip(T_base_tcp, dets)):
+            dl = p[12 + 6 * i:18 + 6 * i]
+            Ta = T @ pose6(dl)
+            P = _inv((Ta if eye_in_hand else _inv(Ta)) @ Xp) @ Yp
             uv, _ = cv2.projectPoints(d.object_points, cv2.Rodrigues(P[:3, :3])[0], P[:3, 3], K.K, dist)
-            res.append((uv.reshape(-1, 2) - d.image_points).ravel())
+            res += [(uv.reshape(-1, 2) - d.image_points).ravel() / sigma_px, dl[:3] / sigma_rot, dl[3:] / sigma_trans]
         return np.concatenate(res)
 
-    p0 = np.concatenate([cv2.Rodrigues(X[:3, :3])[0].ravel(), X[:3, 3], cv2.Rodrigues(Y[:3, :3])[0].ravel(), Y[:3, 3]])
-    sol = least_squares(fun, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=2000)
-    return unpack(sol.x)
+    sizes = np.cumsum([0] + [2 * len(d.ids) + 6 for d in dets])
+    S = lil_matrix((int(sizes[-1]), 12 + 6 * n), dtype=np.int8)
+    S[:, :12] = 1
+    for i in range(n):
+        S[int(sizes[i]):int(sizes[i + 1]), 12 + 6 * i:18 + 6 * i] = 1
+    r6 = lambda T: np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])  # noqa: E731
+    p0 = np.concatenate([r6(X), r6(Y), np.zeros(6 * n)])
+    sol = least_squares(fun, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10)
+    return pose6(sol.x[0:6]), pose6(sol.x[6:12])
+
+
+def pnp_rms_px(T_cam_board: dict[str, np.ndarray], detections: dict[str, Detection], K: CameraIntrinsics) -> float:
+    """RMS (px) of the corners against their own view's PnP pose: the corner noise level."""
+    dist = np.zeros(5) if K.dist is None else np.asarray(K.dist)
+    sq = []
+    for n, T in T_cam_board.items():
+        d = detections[n]
+        uv, _ = cv2.projectPoints(d.object_points, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K.K, dist)
+        sq.append(np.sum((uv.reshape(-1, 2) - d.image_points) ** 2, axis=1))
+    return float(np.sqrt(np.mean(np.concatenate(sq))))
 
 
 def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.ndarray],
                   detections: dict[str, Detection], K: CameraIntrinsics, eye_in_hand: bool,
-                  outlier_factor: float = 3.0, outlier_min_px: float = 1.0, refine: bool = True) -> HandEyeResult:
+                  outlier_factor: float = 3.0, outlier_min_px: float = 1.0, refine: bool = True,
+                  robot_trans_sigma_m: float = 1e-4, robot_rot_sigma_deg: float = 0.02) -> HandEyeResult:
     """Solve the hand-eye transform from views present in all three dicts (keyed by image name).
+
+    ``robot_*_sigma``: the robot's pose repeatability, used by the maximum-likelihood
+    refinement (``ml-refined``) together with the corners' PnP residual as their noise.
 
     Raises InputError with fewer than ``MIN_POSES`` views or too little rotation between
     poses, UnitsError when even the best solution's residual is implausible (robot poses in
@@ -228,10 +259,12 @@ def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.n
             raise InputError("no hand-eye method converged; check that the robot poses belong to the images")
         if refine:
             seed = min(cands, key=lambda c: c.reproj_px)
-            X, Y = _refine(A, dets, seed.X, seed.Y, K)
+            sigma_px = max(0.02, pnp_rms_px({n: T_cam_board[n] for n in kept}, detections, K))
+            X, Y = _refine_ml([T_base_tcp[n] for n in kept], dets, K, eye_in_hand, seed.X, seed.Y, sigma_px,
+                              float(np.deg2rad(robot_rot_sigma_deg)), robot_trans_sigma_m)
             r, t = pose_residuals(A, B, X, Y)
             e = reprojection_residuals(A, dets, X, Y, K)
-            cands.append(HandEyeCandidate("reprojection-lm", X, Y, _rms(r), _rms(t), _rms(e)))
+            cands.append(HandEyeCandidate("ml-refined", X, Y, _rms(r), _rms(t), _rms(e)))
         best = min(cands, key=lambda c: c.reproj_px)
         per = reprojection_residuals(A, dets, best.X, best.Y, K)
         med = float(np.median(per))

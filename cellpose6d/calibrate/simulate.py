@@ -4,8 +4,8 @@ camera (blur + noise), and robot poses with a known hand-eye transform.
 Rendering is exact geometry, not a re-projection of detected corners: every (super-sampled)
 pixel of the *distorted* image is undistorted to its ray (``cv2.undistortPoints`` iterated to
 convergence), the ray is intersected with the board plane and the printed board texture
-is sampled there; the super-samples are box-averaged (anti-aliasing), then the image is
-blurred (Gaussian, ``blur_px``) and grey-level noise (``noise``) is added. Deterministic for
+is sampled there; the super-sampled image is blurred (Gaussian lens blur, ``blur_px``) and
+box-averaged to pixels (their light integration), then grey-level noise (``noise``) is added. Deterministic for
 a seed.
 
 Hand-eye setups (poses ``T_a_b``, metres):
@@ -84,9 +84,9 @@ class BoardRenderer:
             mapy = np.where(front, q1 / q2 * scale - 0.5 + self.margin, -1e6).astype(np.float32)
         hi = cv2.remap(self.texture, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                        borderValue=self.background)
+        if blur_px > 0:  # lens blur acts before the pixels integrate the light
+            hi = cv2.GaussianBlur(hi, (0, 0), blur_px * self.s)
         img = cv2.resize(hi, (self.K.width, self.K.height), interpolation=cv2.INTER_AREA) if self.s > 1 else hi
-        if blur_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), blur_px)
         if noise > 0:
             rng = np.random.default_rng(0) if rng is None else rng
             img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
@@ -259,3 +259,30 @@ def simulate_rgbd(spec: BoardSpec | str, K_color: CameraIntrinsics, seed: int = 
     z = np.where(z < 3.0, z * depth_scale_error + rng.normal(0.0, depth_noise_m, z.shape), 0.0)
     depth_mm = np.clip(np.rint(z * 1000.0), 0, 65535).astype(np.uint16)
     return color, depth_mm, Kd, T_cd
+
+
+def render_depth_distorted(meshes: list, T_cam_obj: list[np.ndarray], K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (H, W) float32 camera z in metres (0 = no hit) and ids (H, W) int32 (index into
+    ``meshes``, -1 = background) of trimesh meshes at poses ``T_cam_obj`` seen through the
+    distorted camera ``K``: one ray per pixel along its undistorted direction (z = 1, so the
+    hit distance is the depth)."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    scene = o3d.t.geometry.RaycastingScene()
+    gids = []
+    for m, T in zip(meshes, T_cam_obj):
+        v = np.asarray(m.vertices) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+        gids.append(int(scene.add_triangles(o3c.Tensor(v.astype(np.float32)),
+                                            o3c.Tensor(np.asarray(m.faces, dtype=np.uint32)))))
+    n = distorted_rays(K, 1)
+    rays = np.zeros((K.height, K.width, 6), np.float32)
+    rays[..., 3:5] = n
+    rays[..., 5] = 1.0
+    ans = scene.cast_rays(o3c.Tensor(rays), nthreads=1)  # one thread: bitwise-deterministic
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t)
+    lut = np.full(max(gids) + 1, -1, dtype=np.int32)
+    lut[gids] = np.arange(len(gids))
+    ids = np.where(hit, lut[np.where(hit, ans["geometry_ids"].numpy(), gids[0])], -1)
+    return np.where(hit, t, 0.0).astype(np.float32), ids.astype(np.int32)
