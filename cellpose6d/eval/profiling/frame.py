@@ -2,7 +2,7 @@
 
 Per frame (``pipeline_sample``)::
 
-    Pipeline.segment once (GT masks or the classical segmenter)
+    Pipeline.prepare + Pipeline.segment once (GT masks or the classical segmenter)
     for each estimator:   H = Pipeline.estimate(frame)                 (timed once)
         for each refiner (x iterations):
             Pipeline.refine(copy of H) -> Pipeline.verify_and_choose    (timed per combination)
@@ -202,9 +202,14 @@ def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str
     # -- segment (once per frame, shared by every combination) ----------------------------
     t_seg: dict[str, float] = {}
     seed("segment")
+    t0 = time.perf_counter()
     try:
+        # the frame checks and undistortion of Pipeline.run (untimed there too)
+        frame, given = stages.pipeline.prepare(frame, given)
+        task.depth, task.intrinsics = (frame.depth if cfg.bop_metrics else None), frame.intrinsics
         insts = stages.pipeline.segment(frame, given, timings=t_seg)
     except Exception as e:  # noqa: BLE001
+        t_seg.setdefault("segment", (time.perf_counter() - t0) * 1e3)
         fail_all(combos, "segment", e, t_seg)
         insts = None
     stage_ms_total += t_seg["segment"]
