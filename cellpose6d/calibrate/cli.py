@@ -229,7 +229,6 @@ def _register(args: argparse.Namespace) -> int:
 def _simulate(args: argparse.Namespace) -> int:
     import cv2
 
-    from .robot_poses import write_csv
     from .simulate import default_camera, simulate_calibration, simulate_rgbd
 
     try:
@@ -239,7 +238,6 @@ def _simulate(args: argparse.Namespace) -> int:
     sim = simulate_calibration(args.board, default_camera(W, H), args.views, eye_in_hand=args.eye_in_hand,
                                seed=args.seed, blur_px=args.blur, noise=args.noise, progress=True)
     out = sim.write(args.out)
-    write_csv(out / "robot_poses.csv", dict(zip(sim.names, sim.T_base_tcp_reported)), units="mm")
     if args.rgbd:
         color, depth_mm, Kd, T_cd = simulate_rgbd(sim.spec, sim.K, seed=args.seed)
         cv2.imwrite(str(out / "color.png"), color)

@@ -208,7 +208,7 @@ def _refine_ml(T_base_tcp: list[np.ndarray], dets: list[Detection], K: CameraInt
         S[int(sizes[i]):int(sizes[i + 1]), 12 + 6 * i:18 + 6 * i] = 1
     r6 = lambda T: np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])  # noqa: E731
     p0 = np.concatenate([r6(X), r6(Y), np.zeros(6 * n)])
-    sol = least_squares(fun, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10)
+    sol = least_squares(fun, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-8, ftol=1e-8, max_nfev=100)
     return pose6(sol.x[0:6]), pose6(sol.x[6:12])
 
 
@@ -257,14 +257,6 @@ def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.n
             cands.append(HandEyeCandidate(m, X, Y, _rms(r), _rms(t), _rms(e)))
         if not cands:
             raise InputError("no hand-eye method converged; check that the robot poses belong to the images")
-        if refine:
-            seed = min(cands, key=lambda c: c.reproj_px)
-            sigma_px = max(0.02, pnp_rms_px({n: T_cam_board[n] for n in kept}, detections, K))
-            X, Y = _refine_ml([T_base_tcp[n] for n in kept], dets, K, eye_in_hand, seed.X, seed.Y, sigma_px,
-                              float(np.deg2rad(robot_rot_sigma_deg)), robot_trans_sigma_m)
-            r, t = pose_residuals(A, B, X, Y)
-            e = reprojection_residuals(A, dets, X, Y, K)
-            cands.append(HandEyeCandidate("ml-refined", X, Y, _rms(r), _rms(t), _rms(e)))
         best = min(cands, key=lambda c: c.reproj_px)
         per = reprojection_residuals(A, dets, best.X, best.Y, K)
         med = float(np.median(per))
@@ -272,13 +264,22 @@ def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.n
         if not bad or len(kept) - len(bad) < MIN_POSES or it == 2:
             break
         rejected += bad
-    r, t = pose_residuals(A, B, best.X, best.Y)
     if best.trans_mm > PLAUSIBLE_TRANS_MM or best.rot_deg > PLAUSIBLE_ROT_DEG:
         raise UnitsError(
             f"best hand-eye solution ({best.method}) leaves residuals of {best.trans_mm:.1f} mm / {best.rot_deg:.2f} deg "
             f"(a calibrated robot and camera agree within {PLAUSIBLE_TRANS_MM:g} mm / {PLAUSIBLE_ROT_DEG:g} deg): "
             "the robot poses' --units (mm vs m) or --rotation/--angles convention does not match the file, "
             "or the --eye-in-hand/--eye-to-hand setup is wrong")
+    if refine:
+        sigma_px = max(0.02, pnp_rms_px({n: T_cam_board[n] for n in kept}, detections, K))
+        X, Y = _refine_ml([T_base_tcp[n] for n in kept], dets, K, eye_in_hand, best.X, best.Y, sigma_px,
+                          float(np.deg2rad(robot_rot_sigma_deg)), robot_trans_sigma_m)
+        r, t = pose_residuals(A, B, X, Y)
+        e = reprojection_residuals(A, dets, X, Y, K)
+        cands.append(HandEyeCandidate("ml-refined", X, Y, _rms(r), _rms(t), _rms(e)))
+        best = min(cands, key=lambda c: c.reproj_px)
+    r, t = pose_residuals(A, B, best.X, best.Y)
+    per = reprojection_residuals(A, dets, best.X, best.Y, K)
     per_view = {n: {"rotation_deg": float(a), "translation_mm": float(b), "reprojection_px": float(c)}
                 for n, a, b, c in zip(kept, r, t, per)}
     return HandEyeResult(eye_in_hand, best.X, best.Y, best.method, cands, per_view, rejected)

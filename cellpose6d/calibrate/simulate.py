@@ -32,6 +32,7 @@ from ..errors import InputError
 from ..geometry.rotations import axis_angle_to_matrix
 from ..types import CameraIntrinsics
 from .boards import BoardSpec, board_texture, parse_board
+from .robot_poses import write_csv
 
 
 def distorted_rays(K: CameraIntrinsics, supersample: int = 1) -> np.ndarray:
@@ -167,7 +168,8 @@ class SimulatedCalibration:
     extras: dict = field(default_factory=dict)
 
     def write(self, out_dir: str | Path) -> Path:
-        """Images (PNG), ``robot_poses.json`` (reported T_base_tcp, metres) and ``truth.json``."""
+        """Images (PNG), the reported T_base_tcp as ``robot_poses.json`` (metres, 4x4) and
+        ``robot_poses.csv`` (mm, quaternions), and ``truth.json``."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for name, img in zip(self.names, self.images):
@@ -175,6 +177,7 @@ class SimulatedCalibration:
         poses = {"units": "m", "poses": [{"image": n, "T_base_tcp": T.tolist()}
                                          for n, T in zip(self.names, self.T_base_tcp_reported)]}
         (out / "robot_poses.json").write_text(json.dumps(poses, indent=1))
+        write_csv(out / "robot_poses.csv", dict(zip(self.names, self.T_base_tcp_reported)), units="mm")
         truth = {"board": str(self.spec), "K": self.K.K.tolist(), "dist": list(self.K.dist or []),
                  "width": self.K.width, "height": self.K.height,
                  "setup": "eye-in-hand" if self.eye_in_hand else "eye-to-hand",
