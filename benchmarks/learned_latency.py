@@ -92,7 +92,7 @@ def main() -> int:
             for M in (1, 2, 4):
                 ref.iterations = M
                 h_in = [Hypothesis(h.obj_id, perturb_pose(h.T_cam_obj, 0.1, 0.005, rng), h.score, h.instance_id,
-                                   extras=h.extras) for h in hyps]
+                                   extras=h.extras, crop=h.crop) for h in hyps]
                 t4 = time.perf_counter()
                 ref.refine(frame, insts, h_in, lib)
                 if r >= 3:

@@ -139,18 +139,8 @@ class Pipeline:
         self.max_pixels = int(max_pixels)
 
     def _create(self, kind: str, stage: StageConfig):
-        params = dict(stage.params)
-        factory = registry.resolve(kind, stage.name)
-        # Learned stages take the device from the pipeline config unless set per stage.
-        if getattr(factory, "accepts_device", False):
-            params.setdefault("device", self.config.device)
-        try:
-            return factory(**params)
-        except TypeError as e:  # a misspelled or missing parameter name
-            if "argument" not in str(e):
-                raise
-            raise ConfigError(f"{kind} {stage.name!r}: {e}; expected the parameters its class documents "
-                              f"(params: {sorted(params)})") from None
+        # Stages declaring ``uses_device`` take the pipeline config's device unless set per stage.
+        return registry.create(kind, stage.name, default_device=self.config.device, **dict(stage.params))
 
     @staticmethod
     def _set_threads(n: int) -> None:
@@ -361,9 +351,9 @@ class Pipeline:
 
     @staticmethod
     def _check_modalities(est, frame: Frame) -> None:
-        if getattr(est, "needs_depth", True) and frame.depth is None:
+        if est.needs_depth and frame.depth is None:
             raise StageError(f"estimator {est.name!r} needs depth but the frame has none")
-        if getattr(est, "needs_rgb", False) and frame.rgb is None:
+        if est.needs_rgb and frame.rgb is None:
             raise StageError(f"estimator {est.name!r} needs RGB but the frame has none")
 
     def _fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis]) -> list[Hypothesis]:

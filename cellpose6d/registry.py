@@ -6,6 +6,7 @@ import torch or open3d; they are imported on first use.
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any, Callable
 
 from .errors import ConfigError
@@ -38,19 +39,82 @@ KINDS = {"segmenter": SEGMENTERS, "estimator": ESTIMATORS, "refiner": REFINERS}
 
 
 def resolve(kind: str, name: str) -> Callable[..., Any]:
-    """The factory registered as ``name`` for stage ``kind``; ConfigError lists the known names."""
+    """The factory registered as ``name`` for stage ``kind`` (or a ``"module:attr"`` path of a
+    stage outside the registry); ConfigError lists the known names."""
     table = KINDS.get(kind)
     if table is None:
         raise ConfigError(f"unknown stage kind {kind!r}; expected one of {sorted(KINDS)}")
-    if name not in table:
+    if name in table:
+        target = table[name]
+    elif ":" in name:
+        target = name
+    else:
         raise ConfigError(f"unknown {kind} {name!r}; registered: {sorted(table)}")
-    mod_name, attr = table[name].split(":")
-    obj: Any = importlib.import_module(mod_name)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
+    mod_name, attr = target.split(":", 1)
+    try:
+        obj: Any = importlib.import_module(mod_name)
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"{kind} {name!r}: cannot import {target!r} ({e}); expected 'package.module:Class'") from e
     return obj
 
 
-def create(kind: str, name: str, **params: Any) -> Any:
-    """Instantiate stage ``name`` of ``kind`` with its parameters (a dict from the config)."""
-    return resolve(kind, name)(**params)
+def stage_class(factory: Callable[..., Any]) -> type | None:
+    """The class a factory builds: the class itself, or the owner of a classmethod factory
+    (``Open3DICPRefiner.point_to_plane``); None for a plain function."""
+    if isinstance(factory, type):
+        return factory
+    owner = getattr(factory, "__self__", None)
+    return owner if isinstance(owner, type) else None
+
+
+def _keywords(f: Callable[..., Any]) -> tuple[set[str], bool]:
+    """(keyword names of ``f``, whether it also takes ``**kwargs``)."""
+    params = inspect.signature(f).parameters.values()
+    names = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self", "cls"}
+    return names, any(p.kind == p.VAR_KEYWORD for p in params)
+
+
+def accepted_params(factory: Callable[..., Any]) -> set[str] | None:
+    """Parameter names a stage factory accepts: its own keywords and, where it passes
+    ``**kwargs`` on, those of its class's ``__init__`` chain. None when that cannot be told
+    (a function taking ``**kwargs``)."""
+    names, more = _keywords(factory) if not isinstance(factory, type) else (set(), True)
+    if not more:
+        return names
+    cls = stage_class(factory)
+    if cls is None:
+        return None
+    for klass in cls.__mro__:
+        init = vars(klass).get("__init__")
+        if init is None:
+            continue
+        n, more = _keywords(init)
+        names |= n
+        if not more:
+            return names
+    return None
+
+
+def create(kind: str, name: str, *, default_device: str | None = None, **params: Any) -> Any:
+    """Instantiate stage ``name`` of ``kind`` with its parameters (a dict from the config).
+
+    A parameter the stage does not take is a ConfigError naming the stage and the parameter
+    and listing the accepted ones. ``default_device``: given to stages whose class declares
+    ``uses_device`` unless ``params`` has a ``device``."""
+    factory = resolve(kind, name)
+    cls = stage_class(factory)
+    if default_device is not None and cls is not None and getattr(cls, "uses_device", False):
+        params.setdefault("device", default_device)
+    accepted = accepted_params(factory)
+    unknown = sorted(set(params) - accepted) if accepted is not None else []
+    if unknown:
+        raise ConfigError(f"{kind} {name!r}: unknown parameter{'s' if len(unknown) > 1 else ''} "
+                          f"{', '.join(map(repr, unknown))}; accepted: {', '.join(sorted(accepted))}")
+    try:
+        return factory(**params)
+    except TypeError as e:
+        if "multiple values for keyword argument" not in str(e):
+            raise
+        raise ConfigError(f"{kind} {name!r}: {e}: the registered name fixes that parameter") from None

@@ -277,12 +277,29 @@ class RefineFit:
 
 
 @dataclass
+class CropFeatures:
+    """What a learned crop estimator hands to the learned refiner trained on it, so that the
+    refiner need not crop and run the network again.
+
+    key: fingerprint of the estimator's weights (the refiner uses the features only when it
+    was trained on the same weights); points (N, 3) float32 camera-frame metres minus
+    ``centroid`` (3,) float64; emb: the network's per-point features, a (N, D) torch tensor.
+    """
+
+    key: str
+    points: np.ndarray
+    centroid: np.ndarray
+    emb: Any
+
+
+@dataclass
 class Hypothesis:
     """A pose hypothesis of one object for one instance.
 
     ``T_cam_obj``: 4x4 float64 (object frame -> camera frame, metres). ``score`` in [0, 1]:
     the estimator's confidence (later replaced by verification). ``notes`` carries reasons
-    (e.g. "too few points", "fallback to fpfh").
+    (e.g. "too few points", "fallback to fpfh"). ``crop``: a learned crop estimator's
+    features for its learned refiner (None from other estimators).
     """
 
     obj_id: str
@@ -293,6 +310,7 @@ class Hypothesis:
     fit: RefineFit | None = None
     notes: list[str] = field(default_factory=list)
     extras: dict[str, Any] = field(default_factory=dict)
+    crop: CropFeatures | None = None
 
     def __post_init__(self) -> None:
         self.T_cam_obj = np.asarray(self.T_cam_obj, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""EdgeConv and graph-attention layers of seed 002 (C/G-AF): graph, equivariance, attention."""
+"""EdgeConv and graph-attention layers of C/G-AF: graph, equivariance, attention."""
 import pytest
 import torch
 

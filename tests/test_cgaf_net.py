@@ -1,9 +1,10 @@
-"""C/G-AF network (seed 002): crop-network contract, gradients, learning on a toy batch."""
+"""C/G-AF network (C/G-AF): crop-network contract, gradients, learning on a toy batch."""
 import pytest
 import torch
 
 from cellpose6d.errors import InputError
-from cellpose6d.estimate.cgaf import CGAFNet, ColorEncoder, gather_pixels
+from cellpose6d.estimate.cgaf import CGAFNet, ColorEncoder
+from cellpose6d.nn.crop_net import gather_pixels
 
 torch.set_num_threads(1)
 
@@ -124,7 +125,7 @@ def test_input_validation():
         net(args[0], args[1], args[2] + 32 * 32, args[3])
     with pytest.raises(InputError, match="obj_idx"):
         net(*args[:3], torch.tensor([0, 2]))
-    with pytest.raises(InputError, match="at least k=10"):
+    with pytest.raises(InputError, match="at least 10 points per crop"):
         net(args[0], args[1][:, :5], args[2][:, :5], args[3])
     with pytest.raises(InputError, match="num_points"):
         CGAFNet(2, 5, 32)
@@ -139,7 +140,7 @@ def test_sampled_colour_features_equal_dense_map():
         with torch.no_grad():
             dense = enc(img)
             assert dense.shape == (2, 16, S, S)
-            assert torch.allclose(enc.sample(img, choose), gather_pixels(dense, choose), atol=1e-5)
+            assert torch.allclose(enc.sample(img, choose), gather_pixels(dense, choose).transpose(1, 2), atol=1e-5)
 
 
 def test_fused_for_inference_matches_and_keeps_original():
@@ -177,7 +178,7 @@ def test_gradients_reach_every_parameter():
 
 def test_training_on_toy_batch_reduces_add_loss():
     """A few hundred Adam steps with the project's ADD + confidence loss (eqs. 3/6) on fixed crops."""
-    from cellpose6d.train.losses import pose_confidence_loss
+    from cellpose6d.nn.losses import pose_confidence_loss
 
     torch.manual_seed(0)
     net = CGAFNet(2, 128, 32, **SMALL)

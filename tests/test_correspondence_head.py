@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from cellpose6d.errors import CheckpointError
+from cellpose6d.errors import CheckpointError, InputError
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.cgaf import CGAFNet
 from cellpose6d.estimate.pixelfusion import PixelFusionNet
@@ -13,7 +13,7 @@ from cellpose6d.geometry.kabsch import kabsch_torch
 from cellpose6d.geometry.rotations import quat_to_matrix_torch
 from cellpose6d.weights import save_checkpoint
 from cellpose6d.train.loop import _loader
-from cellpose6d.train.losses import pose_confidence_loss
+from cellpose6d.nn.losses import pose_confidence_loss
 from cellpose6d.train.run import warm_start
 
 torch.set_num_threads(1)
@@ -30,20 +30,51 @@ def _inputs(B=4, N=64, S=32):
             torch.randint(0, S * S, (B, N), generator=g), torch.tensor([0, 1, 0, 1][:B]))
 
 
+class _Planted(torch.nn.Module):
+    """A head replaced by a fixed output: plants what the network predicts."""
+
+    def __init__(self, value: torch.Tensor):
+        super().__init__()
+        self.value = value
+
+    def forward(self, *args):
+        return self.value
+
+
+def _plant_coords(net, coords: torch.Tensor) -> None:
+    """Make the network's coordinate head predict ``coords`` (B, N, 3) m for every object."""
+    B, N, _ = coords.shape
+    v = coords * net.point_scale
+    if isinstance(net, PixelFusionNet):     # 1x1 convs: (B, 3 x objects, N), one group per object
+        net.coord_head = _Planted(v.transpose(1, 2).repeat(1, net.num_objects, 1))
+    else:                                   # per-object linear head on (B, N, D): (B, N, 3)
+        net.heads.coords = _Planted(v)
+
+
 @pytest.mark.parametrize("cls", [PixelFusionNet, CGAFNet])
-def test_coord_rows_share_the_weighted_kabsch_pose_and_other_rows_keep_their_quaternions(cls):
-    img, pts, choose, oi = _inputs()
+def test_planted_exact_coordinates_pose_the_coord_rows_and_other_rows_keep_their_quaternions(cls):
+    """The observed points are object points x moved by known poses (R_b, t_b); with the
+    coordinate head planted to predict x exactly, the correspondence-posed rows (object 0)
+    get exactly (R_b, t_b) at every point, whatever the confidences; object 1's rows keep
+    their per-point regressed poses."""
+    img, _, choose, oi = _inputs()
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(4, 64, 3, generator=g) * 0.03
+    R = torch.stack([_rot(40), _rot(-25, 0), _rot(120, 1), _rot(10)])
+    t = torch.tensor([[0.01, 0.0, 0.02], [0.0, -0.01, 0.0], [-0.02, 0.01, 0.005], [0.0, 0.0, 0.01]])
+    pts = torch.einsum("bij,bnj->bni", R, x) + t[:, None]
+    net = _net(cls=cls)
+    _plant_coords(net, x)
     with torch.no_grad():
-        out = _net(cls=cls)(img, pts, choose, oi)
+        out = net(img, pts, choose, oi)
     assert out["coord_rows"].tolist() == [True, False, True, False]
     for b in (0, 2):
-        R, t = kabsch_torch(out["coords"][b], pts[b], out["conf"][b])
-        assert torch.allclose(out["R"][b], R.expand(64, 3, 3), atol=1e-5)
-        assert torch.allclose(out["trans"][b], t.expand(64, 3), atol=1e-6)
-        assert torch.allclose(torch.det(out["R"][b, 0]), torch.tensor(1.0), atol=1e-5)
+        assert torch.allclose(out["R"][b], R[b].expand(64, 3, 3), atol=1e-5)
+        assert torch.allclose(out["trans"][b], t[b].expand(64, 3), atol=1e-6)
     for b in (1, 3):
         assert torch.allclose(out["R"][b], quat_to_matrix_torch(out["rot"][b]), atol=1e-6)
         assert not torch.allclose(out["R"][b, 0], out["R"][b, 1])   # per-point poses differ
+        assert not torch.allclose(out["R"][b, 0], R[b], atol=1e-2)
 
 
 @pytest.mark.parametrize("cls", [PixelFusionNet, CGAFNet])
@@ -85,7 +116,7 @@ def test_loss_of_exact_correspondences_is_only_the_confidence_term_and_grows_wit
     assert float(loss0) == pytest.approx(-0.015 * np.log(0.5), abs=1e-6)
     loss1, _ = loss_for(x_obj + 0.005 * torch.randn(B, N, 3, generator=g))
     assert float(loss1) > float(loss0) + 1e-3
-    with pytest.raises(ValueError, match="observed points"):
+    with pytest.raises(InputError, match="observed points"):
         out = {"R": torch.eye(3).expand(B, N, 3, 3), "trans": torch.zeros(B, N, 3), "conf": conf,
                "coords": x_obj, "coord_rows": torch.tensor([True, True])}
         pose_confidence_loss(out, model, R_gt, t_gt, torch.tensor([False, False]))

@@ -1,11 +1,10 @@
-"""DMG6D (seed 000, ``dmg6d-depth``): contract shapes, the depth stream, keypoint voting +
+"""DMG6D (``dmg6d-depth``): contract shapes, the depth stream, keypoint voting +
 least squares on hand-made votes, the symmetric keypoint loss, input errors, real learning
 on the toy set, and a ``cellpose6d train`` smoke run."""
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,14 +69,46 @@ def test_output_contract_shapes_and_ranges():
     assert net.emb_dim == 2 * 16 + 32
 
 
-def test_forward_pose_is_the_least_squares_fit_of_its_own_votes():
-    torch.manual_seed(1)
+class _Planted(torch.nn.Module):
+    """A head replaced by fixed outputs (B, N, C): plants what the network predicts."""
+
+    def __init__(self, value: torch.Tensor):
+        super().__init__()
+        self.value = value
+
+    def forward(self, emb, obj_idx):
+        return self.value
+
+
+def test_forward_with_planted_votes_recovers_the_planted_poses():
+    """The real forward (scaling of the offsets, votes = point + offset, confidence from the
+    segmentation logit, mean shift, least squares, broadcast, select_poses) on planted head
+    outputs: every inlier point votes exactly for the keypoints of a known pose; 10 of the
+    64 points per crop vote 5 cm off with a segmentation logit of -12. The fitted poses are
+    the planted ones."""
+    torch.manual_seed(2)
     net = DMG6DNet(2, 64, 32, keypoints=_keypoints(), **TINY).eval()
     img, pts, choose, oi = _batch()
+    B, N, K = 3, 64, 8
+    R = torch.from_numpy(random_rotations(B, 5)).float()
+    t = torch.tensor([[0.01, -0.02, 0.005], [0.0, 0.015, -0.01], [-0.02, 0.0, 0.02]])
+    model = net.object_keypoints(oi)                                       # (B, K + 1, 3), centre last
+    cam = torch.einsum("bij,bkj->bki", R, model) + t[:, None]              # keypoints of the planted pose
+    off = cam[:, None] - pts[:, :, None]                                   # (B, N, K + 1, 3) exact offsets
+    off[:, :10] += torch.tensor([0.05, 0.0, 0.0])                          # outlier votes
+    logit = torch.full((B, N, 1), 4.0)
+    logit[:, :10] = -12.0
+    s = net.point_scale
+    net.kp_head = _Planted(off[:, :, :K].reshape(B, N, 3 * K) * s)
+    net.ctr_head = _Planted(off[:, :, K] * s)
+    net.seg_head = _Planted(logit)
     with torch.no_grad():
         out = net(img, pts, choose, oi)
-        fit = net.vote_and_fit(pts, out["kp_offsets"], out["ctr_offsets"], out["conf"], oi)
-    assert torch.allclose(out["R"][:, 0], fit["R"], atol=1e-6) and torch.allclose(out["trans"][:, 0], fit["t"])
+    assert torch.allclose(out["keypoints"], cam, atol=1e-5)
+    assert torch.allclose(out["R"][:, 0], R, atol=1e-4) and torch.allclose(out["trans"][:, 0], t, atol=1e-5)
+    Rs, ts, score = net.select_poses(out, {})
+    assert torch.allclose(Rs, R, atol=1e-4) and torch.allclose(ts, t, atol=1e-5)
+    assert bool((score > 0.8).all())                                       # all inlier votes agree
 
 
 def test_gradients_reach_every_parameter():
@@ -291,7 +322,7 @@ def test_trained_network_through_registry_and_estimate(trained):
             m = lib[g.obj_id]
             R = h.T_cam_obj[:3, :3]
             assert 0 < h.score < 1 and np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0
-            assert h.extras["learned_crop"]["emb"].shape[-1] == est.net.emb_dim
+            assert h.crop.emb.shape[-1] == est.net.emb_dim
             errs.append(add_or_adds(R, h.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3], m.points,
                                     m.adds_symmetric))
             te.append(np.linalg.norm(h.T_cam_obj[:3, 3] - g.T_cam_obj[:3, 3]))

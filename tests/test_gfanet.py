@@ -1,11 +1,10 @@
-"""GFA-Net (seed 003, ``gfanet-rgbd``): RGB-only dense 2D-3D correspondences + weights + weighted PnP.
+"""GFA-Net (``gfanet-rgbd``): RGB-only dense 2D-3D correspondences + weights + weighted PnP.
 
 Shapes, the RGB-only property, hand-worked weighted PnP (exact recovery, planted outliers),
 the symmetric coordinate loss, typed errors, and real learning on the toy set."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest

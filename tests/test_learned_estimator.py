@@ -105,7 +105,7 @@ def test_estimate_batches_all_instances(toy, tmp_path):
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0
         # untrained, but the translation is anchored at the observed points (crop centroid + offset)
         assert abs(h.T_cam_obj[2, 3] - g.T_cam_obj[2, 3]) < 0.3
-        assert h.extras["learned_crop"]["key"] == est.key
+        assert h.crop.key == est.key
     # Unknown class: one hypothesis per object the network knows.
     anyobj = [Instance(insts[0].mask, [], instance_id=3)]
     assert sorted(h.obj_id for h in est.estimate(s.frame, anyobj, lib)) == sorted(lib.names)
@@ -184,7 +184,7 @@ def test_checkpoint_errors(toy, tmp_path):
 def test_factories_and_device(tmp_path, toy):
     lib, _ = toy
     f = registry.resolve("estimator", "pixelfusion-rgbd")
-    assert f.accepts_device is True and f.__self__ is PixelFusionEstimator
+    assert registry.stage_class(f) is PixelFusionEstimator and PixelFusionEstimator.uses_device
     assert issubclass(PixelFusionEstimator, CropPoseEstimator)
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="cuda"):

@@ -13,7 +13,6 @@ from cellpose6d import registry
 from cellpose6d.errors import CheckpointError
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
-from cellpose6d.geometry.kabsch import kabsch_torch
 from cellpose6d.geometry.rotations import perturb_pose, random_rotations
 from cellpose6d.refine.base import Refiner
 from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet, refine_iterations
@@ -57,7 +56,7 @@ def _hyps(sample, lib, rng, rot=math.radians(10), trans=0.005):
 def test_registry_and_interface(setup):
     ref = registry.create("refiner", "learned", weights=setup["d"] / "ref.pt", num_threads=None)
     assert isinstance(ref, Refiner) and ref.name == "learned" and ref.iterations == 2
-    assert registry.resolve("refiner", "learned").accepts_device
+    assert registry.stage_class(registry.resolve("refiner", "learned")).uses_device
 
 
 def test_untrained_refiner_is_identity_and_reports_fit(setup):
@@ -140,15 +139,41 @@ def test_refiner_checkpoint_tied_to_its_estimator(setup, tmp_path):
         LearnedRefiner(weights=setup["d"] / "est.pt")
 
 
-def test_dense_head_with_exact_displacements_recovers_pose():
-    """The least-squares step: exact per-point displacements give exactly the residual pose."""
-    g = torch.Generator().manual_seed(0)
-    pts = torch.randn(2, 50, 3, generator=g) * 0.03
-    R = torch.from_numpy(random_rotations(2, 0).astype(np.float32))
-    t = torch.randn(2, 3, generator=g) * 0.01
-    model = torch.einsum("bji,bnj->bni", R, pts - t[:, None])      # T^-1 applied: model-frame coordinates
-    Re, te = kabsch_torch(model, pts)
-    assert torch.allclose(Re, R, atol=1e-4) and torch.allclose(te, t, atol=1e-5)
+def test_planted_exact_displacements_through_the_refiner_give_the_true_pose(setup):
+    """The observed points are a 4 x 4 x 4 grid of model points (1 cm spacing) seen at a true
+    pose T_true = T_init @ T_delta, with T_delta a 2 deg / 1.5 mm residual. A dense head whose
+    learned correction is zero (the untrained output layer) and whose gain is 1 displaces each
+    point exactly onto its model point (the nearest one, as the residual moves points < 5 mm),
+    so one iteration through the real refiner gives T_true, and a second one keeps it."""
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4.0) * 0.01 - 0.015] * 3, indexing="ij"), -1).reshape(-1, 3)
+    rk = {**setup["meta"]["net_kwargs"], "n_model_points": len(grid)}
+    refnet = PoseRefineNet(**rk)
+    refnet.set_model_points(grid.expand(2, -1, -1))
+    with torch.no_grad():
+        refnet.icp_gain.fill_(1.0)
+    ref = LearnedRefiner(net=refnet, estimator=setup["est"], meta={**setup["meta"], "net_kwargs": rk}, num_threads=None)
+    a = math.radians(2.0)
+    T_delta = np.eye(4)
+    T_delta[:3, :3] = [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]   # about y
+    T_delta[:3, 3] = [0.001, -0.001, 0.0005]
+    T_init = np.eye(4)
+    T_init[:3, :3] = random_rotations(1, 4)[0]
+    T_init[:3, 3] = [0.05, -0.02, 0.6]
+    T_true = T_init @ T_delta
+    cam = grid.double().numpy() @ T_true[:3, :3].T + T_true[:3, 3]
+    centroid = cam.mean(0)
+    pts = torch.from_numpy((cam - centroid).astype(np.float32))[None]
+    emb = torch.zeros(1, len(grid), refnet.emb_dim)
+    for obj in (0, 1):
+        for M in (1, 2):
+            T = ref.refine_tensors(pts, torch.from_numpy(centroid)[None], emb, torch.tensor([obj]), T_init[None], M)[0]
+            np.testing.assert_allclose(T[:3, :3], T_true[:3, :3], atol=2e-5)
+            np.testing.assert_allclose(T[:3, 3], T_true[:3, 3], atol=2e-6)
+    # without the planted displacements (gain 0) the refiner leaves the pose where it was
+    with torch.no_grad():
+        refnet.icp_gain.fill_(0.0)
+    T0 = ref.refine_tensors(pts, torch.from_numpy(centroid)[None], emb, torch.tensor([0]), T_init[None], 1)[0]
+    np.testing.assert_allclose(T0, T_init, atol=1e-5)
 
 
 def test_refine_iterations_composes_residuals():

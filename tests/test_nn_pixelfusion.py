@@ -1,4 +1,4 @@
-"""Seed 001 network building blocks and the crop-network contract of PixelFusionNet."""
+"""The pixel-wise fusion network's building blocks and the crop-network contract of PixelFusionNet."""
 from __future__ import annotations
 
 import pytest

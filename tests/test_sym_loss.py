@@ -1,9 +1,8 @@
-"""The min-over-symmetries ADD loss for parts with only discrete symmetries (train/losses.py)."""
+"""The min-over-symmetries ADD loss for parts with only discrete symmetries (nn/losses.py)."""
 import numpy as np
 import torch
 
-from cellpose6d.nn.add import add_distances, transform
-from cellpose6d.train.losses import min_symmetric_add, pose_confidence_loss
+from cellpose6d.nn.losses import add_distances, min_symmetric_add, pose_confidence_loss, transform
 
 
 def _rz(a: float) -> torch.Tensor:

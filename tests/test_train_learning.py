@@ -1,4 +1,4 @@
-"""Real learning on a tiny 2-object toy set (CI-sized): the seed 001 estimator's loss falls and
+"""Real learning on a tiny 2-object toy set (CI-sized): the pixel-wise fusion estimator's loss falls and
 its held-out pose error shrinks; the learned refiner then reduces a known perturbation;
 training is deterministic and resumable."""
 from __future__ import annotations

@@ -10,7 +10,8 @@ from cellpose6d.objects.library import build_model
 from cellpose6d.objects.model import ObjectLibrary
 from cellpose6d.render.raycast import Renderer
 from cellpose6d.types import Frame, Hypothesis, Instance
-from cellpose6d.verify.depth import DepthVerifier, render_model_crop
+from cellpose6d.render.model_crop import render_model_crop
+from cellpose6d.verify.depth import DepthVerifier
 
 CELL = default_cell()
 K = CELL.intrinsics

@@ -62,7 +62,7 @@ from ..errors import InputError
 from ..geometry.transforms import invert, transform_points
 from ..objects.model import ObjectModel
 from ..types import CameraIntrinsics, Frame
-from ..verify.depth import _mesh_scene, render_model_crop
+from ..render.model_crop import mesh_scene, render_model_crop
 
 # --------------------------------------------------------------------------------------
 # Small pure helpers
@@ -447,7 +447,7 @@ class CollisionScene:
             cand = np.all((q >= lo) & (q <= hi), axis=1)
             if not cand.any():
                 continue
-            sd = _mesh_scene(p.model.mesh).compute_signed_distance(
+            sd = mesh_scene(p.model.mesh).compute_signed_distance(
                 o3c.Tensor(q[cand].astype(np.float32))).numpy()
             hit[np.nonzero(cand)[0][sd < 0]] = True
         return hit
@@ -505,7 +505,7 @@ class CollisionScene:
         cand = np.all((q >= lo) & (q <= hi), axis=1)
         if not cand.any():
             return 0.0
-        sd = _mesh_scene(part.model.mesh).compute_signed_distance(o3c.Tensor(q[cand].astype(np.float32))).numpy()
+        sd = mesh_scene(part.model.mesh).compute_signed_distance(o3c.Tensor(q[cand].astype(np.float32))).numpy()
         return float(max(0.0, -sd.min()))
 
     def plausibility(self, name: str, tol: float = 0.005, part_tol: float | None = None) -> Plausibility:

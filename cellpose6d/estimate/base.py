@@ -1,15 +1,17 @@
 """Initial-pose estimator interface: (Frame, [Instance]) -> [Hypothesis].
 
-Two shapes of estimator fit one signature:
-- crop-based (FPFH, seed 001 pixel fusion, seed 002 C/G-AF, seed 003 GFA-Net): one or a
-  few hypotheses per instance, computed from the instance's crop; batch over instances
-  inside ``estimate`` for speed.
-- scene-level (seed 000 DMG6D): runs once on the whole frame and assigns its per-object
-  predictions to instances by mask overlap (or returns new instances' ids via
-  ``Hypothesis.instance_id``).
+An estimator computes one or a few hypotheses per instance from the instance's crop and
+batches over instances inside ``estimate`` for speed (FPFH + RANSAC; the learned crop
+estimators of :mod:`cellpose6d.estimate.crops`: the pixel-wise fusion network, C/G-AF,
+DMG6D, GFA-Net).
 
 An estimator that cannot handle an instance (too few points, unknown object) returns a
 hypothesis with score 0 and a note saying why, instead of dropping it silently.
+
+Capabilities (class attributes, read by the Pipeline and the registry): ``needs_depth`` /
+``needs_rgb`` (a frame without them is a StageError before the stage runs), ``uses_device``
+(takes a ``device`` parameter: the Pipeline passes its configured device), ``trainable``
+(``cellpose6d train`` can train it).
 """
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ class Estimator(ABC):
     name: str = "estimator"
     needs_depth: bool = True
     needs_rgb: bool = False
+    uses_device: bool = False
+    trainable: bool = False
 
     @abstractmethod
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:

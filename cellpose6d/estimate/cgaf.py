@@ -1,4 +1,4 @@
-"""Seed 002, C/G-AF: colour/geometry features fused by graph attention (paper III-B to III-D).
+"""C/G-AF: colour/geometry features fused by graph attention (paper III-B to III-D).
 
 Network (one object crop per batch element, the crop-network contract of estimate/crops.py)::
 
@@ -25,8 +25,10 @@ from torch import nn
 
 from ..errors import InputError
 from ..geometry.rotations import quat_to_matrix_torch
+from ..nn.crop_net import PerPointPoseNet, check_crop_inputs
 from ..nn.edgeconv import EdgeConvGeometry
 from ..nn.gat import GraphAttentionLayer
+from ..nn.heads import PoseHeads
 from ..nn.resnet import ResNet18Trunk, fuse_trunk_
 from .crops import CropPoseEstimator, coord_object_mask, correspondence_poses
 
@@ -119,7 +121,7 @@ class ColorEncoder(nn.Module):
     def sample(self, img: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
         """Per-point features at flat pixel indices ``choose`` (B, N) -> (B, N, out_channels).
 
-        Equal to ``gather_pixels(self(img), choose)``, but the final bilinear resize (and the
+        Equal to ``nn.crop_net.gather_pixels(self(img), choose).transpose(1, 2)``, but the final bilinear resize (and the
         1x1 head, which commutes with it) is evaluated only at the chosen pixels instead of on
         all S*S pixels.
         """
@@ -132,14 +134,6 @@ class ColorEncoder(nn.Module):
         grid = torch.stack([(u + 0.5) / S_w * 2 - 1, (v + 0.5) / S_h * 2 - 1], dim=-1).unsqueeze(1)
         f = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)  # (B, C, 1, N)
         return F.linear(f.squeeze(2).transpose(1, 2), self.head.weight.flatten(1), self.head.bias)
-
-
-def gather_pixels(feat_map: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
-    """Per-point features: (B, D, S, S) map at flat pixel indices (B, N) -> (B, N, D)."""
-    B, D = feat_map.shape[:2]
-    flat = feat_map.reshape(B, D, -1)
-    idx = choose.unsqueeze(1).expand(B, D, choose.shape[1])
-    return flat.gather(2, idx).transpose(1, 2)
 
 
 class GraphAttentionFusion(nn.Module):
@@ -169,71 +163,8 @@ class GlobalFeature(nn.Module):
         return self.mlp(x).amax(dim=1)
 
 
-class PerObjectLinear(nn.Module):
-    """Last layer of a head with one weight set per object (DenseFusion-style per-object
-    outputs); only the selected object's weights are applied. (B, N, C), (B,) -> (B, N, out)."""
-
-    def __init__(self, num_objects: int, in_channels: int, out_channels: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(num_objects, in_channels, out_channels))
-        self.bias = nn.Parameter(torch.zeros(num_objects, out_channels))
-        bound = in_channels ** -0.5
-        nn.init.uniform_(self.weight, -bound, bound)
-
-    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias[obj_idx].unsqueeze(1), x, self.weight[obj_idx])
-
-
-class PoseHead(nn.Module):
-    """Shared per-point MLP followed by a per-object output layer."""
-
-    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int], out_channels: int):
-        super().__init__()
-        layers: list[nn.Module] = []
-        c = in_channels
-        for h in hidden:
-            layers += [nn.Linear(c, h), nn.ReLU(inplace=True)]
-            c = h
-        self.mlp = nn.Sequential(*layers)
-        self.out = PerObjectLinear(num_objects, c, out_channels)
-
-    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor) -> torch.Tensor:
-        return self.out(self.mlp(x), obj_idx)
-
-
-class PoseHeads(nn.Module):
-    """Per-pixel pose and confidence (III-D): an MLP on each fused point feature predicts the
-    rotation (unit quaternion w,x,y,z), the translation offset and the confidence, with
-    per-object output layers. The first layer is shared by the three outputs (a third of
-    the cost of three separate first layers); each output then has its own layers.
-    (B, N, D), (B,) -> q (B, N, 4), offset (B, N, 3), conf (B, N)."""
-
-    def __init__(self, num_objects: int, in_channels: int, hidden: Sequence[int] = (128, 64),
-                 with_coords: bool = False):
-        super().__init__()
-        if len(hidden) < 1:
-            raise InputError("PoseHeads: hidden needs at least one width (the shared layer)")
-        self.shared = nn.Sequential(nn.Linear(in_channels, int(hidden[0])), nn.ReLU(inplace=True))
-        rest = [int(h) for h in hidden[1:]]
-        self.rot = PoseHead(num_objects, int(hidden[0]), rest, 4)
-        self.trans = PoseHead(num_objects, int(hidden[0]), rest, 3)
-        self.conf = PoseHead(num_objects, int(hidden[0]), rest, 1)
-        # object-frame coordinates of each point (correspondence-posed objects; see crops.correspondence_poses)
-        self.coords = PoseHead(num_objects, int(hidden[0]), rest, 3) if with_coords else None
-        with torch.no_grad():  # start near the identity rotation so normalisation is well conditioned
-            self.rot.out.bias[:, 0] = 1.0
-
-    def forward(self, x: torch.Tensor, obj_idx: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        h = self.shared(x)
-        q = F.normalize(self.rot(h, obj_idx), dim=-1, eps=1e-8)
-        offset = self.trans(h, obj_idx)
-        conf = torch.sigmoid(self.conf(h, obj_idx).squeeze(-1))
-        return q, offset, conf, None if self.coords is None else self.coords(h, obj_idx)
-
-
-class CGAFNet(nn.Module):
-    """C/G-AF pose network for object crops (seed 002), crop-network contract I/O.
+class CGAFNet(PerPointPoseNet, nn.Module):
+    """C/G-AF pose network for object crops (C/G-AF), crop-network contract I/O.
 
     Args:
         num_objects: objects with their own output heads.
@@ -296,28 +227,10 @@ class CGAFNet(nn.Module):
         net.color.fuse_for_inference_()
         return net
 
-    def _check(self, img, points, choose, obj_idx) -> None:
-        S = self.crop_size
-        if img.ndim != 4 or img.shape[1] != self.in_channels or img.shape[2:] != (S, S):
-            raise InputError(f"CGAFNet: img must be (B, {self.in_channels}, {S}, {S}), got {tuple(img.shape)}")
-        B = img.shape[0]
-        if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
-            raise InputError(f"CGAFNet: points must be (B={B}, N, 3), got {tuple(points.shape)}")
-        N = points.shape[1]
-        if N < self.k:
-            raise InputError(f"CGAFNet: need at least k={self.k} points per crop, got {N}")
-        if choose.shape != (B, N) or choose.dtype != torch.int64:
-            raise InputError(f"CGAFNet: choose must be (B={B}, N={N}) int64, got {tuple(choose.shape)} {choose.dtype}")
-        if obj_idx.shape != (B,) or obj_idx.dtype != torch.int64:
-            raise InputError(f"CGAFNet: obj_idx must be (B={B},) int64, got {tuple(obj_idx.shape)} {obj_idx.dtype}")
-        if choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S):
-            raise InputError(f"CGAFNet: choose indices must lie in [0, {S * S}) for a {S}x{S} crop")
-        if obj_idx.numel() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.num_objects):
-            raise InputError(f"CGAFNet: obj_idx must lie in [0, {self.num_objects}), got {obj_idx.tolist()}")
-
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
                 return_attention: bool = False) -> dict[str, torch.Tensor]:
-        self._check(img, points, choose, obj_idx)
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "CGAFNet", self.k, f" (k={self.k} neighbours)")
         N = points.shape[1]
         colour = self.color.sample(img, choose)  # (B, N, d_rgb)
         p = points * self.point_scale

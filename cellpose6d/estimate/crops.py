@@ -1,17 +1,14 @@
-"""Generic crop-based learned pose estimator (seed 001 pixel fusion, seed 002 C/G-AF, seed
-000 DMG6D, seed 003 GFA-Net).
+"""Generic crop-based learned pose estimator, the one home of the learned crop estimators (the
+pixel-wise fusion network, C/G-AF, DMG6D, GFA-Net).
 
 Per instance: a square crop around the mask's bounding box (jittered in training), N points
 sampled from the mask pixels that have depth, and the crop image: RGB, or for the
 depth-only variant the DMG6D normal-vector-angle image (eq. 1) computed from the depth.
-All instances of a frame go through the network as one batch; the pose of the most
-confident point is the estimate, unless the network picks its own (``select_poses``, see
-:func:`network_poses`). The network class is a class attribute, so a subclass is a few lines
-(``PixelFusionEstimator``, ``CGAFEstimator``, ``DMG6DEstimator``, ``GFANetEstimator``).
-Network contract: ``forward(img (B, C, S, S), points (B, N, 3), choose (B, N), obj_idx (B,))``
-returns at least per-point "R" (B, N, 3, 3), "trans" (B, N, 3) (centred frame, m), "conf"
-(B, N) and features "emb" (B, N, D) for the learned refiner; optional ``select_poses(out,
-batch)`` and ``training_loss(out, batch, objs, model_pts, conf_weight)`` (train/loop.py).
+All instances of a frame go through the network as one batch; the network picks each crop's
+pose (``select_poses``: the most confident point's, keypoint voting + least squares, or PnP).
+The network class is a class attribute, so a subclass is a few lines (``PixelFusionEstimator``,
+``CGAFEstimator``, ``DMG6DEstimator``, ``GFANetEstimator``); the network contract
+(``forward``, ``select_poses``, ``training_loss``) is :class:`cellpose6d.nn.crop_net.CropNetwork`.
 
 Crop geometry: a square box (centre (cu, cv), side ``side``, source pixels) maps to the
 S x S crop by ``x' = s u + b`` with ``s = S / side`` and ``b = -s (cu - side / 2) - 0.5``
@@ -34,9 +31,9 @@ from .. import registry
 from ..errors import CheckpointError, ConfigError, StageError, UnknownObjectError
 from ..geometry.normals import normal_angle_image
 from ..geometry.kabsch import kabsch_torch
-from ..geometry.rotations import quat_to_matrix_torch
+from ..nn.crop_net import CropNetwork
 from ..objects.model import ObjectLibrary
-from ..types import Frame, Hypothesis, Instance
+from ..types import CropFeatures, Frame, Hypothesis, Instance
 from .base import Estimator
 
 # The image branch sees RGB and the normal-angle image normalised the same way.
@@ -241,28 +238,6 @@ def collate(crops: list[Crop], obj_idx: list[int], device: str | torch.device = 
     }
 
 
-def best_poses(out: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Most confident per-point pose: (R (B, 3, 3), t (B, 3) in the centred frame, conf (B,))."""
-    conf, i = out["conf"].max(dim=1)
-    ar = torch.arange(conf.shape[0], device=conf.device)
-    R = out["R"][ar, i] if "R" in out else quat_to_matrix_torch(out["rot"][ar, i])
-    return R, out["trans"][ar, i], conf
-
-
-def network_poses(net: torch.nn.Module, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The pose a network gives each crop: (R (B, 3, 3), t (B, 3) centred frame, score (B,)).
-
-    A network whose pose is not one of its per-point outputs (keypoint voting + least
-    squares, PnP on 2D-3D correspondences) defines ``select_poses(out, batch)``; the others
-    get the most confident point's pose (:func:`best_poses`). ``batch`` is the collated crop
-    batch (``collate`` / the training loader: img, points, choose, obj_idx, centroid, K_crop).
-    ``select_poses`` may add ``out["pose_notes"]`` (B strings, "" = fine); estimate() puts the
-    non-empty ones in the hypotheses' notes (why that pose failed, e.g. PnP)."""
-    select = getattr(net, "select_poses", None)
-    return select(out, batch) if select is not None else best_poses(out)
-
-
 def correspondence_poses(res: dict[str, torch.Tensor], coords: torch.Tensor, points: torch.Tensor,
                          rows: torch.Tensor) -> None:
     """Pose the ``rows`` (B,) bool of a network's output ``res`` by correspondences: the
@@ -311,11 +286,6 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"invalid torch device {device!r}: {e}") from e
 
 
-def _accepts_device(f):
-    f.accepts_device = True  # Pipeline passes its device to such factories
-    return f
-
-
 class CropPoseEstimator(Estimator):
     """Learned crop estimator. Subclasses set ``network_cls`` (a contract network) and
     ``arch_name``; ``.rgbd(**kw)`` / ``.depth(**kw)`` are the registry factories.
@@ -334,7 +304,8 @@ class CropPoseEstimator(Estimator):
 
     network_cls: Any = None
     arch_name: str = "crop"
-    accepts_device = True
+    uses_device = True
+    trainable = True
 
     def __init__(self, weights: str | Path | None = None, modality: str = "rgbd", device: str = "cpu",
                  num_threads: int | None = 2, objects: list[str] | None = None, strict_objects: bool = False,
@@ -359,6 +330,9 @@ class CropPoseEstimator(Estimator):
                 raise ConfigError("a ready net needs its meta (objects, diameters, crop)")
             self.key = str(meta.get("key", "in-memory"))
             self.weights_path = None
+        if not isinstance(net, CropNetwork):
+            raise ConfigError(f"{self.name}: {type(net).__name__} is not a crop network (expected forward, "
+                              "select_poses and training_loss, see cellpose6d.nn.crop_net.CropNetwork)")
         self.net, self.meta = net.to(self.device).eval(), meta
         self.crop_cfg = CropConfig(**meta["crop"])
         self.objects: list[str] = list(meta["objects"])
@@ -371,12 +345,10 @@ class CropPoseEstimator(Estimator):
 
     # -- factories ---------------------------------------------------------------------------
     @classmethod
-    @_accepts_device
     def rgbd(cls, **kw: Any) -> "CropPoseEstimator":
         return cls(modality="rgbd", **kw)
 
     @classmethod
-    @_accepts_device
     def depth(cls, **kw: Any) -> "CropPoseEstimator":
         return cls(modality="depth", **kw)
 
@@ -480,7 +452,7 @@ class CropPoseEstimator(Estimator):
         if jobs:
             batch = collate([j[3] for j in jobs], [self.obj_index[j[2]] for j in jobs], self.device)
             out = self.run_network(batch)
-            R, t, conf = network_poses(self.net, out, batch)
+            R, t, conf = self.net.select_poses(out, batch)
             Ts = poses_to_numpy(R, t, batch["centroid"])
             emb = out["emb"].detach().cpu()
             why = out.get("pose_notes") or [""] * len(jobs)  # select_poses' reasons for failed poses (PnP)
@@ -488,10 +460,8 @@ class CropPoseEstimator(Estimator):
                 slots[k] = Hypothesis(
                     obj_id=obj, T_cam_obj=Ts[b], score=float(conf[b]), instance_id=inst.instance_id,
                     estimator=self.name, notes=[f"{self.name}: {why[b]}; no pose"] if why[b] else [],
-                    extras={"conf": float(conf[b]), "n_valid_points": crop.n_valid,
-                            # Reused by the learned refiner trained on this network (same key).
-                            "learned_crop": {"key": self.key, "points": crop.points, "centroid": crop.centroid,
-                                             "emb": emb[b]}})
+                    extras={"conf": float(conf[b]), "n_valid_points": crop.n_valid},
+                    crop=CropFeatures(key=self.key, points=crop.points, centroid=crop.centroid, emb=emb[b]))
         dt = (time.perf_counter() - t0) * 1e3
         for h in slots:
             h.extras["estimate_ms"] = dt / max(1, len(slots))

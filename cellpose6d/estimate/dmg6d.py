@@ -1,4 +1,4 @@
-"""Seed 000, DMG6D: depth-only pose by multi-flow global feature fusion + 3D keypoint voting.
+"""DMG6D: depth-only pose by multi-flow global feature fusion + 3D keypoint voting.
 
 Three feature streams from one depth image (paper III-A, Fig. 2), CPU-scaled:
 
@@ -59,10 +59,11 @@ from torch import nn
 
 from ..errors import InputError
 from ..geometry.kabsch import kabsch_torch
+from ..nn.crop_net import check_crop_inputs
+from ..nn.heads import PerObjectLinear
 from ..nn.pointnet import index_points, knn_indices
 from ..nn.psp import PyramidPooling
 from ..nn.resnet import ResNet18Trunk
-from .cgaf import PerObjectLinear
 from .crops import CropPoseEstimator
 
 
@@ -335,7 +336,7 @@ def focal_loss(logit: torch.Tensor, target: torch.Tensor, gamma: float = 2.0) ->
 # ------------------------------------------------------------------------------ network
 
 class DMG6DNet(nn.Module):
-    """DMG6D crop network (seed 000), crop-network contract I/O (see module doc).
+    """DMG6D crop network (DMG6D), crop-network contract I/O (see module doc).
 
     Args:
         num_objects: objects with their own output layers.
@@ -441,26 +442,6 @@ class DMG6DNet(nn.Module):
                     point_widths=(16, 16, 32, 32, 32), point_dec_widths=(32, 32, 32, 32),
                     global_widths=(16, 16, 16, 16, 16, 16, 16), head_hidden=(32,))
 
-    # -- checks --------------------------------------------------------------------------------
-    def _check(self, img, points, choose, obj_idx) -> None:
-        S = self.crop_size
-        if img.ndim != 4 or img.shape[1] != self.in_channels or tuple(img.shape[2:]) != (S, S):
-            raise InputError(f"DMG6DNet: img must be (B, {self.in_channels}, {S}, {S}), got {tuple(img.shape)}")
-        B = img.shape[0]
-        if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
-            raise InputError(f"DMG6DNet: points must be (B={B}, N, 3) metres, got {tuple(points.shape)}")
-        N = points.shape[1]
-        if N < 3:
-            raise InputError(f"DMG6DNet: need at least 3 points per crop, got {N}")
-        if tuple(choose.shape) != (B, N) or choose.dtype != torch.int64:
-            raise InputError(f"DMG6DNet: choose must be (B={B}, N={N}) int64, got {tuple(choose.shape)} {choose.dtype}")
-        if tuple(obj_idx.shape) != (B,) or obj_idx.dtype != torch.int64:
-            raise InputError(f"DMG6DNet: obj_idx must be (B={B},) int64, got {tuple(obj_idx.shape)} {obj_idx.dtype}")
-        if choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S):
-            raise InputError(f"DMG6DNet: choose indices must lie in [0, {S * S}) for a {S}x{S} crop")
-        if obj_idx.numel() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= self.num_objects):
-            raise InputError(f"DMG6DNet: obj_idx must lie in [0, {self.num_objects}), got {obj_idx.tolist()}")
-
     # -- voting + least squares ----------------------------------------------------------------
     def object_keypoints(self, obj_idx: torch.Tensor) -> torch.Tensor:
         """(B, Kp + 1, 3) model keypoints (m, object frame) of each crop's object, centre last."""
@@ -487,7 +468,8 @@ class DMG6DNet(nn.Module):
     # -- forward -------------------------------------------------------------------------------
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                 obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        self._check(img, points, choose, obj_idx)
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "DMG6DNet", 3)
         B, N, _ = points.shape
         S = self.crop_size
         dimg = depth_image_from_points(points, choose, S, self.point_scale, self.fill_sizes).to(img.dtype)
@@ -529,7 +511,7 @@ class DMG6DNet(nn.Module):
 
     # -- loss ----------------------------------------------------------------------------------
     def training_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs,
-                      model_pts: torch.Tensor, conf_weight: float = 0.0
+                      model_pts: torch.Tensor, conf_weight: float = 0.0, discrete_sym_loss: str = "min-add"
                       ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Keypoint/centre offset L1 (min over symmetries) + seg_weight x focal segmentation loss.
 
@@ -537,9 +519,10 @@ class DMG6DNet(nn.Module):
         (centred frame); objs: ``train.loop.ObjectTensors`` (sym_T, points, diameters,
         symmetric); model_pts (B,M,3) m for the logged ADD(-S). ``conf_weight`` (eq. 6 of the
         per-point-pose networks) is not used. Offsets are compared in network units (x
-        point_scale). Returns (loss, {"dis": (B,) ADD(-S) m of the fitted pose, "kp": (B,)
-        offset L1, "seg": () focal loss}); + pose_weight x point_scale x ADD(-S) when set."""
-        from ..nn.add import add_distances, transform
+        point_scale). ``discrete_sym_loss`` is not used either (the keypoint loss is always the
+        minimum over the symmetries). Returns (loss, {"dis": (B,) ADD(-S) m of the fitted pose,
+        "kp": (B,) offset L1, "seg": () focal loss}); + pose_weight x point_scale x ADD(-S) when set."""
+        from ..nn.losses import add_distances, transform
 
         pts, oi = batch["points"], batch["obj_idx"]
         R_gt, t_gt = batch["R_gt"], batch["t_gt"]

@@ -1,4 +1,4 @@
-"""Seed 003, GFA-Net: RGB-only dense 2D-3D correspondences + per-pixel weights + weighted PnP.
+"""GFA-Net: RGB-only dense 2D-3D correspondences + per-pixel weights + weighted PnP.
 
 Paper parts (section 3) and what they are here, CPU-scaled::
 
@@ -46,7 +46,7 @@ ones sampled in 36 steps) of the loss against ``S_k^-1 R_gt^T (p - t_gt)`` (the 
 
 Outputs "R" / "trans" (the per-point pose fields of the crop-network contract) are NaN:
 the pose needs PnP with the crop intrinsics, which ``forward`` does not get, so it exists
-only in :meth:`GFANet.select_poses` (used by ``crops.network_poses`` in estimate(),
+only in :meth:`GFANet.select_poses` (used by the crop estimator's estimate(),
 evaluation and refiner training). A caller that reads the per-point fields instead gets NaN,
 never a plausible-looking pose.
 """
@@ -62,10 +62,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import ConfigError, InputError
+from ..nn.crop_net import check_crop_inputs
+from ..nn.heads import PerObjectLinear
 from ..nn.resnet import ResNet18Trunk
-from .cgaf import PerObjectLinear
 from .crops import CropPoseEstimator
-from .pixelfusion import check_crop_inputs
 
 PNP_MIN_POINTS = 6
 
@@ -343,7 +343,7 @@ def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.nd
 # ------------------------------------------------------------------------------ network
 
 class GFANet(nn.Module):
-    """GFA-Net crop network (seed 003, see module doc). RGB-only; crop-network contract I/O.
+    """GFA-Net crop network (see module doc). RGB-only; crop-network contract I/O.
 
     Args:
         num_objects: objects with their own output layers.
@@ -392,11 +392,7 @@ class GFANet(nn.Module):
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
                 return_attention: bool = False) -> dict[str, torch.Tensor]:
         S = self.crop_size
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, S, self.in_channels)
-        if choose.dtype != torch.int64 or (choose.numel() and (int(choose.min()) < 0 or int(choose.max()) >= S * S)):
-            raise InputError(f"GFANet: choose must be int64 flat pixel indices in [0, {S * S}), got {choose.dtype} "
-                             f"in [{int(choose.min()) if choose.numel() else 0}, "
-                             f"{int(choose.max()) if choose.numel() else 0}]")
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, S, self.in_channels, "GFANet")
         B, N = choose.shape
         stem, feats = self.features(img)
         feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
@@ -462,11 +458,13 @@ class GFANet(nn.Module):
         return e_k[torch.arange(len(k), device=k.device), k], k
 
     def training_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs, model_pts: torch.Tensor,
-                      conf_weight: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                      conf_weight: float, discrete_sym_loss: str = "min-add"
+                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Coordinate L1 / diameter + the weight term mean(e c - w log c) (e detached); see the
         module doc. Returns (loss, {"dis": (B, N) per-pixel L1 coordinate error in m (a proxy
         for the log; validation scores the PnP pose's ADD(-S)), "sym_k": (B,) symmetry used}).
-        ``model_pts`` is unused (the loss is on coordinates, not on a pose)."""
+        ``model_pts`` and ``discrete_sym_loss`` are unused (the loss is on coordinates, always
+        the minimum over the symmetries)."""
         oi = batch["obj_idx"]
         e, k = self.coordinate_errors(out["coords"], batch, objs.sym_T[oi.cpu()].to(out["coords"].device))
         d = objs.diameters[oi.cpu()].to(e).unsqueeze(1)
@@ -477,7 +475,7 @@ class GFANet(nn.Module):
 
 
 class GFANetEstimator(CropPoseEstimator):
-    """Registry ``gfanet-rgbd``: GFA-Net (seed 003) in the generic crop estimator.
+    """Registry ``gfanet-rgbd``: GFA-Net in the generic crop estimator.
 
     RGB-only network; the framework's modality name is "rgbd" because depth is still read,
     only to pick the mask pixels with valid depth that the network samples (and, in

@@ -1,6 +1,6 @@
-"""Seed 001: pose estimation by pixel-level fusion of image and point-cloud features.
+"""The pixel-wise fusion network: pose estimation by pixel-level fusion of image and point-cloud features.
 
-Structure (seed 001, section 3, Figs. 2-4):
+Structure (the pixel-wise fusion network's paper, section 3, Figs. 2-4):
 
 - image branch ``PSPNet`` (ResNet-18 trunk + pyramid pooling + upsampling to the crop size):
   one feature vector per crop pixel; the features at the pixels of the sampled points are
@@ -15,7 +15,7 @@ Structure (seed 001, section 3, Figs. 2-4):
   origin) and confidence, one output group per object (DenseFusion style); the group of
   ``obj_idx`` is selected.
 
-At inference the pose of the most confident point is the estimate (seed 001, after eq. 6).
+At inference the pose of the most confident point is the estimate (the pixel-wise fusion network's paper, after eq. 6).
 
 Asymmetric parts (``coord_objects``): a per-point pose regressed from the crop converges very
 slowly for them on full-SO(3) bin data (measured: the L bracket stayed at 0 % ADD@0.1d with
@@ -38,62 +38,15 @@ from torch import nn
 
 from ..errors import InputError
 from ..geometry.rotations import quat_to_matrix_torch
+from ..nn.crop_net import PerPointPoseNet, check_crop_inputs, gather_pixels
+from ..nn.heads import GroupedPoseHeads
 from ..nn.pointnet import PointNetGeometry, shared_mlp1d
 from ..nn.psp import PSPNet
 from .crops import CropPoseEstimator, coord_object_mask, correspondence_poses
 
 
-def gather_pixels(feat: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
-    """Per-point image features: feat (B, C, S, S), choose (B, N) flat pixel indices -> (B, C, N)."""
-    B, C = feat.shape[:2]
-    flat = feat.reshape(B, C, -1)
-    return flat.gather(2, choose.unsqueeze(1).expand(B, C, choose.shape[1]))
-
-
-def check_crop_inputs(img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
-                      num_objects: int, crop_size: int, in_channels: int) -> None:
-    """Shape/range checks of the contract inputs; InputError says what was expected."""
-    if img.ndim != 4 or img.shape[1] != in_channels or img.shape[2] != crop_size or img.shape[3] != crop_size:
-        raise InputError(f"img must be (B, {in_channels}, {crop_size}, {crop_size}), got {tuple(img.shape)}")
-    B = img.shape[0]
-    if points.ndim != 3 or points.shape[0] != B or points.shape[2] != 3:
-        raise InputError(f"points must be (B={B}, N, 3), got {tuple(points.shape)}")
-    if choose.shape != points.shape[:2]:
-        raise InputError(f"choose must be (B, N) = {tuple(points.shape[:2])}, got {tuple(choose.shape)}")
-    if obj_idx.shape != (B,):
-        raise InputError(f"obj_idx must be (B,) = ({B},), got {tuple(obj_idx.shape)}")
-    if B and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= num_objects):
-        raise InputError(f"obj_idx must lie in 0..{num_objects - 1}, got {obj_idx.tolist()}")
-
-
-class PoseHeads(nn.Module):
-    """Per-point rotation / translation / confidence heads with one output group per object."""
-
-    def __init__(self, c_in: int, num_objects: int, widths: Sequence[int] = (64, 32), with_conf: bool = True) -> None:
-        super().__init__()
-        self.num_objects = int(num_objects)
-        self.rot = nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), 4 * num_objects, 1))
-        self.trans = nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), 3 * num_objects, 1))
-        self.conf = (nn.Sequential(shared_mlp1d((c_in, *widths)), nn.Conv1d(int(widths[-1]), num_objects, 1))
-                     if with_conf else None)
-
-    @staticmethod
-    def _select(x: torch.Tensor, obj_idx: torch.Tensor, k: int) -> torch.Tensor:
-        B, _, N = x.shape
-        x = x.reshape(B, -1, k, N)
-        return x[torch.arange(B, device=x.device), obj_idx].transpose(1, 2)   # (B, N, k)
-
-    def forward(self, f: torch.Tensor, obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        q = self._select(self.rot(f), obj_idx, 4)
-        out = {"rot": q / q.norm(dim=-1, keepdim=True).clamp_min(1e-8),
-               "offset": self._select(self.trans(f), obj_idx, 3)}
-        if self.conf is not None:
-            out["conf"] = torch.sigmoid(self._select(self.conf(f), obj_idx, 1)[..., 0])
-        return out
-
-
-class PixelFusionNet(nn.Module):
-    """Seed 001 crop network (see module doc); contract I/O.
+class PixelFusionNet(PerPointPoseNet, nn.Module):
+    """The pixel-wise fusion crop network (see module doc); contract I/O.
 
     Args:
         num_objects: output groups (objects the network knows).
@@ -138,7 +91,7 @@ class PixelFusionNet(nn.Module):
         c_f2 = self.geometry.out2 + w2
         self.global_mlp = shared_mlp1d((c_f2, *global_widths))
         self.emb_dim = c_f1 + c_f2 + int(global_widths[-1])
-        self.heads = PoseHeads(self.emb_dim, num_objects, head_widths)
+        self.heads = GroupedPoseHeads(self.emb_dim, num_objects, head_widths)
         self.register_buffer("coord_mask", coord_object_mask(num_objects, coord_objects), persistent=False)
         self.coord_head = (nn.Sequential(shared_mlp1d((self.emb_dim, *head_widths)),
                                          nn.Conv1d(int(head_widths[-1]), 3 * num_objects, 1))
@@ -160,7 +113,8 @@ class PixelFusionNet(nn.Module):
 
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                 obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels)
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "PixelFusionNet")
         img_emb = gather_pixels(self.cnn(img), choose)                # (B, img_dim, N)
         g1, g2 = self.geometry(points * self.point_scale)
         i1 = self.img_conv1(img_emb)
@@ -174,7 +128,7 @@ class PixelFusionNet(nn.Module):
                "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
                "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
         if self.coord_head is not None:
-            coords = PoseHeads._select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3) m
+            coords = GroupedPoseHeads.select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3) m
             correspondence_poses(res, coords, points, self.coord_mask[obj_idx])
         return res
 

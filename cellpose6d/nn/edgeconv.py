@@ -1,4 +1,4 @@
-"""EdgeConv on a k-nearest-neighbour graph (DGCNN), as used by seed 002 (C/G-AF) III-B.
+"""EdgeConv on a k-nearest-neighbour graph (DGCNN), as used by C/G-AF III-B.
 
 For point i with neighbours j in kNN(i) the edge feature is ``e_ij = f(p_i, p_j - p_i)`` and
 the new point feature is ``p'_i = max_j e_ij``. The paper's geometry branch is an MLP with
@@ -89,7 +89,7 @@ class EdgeConv(nn.Module):
 
 
 class EdgeConvGeometry(nn.Module):
-    """Seed 002's geometric feature branch: stacked EdgeConv layers on one k-NN graph.
+    """C/G-AF's geometric feature branch: stacked EdgeConv layers on one k-NN graph.
 
     Args:
         in_channels: per-point input channels (3 = xyz).

@@ -1,4 +1,4 @@
-"""Graph-attention layer (GAT) over a k-NN graph: seed 002 (C/G-AF) III-C, eqs. (1)-(2).
+"""Graph-attention layer (GAT) over a k-NN graph: C/G-AF III-C, eqs. (1)-(2).
 
 Per head k: nodes are transformed by ``H^k``, attention coefficients over the neighbours j of
 node i are ``ga_ij = softmax_j(LeakyReLU(ga^T [H x_i || H x_j]))`` (eq. 1), and the output is

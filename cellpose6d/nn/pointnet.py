@@ -1,4 +1,4 @@
-"""PointNet-style geometry branch with hierarchical FPS grouping (seed 001, 3.1).
+"""PointNet-style geometry branch with hierarchical FPS grouping (the pixel-wise fusion network, 3.1).
 
 Per-point shared MLPs (1x1 convolutions) give the point-level features; on top, two
 PointNet++-style set-abstraction levels pick centres by farthest point sampling, group each

@@ -1,4 +1,4 @@
-"""PSPNet-style per-pixel image features (seed 001, 3.1 and Fig. 3).
+"""PSPNet-style per-pixel image features (the pixel-wise fusion network, 3.1 and Fig. 3).
 
 ResNet-18 trunk -> pyramid pooling module (average pooling to 1x1, 2x2, 3x3, 6x6 bins, a
 1x1 conv per level, bilinear upsampling back and concatenation with the trunk map) ->

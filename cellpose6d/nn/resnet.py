@@ -1,6 +1,6 @@
 """A ResNet-18-structured trunk with configurable width, for small object crops.
 
-Seed 001 (3.1) runs PSPNet on a ResNet-18 base. The structure here is ResNet-18's: a stem,
+The pixel-wise fusion network (3.1) runs PSPNet on a ResNet-18 base. The structure here is ResNet-18's: a stem,
 then four stages of two BasicBlocks each (``blocks=(2, 2, 2, 2)``), channel widths doubling
 per stage. Two changes for 64-80 px crops on a CPU: the widths are narrow (default
 16-32-64-64 instead of 64-128-256-512) and, as in PSPNet/DenseFusion, the last two stages

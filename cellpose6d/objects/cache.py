@@ -74,3 +74,11 @@ def model_tree(model: ObjectModel) -> cKDTree:
     if "tree" not in c:
         c["tree"] = cKDTree(dense_model_points(model, FIT_POINTS)[0])
     return c["tree"]
+
+
+def model_sample_tree(model: ObjectModel) -> cKDTree:
+    """KD-tree of the model's own surface samples (:func:`model_points`), cached."""
+    c = model_cache(model)
+    if "sample_tree" not in c:
+        c["sample_tree"] = cKDTree(model_points(model)[0])
+    return c["sample_tree"]

@@ -31,6 +31,7 @@ import trimesh
 from ..cell import GripperGeometry
 from .gripper import gripper_boxes, gripper_objects
 from ..geometry.sampling import farthest_point_sampling
+from ..render.model_crop import mesh_scene
 from .model import GraspSet
 
 # A fixed generic direction to make a grasp's closing axis sign canonical: the parallel
@@ -69,16 +70,6 @@ def _perp_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(a, u)
 
 
-def _raycasting_scene(mesh: trimesh.Trimesh):
-    """Open3D RaycastingScene of the mesh (float32; Embree BVH, much faster than trimesh's rays)."""
-    import open3d as o3d
-
-    sc = o3d.t.geometry.RaycastingScene()
-    sc.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                     o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    return sc
-
-
 def antipodal_pairs(mesh: trimesh.Trimesh, n_contacts: int, mu: float, max_width: float,
                     min_width: float, seed: int, scene=None) -> dict[str, np.ndarray]:
     """Antipodal contact pairs: dict with p, q (M, 3) contacts (m), axis (M, 3) unit p->q,
@@ -87,7 +78,7 @@ def antipodal_pairs(mesh: trimesh.Trimesh, n_contacts: int, mu: float, max_width
 
     pts, fi = trimesh.sample.sample_surface(mesh, n_contacts, seed=seed)
     nrm = np.asarray(mesh.face_normals[fi], dtype=np.float64)
-    sc = scene if scene is not None else _raycasting_scene(mesh)
+    sc = scene if scene is not None else mesh_scene(mesh)
     rays = np.hstack([pts - 1e-6 * nrm, -nrm]).astype(np.float32)
     hits = sc.list_intersections(o3d.core.Tensor(rays))
     ri = hits["ray_ids"].numpy().astype(np.int64)
@@ -122,7 +113,7 @@ def sample_antipodal_grasps(mesh: trimesh.Trimesh, gripper: GripperGeometry | No
     """
     g = gripper or GripperGeometry()
     rng = np.random.default_rng(seed)
-    scene = _raycasting_scene(mesh)
+    scene = mesh_scene(mesh)
     pr = antipodal_pairs(mesh, n_contacts, mu, g.max_opening - margin, g.min_opening, seed, scene)
     m = len(pr["width"])
     if m == 0:

@@ -1,14 +1,18 @@
 """Refiner interface: (Frame, [Instance], [Hypothesis]) -> [Hypothesis] with ``fit`` set.
 
-Point-based refiners (Open3D ICP, KISS-ICP) implement ``refine_points``: the observed
+:class:`Refiner` is the stage contract (``refine``). Point-based refiners (Open3D ICP,
+KISS-ICP) derive from :class:`PointRefiner` and implement ``refine_points``: the observed
 camera-frame points of the instance against the object model. Learned refiners that need
-the image crop override ``refine`` (batched over a frame's hypotheses).
+the image crop implement ``refine`` themselves (batched over a frame's hypotheses).
+
+Capabilities (class attributes): ``uses_device`` (takes a ``device`` parameter: the
+Pipeline passes its configured device), ``trainable`` (``cellpose6d train`` trains it).
 """
 from __future__ import annotations
 
 import copy
 import time
-from abc import ABC
+from abc import ABC, abstractmethod
 
 import numpy as np
 
@@ -19,6 +23,19 @@ from ..types import Frame, Hypothesis, Instance, RefineFit
 
 class Refiner(ABC):
     name: str = "refiner"
+    uses_device: bool = False
+    trainable: bool = False
+
+    @abstractmethod
+    def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
+               library: ObjectLibrary) -> list[Hypothesis]:
+        """Refined copies of ``hypotheses`` (same order, ``fit`` set); a hypothesis the refiner
+        cannot handle is returned unchanged with a note."""
+
+
+class PointRefiner(Refiner):
+    """A refiner of the observed points of each hypothesis' instance (``refine_points``)."""
+
     # Fewer observed points than this and the refiner leaves the pose as it is (with a note).
     min_points: int = 20
 
@@ -49,14 +66,14 @@ class Refiner(ABC):
             out.append(h)
         return out
 
+    @abstractmethod
     def refine_points(self, observed: np.ndarray, model: ObjectModel, T_init: np.ndarray
                       ) -> tuple[np.ndarray, RefineFit]:
         """Refine ``T_init`` (4x4 T_cam_obj) so that ``observed`` (N, 3) camera-frame points (m)
         lie on ``model``. Returns (T_cam_obj, fit)."""
-        raise NotImplementedError(f"{type(self).__name__} must implement refine_points or refine")
 
 
-class NoRefiner(Refiner):
+class NoRefiner(PointRefiner):
     """Leaves the poses as they are (the 'none' baseline); still reports the fit of the pose."""
 
     name = "none"

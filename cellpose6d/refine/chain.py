@@ -15,6 +15,7 @@ class ChainRefiner(Refiner):
     the same hypotheses. The reported fit is the last stage's, with iterations and time summed."""
 
     name = "chain"
+    uses_device = True
 
     def __init__(self, stages: list[Any] | None = None, device: str | None = None) -> None:
         from .. import registry
@@ -26,14 +27,9 @@ class ChainRefiner(Refiner):
                 s = {"name": s}
             if not isinstance(s, dict) or "name" not in s or s["name"] == "chain":
                 raise ConfigError(f"chain refiner: each stage must be a refiner name or {{name, params}}, got {s!r}")
-            params = dict(s.get("params") or {})
-            factory = registry.resolve("refiner", s["name"])
-            if device is not None and getattr(factory, "accepts_device", False):
-                params.setdefault("device", device)
-            self.stages.append(factory(**params))
+            self.stages.append(registry.create("refiner", s["name"], default_device=device,
+                                               **dict(s.get("params") or {})))
         self.name = "+".join(st.name for st in self.stages)
-
-    accepts_device = True
 
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:

@@ -8,21 +8,31 @@ import numpy as np
 
 from ..geometry.clouds import check_points, check_pose, voxel_subsample  # noqa: F401 (re-export)
 from ..geometry.transforms import invert, transform_points
-from ..objects.cache import dense_model_points, model_cache, model_points, model_tree  # noqa: F401
+from ..objects.cache import dense_model_points, model_cache, model_points, model_sample_tree, model_tree  # noqa: F401
 from ..objects.model import ObjectModel
 from ..types import RefineFit
 
 
 def fit_stats(observed_cam: np.ndarray, model: ObjectModel, T_cam_obj: np.ndarray,
-              inlier_dist: float) -> tuple[float, float]:
+              inlier_dist: float, dense: bool = True) -> tuple[float, float]:
     """(fitness, inlier_rmse): fraction of (N, 3) observed camera-frame points within
-    ``inlier_dist`` (m) of the model's dense surface samples at ``T_cam_obj``, and the RMS
+    ``inlier_dist`` (m) of the model's surface samples at ``T_cam_obj``, and the RMS
     distance (m) of those inliers (inf when none). One definition for every refiner, so
-    fits are comparable."""
+    fits are comparable. ``dense``: against ``FIT_POINTS`` dense mesh samples (the
+    point-based refiners), else against the model's own samples (the learned refiner).
+
+    >>> import trimesh
+    >>> from cellpose6d.objects.meshes import build_model
+    >>> m = build_model("cube", 1, trimesh.creation.box((0.04, 0.04, 0.04)), n_points=500)
+    >>> on = np.array([[0.02, 0.0, 0.5], [0.0, 0.02, 0.5]])            # on two faces of the cube at z = 0.5 m
+    >>> T = np.eye(4); T[2, 3] = 0.5
+    >>> fit_stats(np.vstack([on, [[0.0, 0.0, 0.6]]]), m, T, 0.005)[0]   # the third point is 8 cm away
+    0.6666666666666666
+    """
     if len(observed_cam) == 0:
         return 0.0, float("inf")
-    d, _ = model_tree(model).query(transform_points(invert(T_cam_obj), observed_cam), k=1,
-                                   distance_upper_bound=inlier_dist)
+    tree = model_tree(model) if dense else model_sample_tree(model)
+    d, _ = tree.query(transform_points(invert(T_cam_obj), observed_cam), k=1, distance_upper_bound=inlier_dist)
     inl = np.isfinite(d)
     rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
     return float(inl.mean()), rmse

@@ -21,14 +21,14 @@ from ..errors import ConfigError
 from ..geometry.transforms import invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
-from .base import Refiner
+from .base import PointRefiner
 from ..geometry.rotations import project_to_so3
 from .common import dense_model_points, fit_stats, model_cache, prepare_observed, visible_model_mask
 
 DIRECTIONS = ("scene_to_model", "model_to_scene")
 
 
-class KissICPRefiner(Refiner):
+class KissICPRefiner(PointRefiner):
     """Args (lengths relative to the object diameter ``d`` unless suffixed ``_m``):
         max_corr_rel: correspondence distance = max_corr_rel * d.
         kernel_rel: Geman-McClure kernel scale = kernel_rel * d (default max_corr_rel / 3, the

@@ -29,7 +29,7 @@ from ..geometry.clouds import open3d_threads
 from ..geometry.transforms import invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
-from .base import Refiner
+from .base import PointRefiner
 from .common import dense_model_points, fit_stats, model_cache, prepare_observed, visible_model_mask
 
 _reg = o3d.pipelines.registration
@@ -41,7 +41,7 @@ KERNELS = (None, "tukey", "huber", "cauchy", "gm", "l1")
 APIS = ("legacy", "tensor")
 
 
-class Open3DICPRefiner(Refiner):
+class Open3DICPRefiner(PointRefiner):
     """ICP of the observed camera-frame points against the object's surface samples.
 
     Args (lengths relative to the object diameter ``d`` unless suffixed ``_m``):

@@ -1,4 +1,4 @@
-"""Learned iterative refiner (seed 001 section 3.3, seed 002 eq. 4; DenseFusion's refiner).
+"""Learned iterative refiner (the pixel-wise fusion network's section 3.3, C/G-AF eq. 4; DenseFusion's refiner).
 
 Each iteration moves the observed points by the inverse of the current pose (into the
 current estimate's object frame: if the estimate were right they would lie on the model),
@@ -32,6 +32,7 @@ from ..nn.pointnet import shared_mlp1d
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Hypothesis, Instance, RefineFit
 from .base import Refiner
+from .common import fit_stats
 
 
 class PoseRefineNet(nn.Module):
@@ -186,7 +187,8 @@ class LearnedRefiner(Refiner):
     """
 
     name = "learned"
-    accepts_device = True
+    uses_device = True
+    trainable = True
 
     def __init__(self, weights: str | Path | None = None, base: str = "pixelfusion-rgbd",
                  estimator_weights: str | Path | None = None, iterations: int = 2, device: str = "cpu",
@@ -212,7 +214,6 @@ class LearnedRefiner(Refiner):
             raise CheckpointError(f"refiner objects {self.objects} differ from its estimator's {estimator.objects}")
         self.obj_index = {n: i for i, n in enumerate(self.objects)}
         self.min_points = estimator.crop_cfg.min_points
-        self._trees: dict[str, Any] = {}
 
     @staticmethod
     def _load(path: Path, estimator_weights, device) -> tuple[PoseRefineNet, CropPoseEstimator, dict]:
@@ -254,17 +255,9 @@ class LearnedRefiner(Refiner):
         T[:, :3, 3] = t.double().cpu().numpy() + c
         return T
 
-    def _fit(self, obj: str, model_points: np.ndarray, pts_cam: np.ndarray, T: np.ndarray) -> RefineFit:
-        from scipy.spatial import cKDTree
-
-        tree = self._trees.get(obj)
-        if tree is None:
-            tree = self._trees[obj] = cKDTree(model_points)
-        p = (pts_cam - T[:3, 3]) @ T[:3, :3]
-        d, _ = tree.query(p, k=1)
-        inl = d < self.inlier_dist
-        rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
-        return RefineFit(fitness=float(inl.mean()), inlier_rmse=rmse, iterations=self.iterations, refiner=self.name)
+    def _fit(self, model, pts_cam: np.ndarray, T: np.ndarray) -> RefineFit:
+        f, rmse = fit_stats(pts_cam, model, T, self.inlier_dist, dense=False)
+        return RefineFit(fitness=f, inlier_rmse=rmse, iterations=self.iterations, refiner=self.name)
 
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
@@ -288,9 +281,8 @@ class LearnedRefiner(Refiner):
             if inst is None or frame.depth is None:
                 h.notes.append(f"{self.name}: no instance mask / depth for this hypothesis; pose not refined")
                 continue
-            cache = h.extras.get("learned_crop")
-            if cache is not None and cache.get("key") == self.estimator.key:
-                ready.append((k, cache["points"], cache["centroid"], cache["emb"]))
+            if h.crop is not None and h.crop.key == self.estimator.key:
+                ready.append((k, h.crop.points, h.crop.centroid, h.crop.emb))
                 continue
             crop = self.estimator.crop_instance(frame, inst)
             if isinstance(crop, str):
@@ -313,9 +305,9 @@ class LearnedRefiner(Refiner):
             for b, (k, p, c, _) in enumerate(ready):
                 h = out[k]
                 obs = p.astype(np.float64) + c
-                fit = self._fit(h.obj_id, library[h.obj_id].points, obs, T_new[b])
+                fit = self._fit(library[h.obj_id], obs, T_new[b])
                 if self.keep_better_fit:
-                    before = self._fit(h.obj_id, library[h.obj_id].points, obs, T_init[b])
+                    before = self._fit(library[h.obj_id], obs, T_init[b])
                     if (before.fitness, -before.inlier_rmse) > (fit.fitness, -fit.inlier_rmse):
                         h.notes.append(f"{self.name}: refined pose fit worse (fitness {fit.fitness:.2f} < "
                                        f"{before.fitness:.2f}); kept the incoming pose")

@@ -12,9 +12,14 @@ class Segmenter(ABC):
 
     ``given`` carries externally supplied instances (a user's detector, or ground-truth masks
     in evaluation); segmenters that do not use them ignore it.
+
+    Capabilities (class attributes): ``uses_device`` (takes a ``device`` parameter: the
+    Pipeline passes its configured device), ``trainable`` (``cellpose6d train`` trains it).
     """
 
     name: str = "segmenter"
+    uses_device: bool = False
+    trainable: bool = False
 
     @abstractmethod
     def segment(self, frame: Frame, library: ObjectLibrary, cell=None,

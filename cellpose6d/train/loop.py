@@ -20,14 +20,12 @@ import torch
 from tqdm import tqdm
 
 from ..errors import ConfigError
-from ..estimate.crops import network_poses
 from ..geometry.rotations import quat_to_matrix_torch
 from ..geometry.symmetry import symmetry_transforms
-from ..nn.add import add_distances, transform
+from ..nn.losses import add_distances, refine_loss, symmetric_gt_poses, transform
 from ..refine.learned import PoseRefineNet, refine_iterations
 from ..weights import load_checkpoint, save_checkpoint
 from .data import CropDataset
-from .losses import pose_confidence_loss, refine_loss, symmetric_gt_poses
 
 
 @dataclass
@@ -41,7 +39,7 @@ class TrainConfig:
     teach it nothing but noise. oversample {object name: factor}: the estimator draws those
     objects' samples factor times as often (hard parts; the refiner samples uniformly).
     discrete_sym_loss: "min-add" trains parts whose symmetries are all discrete with the ADD
-    to the closest symmetric GT variant (see losses.py), "adds" with ADD-S as the papers."""
+    to the closest symmetric GT variant (see nn/losses.py), "adds" with ADD-S as the papers."""
 
     epochs: int = 40
     batch_size: int = 16
@@ -180,7 +178,7 @@ def _lr(cfg_lr: float, frac: float, epoch: int, epochs: int) -> float:
     return cfg_lr * (frac + (1 - frac) * 0.5 * (1 + math.cos(math.pi * epoch / max(1, epochs))))
 
 
-def pose_errors(R: torch.Tensor, t: torch.Tensor, batch: dict[str, torch.Tensor], objs: ObjectTensors) -> torch.Tensor:
+def add_errors(R: torch.Tensor, t: torch.Tensor, batch: dict[str, torch.Tensor], objs: ObjectTensors) -> torch.Tensor:
     """(B,) ADD / ADD-S (per object flag) in metres of poses in the centred frame vs the batch GT."""
     oi = batch["obj_idx"]
     pts = objs.points[oi]
@@ -209,8 +207,8 @@ def evaluate_estimator(net: torch.nn.Module, ds: CropDataset, objs: ObjectTensor
     errs, oidx, te = [], [], []
     for b in _loader(ds, batch_size, None):
         out = net(b["img"].to(device), b["points"].to(device), b["choose"].to(device), b["obj_idx"].to(device))
-        R, t, _ = network_poses(net, {k: v.cpu() for k, v in out.items()}, b)
-        errs.append(pose_errors(R, t, b, objs).numpy())
+        R, t, _ = net.select_poses({k: v.cpu() for k, v in out.items()}, b)
+        errs.append(add_errors(R, t, b, objs).numpy())
         te.append((t.float() - b["t_gt"]).norm(dim=-1).numpy())
         oidx.append(b["obj_idx"].numpy())
     e, o = np.concatenate(errs), np.concatenate(oidx)
@@ -242,9 +240,6 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
         log(f"estimator: resumed after epoch {start} (best val mean ADD {best:.4f} m)")
     names = list(meta["objects"])
     repeat = {names.index(k): float(v) for k, v in cfg.oversample.items() if k in names}
-    # A network may bring its own loss: training_loss(out, batch, objs (ObjectTensors), model_pts (B, M, 3),
-    # conf_weight) -> (loss, {"dis": per-sample or per-point ADD(-S) in m, for the log}).
-    loss_fn = getattr(net, "training_loss", None)
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
         for g in opt.param_groups:
@@ -264,18 +259,8 @@ def train_estimator(net: torch.nn.Module, meta: dict, train_ds: CropDataset, val
                 break
             out = net(b["img"].to(dev), b["points"].to(dev), b["choose"].to(dev), b["obj_idx"].to(dev))
             mp = objs.sample(b["obj_idx"], cfg.loss_points, gen).to(dev)
-            sym = objs.symmetric[b["obj_idx"]].to(dev)
-            if loss_fn is not None:  # the network's own loss (keypoint voting, 2D-3D correspondences)
-                loss, info = loss_fn(out, {k: v.to(dev) for k, v in b.items()}, objs, mp, cfg.conf_weight)
-            else:
-                oi = b["obj_idx"]
-                min_sym = objs.discrete_only[oi] if cfg.discrete_sym_loss == "min-add" else None
-                # only as many transforms as the batch's discrete parts have (the padding is up to
-                # 72 for a part with a continuous axis and a flip; the cost grows with it)
-                n_s = int(objs.n_sym[oi][min_sym].max()) if min_sym is not None and bool(min_sym.any()) else 1
-                loss, info = pose_confidence_loss(
-                    out, mp, b["R_gt"].to(dev), b["t_gt"].to(dev), sym, cfg.conf_weight, points=b["points"].to(dev),
-                    sym_T=objs.sym_T[oi, :n_s].to(dev), min_sym=None if min_sym is None else min_sym.to(dev))
+            loss, info = net.training_loss(out, {k: v.to(dev) for k, v in b.items()}, objs, mp, cfg.conf_weight,
+                                           cfg.discrete_sym_loss)
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):  # a degenerate Kabsch fit (coincident singular values)
                 skipped += 1
@@ -384,7 +369,7 @@ def evaluate_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, ds: CropDa
         out = est_net(b["img"].to(device), b["points"].to(device), b["choose"].to(device), b["obj_idx"].to(device))
         out = {k: v.cpu() for k, v in out.items()}
         if perturb is None:
-            R0, t0, _ = network_poses(est_net, out, b)
+            R0, t0, _ = est_net.select_poses(out, b)
         else:
             R0, t0 = perturb_gt(b, objs, perturb[0], perturb[1], gen)
         R, t, done = R0, t0, 0
@@ -393,7 +378,7 @@ def evaluate_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, ds: CropDa
                                      R.to(device), t.to(device), m - done)
             R, t = R.cpu(), t.cpu()
             done = m
-            errs[m].append(pose_errors(R, t, b, objs).numpy())
+            errs[m].append(add_errors(R, t, b, objs).numpy())
         oidx.append(b["obj_idx"].numpy())
     o = np.concatenate(oidx)
     d = objs.diameters.numpy()
@@ -445,11 +430,11 @@ def train_refiner(refnet: PoseRefineNet, est_net: torch.nn.Module, meta: dict, t
             oi = b["obj_idx"].to(dev)
             with torch.no_grad():
                 out = est_net(b["img"].to(dev), b["points"].to(dev), b["choose"].to(dev), oi)
-                R_e, t_e, _ = network_poses(est_net, out, b)
+                R_e, t_e, _ = est_net.select_poses(out, b)
             R_p, t_p = perturb_gt(b, objs, rot, cfg.perturb_trans_frac, gen)
             use_est = torch.rand(len(oi), generator=gen) < cfg.refiner_est_frac
             if bool(use_est.any()):
-                err = pose_errors(R_e.cpu(), t_e.cpu(), b, objs)
+                err = add_errors(R_e.cpu(), t_e.cpu(), b, objs)
                 use_est &= err < cfg.refiner_max_init_frac * objs.diameters[b["obj_idx"]]
             R0 = torch.where(use_est.view(-1, 1, 1).to(dev), R_e, R_p.to(dev))
             t0_ = torch.where(use_est.view(-1, 1).to(dev), t_e, t_p.to(dev))

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ... import registry
 from ...errors import ConfigError
 from ...types import Hypothesis
 from ..scoring import MetricContext, describe_error
@@ -66,7 +67,7 @@ class Stages(MetricContext):
         try:
             factory = resolve_factory(kind, spec.name)
             params = {**spec.params, **extra}
-            if getattr(factory, "accepts_device", False):
+            if getattr(registry.stage_class(factory), "uses_device", False):
                 params.setdefault("device", self.cfg.device)
             return factory(**params)
         except Exception as e:  # noqa: BLE001 - a combination that cannot run is skipped, not fatal

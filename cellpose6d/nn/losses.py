@@ -1,4 +1,6 @@
-"""Losses of the pixel-wise fusion network (section 3.2, eqs. 4-6; C/G-AF eq. 3 is the same per-point ADD).
+"""Pose losses of the learned stages, used by the networks themselves (a network's
+``training_loss``) and by training: the pixel-wise fusion network's (section 3.2, eqs. 4-6;
+C/G-AF eq. 3 is the same per-point ADD).
 
 Per predicted point i with pose [R_i | t_i] and M model points x_j:
 
@@ -19,8 +21,43 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import InputError
 from ..geometry.rotations import quat_to_matrix_torch
-from ..nn.add import add_distances, transform
+
+
+def transform(R: torch.Tensor, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Points x (B, M, 3) by poses R (B, [N,] 3, 3), t (B, [N,] 3) -> (B, [N,] M, 3).
+
+    >>> R = torch.tensor([[[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]])       # 90 deg about z
+    >>> transform(R, torch.tensor([[0.0, 0, 1]]), torch.tensor([[[1.0, 0, 0]]])).tolist()
+    [[[0.0, 1.0, 1.0]]]
+    """
+    if R.ndim == 4:
+        return torch.einsum("bnij,bmj->bnmi", R, x) + t.unsqueeze(2)
+    return torch.einsum("bij,bmj->bmi", R, x) + t.unsqueeze(1)
+
+
+def add_distances(pred_pts: torch.Tensor, target_pts: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
+    """Mean point distance of predictions to the target, ADD or ADD-S per row.
+
+    pred_pts (B, N, M, 3) (or (B, M, 3)), target_pts (B, M, 3), symmetric (B,) bool ->
+    (B, N) (or (B,)) metres. ADD-S rows use the nearest target point of each predicted point.
+    """
+    single = pred_pts.ndim == 3
+    if single:
+        pred_pts = pred_pts.unsqueeze(1)
+    B, N, M, _ = pred_pts.shape
+    tgt = target_pts.unsqueeze(1).expand(B, N, M, 3)
+    if bool(symmetric.any()):
+        sym = symmetric.nonzero().flatten()
+        with torch.no_grad():
+            p = pred_pts[sym].reshape(len(sym), N * M, 3)
+            nn_idx = torch.cdist(p, target_pts[sym]).argmin(-1).reshape(len(sym), N, M)
+        matched = target_pts[sym].gather(1, nn_idx.reshape(len(sym), N * M, 1).expand(-1, -1, 3))
+        tgt = tgt.clone()
+        tgt[sym] = matched.reshape(len(sym), N, M, 3)
+    d = (pred_pts - tgt).norm(dim=-1).mean(-1)
+    return d[:, 0] if single else d
 
 
 def symmetric_gt_poses(R_gt: torch.Tensor, t_gt: torch.Tensor, sym_T: torch.Tensor
@@ -90,7 +127,7 @@ def pose_confidence_loss(out: dict[str, torch.Tensor], model_pts: torch.Tensor, 
     rows = out.get("coord_rows")
     if rows is not None and bool(rows.any()):
         if points is None:
-            raise ValueError("pose_confidence_loss: correspondence rows need the observed points")
+            raise InputError("pose_confidence_loss: correspondence rows need the observed points (B, N, 3)")
         gt_coords = torch.einsum("bji,bnj->bni", R_gt, points - t_gt.unsqueeze(1))    # R_gt^T (p - t_gt)
         e = (out["coords"] - gt_coords).norm(dim=-1)                                  # (B, N)
         per_point = torch.where(rows[:, None], e, dis)

@@ -1,0 +1,79 @@
+"""One model alone, ray-cast in a pixel box: the cached per-mesh ray-casting scene, the
+projected bounding box of a posed mesh and its depth crop. Used by depth verification and
+the collision stage (and the scene's signed distances).
+
+The rays are cast in the object frame, so one Open3D ``RaycastingScene`` per mesh serves
+every pose. Depth is camera z in metres (0 = no hit); poses are 4x4 ``T_cam_obj``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import trimesh
+
+from ..types import CameraIntrinsics
+
+_SCENES: dict[int, tuple[trimesh.Trimesh, o3d.t.geometry.RaycastingScene]] = {}
+
+
+def mesh_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
+    """Cached RaycastingScene of ``mesh`` in its own (object) frame; keyed by id(mesh) and
+    holding a reference to the mesh so the id is not reused while cached."""
+    hit = _SCENES.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3c.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    if len(_SCENES) > 256:  # bounded cache: libraries are small, but never grow without limit
+        _SCENES.clear()
+    _SCENES[id(mesh)] = (mesh, scene)
+    return scene
+
+
+def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                  margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """(u0, v0, u1, v1) pixel box (end exclusive) covering the posed mesh's bounding box;
+    the full image when the box straddles the camera plane; None when it is behind the
+    camera or out of view."""
+    lo, hi = mesh.bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    pc = corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    if np.all(pc[:, 2] <= 1e-6):
+        return None
+    if np.any(pc[:, 2] <= 1e-6):
+        return (0, 0, K.width, K.height)
+    u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+    v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+    u0 = int(np.clip(np.floor(u.min()) - margin_px, 0, K.width))
+    u1 = int(np.clip(np.ceil(u.max()) + margin_px + 1, 0, K.width))
+    v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, K.height))
+    v1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, K.height))
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return (u0, v0, u1, v1)
+
+
+def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                      box: tuple[int, int, int, int] | None = None
+                      ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
+    inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
+    are cast in the object frame so the cached per-mesh scene is reused for every pose.
+    Returns None when the part is out of view."""
+    if box is None:
+        box = projected_box(mesh, T_cam_obj, K)
+        if box is None:
+            return None
+    u0, v0, u1, v1 = box
+    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
+    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+    T_obj_cam_R = T_cam_obj[:3, :3].T
+    o = -T_obj_cam_R @ T_cam_obj[:3, 3]
+    rays = np.empty(d.shape[:-1] + (6,), dtype=np.float32)
+    rays[..., :3] = o
+    rays[..., 3:] = d @ T_obj_cam_R.T  # rotation keeps the length: t_hit stays camera z
+    t = mesh_scene(mesh).cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
+    depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+    return depth, box
