@@ -540,3 +540,20 @@ def test_metric_worker_options(tiny, monkeypatch):
     args = parser.parse_args(["--dataset", str(tiny), "--out", "x", "--metric-workers", "0"])
     assert config_from_args(args).metric_workers == 0
     assert config_from_args(parser.parse_args(["--dataset", str(tiny), "--out", "x"])).metric_workers is None
+
+
+def test_frames_get_the_pipelines_checks(tiny, tmp_path):
+    """A cell whose camera is not the dataset's: Pipeline.run refuses such frames, and so does
+    the profiler (before segmenting), naming the check."""
+    import yaml
+
+    from cellpose6d.cell import default_cell
+
+    other = CameraIntrinsics(400.0, 400.0, 80.0, 60.0, W, H)  # fx 400 instead of 300
+    cell = tmp_path / "cell.yaml"
+    cell.write_text(yaml.safe_dump(default_cell().with_camera(other, None).to_dict()))
+    s = run_profile(_cfg(tiny, estimators=["gt"], cell=str(cell)), tmp_path / "out", progress=False,
+                    plots=False).summary
+    assert _by(s, "gt/none")["status"] == "failed"
+    reason = next(x["reason"] for x in s["skipped"] if x["combination"] == "gt/none")
+    assert "prepare: IntrinsicsError" in reason

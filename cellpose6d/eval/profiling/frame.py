@@ -203,14 +203,16 @@ def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str
     t_seg: dict[str, float] = {}
     seed("segment")
     t0 = time.perf_counter()
+    where = "prepare"
     try:
         # the frame checks and undistortion of Pipeline.run (untimed there too)
         frame, given = stages.pipeline.prepare(frame, given)
         task.depth, task.intrinsics = (frame.depth if cfg.bop_metrics else None), frame.intrinsics
+        where = "segment"
         insts = stages.pipeline.segment(frame, given, timings=t_seg)
     except Exception as e:  # noqa: BLE001
         t_seg.setdefault("segment", (time.perf_counter() - t0) * 1e3)
-        fail_all(combos, "segment", e, t_seg)
+        fail_all(combos, where, e, t_seg)
         insts = None
     stage_ms_total += t_seg["segment"]
     gt_to_inst = match_instances(insts or [], gts, cfg.masks) if insts is not None else {}
