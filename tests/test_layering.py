@@ -1,6 +1,6 @@
 """The package's import graph, read from the source (AST, every import statement, also those
-inside functions): no cycles between modules, inference never imports training, objects
-never import the collision stage."""
+inside functions): no cycles between modules, no import up the layers, inference never
+imports training, objects never import the collision stage."""
 from __future__ import annotations
 
 import ast
@@ -11,6 +11,22 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "cellpose6d"
 # Stages that run at inference: none of them may import cellpose6d.train.
 INFERENCE = ("estimate", "refine", "segment", "verify", "collide", "pipeline")
+# Layers, lowest first: a module may import its own package and lower layers only. The
+# stages follow the data flow (segment/estimate -> refine/verify/collide -> pipeline); the
+# profiler and training sit above the pipeline, the command-line apps on top.
+LAYERS = [
+    {"errors"},
+    {"types", "registry", "weights", "config"},
+    {"geometry", "cell", "render"},
+    {"nn", "objects", "calibrate"},
+    {"data"},
+    {"segment", "estimate"},
+    {"refine", "verify", "collide"},
+    {"pipeline"},
+    {"eval"},
+    {"train"},
+    {"apps", "cli"},
+]
 
 
 def _module_name(path: Path, pkg: Path) -> str:
@@ -125,6 +141,23 @@ def test_import_resolution_on_a_hand_made_package(tmp_path):
 
 def test_no_import_cycles(graph):
     assert cycles(graph) == []
+
+
+def _package(mod: str) -> str | None:
+    """"cellpose6d.estimate.crops" -> "estimate"; None for the root package (the public
+    facade: importing it for ``__version__`` is no layer dependency)."""
+    parts = mod.split(".")
+    return parts[1] if len(parts) > 1 else None
+
+
+def test_no_import_goes_up_the_layers(graph):
+    rank = {p: i for i, layer in enumerate(LAYERS) for p in layer}
+    packages = {_package(m) for m in graph} - {None}
+    assert packages <= set(rank), f"packages without a layer (add them to LAYERS): {sorted(packages - set(rank))}"
+    up = sorted((m, d) for m, deps in graph.items() for d in deps
+                if _package(m) and _package(d) and _package(m) != _package(d)
+                and rank[_package(d)] > rank[_package(m)])
+    assert up == []
 
 
 @pytest.mark.parametrize("stage", INFERENCE)
