@@ -151,3 +151,27 @@ def test_cli_cell_file_and_pipeline_base_frame_poses(sim, tmp_path):
     assert len(res) == 1
     mm, deg = _err(T_base_obj, res[0].T_base_obj)
     assert mm < 4.0 and deg < 1.0, (mm, deg)
+
+
+def test_cli_simulate_and_register(tmp_path):
+    out = tmp_path / "rgbd"
+    assert main(["calibrate", "simulate", str(out), "--views", "5", "--size", "640x480", "--rgbd", "--seed", "2",
+                 "--supersample", "2"]) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    assert len(list(out.glob("img_*.png"))) == 5 and (out / "robot_poses.csv").is_file()
+    from cellpose6d.calibrate.cellfile import camera_dict, merge_cell
+    from cellpose6d.types import CameraIntrinsics
+
+    K = CameraIntrinsics.from_K(truth["K"], 640, 480, truth["dist"])
+    cell = tmp_path / "cell.yaml"
+    merge_cell(cell, {"camera": camera_dict(K)}, "intrinsics", {}, "test")
+    args = ["calibrate", "register", "--cell", str(cell), "--depth", str(out / "depth.png"), "--depth-scale", "0.001",
+            "--depth-camera", str(out / "depth_camera.yaml"), "--color", str(out / "color.png"), "--board", SPEC,
+            "--out", str(tmp_path / "registered.png"), "--write-cell"]
+    assert main(args) == 0
+    reg = cv2.imread(str(tmp_path / "registered.png"), cv2.IMREAD_UNCHANGED)
+    assert reg.shape == (480, 640) and reg.dtype == np.uint16 and (reg > 0).mean() > 0.5
+    c = Cell.from_yaml(cell)  # the merged file (with depth_camera) still loads
+    assert c.intrinsics == K
+    # a depth scale 10x off (decimetres declared as millimetres) is a units error, exit code 2
+    assert main(args[:7] + ["0.01"] + args[8:-1]) == 2

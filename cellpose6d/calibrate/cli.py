@@ -70,6 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--noise", type=float, default=2.0, help="grey-level noise sigma")
     s.add_argument("--blur", type=float, default=0.7, help="Gaussian blur sigma (px)")
+    s.add_argument("--supersample", type=int, default=3, help="sub-pixels per pixel side (anti-aliasing)")
     s.add_argument("--rgbd", action="store_true",
                    help="also write depth.png (mm), color.png and depth_camera.yaml of a depth camera beside it")
 
@@ -236,7 +237,8 @@ def _simulate(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise InputError(f"--size must be WxH, e.g. 1280x960, got {args.size!r}") from e
     sim = simulate_calibration(args.board, default_camera(W, H), args.views, eye_in_hand=args.eye_in_hand,
-                               seed=args.seed, blur_px=args.blur, noise=args.noise, progress=True)
+                               seed=args.seed, blur_px=args.blur, noise=args.noise, supersample=args.supersample,
+                               progress=True)
     out = sim.write(args.out)
     if args.rgbd:
         color, depth_mm, Kd, T_cd = simulate_rgbd(sim.spec, sim.K, seed=args.seed)

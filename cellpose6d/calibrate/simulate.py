@@ -200,12 +200,14 @@ def simulate_calibration(spec: BoardSpec | str = "charuco:8x6:30:22:DICT_5X5_100
                          seed: int = 0, blur_px: float = 0.7, noise: float = 2.0,
                          robot_trans_sigma_m: float = 1e-4, robot_rot_sigma_rad: float = float(np.deg2rad(0.02)),
                          supersample: int = 3, T_handeye: np.ndarray | None = None,
-                         T_fixed_board: np.ndarray | None = None, progress: bool = False) -> SimulatedCalibration:
+                         T_fixed_board: np.ndarray | None = None, progress: bool = False,
+                         renderer: BoardRenderer | None = None) -> SimulatedCalibration:
     """Render ``n_views`` board images and the robot poses that put the board there.
 
     Default hand-eye truth: eye-to-hand, camera 0.8 m above the base x = 0.6 m looking down
     (tilted 10 deg); board 5 cm in front of the TCP flange. Eye-in-hand: camera 8 cm off the
-    tool axis looking along it; board on the table at x = 0.6 m.
+    tool axis looking along it; board on the table at x = 0.6 m. ``renderer``: a BoardRenderer
+    of this board and camera to reuse across data sets.
     """
     spec = parse_board(spec) if isinstance(spec, str) else spec
     K = default_camera() if K is None else K
@@ -234,7 +236,8 @@ def simulate_calibration(spec: BoardSpec | str = "charuco:8x6:30:22:DICT_5X5_100
     else:  # T_base_cam T_cam_board = T_base_tcp T_tcp_board
         actual = [T_handeye @ Tcb @ inv(T_fixed_board) for Tcb in views]
     reported = [T @ _random_pose_noise(rng, robot_rot_sigma_rad, robot_trans_sigma_m) for T in actual]
-    renderer = BoardRenderer(spec, K, supersample=supersample)
+    if renderer is None or renderer.K != K or renderer.spec != spec:  # reuse: its ray table costs seconds
+        renderer = BoardRenderer(spec, K, supersample=supersample)
     it = range(n_views)
     if progress:
         from tqdm import tqdm
