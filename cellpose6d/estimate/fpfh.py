@@ -7,7 +7,7 @@ features are computed on both (model features cached per object), and
 
 Direction: the observed points are registered onto the full model (scene -> model, source =
 observed) and the result inverted; on partial views that keeps more true poses than the
-tutorial's model -> scene direction (see LIBRARY_NOTES). Normals of the observed points are
+tutorial's model -> scene direction. Normals of the observed points are
 estimated and turned towards the camera; the model's come from the mesh (outward), so both
 sides' features agree.
 

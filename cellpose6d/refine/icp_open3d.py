@@ -5,7 +5,7 @@ Direction: by default the observed points are registered onto the model surface 
 model, source = observed, target = model samples with their exact normals) and the result
 inverted. On partial views this holds the pose far better than the usual model -> scene
 direction, where the model's hidden side pulls towards the visible surface (measured on real
-YCB-Video; see LIBRARY_NOTES). ``direction="model_to_scene"`` gives the usual one.
+YCB-Video). ``direction="model_to_scene"`` gives the usual one.
 
 Visible side: the target is the model samples facing the camera at the current estimate
 (back-face culling, re-selected between rounds/scales), after a first round against all
