@@ -83,6 +83,11 @@ class Pipeline:
             the camera frame only, no approach-cone check).
         config: a PipelineConfig, a YAML path, or None for the product default
             (``PipelineConfig()``: the learned path when its weights are shipped).
+        depth_range_m: (lo, hi) m the median depth of a frame must lie in (else UnitsError);
+            None = from the cell (bin floor / table depth / 2 .. x 2), without a cell
+            DEFAULT_DEPTH_RANGE_M.
+        max_pixels: larger frames are refused (InputError; downsample with Frame.resized).
+        warmup: run ``warmup()`` now, so the first ``run`` is as fast as the next.
 
     Threads: results are bitwise repeatable from call to call and independent of other
     Pipelines running in other threads (Open3D runs pinned and seeded under a process-wide
@@ -94,7 +99,8 @@ class Pipeline:
     def __init__(self, objects: ObjectLibrary | str | Path | list = "builtin",
                  cell: Cell | str | Path | None = None,
                  config: PipelineConfig | str | Path | None = None, *,
-                 depth_range_m: tuple[float, float] | None = None, max_pixels: int = MAX_FRAME_PIXELS) -> None:
+                 depth_range_m: tuple[float, float] | None = None, max_pixels: int = MAX_FRAME_PIXELS,
+                 warmup: bool = False) -> None:
         self.library = _load_objects(objects)
         if len(self.library) == 0:
             raise InputError("object library is empty; expected at least one object")
@@ -137,6 +143,11 @@ class Pipeline:
         if int(max_pixels) < 1:
             raise ConfigError(f"max_pixels must be >= 1, got {max_pixels}")
         self.max_pixels = int(max_pixels)
+        # Last measured seconds per part of each stage (collide: per frame), for deadlines.
+        self._part_s: dict[str, float] = {}
+        self.last_timed_out = False
+        if warmup:
+            self.warmup()
 
     def _create(self, kind: str, stage: StageConfig):
         # Stages declaring ``uses_device`` take the pipeline config's device unless set per stage.
@@ -150,12 +161,24 @@ class Pipeline:
             sys.modules["torch"].set_num_threads(max(1, int(n)))
 
     # -- the call ---------------------------------------------------------------------------
-    def __call__(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
-        return self.run(frame, instances)
+    def __call__(self, frame: Frame, instances: list[Instance] | None = None,
+                 time_budget_ms: float | None = None) -> list[PoseResult]:
+        return self.run(frame, instances, time_budget_ms=time_budget_ms)
 
     @_exclusive
-    def run(self, frame: Frame, instances: list[Instance] | None = None) -> list[PoseResult]:
+    def run(self, frame: Frame, instances: list[Instance] | None = None,
+            time_budget_ms: float | None = None) -> list[PoseResult]:
         """Poses, scores and collision-free grasps of the parts in ``frame``.
+
+        ``time_budget_ms``: a deadline for the whole call (None = none). After segmentation the
+        parts are then estimated, refined and verified one at a time while time is left; the
+        collision / grasp check runs on the finished ones if its last measured time still fits.
+        When the budget runs out the results so far are returned, each with ``timed_out`` set
+        and a note of what was skipped (parts not reached are missing; a part that missed
+        verification or the collision check is never grasp-ready). The overrun is at most one
+        stage of one part (or the segmentation). With a budget, parts go through the stages
+        one by one, so batched learned stages may differ from an unbudgeted call in the last
+        bits.
 
         ``instances``: optional externally given masks (a user's detector or GT); used by the
         ``given``/``gt`` segmenters, ignored by the classical one. Results are sorted
@@ -164,6 +187,9 @@ class Pipeline:
         intrinsics' or the cell camera's ``dist``) is undistorted first, given masks included
         (:mod:`cellpose6d.calibrate.undistort`); the stages themselves expect pinhole frames.
         """
+        t_start = time.perf_counter()
+        if time_budget_ms is not None and not (np.isfinite(time_budget_ms) and time_budget_ms > 0):
+            raise InputError(f"time_budget_ms must be a positive number of milliseconds or None, got {time_budget_ms!r}")
         frame, instances = self.prepare(frame, instances)
         self._check_modalities(self.estimator, frame)  # before any stage runs
         T: dict[str, float] = {}
@@ -171,6 +197,9 @@ class Pipeline:
         insts = self.segment(frame, instances, timings=T)
         if not insts:
             return []
+        self.last_timed_out = False
+        if time_budget_ms is not None:
+            return self._run_within(frame, insts, T, t_start + float(time_budget_ms) / 1e3, float(time_budget_ms))
         hyps = self.estimate(frame, insts, timings=T)
         hyps = self.refine(frame, insts, hyps, timings=T)
         chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
@@ -222,11 +251,13 @@ class Pipeline:
             return self.refiner.refine(frame, instances, hyps, self.library)
 
     def verify_and_choose(self, frame: Frame, instances: list[Instance], hyps: list[Hypothesis],
-                          timings: dict[str, float] | None = None) -> list[tuple[Hypothesis, VerifyScores]]:
+                          timings: dict[str, float] | None = None, deadline: float | None = None
+                          ) -> list[tuple[Hypothesis, VerifyScores]]:
         """One (hypothesis, verification) per instance: the best verified one (by estimator
         score without a verifier); instances whose pose sees through the model on more than
         ``fallback_max_violation`` of its pixels get the fallback's second opinion (timed as
-        ``fallback``)."""
+        ``fallback``), unless ``time.perf_counter()`` is past ``deadline`` by then (those
+        hypotheses get ``extras["second_opinion_skipped"]``)."""
         from .verify.depth import best_per_instance
 
         with _timer(timings, "verify"):
@@ -234,19 +265,30 @@ class Pipeline:
                       else [VerifyScores(score=h.score) for h in hyps])
             chosen = best_per_instance(hyps, scores)
         if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
+            tau = float(self.config.fallback_max_violation)
+            n_bad = sum(vs.free_space_violation > tau for _, vs in chosen)
+            if n_bad and deadline is not None and \
+                    time.perf_counter() + n_bad * self._part_s.get("fallback", 0.0) >= deadline:
+                for h, vs in chosen:
+                    if vs.free_space_violation > tau:
+                        h.extras["second_opinion_skipped"] = True
+                return chosen
+            t0 = time.perf_counter()
             with _timer(timings, "fallback"):
                 chosen = self._verified_fallback(frame, instances, hyps, scores, chosen)
+            if n_bad:
+                self._part_s["fallback"] = (time.perf_counter() - t0) / n_bad
         return chosen
 
     def collide(self, frame: Frame, instances: list[Instance], chosen: list[tuple[Hypothesis, VerifyScores]],
-                timings: dict[str, float] | None = None) -> list[PoseResult]:
+                timings: dict[str, float] | None = None, check: bool = True) -> list[PoseResult]:
         """Collision / grasp check of the chosen poses: the PoseResults, grasp-ready first,
         then by score. ``timings`` (the frame's stage times so far) also gives each result's
-        share in ``timings_ms``."""
+        share in ``timings_ms``. ``check=False`` skips the check (no grasps: not grasp-ready)."""
         T = timings if timings is not None else {}
         with _timer(T, "collide"):
             reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, instances)
-                       if self.grasp_filter is not None else [None] * len(chosen))
+                       if self.grasp_filter is not None and check else [None] * len(chosen))
         n = max(1, len(chosen))
         T_base_cam = self._T_base_cam(frame)
         results = []
@@ -274,6 +316,118 @@ class Pipeline:
             results.append(r)
         results.sort(key=lambda r: (not r.grasp_ready, -r.score))
         return results
+
+    def _run_within(self, frame: Frame, insts: list[Instance], T: dict[str, float], deadline: float,
+                    budget_ms: float) -> list[PoseResult]:
+        """``run`` under a deadline (perf_counter seconds): part by part, each stage started
+        only when its last measured time per part still fits (see ``run``)."""
+        from .verify.depth import best_per_instance
+
+        est = self._part_s
+
+        def fits(stage: str) -> bool:
+            return time.perf_counter() + est.get(stage, 0.0) < deadline
+
+        def timed(stage: str, fn):
+            before = T.get(stage, 0.0)
+            out = fn()
+            est[stage] = (T.get(stage, 0.0) - before) / 1e3
+            return out
+
+        chosen: list[tuple[Hypothesis, VerifyScores]] = []
+        partial: dict[int, str] = {}  # instance_id -> what it missed
+        done = 0
+        for inst in insts:
+            if not fits("estimate"):
+                break
+            done += 1
+            hyps = timed("estimate", lambda: self.estimate(frame, [inst], timings=T))
+            if not fits("refine"):
+                partial[inst.instance_id] = "not refined or verified"
+            else:
+                hyps = timed("refine", lambda: self.refine(frame, [inst], hyps, timings=T))
+                if fits("verify"):
+                    got = timed("verify", lambda: self.verify_and_choose(frame, [inst], hyps, timings=T,
+                                                                          deadline=deadline))
+                    if any(h.extras.get("second_opinion_skipped") for h, _ in got):
+                        partial[inst.instance_id] = "its pose sees through the model and the fallback was skipped"
+                    chosen += got
+                    continue
+                partial[inst.instance_id] = "refined but not verified"
+            # Unverified: the estimator's choice, never grasp-ready.
+            chosen += best_per_instance(hyps, [VerifyScores(score=h.score) for h in hyps])
+        # The collision check cannot be split per part: run it only if its last time still fits.
+        checked = self.grasp_filter is not None and bool(chosen) and fits("collide")
+        results = self.collide(frame, insts, chosen, timings=T, check=checked)
+        if checked:
+            est["collide"] = T.get("collide", 0.0) / 1e3
+        unchecked = self.grasp_filter is not None and not checked
+        timed_out = done < len(insts) or bool(partial) or unchecked
+        self.last_timed_out = timed_out
+        for r in results:
+            if r.instance_id in partial:
+                r.grasp_ready = False
+                if not partial[r.instance_id].startswith("its pose"):
+                    r.verification = None
+                r.notes.append(f"time budget {budget_ms:.0f} ms ran out: {partial[r.instance_id]}")
+            elif unchecked:
+                r.grasp_ready = False
+                r.notes.append(f"time budget {budget_ms:.0f} ms ran out: not collision-checked (no grasps)")
+            if timed_out:
+                r.timed_out = True
+                if done < len(insts):
+                    r.notes.append(f"time budget {budget_ms:.0f} ms ran out after {done} of {len(insts)} parts")
+        results.sort(key=lambda r: (not r.grasp_ready, -r.score))
+        return results
+
+    def warmup(self, frame: Frame | None = None, instances: list | None = None) -> float:
+        """One call that fills every cache the first real call would otherwise fill (per-model
+        surface samples, KD-trees, FPFH features, ray-casting scenes and BVHs, the cell's
+        static scene, torch's first-call allocations), so that call is not slower than the
+        next. ``frame``: a representative frame (best: one from the cell's camera, with its
+        ``instances`` for the given-mask segmenters); None renders one with every library
+        object lying on the bin floor (or 0.7 m away without a cell). The fallback estimator
+        runs on it too. Returns the time taken (ms)."""
+        t0 = time.perf_counter()
+        if frame is None:
+            frame, instances = self._warmup_frame()
+        self.run(frame, instances)
+        if self.fallback is not None:  # normally only run on doubtful parts
+            f, given = self.prepare(frame, instances)
+            insts = self.segment(f, given)
+            if insts:
+                self.refine(f, insts, self.fallback.estimate(f, insts, self.library))
+        return (time.perf_counter() - t0) * 1e3
+
+    def _warmup_frame(self) -> tuple[Frame, list[Instance]]:
+        """A rendered frame (depth + flat-coloured RGB) with every library object side by side,
+        fronto-parallel background at the bin floor depth, and its instance masks."""
+        from .render.raycast import Renderer
+        from .types import CameraIntrinsics
+
+        K = self.cell.intrinsics if self.cell is not None else CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
+        lo_hi = self.cell.plausible_depth_range() if self.cell is not None else None
+        z_floor = 2.0 * lo_hi[0] if lo_hi is not None else 0.7  # the nearest bin floor / table depth
+        models = list(self.library)
+        n = len(models)
+        poses = []
+        for i, m in enumerate(models):
+            u = (i + 0.5) * K.width / n
+            z = z_floor - 0.5 * m.diameter
+            T = np.eye(4)
+            T[:3, 3] = [(u - K.cx) * z / K.fx, 0.0, z]
+            poses.append(T)
+        out = Renderer([m.mesh for m in models]).render(poses, K)
+        depth = np.where(out.depth > 0, out.depth, np.float32(z_floor)).astype(np.float32)
+        rgb = np.full((K.height, K.width, 3), 90, np.uint8)
+        insts = []
+        for i, m in enumerate(models):
+            mask = out.ids == i
+            rgb[mask] = m.color
+            if mask.sum() >= 50:
+                insts.append(Instance(mask, [m.name], source="warmup", instance_id=i))
+        T_base_cam = None if self.cell is None else self.cell.T_base_cam
+        return Frame(depth, K, rgb=rgb, T_base_cam=T_base_cam, frame_id="warmup"), insts
 
     def with_stages(self, estimator=None, refiner=None) -> "Pipeline":
         """A Pipeline sharing this one's library, cell, segmenter, verifier, fallback and grasp

@@ -352,7 +352,10 @@ class Grasp:
 
 @dataclass
 class PoseResult:
-    """What ``estimate_and_refine`` returns per part found."""
+    """What ``estimate_and_refine`` returns per part found. ``timed_out``: the call's time
+    budget ran out (``Pipeline.run(..., time_budget_ms=...)``): some parts or stages were
+    skipped; ``notes`` say which. A timed-out part that missed verification or the collision
+    check is never grasp-ready."""
 
     obj_id: str
     T_cam_obj: np.ndarray
@@ -368,3 +371,4 @@ class PoseResult:
     instance_id: int = 0
     estimator: str = ""
     notes: list[str] = field(default_factory=list)
+    timed_out: bool = False
