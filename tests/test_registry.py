@@ -82,3 +82,21 @@ def test_a_stage_outside_the_registry_by_module_path():
         registry.resolve("refiner", "cellpose6d.refine.base:NoSuchRefiner")
     with pytest.raises(ConfigError, match="registered"):
         registry.resolve("refiner", "no-such-refiner")
+
+
+def test_a_network_outside_the_crop_contract_is_refused():
+    import torch
+
+    from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
+    from cellpose6d.nn.crop_net import CropNetwork
+
+    class NoPoses(torch.nn.Module):       # forward only: neither select_poses nor training_loss
+        num_objects, crop_size, in_channels = 2, 32, 3
+
+        def forward(self, img, points, choose, obj_idx):
+            return {}
+
+    assert isinstance(PixelFusionNet(2, 64, 32, **PixelFusionNet.tiny_kwargs()), CropNetwork)
+    assert not isinstance(NoPoses(), CropNetwork)
+    with pytest.raises(ConfigError, match="NoPoses is not a crop network"):
+        PixelFusionEstimator(net=NoPoses(), meta={"crop": {}, "objects": []}, num_threads=None)
