@@ -7,10 +7,12 @@ noise; robot repeatability 0.1 mm / 0.02 deg), then
   PnP, every hand-eye method, maximum-likelihood refinement, the best chosen by residual;
 * the anchor: OpenCV used directly (``anchor_opencv``, CharucoDetector -> calibrateCamera ->
   calibrateHandEye Park), the careful 30-line script a cell integrator would write;
-* the whole chain: an L bracket at a known base-frame pose, imaged through the true camera,
-  found by a Pipeline (FPFH + ICP, given mask) built from each calibration, compared with the
-  truth in the base frame; "true calibration" runs the same Pipeline with the true camera and
-  hand-eye (the pipeline's own share of the error).
+* the whole chain: an L bracket resting in the bin at a known base-frame pose, imaged through
+  the true camera (eye-in-hand: from a tool pose 0.55 m above the bin, its reported pose
+  times the calibrated T_tcp_cam), found by a Pipeline (FPFH + ICP, given mask) built from
+  each calibration, compared with the truth in the base frame; "true calibration" runs the
+  same Pipeline with the true camera and hand-eye (the pipeline's own share of the error),
+  "distortion ignored" the workflow's calibration without its distortion model.
 
     python benchmarks/calibration_accuracy.py --seeds 5 [--eye-in-hand] [--out results.json]
 """
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
 from tqdm import tqdm
 
 import cellpose6d as cp
@@ -102,6 +105,8 @@ def main() -> None:
     renderer = BoardRenderer(SPEC, K_true, supersample=3)
     lib = load_builtin().subset(["l_bracket"])
     mesh = lib["l_bracket"].mesh
+    # resting poses on a plane (z up, lowest point at z = 0), the three most probable
+    stable = list(trimesh.poses.compute_stable_poses(mesh)[0][:3])
     rows = []
     for seed in tqdm(range(a.seeds), desc="seeds", unit="seed"):
         sim = simulate_calibration(SPEC, K_true, a.views, eye_in_hand=a.eye_in_hand, seed=seed, renderer=renderer)
@@ -125,18 +130,31 @@ def main() -> None:
                "methods": {c.method: pose_err(sim.T_handeye, c.X) for c in he.candidates},
                "chosen": he.method, "workflow": pose_err(sim.T_handeye, he.T), "anchor": pose_err(sim.T_handeye, X_a),
                "time_s": {"intrinsics": t1 - t0, "handeye": t2 - t1, "anchor": t4 - t3}}
-        if not a.eye_in_hand:  # the whole chain in a fixed-camera cell
-            rng = np.random.default_rng(100 + seed)
-            T_base_obj = np.eye(4)
-            T_base_obj[:3, :3] = axis_angle_to_matrix(rng.normal(0, 0.6, 3))
-            T_base_obj[:3, 3] = [0.6 + rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), 0.06]
-            depth, ids = render_depth_distorted([mesh], [np.linalg.inv(sim.T_handeye) @ T_base_obj], K_true)
-            K_anchor = CameraIntrinsics.from_K(K_a, 1280, 960, dist_a)
-            row["chain"] = {"workflow": chain(lib, intr.intrinsics, he.T, depth, ids == 0, T_base_obj),
-                            "anchor": chain(lib, K_anchor, X_a, depth, ids == 0, T_base_obj),
-                            "true calibration": chain(lib, K_true, sim.T_handeye, depth, ids == 0, T_base_obj),
-                            "distortion ignored": chain(lib, replace(intr.intrinsics, dist=None), he.T, depth,
-                                                        ids == 0, T_base_obj)}
+        # the whole chain: the part resting on the bin floor in one of its stable poses
+        rng = np.random.default_rng(100 + seed)
+        T_base_obj = np.eye(4)
+        T_base_obj[:3, :3] = axis_angle_to_matrix([0, 0, rng.uniform(-np.pi, np.pi)])
+        T_base_obj[:3, 3] = [0.6 + rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09), 0.01]
+        T_base_obj = T_base_obj @ stable[int(rng.integers(len(stable)))]
+        if a.eye_in_hand:  # the tool holds the camera 0.55 m above the bin, looking down
+            T_base_view = np.eye(4)
+            T_base_view[:3, :3] = np.diag([1.0, -1.0, -1.0])
+            T_base_view[:3, 3] = [0.6, 0.0, 0.55]
+            T_tcp = T_base_view @ np.linalg.inv(sim.T_handeye)  # the actual tool pose
+            noise = np.eye(4)  # the robot reports that pose within its repeatability
+            noise[:3, :3] = axis_angle_to_matrix(rng.normal(0, np.deg2rad(0.02), 3))
+            noise[:3, 3] = rng.normal(0, 1e-4, 3)
+            T_rep = T_tcp @ noise
+            cams = {"workflow": T_rep @ he.T, "anchor": T_rep @ X_a, "true calibration": T_base_view}
+        else:
+            T_base_view = sim.T_handeye
+            cams = {"workflow": he.T, "anchor": X_a, "true calibration": T_base_view}
+        depth, ids = render_depth_distorted([mesh], [np.linalg.inv(T_base_view) @ T_base_obj], K_true)
+        K_anchor = CameraIntrinsics.from_K(K_a, 1280, 960, dist_a)
+        models = {"workflow": intr.intrinsics, "anchor": K_anchor, "true calibration": K_true}
+        row["chain"] = {k: chain(lib, models[k], cams[k], depth, ids == 0, T_base_obj) for k in cams}
+        row["chain"]["distortion ignored"] = chain(lib, replace(intr.intrinsics, dist=None), cams["workflow"],
+                                                   depth, ids == 0, T_base_obj)
         rows.append(row)
     report(rows, a)
     if a.out:
@@ -164,11 +182,10 @@ def report(rows, a) -> None:
         label = m if m not in ("workflow", "anchor") else ("workflow (chosen)" if m == "workflow" else "anchor (Park)")
         print(f"  {label:<22} {_stat(vals[:, 0]):>15}  {_stat(vals[:, 1]):>15}")
     print("  chosen methods: " + ", ".join(sorted({r['chosen'] for r in rows})))
-    if "chain" in rows[0]:
-        print("whole chain, part in base frame   mm               deg")
-        for k in rows[0]["chain"]:
-            v = np.array([r["chain"][k] for r in rows])
-            print(f"  {k:<28} {_stat(v[:, 0]):>15}  {_stat(v[:, 1]):>15}")
+    print("whole chain, part in base frame   mm               deg")
+    for k in rows[0]["chain"]:
+        v = np.array([r["chain"][k] for r in rows])
+        print(f"  {k:<28} {_stat(v[:, 0]):>15}  {_stat(v[:, 1]):>15}")
     for k in rows[0]["time_s"]:
         t = np.array([r["time_s"][k] for r in rows])
         print(f"time {k}: median {np.median(t):.2f} s, p95 {np.percentile(t, 95):.2f} s")

@@ -3,6 +3,7 @@ input, the CLI writing the cell file, and a Pipeline built from the calibrated c
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -139,7 +140,7 @@ def test_cli_cell_file_and_pipeline_base_frame_poses(sim, tmp_path):
     lib = load_builtin().subset(["l_bracket"])
     T_base_obj = np.eye(4)
     T_base_obj[:3, :3] = axis_angle_to_matrix(np.deg2rad([20.0, -15.0, 35.0]))
-    T_base_obj[:3, 3] = [0.62, 0.03, 0.08]
+    T_base_obj[:3, 3] = [0.84, 0.17, 0.06]  # off-axis, where the lens shifts the image by several mm
     T_cam_obj = np.linalg.inv(sim.T_handeye) @ T_base_obj  # the true camera sees the part
     depth, ids = render_depth_distorted([lib["l_bracket"].mesh], [T_cam_obj], sim.K)
     assert (ids == 0).sum() > 500
@@ -151,6 +152,11 @@ def test_cli_cell_file_and_pipeline_base_frame_poses(sim, tmp_path):
     assert len(res) == 1
     mm, deg = _err(T_base_obj, res[0].T_base_obj)
     assert mm < 4.0 and deg < 1.0, (mm, deg)
+    # control: the same frame and cell with the distortion dropped miss the part by more
+    pin = replace(c.intrinsics, dist=None)
+    res = cp.Pipeline(lib, c.with_camera(pin, c.T_base_cam), cfg)(
+        cp.Frame(depth=depth, intrinsics=pin), instances=[cp.Instance(ids == 0, ["l_bracket"])])
+    assert _err(T_base_obj, res[0].T_base_obj)[0] > max(1.0, 3 * mm)
 
 
 def test_cli_simulate_and_register(tmp_path):
