@@ -268,11 +268,11 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
 def segmentation(frames_rec: list[dict]) -> dict[str, Any] | None:
     """The segment stage's instance-segmentation figures over the frames (``eval.segmentation``:
     recall, precision, class accuracy, mean IoU, ms; NaN -> None), or None with GT masks."""
-    from .segmentation import SegCounts
-
     latest = {r["frame"]: r["segmentation"] for r in frames_rec if r.get("segmentation")}
     if not latest:
         return None
+    from .segmentation import SegCounts
+
     total = SegCounts()
     for d in latest.values():
         total.add(SegCounts(**d))
