@@ -26,6 +26,7 @@ class CropNetwork(Protocol):
     num_objects: int
     crop_size: int
     in_channels: int
+    emb_dim: int          # D of the per-point features "emb" (B, N, D)
 
     def __call__(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                  obj_idx: torch.Tensor) -> dict[str, torch.Tensor]: ...

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from ..errors import CheckpointError, ConfigError, DatasetError
-from ..estimate.crops import CropConfig, CropPoseEstimator, estimator_class, repo_weights_dir
+from ..estimate.crops import CropConfig, estimator_class, repo_weights_dir
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
 from ..weights import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
@@ -211,8 +211,7 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
 
     if train_refiner_too:
         torch.manual_seed(cfg.seed + 1)
-        rk = {"num_objects": len(models), "emb_dim": int(getattr(est.net, "emb_dim", 0) or _emb_dim(est, train_ds)),
-              **(refiner_kwargs or {})}
+        rk = {"num_objects": len(models), "emb_dim": int(est.net.emb_dim), **(refiner_kwargs or {})}
         refnet = PoseRefineNet(**rk)
         rmeta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": names,
                  "base_estimator": estimator, "base_weights": est_path.name, "base_key": est.key, "net_kwargs": rk,
@@ -292,11 +291,3 @@ def warm_start(net: torch.nn.Module, path: Path, arch: str, modality: str, names
         raise CheckpointError(f"{path}: layers this network does not have: {res.unexpected_keys[:5]}")
     log(f"warm start from {path}" + (f"; new layers: {sorted({k.split('.')[0] for k in res.missing_keys})}"
                                      if res.missing_keys else ""))
-
-
-def _emb_dim(est: CropPoseEstimator, ds: CropDataset) -> int:
-    """D of the network's ``emb`` output, from one forward pass (networks without ``emb_dim``)."""
-    b = torch.utils.data.default_collate([ds[0]])
-    with torch.no_grad():
-        out = est.net.eval()(b["img"], b["points"], b["choose"], b["obj_idx"])
-    return int(out["emb"].shape[-1])
