@@ -469,13 +469,15 @@ class CropPoseEstimator(Estimator):
 
 
 def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
-    """(estimator class, modality) of a registered learned crop estimator name."""
+    """(estimator class, modality) of a registered learned crop estimator name (a ``.rgbd`` /
+    ``.depth`` factory of a trainable :class:`CropPoseEstimator`); ConfigError lists them."""
     factory = registry.resolve("estimator", name)
-    cls = getattr(factory, "__self__", None)
+    cls = registry.stage_class(factory)
     modality = getattr(factory, "__name__", "")
-    if not (isinstance(cls, type) and issubclass(cls, CropPoseEstimator) and modality in MODALITIES
+    if not (cls is not None and issubclass(cls, CropPoseEstimator) and cls.trainable and modality in MODALITIES
             and cls.network_cls is not None):
-        trainable = [n for n in registry.ESTIMATORS if n.endswith(tuple(f"-{m}" for m in MODALITIES))]
+        trainable = [n for n in registry.ESTIMATORS
+                     if getattr(registry.stage_class(registry.resolve("estimator", n)), "trainable", False)]
         raise ConfigError(f"estimator {name!r} is not a trainable learned crop estimator; expected one of "
                           f"{', '.join(trainable)}")
     return cls, modality
