@@ -15,6 +15,8 @@ SEGMENTERS: dict[str, str] = {
     "gt": "cellpose6d.segment.masks:GivenMasksSegmenter",
     "given": "cellpose6d.segment.masks:GivenMasksSegmenter",
     "classical": "cellpose6d.segment.classical:ClassicalSegmenter",
+    "centervote-rgbd": "cellpose6d.segment.centervote:CenterVoteSegmenter.rgbd",
+    "centervote-depth": "cellpose6d.segment.centervote:CenterVoteSegmenter.depth",
 }
 ESTIMATORS: dict[str, str] = {
     "fpfh": "cellpose6d.estimate.fpfh:FPFHRansacEstimator",
@@ -101,7 +103,7 @@ def create(kind: str, name: str, *, default_device: str | None = None, **params:
     """Instantiate stage ``name`` of ``kind`` with its parameters (a dict from the config).
 
     A parameter the stage does not take is a ConfigError naming the stage and the parameter
-    and listing the accepted ones. ``default_device``: given to stages whose class declares
+    and listing the accepted ones; so is a required one that is missing. ``default_device``: given to stages whose class declares
     ``uses_device`` unless ``params`` has a ``device``."""
     factory = resolve(kind, name)
     cls = stage_class(factory)
@@ -115,6 +117,8 @@ def create(kind: str, name: str, *, default_device: str | None = None, **params:
     try:
         return factory(**params)
     except TypeError as e:
-        if "multiple values for keyword argument" not in str(e):
-            raise
-        raise ConfigError(f"{kind} {name!r}: {e}: the registered name fixes that parameter") from None
+        if "multiple values for keyword argument" in str(e):
+            raise ConfigError(f"{kind} {name!r}: {e}: the registered name fixes that parameter") from None
+        if "missing" in str(e) and "required" in str(e):
+            raise ConfigError(f"{kind} {name!r}: {e}; give it in the stage's params") from None
+        raise

@@ -75,6 +75,18 @@ def test_default_device_goes_only_to_stages_that_use_one():
         registry.create("refiner", "chain", stages=[{"name": "icp-p2p", "params": {"iters": 5}}])
 
 
+def test_missing_required_parameter_is_a_config_error():
+    with pytest.raises(ConfigError, match="refiner 'tests.test_registry:NeedsTol'.*'tol'.*stage's params"):
+        registry.create("refiner", "tests.test_registry:NeedsTol")
+    assert registry.create("refiner", "tests.test_registry:NeedsTol", tol=0.1).tol == 0.1
+
+
+class NeedsTol(NoRefiner):
+    def __init__(self, tol: float) -> None:
+        super().__init__()
+        self.tol = tol
+
+
 def test_a_stage_outside_the_registry_by_module_path():
     r = registry.create("refiner", "cellpose6d.refine.base:NoRefiner", inlier_dist=0.01)
     assert isinstance(r, NoRefiner) and r.inlier_dist == 0.01
