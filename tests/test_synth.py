@@ -231,3 +231,44 @@ def test_bad_inputs_raise_typed_errors(lib, tmp_path):
     (tmp_path / "x" / "train_synth" / "junk").write_text("")
     with pytest.raises(ConfigError, match="already contains"):
         generate_dataset(lib, tmp_path / "x", 1, config=small_cfg(), progress=False)
+
+
+def test_randomised_look_changes_appearance_not_geometry_and_is_deterministic(lib):
+    from cellpose6d.data.synth.config import LookConfig
+
+    cfg0 = small_cfg(views_per_scene=1, rgb_ext=".png")
+    look = LookConfig(enabled=True, p_random_part_color=1.0, saturation=(0.8, 0.9), value=(200.0, 240.0))
+    cfg1 = dataclasses.replace(cfg0, look=look)
+    plain = list(iter_synth_frames(lib, 3, seed=4, config=cfg0))
+    a = list(iter_synth_frames(lib, 3, seed=4, config=cfg1))
+    b = list(iter_synth_frames(lib, 3, seed=4, config=cfg1))
+    changed = total = 0
+    for p, x, y in zip(plain, a, b):
+        assert np.array_equal(x.frame.rgb, y.frame.rgb) and np.array_equal(x.frame.depth, y.frame.depth)
+        # one view per pile: the same parts, poses and camera, so the same masks
+        assert p.frame.intrinsics == x.frame.intrinsics
+        for gp, gx in zip(p.gt, x.gt):
+            assert np.array_equal(gp.mask_visib, gx.mask_visib) and np.allclose(gp.T_cam_obj, gx.T_cam_obj)
+            if gx.mask_visib.sum() < 30:
+                continue
+            total += 1
+            # saturated random colours (s >= 0.8) against the grey-ish model colours
+            cx = np.median(x.frame.rgb[gx.mask_visib].astype(float), axis=0)
+            changed += (cx.max() - cx.min()) > 60 or np.abs(cx - np.median(p.frame.rgb[gp.mask_visib], axis=0)).max() > 40
+    assert total >= 4 and changed >= 0.75 * total
+
+
+def test_look_scales_the_depth_noise(lib):
+    from cellpose6d.data.synth.config import LookConfig
+
+    only_axial = dataclasses.replace(DepthNoiseConfig().all_off(), axial=True)
+    stds = []
+    for scale in (1.0, 3.0):
+        look = LookConfig(enabled=True, depth_noise_scale=(scale, scale), dropout_scale=(0.0, 0.0))
+        cfg = small_cfg(noise=only_axial, look=look, rgb_enabled=False)
+        r = [s.frame.depth[(s.frame.depth > 0)] - s.extras["depth_clean"][(s.frame.depth > 0)]
+             for s in iter_synth_frames(lib, 3, seed=2, config=cfg)]
+        stds.append(float(np.std(np.concatenate(r))))
+    assert 2.5 < stds[1] / stds[0] < 3.5
+    with pytest.raises(ConfigError):
+        SynthConfig(look=LookConfig(ambient=(0.5, 0.1))).validate()

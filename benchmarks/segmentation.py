@@ -1,0 +1,153 @@
+"""Scene segmentation on held-out generated frames, and what it does to the whole pipeline.
+
+Part 1, segmentation (``cellpose6d.eval.segmentation``): per-part recall and precision at mask
+IoU >= 0.5 (parts with visib_fract >= 0.3 required), class accuracy of matched parts, mean IoU,
+ms per frame (median, p95) of ``segment()`` on 640x480 frames, on three frame sets whose
+seeds were never trained on: the randomised training look (``SynthConfig.randomised()``),
+a look outside its ranges (``train.segmenter.heldout_look_config()``) and the generator's
+default look.
+
+Part 2, end to end (``--pipeline-frames N``): ADD(-S)@0.1d of the product pipeline
+(pixelfusion-rgbd + multiscale ICP + the gated FPFH fallback; collision and grasps off) with
+the segmenter's instances vs with the GT masks, on N default-look frames (the look the
+estimator was trained on). Each required GT part is scored with the unused result of its
+object that fits it best (ADD(-S)); a part without one counts as a miss. Also the frame time
+(median) of both.
+
+    python benchmarks/segmentation.py --segmenter centervote-rgbd --frames 40 --pipeline-frames 30 --threads 2
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _score_results(results, gts, lib, min_visib):
+    """ADD(-S) errors (m) and diameters of the required GT parts, each against the best unused
+    result of its object."""
+    from cellpose6d.eval.metrics import add, adds
+
+    errs, diams, names = [], [], []
+    used: set[int] = set()
+    for g in gts:
+        if g.visib_fract < min_visib:
+            continue
+        m = lib[int(g.obj_id)]
+        best, bi = np.inf, -1
+        for i, r in enumerate(results):
+            if i in used or r.obj_id != m.name:
+                continue
+            Re, te, Rg, tg = r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3]
+            e = adds(Re, te, Rg, tg, m.points) if m.adds_symmetric else add(Re, te, Rg, tg, m.points)
+            if e < best:
+                best, bi = e, i
+        if bi >= 0 and best < 0.1 * m.diameter:
+            used.add(bi)
+        errs.append(best)
+        diams.append(m.diameter)
+        names.append(m.name)
+    return errs, diams, names
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--segmenter", default="centervote-rgbd")
+    ap.add_argument("--weights", default=None, help="segmenter weights (default: the shipped ones)")
+    ap.add_argument("--frames", type=int, default=40, help="frames per look for the segmentation figures")
+    ap.add_argument("--pipeline-frames", type=int, default=0, help="default-look frames for the end-to-end part")
+    ap.add_argument("--seed", type=int, default=7500, help="first seed (never trained on)")
+    ap.add_argument("--min-visib", type=float, default=0.3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--classical", action="store_true", help="also score the classical segmenter (class-agnostic)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from tqdm import tqdm
+
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.eval.segmentation import SegCounts, match_frame
+    from cellpose6d.objects.library import load_library
+    from cellpose6d.registry import create
+    from cellpose6d.train.segmenter import gt_masks, heldout_look_config
+
+    print(f"command: python {' '.join(sys.argv)}")
+    lib = load_library("builtin", with_grasps=False)
+    idn = {int(m.obj_id): m.name for m in lib}
+    seg = create("segmenter", args.segmenter, **({"weights": args.weights} if args.weights else {}), threads=args.threads)
+    segs = {args.segmenter: seg}
+    if args.classical:
+        segs["classical"] = create("segmenter", "classical")
+    looks = {"randomised (training ranges)": (args.seed, SynthConfig.randomised()),
+             "held-out look (outside the ranges)": (args.seed + 1, heldout_look_config()),
+             "default look": (args.seed + 2, SynthConfig())}
+    out: dict = {"args": vars(args), "segmentation": {}}
+    for look, (seed, cfg) in looks.items():
+        samples = list(iter_synth_frames(lib, args.frames, seed=seed, config=cfg, progress=True))
+        for name, sg in segs.items():
+            tot = SegCounts()
+            sg.segment(samples[0].frame, lib)  # warm-up
+            for s in tqdm(samples, desc=f"{name} / {look}"[:40], unit="frame"):
+                t0 = time.perf_counter()
+                pred = sg.segment(s.frame, lib)
+                ms = (time.perf_counter() - t0) * 1e3
+                tot.add(match_frame(pred, gt_masks(s, idn), min_visib=args.min_visib, ms=ms))
+            r = tot.summary()
+            r["per_object_recall"] = {k: v[1] / v[0] for k, v in sorted(tot.per_object.items()) if v[0]}
+            out["segmentation"][f"{name} / {look}"] = r | {"seed": seed}
+    print(f"\n{'segmenter / frames':62s} {'parts':>5s} {'recall':>6s} {'prec.':>6s} {'class':>6s} {'mIoU':>6s} "
+          f"{'ms med':>6s} {'p95':>6s}")
+    for k, r in out["segmentation"].items():
+        print(f"{k:62s} {r['n_required']:5d} {r['recall']:6.3f} {r['precision']:6.3f} {r['class_accuracy']:6.3f} "
+              f"{r['mean_iou']:6.3f} {r['ms_median']:6.1f} {r['ms_p95']:6.1f}")
+    for k, r in out["segmentation"].items():
+        print(f"recall per object, {k}: " + " ".join(f"{o} {v:.2f}" for o, v in r["per_object_recall"].items()))
+
+    if args.pipeline_frames > 0:
+        from cellpose6d import Pipeline
+        from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
+        from cellpose6d.eval.metrics import recall_at
+        from cellpose6d.train.validate import gt_instances
+
+        samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, progress=True))
+        seg_params = ({"weights": args.weights} if args.weights else {}) | {"threads": args.threads}
+        common = dict(estimator=StageConfig("pixelfusion-rgbd", {"num_threads": args.threads}),
+                      refiner=StageConfig("icp-multiscale"), collision=CollisionConfig(enabled=False),
+                      grasps=GraspConfig(enabled=False), num_threads=args.threads)
+        rows = {}
+        for mode in ("gt masks", f"{args.segmenter} masks"):
+            segc = StageConfig("gt") if mode == "gt masks" else StageConfig(args.segmenter, seg_params)
+            pipe = Pipeline(lib, None, PipelineConfig(segmenter=segc, **common))
+            errs, diams, names, ms, n_res = [], [], [], [], 0
+            for s in tqdm(samples, desc=mode, unit="frame"):
+                insts, _ = gt_instances(s, lib, 0.0)
+                t0 = time.perf_counter()
+                res = pipe(s.frame, instances=insts if mode == "gt masks" else None)
+                ms.append((time.perf_counter() - t0) * 1e3)
+                n_res += len(res)
+                e, d, n = _score_results(res, s.gt, lib, args.min_visib)
+                errs += e; diams += d; names += n
+            e, d, o = np.asarray(errs), np.asarray(diams), np.asarray(names)
+            rows[mode] = {"parts": int(len(e)), "results": n_res, "add(s)_0.1d": float(recall_at(e, d, 0.1)),
+                          "frame_ms_median": float(np.median(ms)),
+                          "per_object": {k: float(recall_at(e[o == k], d[o == k], 0.1)) for k in sorted(set(names))}}
+        out["pipeline"] = rows | {"seed": args.seed + 3}
+        print(f"\n{'pipeline (product default, collision/grasps off)':50s} {'parts':>5s} {'results':>7s} "
+              f"{'ADD(-S)@0.1d':>12s} {'frame ms':>8s}")
+        for k, r in rows.items():
+            print(f"{k:50s} {r['parts']:5d} {r['results']:7d} {r['add(s)_0.1d']:12.3f} {r['frame_ms_median']:8.0f}")
+            print("   per object: " + " ".join(f"{o} {v:.2f}" for o, v in r["per_object"].items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,355 @@
+"""Learned scene-level instance segmentation by centre voting (``centervote-rgbd``, ``centervote-depth``).
+
+The front ends of the seed papers: the pixel-wise fusion network segments semantically before
+pose estimation (PSPNet on a ResNet-18), DMG6D separates instances by letting every pixel
+vote for its object's centre and clustering the votes (MeanShift). Here one small
+encoder-decoder (``nn/encdec.py``) runs once on the whole, downsampled frame and predicts
+per pixel (at half its input resolution):
+
+- class logits over ``background + library objects``,
+- the offset to the centre of the pixel's instance: image offset (du, dv) in input pixels
+  and depth offset dz (m), the centre being the mean pixel and median depth of the visible part.
+
+Votes ``(u + du, v + dv, z + dz)`` are back-projected to camera-frame points (m) and grouped
+by a deterministic flat-kernel mean shift (:func:`cluster_votes`); touching parts of one class
+have distinct centres and so come apart. Each cluster becomes an :class:`Instance` whose mask
+is upsampled to the frame's full resolution and whose ``obj_ids``/``obj_probs`` are the
+ranked classes (mean softmax over its pixels). A cluster no class explains is reported in
+``last_notes``, not returned.
+
+Inputs (channels, at ``input_size``): RGB-D = RGB/255, DMG6D normal-angle image/255,
+relative depth, depth validity, apparent scale; depth-only drops the RGB. A frame of any size
+is resized to ``input_size``.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import CheckpointError, InputError
+from ..geometry.normals import fill_depth_holes
+from ..nn.encdec import EncoderDecoder
+from ..objects.model import ObjectLibrary
+from ..types import CameraIntrinsics, Frame, Instance
+from ..weights import load_checkpoint, load_state_strict
+from .base import Segmenter
+
+log = logging.getLogger(__name__)
+
+FORMAT_SEGMENTER = "cellpose6d-segmenter/1"
+ARCHITECTURE = "centervote"
+MODALITIES = ("rgbd", "depth")
+OFFSET_SCALE_PX = 32.0  # network image offsets are in units of 32 input pixels
+DZ_SCALE_M = 0.05  # and depth offsets in units of 5 cm
+DEPTH_SCALE_M = 0.2  # relative depth channel: (z - median z) / 20 cm
+SIZE_REF_M = 0.05  # apparent-scale channel: pixels spanned by 5 cm at the pixel's depth, / 10
+
+
+def in_channels(modality: str) -> int:
+    if modality not in MODALITIES:
+        raise InputError(f"modality must be one of {MODALITIES}, got {modality!r}")
+    return 9 if modality == "rgbd" else 6
+
+
+class CenterVoteNet(nn.Module):
+    """Encoder-decoder + a 3x3 conv and 1x1 heads: (B, C_in, H, W) -> logits (B, n_classes, H/2, W/2)
+    and offsets (B, 3, H/2, W/2) (du, dv in units of OFFSET_SCALE_PX input pixels, dz in DZ_SCALE_M)."""
+
+    def __init__(self, in_channels: int, n_classes: int, widths=(16, 32, 48, 64), dec_widths=(48, 32, 24, 16),
+                 ppm_bins=(1, 2, 4)) -> None:
+        super().__init__()
+        self.body = EncoderDecoder(in_channels, widths, dec_widths, ppm_bins)
+        c = self.body.out_channels
+        self.mix = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True))
+        self.cls = nn.Conv2d(c, int(n_classes), 1)
+        self.off = nn.Conv2d(c, 3, 1)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.mix(self.body(x))
+        return self.cls(f), self.off(f)
+
+
+# ------------------------------------------------------------------------------ input
+
+def resize_frame(frame: Frame, size: tuple[int, int]) -> tuple[np.ndarray | None, np.ndarray, CameraIntrinsics]:
+    """(rgb (h, w, 3) uint8 or None, depth (h, w) float32 m with 0 = missing, intrinsics) of the
+    frame resized to ``size = (w, h)`` (area-averaged colour, nearest depth: no mixed depths)."""
+    w, h = size
+    W, H = frame.intrinsics.width, frame.intrinsics.height
+    if frame.depth is None:
+        raise InputError("the centre-voting segmenter needs depth (Frame.depth is None)")
+    sx, sy = w / W, h / H
+    K0 = frame.intrinsics
+    K = CameraIntrinsics(K0.fx * sx, K0.fy * sy, min(K0.cx * sx, w), min(K0.cy * sy, h), w, h)
+    depth = frame.depth if (W, H) == (w, h) else cv2.resize(frame.depth, (w, h), interpolation=cv2.INTER_NEAREST)
+    rgb = None
+    if frame.rgb is not None:
+        rgb = frame.rgb if (W, H) == (w, h) else cv2.resize(frame.rgb, (w, h), interpolation=cv2.INTER_AREA)
+    return rgb, depth, K
+
+
+def normal_angles_fast(zf: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """DMG6D eq. 1 on a hole-free depth (h, w) m: (3, h, w) float32 angles of the surface
+    normal to the camera x, y, z axes, divided by pi (0..1). Central-difference tangents of the
+    back-projected points (float32: several times faster than ``geometry.normals`` at the
+    network's input size, which handles holes and depth jumps); 0 where undefined."""
+    h, w = zf.shape
+    xs = ((np.arange(w, dtype=np.float32) - np.float32(K.cx)) / np.float32(K.fx))[None, :]
+    ys = ((np.arange(h, dtype=np.float32) - np.float32(K.cy)) / np.float32(K.fy))[:, None]
+    X, Y = xs * zf, ys * zf
+    d = [cv2.Sobel(a, cv2.CV_32F, dx, dy, ksize=1) for a in (X, Y, zf) for dx, dy in ((1, 0), (0, 1))]
+    xu, xv, yu, yv, zu, zv = d
+    nx, ny, nz = yu * zv - zu * yv, zu * xv - xu * zv, xu * yv - yu * xv
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    flip = np.where(nx * X + ny * Y + nz * zf > 0, np.float32(-1.0), np.float32(1.0)) / np.maximum(norm, np.float32(1e-20))
+    n = np.stack([nx * flip, ny * flip, nz * flip])
+    out = np.arccos(np.clip(n, -1.0, 1.0)) * np.float32(1.0 / np.pi)
+    out[:, norm <= 1e-20] = 0.0
+    return out.astype(np.float32)
+
+
+def network_input(rgb: np.ndarray | None, depth: np.ndarray, K: CameraIntrinsics, modality: str) -> tuple[np.ndarray, np.ndarray]:
+    """(C, h, w) float32 network input and the hole-filled depth (h, w) float32 m it used.
+
+    Channels: [RGB/255 (rgbd only)], normal-angle image (DMG6D eq. 1)/255, (z - median z) /
+    DEPTH_SCALE_M, validity of the measured depth, fx * SIZE_REF_M / z / 10. Colour and
+    normal-angle channels are quantised to 8 bits (as cached for training)."""
+    in_channels(modality)
+    valid = depth > 0
+    zf = fill_depth_holes(depth, kernel_sizes=(3, 5, 9, 17, 33))
+    vz = depth[::3, ::3]
+    vz = vz[vz > 0]
+    med = float(np.median(vz)) if vz.size else (float(np.median(depth[valid])) if valid.any() else 1.0)
+    zf = np.where(zf > 0, zf, med).astype(np.float32)
+    nimg = np.rint(normal_angles_fast(zf, K) * np.float32(255.0)) * np.float32(1.0 / 255.0)
+    chans = []
+    if modality == "rgbd":
+        if rgb is None:
+            raise InputError("centervote-rgbd needs an RGB image (Frame.rgb is None); use centervote-depth")
+        chans.append(rgb.transpose(2, 0, 1).astype(np.float32) * np.float32(1.0 / 255.0))
+    chans.append(nimg)
+    rel = ((zf - np.float32(med)) / np.float32(DEPTH_SCALE_M))[None]
+    scale = (np.float32(K.fx * SIZE_REF_M / 10.0) / zf)[None]
+    chans += [rel, valid[None].astype(np.float32), scale]
+    return np.concatenate(chans, 0).astype(np.float32, copy=False), zf
+
+
+# ------------------------------------------------------------------------------ clustering
+
+def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max_iter: int = 10,
+                  max_seeds: int = 100, max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic flat-kernel mean shift of votes ``points`` (N, 3) (m).
+
+    Seeds: the mean vote of every occupied cube of side ``bandwidth`` (at most ``max_seeds``,
+    most populated first, ties in cube order). Each seed moves to the mean of the votes
+    within ``bandwidth`` (of at most ``max_points`` votes, an even subsample) until it stops
+    moving (1e-4 bandwidth) or ``max_iter``. Modes supported by at least ``min_votes`` votes
+    (counted on all votes) are kept, most supported first, dropping any closer than
+    ``bandwidth`` to a kept one. Each vote goes to its nearest mode if that lies within
+    ``2 * bandwidth``, else stays unassigned (-1).
+
+    Returns (modes (M, 3) ordered by support, labels (N,) int in -1..M-1).
+    """
+    P = np.asarray(points, np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"votes must be (N, 3), got {P.shape}")
+    if bandwidth <= 0:
+        raise InputError(f"bandwidth must be > 0 m, got {bandwidth}")
+    N = P.shape[0]
+    if N == 0:
+        return np.zeros((0, 3)), np.zeros(0, int)
+    keys = np.floor(P / bandwidth).astype(np.int64)
+    uniq, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    sums = np.zeros((len(uniq), 3))
+    np.add.at(sums, inv, P)
+    order = np.lexsort((np.arange(len(uniq)), -counts))[:max_seeds]
+    seeds = sums[order] / counts[order, None]
+    Q = P[:: max(1, int(np.ceil(N / max_points)))]
+    b2 = bandwidth * bandwidth
+
+    def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        return (A * A).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2.0 * A @ B.T
+
+    for _ in range(max_iter):
+        Wm = (sqdist(seeds, Q) <= b2).astype(np.float64)
+        n = Wm.sum(1)
+        new = np.where(n[:, None] > 0, (Wm @ Q) / np.maximum(n, 1)[:, None], seeds)
+        shift = np.abs(new - seeds).max()
+        seeds = new
+        if shift < 1e-4 * bandwidth:
+            break
+    support = (sqdist(seeds, P) <= b2).sum(1)
+    modes: list[np.ndarray] = []
+    for i in np.lexsort((np.arange(len(seeds)), -support)):
+        if support[i] < min_votes:
+            break
+        if all(np.sum((seeds[i] - m) ** 2) > b2 for m in modes):
+            modes.append(seeds[i])
+    if not modes:
+        return np.zeros((0, 3)), np.full(N, -1, int)
+    M = np.stack(modes)
+    d2 = sqdist(M, P)
+    lab = np.argmin(d2, axis=0)
+    lab[d2[lab, np.arange(N)] > 4.0 * b2] = -1
+    return M, lab
+
+
+def votes_to_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """Back-project image points (u, v) px with depth z m (1-D arrays) to (N, 3) camera points."""
+    return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)
+
+
+def rank_classes(probs: np.ndarray, names: list[str], top_k: int, min_prob: float,
+                 cum_prob: float) -> tuple[list[str], list[float]]:
+    """Ranked (names, probabilities) of a class distribution ``probs`` (n,): the best one, then
+    the next while the kept mass is below ``cum_prob`` and each is at least ``min_prob`` (at most ``top_k``)."""
+    order = np.argsort(-probs, kind="stable")
+    out_n, out_p, mass = [], [], 0.0
+    for i in order[:top_k]:
+        p = float(probs[i])
+        if out_n and (mass >= cum_prob or p < min_prob):
+            break
+        out_n.append(names[int(i)])
+        out_p.append(p)
+        mass += p
+    return out_n, out_p
+
+
+# ------------------------------------------------------------------------------ segmenter
+
+class CenterVoteSegmenter(Segmenter):
+    """Scene-level instances from one network pass and centre-vote clustering.
+
+    Args:
+        modality: "rgbd" or "depth".
+        weights: checkpoint path; None = ``objects/weights/centervote-{modality}.pt``.
+        bandwidth_m: mean-shift kernel radius in camera space (m).
+        min_pixels: smallest instance kept, in full-resolution pixels.
+        min_class_prob: a cluster whose best class is less probable than this is reported in
+            ``last_notes`` as unexplained, not returned.
+        top_k, min_prob, cum_prob: the ranked class list (see :func:`rank_classes`).
+        threads: torch CPU threads for the network (0 = leave torch's setting).
+    """
+
+    def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.02,
+                 min_pixels: int = 60, min_class_prob: float = 0.35, top_k: int = 3, min_prob: float = 0.05,
+                 cum_prob: float = 0.95, threads: int = 0) -> None:
+        in_channels(modality)
+        self.modality = modality
+        self.name = f"centervote-{modality}"
+        path = Path(weights) if weights is not None else Path(__file__).resolve().parents[2] / "objects" / "weights" / f"{self.name}.pt"
+        blob = load_checkpoint(path, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)
+        meta = blob["meta"]
+        self.meta: dict[str, Any] = meta
+        self.weights_path = path
+        self.obj_names: list[str] = list(meta["objects"])
+        self.input_size = (int(meta["input_size"][0]), int(meta["input_size"][1]))
+        self.net = CenterVoteNet(in_channels(modality), len(self.obj_names) + 1, **meta.get("net_kwargs", {}))
+        load_state_strict(self.net, blob["state_dict"], str(path))
+        self.net.eval()
+        if bandwidth_m <= 0 or min_pixels < 1 or not 0 <= min_class_prob <= 1:
+            raise InputError(f"need bandwidth_m > 0, min_pixels >= 1, 0 <= min_class_prob <= 1; got "
+                             f"{bandwidth_m}, {min_pixels}, {min_class_prob}")
+        self.bandwidth_m, self.min_pixels, self.min_class_prob = float(bandwidth_m), int(min_pixels), float(min_class_prob)
+        self.top_k, self.min_prob, self.cum_prob = int(top_k), float(min_prob), float(cum_prob)
+        self.threads = int(threads)
+        self.last_notes: list[str] = []
+        self._checked: set[tuple[str, ...]] = set()
+
+    @classmethod
+    def rgbd(cls, **kw: Any) -> "CenterVoteSegmenter":
+        return cls(modality="rgbd", **kw)
+
+    @classmethod
+    def depth(cls, **kw: Any) -> "CenterVoteSegmenter":
+        return cls(modality="depth", **kw)
+
+    def check_library(self, library: ObjectLibrary) -> None:
+        """CheckpointError unless the library holds exactly the objects the weights were trained on."""
+        names = tuple(sorted(m.name for m in library))
+        if names in self._checked:
+            return
+        if set(names) != set(self.obj_names):
+            raise CheckpointError(
+                f"{self.weights_path}: segmenter weights are for the objects {sorted(self.obj_names)}, the library has "
+                f"{list(names)}; train weights for this library with `cellpose6d train --segmenter {self.name} "
+                "--objects LIB --synth N --out DIR` and pass them as weights=DIR/" f"{self.name}.pt")
+        self._checked.add(names)
+
+    @torch.no_grad()
+    def predict_maps(self, frame: Frame) -> dict[str, Any]:
+        """Network outputs at half the input resolution: ``probs`` (n_classes, h, w) softmax,
+        ``offsets`` (3, h, w) (du, dv input px; dz m), the resized depth, intrinsics and input."""
+        rgb, depth, K = resize_frame(frame, self.input_size)
+        x, zf = network_input(rgb, depth, K, self.modality)
+        if self.threads > 0:
+            torch.set_num_threads(self.threads)
+        logits, off = self.net(torch.from_numpy(x)[None])
+        probs = torch.softmax(logits[0], 0).numpy()
+        off = off[0].numpy().astype(np.float64)
+        off[:2] *= OFFSET_SCALE_PX
+        off[2] *= DZ_SCALE_M
+        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K}
+
+    def segment(self, frame: Frame, library: ObjectLibrary, cell=None,
+                given: list[Instance] | None = None) -> list[Instance]:
+        """Instances ordered by vote support; masks (H, W) bool at the frame's resolution;
+        ``obj_ids`` ranked classes with their ``obj_probs``; ``score`` = the best class probability
+        times the mean foreground probability of the mask. ``given`` is ignored."""
+        self.check_library(library)
+        self.last_notes = []
+        maps = self.predict_maps(frame)
+        return self.instances_from_maps(maps, frame.shape)
+
+    def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int]) -> list[Instance]:
+        probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
+        C, h, w = probs.shape
+        fg = probs[0] < 0.5
+        if not fg.any():
+            return []
+        iy, ix = np.nonzero(fg)
+        sx, sy = K.width / w, K.height / h  # output grid -> input pixels
+        u = (ix + 0.5) * sx - 0.5
+        v = (iy + 0.5) * sy - 0.5
+        zg = cv2.resize(zf, (w, h), interpolation=cv2.INTER_NEAREST)[iy, ix].astype(np.float64)
+        uc, vc = u + off[0, iy, ix], v + off[1, iy, ix]
+        zc = np.maximum(zg + off[2, iy, ix], 0.05)
+        pts = votes_to_points(uc, vc, zc, K)
+        H, W = full_shape
+        px_per_cell = (H / h) * (W / w)
+        _, lab = cluster_votes(pts, self.bandwidth_m, min_votes=max(3, int(np.ceil(self.min_pixels / px_per_cell / 2))))
+        label_map = np.full((h, w), -1, np.int32)
+        label_map[iy, ix] = lab
+        full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
+        out: list[Instance] = []
+        obj_probs = probs[1:]
+        for k in range(int(lab.max(initial=-1)) + 1):
+            sel = lab == k
+            if not sel.any():
+                continue
+            mask = full == k
+            n_px = int(mask.sum())
+            if n_px < self.min_pixels:
+                continue
+            p = obj_probs[:, iy[sel], ix[sel]].mean(1)
+            fg_p = float(1.0 - probs[0, iy[sel], ix[sel]].mean())
+            p = p / max(float(p.sum()), 1e-12)
+            u0, v0, u1, v1 = Instance(mask=mask).bbox
+            if float(p.max()) < self.min_class_prob:
+                note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) is explained by no library class "
+                        f"(best {self.obj_names[int(np.argmax(p))]} p={float(p.max()):.2f} < {self.min_class_prob}); not reported")
+                self.last_notes.append(note)
+                log.info(note)
+                continue
+            names, ps = rank_classes(p, self.obj_names, self.top_k, self.min_prob, self.cum_prob)
+            out.append(Instance(mask=mask, obj_ids=names, obj_probs=ps, score=float(ps[0] * fg_p),
+                                source=self.name, instance_id=len(out)))
+        return out

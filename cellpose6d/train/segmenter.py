@@ -1,0 +1,356 @@
+"""Training of the centre-voting scene segmenter (``cellpose6d train --segmenter centervote-rgbd ...``).
+
+Data: synthetic bin scenes with the randomised look (:meth:`SynthConfig.randomised`), or a BOP
+dataset's GT visible masks. Every frame is turned once into the network input at
+``input_size`` and its targets at half that resolution (class per pixel; offset to the
+instance centre: mean pixel of the visible mask, median measured depth), cached as
+``OUT/cache-*.npz``. Synthetic frames are rendered by ``workers`` processes, worker ``w``
+with seed ``synth_seed + w`` (so the data depend on the worker count, deterministically).
+
+Loss: pixel-weighted cross-entropy (foreground pixels weighted so that small parts count) +
+smooth-L1 of the centre offsets on foreground pixels. Adam, cosine learning rate.
+Validation: frames of unseen seeds with the training look, and with a look outside its
+ranges (:func:`heldout_look_config`), scored with :mod:`cellpose6d.eval.segmentation`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ..data.bop import BopSample
+from ..data.synth.config import CameraConfig, LookConfig, SynthConfig
+from ..errors import ConfigError, InputError
+from ..eval.segmentation import GTMask, SegCounts, match_frame
+from ..objects.model import ObjectLibrary
+from ..segment.centervote import (ARCHITECTURE, DZ_SCALE_M, FORMAT_SEGMENTER, OFFSET_SCALE_PX, CenterVoteNet,
+                                  CenterVoteSegmenter, in_channels, network_input, resize_frame)
+from ..weights import save_checkpoint
+
+VAL_SEED = 7100  # frames of these seeds are never trained on
+HELDOUT_LOOK_SEED = 7200
+
+
+@dataclass
+class SegTrainConfig:
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    threads: int = 2
+    input_size: tuple[int, int] = (320, 240)
+    offset_weight: float = 2.0
+    max_steps_per_epoch: int = 0
+    progress: bool = True
+
+
+def heldout_look_config() -> SynthConfig:
+    """A look outside the training ranges: longer focal lengths (740-800 px), a farther
+    camera (1.3-1.5 m) tilted up to 35 deg, stronger sensor noise (axial x2.5-3.5) and more
+    dropouts (x3-5), brighter light with stronger highlights, more pixel noise."""
+    cam = CameraConfig(fx_range=(740.0, 800.0), distance_m=(1.3, 1.5), max_tilt_deg=35.0, pp_jitter_px=12.0)
+    look = LookConfig(enabled=True, p_random_part_color=1.0, specular=(0.6, 0.9), shininess=(60.0, 120.0),
+                      ambient=(0.6, 0.8), diffuse=(0.9, 1.2), noise_std=(8.0, 12.0),
+                      depth_noise_scale=(2.5, 3.5), dropout_scale=(3.0, 5.0), edge_p=(0.9, 1.0), texture=0.35)
+    return SynthConfig(camera=cam, look=look, max_parts=12).validate()
+
+
+# ------------------------------------------------------------------------------ samples
+
+def sample_targets(sample: BopSample, names: list[str], id_to_name: dict[int, str],
+                   input_size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Cached training arrays of one frame: ``img8`` (6, h, w) uint8 (RGB, normal-angle), ``img16``
+    (3, h, w) float16 (relative depth, validity, scale), ``cls`` (h/2, w/2) uint8 (0 = background,
+    1 + index in ``names``), ``off`` (3, h/2, w/2) float16 (normalised du, dv, dz; 0 off parts),
+    ``wpix`` (h/2, w/2) float16 (foreground pixel weight, 0 = no offset target)."""
+    frame = sample.frame
+    rgb, depth, K = resize_frame(frame, input_size)
+    if rgb is None:
+        rgb = np.zeros(depth.shape + (3,), np.uint8)
+    x, zf = network_input(rgb, depth, K, "rgbd")
+    w, h = input_size
+    w2, h2 = (w + 1) // 2, (h + 1) // 2
+    H, W = frame.shape
+    label = np.full((H, W), -1, np.int32)
+    centres = []
+    for k, g in enumerate(sample.gt):
+        m = g.mask_visib
+        if m is None:
+            raise InputError(f"frame {frame.frame_id}: ground truth without visible masks; cannot train a segmenter")
+        label[m] = k
+        vs, us = np.nonzero(m)
+        if us.size == 0:
+            centres.append(None)
+            continue
+        zs = frame.depth[m]
+        zs = zs[zs > 0]
+        zc = float(np.median(zs)) if zs.size else float("nan")
+        centres.append(((us.mean() + 0.5) * w / W - 0.5, (vs.mean() + 0.5) * h / H - 0.5, zc))
+    lab2 = cv2.resize(label, (w2, h2), interpolation=cv2.INTER_NEAREST)
+    zg = cv2.resize(zf, (w2, h2), interpolation=cv2.INTER_NEAREST)
+    cls = np.zeros((h2, w2), np.uint8)
+    off = np.zeros((3, h2, w2), np.float32)
+    wpix = np.zeros((h2, w2), np.float32)
+    gy, gx = np.mgrid[0:h2, 0:w2]
+    uu = (gx + 0.5) * (w / w2) - 0.5
+    vv = (gy + 0.5) * (h / h2) - 0.5
+    for k, g in enumerate(sample.gt):
+        sel = lab2 == k
+        n = int(sel.sum())
+        if n == 0:
+            continue
+        cls[sel] = 1 + names.index(id_to_name[int(g.obj_id)])
+        c = centres[k]
+        if c is None or not np.isfinite(c[2]):
+            continue
+        off[0][sel] = (c[0] - uu[sel]) / OFFSET_SCALE_PX
+        off[1][sel] = (c[1] - vv[sel]) / OFFSET_SCALE_PX
+        off[2][sel] = (c[2] - zg[sel]) / DZ_SCALE_M
+        wpix[sel] = float(np.clip(np.sqrt(100.0 / n), 0.3, 3.0))
+    img8 = np.clip(np.rint(x[:6] * 255.0), 0, 255).astype(np.uint8)
+    return {"img8": img8, "img16": x[6:].astype(np.float16), "cls": cls, "off": off.astype(np.float16),
+            "wpix": wpix.astype(np.float16)}
+
+
+def _stack(items: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.stack([it[k] for it in items]) for k in items[0]} if items else {}
+
+
+def _synth_worker(args: tuple) -> str:
+    lib_spec, n, seed, cfg_dict, names, input_size, path = args
+    from ..data.synth.generator import iter_synth_frames
+    from ..objects.library import load_library
+    from .toy import toy_library
+
+    library = toy_library() if lib_spec == "toy" else load_library(lib_spec, with_grasps=False)
+    id_to_name = {int(m.obj_id): m.name for m in library}
+    cfg = SynthConfig.from_dict(cfg_dict)
+    items = [sample_targets(s, names, id_to_name, input_size)
+             for s in iter_synth_frames(library, n, seed=seed, config=cfg, progress=seed % 1000 == 0)]
+    np.savez(path, **_stack(items))
+    return path
+
+
+def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synth_seed: int, out_dir: Path,
+                      input_size: tuple[int, int], workers: int = 2, config: SynthConfig | None = None) -> list[Path]:
+    """Render ``n_frames`` randomised frames into ``out_dir/cache-w{w}.npz`` (reused when present)."""
+    cfg = config or SynthConfig.randomised()
+    names = [m.name for m in library]
+    per = [n_frames // workers + (1 if w < n_frames % workers else 0) for w in range(workers)]
+    jobs, paths = [], []
+    for w, n in enumerate(per):
+        p = out_dir / f"cache-s{synth_seed + w}-n{n}.npz"
+        paths.append(p)
+        if n and not p.is_file():
+            jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), names, input_size, str(p)))
+    if jobs:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            list(pool.map(_synth_worker, jobs))
+    return [p for p, n in zip(paths, per) if n]
+
+
+def bop_cache(samples: Iterable[BopSample], library: ObjectLibrary, path: Path,
+              input_size: tuple[int, int]) -> Path:
+    names = [m.name for m in library]
+    id_to_name = {int(m.obj_id): m.name for m in library}
+    items = []
+    for s in tqdm(samples, desc="bop frames", unit="frame"):
+        s.gt = [g for g in s.gt if int(g.obj_id) in id_to_name]
+        items.append(sample_targets(s, names, id_to_name, input_size))
+    if not items:
+        raise InputError("the BOP dataset has no frames to train on")
+    np.savez(path, **_stack(items))
+    return path
+
+
+def load_cache(paths: list[Path]) -> dict[str, np.ndarray]:
+    parts = [dict(np.load(p)) for p in paths]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ------------------------------------------------------------------------------ training
+
+def batch_tensors(data: dict[str, np.ndarray], idx: np.ndarray, modality: str) -> tuple[torch.Tensor, ...]:
+    img8 = torch.from_numpy(data["img8"][idx]).float() / 255.0
+    img16 = torch.from_numpy(data["img16"][idx].astype(np.float32))
+    x = torch.cat([img8, img16], 1) if modality == "rgbd" else torch.cat([img8[:, 3:], img16], 1)
+    return (x, torch.from_numpy(data["cls"][idx].astype(np.int64)), torch.from_numpy(data["off"][idx].astype(np.float32)),
+            torch.from_numpy(data["wpix"][idx].astype(np.float32)))
+
+
+def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
+                   wpix: torch.Tensor, offset_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted CE (background pixels weight 1, foreground 1 + 2 wpix) + offset_weight x
+    smooth-L1 of the offsets over foreground pixels (weights wpix)."""
+    fg = (cls > 0).float()
+    wce = 1.0 + fg * 2.0 * torch.clamp(wpix, min=0.3)
+    ce = (F.cross_entropy(logits, cls, reduction="none") * wce).sum() / wce.sum()
+    l1 = F.smooth_l1_loss(off, off_t, reduction="none", beta=0.05).sum(1)
+    lo = (l1 * wpix).sum() / wpix.sum().clamp(min=1.0)
+    return ce + offset_weight * lo, {"ce": float(ce.detach()), "offset": float(lo.detach())}
+
+
+def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarray], out_dir: Path,
+                    cfg: SegTrainConfig, net_kwargs: dict[str, Any] | None = None,
+                    meta_extra: dict[str, Any] | None = None) -> Path:
+    """Train ``name`` (centervote-rgbd / centervote-depth) on cached arrays; writes
+    ``out_dir/{name}.pt`` (+ ``train_log.json``, ``loss.png``) and returns the weights path."""
+    modality = name.split("-", 1)[1] if name.startswith(ARCHITECTURE + "-") else ""
+    in_ch = in_channels(modality)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    names = [m.name for m in library]
+    net = CenterVoteNet(in_ch, len(names) + 1, **(net_kwargs or {}))
+    n = len(data["cls"])
+    steps_per_epoch = max(1, n // cfg.batch_size)
+    if cfg.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
+    total = steps_per_epoch * cfg.epochs
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.05)
+    rng = np.random.default_rng(cfg.seed)
+    history: list[dict[str, float]] = []
+    bar = tqdm(total=total, desc=f"train {name}", unit="step", disable=not cfg.progress)
+    t0 = time.perf_counter()
+    net.train()
+    for epoch in range(cfg.epochs):
+        perm = rng.permutation(n)
+        acc = {"loss": 0.0, "ce": 0.0, "offset": 0.0}
+        for s in range(steps_per_epoch):
+            idx = np.sort(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            x, cls, off_t, wpix = batch_tensors(data, idx, modality)
+            logits, off = net(x)
+            loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            acc["loss"] += float(loss.detach()); acc["ce"] += parts["ce"]; acc["offset"] += parts["offset"]
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        history.append({k: v / steps_per_epoch for k, v in acc.items()} | {"epoch": epoch + 1,
+                                                                              "minutes": (time.perf_counter() - t0) / 60})
+        _save(net, name, modality, names, library, cfg, net_kwargs, out_dir, history, meta_extra)
+    bar.close()
+    _plot_history(history, out_dir / "loss.png")
+    return out_dir / f"{name}.pt"
+
+
+def _save(net, name, modality, names, library, cfg, net_kwargs, out_dir, history, meta_extra) -> None:
+    meta = {"format": FORMAT_SEGMENTER, "architecture": ARCHITECTURE, "modality": modality, "name": name,
+            "objects": names, "obj_ids": [int(m.obj_id) for m in library],
+            "input_size": list(cfg.input_size), "net_kwargs": net_kwargs or {},
+            "train": dataclasses.asdict(cfg), "history": history} | (meta_extra or {})
+    save_checkpoint(out_dir / f"{name}.pt", net.state_dict(), meta)
+    (out_dir / "train_log.json").write_text(json.dumps(history, indent=2) + "\n")
+
+
+def _plot_history(history: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ep = [h["epoch"] for h in history]
+    for k in ("loss", "ce", "offset"):
+        ax.plot(ep, [h[k] for h in history], marker="o", label=k)
+    ax.set_xlabel("epoch"); ax.set_ylabel("training loss"); ax.set_yscale("log"); ax.legend()
+    fig.tight_layout(); fig.savefig(path, dpi=100); plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ validation
+
+def gt_masks(sample: BopSample, id_to_name: dict[int, str]) -> list[GTMask]:
+    return [GTMask(g.mask_visib, id_to_name[int(g.obj_id)], float(g.visib_fract)) for g in sample.gt
+            if int(g.obj_id) in id_to_name and g.mask_visib is not None]
+
+
+def evaluate_segmenter(seg: CenterVoteSegmenter, library: ObjectLibrary, samples: Iterable[BopSample],
+                       progress: bool = False) -> dict[str, Any]:
+    """Segmentation figures (:mod:`cellpose6d.eval.segmentation`) of ``seg`` on ``samples``."""
+    id_to_name = {int(m.obj_id): m.name for m in library}
+    tot = SegCounts()
+    for s in tqdm(samples, desc="validate", unit="frame", disable=not progress):
+        t = time.perf_counter()
+        pred = seg.segment(s.frame, library)
+        ms = (time.perf_counter() - t) * 1000.0
+        tot.add(match_frame(pred, gt_masks(s, id_to_name), ms=ms))
+    return tot.summary() | {"per_object": tot.per_object}
+
+
+def validate(weights: Path, library: ObjectLibrary, modality: str, n_frames: int, progress: bool = True) -> dict[str, Any]:
+    """Figures on ``n_frames`` frames of an unseen seed with the training look and on
+    ``n_frames`` with the held-out look."""
+    from ..data.synth.generator import iter_synth_frames
+
+    seg = CenterVoteSegmenter(modality=modality, weights=weights)
+    out = {}
+    for key, seed, cfg in (("val_seen_look", VAL_SEED, SynthConfig.randomised()),
+                           ("val_heldout_look", HELDOUT_LOOK_SEED, heldout_look_config())):
+        r = evaluate_segmenter(seg, library, iter_synth_frames(library, n_frames, seed=seed, config=cfg), progress)
+        out[key] = r | {"frames": n_frames, "seed": seed}
+    return out
+
+
+def run_cli(args, library: ObjectLibrary, command: str) -> int:
+    """``cellpose6d train --segmenter ...`` (arguments from train/cli.py)."""
+    name = args.segmenter
+    if name not in ("centervote-rgbd", "centervote-depth"):
+        raise ConfigError(f"--segmenter {name!r}: trainable segmenters are centervote-rgbd, centervote-depth")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    size = (int(args.seg_width), int(args.seg_height))
+    if args.synth:
+        paths = build_synth_cache(args.objects, library, int(args.synth), int(args.synth_seed), out, size,
+                                  workers=int(args.workers))
+        data_desc = {"synth_frames": int(args.synth), "synth_seeds": [int(args.synth_seed) + w for w in range(int(args.workers))],
+                     "synth_config": "SynthConfig.randomised()"}
+    elif args.data:
+        from ..data.bop import BopDataset
+
+        p = out / "cache-bop.npz"
+        if not p.is_file():
+            bop_cache(BopDataset(args.data).samples(), library, p, size)
+        paths, data_desc = [p], {"bop_dir": str(args.data)}
+    else:
+        raise ConfigError("--segmenter trains on --synth N or --data BOP_DIR")
+    data = load_cache(paths)
+    cfg = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                         threads=args.threads, input_size=size, max_steps_per_epoch=args.max_steps,
+                         progress=not args.no_progress)
+    net_kwargs = {"widths": [8, 8, 16, 16], "dec_widths": [16, 8, 8, 8], "ppm_bins": [1]} if args.tiny else None
+    t0 = time.perf_counter()
+    w = train_segmenter(name, library, data, out, cfg, net_kwargs,
+                        meta_extra={"command": command, "data": data_desc})
+    minutes = (time.perf_counter() - t0) / 60
+    manifest: dict[str, Any] = {"name": name, "command": command, "seed": args.seed, "data": data_desc,
+                                "n_train_frames": int(len(data["cls"])), "train_minutes": round(minutes, 1),
+                                "machine": f"{torch.get_num_threads()} torch threads, CPU"}
+    if args.check_frames > 0:
+        manifest["validation"] = validate(w, library, name.split("-", 1)[1], args.check_frames, not args.no_progress)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    if args.install:
+        import shutil
+
+        from ..estimate.crops import repo_weights_dir
+
+        dest = repo_weights_dir()
+        shutil.copy2(w, dest / f"{name}.pt")
+        shutil.copy2(out / "manifest.json", dest / f"{name}.manifest.json")
+        print(f"installed into {dest}")
+    v = manifest.get("validation", {}).get("val_seen_look", {})
+    print(f"trained {name} on {manifest['n_train_frames']} frames in {minutes:.1f} min; "
+          f"val recall {v.get('recall', float('nan')):.3f} precision {v.get('precision', float('nan')):.3f}; weights {w}")
+    return 0
