@@ -18,9 +18,12 @@ from ..errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--estimator", required=True,
-                   help="learned estimator to train: pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth, "
-                        "dmg6d-depth, gfanet-rgbd")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--estimator",
+                      help="learned estimator to train: pixelfusion-rgbd, pixelfusion-depth, cgaf-rgbd, cgaf-depth, "
+                           "dmg6d-depth, gfanet-rgbd")
+    what.add_argument("--segmenter", help="learned scene segmenter to train: centervote-rgbd, centervote-depth "
+                                          "(with --synth N or --data BOP_DIR)")
     p.add_argument("--objects", required=True,
                    help="object library: 'builtin', a BOP models dir, a library dir, or 'toy' (two test parts)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -61,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="copy the weights + manifest into objects/weights/ (the shipped defaults)")
     p.add_argument("--tiny", action="store_true", help="very narrow networks (smoke runs and tests only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
+    p.add_argument("--workers", type=int, default=2, help="--segmenter: processes rendering the synthetic frames")
+    p.add_argument("--seg-width", type=int, default=320, help="--segmenter: network input width (px)")
+    p.add_argument("--seg-height", type=int, default=240, help="--segmenter: network input height (px)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,15 +76,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.epochs < 0 or args.refiner_epochs < 0:
         raise ConfigError("--epochs and --refiner-epochs must be >= 0")
+    if args.segmenter:
+        from .segmenter import run_cli
+
+        return run_cli(args, _library(args.objects), "cellpose6d " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
     resolve_device(args.device)
-    if args.objects == "toy":
-        from .toy import toy_library
-
-        library = toy_library()
-    else:
-        from ..objects.library import load_library
-
-        library = load_library(args.objects, with_grasps=False)
+    library = _library(args.objects)
     data = DataSpec(synth=args.synth or 0, synth_seed=args.synth_seed, bop=args.data, toy=args.toy or 0,
                     min_visib=args.min_visib, patches=args.patches)
     oversample = {}
@@ -115,3 +118,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"trained {args.estimator}: {m['n_train_instances']} train / {m['n_val_instances']} val instances, "
           f"val ADD(-S)@0.1d {v.get('recall_0.1d', float('nan')):.3f}; weights in {args.out}")
     return 0
+
+
+def _library(spec: str):
+    if spec == "toy":
+        from .toy import toy_library
+
+        return toy_library()
+    from ..objects.library import load_library
+
+    return load_library(spec, with_grasps=False)
