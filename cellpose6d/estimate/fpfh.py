@@ -155,11 +155,12 @@ class FPFHRansacEstimator(Estimator):
         mp, mf = self.model_features(model)
         sp, sf = scene if scene is not None else self.scene_features(observed, voxel)
         out = []
-        for sd in (seeds if seeds is not None else range(self.seed, self.seed + self.restarts)):
-            T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, sd)
-            if self.polish and n_inl >= 3:
-                T, fit = self._polish(sp, model, T, voxel)
-            out.append((T, fit, n_inl))
+        with open3d_threads(self.threads):  # pinned once; each RANSAC seeds inside
+            for sd in (seeds if seeds is not None else range(self.seed, self.seed + self.restarts)):
+                T, fit, n_inl = self._ransac(sp, sf, mp, mf, voxel, sd)
+                if self.polish and n_inl >= 3:
+                    T, fit = self._polish(sp, model, T, voxel)
+                out.append((T, fit, n_inl))
         return out
 
     def alternatives(self, runs: list[tuple[np.ndarray, float, int]], model: ObjectModel, scene

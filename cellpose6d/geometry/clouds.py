@@ -62,12 +62,13 @@ def open3d_threads(n: int | None = 1, seed: int | None = None) -> Iterator[None]
 
     with _OPEN3D_LOCK:
         prev = o3d.utility.get_max_threads()
-        if n is not None:
+        change = n is not None and int(n) != prev  # nested blocks: set once, at the outermost
+        if change:
             o3d.utility.set_max_threads(int(n))
         try:
             if seed is not None:
                 o3d.utility.random.seed(int(seed))
             yield
         finally:
-            if n is not None:
+            if change:
                 o3d.utility.set_max_threads(int(prev))

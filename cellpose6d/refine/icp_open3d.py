@@ -175,27 +175,28 @@ class Open3DICPRefiner(PointRefiner):
         mpts_all, mnrm_all = dense_model_points(model, self.model_points_n)
         T_cam_obj = T_init.copy()
         iters = 0
-        for k, (corr, n) in enumerate(self._stages(model.diameter)):
-            mpts, mnrm, full = mpts_all, mnrm_all, True
-            if self.visible_only and (k > 0 or self.cull_first_stage):
-                vis = visible_model_mask(mpts_all, mnrm_all, T_cam_obj)
-                if vis.sum() >= self.min_points:
-                    mpts, mnrm, full = mpts_all[vis], mnrm_all[vis], False
-            T_cam_obj, it = self._icp(obs, mpts, mnrm, T_cam_obj, corr, n, model, cacheable=full)
-            iters += it
+        with open3d_threads(self.threads):  # pinned once for all the scales / rounds
+            for k, (corr, n) in enumerate(self._stages(model.diameter)):
+                mpts, mnrm, full = mpts_all, mnrm_all, True
+                if self.visible_only and (k > 0 or self.cull_first_stage):
+                    vis = visible_model_mask(mpts_all, mnrm_all, T_cam_obj)
+                    if vis.sum() >= self.min_points:
+                        mpts, mnrm, full = mpts_all[vis], mnrm_all[vis], False
+                T_cam_obj, it = self._icp(obs, mpts, mnrm, T_cam_obj, corr, n, model, cacheable=full)
+                iters += it
         f, r = fit_stats(obs, model, T_cam_obj, self.fit_inlier_m)
         return T_cam_obj, RefineFit(fitness=f, inlier_rmse=r, iterations=iters)
 
     def _icp(self, obs, mpts, mnrm, T_cam_obj, corr: float, n: int, model: ObjectModel,
              cacheable: bool) -> tuple[np.ndarray, int]:
-        """One ICP call at correspondence distance ``corr`` (m), ``n`` iterations."""
+        """One ICP call at correspondence distance ``corr`` (m), ``n`` iterations (the caller
+        holds ``open3d_threads``)."""
         run = self._run_legacy if self.api == "legacy" else self._run_tensor
-        with open3d_threads(self.threads):
-            if self.direction == "scene_to_model":
-                T, it = run(obs, mpts, mnrm, invert(T_cam_obj), corr, n, model,
-                            cache_target=cacheable)  # source = observed, T = T_obj_cam
-                return invert(T), it
-            return run(mpts, obs, None, T_cam_obj, corr, n, model, cache_target=False)
+        if self.direction == "scene_to_model":
+            T, it = run(obs, mpts, mnrm, invert(T_cam_obj), corr, n, model,
+                        cache_target=cacheable)  # source = observed, T = T_obj_cam
+            return invert(T), it
+        return run(mpts, obs, None, T_cam_obj, corr, n, model, cache_target=False)
 
     def _kernel_k(self, corr: float, d: float) -> float:
         return self.kernel_k_rel * d if self.kernel_k_rel is not None else 0.5 * corr
