@@ -1,0 +1,13 @@
+"""Run the docstring examples of the network-block, loss and refiner-helper modules."""
+import doctest
+import importlib
+
+import pytest
+
+MODULES = ["cellpose6d.nn.losses", "cellpose6d.nn.crop_net", "cellpose6d.refine.common"]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_doctests(name):
+    res = doctest.testmod(importlib.import_module(name))
+    assert res.attempted > 0 and res.failed == 0
