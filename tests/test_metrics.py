@@ -300,19 +300,35 @@ def test_vsd_delta_per_dataset():
     assert M.vsd(d, d, dt, 0.1, taus=[0.1], delta=0.005)[0] == 1.0
 
 
-def test_bop_recalls_count_bop_targets_only():
-    """BOP targets are GT instances with visib_fract >= 0.1, whatever the headline visibility:
-    the 5 %-visible instance is left out; of the two targets one is missed. MSSD 0.12 d passes 8
-    of the 10 thresholds, MSPD 7 px 9 of 5..50 px, VSD 0.2 at every tau 6 of 0.05..0.5."""
+def test_bop_recalls_match_estimates_to_targets_as_bop_toolkit():
+    """One image: two targets of object 1 (gt 0, gt 1; d = 0.1 m), object 2 seen 5 % (no
+    target) and 90 % (a target nobody found), three estimates of object 1 with scores 0.9, 0.5,
+    0.3. bop_toolkit keeps the two best estimates (two targets), then per threshold matches in
+    score order to the lowest-error free target below it: e0 -> gt 1 (MSSD 0.04 d) at every
+    threshold, e1 -> gt 0 (0.12 d) from 0.15 d on, e2 (perfect on gt 0) is never used. MSSD:
+    2 thresholds x 1/3 + 8 x 2/3 -> 0.6; MSPD (e0-gt1 3 px, e1-gt0 22 px): 4 x 1/3 + 6 x 2/3 ->
+    0.533; VSD (e0-gt1 0.1, e1-gt0 0.2, e1-gt1 0.0 at every tau): 4 x 1/3 + 6 x 2/3 -> 0.533.
+    Assigning by mask instead (e0 -> gt 0, e1 -> gt 1) would give AR_MSSD 14 / 30."""
     from cellpose6d.eval.report import bop_recalls
 
-    def row(visib, detected, mssd=None, mspd=None, vsd=None):
-        return {"visib_fract": visib, "detected": detected, "diameter_m": 0.1, "mssd_m": mssd, "mspd_px": mspd,
-                "vsd": vsd}
+    def inst(gi, oid, visib):
+        return {"gt_index": gi, "obj_id": oid, "visib_fract": visib, "diameter_m": 0.1, "sample": 0,
+                "detected": False}
 
-    rows = [row(0.05, True, 0.0, 0.0, [0.0] * 10), row(0.2, True, 0.012, 7.0, [0.2] * 10), row(0.9, False)]
-    b = bop_recalls(rows, image_width=640)
-    assert b["n_targets"] == 2
-    assert b["ar_mssd"] == pytest.approx(0.4) and b["ar_mspd"] == pytest.approx(0.45)
-    assert b["ar_vsd"] == pytest.approx(0.3) and b["ar"] == pytest.approx((0.3 + 0.4 + 0.45) / 3)
-    assert bop_recalls(rows[:1]) is None  # no target at all
+    def pair(k, gi, mssd, mspd, vsd):
+        return {"est": k, "gt_index": gi, "errors": {"mssd_m": mssd, "mspd_px": mspd, "vsd": [vsd] * 10}}
+
+    rec = {"instances": [inst(0, 1, 0.5), inst(1, 1, 0.5), inst(2, 2, 0.05), inst(3, 2, 0.9)],
+           "bop": {"estimates": [{"obj_id": 1, "score": s} for s in (0.9, 0.5, 0.3)],
+                   "pairs": [pair(0, 0, 0.030, 30.0, 0.9), pair(0, 1, 0.004, 3.0, 0.1),
+                             pair(1, 0, 0.012, 22.0, 0.2), pair(1, 1, 0.002, 1.0, 0.0),
+                             pair(2, 0, 0.000, 0.0, 0.0)]}}
+    b = bop_recalls([rec], image_width=640)
+    assert b["n_targets"] == 3
+    assert b["ar_mssd"] == pytest.approx(0.6)
+    assert b["ar_mspd"] == pytest.approx(16 / 30) and b["ar_vsd"] == pytest.approx(16 / 30)
+    assert b["ar"] == pytest.approx((0.6 + 16 / 30 + 16 / 30) / 3)
+    assert bop_recalls([rec], obj_id=2)["ar_mssd"] == 0.0  # its one target was missed
+    failed = {"instances": [inst(0, 1, 0.5)], "error": "estimate: StageError: ..."}  # no estimates: misses
+    assert bop_recalls([rec, failed])["n_targets"] == 4
+    assert bop_recalls([failed]) is None

@@ -514,7 +514,9 @@ def test_metric_worker_process(tiny):
         stages = Stages(cfg)
         for smp_index, smp in enumerate(BopDataset(tiny)):
             task = pipeline_sample(stages, smp, smp_index).task
-            assert len(task.jobs) == 4 and task.depth is not None
+            # 2 instances x 2 refiners, and each estimate against the BOP target of its object
+            assert [j.bop_only for j in task.jobs].count(False) == 4 == [j.bop_only for j in task.jobs].count(True)
+            assert task.depth is not None
             here, _ = scoring.score_task(stages, task)
             there, _ = pool.submit(engines._score_in_worker, task).result()
             assert there == here and all(x["errors"]["vsd"] is not None for x in here)

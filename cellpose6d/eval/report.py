@@ -53,10 +53,11 @@ Accuracy::
     deg5cm5                       fraction with rotation error < 5 deg and translation error < 5 cm, both
                                   to the closest symmetric GT pose (BOP symmetries of the model)
     proj2d_5px                    fraction with 2D projection error < 5 px
-    bop                           {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} over BOP targets
-                                  (visib_fract >= 0.1, whatever visib_min; ``bop_recalls``);
-                                  ar_vsd and ar (their mean) are null when VSD was not computed
-                                  (--no-bop)
+    bop                           {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} as bop_toolkit computes
+                                  them: over BOP targets (visib_fract >= 0.1, whatever visib_min),
+                                  estimates matched to targets by error (``bop_recalls``); the same
+                                  in accuracy and accuracy_all; ar_vsd and ar (their mean) are null
+                                  when VSD was not computed (--no-bop)
 
 All recalls / AUCs are fractions in [0, 1]; times in ms; memory in MiB.
 
@@ -96,8 +97,8 @@ STAGES = ("segment", "estimate", "refine", "verify", "fallback", "collide")
 # aggregation
 # ----------------------------------------------------------------------------------------
 def accuracy(rows: list[dict], image_width: int = 640) -> dict[str, Any]:
-    """Accuracy block (see module doc) of instance rows; NaNs where ``rows`` is empty. The
-    ``bop`` entry is over the rows' BOP targets only (``bop_recalls``)."""
+    """Accuracy block (see module doc) of instance rows; NaNs where ``rows`` is empty. Its
+    ``bop`` entry is filled by ``summarize`` from the result records (``bop_recalls``)."""
     n = len(rows)
     out: dict[str, Any] = {"n": n, "n_detected": int(sum(r["detected"] for r in rows))}
     diam = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
@@ -108,32 +109,63 @@ def accuracy(rows: list[dict], image_width: int = 640) -> dict[str, Any]:
     re_, te_ = values(rows, "re_sym_deg"), values(rows, "te_sym_m")  # symmetry-aware (parts like nuts, rings)
     out["deg5cm5"] = _nan(float(np.mean((re_ < 5.0) & (te_ < 0.05)))) if n else None
     out["proj2d_5px"] = _nan(float(np.mean(values(rows, "proj_px") < 5.0))) if n else None
-    out["bop"] = bop_recalls(rows, image_width)
+    out["bop"] = None
     return out
 
 
-def bop_recalls(rows: list[dict], image_width: int = 640) -> dict[str, Any] | None:
-    """BOP 2019 average recalls {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} over the rows whose GT
-    instance is a BOP target (visib_fract >= metrics.BOP_VISIB_MIN), whatever the headline
-    visibility; ar_vsd and ar are None without VSD (--no-bop); None without BOP errors.
-
-    Estimates are assigned to GT instances by their masks (``frame.match_instances``; the
-    identity with GT masks) where bop_toolkit matches each estimate to the GT instance of its
-    object with the lowest error; the two agree when every target has one estimate of its
-    object, as with GT masks and one instance of an object per image (YCB-V, LM-O)."""
-    rows = [r for r in rows if visib(r) >= M.BOP_VISIB_MIN]
-    if not rows or not any(r["detected"] and r.get("mssd_m") is not None for r in rows):
+def bop_recalls(results: list[dict], image_width: int = 640, obj_id: int | None = None) -> dict[str, Any] | None:
+    """BOP 2019 average recalls {ar_vsd, ar_mssd, ar_mspd, ar, n_targets} of a combination's
+    result records (of object ``obj_id`` only, if given), as bop_toolkit computes them
+    (``eval_calc_scores`` with ``pose_matching.match_poses``): targets are the GT instances with
+    visib_fract >= metrics.BOP_VISIB_MIN; per image and object the highest-scoring estimates,
+    as many as it has targets, are matched greedily in descending score order, each to the
+    not yet matched target with the lowest error below the threshold; this runs separately for
+    every threshold (and VSD tau), and AR is the mean recall over them. ar_vsd and ar are None
+    without VSD (--no-bop); None when no frame ran."""
+    frames = []  # per result: (targets {gt_index: (obj_id, diameter)}, estimates, pair errors)
+    for r in results:
+        tg = {i["gt_index"]: (i["obj_id"], float(i.get("diameter_m") or 1.0)) for i in r["instances"]
+              if i.get("sample", 0) == 0 and visib(i) >= M.BOP_VISIB_MIN and obj_id in (None, i["obj_id"])}
+        b = r.get("bop") or {"estimates": [], "pairs": []}
+        errs = {(p["est"], p["gt_index"]): p["errors"] for p in b["pairs"] if p.get("errors")}
+        frames.append((tg, b["estimates"], errs))
+    if not any(r.get("bop") for r in results):
         return None
-    diam = np.array([float(r.get("diameter_m") or 1.0) for r in rows])
-    a_mssd = M.ar_mssd(values(rows, "mssd_m"), diam)
-    a_mspd = M.ar_mspd(values(rows, "mspd_px"), image_width=image_width)
+    n_targets = sum(len(f[0]) for f in frames)
+
+    def recall(err_of, threshold_of) -> float:
+        """Matched targets / targets; err_of(errors dict) -> error, threshold_of(diameter) -> threshold."""
+        hit = 0
+        for tg, ests, errs in frames:
+            for oid in {o for o, _ in tg.values()}:
+                gids = sorted(g for g, (o, _) in tg.items() if o == oid)
+                cand = sorted((k for k, e in enumerate(ests) if e["obj_id"] == oid), key=lambda k: -ests[k]["score"])
+                used: set[int] = set()
+                for k in cand[:len(gids)]:
+                    best, best_e = None, None
+                    for g in gids:
+                        e = errs.get((k, g))
+                        if g in used or e is None or err_of(e) is None:
+                            continue
+                        v = err_of(e)
+                        if v < threshold_of(tg[g][1]) and (best_e is None or v < best_e):
+                            best, best_e = g, v
+                    if best is not None:
+                        used.add(best)
+                hit += len(used)
+        return hit / n_targets if n_targets else float("nan")
+
+    a_mssd = float(np.mean([recall(lambda e: e.get("mssd_m"), lambda d, th=th: th * d) for th in M.MSSD_THRESHOLDS]))
+    w = image_width / 640.0
+    a_mspd = float(np.mean([recall(lambda e: e.get("mspd_px"), lambda d, th=th: th * w)
+                            for th in M.MSPD_THRESHOLDS_PX]))
     a_vsd = None
-    if any(r["detected"] and r.get("vsd") is not None for r in rows):
-        T = len(M.VSD_TAUS)
-        vsd = np.array([r["vsd"] if (r["detected"] and r.get("vsd") is not None) else [np.inf] * T for r in rows])
-        a_vsd = M.ar_vsd(vsd)
+    if any(e.get("vsd") is not None for _, _, errs in frames for e in errs.values()):
+        a_vsd = float(np.mean([recall(lambda e, i=i: None if e.get("vsd") is None else e["vsd"][i],
+                                      lambda d, th=th: th)
+                               for i in range(len(M.VSD_TAUS)) for th in M.VSD_THRESHOLDS]))
     return {"ar_vsd": _nan(a_vsd), "ar_mssd": _nan(a_mssd), "ar_mspd": _nan(a_mspd),
-            "ar": None if a_vsd is None else _nan(M.ar_bop(a_vsd, a_mssd, a_mspd)), "n_targets": len(rows)}
+            "ar": None if a_vsd is None else _nan(M.ar_bop(a_vsd, a_mssd, a_mspd)), "n_targets": n_targets}
 
 
 def _nan(x: float | None) -> float | None:
@@ -164,7 +196,7 @@ def fold_reason(reason: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", reason)[:160]
 
 
-def byvisib(rows: list[dict], bins=VISIB_BINS) -> list[dict]:
+def by_visib(rows: list[dict], bins=VISIB_BINS) -> list[dict]:
     from . import metrics as M
 
     out = []
@@ -231,16 +263,19 @@ def summarize(run, image_width: int | None = None) -> dict[str, Any]:
             sel = [r for r in head if r["obj_id"] == oid]
             a = accuracy(sel, image_width)
             a["refine_median_ms"] = stats(r["refine_ms"] for r in sel if r["detected"])["median"]
+            a["bop"] = bop_recalls(res, image_width, obj_id=oid)
             per_obj[str(oid)] = a
+        acc, acc_all = accuracy(head, image_width), accuracy(crow, image_width)
+        acc["bop"] = acc_all["bop"] = bop_recalls(res, image_width)  # over BOP's targets, not visib_min
         combos.append({
             "key": c.key, "estimator": c.estimator, "refiner": c.refiner, "iterations": c.iterations,
             "status": status, "n_frames": len(res), "n_frames_failed": n_fail,
-            "accuracy": accuracy(head, image_width), "accuracy_all": accuracy(crow, image_width),
+            "accuracy": acc, "accuracy_all": acc_all,
             "latency_ms": latency(res, crow),
             "memory": {"rss_max_mb": max((r.get("rss_mb") or 0.0 for r in res), default=None)},
             "failures": dict(fails.most_common()),
             "per_object": per_obj,
-            "by_visib": byvisib(crow),
+            "by_visib": by_visib(crow),
         })
     # Oracle estimators (GT poses) are references, not choices a cell can make: off the front.
     pts = {c["key"]: (c["latency_ms"]["per_frame"]["total"]["median"], c["accuracy"]["add_s_recall"]["0.1"])

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from ..objects.model import ObjectLibrary
 
 INIT_ERROR_KEYS = ("add_s_m", "mssd_m", "re_deg", "te_m")
+BOP_ERROR_KEYS = ("mssd_m", "mspd_px", "vsd")
 
 
 def describe_error(e: BaseException) -> str:
@@ -307,6 +308,7 @@ class MetricJob:
     T_e: np.ndarray
     T_init: np.ndarray | None
     init_key: tuple[str, int, int]
+    bop_only: bool = False  # only BOP_ERROR_KEYS: an estimate against a BOP target of its object
 
 
 @dataclass
@@ -335,7 +337,8 @@ def score_task(ctx: MetricContext, task: MetricTask) -> tuple[list[dict], float]
         model, cache = ctx.library[obj_id], gt_renders[j.gt_index]
         res: dict[str, Any] = {}
         try:
-            res["errors"] = instance_errors(ctx, model, j.T_e, T_g, task, cache, ctx.cfg.bop_metrics)
+            res["errors"] = instance_errors(ctx, model, j.T_e, T_g, task, cache, ctx.cfg.bop_metrics,
+                                            BOP_ERROR_KEYS if j.bop_only else None)
             if j.T_init is not None:
                 if j.init_key not in init_cache:  # same initial pose for every refiner: once
                     init_cache[j.init_key] = instance_errors(ctx, model, j.T_init, T_g, task, cache, False,

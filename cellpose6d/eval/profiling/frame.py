@@ -7,7 +7,8 @@ Per frame (``pipeline_sample``)::
         for each refiner (x iterations):
             Pipeline.refine(copy of H) -> Pipeline.verify_and_choose    (timed per combination)
             [-> Pipeline.collide, with a cell]
-            -> the chosen pose of each instance assigned to GT instances, BOP CSV rows, failures
+            -> the chosen pose of each instance assigned to GT instances, BOP CSV rows, failures,
+               the BOP CSV rows against every BOP target of their object (bop_toolkit's matching)
     errors vs ground truth per GT instance (``scoring.score_task``, here or in a metric worker)
 
 The pose a combination reports for an instance is the one the product reports
@@ -372,4 +373,29 @@ def _assign(lib: "ObjectLibrary", cfg: ProfileConfig, base: dict, c: Combination
               "T_est": _pose_list(h.T_cam_obj)}
              for iid, hv in sorted(by_inst.items()) if iid not in matched
              for h, vs in hv[:1] if h.obj_id in lib]
-    return _result(base, c, gts, t, instances=instances, extra=extra)
+    rec = _result(base, c, gts, t, instances=instances, extra=extra)
+    rec["bop"] = _bop_pairs(instances, extra, gts, pending)
+    return rec
+
+
+def _bop_pairs(instances: list[dict], extra: list[dict], gts: list, pending: PendingFrame) -> dict:
+    """What bop_toolkit's matching needs of one (frame, combination): the estimates of the
+    BOP CSV (in its order: detected first samples, then the unmatched) with their scores, and
+    their errors against every BOP target (visib_fract >= metrics.BOP_VISIB_MIN) of their
+    object; the errors are queued on ``pending`` (``MetricJob.bop_only``) and land in each
+    pair's ``errors``."""
+    from ..metrics import BOP_VISIB_MIN
+
+    ests = [(i["obj_id"], i["score"], i["T_est"]) for i in instances if i["detected"] and i.get("sample", 0) == 0]
+    ests += [(x["obj_id"], x["score"], x["T_est"]) for x in extra]
+    targets = [g for g in gts if (1.0 if g.visib_fract is None else g.visib_fract) >= BOP_VISIB_MIN]
+    pairs = []
+    for k, (oid, _, T) in enumerate(ests):
+        for g in targets:
+            if int(g.obj_id) == int(oid):
+                pair = {"est": k, "gt_index": int(g.gt_index)}
+                pairs.append(pair)
+                pending.targets.append(pair)
+                pending.task.jobs.append(MetricJob(int(g.gt_index), np.reshape(np.asarray(T, np.float64), (4, 4)),
+                                                   None, ("", -1, -1), bop_only=True))
+    return {"estimates": [{"obj_id": int(o), "score": float(sc)} for o, sc, _ in ests], "pairs": pairs}
