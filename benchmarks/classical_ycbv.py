@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -137,7 +138,11 @@ def roc(scores: list[float], correct: list[bool]) -> dict:
         auc_roc = float(gt + 0.5 * eq)
     rows = [{"threshold": t, "tpr": float(np.mean(pos >= t)) if len(pos) else float("nan"),
              "fpr": float(np.mean(neg >= t)) if len(neg) else float("nan")} for t in THRESHOLDS]
-    return {"n_correct": int(len(pos)), "n_wrong": int(len(neg)), "auc": auc_roc, "at": rows,
+    def num(x: float) -> float | None:  # JSON has no NaN: undefined (no correct / no wrong poses) is null
+        return None if np.isnan(x) else x
+
+    rows = [{k: num(v) for k, v in r.items()} for r in rows]
+    return {"n_correct": int(len(pos)), "n_wrong": int(len(neg)), "auc": num(auc_roc), "at": rows,
             "_s": s.tolist(), "_c": c.tolist()}
 
 
@@ -153,15 +158,23 @@ def roc_png(rocs: dict[str, dict], path: Path) -> None:
         if c.all() or not c.any():
             continue
         ts = np.unique(np.concatenate([[np.inf], s]))[::-1]
-        ax.plot([np.mean(s[~c] >= t) for t in ts], [np.mean(s[c] >= t) for t in ts], label=f"{lbl} (AUC {r['auc']:.3f})")
+        ax.plot([np.mean(s[~c] >= t) for t in ts], [np.mean(s[c] >= t) for t in ts], label=f"{lbl} (AUC {_f(r['auc'], 3)})")
     ax.plot([0, 1], [0, 1], "k:", lw=0.8)
     ax.set_xlabel("false-positive rate (wrong poses accepted)")
     ax.set_ylabel("true-positive rate (correct poses accepted)")
-    ax.set_title("depth-verification score, correct = ADD(-S) < 0.1 d", fontsize=9)
+    ax.set_title("depth-verification score; correct = ADD(-S) < 0.1 d (ADD-S where marked)", fontsize=8)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _f(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _add(v: tuple[list, list, list], score: float, e: float, s: float, diameter: float) -> None:
+    v[0].append(score), v[1].append(e < 0.1 * diameter), v[2].append(s < 0.1 * diameter)
 
 
 # -- main ----------------------------------------------------------------------------------
@@ -207,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     verifier = pipe.verifier if pipe.verifier is not None else DepthVerifier()
     tut = TutorialPipeline(a.tutorial_voxel_frac)
     rec = {r: {"e": [], "s": [], "d": [], "obj": [], "ms": {}} for r in rows}
-    ver = {"chosen": ([], []), "all hypotheses": ([], []), "tutorial": ([], [])}
+    # score, ADD(-S) correct, ADD-S correct (what depth alone can see: surfaces in place)
+    ver = {"chosen": ([], [], []), "all hypotheses": ([], [], []), "tutorial": ([], [], [])}
     n_frames = 0
     for smp in tqdm(samples, desc="frames", total=a.synth or a.max_frames or None):
         insts, gts = gt_instances(smp, lib, a.min_visib)
@@ -225,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                 for k, v in ms.items():
                     r["ms"].setdefault(k, []).append(v)
                 vs = verifier.score_pose(frame.depth, frame.intrinsics, m, T, inst.mask)
-                ver["tutorial"][0].append(vs.score), ver["tutorial"][1].append(e < 0.1 * m.diameter)
+                _add(ver["tutorial"], vs.score, e, s, m.diameter)
         if "project" in rows:
             r = rec["project"]
             cpu = {}
@@ -248,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                 if inst.instance_id in got:
                     h, vs = got[inst.instance_id]
                     e, s = errors(h.T_cam_obj, g.T_cam_obj, m)
-                    ver["chosen"][0].append(vs.score), ver["chosen"][1].append(e < 0.1 * m.diameter)
+                    _add(ver["chosen"], vs.score, e, s, m.diameter)
                 else:  # dropped by the segmenter (too little depth): a miss
                     e = s = float("inf")
                 r["e"].append(e), r["s"].append(s), r["d"].append(m.diameter), r["obj"].append(m.name)
@@ -258,18 +272,19 @@ def main(argv: list[str] | None = None) -> int:
             any_ok = {inst.instance_id: False for inst in insts}
             for k, h in enumerate(hyps):
                 g, m = by_id[h.instance_id], lib[by_id[h.instance_id].obj_id]
-                e, _ = errors(h.T_cam_obj, g.T_cam_obj, m)
+                e, s = errors(h.T_cam_obj, g.T_cam_obj, m)
                 any_ok[h.instance_id] |= bool(e < 0.1 * m.diameter)
                 if all_scores and len(hyps) > len(chosen):
-                    ver["all hypotheses"][0].append(all_scores[k].score)
-                    ver["all hypotheses"][1].append(e < 0.1 * m.diameter)
+                    _add(ver["all hypotheses"], all_scores[k].score, e, s, m.diameter)
             r.setdefault("any_ok", []).extend(any_ok[inst.instance_id] for inst in insts)
 
-    src = f"generated frames (seed {a.seed}), built-in parts" if a.synth else str(a.data)
+    src = (f"generated frames (seed {a.seed}), built-in parts" if a.synth
+           else os.path.relpath(a.data, Path(__file__).resolve().parents[1]))
     out = {"command": "python benchmarks/classical_ycbv.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "data": src, "frames": n_frames, "min_visib": a.min_visib, "fpfh": fpfh_kw, "refiner": a.refiner,
            "rows": {k: summary(v, lib) for k, v in rec.items() if v["e"]},
-           "verify_roc": {k: roc(*v) for k, v in ver.items() if v[0]}}
+           "verify_roc": {k: roc(v[0], v[1]) for k, v in ver.items() if v[0]},
+           "verify_roc_adds": {k: roc(v[0], v[2]) for k, v in ver.items() if v[0]}}
     print(f"\n{src}: {n_frames} frames, GT masks, visib_fract >= {a.min_visib}; project = fpfh {fpfh_kw or '(defaults)'} "
           f"+ {a.refiner}, depth verifier picks per instance")
     print(f"{'row':<10} {'n':>4} {'ADD(-S)@0.1d':>12} {'ADD(S) AUC':>10} {'ADD-S AUC':>9}   CPU ms per part, median (p95)")
@@ -287,14 +302,15 @@ def main(argv: list[str] | None = None) -> int:
                  for v in out["rows"].values()]
         po = next(v["per_object"][n] for v in out["rows"].values() if n in v["per_object"])
         print(f"  {n:<16} {po['metric']:<5} n={po['n']:<3d} " + "  ".join(cells))
-    print("depth-verification score ROC (correct = ADD(-S) < 0.1 d):")
-    for k, v in out["verify_roc"].items():
-        at = "  ".join(f">={t['threshold']:.2f}: TPR {t['tpr']:.2f} FPR {t['fpr']:.2f}" for t in v["at"][1::2])
-        print(f"  {k:<15} correct {v['n_correct']:3d} wrong {v['n_wrong']:3d} AUC {v['auc']:.3f}   {at}")
+    for key, what in (("verify_roc", "ADD(-S)"), ("verify_roc_adds", "ADD-S")):
+        print(f"depth-verification score ROC (correct = {what} < 0.1 d):")
+        for k, v in out[key].items():
+            at = "  ".join(f">={t['threshold']:.2f}: TPR {_f(t['tpr'])} FPR {_f(t['fpr'])}" for t in v["at"][1::2])
+            print(f"  {k:<15} correct {v['n_correct']:3d} wrong {v['n_wrong']:3d} AUC {_f(v['auc'], 3)}   {at}")
     a.json.parent.mkdir(parents=True, exist_ok=True)
     png = a.json.with_suffix(".roc.png")
-    roc_png(out["verify_roc"], png)
-    for v in out["verify_roc"].values():
+    roc_png({**out["verify_roc"], **{f"{k}, ADD-S": v for k, v in out["verify_roc_adds"].items()}}, png)
+    for v in [*out["verify_roc"].values(), *out["verify_roc_adds"].values()]:
         v.pop("_s"), v.pop("_c")
     a.json.write_text(json.dumps(out, indent=1))
     print(f"wrote {a.json} and {png}")
