@@ -86,6 +86,14 @@ def test_handeye_both_setups(sim, calib):
     assert r.best.reproj_px == min(c.reproj_px for c in r.candidates)
     mm, deg = _err(sim.T_handeye, r.T)
     assert mm < 2.0 and deg < 0.2, (mm, deg)
+    assert not r.rejected
+    # one robot pose 2 deg off (a pose recorded for the wrong image): that view is rejected
+    slipped = dict(reported)
+    slipped["img_07.png"] = reported["img_07.png"] @ np.block(
+        [[axis_angle_to_matrix(np.deg2rad([2.0, 0.0, 0.0])), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    r = solve_handeye(slipped, B, dets, K, eye_in_hand=False)
+    assert r.rejected == ["img_07.png"] and "img_07.png" not in r.per_view
+    assert _err(sim.T_handeye, r.T)[0] < 2.0 and _err(sim.T_handeye, r.T)[1] < 0.2
     # eye-in-hand on the same views: a camera on the tool, the board fixed on the table
     X = np.eye(4)
     X[:3, :3] = axis_angle_to_matrix(np.deg2rad([2.0, -3.0, 90.0]))
