@@ -46,17 +46,6 @@ def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
     return load_library(str(objects))
 
 
-def _construct(what: str, factory, params: dict):
-    """``factory(**params)``; a misspelled or missing parameter name is a ConfigError."""
-    try:
-        return factory(**params)
-    except TypeError as e:
-        if "argument" not in str(e):
-            raise
-        raise ConfigError(f"{what}: {e}; expected the parameters its class documents "
-                          f"(params: {sorted(params)})") from None
-
-
 def _exclusive(method):
     """Refuse a second concurrent call on the same Pipeline instead of mixing two frames'
     stage state."""
@@ -123,12 +112,12 @@ class Pipeline:
         if config.verify.enabled:
             from .verify.depth import DepthVerifier
 
-            self.verifier = _construct("verify", DepthVerifier, config.verify.params)
+            self.verifier = registry.build("verify", DepthVerifier, dict(config.verify.params))
         self.grasp_filter = None
         if config.collision.enabled or config.grasps.enabled:
             from .collide.grasps import GraspFilter
 
-            self.grasp_filter = _construct("collision/grasps", GraspFilter, dict(
+            self.grasp_filter = registry.build("collision/grasps", GraspFilter, dict(
                 penetration_tol=config.collision.penetration_tol, max_grasps=config.grasps.max_grasps,
                 check_grasps=config.grasps.enabled, check_plausibility=config.collision.enabled,
                 min_verify_score=config.verify.min_score, **{**config.collision.params, **config.grasps.params}))

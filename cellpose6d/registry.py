@@ -99,26 +99,31 @@ def accepted_params(factory: Callable[..., Any]) -> set[str] | None:
     return None
 
 
-def create(kind: str, name: str, *, default_device: str | None = None, **params: Any) -> Any:
-    """Instantiate stage ``name`` of ``kind`` with its parameters (a dict from the config).
-
-    A parameter the stage does not take is a ConfigError naming the stage and the parameter
-    and listing the accepted ones; so is a required one that is missing. ``default_device``: given to stages whose class declares
-    ``uses_device`` unless ``params`` has a ``device``."""
-    factory = resolve(kind, name)
-    cls = stage_class(factory)
-    if default_device is not None and cls is not None and getattr(cls, "uses_device", False):
-        params.setdefault("device", default_device)
+def build(what: str, factory: Callable[..., Any], params: dict[str, Any]) -> Any:
+    """``factory(**params)`` for the stage or stage part ``what`` (e.g. ``"refiner 'icp-p2l'"``,
+    ``"verify"``): a parameter it does not take is a ConfigError naming it and listing the
+    accepted ones; so is a required one that is missing."""
     accepted = accepted_params(factory)
     unknown = sorted(set(params) - accepted) if accepted is not None else []
     if unknown:
-        raise ConfigError(f"{kind} {name!r}: unknown parameter{'s' if len(unknown) > 1 else ''} "
+        raise ConfigError(f"{what}: unknown parameter{'s' if len(unknown) > 1 else ''} "
                           f"{', '.join(map(repr, unknown))}; accepted: {', '.join(sorted(accepted))}")
     try:
         return factory(**params)
     except TypeError as e:
         if "multiple values for keyword argument" in str(e):
-            raise ConfigError(f"{kind} {name!r}: {e}: the registered name fixes that parameter") from None
+            raise ConfigError(f"{what}: {e}: the registered name fixes that parameter") from None
         if "missing" in str(e) and "required" in str(e):
-            raise ConfigError(f"{kind} {name!r}: {e}; give it in the stage's params") from None
+            raise ConfigError(f"{what}: {e}; give it in the stage's params") from None
         raise
+
+
+def create(kind: str, name: str, *, default_device: str | None = None, **params: Any) -> Any:
+    """Instantiate stage ``name`` of ``kind`` with its parameters (a dict from the config),
+    checked by :func:`build`. ``default_device``: given to stages whose class declares
+    ``uses_device`` unless ``params`` has a ``device``."""
+    factory = resolve(kind, name)
+    cls = stage_class(factory)
+    if default_device is not None and cls is not None and getattr(cls, "uses_device", False):
+        params.setdefault("device", default_device)
+    return build(f"{kind} {name!r}", factory, params)
