@@ -247,3 +247,15 @@ def test_cell_eye_in_hand_pose(tmp_path):
     # camera origin: tool origin + R_base_tcp @ (0, 0.05, 0.1) = (0.5 - 0.05, 0, 0.7)
     assert np.allclose(cell.T_base_cam_at(T_base_tcp)[:3, 3], [0.45, 0.0, 0.7])
     assert "T_tcp_cam" in cell.to_dict()
+
+
+def test_example_calibrated_cell_file():
+    from pathlib import Path
+
+    from cellpose6d.calibrate.simulate import default_camera, default_handeye
+
+    cell = Cell.from_yaml(Path(__file__).resolve().parents[1] / "calibration" / "simulated_cell.yaml")
+    K, Kt = cell.intrinsics, default_camera()
+    assert len(K.dist) == 5 and abs(K.fx / Kt.fx - 1) < 0.002 and abs(K.cx / Kt.cx - 1) < 0.002
+    T = np.linalg.inv(default_handeye(False)[0]) @ cell.T_base_cam
+    assert np.linalg.norm(T[:3, 3]) < 5e-4 and np.degrees(np.arccos((np.trace(T[:3, :3]) - 1) / 2)) < 0.05

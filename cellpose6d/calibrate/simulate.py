@@ -195,6 +195,22 @@ def default_camera(width: int = 1280, height: int = 960) -> CameraIntrinsics:
                             dist=(-0.118, 0.082, 0.0006, -0.0004, -0.021))
 
 
+def default_handeye(eye_in_hand: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The simulated cell's truth (4x4, m): (T_tcp_cam, T_base_board) for eye-in-hand, else
+    (T_base_cam, T_tcp_board)."""
+    X, Y = np.eye(4), np.eye(4)
+    if eye_in_hand:
+        X[:3, :3] = axis_angle_to_matrix(np.deg2rad([3.0, -2.0, 90.0]))
+        X[:3, 3] = [0.08, 0.01, 0.05]
+        Y[:3, 3] = [0.6, 0.0, 0.0]
+    else:
+        X[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ axis_angle_to_matrix(np.deg2rad([10.0, 2.0, 1.0]))
+        X[:3, 3] = [0.6, 0.02, 0.8]
+        Y[:3, :3] = axis_angle_to_matrix(np.deg2rad([180.0, 0.0, 0.0]))
+        Y[:3, 3] = [-0.12, 0.09, 0.05]
+    return X, Y
+
+
 def simulate_calibration(spec: BoardSpec | str = "charuco:8x6:30:22:DICT_5X5_100",
                          K: CameraIntrinsics | None = None, n_views: int = 15, eye_in_hand: bool = False,
                          seed: int = 0, blur_px: float = 0.7, noise: float = 2.0,
@@ -215,21 +231,10 @@ def simulate_calibration(spec: BoardSpec | str = "charuco:8x6:30:22:DICT_5X5_100
         raise InputError(f"n_views must be >= 1, got {n_views}")
     rng = np.random.default_rng(seed)
     views = sample_board_views(n_views, K, spec, rng)
-    if T_handeye is None:
-        T_handeye = np.eye(4)
-        if eye_in_hand:
-            T_handeye[:3, :3] = axis_angle_to_matrix(np.deg2rad([3.0, -2.0, 90.0]))
-            T_handeye[:3, 3] = [0.08, 0.01, 0.05]
-        else:
-            T_handeye[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ axis_angle_to_matrix(np.deg2rad([10.0, 2.0, 1.0]))
-            T_handeye[:3, 3] = [0.6, 0.02, 0.8]
-    if T_fixed_board is None:
-        T_fixed_board = np.eye(4)
-        if eye_in_hand:
-            T_fixed_board[:3, 3] = [0.6, 0.0, 0.0]
-        else:
-            T_fixed_board[:3, :3] = axis_angle_to_matrix(np.deg2rad([180.0, 0.0, 0.0]))
-            T_fixed_board[:3, 3] = [-0.12, 0.09, 0.05]
+    if T_handeye is None or T_fixed_board is None:
+        X, Y = default_handeye(eye_in_hand)
+        T_handeye = X if T_handeye is None else T_handeye
+        T_fixed_board = Y if T_fixed_board is None else T_fixed_board
     inv = np.linalg.inv
     if eye_in_hand:  # T_base_board = T_base_tcp T_tcp_cam T_cam_board
         actual = [T_fixed_board @ inv(Tcb) @ inv(T_handeye) for Tcb in views]
