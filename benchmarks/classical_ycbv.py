@@ -162,7 +162,7 @@ def roc_png(rocs: dict[str, dict], path: Path) -> None:
     ax.plot([0, 1], [0, 1], "k:", lw=0.8)
     ax.set_xlabel("false-positive rate (wrong poses accepted)")
     ax.set_ylabel("true-positive rate (correct poses accepted)")
-    ax.set_title("depth-verification score; correct = ADD(-S) < 0.1 d (ADD-S where marked)", fontsize=8)
+    ax.set_title("verification ROC: correct = ADD(-S) (or ADD-S) < 0.1 d", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
