@@ -5,6 +5,7 @@ noise; robot repeatability 0.1 mm / 0.02 deg), then
 
 * the workflow (``cellpose6d.calibrate``): detection, intrinsics with outlier rejection,
   PnP, every hand-eye method, maximum-likelihood refinement, the best chosen by residual;
+* the same with ``--refine-intrinsics`` (camera refined jointly with the hand-eye);
 * the anchor: OpenCV used directly (``anchor_opencv``, CharucoDetector -> calibrateCamera ->
   calibrateHandEye Park), the careful 30-line script a cell integrator would write;
 * the whole chain: an L bracket resting in the bin at a known base-frame pose, imaged through
@@ -118,6 +119,9 @@ def main() -> None:
         he = solve_handeye(dict(zip(sim.names, sim.T_base_tcp_reported)), board_poses(dets, intr.intrinsics), dets,
                            intr.intrinsics, a.eye_in_hand)
         t2 = time.perf_counter()
+        hj = solve_handeye(dict(zip(sim.names, sim.T_base_tcp_reported)), board_poses(dets, intr.intrinsics), dets,
+                           intr.intrinsics, a.eye_in_hand, refine_intrinsics=True)
+        t2j = time.perf_counter()
         if seed == 0 and a.coverage_png:
             draw_coverage(dets, intr, a.coverage_png)
         # anchor
@@ -129,7 +133,9 @@ def main() -> None:
                "anchor_intrinsics_pct": k_err(K_a, K_true), "anchor_rms_px": float(rms_a),
                "methods": {c.method: pose_err(sim.T_handeye, c.X) for c in he.candidates},
                "chosen": he.method, "workflow": pose_err(sim.T_handeye, he.T), "anchor": pose_err(sim.T_handeye, X_a),
-               "time_s": {"intrinsics": t1 - t0, "handeye": t2 - t1, "anchor": t4 - t3}}
+               "joint": pose_err(sim.T_handeye, hj.T), "joint_intrinsics_pct": k_err(hj.intrinsics.K, K_true),
+               "time_s": {"intrinsics": t1 - t0, "handeye": t2 - t1, "handeye --refine-intrinsics": t2j - t2,
+                          "anchor": t4 - t3}}
         # the whole chain: the part resting on the bin floor in one of its stable poses
         rng = np.random.default_rng(100 + seed)
         T_base_obj = np.eye(4)
@@ -145,13 +151,16 @@ def main() -> None:
             noise[:3, :3] = axis_angle_to_matrix(rng.normal(0, np.deg2rad(0.02), 3))
             noise[:3, 3] = rng.normal(0, 1e-4, 3)
             T_rep = T_tcp @ noise
-            cams = {"workflow": T_rep @ he.T, "anchor": T_rep @ X_a, "true calibration": T_base_view}
+            cams = {"workflow": T_rep @ he.T, "workflow --refine-intrinsics": T_rep @ hj.T, "anchor": T_rep @ X_a,
+                    "true calibration": T_base_view}
         else:
             T_base_view = sim.T_handeye
-            cams = {"workflow": he.T, "anchor": X_a, "true calibration": T_base_view}
+            cams = {"workflow": he.T, "workflow --refine-intrinsics": hj.T, "anchor": X_a,
+                    "true calibration": T_base_view}
         depth, ids = render_depth_distorted([mesh], [np.linalg.inv(T_base_view) @ T_base_obj], K_true)
         K_anchor = CameraIntrinsics.from_K(K_a, 1280, 960, dist_a)
-        models = {"workflow": intr.intrinsics, "anchor": K_anchor, "true calibration": K_true}
+        models = {"workflow": intr.intrinsics, "workflow --refine-intrinsics": hj.intrinsics, "anchor": K_anchor,
+                  "true calibration": K_true}
         row["chain"] = {k: chain(lib, models[k], cams[k], depth, ids == 0, T_base_obj) for k in cams}
         row["chain"]["distortion ignored"] = chain(lib, replace(intr.intrinsics, dist=None), cams["workflow"],
                                                    depth, ids == 0, T_base_obj)
@@ -171,15 +180,18 @@ def report(rows, a) -> None:
     print(f"\n{n} seeds, {a.views} views 1280x960, {SPEC}, {'eye-in-hand' if a.eye_in_hand else 'eye-to-hand'}; "
           "median / max over seeds")
     print("intrinsics error %          fx               fy               cx               cy           RMS px")
-    for key, rk in (("workflow", "intrinsics_pct"), ("anchor", "anchor_intrinsics_pct")):
+    for key, rk in (("workflow", "intrinsics_pct"), ("anchor", "anchor_intrinsics_pct"),
+                    ("joint", "joint_intrinsics_pct")):
         e = np.array([r[rk] for r in rows])
-        rms = [r["rms_px" if key == "workflow" else "anchor_rms_px"] for r in rows]
-        print(f"  {key:<14} " + "  ".join(f"{_stat(e[:, j]):>15}" for j in range(4)) + f"  {_stat(rms):>15}")
+        rms = [r["rms_px" if key == "workflow" else "anchor_rms_px"] for r in rows] if key != "joint" else None
+        print(f"  {key:<14} " + "  ".join(f"{_stat(e[:, j]):>15}" for j in range(4))
+              + (f"  {_stat(rms):>15}" if rms else "   (handeye --refine-intrinsics)"))
     print("hand-eye error              mm               deg")
     names = list(rows[0]["methods"])
-    for m in names + ["workflow", "anchor"]:
+    labels = {"workflow": "workflow (chosen)", "joint": "--refine-intrinsics", "anchor": "anchor (Park)"}
+    for m in names + ["workflow", "joint", "anchor"]:
         vals = np.array([r["methods"][m] if m in names else r[m] for r in rows])
-        label = m if m not in ("workflow", "anchor") else ("workflow (chosen)" if m == "workflow" else "anchor (Park)")
+        label = labels.get(m, m)
         print(f"  {label:<22} {_stat(vals[:, 0]):>15}  {_stat(vals[:, 1]):>15}")
     print("  chosen methods: " + ", ".join(sorted({r['chosen'] for r in rows})))
     print("whole chain, part in base frame   mm               deg")

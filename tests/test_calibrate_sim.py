@@ -87,6 +87,10 @@ def test_handeye_both_setups(sim, calib):
     mm, deg = _err(sim.T_handeye, r.T)
     assert mm < 2.0 and deg < 0.2, (mm, deg)
     assert not r.rejected
+    j = solve_handeye(reported, B, dets, K, eye_in_hand=False, refine_intrinsics=True)
+    assert j.method == "ml-refined+intrinsics" and j.intrinsics is not None and j.intrinsics.dist is not None
+    assert abs(j.intrinsics.fx / sim.K.fx - 1) < 0.005 and abs(j.intrinsics.cx - sim.K.cx) < 3.0
+    assert _err(sim.T_handeye, j.T)[0] < 2.0 and _err(sim.T_handeye, j.T)[1] < 0.2
     # one robot pose 2 deg off (a pose recorded for the wrong image): that view is rejected
     slipped = dict(reported)
     slipped["img_07.png"] = reported["img_07.png"] @ np.block(

@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     h.add_argument("--robot-repeatability", nargs=2, type=float, default=(0.1, 0.02), metavar=("MM", "DEG"),
                    help="robot pose repeatability (translation mm, rotation deg) for the maximum-likelihood "
                         "refinement (default 0.1 0.02)")
+    h.add_argument("--refine-intrinsics", action="store_true",
+                   help="refine the camera jointly with the hand-eye (maximum likelihood) and write it too "
+                        "(replaces the cell's camera: needs --force)")
     h.add_argument("--report-dir", default=None, help="folder for handeye.json (default <cell>_calibration/)")
 
     r = sub.add_parser("register", help="depth -> colour registration and depth-scale check against the board")
@@ -160,7 +163,7 @@ def _handeye(args: argparse.Namespace) -> int:
         print(f"board not found, skipped (with its robot pose): {n}")
     res = solve_handeye(poses, board_poses(dets, K), dets, K, eye_in_hand=args.eye_in_hand,
                         robot_trans_sigma_m=args.robot_repeatability[0] / 1000.0,
-                        robot_rot_sigma_deg=args.robot_repeatability[1])
+                        robot_rot_sigma_deg=args.robot_repeatability[1], refine_intrinsics=args.refine_intrinsics)
     print(f"{'method':<18} {'rot deg':>9} {'trans mm':>9} {'reproj px':>10}")
     for c in sorted(res.candidates, key=lambda c: c.reproj_px):
         print(f"{c.method:<18} {c.rot_deg:9.4f} {c.trans_mm:9.3f} {c.reproj_px:10.4f}" + ("  <- chosen" if c.method == res.method else ""))
@@ -175,6 +178,10 @@ def _handeye(args: argparse.Namespace) -> int:
     values = {res.key: res.T}
     if args.intrinsics:
         values["camera"] = camera_dict(K)
+    if res.intrinsics is not None:
+        Kr = res.intrinsics
+        print(f"camera refined jointly: fx {Kr.fx:.3f} fy {Kr.fy:.3f} cx {Kr.cx:.3f} cy {Kr.cy:.3f} px")
+        values["camera"] = camera_dict(Kr)
     merge_cell(args.cell, values, "handeye", summary, _command(args), force=args.force)
     print(f"wrote {args.cell}")
     return 0

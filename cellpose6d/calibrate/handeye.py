@@ -16,8 +16,11 @@ serves both. Candidates: ``cv2.calibrateHandEye`` (Tsai, Park, Horaud, Andreff, 
 corners. The best is then refined to the maximum-likelihood solution (``ml-refined``):
 corner reprojection error plus the robot's repeatability as a prior on each view's actual
 tool pose (the poses the robot reports are off by that much). The candidate with the lowest
-reprojection RMS is chosen.
-Views whose residual stands out are rejected and the solve repeated.
+reprojection RMS is chosen. Views whose residual stands out are rejected and the solve
+repeated. Optionally (``refine_intrinsics``) the maximum-likelihood step frees the camera
+too: the robot poses then tie all views together, which fixes focal length and principal
+point better than the board views alone, and the hand-eye error caused by the intrinsics'
+error shrinks with it.
 """
 from __future__ import annotations
 
@@ -69,6 +72,7 @@ class HandEyeResult:
     candidates: list[HandEyeCandidate]
     per_view: dict[str, dict[str, float]]
     rejected: list[str] = field(default_factory=list)
+    intrinsics: CameraIntrinsics | None = None  # the jointly refined camera (refine_intrinsics)
 
     @property
     def best(self) -> HandEyeCandidate:
@@ -175,41 +179,54 @@ def _closed_form(A: list[np.ndarray], B: list[np.ndarray]) -> dict[str, tuple[np
 
 
 def _refine_ml(T_base_tcp: list[np.ndarray], dets: list[Detection], K: CameraIntrinsics, eye_in_hand: bool,
-               X: np.ndarray, Y: np.ndarray, sigma_px: float, sigma_rot: float,
-               sigma_trans: float) -> tuple[np.ndarray, np.ndarray]:
+               X: np.ndarray, Y: np.ndarray, sigma_px: float, sigma_rot: float, sigma_trans: float,
+               with_intrinsics: bool = False) -> tuple[np.ndarray, np.ndarray, CameraIntrinsics]:
     """Maximum-likelihood X, Y: the corners' reprojection error (noise ``sigma_px``) with each
     view's actual tool pose ``T_base_tcp_i @ exp(d_i)`` free within the robot's repeatability
-    (``sigma_rot`` rad, ``sigma_trans`` m, Gaussian priors on ``d_i``). 12 + 6 n parameters,
-    sparse Jacobian (each view's residuals depend on X, Y and its own d_i)."""
+    (``sigma_rot`` rad, ``sigma_trans`` m, Gaussian priors on ``d_i``); ``with_intrinsics``
+    also frees fx, fy, cx, cy and the distortion (the robot poses then tie the views together,
+    which pins the camera better than the views alone). Sparse Jacobian: each view's residuals
+    depend on the shared parameters and its own d_i. Returns (X, Y, camera)."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
 
-    dist = np.zeros(5) if K.dist is None else np.asarray(K.dist)
+    dist0 = np.zeros(5) if K.dist is None else np.asarray(K.dist, dtype=np.float64)
+    nk = 4 + len(dist0) if with_intrinsics else 0
     n = len(dets)
 
     def pose6(p):
         return _pose(cv2.Rodrigues(np.asarray(p[:3], dtype=np.float64))[0], p[3:6])
 
+    def camera(p):
+        if not with_intrinsics:
+            return K.K, dist0
+        return np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]]), p[4:nk]
+
     def fun(p):
-        Xp, Yp = pose6(p[0:6]), pose6(p[6:12])
+        Km, dist = camera(p)
+        Xp, Yp = pose6(p[nk:nk + 6]), pose6(p[nk + 6:nk + 12])
         res = []
         for i, (T, d) in enumerate(zip(T_base_tcp, dets)):
-            dl = p[12 + 6 * i:18 + 6 * i]
+            dl = p[nk + 12 + 6 * i:nk + 18 + 6 * i]
             Ta = T @ pose6(dl)
             P = _inv((Ta if eye_in_hand else _inv(Ta)) @ Xp) @ Yp
-            uv, _ = cv2.projectPoints(d.object_points, cv2.Rodrigues(P[:3, :3])[0], P[:3, 3], K.K, dist)
+            uv, _ = cv2.projectPoints(d.object_points, cv2.Rodrigues(P[:3, :3])[0], P[:3, 3], Km, dist)
             res += [(uv.reshape(-1, 2) - d.image_points).ravel() / sigma_px, dl[:3] / sigma_rot, dl[3:] / sigma_trans]
         return np.concatenate(res)
 
+    shared = nk + 12
     sizes = np.cumsum([0] + [2 * len(d.ids) + 6 for d in dets])
-    S = lil_matrix((int(sizes[-1]), 12 + 6 * n), dtype=np.int8)
-    S[:, :12] = 1
+    S = lil_matrix((int(sizes[-1]), shared + 6 * n), dtype=np.int8)
+    S[:, :shared] = 1
     for i in range(n):
-        S[int(sizes[i]):int(sizes[i + 1]), 12 + 6 * i:18 + 6 * i] = 1
+        S[int(sizes[i]):int(sizes[i + 1]), shared + 6 * i:shared + 6 * i + 6] = 1
     r6 = lambda T: np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])  # noqa: E731
-    p0 = np.concatenate([r6(X), r6(Y), np.zeros(6 * n)])
+    k0 = [K.fx, K.fy, K.cx, K.cy, *dist0] if with_intrinsics else []
+    p0 = np.concatenate([k0, r6(X), r6(Y), np.zeros(6 * n)])
     sol = least_squares(fun, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-8, ftol=1e-8, max_nfev=100)
-    return pose6(sol.x[0:6]), pose6(sol.x[6:12])
+    p = sol.x
+    K_out = K if not with_intrinsics else CameraIntrinsics.from_K(camera(p)[0], K.width, K.height, p[4:nk])
+    return pose6(p[nk:nk + 6]), pose6(p[nk + 6:nk + 12]), K_out
 
 
 def pnp_rms_px(T_cam_board: dict[str, np.ndarray], detections: dict[str, Detection], K: CameraIntrinsics) -> float:
@@ -226,11 +243,14 @@ def pnp_rms_px(T_cam_board: dict[str, np.ndarray], detections: dict[str, Detecti
 def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.ndarray],
                   detections: dict[str, Detection], K: CameraIntrinsics, eye_in_hand: bool,
                   outlier_factor: float = 3.0, outlier_min_px: float = 1.0, refine: bool = True,
-                  robot_trans_sigma_m: float = 1e-4, robot_rot_sigma_deg: float = 0.02) -> HandEyeResult:
+                  robot_trans_sigma_m: float = 1e-4, robot_rot_sigma_deg: float = 0.02,
+                  refine_intrinsics: bool = False) -> HandEyeResult:
     """Solve the hand-eye transform from views present in all three dicts (keyed by image name).
 
     ``robot_*_sigma``: the robot's pose repeatability, used by the maximum-likelihood
     refinement (``ml-refined``) together with the corners' PnP residual as their noise.
+    ``refine_intrinsics``: refine the camera jointly (``ml-refined+intrinsics``, chosen; the
+    refined camera is ``result.intrinsics``).
 
     Raises InputError with fewer than ``MIN_POSES`` views or too little rotation between
     poses, UnitsError when even the best solution's residual is implausible (robot poses in
@@ -272,17 +292,24 @@ def solve_handeye(T_base_tcp: dict[str, np.ndarray], T_cam_board: dict[str, np.n
             "or the --eye-in-hand/--eye-to-hand setup is wrong")
     if refine:
         sigma_px = max(0.02, pnp_rms_px({n: T_cam_board[n] for n in kept}, detections, K))
-        X, Y = _refine_ml([T_base_tcp[n] for n in kept], dets, K, eye_in_hand, best.X, best.Y, sigma_px,
-                          float(np.deg2rad(robot_rot_sigma_deg)), robot_trans_sigma_m)
+        X, Y, K_ml = _refine_ml([T_base_tcp[n] for n in kept], dets, K, eye_in_hand, best.X, best.Y, sigma_px,
+                                float(np.deg2rad(robot_rot_sigma_deg)), robot_trans_sigma_m, refine_intrinsics)
+        if refine_intrinsics:  # residuals against board poses and corners under the refined camera
+            Bd = board_poses({n: detections[n] for n in kept}, K_ml)
+            B = [Bd[n] for n in kept]
+            K = K_ml
         r, t = pose_residuals(A, B, X, Y)
         e = reprojection_residuals(A, dets, X, Y, K)
-        cands.append(HandEyeCandidate("ml-refined", X, Y, _rms(r), _rms(t), _rms(e)))
-        best = min(cands, key=lambda c: c.reproj_px)
+        cands.append(HandEyeCandidate("ml-refined+intrinsics" if refine_intrinsics else "ml-refined",
+                                      X, Y, _rms(r), _rms(t), _rms(e)))
+        # the joint estimate is the one consistent with the camera it writes
+        best = cands[-1] if refine_intrinsics else min(cands, key=lambda c: c.reproj_px)
     r, t = pose_residuals(A, B, best.X, best.Y)
     per = reprojection_residuals(A, dets, best.X, best.Y, K)
     per_view = {n: {"rotation_deg": float(a), "translation_mm": float(b), "reprojection_px": float(c)}
                 for n, a, b, c in zip(kept, r, t, per)}
-    return HandEyeResult(eye_in_hand, best.X, best.Y, best.method, cands, per_view, rejected)
+    return HandEyeResult(eye_in_hand, best.X, best.Y, best.method, cands, per_view, rejected,
+                         K if refine_intrinsics else None)
 
 
 def _rms(x: np.ndarray) -> float:
