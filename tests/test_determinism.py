@@ -151,3 +151,33 @@ def test_one_pipeline_shared_by_two_threads_is_refused(lib, cell, sample):
     assert len(first["res"]) == len(given)  # the first call was not disturbed
     # and the Pipeline is usable again once the first call has returned
     assert len(pipe(sample.frame, instances=given)) == len(given)
+
+
+_CHILD = """
+import hashlib, sys
+sys.path.insert(0, {tests!r})
+import cellpose6d as cp
+from cellpose6d.cell import default_cell
+from cellpose6d.data.synth.config import SynthConfig
+from cellpose6d.data.synth.generator import iter_synth_frames
+from cellpose6d.objects.library import load_builtin
+from test_determinism import CONFIGS, signature
+lib = load_builtin()
+s = next(iter(iter_synth_frames(lib, n_frames=1, seed=11, config=SynthConfig(min_parts=3, max_parts=3))))
+cell = default_cell().with_camera(s.frame.intrinsics, s.frame.T_base_cam)
+print(hashlib.sha256(repr(signature(cp.Pipeline(lib, cell, CONFIGS[{name!r}]())(s.frame))).encode()).hexdigest())
+"""
+
+
+def test_another_process_gives_the_same_bits(runs):
+    """A fresh interpreter (its own Open3D / torch state) reproduces the results exactly."""
+    import hashlib
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    name, _, sigs = runs
+    code = _CHILD.format(tests=str(Path(__file__).resolve().parent), name=name)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == hashlib.sha256(repr(sigs[0][0]).encode()).hexdigest()
