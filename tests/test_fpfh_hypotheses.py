@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from cellpose6d import registry
 from cellpose6d.errors import ConfigError
 from cellpose6d.estimate.hypotheses import (distinct, flip_about, flip_mismatch, is_declared_symmetry,
-                                            plausible_flips, pose_distance, principal_axes)
+                                            plausible_flips, pose_distance, principal_axes, turn_about)
 from cellpose6d.eval.metrics import add
 from cellpose6d.geometry.transforms import backproject, make_pose
 from cellpose6d.objects.library import load_builtin
@@ -37,6 +37,22 @@ def test_flip_about_hand_worked():
     D = flip_about([1.0, 1.0, 0.0], np.zeros(3))
     np.testing.assert_allclose(D @ [1.0, 0, 0, 1], [0, 1.0, 0, 1], atol=1e-12)
     np.testing.assert_allclose(D @ [0, 0, 1.0, 1], [0, 0, -1.0, 1], atol=1e-12)
+
+
+def test_turn_about_hand_worked():
+    # quarter turn about z through (1, 0, 0): (2, 0, 0) -> (1, 1, 0), the centre stays
+    T = turn_about([0, 0, 1.0], np.array([1.0, 0, 0]), np.pi / 2)
+    np.testing.assert_allclose(T @ [2.0, 0, 0, 1], [1.0, 1.0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(T @ [1.0, 0, 3.0, 1], [1.0, 0, 3.0, 1], atol=1e-12)
+    # a half-turn is the flip
+    np.testing.assert_allclose(turn_about([1.0, 2, 3], np.ones(3), np.pi), flip_about([1.0, 2, 3], np.ones(3)),
+                               atol=1e-12)
+    # a rod of revolution (no declared symmetry) looks alike turned by any quarter about its axis
+    rod = build_model("rod", 1, trimesh.creation.cylinder(radius=0.01, height=0.1, sections=64), n_points=1000, seed=0)
+    names = [n for n, _ in plausible_flips(rod, steps=4)]
+    assert {"turn-major-90", "flip-major", "turn-major-270"} <= set(names)
+    halves = [n for n, _ in plausible_flips(rod, steps=2)]
+    assert halves == [n for n in names if n.startswith("flip-")]
 
 
 def test_principal_axes_of_a_box_point_set():
@@ -149,3 +165,5 @@ def test_hypotheses_bad_params():
         registry.create("estimator", "fpfh", hypotheses=0)
     with pytest.raises(ConfigError):
         registry.create("estimator", "fpfh", flip_max_mismatch=0.0)
+    with pytest.raises(ConfigError):
+        registry.create("estimator", "fpfh", turn_steps=1)

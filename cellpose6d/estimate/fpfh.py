@@ -70,6 +70,9 @@ class FPFHRansacEstimator(Estimator):
             fitness (1 = the single best, as a plain RANSAC estimator).
         flips: offer the 180-degree flips about the principal axes whose flipped surface
             lies within ``flip_max_mismatch`` x diameter of the unflipped one on average.
+        turn_steps: turns about each principal axis by multiples of 360 / turn_steps
+            degrees are offered under the same test (2 = the half-turns only; e.g. 6 adds
+            60-degree turns of parts of near revolution such as a mug or a bottle).
         mode_min_sep: hypotheses closer than this x diameter (mean model-point distance,
             i.e. the ADD between them) are one hypothesis; 0.1 = the accuracy criterion.
         seed: RANSAC seed; threads: Open3D threads during RANSAC and the polish (1 = bitwise
@@ -85,7 +88,7 @@ class FPFHRansacEstimator(Estimator):
                  mutual_filter: bool = False, direction: str = "scene_to_model", min_points: int = 30,
                  model_points_n: int = 8000, restarts: int = 5, polish: bool = True, polish_iterations: int = 10,
                  polish_inlier_mult: float = 0.6, screen_top_k: int | None = 2, size_gate: float | None = 1.3,
-                 hypotheses: int = 6, flips: bool = True, flip_max_mismatch: float = 0.1,
+                 hypotheses: int = 6, flips: bool = True, flip_max_mismatch: float = 0.1, turn_steps: int = 2,
                  mode_min_sep: float = 0.1, seed: int = 0, threads: int | None = 1) -> None:
         if not 0 < voxel_frac < 1:
             raise ConfigError(f"voxel_frac must be in (0, 1) (fraction of the object diameter), got {voxel_frac}")
@@ -111,7 +114,9 @@ class FPFHRansacEstimator(Estimator):
         if not 0 < flip_max_mismatch < 1 or not 0 <= mode_min_sep < 1:
             raise ConfigError(f"need 0 < flip_max_mismatch < 1 and 0 <= mode_min_sep < 1 (fractions of the "
                               f"diameter), got {flip_max_mismatch}, {mode_min_sep}")
-        self.hypotheses, self.flips = int(hypotheses), bool(flips)
+        if turn_steps < 2:
+            raise ConfigError(f"turn_steps must be >= 2 (2 = half-turns), got {turn_steps}")
+        self.hypotheses, self.flips, self.turn_steps = int(hypotheses), bool(flips), int(turn_steps)
         self.flip_max_mismatch, self.mode_min_sep = float(flip_max_mismatch), float(mode_min_sep)
 
     # -- features ------------------------------------------------------------------------------
@@ -175,7 +180,7 @@ class FPFHRansacEstimator(Estimator):
         if self.hypotheses > 1 and self.flips and best[2] >= 3:
             sp = scene[0]
             voxel = self.voxel_frac * model.diameter
-            for name, F in plausible_flips(model, self.flip_max_mismatch):
+            for name, F in plausible_flips(model, self.flip_max_mismatch, steps=self.turn_steps):
                 T = best[0] @ F
                 fit = best[1]
                 if self.polish:

@@ -45,6 +45,20 @@ def flip_about(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
     R = 2.0 * np.outer(a, a) - np.eye(3)
+    return _about(R, centre)
+
+
+def turn_about(axis: np.ndarray, centre: np.ndarray, angle: float) -> np.ndarray:
+    """4x4 rotation by ``angle`` (rad) about the line through ``centre`` (3,) along ``axis``
+    (3,) (Rodrigues: R = I + sin(angle) [a]x + (1 - cos(angle)) [a]x^2)."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + np.sin(angle) * A + (1.0 - np.cos(angle)) * A @ A
+    return _about(R, centre)
+
+
+def _about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = np.asarray(centre, dtype=np.float64) - R @ centre
@@ -75,23 +89,30 @@ def flip_mismatch(points: np.ndarray, F: np.ndarray) -> float:
     return float(cKDTree(points).query(q)[0].mean())
 
 
-def plausible_flips(model: ObjectModel, max_mismatch: float = 0.1, n_points: int = 4000
+def plausible_flips(model: ObjectModel, max_mismatch: float = 0.1, n_points: int = 4000, steps: int = 2
                     ) -> list[tuple[str, np.ndarray]]:
-    """[(name, F 4x4 object-frame flip)] of the half-turns about the model's principal axes
-    (through its surface centroid) that look alike (mean mismatch < ``max_mismatch`` x
-    diameter) and are not declared symmetries; cached per model."""
+    """[(name, F 4x4 object-frame turn)] of the turns about the model's principal axes
+    (through its surface centroid) by multiples of 360 / ``steps`` degrees (2: the
+    half-turns "flip-AXIS"; more: also "turn-AXIS-DEG" for parts of near revolution) that
+    look alike (mean mismatch < ``max_mismatch`` x diameter) and are not declared
+    symmetries; cached per model."""
+    if steps < 2:
+        return []
     c = model_cache(model)
-    key = ("flips", float(max_mismatch), int(n_points))
+    key = ("flips", float(max_mismatch), int(n_points), int(steps))
     if key not in c:
         pts, _ = dense_model_points(model, n_points)
         centre, axes, _ = principal_axes(pts)
         out = []
         for k, name in enumerate(AXIS_NAMES):
-            F = flip_about(axes[:, k], centre)
-            if is_declared_symmetry(model, F):
-                continue
-            if flip_mismatch(pts, F) < max_mismatch * model.diameter:
-                out.append((f"flip-{name}", F))
+            for j in range(1, steps):
+                if 2 * j == steps:
+                    F, label = flip_about(axes[:, k], centre), f"flip-{name}"
+                else:
+                    deg = round(360 * j / steps)
+                    F, label = turn_about(axes[:, k], centre, np.radians(360 * j / steps)), f"turn-{name}-{deg}"
+                if not is_declared_symmetry(model, F) and flip_mismatch(pts, F) < max_mismatch * model.diameter:
+                    out.append((label, F))
         c[key] = out
     return c[key]
 
