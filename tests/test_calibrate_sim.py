@@ -148,6 +148,13 @@ def test_cli_cell_file_and_pipeline_base_frame_poses(sim, tmp_path):
     c = Cell.from_yaml(cell)
     assert c.intrinsics.dist is not None and c.T_base_cam is not None
     assert _err(sim.T_handeye, c.T_base_cam)[0] < 2.0
+    # the joint refinement replaces the camera too: only with --force
+    joint = ["calibrate", "handeye", "--eye-to-hand", "--robot-poses", str(data / "robot_poses.json"), *images[1:],
+             "--board", SPEC, "--refine-intrinsics"]
+    assert main(joint + ["--cell", str(tmp_path / "joint.yaml"), "--intrinsics", str(cell)]) == 0  # a new file
+    cj = Cell.from_yaml(tmp_path / "joint.yaml")
+    assert cj.intrinsics != c.intrinsics and abs(cj.intrinsics.fx / sim.K.fx - 1) < 0.005
+    assert main(joint + ["--cell", str(cell)]) == 2  # would replace the camera without --force
 
     lib = load_builtin().subset(["l_bracket"])
     T_base_obj = np.eye(4)
