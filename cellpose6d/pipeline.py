@@ -108,6 +108,8 @@ class Pipeline:
         self.fallback = (self._create("estimator", config.fallback_estimator)
                          if config.fallback_estimator not in (None, config.estimator) else None)
         self.refiner = self._create("refiner", config.refiner)
+        # Learned stages set torch's (process-global) thread count when built: the config wins.
+        self._set_threads(config.num_threads)
         self.verifier = None
         if config.verify.enabled:
             from .verify.depth import DepthVerifier
