@@ -45,6 +45,11 @@ class CameraIntrinsics:
 
     ``fx, fy, cx, cy`` in pixels. A pixel (u, v) with depth z (m) back-projects to
     ``((u - cx) z / fx, (v - cy) z / fy, z)`` in the camera frame (x right, y down, z forward).
+
+    ``dist``: lens distortion in OpenCV order (k1, k2, p1, p2, k3[, k4, k5, k6]), 5 or 8
+    coefficients, or None (pinhole). The back-projection above holds for undistorted images:
+    the Pipeline undistorts frames whose intrinsics carry distortion before any stage runs
+    (:func:`cellpose6d.calibrate.undistort.undistort_frame`).
     """
 
     fx: float
@@ -53,8 +58,15 @@ class CameraIntrinsics:
     cy: float
     width: int
     height: int
+    dist: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.dist is not None:
+            d = tuple(float(x) for x in np.asarray(self.dist, dtype=np.float64).reshape(-1))
+            if len(d) not in (5, 8) or not all(np.isfinite(d)):
+                raise IntrinsicsError(f"dist must be 5 or 8 finite OpenCV coefficients (k1 k2 p1 p2 k3 [k4 k5 k6]), "
+                                      f"got {list(d)}")
+            object.__setattr__(self, "dist", d if any(d) else None)
         for k in ("fx", "fy", "cx", "cy"):
             v = getattr(self, k)
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
@@ -88,20 +100,22 @@ class CameraIntrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @classmethod
-    def from_K(cls, K: Any, width: int, height: int) -> "CameraIntrinsics":
-        """From a 3x3 matrix (or 9 row-major numbers, BOP ``cam_K``)."""
+    def from_K(cls, K: Any, width: int, height: int, dist: Any = None) -> "CameraIntrinsics":
+        """From a 3x3 matrix (or 9 row-major numbers, BOP ``cam_K``) and optional distortion."""
         K = np.asarray(K, dtype=np.float64).reshape(-1)
         if K.size != 9:
             raise IntrinsicsError(f"K must have 9 entries (3x3), got {K.size}")
         K = K.reshape(3, 3)
         if abs(K[0, 1]) > 1e-6 or abs(K[1, 0]) > 1e-9 or not np.allclose(K[2], [0, 0, 1]):
             raise IntrinsicsError(f"K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew), got {K.tolist()}")
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height),
+                   None if dist is None else tuple(np.asarray(dist, dtype=np.float64).reshape(-1)))
 
     def scaled(self, s: float) -> "CameraIntrinsics":
-        """Intrinsics of the image resized by factor ``s``."""
+        """Intrinsics of the image resized by factor ``s`` (distortion acts on normalised
+        coordinates, so ``dist`` is kept)."""
         return CameraIntrinsics(self.fx * s, self.fy * s, self.cx * s, self.cy * s,
-                                int(round(self.width * s)), int(round(self.height * s)))
+                                int(round(self.width * s)), int(round(self.height * s)), self.dist)
 
 
 @dataclass
