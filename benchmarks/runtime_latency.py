@@ -6,7 +6,7 @@ Wall time depends on what else runs on the machine: the load average at start an
 printed with the figures; ``cpu`` is the process CPU time per call (all threads).
 
     python benchmarks/runtime_latency.py [--config product|classical] [--masks gt|auto]
-        [--parts 6] [--calls 100] [--threads 2] [--profile 25] [--out result.json]
+        [--parts 6] [--calls 100] [--threads 2] [--budgets 50 100 200] [--profile 25] [--out result.json]
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ def build(args, library=None):
     import cellpose6d as cp
     from cellpose6d.cell import default_cell
     from cellpose6d.config import PipelineConfig
+    from cellpose6d.data.bop import gt_instances
     from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.objects.library import load_builtin
@@ -44,8 +45,7 @@ def build(args, library=None):
     if args.masks == "gt":
         cfg = cfg.replace(segmenter="gt")
     cfg = cfg.replace(num_threads=args.threads)
-    given = [cp.Instance(g.mask_visib, [lib[g.obj_id].name], source="gt", instance_id=i)
-             for i, g in enumerate(s.gt) if g.mask_visib is not None and g.mask_visib.sum() >= 100]
+    given, _ = gt_instances(s, lib, min_px=100)
     return lib, s.frame, cell, cfg, (given if args.masks == "gt" else None)
 
 
@@ -64,6 +64,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--profile", type=int, default=0, help="print the top-N functions (cumulative) of the warm calls")
+    ap.add_argument("--budgets", type=float, nargs="*", default=[],
+                    help="also call with these time_budget_ms: wall time, parts returned, timed_out")
     ap.add_argument("--sort", default="cumulative", help="profile order: cumulative or tottime")
     ap.add_argument("--out", default=None, help="write the figures as JSON")
     args = ap.parse_args()
@@ -123,6 +125,15 @@ def main() -> int:
           f"per part {out['per_part_wall_ms']:.1f} ms; load average {load0[0]:.1f} -> {load1[0]:.1f}")
     for k, v in out["stage_ms"].items():
         print(f"  {k:<9} median {v['median']:7.1f} ms  p95 {v['p95']:7.1f} ms")
+    out["budgets"] = []
+    for b in args.budgets:
+        w0 = time.perf_counter()
+        got = pipe(frame, instances=given, time_budget_ms=b)
+        w = (time.perf_counter() - w0) * 1e3
+        out["budgets"].append({"budget_ms": b, "wall_ms": w, "parts": len(got), "timed_out": pipe.last_timed_out,
+                               "grasp_ready": sum(r.grasp_ready for r in got)})
+        print(f"  budget {b:7.0f} ms: returned after {w:7.1f} ms with {len(got)} parts "
+              f"({sum(r.grasp_ready for r in got)} grasp-ready), timed_out {pipe.last_timed_out}")
     if prof:
         s = io.StringIO()
         pstats.Stats(prof, stream=s).sort_stats(args.sort).print_stats(args.profile)

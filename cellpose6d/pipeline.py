@@ -28,9 +28,10 @@ from .types import Frame, Hypothesis, Instance, PoseResult, VerifyScores
 # Without a cell the median depth of a frame (m) must lie in this range: a bin-picking camera
 # looks at parts from 10 cm to 4 m; a depth map 10x off (mm or cm read as m) falls outside.
 DEFAULT_DEPTH_RANGE_M = (0.1, 4.0)
-# Largest frame accepted (pixels): 2048 x 1536. Larger frames are refused before any stage
-# runs (downsample them with Frame.resized); the stages scale with the pixel count.
-MAX_FRAME_PIXELS = 2048 * 1536
+# Largest frame accepted (pixels): 1280 x 1024. Larger frames are refused before any stage
+# runs (downsample them with Frame.resized): the stages scale with the pixel count, and a
+# 2048 x 1536 frame took 116 s with the product default on the loaded 2-core machine.
+MAX_FRAME_PIXELS = 1280 * 1024
 # The frame's focal lengths and principal point must match the cell camera's within this
 # fraction (of the focal length / of the image size).
 INTRINSICS_RTOL = 0.05
