@@ -19,7 +19,8 @@ from cellpose6d.eval.profiling import engines
 from cellpose6d.eval.profiling.frame import pipeline_sample, pose_hash, profile_sample
 from cellpose6d.eval.profiling.run import run_profile, select_frames
 from cellpose6d.eval.profiling.spec import Combination, ProfileConfig, StageSpec
-from cellpose6d.eval.profiling.stages import Stages, perturb_pose
+from cellpose6d.eval.profiling.stages import Stages
+from cellpose6d.geometry.rotations import perturb_pose
 from cellpose6d.geometry.transforms import make_pose
 from cellpose6d.render.raycast import Renderer
 from cellpose6d.types import CameraIntrinsics, Frame
@@ -350,7 +351,7 @@ def test_cropped_vsd_equals_full_image_vsd(tiny):
         for g in smp.gt:
             m = st1.library[g.obj_id]
             for rot, tr in ((3.0, 0.002), (15.0, 0.01)):
-                T = perturb_pose(g.T_cam_obj, rot, tr, rng)
+                T = perturb_pose(g.T_cam_obj, np.deg2rad(rot), tr, rng, frame="object")
                 ref = M.vsd_from_poses(T[:3, :3], T[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3], m.mesh,
                                        smp.frame.depth, smp.frame.intrinsics, m.diameter)
                 np.testing.assert_allclose(scoring._vsd(st1, m, T, g.T_cam_obj, smp.frame, {}), ref, atol=1e-9)
@@ -375,8 +376,8 @@ def test_vsd_shortcuts_equal_full_image_vsd(tiny, monkeypatch):
         far = Tg.copy()
         far[0, 3] += 0.25  # off to the side: its box does not meet the GT box
         shared: dict = {}
-        for T, n_new in ((far, 0), (Tg, 1), (perturb_pose(Tg, 4.0, 0.003, rng), 1),
-                         (perturb_pose(Tg, 20.0, 0.02, rng), 1)):
+        for T, n_new in ((far, 0), (Tg, 1), (perturb_pose(Tg, np.deg2rad(4.0), 0.003, rng, frame="object"), 1),
+                         (perturb_pose(Tg, np.deg2rad(20.0), 0.02, rng, frame="object"), 1)):
             n0 = len(renders)
             got = scoring._vsd(st, m, T, Tg, smp.frame, shared)
             assert len(renders) - n0 == n_new  # the GT render is cast once, with the first overlapping estimate

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from cellpose6d import registry
 from cellpose6d.errors import ConfigError, InputError
+from cellpose6d.geometry.rotations import perturb_pose
 from cellpose6d.geometry.transforms import backproject, make_pose
 from cellpose6d.objects.library import load_builtin
 from cellpose6d.refine.icp_kiss import KissICPRefiner
@@ -34,20 +35,6 @@ def view(lib):
     return m, T, Frame(depth=depth, intrinsics=K), ids == 0
 
 
-def perturb(T: np.ndarray, deg: float, dist: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    ax = rng.normal(size=3)
-    ax /= np.linalg.norm(ax)
-    d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
-    R = Rotation.from_rotvec(ax * np.deg2rad(deg)).as_matrix()
-    out = T.copy()
-    # Rotate about the part's origin so the translation error stays exactly `dist`.
-    out[:3, :3] = R @ T[:3, :3]
-    out[:3, 3] += d * dist
-    return out
-
-
 def pose_err(Ta, Tb):
     rot = np.rad2deg(Rotation.from_matrix(Ta[:3, :3] @ Tb[:3, :3].T).magnitude())
     return rot, float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]))
@@ -70,7 +57,7 @@ def test_refiner_recovers_perturbation(view, lib, label):
     r = registry.create("refiner", name, **REFINERS[label])
     obs = backproject(frame.depth, K, mask)
     for seed in range(2):
-        T0 = perturb(T, 10.0, 0.01, seed)
+        T0 = perturb_pose(T, np.deg2rad(10.0), 0.01, seed)
         assert pose_err(T0, T)[1] == pytest.approx(0.01)
         Tr, fit = r.refine_points(obs, m, T0)
         rot, tr = pose_err(Tr, T)
@@ -83,7 +70,7 @@ def test_refiner_recovers_perturbation(view, lib, label):
 def test_refine_sets_fit_and_timing(view, lib):
     m, T, frame, mask = view
     inst = Instance(mask=mask, obj_ids=[m.name], instance_id=3)
-    h = Hypothesis(obj_id=m.name, T_cam_obj=perturb(T, 5.0, 0.005, 1), score=0.5, instance_id=3)
+    h = Hypothesis(obj_id=m.name, T_cam_obj=perturb_pose(T, np.deg2rad(5.0), 0.005, 1), score=0.5, instance_id=3)
     out = Open3DICPRefiner.point_to_plane().refine(frame, [inst], [h], lib)
     assert len(out) == 1 and out[0] is not h
     assert out[0].fit.refiner == "icp-p2l" and out[0].fit.time_ms > 0
@@ -94,7 +81,7 @@ def test_refine_sets_fit_and_timing(view, lib):
 
 def test_none_returns_input(view, lib):
     m, T, frame, mask = view
-    T0 = perturb(T, 10.0, 0.01, 0)
+    T0 = perturb_pose(T, np.deg2rad(10.0), 0.01, 0)
     r = registry.create("refiner", "none")
     Tr, fit = r.refine_points(backproject(frame.depth, K, mask), m, T0)
     np.testing.assert_array_equal(Tr, T0)
@@ -106,7 +93,7 @@ def test_none_returns_input(view, lib):
 def test_scene_and_model_direction_both_work(view):
     m, T, frame, mask = view
     obs = backproject(frame.depth, K, mask)
-    T0 = perturb(T, 8.0, 0.008, 3)
+    T0 = perturb_pose(T, np.deg2rad(8.0), 0.008, 3)
     for r in (Open3DICPRefiner.point_to_plane(direction="model_to_scene", visible_only=True),
               KissICPRefiner(direction="model_to_scene")):
         rot, tr = pose_err(r.refine_points(obs, m, T0)[0], T)
@@ -118,7 +105,7 @@ def test_too_few_points_leaves_pose_with_note(view, lib):
     tiny = np.zeros_like(mask)
     tiny[tuple(np.argwhere(mask)[:5].T)] = True  # 5 pixels
     inst = Instance(mask=tiny, obj_ids=[m.name], instance_id=0)
-    T0 = perturb(T, 10.0, 0.01, 0)
+    T0 = perturb_pose(T, np.deg2rad(10.0), 0.01, 0)
     for name in ("icp-p2p", "icp-p2l", "icp-multiscale", "kiss"):
         out = registry.create("refiner", name).refine(frame, [inst], [Hypothesis(m.name, T0, 0.4, 0)], lib)[0]
         np.testing.assert_array_equal(out.T_cam_obj, T0)
@@ -143,7 +130,7 @@ def test_registry_defaults_and_bad_params():
 def test_chain_runs_stages_in_order_and_sums_cost(view, lib):
     m, T, frame, mask = view
     inst = Instance(mask=mask, obj_ids=[m.name], instance_id=0)
-    h = Hypothesis(obj_id=m.name, T_cam_obj=perturb(T, 10.0, 0.01, 2), score=0.5, instance_id=0)
+    h = Hypothesis(obj_id=m.name, T_cam_obj=perturb_pose(T, np.deg2rad(10.0), 0.01, 2), score=0.5, instance_id=0)
     chain = registry.create("refiner", "chain", stages=["icp-p2p", {"name": "icp-p2l", "params": {}}])
     assert chain.name == "icp-p2p+icp-p2l"
     first = registry.create("refiner", "icp-p2p").refine(frame, [inst], [h], lib)[0]
@@ -159,7 +146,7 @@ def test_kiss_survives_float32_rotation(view, lib):
     """Network poses are orthogonal only to float32 precision; Sophus inside KISS-ICP would
     abort the whole process on them unless the refiner re-projects onto SO(3)."""
     m, T, frame, mask = view
-    T0 = perturb(T, 5.0, 0.005, 3)
+    T0 = perturb_pose(T, np.deg2rad(5.0), 0.005, 3)
     T0[:3, :3] = T0[:3, :3].astype(np.float32).astype(np.float64) + 1e-7
     Tr, fit = KissICPRefiner().refine_points(backproject(frame.depth, K, mask), m, T0)
     assert pose_err(Tr, T)[1] < 0.002 and fit.iterations >= 1

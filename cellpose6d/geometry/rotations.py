@@ -234,33 +234,45 @@ def random_unit_vectors(n: int, seed: int | np.random.Generator | None = 0) -> n
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def perturb_rotation(R, angle_rad, seed: int | np.random.Generator | None = 0) -> np.ndarray:
-    """Rotate (..., 3, 3) ``R`` by exactly ``angle_rad`` about uniformly random axes.
+def perturb_rotation(R, angle_rad, seed: int | np.random.Generator | None = 0, frame: str = "outer") -> np.ndarray:
+    """Rotate (..., 3, 3) ``R`` by exactly ``angle_rad`` (radians, scalar or (...,)) about
+    uniformly random axes; ``geodesic_angle(R, result) == angle_rad`` for angles in [0, pi].
 
-    Returns ``R_delta @ R`` (the perturbation acts in the outer frame, e.g. the camera frame
-    for ``R_cam_obj``), so ``geodesic_angle(R, result) == angle_rad`` for angles in [0, pi].
+    frame: "outer" returns ``R_delta @ R`` (the axis lies in the outer frame, e.g. the camera
+    frame for ``R_cam_obj``); "object" returns ``R @ R_delta`` (the axis lies in the rotated,
+    object frame). Per matrix, one axis draw (3 standard normals) from ``seed``.
     """
+    if frame not in ("outer", "object"):
+        raise InputError(f"frame: expected 'outer' or 'object', got {frame!r}")
+    from scipy.spatial.transform import Rotation
+
     R = _mat(R)
     batch = R.shape[:-2]
     n = int(np.prod(batch)) if batch else 1
     axes = random_unit_vectors(n, seed)
     ang = np.broadcast_to(np.asarray(angle_rad, dtype=np.float64), batch).reshape(n)
-    Rd = axis_angle_to_matrix(axes * ang[:, None])
-    return (Rd @ R.reshape(n, 3, 3)).reshape(R.shape)
+    # scipy's quaternion route (not Rodrigues): the profiler's perturbed-GT poses are defined by it.
+    Rd = Rotation.from_rotvec(axes * ang[:, None]).as_matrix()
+    Rn = R.reshape(n, 3, 3)
+    return (Rd @ Rn if frame == "outer" else Rn @ Rd).reshape(R.shape)
 
 
-def perturb_pose(T, rot_rad: float, trans_m: float, seed: int | np.random.Generator | None = 0) -> np.ndarray:
-    """Perturb a 4x4 (or (..., 4, 4)) pose by exactly ``rot_rad`` (random axis, about the
-    object origin, in the outer frame) and exactly ``trans_m`` (random direction).
+def perturb_pose(T, rot_rad: float, trans_m: float, seed: int | np.random.Generator | None = 0,
+                 frame: str = "outer") -> np.ndarray:
+    """Perturb a 4x4 (or (..., 4, 4)) pose ``T_a_obj`` by exactly ``rot_rad`` (radians, about
+    a random axis through the object origin) and exactly ``trans_m`` (metres, a random
+    direction in frame a): ``geodesic_angle(R, R') == rot_rad`` and ``|t' - t| == trans_m``.
 
-    ``geodesic_angle(R, R') == rot_rad`` and ``|t' - t| == trans_m``: for refiner basin studies.
+    frame: where the rotation axis lies, "outer" (frame a, ``R' = R_delta @ R``) or "object"
+    (``R' = R @ R_delta``); see ``perturb_rotation``. Draws from ``seed``: all rotation axes,
+    then all translation directions (for one pose: 3 normals, then 3 normals).
     """
     T = np.asarray(T, dtype=np.float64)
     if T.ndim < 2 or T.shape[-2:] != (4, 4):
         raise InputError(f"T: expected shape (..., 4, 4), got {T.shape}")
     rng = _rng(seed)
     out = T.copy()
-    out[..., :3, :3] = perturb_rotation(T[..., :3, :3], rot_rad, rng)
+    out[..., :3, :3] = perturb_rotation(T[..., :3, :3], rot_rad, rng, frame)
     batch = T.shape[:-2]
     n = int(np.prod(batch)) if batch else 1
     dirs = random_unit_vectors(n, rng).reshape(batch + (3,))

@@ -18,6 +18,7 @@ import numpy as np
 
 from ... import registry
 from ...errors import ConfigError
+from ...geometry.rotations import perturb_pose
 from ...types import Hypothesis
 from ..scoring import MetricContext, describe_error
 from .spec import ORACLES, ProfileConfig, StageSpec, iteration_param, resolve_factory
@@ -95,8 +96,9 @@ class OracleEstimator:
     """Ground-truth (optionally perturbed) hypotheses; needs the sample's GT, so the profiler
     calls ``hypotheses`` itself instead of ``estimate``.
 
-    rot_deg: rotation error (degrees) about a uniformly random axis; trans_m: translation
-    error (m) in a uniformly random direction; samples: hypotheses per GT instance.
+    rot_deg: rotation error (degrees) about a uniformly random axis through the object origin,
+    in the object frame; trans_m: translation error (m) in a uniformly random camera-frame
+    direction (``geometry.rotations.perturb_pose``); samples: hypotheses per GT instance.
     """
 
     needs_depth = False
@@ -117,24 +119,9 @@ class OracleEstimator:
             if g.gt_index not in gt_to_inst:
                 continue
             for _ in range(self.samples):
-                T = perturb_pose(g.T_cam_obj, self.rot_deg, self.trans_m, rng)
+                T = perturb_pose(g.T_cam_obj, np.deg2rad(self.rot_deg), self.trans_m, rng, frame="object")
                 out.append(Hypothesis(library[g.obj_id].name, T, 1.0, gt_to_inst[g.gt_index], estimator=self.name))
         return out
-
-
-def perturb_pose(T: np.ndarray, rot_deg: float, trans_m: float, rng: np.random.Generator) -> np.ndarray:
-    """T (4x4 T_cam_obj) rotated by exactly ``rot_deg`` about a random axis through the object
-    origin and shifted by exactly ``trans_m`` (m) in a random camera-frame direction."""
-    from scipy.spatial.transform import Rotation
-
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
-    out = np.array(T, dtype=np.float64, copy=True)
-    out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(np.deg2rad(rot_deg) * axis).as_matrix()
-    out[:3, 3] = T[:3, 3] + trans_m * d
-    return out
 
 
 def stage_seed(seed: int, scene_id: int, im_id: int, label: str) -> int:
