@@ -40,11 +40,11 @@ from tqdm import tqdm
 
 from cellpose6d import Pipeline
 from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.eval.metrics import add_or_adds, adds, auc, recall_at
 from cellpose6d.geometry.clouds import open3d_threads
 from cellpose6d.geometry.transforms import backproject
 from cellpose6d.objects.library import load_library
-from cellpose6d.train.validate import gt_instances
 from cellpose6d.verify.depth import DepthVerifier
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"

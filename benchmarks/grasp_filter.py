@@ -58,10 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     from cellpose6d.cell import default_cell
     from cellpose6d.collide.grasps import GraspFilter, grasp_ready_decision
     from cellpose6d.collide.scene import CollisionScene, ScenePart
+    from cellpose6d.data.bop import gt_instances
     from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.objects.library import load_builtin
-    from cellpose6d.types import Hypothesis, Instance
+    from cellpose6d.types import Hypothesis
     from cellpose6d.verify.depth import DepthVerifier
 
     print("command:", " ".join([sys.executable, *sys.argv]))
@@ -95,11 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         names = [f"{by_id[g.obj_id].name}#{g.gt_index}" for g in s.gt]
         gt_scene = CollisionScene(cell, [ScenePart(n, by_id[g.obj_id], g.T_cam_obj) for n, g in zip(names, s.gt)],
                                   None, T_base_cam=f.T_base_cam)
-        vis = [g for g in s.gt if g.mask_visib is not None and g.visib_fract >= args.min_visib
-               and g.mask_visib.sum() > 0]
+        insts, vis = gt_instances(s, lib, args.min_visib, min_px=1)
         if not vis:
             continue
-        insts = [Instance(g.mask_visib, [by_id[g.obj_id].name], instance_id=g.gt_index) for g in vis]
         hyps = [Hypothesis(by_id[g.obj_id].name, _perturb(g.T_cam_obj, args, rng), 1.0, g.gt_index) for g in vis]
         t0 = time.perf_counter()
         scores = ver.verify(f, insts, hyps, lib)

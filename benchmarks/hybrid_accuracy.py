@@ -40,10 +40,10 @@ def main() -> int:
 
     from cellpose6d import Pipeline
     from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
+    from cellpose6d.data.bop import gt_instances
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.metrics import add, adds, auc, recall_at
     from cellpose6d.objects.library import load_library
-    from cellpose6d.train.validate import gt_instances
 
     lib = load_library("builtin", with_grasps=False)
     print(f"command: python {' '.join(sys.argv)}")

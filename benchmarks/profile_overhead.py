@@ -35,13 +35,14 @@ DEFAULT_DATA = HERE.parents[2] / "shared" / "data" / "ycbv"
 def bare_loop(stages, ds, frames: list[int]) -> float:
     """Seconds for the pipeline's stages alone on ``frames`` (the profiler's Pipeline and stage
     objects, in the profiler's order, without its bookkeeping and metrics)."""
-    from cellpose6d.eval.profiling.frame import copy_hyps, gt_instances
+    from cellpose6d.data.bop import gt_instances
+    from cellpose6d.eval.profiling.frame import copy_hyps
 
     cfg = stages.cfg
     t0 = time.perf_counter()
     for f in frames:
         s = ds[f]
-        _, given = gt_instances(s, stages.library, cfg.min_mask_px)
+        given, _ = gt_instances(s, stages.library, min_px=cfg.min_mask_px)
         insts = stages.pipeline.segment(s.frame, given)
         for est_spec in cfg.estimators:
             hyps = stages.pipeline_for(est_spec.label).estimate(s.frame, insts)

@@ -16,6 +16,7 @@ import pytest
 import cellpose6d as cp
 from cellpose6d.cell import default_cell
 from cellpose6d.config import PipelineConfig, StageConfig
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.errors import ConcurrencyError
@@ -136,8 +137,7 @@ def test_one_pipeline_shared_by_two_threads_is_refused(lib, cell, sample):
     pipe = cp.Pipeline(lib, cell, cfg)
     blocker = _Blocking(pipe.estimator)
     pipe.estimator = blocker
-    given = [cp.Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=i)
-             for i, g in enumerate(sample.gt) if g.visib_fract >= 0.3]
+    given, _ = gt_instances(sample, lib, min_visib=0.3)
     first: dict[str, object] = {}
     t = threading.Thread(target=lambda: first.setdefault("res", pipe(sample.frame, instances=given)))
     t.start()

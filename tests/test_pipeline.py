@@ -7,10 +7,11 @@ import pytest
 import cellpose6d as cp
 from cellpose6d.cell import default_cell
 from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
-from cellpose6d.estimate.base import Estimator
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.errors import InputError, IntrinsicsError, UnknownObjectError
+from cellpose6d.estimate.base import Estimator
 from cellpose6d.eval.metrics import add_or_adds
 from cellpose6d.objects.library import load_builtin
 
@@ -27,14 +28,9 @@ def sample(lib):
     return next(iter(iter_synth_frames(lib, n_frames=1, seed=11, config=SynthConfig(min_parts=3, max_parts=3))))
 
 
-def _given(sample, lib):
-    return [cp.Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=i)
-            for i, g in enumerate(sample.gt) if g.visib_fract >= 0.3]
-
-
 def test_pipeline_poses_grasps_and_frames(lib, sample):
     cell = default_cell().with_camera(sample.frame.intrinsics, sample.frame.T_base_cam)
-    given = _given(sample, lib)
+    given, _ = gt_instances(sample, lib, min_visib=0.3)
     pipe = cp.Pipeline(lib, cell, CFG)
     res = pipe(sample.frame, instances=given)
     assert len(res) == len(given) >= 1
@@ -118,7 +114,7 @@ class _TiltedGT(Estimator):
 
 
 def test_verified_fallback_replaces_poses_that_see_through_the_model(lib, sample):
-    given = _given(sample, lib)
+    given, _ = gt_instances(sample, lib, min_visib=0.3)
     # the main estimator is replaced below; its config only has to differ from the fallback's
     base = dict(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh", {"restarts": 1}),
                 refiner=StageConfig("icp-multiscale"), fallback_estimator=StageConfig("fpfh"))

@@ -8,6 +8,7 @@ import pytest
 import cellpose6d as cp
 from cellpose6d.cell import default_cell
 from cellpose6d.config import PipelineConfig, StageConfig
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.errors import InputError
@@ -27,8 +28,7 @@ def lib():
 def setup(lib):
     s = next(iter(iter_synth_frames(lib, n_frames=1, seed=11, config=SynthConfig(min_parts=4, max_parts=4))))
     cell = default_cell().with_camera(s.frame.intrinsics, s.frame.T_base_cam)
-    given = [cp.Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=i)
-             for i, g in enumerate(s.gt) if g.visib_fract >= 0.3]
+    given, _ = gt_instances(s, lib, min_visib=0.3)
     pipe = cp.Pipeline(lib, cell, CFG)
     return pipe, s.frame, given, pipe(s.frame, instances=given)
 

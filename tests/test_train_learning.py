@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
 from cellpose6d.eval.metrics import add_or_adds
@@ -18,7 +19,6 @@ from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet
 from cellpose6d.train.data import AugmentConfig, CropDataset, patches_from_samples
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, evaluate_estimator, evaluate_refiner, train_estimator, train_refiner
 from cellpose6d.train.toy import crop_net_meta, tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_datasets, toy_library, toy_samples
-from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
 CROP = CropConfig(crop_size=32, num_points=64, min_points=16, depth_window_m=0.08)
@@ -63,7 +63,7 @@ def test_trained_estimator_through_estimate_api(toy):
     lib, est = toy["lib"], toy["est"]
     errs, te = [], []
     for s in toy["samples"][-8:]:
-        insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+        insts, _ = gt_instances(s, lib)
         hyps = est.estimate(s.frame, insts, lib)
         assert [h.instance_id for h in hyps] == list(range(len(s.gt)))
         for h, g in zip(hyps, s.gt):
@@ -105,7 +105,7 @@ def test_refiner_through_refine_api_on_perturbed_gt(toy, refiner):
     rng = np.random.default_rng(5)
     before, after, untouched = [], [], []
     for s in toy["samples"][-10:]:
-        insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+        insts, _ = gt_instances(s, lib)
         from cellpose6d.types import Hypothesis
 
         hyps = [Hypothesis(lib[g.obj_id].name, perturb_pose(g.T_cam_obj, math.radians(12), 0.004, rng), 0.5, k,

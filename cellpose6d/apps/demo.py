@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..types import Instance
 from .common import add_stage_arguments, check_output, config_from_args
 
 
@@ -24,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     check_output(args.out, "dir")
     from ..cell import default_cell
+    from ..data.bop import gt_instances
     from ..data.synth.config import SynthConfig
     from ..data.synth.generator import iter_synth_frames
     from ..eval.metrics import add_or_adds
@@ -37,8 +37,7 @@ def run(args: argparse.Namespace) -> int:
     sample = next(iter(iter_synth_frames(lib, n_frames=1, seed=args.seed, config=synth_cfg)))
     frame = sample.frame
     cell = default_cell().with_camera(frame.intrinsics, frame.T_base_cam)
-    given = [Instance(g.mask_visib, [lib[g.obj_id].name], source="gt", instance_id=i)
-             for i, g in enumerate(sample.gt) if g.mask_visib is not None and g.mask_visib.sum() > 0]
+    given, _ = gt_instances(sample, lib, min_px=1)
     pipe = Pipeline(lib, cell, cfg)
     results = pipe(frame, instances=given)
 

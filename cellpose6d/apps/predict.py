@@ -24,10 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..data.bop import BopDataset, ResultRow, write_results_csv
+    from ..data.bop import BopDataset, ResultRow, gt_instances, write_results_csv
     from ..objects.library import load_library
     from ..pipeline import Pipeline
-    from ..types import Instance
 
     from ..errors import DatasetError
 
@@ -56,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
         if args.max_frames is not None and n >= args.max_frames:
             break
         n += 1
-        given = [Instance(g.mask_visib, [lib[g.obj_id].name], source="gt", instance_id=i)
-                 for i, g in enumerate(s.gt) if g.mask_visib is not None and g.obj_id in lib]
+        given, _ = gt_instances(s, lib)
         t0 = time.perf_counter()
         results = pipe(s.frame, instances=given)
         dt = time.perf_counter() - t0

@@ -18,13 +18,16 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 import cv2
 import numpy as np
 
 from ..errors import DatasetError, InputError
-from ..types import CameraIntrinsics, Frame
+from ..types import CameraIntrinsics, Frame, Instance
+
+if TYPE_CHECKING:
+    from ..objects.model import ObjectLibrary
 
 SPLIT_PREFERENCE = ("test", "val", "train_pbr", "train", "train_real", "train_synt")
 RGB_DIRS = ("rgb", "gray")
@@ -60,6 +63,24 @@ class BopSample:
     # Optional side data. The synthetic generator puts "depth_clean" (H, W) float32 m (noise-free),
     # "depth_raw" (H, W) uint16 as written, "depth_scale_mm", "px_count_all" and "bbox_obj" per GT here.
     extras: dict[str, Any] = field(default_factory=dict)
+
+
+def gt_instances(sample: BopSample, library: ObjectLibrary, min_visib: float = 0.0,
+                 min_px: int = 0) -> tuple[list[Instance], list[GTInstance]]:
+    """The sample's GT visible masks as segmenter-free ``Instance``s (known class, source
+    "gt", ``instance_id = gt_index``) and their GT entries, in GT order.
+
+    Kept: objects in ``library`` with a visible mask, ``visib_fract >= min_visib`` (NaN, no
+    scene_gt_info.json, counts as fully visible) and at least ``min_px`` mask pixels.
+    """
+    insts, gts = [], []
+    for g in sample.gt:
+        vf = g.visib_fract if np.isfinite(g.visib_fract) else 1.0
+        if g.obj_id not in library or g.mask_visib is None or vf < min_visib or int(g.mask_visib.sum()) < min_px:
+            continue
+        insts.append(Instance(g.mask_visib, [library[g.obj_id].name], source="gt", instance_id=g.gt_index))
+        gts.append(g)
+    return insts, gts
 
 
 # ----------------------------------------------------------------------------------------

@@ -13,22 +13,10 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from ..data.bop import gt_instances
 from ..eval.metrics import add, adds, auc, recall_at
-from ..types import Instance
 
 CHECK_SEED = 424242  # synthetic frames for the manifest check: never a training seed
-
-
-def gt_instances(sample, library, min_visib: float) -> tuple[list[Instance], list]:
-    """Instances (GT masks, known class) and their GT entries of one BopSample."""
-    insts, gts = [], []
-    for k, g in enumerate(sample.gt):
-        vf = g.visib_fract if np.isfinite(g.visib_fract) else 1.0
-        if g.obj_id not in library or g.mask_visib is None or vf < min_visib:
-            continue
-        insts.append(Instance(g.mask_visib, [library[g.obj_id].name], instance_id=k, source="gt"))
-        gts.append(g)
-    return insts, gts
 
 
 def _summary(err_adds: list[float], err_add: list[float], sym: list[bool], diam: list[float],

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Iterable
 
 import numpy as np
 
+from ...data.bop import gt_instances
 from ...types import Frame, Hypothesis, Instance, VerifyScores
 from ..scoring import MetricJob, MetricTask, describe_error, score_task
 from .spec import Combination, ProfileConfig
@@ -109,14 +110,6 @@ def match_instances(instances: list[Instance], gts: list, masks: str) -> dict[in
     return out
 
 
-def gt_instances(sample, library, min_px: int) -> tuple[list, list[Instance]]:
-    """(GT instances of library objects, given Instances from their visible masks)."""
-    gts = [g for g in sample.gt if g.obj_id in library]
-    given = [Instance(g.mask_visib, [library[g.obj_id].name], source="gt", instance_id=g.gt_index)
-             for g in gts if g.mask_visib is not None and int(g.mask_visib.sum()) >= min_px]
-    return gts, given
-
-
 def copy_hyps(hyps: list[Hypothesis]) -> list[Hypothesis]:
     out = []
     for h in hyps:
@@ -182,7 +175,8 @@ def pipeline_sample(stages: Stages, sample, frame_index: int, todo: Iterable[str
     lib = stages.library
     frame: Frame = sample.frame
     base = {"frame": int(frame_index), "scene_id": int(sample.scene_id), "im_id": int(sample.im_id)}
-    gts, given = gt_instances(sample, lib, cfg.min_mask_px)
+    gts = [g for g in sample.gt if g.obj_id in lib]
+    given, _ = gt_instances(sample, lib, min_px=cfg.min_mask_px)
     stage_ms_total = 0.0
     results: list[dict] = []
     task = MetricTask(frame.depth if cfg.bop_metrics else None, frame.intrinsics,
