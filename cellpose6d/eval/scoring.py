@@ -69,7 +69,6 @@ class MetricContext:
         self._prepared: dict[tuple[str, bool], Any] = {}
         self._mesh_arrays: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._box_verts: dict[str, np.ndarray] = {}
-        self._scenes: dict[str, Any] = {}
 
     def symmetries(self, model, n_continuous: int = 36) -> np.ndarray:
         """(S, 4, 4) symmetry transforms, continuous ones sampled at ``n_continuous`` angles."""
@@ -115,16 +114,11 @@ class MetricContext:
         return self._box_verts[model.name]
 
     def raycast_scene(self, model):
-        """Open3D RaycastingScene of the model in its object frame (BVH built once)."""
-        if model.name not in self._scenes:
-            import open3d as o3d
-            import open3d.core as o3c
+        """Open3D RaycastingScene of the model in its object frame (BVH built once per mesh,
+        ``render.model_crop.mesh_scene``)."""
+        from ..render.model_crop import mesh_scene
 
-            v, f = self.mesh_arrays(model)
-            sc = o3d.t.geometry.RaycastingScene()
-            sc.add_triangles(o3c.Tensor(v.astype(np.float32)), o3c.Tensor(f))
-            self._scenes[model.name] = sc
-        return self._scenes[model.name]
+        return mesh_scene(model.mesh)
 
 
 def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride: int = 1,
@@ -155,16 +149,12 @@ def _crop_render(scene, T: np.ndarray, K, box: tuple[int, int, int, int], stride
 def _proj_box(verts: np.ndarray, T: np.ndarray, K, stride: int = 1) -> tuple[int, int, int, int]:
     """Pixel box (u0, v0, u1, v1), end exclusive, of the model projected at T; u0, v0 aligned
     to multiples of ``stride`` so boxes of one image share a pixel grid."""
-    pc = verts @ T[:3, :3].T + T[:3, 3]
-    front = pc[:, 2] > 1e-6
-    if not front.any():
+    from ..render.model_crop import points_box
+
+    box = points_box(verts @ T[:3, :3].T + T[:3, 3], K, margin_px=1)
+    if box is None:
         return (0, 0, 0, 0)
-    if not front.all():
-        return (0, 0, K.width, K.height)
-    uu = K.fx * pc[:, 0] / pc[:, 2] + K.cx
-    vv = K.fy * pc[:, 1] / pc[:, 2] + K.cy
-    u0 = int(np.clip(np.floor(uu.min()) - 1, 0, K.width)); u1 = int(np.clip(np.ceil(uu.max()) + 2, 0, K.width))
-    v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
+    u0, v0, u1, v1 = box
     u0, v0 = u0 - u0 % stride, v0 - v0 % stride
     return (u0, v0, u1, v1) if (u1 > u0 and v1 > v0) else (0, 0, 0, 0)
 

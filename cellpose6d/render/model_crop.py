@@ -1,6 +1,8 @@
 """One model alone, ray-cast in a pixel box: the cached per-mesh ray-casting scene, the
-projected bounding box of a posed mesh and its depth crop. Used by depth verification and
-the collision stage (and the scene's signed distances).
+pixel box of projected points (``points_box``; of a posed mesh's bounding box,
+``projected_box``) and the mesh's depth crop. Used by depth verification, the collision
+stage (and the scene's signed distances), the renderer's one-mesh masks, the synthetic
+scenes' interpenetration check and the profiler's VSD.
 
 The rays are cast in the object frame, so one Open3D ``RaycastingScene`` per mesh serves
 every pose. Depth is camera z in metres (0 = no hit); poses are 4x4 ``T_cam_obj``.
@@ -32,17 +34,15 @@ def mesh_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
     return scene
 
 
-def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
-                  margin_px: int = 2) -> tuple[int, int, int, int] | None:
-    """(u0, v0, u1, v1) pixel box (end exclusive) covering the posed mesh's bounding box;
-    the full image when the box straddles the camera plane; None when it is behind the
-    camera or out of view."""
-    lo, hi = mesh.bounds
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    pc = corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-    if np.all(pc[:, 2] <= 1e-6):
+def points_box(pc: np.ndarray, K: CameraIntrinsics, margin_px: int) -> tuple[int, int, int, int] | None:
+    """(u0, v0, u1, v1) pixel box (end exclusive) of camera-frame points ``pc`` (N, 3) m,
+    widened by ``margin_px`` (``floor(min) - margin`` to ``ceil(max) + margin + 1``) and
+    clipped to the image; the full image when some points are at or behind the camera plane
+    (z <= 1e-6); None when all are. May be empty (u1 <= u0 or v1 <= v0): points out of view."""
+    front = pc[:, 2] > 1e-6
+    if not front.any():
         return None
-    if np.any(pc[:, 2] <= 1e-6):
+    if not front.all():
         return (0, 0, K.width, K.height)
     u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
     v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
@@ -50,9 +50,20 @@ def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrins
     u1 = int(np.clip(np.ceil(u.max()) + margin_px + 1, 0, K.width))
     v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, K.height))
     v1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, K.height))
-    if u1 <= u0 or v1 <= v0:
-        return None
     return (u0, v0, u1, v1)
+
+
+def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                  margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """(u0, v0, u1, v1) pixel box (end exclusive) covering the posed mesh's bounding box;
+    the full image when the box straddles the camera plane; None when it is behind the
+    camera or out of view."""
+    lo, hi = mesh.bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    box = points_box(corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3], K, margin_px)
+    if box is None or box[2] <= box[0] or box[3] <= box[1]:
+        return None
+    return box
 
 
 def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,

@@ -26,6 +26,7 @@ import trimesh
 
 from ..errors import InputError, ModelError
 from ..types import CameraIntrinsics
+from .model_crop import points_box
 
 BACKGROUND_ID = -1
 
@@ -128,12 +129,16 @@ class Renderer:
             lut[g] = i
         self._scene, self._scene_key, self._geom_to_id = scene, key, lut
 
-    def _rays_world(self, K: CameraIntrinsics, T_cam_world: np.ndarray) -> np.ndarray:
-        """(H, W, 6) float32 rays in the world frame; direction = R_world_cam (x(u), y(v), 1)."""
+    def _rays_world(self, K: CameraIntrinsics, T_cam_world: np.ndarray,
+                    box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(h, w, 6) float32 rays in the world frame through the pixels of ``box`` (u0, v0, u1,
+        v1, end exclusive; default the whole image); direction = R_world_cam (x(u), y(v), 1)."""
+        u0, v0, u1, v1 = (0, 0, K.width, K.height) if box is None else box
         T_world_cam = np.linalg.inv(T_cam_world)
         R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
         xu, yv = pixel_xy(K)
-        rays = np.empty((K.height, K.width, 6), dtype=np.float32)
+        xu, yv = xu[u0:u1], yv[v0:v1]
+        rays = np.empty((v1 - v0, u1 - u0, 6), dtype=np.float32)
         rays[..., :3] = o
         for i in range(3):  # separable: no (H, W, 3) @ R matmul needed
             rays[..., 3 + i] = (R[i, 0] * xu)[None, :] + (R[i, 1] * yv + R[i, 2])[:, None]
@@ -196,30 +201,13 @@ class Renderer:
             sc.add_triangles(o3c.Tensor(vw.astype(np.float32)), o3c.Tensor(f))
             cached = self._alone[index] = (key, sc, vw)
         _, scene, vw = cached
-        pc = vw @ Tcw[:3, :3].T + Tcw[:3, 3]
-        front = pc[:, 2] > 1e-6
-        if not front.any():
+        # the full image when the part straddles the camera plane
+        box = points_box(vw @ Tcw[:3, :3].T + Tcw[:3, 3], K, margin_px=1)
+        if box is None or box[2] <= box[0] or box[3] <= box[1]:
             return np.zeros((0, 0), bool), (0, 0, 0, 0)
-        if not front.all():  # part straddles the camera plane: fall back to the full image
-            u0, v0, u1, v1 = 0, 0, K.width, K.height
-        else:
-            uu = K.fx * pc[:, 0] / pc[:, 2] + K.cx
-            vv = K.fy * pc[:, 1] / pc[:, 2] + K.cy
-            u0 = int(np.clip(np.floor(uu.min()) - 1, 0, K.width)); u1 = int(np.clip(np.ceil(uu.max()) + 2, 0, K.width))
-            v0 = int(np.clip(np.floor(vv.min()) - 1, 0, K.height)); v1 = int(np.clip(np.ceil(vv.max()) + 2, 0, K.height))
-        if u1 <= u0 or v1 <= v0:
-            return np.zeros((0, 0), bool), (0, 0, 0, 0)
-        T_world_cam = np.linalg.inv(Tcw)
-        R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        xu, yv = pixel_xy(K)
-        xu, yv = xu[u0:u1], yv[v0:v1]
-        rays = np.empty((v1 - v0, u1 - u0, 6), dtype=np.float32)
-        rays[..., :3] = o
-        for i in range(3):
-            rays[..., 3 + i] = (R[i, 0] * xu)[None, :] + (R[i, 1] * yv + R[i, 2])[:, None]
         # a few thousand rays: one thread beats the thread-pool start-up
-        t = scene.cast_rays(o3c.Tensor(rays), nthreads=1)["t_hit"].numpy()
-        return np.isfinite(t), (u0, v0, u1, v1)
+        t = scene.cast_rays(o3c.Tensor(self._rays_world(K, Tcw, box)), nthreads=1)["t_hit"].numpy()
+        return np.isfinite(t), box
 
 
 def render_depth(meshes: list[trimesh.Trimesh], poses: list[np.ndarray],

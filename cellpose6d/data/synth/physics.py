@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 import open3d.core as o3c
 import pybullet as pb
 import trimesh
@@ -25,6 +24,7 @@ import trimesh
 from ...cell import Cell
 from ...errors import ConfigError
 from ...objects.model import ObjectModel
+from ...render.model_crop import mesh_scene
 from .config import PhysicsConfig
 
 
@@ -61,7 +61,6 @@ class PhysicsDropper:
         self.cell, self.cfg = cell, cfg
         self.client = pb.connect(pb.DIRECT)
         self._shapes: dict[str, _BodyShape] = {}
-        self._sdf: dict[str, o3d.t.geometry.RaycastingScene] = {}
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -161,14 +160,6 @@ class PhysicsDropper:
         return bool(v[:, 2].min() >= b.floor - tol and not in_wall.any())
 
     # -- interpenetration of the true meshes ---------------------------------------------
-    def _sdf_scene(self, model: ObjectModel) -> o3d.t.geometry.RaycastingScene:
-        if model.name not in self._sdf:
-            sc = o3d.t.geometry.RaycastingScene()
-            sc.add_triangles(o3c.Tensor(np.asarray(model.mesh.vertices, np.float32)),
-                             o3c.Tensor(np.asarray(model.mesh.faces, np.uint32)))
-            self._sdf[model.name] = sc
-        return self._sdf[model.name]
-
     def max_penetration(self, models: list[ObjectModel], poses: list[np.ndarray], n_points: int = 400) -> float:
         """Largest depth (m) of any part's surface samples inside another part (true meshes)."""
         worst = 0.0
@@ -183,7 +174,7 @@ class PhysicsDropper:
                     continue
                 T_b_a = np.linalg.inv(Tb) @ Ta
                 q = (pa @ T_b_a[:3, :3].T + T_b_a[:3, 3]).astype(np.float32)
-                sd = self._sdf_scene(mb).compute_signed_distance(o3c.Tensor(q)).numpy()
+                sd = mesh_scene(mb.mesh).compute_signed_distance(o3c.Tensor(q)).numpy()
                 worst = max(worst, float(-sd.min()))
         return worst
 
