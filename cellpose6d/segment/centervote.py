@@ -36,6 +36,7 @@ from torch import nn
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
 from ..nn.encdec import EncoderDecoder
+from ..nn.resnet import bn_fuser
 from ..objects.model import ObjectLibrary
 from ..types import CameraIntrinsics, Frame, Instance
 from ..weights import load_checkpoint, load_state_strict
@@ -225,6 +226,24 @@ def rank_classes(probs: np.ndarray, names: list[str], top_k: int, min_prob: floa
 
 # ------------------------------------------------------------------------------ segmenter
 
+def default_weights(modality: str) -> Path:
+    """objects/weights/centervote-{modality}.pt of the repository (may not exist)."""
+    return Path(__file__).resolve().parents[2] / "objects" / "weights" / f"centervote-{modality}.pt"
+
+
+def weights_fit_library(library: ObjectLibrary, modality: str = "rgbd", weights: str | Path | None = None) -> bool:
+    """True when the weights exist and were trained on exactly ``library``'s objects (a cheap
+    check for choosing this segmenter over the classical one)."""
+    path = Path(weights) if weights is not None else default_weights(modality)
+    if not path.is_file():
+        return False
+    try:
+        meta = load_checkpoint(path, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)["meta"]
+    except CheckpointError:
+        return False
+    return set(meta.get("objects", [])) == {m.name for m in library}
+
+
 class CenterVoteSegmenter(Segmenter):
     """Scene-level instances from one network pass and centre-vote clustering.
 
@@ -239,13 +258,13 @@ class CenterVoteSegmenter(Segmenter):
         threads: torch CPU threads for the network (0 = leave torch's setting).
     """
 
-    def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.02,
-                 min_pixels: int = 60, min_class_prob: float = 0.35, top_k: int = 3, min_prob: float = 0.05,
+    def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
+                 min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, threads: int = 0) -> None:
         in_channels(modality)
         self.modality = modality
         self.name = f"centervote-{modality}"
-        path = Path(weights) if weights is not None else Path(__file__).resolve().parents[2] / "objects" / "weights" / f"{self.name}.pt"
+        path = Path(weights) if weights is not None else default_weights(modality)
         blob = load_checkpoint(path, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)
         meta = blob["meta"]
         self.meta: dict[str, Any] = meta
@@ -254,7 +273,7 @@ class CenterVoteSegmenter(Segmenter):
         self.input_size = (int(meta["input_size"][0]), int(meta["input_size"][1]))
         self.net = CenterVoteNet(in_channels(modality), len(self.obj_names) + 1, **meta.get("net_kwargs", {}))
         load_state_strict(self.net, blob["state_dict"], str(path))
-        self.net.eval()
+        self.net = bn_fuser()(self.net.eval())  # BatchNorms folded into the convs: same outputs, faster
         if bandwidth_m <= 0 or min_pixels < 1 or not 0 <= min_class_prob <= 1:
             raise InputError(f"need bandwidth_m > 0, min_pixels >= 1, 0 <= min_class_prob <= 1; got "
                              f"{bandwidth_m}, {min_pixels}, {min_class_prob}")

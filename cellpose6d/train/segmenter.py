@@ -30,12 +30,12 @@ from tqdm import tqdm
 
 from ..data.bop import BopSample
 from ..data.synth.config import CameraConfig, LookConfig, SynthConfig
-from ..errors import ConfigError, InputError
+from ..errors import CheckpointError, ConfigError, InputError
 from ..eval.segmentation import GTMask, SegCounts, match_frame
 from ..objects.model import ObjectLibrary
 from ..segment.centervote import (ARCHITECTURE, DZ_SCALE_M, FORMAT_SEGMENTER, OFFSET_SCALE_PX, CenterVoteNet,
                                   CenterVoteSegmenter, in_channels, network_input, resize_frame)
-from ..weights import save_checkpoint
+from ..weights import load_checkpoint, load_state_strict, save_checkpoint
 
 VAL_SEED = 7100  # frames of these seeds are never trained on
 HELDOUT_LOOK_SEED = 7200
@@ -190,28 +190,42 @@ def batch_tensors(data: dict[str, np.ndarray], idx: np.ndarray, modality: str) -
 
 
 def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
-                   wpix: torch.Tensor, offset_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted CE (background pixels weight 1, foreground 1 + 2 wpix) + offset_weight x
-    smooth-L1 of the offsets over foreground pixels (weights wpix)."""
-    fg = (cls > 0).float()
+                   wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted CE over background + classes (background pixels weight 1, foreground 1 + 2 wpix)
+    + class_weight x CE over the object classes alone on foreground pixels (the few part pixels
+    would otherwise teach little beyond foreground/background) + offset_weight x smooth-L1 of the
+    offsets over foreground pixels (weights wpix)."""
+    fgb = cls > 0
+    fg = fgb.float()
     wce = 1.0 + fg * 2.0 * torch.clamp(wpix, min=0.3)
     ce = (F.cross_entropy(logits, cls, reduction="none") * wce).sum() / wce.sum()
+    if fgb.any():
+        obj = F.cross_entropy(logits[:, 1:].permute(0, 2, 3, 1)[fgb], cls[fgb] - 1)
+    else:
+        obj = logits.sum() * 0.0
     l1 = F.smooth_l1_loss(off, off_t, reduction="none", beta=0.05).sum(1)
     lo = (l1 * wpix).sum() / wpix.sum().clamp(min=1.0)
-    return ce + offset_weight * lo, {"ce": float(ce.detach()), "offset": float(lo.detach())}
+    return ce + class_weight * obj + offset_weight * lo, {"ce": float(ce.detach()), "class": float(obj.detach()),
+                                                           "offset": float(lo.detach())}
 
 
 def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarray], out_dir: Path,
                     cfg: SegTrainConfig, net_kwargs: dict[str, Any] | None = None,
-                    meta_extra: dict[str, Any] | None = None) -> Path:
+                    meta_extra: dict[str, Any] | None = None, init: str | Path | None = None) -> Path:
     """Train ``name`` (centervote-rgbd / centervote-depth) on cached arrays; writes
-    ``out_dir/{name}.pt`` (+ ``train_log.json``, ``loss.png``) and returns the weights path."""
+    ``out_dir/{name}.pt`` (+ ``train_log.json``, ``loss.png``) and returns the weights path.
+    ``init``: start from these weights (same segmenter, objects and network sizes)."""
     modality = name.split("-", 1)[1] if name.startswith(ARCHITECTURE + "-") else ""
     in_ch = in_channels(modality)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     names = [m.name for m in library]
     net = CenterVoteNet(in_ch, len(names) + 1, **(net_kwargs or {}))
+    if init is not None:
+        blob = load_checkpoint(init, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)
+        if blob["meta"]["objects"] != names:
+            raise CheckpointError(f"{init}: weights for the objects {blob['meta']['objects']}, training {names}")
+        load_state_strict(net, blob["state_dict"], str(init))
     n = len(data["cls"])
     steps_per_epoch = max(1, n // cfg.batch_size)
     if cfg.max_steps_per_epoch:
@@ -226,7 +240,7 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
     net.train()
     for epoch in range(cfg.epochs):
         perm = rng.permutation(n)
-        acc = {"loss": 0.0, "ce": 0.0, "offset": 0.0}
+        acc = {"loss": 0.0, "ce": 0.0, "class": 0.0, "offset": 0.0}
         for s in range(steps_per_epoch):
             idx = np.sort(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             x, cls, off_t, wpix = batch_tensors(data, idx, modality)
@@ -236,7 +250,9 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
             loss.backward()
             opt.step()
             sched.step()
-            acc["loss"] += float(loss.detach()); acc["ce"] += parts["ce"]; acc["offset"] += parts["offset"]
+            acc["loss"] += float(loss.detach())
+            for k, v in parts.items():
+                acc[k] += v
             bar.update(1)
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         history.append({k: v / steps_per_epoch for k, v in acc.items()} | {"epoch": epoch + 1,
@@ -264,8 +280,8 @@ def _plot_history(history: list[dict[str, float]], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ep = [h["epoch"] for h in history]
-    for k in ("loss", "ce", "offset"):
-        ax.plot(ep, [h[k] for h in history], marker="o", label=k)
+    for k in ("loss", "ce", "class", "offset"):
+        ax.plot(ep, [h.get(k, np.nan) for h in history], marker="o", label=k)
     ax.set_xlabel("epoch"); ax.set_ylabel("training loss"); ax.set_yscale("log"); ax.legend()
     fig.tight_layout(); fig.savefig(path, dpi=100); plt.close(fig)
 
@@ -333,9 +349,9 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     net_kwargs = {"widths": [8, 8, 16, 16], "dec_widths": [16, 8, 8, 8], "ppm_bins": [1]} if args.tiny else None
     t0 = time.perf_counter()
     w = train_segmenter(name, library, data, out, cfg, net_kwargs,
-                        meta_extra={"command": command, "data": data_desc})
+                        meta_extra={"command": command, "data": data_desc}, init=args.init)
     minutes = (time.perf_counter() - t0) / 60
-    manifest: dict[str, Any] = {"name": name, "command": command, "seed": args.seed, "data": data_desc,
+    manifest: dict[str, Any] = {"name": name, "command": command, "seed": args.seed, "data": data_desc, "init": args.init,
                                 "n_train_frames": int(len(data["cls"])), "train_minutes": round(minutes, 1),
                                 "machine": f"{torch.get_num_threads()} torch threads, CPU"}
     if args.check_frames > 0:
