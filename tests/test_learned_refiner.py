@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from cellpose6d import registry
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.errors import CheckpointError
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
@@ -19,7 +20,7 @@ from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet, refine_iter
 from cellpose6d.weights import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
 from cellpose6d.train.loop import ObjectTensors
 from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
-from cellpose6d.types import Hypothesis, Instance
+from cellpose6d.types import Hypothesis
 
 torch.set_num_threads(1)
 CROP = CropConfig(crop_size=32, num_points=64, min_points=16)
@@ -47,7 +48,7 @@ def setup(tmp_path_factory):
 
 
 def _hyps(sample, lib, rng, rot=math.radians(10), trans=0.005):
-    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(sample.gt)]
+    insts, _ = gt_instances(sample, lib)
     hyps = [Hypothesis(lib[g.obj_id].name, perturb_pose(g.T_cam_obj, rot, trans, rng), 0.5, k, estimator="x")
             for k, g in enumerate(sample.gt)]
     return insts, hyps
@@ -104,7 +105,7 @@ def test_uses_estimator_cache_or_recomputes_features(setup):
         refnet.icp_gain.fill_(1.0)    # a refiner that moves poses (one robust ICP-like step)
     ref = LearnedRefiner(net=refnet, estimator=est, meta=setup["meta"], num_threads=None)
     s = setup["samples"][1]
-    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+    insts, _ = gt_instances(s, lib)
     from_est = est.estimate(s.frame, insts, lib)
     foreign = [Hypothesis(h.obj_id, h.T_cam_obj, h.score, h.instance_id, estimator="fpfh") for h in from_est]
     a = ref.refine(s.frame, insts, from_est, lib)
