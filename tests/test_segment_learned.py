@@ -1,0 +1,226 @@
+"""Centre-voting scene segmenter: clustering on planted votes, the class list, a tiny training run
+that learns to separate two touching parts of one class, resizing, bad input, metrics."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cellpose6d.data.bop import BopSample, GTInstance
+from cellpose6d.errors import CheckpointError, ConfigError, InputError
+from cellpose6d.eval.segmentation import GTMask, match_frame
+from cellpose6d.objects.library import load_builtin
+from cellpose6d.segment.centervote import CenterVoteSegmenter, cluster_votes, network_input, rank_classes
+from cellpose6d.train.segmenter import SegTrainConfig, sample_targets, train_segmenter
+from cellpose6d.train.toy import toy_library
+from cellpose6d.types import CameraIntrinsics, Frame, Instance
+
+REPO = Path(__file__).resolve().parents[1]
+W, H = 128, 96
+K = CameraIntrinsics(120.0, 120.0, 64.0, 48.0, W, H)
+BG_Z, TOP_Z = 0.80, 0.76
+SQ = 18  # side of a toy part, px
+
+
+def _toy_sample(rng: np.random.Generator, touching_pair: bool = True, n_wedges: int = 2) -> BopSample:
+    """A flat table at 0.8 m with square blocks 4 cm high: a touching pair of 'toy_bracket'
+    squares (side by side, one pixel-thin seam line in colour) and 'toy_wedge' discs."""
+    depth = np.full((H, W), BG_Z, np.float32)
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    gt, placed = [], []
+
+    def free(u0, v0, u1, v1):
+        return all(u1 + 3 <= a or a1 + 3 <= u0 or v1 + 3 <= b or b1 + 3 <= v0 for a, b, a1, b1 in placed)
+
+    tries = 0
+    if touching_pair:
+        while True:
+            u0, v0 = int(rng.integers(4, W - 2 * SQ - 4)), int(rng.integers(4, H - SQ - 4))
+            if free(u0, v0, u0 + 2 * SQ, v0 + SQ):
+                break
+        placed.append((u0, v0, u0 + 2 * SQ, v0 + SQ))
+        for k in range(2):
+            m = np.zeros((H, W), bool)
+            m[v0:v0 + SQ, u0 + k * SQ:u0 + (k + 1) * SQ] = True
+            depth[m] = TOP_Z + 0.004 * k
+            rgb[m] = (200, 80, 60)
+            gt.append(GTInstance(1, np.eye(4), m, 1.0, len(gt)))
+        rgb[v0:v0 + SQ, u0 + SQ] = (120, 50, 40)  # the seam
+    for _ in range(n_wedges):
+        while tries < 200:
+            tries += 1
+            r = 9
+            cu, cv = int(rng.integers(r + 3, W - r - 3)), int(rng.integers(r + 3, H - r - 3))
+            if free(cu - r, cv - r, cu + r, cv + r):
+                break
+        else:
+            break
+        placed.append((cu - r, cv - r, cu + r, cv + r))
+        yy, xx = np.mgrid[0:H, 0:W]
+        m = (xx - cu) ** 2 + (yy - cv) ** 2 <= r * r
+        depth[m] = TOP_Z
+        rgb[m] = (60, 120, 200)
+        gt.append(GTInstance(2, np.eye(4), m, 1.0, len(gt)))
+    depth = depth + rng.normal(0, 0.0005, depth.shape).astype(np.float32)
+    return BopSample(0, 0, Frame(depth=depth, intrinsics=K, rgb=rgb), gt)
+
+
+@pytest.fixture(scope="module")
+def toy_weights(tmp_path_factory) -> Path:
+    lib = toy_library()
+    names = [m.name for m in lib]
+    idn = {int(m.obj_id): m.name for m in lib}
+    rng = np.random.default_rng(0)
+    items = [sample_targets(_toy_sample(rng), names, idn, (W, H)) for _ in range(40)]
+    data = {k: np.stack([it[k] for it in items]) for k in items[0]}
+    out = tmp_path_factory.mktemp("cv")
+    cfg = SegTrainConfig(epochs=20, batch_size=8, lr=1e-2, seed=0, threads=1, input_size=(W, H), progress=False)
+    return train_segmenter("centervote-rgbd", lib, data, out, cfg,
+                           net_kwargs={"widths": [8, 16, 16, 16], "dec_widths": [16, 16, 16, 16], "ppm_bins": [1]})
+
+
+def test_cluster_votes_separates_planted_centres_and_rejects_a_stray_vote():
+    # two centres 6 cm apart, 9 votes each on a +-3 mm grid around them (mean = the centre), one stray vote
+    grid = np.array([(dx, dy, 0.0) for dx in (-0.003, 0, 0.003) for dy in (-0.003, 0, 0.003)])
+    a, b = np.array([0.0, 0.0, 1.0]), np.array([0.06, 0.0, 1.0])
+    pts = np.concatenate([a + grid, b + grid, [[0.30, 0.0, 1.0]]])
+    modes, lab = cluster_votes(pts, bandwidth=0.02, min_votes=5)
+    assert modes.shape == (2, 3)
+    got = sorted(map(tuple, np.round(modes, 9)))
+    assert np.allclose(got, [tuple(a), tuple(b)], atol=1e-9)
+    ia = int(np.argmin(np.linalg.norm(modes - a, axis=1)))
+    assert (lab[:9] == ia).all() and (lab[9:18] == 1 - ia).all() and lab[18] == -1
+    # deterministic: the same votes in another order give the same modes
+    perm = np.random.default_rng(1).permutation(len(pts))
+    m2, l2 = cluster_votes(pts[perm], bandwidth=0.02, min_votes=5)
+    assert np.allclose(sorted(map(tuple, m2)), got)
+    assert cluster_votes(np.zeros((0, 3)), 0.02)[0].shape == (0, 3)
+    with pytest.raises(InputError):
+        cluster_votes(pts, bandwidth=0.0)
+
+
+def test_rank_classes_keeps_the_probable_alternatives_only():
+    names = ["a", "b", "c"]
+    assert rank_classes(np.array([0.1, 0.7, 0.2]), names, 3, 0.05, 0.95) == (["b", "c", "a"], [0.7, 0.2, 0.1])
+    assert rank_classes(np.array([0.01, 0.97, 0.02]), names, 3, 0.05, 0.95) == (["b"], [0.97])
+    assert rank_classes(np.array([0.5, 0.46, 0.04]), names, 3, 0.05, 0.95) == (["a", "b"], [0.5, 0.46])
+    with pytest.raises(InputError):
+        Instance(mask=np.zeros((4, 4), bool), obj_ids=["a", "b"], obj_probs=[1.0])
+
+
+def test_network_input_channels_follow_the_modality():
+    rng = np.random.default_rng(0)
+    s = _toy_sample(rng)
+    x, zf = network_input(s.frame.rgb, s.frame.depth, K, "rgbd")
+    assert x.shape == (9, H, W) and zf.shape == (H, W)
+    assert np.allclose(x[:3], s.frame.rgb.transpose(2, 0, 1) / 255.0)
+    # near the principal point the table's normal points back at the camera: angle pi to z (channel 5 ~ 1),
+    # pi/2 to x (channel 3 ~ 0.5)
+    c = (slice(H // 2 - 2, H // 2 + 2), slice(W // 2 - 2, W // 2 + 2))
+    assert x[5][c].mean() > 0.95 and abs(x[3][c].mean() - 0.5) < 0.05
+    xd, _ = network_input(None, s.frame.depth, K, "depth")
+    assert xd.shape == (6, H, W) and np.allclose(xd, x[3:])
+    with pytest.raises(InputError):
+        network_input(None, s.frame.depth, K, "rgbd")
+
+
+def test_tiny_training_separates_two_touching_parts_of_one_class(toy_weights):
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights)
+    rng = np.random.default_rng(123)  # frames never trained on
+    hits, recall = 0, []
+    for _ in range(3):
+        s = _toy_sample(rng)
+        pred = seg.segment(s.frame, lib)
+        c = match_frame(pred, [GTMask(g.mask_visib, "toy_bracket" if g.obj_id == 1 else "toy_wedge") for g in s.gt])
+        pair = [g for g in s.gt if g.obj_id == 1]
+        cp = match_frame(pred, [GTMask(g.mask_visib, "toy_bracket") for g in pair])
+        # both touching parts found as separate instances of their class (no merged blob)
+        hits += cp.n_matched_required == 2 and cp.n_class_correct == 2
+        recall.append(c.n_matched_required / c.n_required)
+        for p in pred:
+            assert p.mask.shape == (H, W) and len(p.obj_probs) == len(p.obj_ids) >= 1
+            assert p.obj_probs == sorted(p.obj_probs, reverse=True) and sum(p.obj_probs) <= 1 + 1e-6
+    assert hits >= 2 and np.mean(recall) >= 0.6
+
+
+def test_frame_of_another_size_is_resized_and_masks_come_back_at_its_resolution(toy_weights):
+    import cv2
+
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights)
+    s = _toy_sample(np.random.default_rng(7))
+    W2, H2 = 2 * W, 2 * H
+    depth = cv2.resize(s.frame.depth, (W2, H2), interpolation=cv2.INTER_NEAREST)
+    rgb = cv2.resize(s.frame.rgb, (W2, H2), interpolation=cv2.INTER_NEAREST)
+    f2 = Frame(depth=depth, rgb=rgb, intrinsics=K.scaled(2.0))
+    pred = seg.segment(f2, lib)
+    assert pred and all(p.mask.shape == (H2, W2) for p in pred)
+    gts = [GTMask(cv2.resize(g.mask_visib.astype(np.uint8), (W2, H2), interpolation=cv2.INTER_NEAREST) > 0,
+                  "toy_bracket" if g.obj_id == 1 else "toy_wedge") for g in s.gt]
+    assert match_frame(pred, gts).n_matched_required >= 2
+
+
+def test_empty_bin_gives_no_instances_and_other_library_raises(toy_weights):
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights)
+    empty = _toy_sample(np.random.default_rng(3), touching_pair=False, n_wedges=0)
+    assert seg.segment(empty.frame, lib) == []
+    with pytest.raises(CheckpointError, match=r"toy_bracket.*cellpose6d train --segmenter centervote-rgbd"):
+        seg.segment(empty.frame, load_builtin(with_grasps=False))
+    with pytest.raises(CheckpointError):
+        CenterVoteSegmenter(modality="depth", weights=toy_weights)  # an RGB-D checkpoint
+
+
+def test_match_frame_counts_hand_worked():
+    a = np.zeros((10, 10), bool); a[:, :5] = True   # 50 px
+    b = np.zeros((10, 10), bool); b[:, 5:] = True   # 50 px
+    c = np.zeros((10, 10), bool); c[:2, :2] = True  # a barely visible part
+    p1 = np.zeros((10, 10), bool); p1[:, :4] = True  # IoU with a = 40/50
+    p2 = np.zeros((10, 10), bool); p2[:, 7:] = True  # IoU with b = 30/50
+    p3 = c.copy()                                    # matches the unrequired part
+    preds = [Instance(p1, ["x"]), Instance(p2, ["z"]), Instance(p3, ["x"])]
+    gts = [GTMask(a, "x", 1.0), GTMask(b, "y", 0.9), GTMask(c, "x", 0.1)]
+    r = match_frame(preds, gts, ms=12.0).summary()
+    assert r["recall"] == 1.0 and r["precision"] == 1.0 and r["class_accuracy"] == 0.5
+    assert r["mean_iou"] == pytest.approx((0.8 + 0.6) / 2) and r["ms_median"] == 12.0
+    r = match_frame(preds[:1], gts[:2]).summary()
+    assert r["recall"] == 0.5 and r["mean_iou"] == pytest.approx(0.4)
+
+
+def test_train_cli_rejects_an_unknown_segmenter(tmp_path, capsys):
+    from cellpose6d.cli import main as cli_main
+    from cellpose6d.train.segmenter import run_cli
+
+    rc = cli_main(["train", "--segmenter", "nope", "--objects", "toy", "--synth", "2", "--out", str(tmp_path)])
+    assert rc != 0 and "trainable segmenters are centervote-rgbd, centervote-depth" in capsys.readouterr().err
+    with pytest.raises(ConfigError):
+        run_cli(type("A", (), {"segmenter": "nope"})(), toy_library(), "")
+
+
+@pytest.mark.skipif(not (REPO / "objects/weights/centervote-rgbd.pt").is_file(), reason="no shipped segmenter weights")
+def test_shipped_weights_find_the_parts_of_unseen_generated_frames():
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.train.segmenter import gt_masks
+
+    lib = load_builtin(with_grasps=False)
+    seg = CenterVoteSegmenter(modality="rgbd")
+    idn = {int(m.obj_id): m.name for m in lib}
+    tot = None
+    for s in iter_synth_frames(lib, 4, seed=9901, config=SynthConfig(views_per_scene=1, max_parts=6)):
+        c = match_frame(seg.segment(s.frame, lib), gt_masks(s, idn))
+        tot = c if tot is None else (tot.add(c) or tot)
+    r = tot.summary()
+    # floors well under the shipped weights' benchmark figures (docs/segmentation.md)
+    assert r["n_required"] >= 8 and r["recall"] >= 0.6 and r["precision"] >= 0.5 and r["class_accuracy"] >= 0.5
+
+
+def test_weights_fit_library_tells_which_library_the_weights_serve(toy_weights, tmp_path):
+    from cellpose6d.segment.centervote import weights_fit_library
+
+    assert weights_fit_library(toy_library(), "rgbd", toy_weights)
+    assert not weights_fit_library(load_builtin(with_grasps=False), "rgbd", toy_weights)
+    assert not weights_fit_library(toy_library(), "depth", toy_weights)
+    assert not weights_fit_library(toy_library(), "rgbd", tmp_path / "missing.pt")
