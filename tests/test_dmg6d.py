@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from cellpose6d import registry
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.errors import InputError
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.dmg6d import (DMG6DEstimator, DMG6DNet, depth_image_from_points, fit_pose,
@@ -20,7 +21,6 @@ from cellpose6d.geometry.rotations import random_rotations
 from cellpose6d.train.loop import ObjectTensors, TrainConfig, evaluate_estimator, train_estimator
 from cellpose6d.train.run import default_net_kwargs
 from cellpose6d.train.toy import crop_net_meta, toy_datasets, toy_library
-from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
 TINY = DMG6DNet.tiny_kwargs()
@@ -313,7 +313,7 @@ def test_trained_network_through_registry_and_estimate(trained):
     assert est.name == "dmg6d-depth" and not est.needs_rgb
     errs, te = [], []
     for s in trained["samples"][-8:]:
-        insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+        insts, _ = gt_instances(s, lib)
         from cellpose6d.types import Frame
 
         hyps = est.estimate(Frame(depth=s.frame.depth, intrinsics=s.frame.intrinsics), insts, lib)  # no RGB

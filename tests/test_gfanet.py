@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from cellpose6d import registry
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.errors import ConfigError, InputError
 from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.gfanet import (GFANet, GFANetEstimator, PointwiseFeatureAttention, weighted_gauss_newton,
@@ -295,7 +296,7 @@ def test_estimate_api_on_heldout_frames(trained):
     assert est.name == "gfanet-rgbd" and est.needs_rgb
     te, te_raw = [], []
     for s in trained["samples"][-8:]:
-        insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+        insts, _ = gt_instances(s, lib)
         hyps = est.estimate(s.frame, insts, lib)
         assert [h.instance_id for h in hyps] == list(range(len(s.gt)))
         for h, h0, g in zip(hyps, raw.estimate(s.frame, insts, lib), s.gt):

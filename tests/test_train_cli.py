@@ -9,12 +9,12 @@ import torch
 
 from cellpose6d import registry
 from cellpose6d.cli import main
+from cellpose6d.data.bop import gt_instances
 from cellpose6d.errors import ConfigError
 from cellpose6d.refine.learned import LearnedRefiner
 from cellpose6d.estimate.crops import estimator_class
 from cellpose6d.train.run import install_weights
 from cellpose6d.train.toy import toy_library, toy_samples
-from cellpose6d.types import Instance
 
 torch.set_num_threads(1)
 ARGS = ["train", "--estimator", "pixelfusion-depth", "--objects", "toy", "--toy", "10", "--check-frames", "3", "--tiny", "--crop-size", "32",
@@ -48,7 +48,7 @@ def test_train_command_end_to_end_and_resume(tmp_path, capsys):
     est = registry.create("estimator", "pixelfusion-depth", weights=out / "pixelfusion-depth.pt", num_threads=None)
     ref = LearnedRefiner(weights=out / "pixelfusion-depth-refiner.pt", num_threads=None)
     s = toy_samples(lib, 1, seed=99)[0]
-    insts = [Instance(g.mask_visib, [lib[g.obj_id].name], instance_id=k) for k, g in enumerate(s.gt)]
+    insts, _ = gt_instances(s, lib)
     hyps = ref.refine(s.frame, insts, est.estimate(s.frame, insts, lib), lib)
     assert len(hyps) == len(insts) and all(np.isfinite(h.T_cam_obj).all() for h in hyps)
 
