@@ -38,7 +38,7 @@ from tqdm import tqdm
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=7, help="synth seed (development used 123)")
+    ap.add_argument("--seed", type=int, default=7, help="synth seed")
     ap.add_argument("--min-visib", type=float, default=0.1, help="parts less visible are not instances")
     ap.add_argument("--min-parts", type=int, default=3)
     ap.add_argument("--max-parts", type=int, default=8)
