@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .errors import CellPoseError, ConfigError, UnitsError
+from .errors import CellPoseError, ConfigError, InputError, UnitsError
 from .types import CameraIntrinsics, _as_pose
 
 # Cell lengths are metres: a cell, bin or table larger than this (or a pose translation
 # farther) is a length in millimetres.
 MAX_CELL_LENGTH_M = 10.0
-# Gripper parts and jaw strokes beyond this are millimetres too.
+# Gripper parts, jaw strokes and bin walls beyond this are millimetres too.
 MAX_GRIPPER_LENGTH_M = 1.0
 
 # The keys a cell file may have, per section (anything else is a typo, e.g. T_base_camera).
@@ -45,8 +45,8 @@ class BinGeometry:
 
     def __post_init__(self) -> None:
         _lengths(self.inner_size, 3, "bin.inner_size", MAX_CELL_LENGTH_M)
-        _length(self.wall, "bin.wall", MAX_CELL_LENGTH_M, allow_zero=True)
-        _length(self.floor, "bin.floor", MAX_CELL_LENGTH_M, allow_zero=True)
+        _length(self.wall, "bin.wall", MAX_GRIPPER_LENGTH_M, allow_zero=True)
+        _length(self.floor, "bin.floor", MAX_GRIPPER_LENGTH_M, allow_zero=True)
         object.__setattr__(self, "T_base_bin", _metre_pose(self.T_base_bin, "bin.T_base_bin"))
 
     def boxes(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -186,6 +186,10 @@ class Cell:
         type raise ConfigError; lengths that look like millimetres raise UnitsError."""
         try:
             return cls._from_dict(d, where)
+        except UnitsError:
+            raise
+        except InputError as e:  # a malformed pose or intrinsics in the file
+            raise ConfigError(f"{where}: {e}") from e
         except CellPoseError:
             raise
         except (TypeError, ValueError) as e:
