@@ -55,6 +55,24 @@ def _score_results(results, gts, lib, min_visib):
     return errs, diams, names
 
 
+def _overlay(rgb, masks, labels):
+    """RGB with each mask tinted in its own colour, outlined in white and labelled."""
+    import cv2
+
+    img = rgb.astype(np.float32)
+    rng = np.random.default_rng(0)
+    for m in masks:
+        img[m] = 0.45 * img[m] + 0.55 * rng.integers(60, 256, 3)
+    out = np.ascontiguousarray(np.clip(img, 0, 255).astype(np.uint8))
+    for m, lab in zip(masks, labels):
+        cnt, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, cnt, -1, (255, 255, 255), 1)
+        vs, us = np.nonzero(m)
+        if us.size:
+            cv2.putText(out, lab, (int(us.mean()) - 20, int(vs.mean())), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--segmenter", default="centervote-rgbd")
@@ -66,9 +84,11 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--classical", action="store_true", help="also score the classical segmenter (class-agnostic)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
+    import cv2
     from tqdm import tqdm
 
     from cellpose6d.data.synth.config import SynthConfig
@@ -89,6 +109,7 @@ def main() -> int:
              "held-out look (outside the ranges)": (args.seed + 1, heldout_look_config()),
              "default look": (args.seed + 2, SynthConfig())}
     out: dict = {"args": vars(args), "segmentation": {}}
+    rows_img = []
     for look, (seed, cfg) in looks.items():
         samples = list(iter_synth_frames(lib, args.frames, seed=seed, config=cfg, progress=True))
         for name, sg in segs.items():
@@ -99,9 +120,17 @@ def main() -> int:
                 pred = sg.segment(s.frame, lib)
                 ms = (time.perf_counter() - t0) * 1e3
                 tot.add(match_frame(pred, gt_masks(s, idn), min_visib=args.min_visib, ms=ms))
+                if args.overlay and name == args.segmenter and s is samples[0]:
+                    g = gt_masks(s, idn)
+                    rows_img.append(np.concatenate([
+                        _overlay(s.frame.rgb, [x.mask for x in g], [x.obj_name for x in g]),
+                        _overlay(s.frame.rgb, [p.mask for p in pred],
+                                 [f"{p.obj_ids[0]} {p.obj_probs[0]:.2f}" for p in pred])], axis=1))
             r = tot.summary()
             r["per_object_recall"] = {k: v[1] / v[0] for k, v in sorted(tot.per_object.items()) if v[0]}
             out["segmentation"][f"{name} / {look}"] = r | {"seed": seed}
+    if args.overlay and rows_img:
+        cv2.imwrite(args.overlay, np.concatenate(rows_img, axis=0)[..., ::-1])
     print(f"\n{'segmenter / frames':62s} {'parts':>5s} {'recall':>6s} {'prec.':>6s} {'class':>6s} {'mIoU':>6s} "
           f"{'ms med':>6s} {'p95':>6s}")
     for k, r in out["segmentation"].items():
@@ -114,7 +143,7 @@ def main() -> int:
         from cellpose6d import Pipeline
         from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
         from cellpose6d.eval.metrics import recall_at
-        from cellpose6d.train.validate import gt_instances
+        from cellpose6d.data.bop import gt_instances
 
         samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, progress=True))
         seg_params = ({"weights": args.weights} if args.weights else {}) | {"threads": args.threads}
