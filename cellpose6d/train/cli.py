@@ -2,7 +2,7 @@
 
 Example (built-in parts, depth-only, 2000 synthetic frames)::
 
-    cellpose6d train --estimator pixelfusion-depth --objects builtin --synth 2000 --out runs/pf-depth \\
+    cellpose6d train --estimator pixelfusion-depth --objects builtin --synth 2000 --out out/train/pf-depth \\
         --epochs 40 --refiner-epochs 15 --seed 0
 
 Re-run with ``--resume`` to continue an interrupted run (patches, epochs and optimizer
