@@ -151,8 +151,10 @@ def main() -> int:
                       refiner=StageConfig("icp-multiscale"), collision=CollisionConfig(enabled=False),
                       grasps=GraspConfig(enabled=False), num_threads=args.threads)
         rows = {}
-        for mode in ("gt masks", f"{args.segmenter} masks"):
-            segc = StageConfig("gt") if mode == "gt masks" else StageConfig(args.segmenter, seg_params)
+        modes = ["gt masks", f"{args.segmenter} masks"] + (["classical masks"] if args.classical else [])
+        for mode in modes:
+            segc = {"gt masks": StageConfig("gt"), "classical masks": StageConfig("classical")}.get(
+                mode, StageConfig(args.segmenter, seg_params))
             pipe = Pipeline(lib, None, PipelineConfig(segmenter=segc, **common))
             errs, diams, names, ms, n_res = [], [], [], [], 0
             for s in tqdm(samples, desc=mode, unit="frame"):

@@ -7,7 +7,7 @@ Typed (pydantic, strict): a wrong type, an out-of-range value or an unknown key 
 
 Example YAML (every key optional; a stage is a name or ``{name, params}``)::
 
-    segmenter: classical
+    segmenter: auto
     estimator: {name: fpfh, params: {voxel_frac: 0.05}}
     refiner: {name: icp-p2l, params: {max_iterations: 30}}
     fallback_estimator: null
@@ -28,9 +28,10 @@ from .errors import ConfigError
 # Shipped network weights + manifests (written by ``cellpose6d train ... --install``).
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "objects" / "weights"
 
-# The product default's learned stages; each is used when its weights are shipped.
+# The product default's learned estimator, used when its weights are shipped. The default
+# segmenter ("auto") picks the centre-voting network where its weights fit the library.
 DEFAULT_ESTIMATOR = "pixelfusion-rgbd"
-DEFAULT_SEGMENTER = "centervote-rgbd"
+DEFAULT_SEGMENTER = "auto"
 
 
 class _Strict(BaseModel):
@@ -88,7 +89,7 @@ def _weights_exist(name: str) -> bool:
 
 
 def _default_segmenter() -> StageConfig:
-    return StageConfig(DEFAULT_SEGMENTER if _weights_exist(DEFAULT_SEGMENTER) else "classical")
+    return StageConfig(DEFAULT_SEGMENTER)
 
 
 def _default_estimator() -> StageConfig:
@@ -139,9 +140,10 @@ class PipelineConfig(_Strict):
 
     @classmethod
     def product_default(cls) -> "PipelineConfig":
-        """The default a cell gets (also ``PipelineConfig()``): the learned segmenter
-        (``centervote-rgbd``) and the pixel-wise fusion network (``pixelfusion-rgbd``) when
-        their weights are in ``objects/weights/``, refined by coarse-to-fine Open3D ICP, with
+        """The default a cell gets (also ``PipelineConfig()``): the ``auto`` segmenter (the
+        centre-voting network where its weights fit the library, else the classical one) and
+        the pixel-wise fusion network (``pixelfusion-rgbd``) when its weights are in
+        ``objects/weights/``, refined by coarse-to-fine Open3D ICP, with
         FPFH + RANSAC as the second opinion for parts whose refined pose sees through the model
         on > 30 % of its pixels. Without the estimator's weights: :meth:`classical`.
         Figures in docs/benchmarks.md (whole-pipeline table)."""

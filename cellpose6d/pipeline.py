@@ -105,9 +105,8 @@ class Pipeline:
         self._set_threads(config.num_threads)
         self.segmenter = self._create("segmenter", config.segmenter)
         self.estimator = self._create("estimator", config.estimator)
-        # A fallback identical to the main estimator would only repeat its hypotheses.
         self.fallback = (self._create("estimator", config.fallback_estimator)
-                         if config.fallback_estimator not in (None, config.estimator) else None)
+                         if config.fallback_estimator is not None else None)
         self.refiner = self._create("refiner", config.refiner)
         # Learned stages set torch's (process-global) thread count when built: the config wins.
         self._set_threads(config.num_threads)

@@ -15,6 +15,7 @@ SEGMENTERS: dict[str, str] = {
     "gt": "cellpose6d.segment.masks:GivenMasksSegmenter",
     "given": "cellpose6d.segment.masks:GivenMasksSegmenter",
     "classical": "cellpose6d.segment.classical:ClassicalSegmenter",
+    "auto": "cellpose6d.segment.auto:AutoSegmenter",
     "centervote-rgbd": "cellpose6d.segment.centervote:CenterVoteSegmenter.rgbd",
     "centervote-depth": "cellpose6d.segment.centervote:CenterVoteSegmenter.depth",
 }

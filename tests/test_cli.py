@@ -67,7 +67,8 @@ def test_profile_auto_masks_reports_the_poses_predict_writes(synth, tmp_path):
     est, ref = d.estimator.name, d.refiner.name
     out = tmp_path / "prof"
     assert main(["profile", "--dataset", str(synth), "--objects", "builtin", "--masks", "auto", "--estimators", est,
-                 "--refiners", ref, "--out", str(out), "--quiet", "--no-bop", "--metric-workers", "0"]) == 0
+                 "--refiners", ref, "--out", str(out), "--quiet", "--no-bop", "--metric-workers", "0",
+                 "--threads", str(d.num_threads)]) == 0  # the networks' float sums depend on the thread count
     s = json.loads((out / "summary.json").read_text())
     prof = read_results_csv(s["files"]["bop_csv"][f"{est}/{ref}"])
 

@@ -39,8 +39,8 @@ def config_from_args(args: argparse.Namespace, masks: str | None = None) -> Pipe
     cfg = PipelineConfig.from_yaml(args.config) if args.config else PipelineConfig.product_default()
     if masks == "gt":
         cfg = cfg.replace(segmenter="gt")
-    elif masks == "auto":
-        cfg = cfg.replace(segmenter="classical")
+    elif masks == "auto" and cfg.segmenter.name in ("gt", "given"):
+        cfg = cfg.replace(segmenter="auto")  # the pipeline's own segmentation
     if args.estimator:
         cfg = cfg.replace(estimator=args.estimator)
     if args.refiner:

@@ -16,7 +16,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parts", type=int, default=6, help="parts dropped into the bin (default 6)")
     p.add_argument("--out", default="out/demo", help="output folder for overlay.png and scene.ply")
     p.add_argument("--masks", choices=["auto", "gt"], default=None,
-                   help="auto = classical segmenter; gt = ground-truth masks (default: the config's segmenter)")
+                   help="auto = the pipeline's own segmentation (learned where its weights fit, else "
+                        "classical); gt = ground-truth masks (default: the config's segmenter)")
     add_stage_arguments(p)
 
 

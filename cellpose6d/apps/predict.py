@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, help="BOP dataset dir (or split / scene dir)")
     p.add_argument("--out", required=True, help="results CSV path (must not exist unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing results CSV")
-    p.add_argument("--masks", choices=["gt", "auto"], default="gt", help="gt masks or the classical segmenter")
+    p.add_argument("--masks", choices=["gt", "auto"], default="gt", help="gt masks, or auto: the pipeline's own segmentation")
     p.add_argument("--objects", default=None,
                    help="object library: 'builtin', a BOP models dir, a library dir (default: DATASET/models if present)")
     p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry, gripper); optional")

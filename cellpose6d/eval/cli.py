@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated estimator names (registry, 'module:attr', 'gt' = ground-truth poses)")
     p.add_argument("--refiners", default="none,icp-p2p,icp-p2l,kiss", help="comma-separated refiner names")
     p.add_argument("--masks", choices=["gt", "auto"], default="gt",
-                   help="gt: ground-truth visible masks; auto: the classical segmenter")
+                   help="gt: ground-truth visible masks; auto: the pipeline's own segmentation (as predict --masks auto)")
     p.add_argument("--iterations", type=_ints, default=None,
                    help="iteration budgets for refiners that take one (ICP max_iterations, learned M), e.g. 1,2,4")
     p.add_argument("--out", required=True, help="report folder (summary.json, per_instance.csv, bop/, report.html)")

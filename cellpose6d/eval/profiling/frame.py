@@ -2,7 +2,7 @@
 
 Per frame (``pipeline_sample``)::
 
-    Pipeline.prepare + Pipeline.segment once (GT masks or the classical segmenter)
+    Pipeline.prepare + Pipeline.segment once (GT masks or the pipeline's own segmenter)
     for each estimator:   H = Pipeline.estimate(frame)                 (timed once)
         for each refiner (x iterations):
             Pipeline.refine(copy of H) -> Pipeline.verify_and_choose    (timed per combination)

@@ -88,7 +88,7 @@ class ProfileConfig:
         dataset: BOP dataset / split / scene folder.
         objects: object library spec (``load_library``: "builtin", a BOP models dir, ...).
         estimators / refiners: StageSpec (or names).
-        masks: "gt" (given ground-truth visible masks) or "auto" (classical segmenter).
+        masks: "gt" (given ground-truth visible masks) or "auto" (the pipeline's own segmenter).
         iterations: iteration budgets applied to refiners that take one (None = defaults).
         max_frames: evenly spaced subset of at most this many frames (None = all).
         seed: base seed of every random choice.
@@ -163,8 +163,12 @@ class ProfileConfig:
         from ...config import PipelineConfig, StageConfig
 
         pc = PipelineConfig.from_yaml(self.pipeline) if self.pipeline else PipelineConfig.product_default()
-        seg = "gt" if self.masks == "gt" else "classical"
-        pc = pc.replace(segmenter=StageConfig(seg, dict(self.segmenter_params)), estimator="fpfh", refiner="none")
+        if self.masks == "gt":
+            seg = StageConfig("gt", dict(self.segmenter_params))
+        else:  # the pipeline's own segmentation, as predict --masks auto
+            name = "auto" if pc.segmenter.name in ("gt", "given") else pc.segmenter.name
+            seg = StageConfig(name, dict(self.segmenter_params) or dict(pc.segmenter.params))
+        pc = pc.replace(segmenter=seg, estimator="fpfh", refiner="none")
         pc.device, pc.num_threads = self.device, int(self.num_threads)
         if self.cell is None:
             pc.collision.enabled = False
