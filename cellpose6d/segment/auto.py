@@ -17,13 +17,14 @@ from .classical import ClassicalSegmenter
 
 
 class AutoSegmenter(Segmenter):
-    """Args: ``threads``: torch threads for the network, fixed so that its masks do not depend
-    on the caller's thread setting (0 = leave torch's setting); ``classical``: keyword
-    parameters of the classical segmenter used as fallback."""
+    """Args: ``threads``: torch threads for the network (0 = leave torch's setting, which the
+    Pipeline sets from its config; torch's count is process-wide, so changing it per call
+    would race with other Pipelines' threads); ``classical``: keyword parameters of the
+    classical segmenter used as fallback."""
 
     name = "auto"
 
-    def __init__(self, threads: int = 1, classical: dict | None = None) -> None:
+    def __init__(self, threads: int = 0, classical: dict | None = None) -> None:
         self.threads = int(threads)
         self.classical = ClassicalSegmenter(**(classical or {}))
         # (id(library), modality) -> network segmenter or None; the library is held to keep

@@ -309,13 +309,9 @@ class CenterVoteSegmenter(Segmenter):
         ``offsets`` (3, h, w) (du, dv input px; dz m), the resized depth, intrinsics and input."""
         rgb, depth, K = resize_frame(frame, self.input_size)
         x, zf = network_input(rgb, depth, K, self.modality)
-        before = torch.get_num_threads()
-        if self.threads > 0:  # a fixed count gives the same float sums whatever the caller set
+        if self.threads > 0:
             torch.set_num_threads(self.threads)
-        try:
-            logits, off = self.net(torch.from_numpy(x)[None])
-        finally:
-            torch.set_num_threads(before)
+        logits, off = self.net(torch.from_numpy(x)[None])
         probs = torch.softmax(logits[0], 0).numpy()
         off = off[0].numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX
