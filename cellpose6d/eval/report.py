@@ -79,6 +79,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from . import metrics as M
+from .profiling.cache import json_default
 from .profiling.spec import ORACLES
 from .rows import INSTANCE_COLUMNS, instance_rows, values, visib
 from .scoring import dataset_name_split
@@ -518,14 +519,6 @@ def write_report(run, out_dir: str | Path, plots: bool = True, extend=None) -> d
     files["plots"] = plot_paths or {}
     files["report"] = str(write_html(summary, files["plots"], out_dir / "report.html", extra))
     summary["files"] = files
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False, default=_jd) + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=False, default=json_default) + "\n")
     (out_dir / "key_table.md").write_text(markdown_table(key_table(summary)) + "\n")
     return summary
-
-
-def _jd(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

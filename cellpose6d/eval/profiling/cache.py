@@ -65,7 +65,7 @@ class ResultCache:
         return {(r["frame"], r["combo"]) for r in self.records if r.get("type") == "result"}
 
     def append(self, recs: list[dict]) -> None:
-        lines = [json.dumps(r, default=_json_default) for r in recs]
+        lines = [json.dumps(r, default=json_default) for r in recs]
         with self.path.open("a") as fh:
             fh.write("".join(line + "\n" for line in lines))
             fh.flush()
@@ -73,7 +73,9 @@ class ResultCache:
         self.records.extend(json.loads(line) for line in lines)  # as a resumed run reads them
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for the profiler's records and summaries: numpy scalars and
+    arrays as Python numbers and lists, anything else as its string."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
