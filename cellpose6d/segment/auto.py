@@ -9,10 +9,11 @@ weights do not fit.
 """
 from __future__ import annotations
 
+from ..errors import CheckpointError
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Instance
 from .base import Segmenter
-from .centervote import CenterVoteSegmenter, weights_fit_library
+from .centervote import CenterVoteSegmenter, default_weights
 from .classical import ClassicalSegmenter
 
 
@@ -27,22 +28,22 @@ class AutoSegmenter(Segmenter):
     def __init__(self, threads: int = 0, classical: dict | None = None) -> None:
         self.threads = int(threads)
         self.classical = ClassicalSegmenter(**(classical or {}))
-        # (id(library), modality) -> network segmenter or None; the library is held to keep
-        # its id from being reused while the entry lives.
-        self._chosen: dict[tuple[int, str], tuple[ObjectLibrary, Segmenter | None]] = {}
+        # modality -> the network segmenter of the shipped weights (None: none readable),
+        # loaded on first use; whether it fits a library is a check of its object names.
+        self._nets: dict[str, CenterVoteSegmenter | None] = {}
         self.last_notes: list[str] = []
 
     def choose(self, frame: Frame, library: ObjectLibrary) -> Segmenter:
-        """The segmenter this frame and library get (built once per library and modality)."""
+        """The segmenter this frame and library get (the network is loaded once per modality)."""
         modality = "rgbd" if frame.rgb is not None else "depth"
-        key = (id(library), modality)
-        ent = self._chosen.get(key)
-        if ent is None or ent[0] is not library:
-            net = (CenterVoteSegmenter(modality, threads=self.threads)
-                   if weights_fit_library(library, modality) else None)
-            ent = (library, net)
-            self._chosen[key] = ent
-        return ent[1] if ent[1] is not None else self.classical
+        if modality not in self._nets:
+            try:
+                self._nets[modality] = (CenterVoteSegmenter(modality, threads=self.threads)
+                                        if default_weights(modality).is_file() else None)
+            except CheckpointError:  # unreadable or another format: the classical segmenter serves
+                self._nets[modality] = None
+        net = self._nets[modality]
+        return net if net is not None and net.fits(library) else self.classical
 
     def segment(self, frame: Frame, library: ObjectLibrary, cell=None,
                 given: list[Instance] | None = None) -> list[Instance]:

@@ -291,12 +291,16 @@ class CenterVoteSegmenter(Segmenter):
     def depth(cls, **kw: Any) -> "CenterVoteSegmenter":
         return cls(modality="depth", **kw)
 
+    def fits(self, library: ObjectLibrary) -> bool:
+        """True when the weights were trained on exactly ``library``'s objects."""
+        return {m.name for m in library} == set(self.obj_names)
+
     def check_library(self, library: ObjectLibrary) -> None:
         """CheckpointError unless the library holds exactly the objects the weights were trained on."""
         names = tuple(sorted(m.name for m in library))
         if names in self._checked:
             return
-        if set(names) != set(self.obj_names):
+        if not self.fits(library):
             raise CheckpointError(
                 f"{self.weights_path}: segmenter weights are for the objects {sorted(self.obj_names)}, the library has "
                 f"{list(names)}; train weights for this library with `cellpose6d train --segmenter {self.name} "
