@@ -3,8 +3,9 @@
     Frame -> segment -> estimate -> refine -> verify_and_choose -> collide -> [PoseResult]
 
 Each stage is a public method of ``Pipeline`` (timeable on its own; ``run`` is their
-composition), so the profiler measures the product's own stages. ``Pipeline`` loads everything once (object library, networks, cell geometry) for repeated
-synchronous calls from cell-controller code; ``estimate_and_refine`` is the one-shot form.
+composition), so the profiler measures the product's own stages. ``Pipeline`` loads
+everything once (object library, networks, cell geometry) for repeated synchronous calls
+from cell-controller code; ``estimate_and_refine`` is the one-shot form.
 """
 from __future__ import annotations
 
