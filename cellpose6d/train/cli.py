@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-refiner", action="store_true", help="train the estimator only")
     p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     p.add_argument("--synth-seed", type=int, default=1000, help="seed of the rendered training frames (default 1000)")
+    p.add_argument("--look", choices=("default", "randomised"), default="default",
+                   help="look of the rendered frames: the generator's default or randomised colours, materials, "
+                        "lights, sensor strength and wider camera ranges (SynthConfig.randomised())")
     p.add_argument("--resume", action="store_true", help="continue the run in OUT")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     resolve_device(args.device)
     library = _library(args.objects)
     data = DataSpec(synth=args.synth or 0, synth_seed=args.synth_seed, bop=args.data, toy=args.toy or 0,
-                    min_visib=args.min_visib, patches=args.patches)
+                    min_visib=args.min_visib, patches=args.patches, look=args.look)
     oversample = {}
     for item in filter(None, args.oversample.split(",")):
         name, _, k = item.partition("=")

@@ -34,6 +34,9 @@ from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_es
 from .validate import CHECK_SEED, evaluate_frames
 
 
+LOOKS = ("default", "randomised")
+
+
 @dataclass
 class DataSpec:
     """Where the training frames come from: ``synth`` frames rendered with ``synth_seed``, a
@@ -47,6 +50,17 @@ class DataSpec:
     min_visib: float = 0.3
     patches: str | None = None   # an earlier run's patches.npz (its frames; rendering skipped)
     source: str = ""             # what the reused patches were made from (filled from their manifest)
+    look: str = "default"        # synthetic frames: "default" or "randomised" (SynthConfig.randomised())
+
+    def synth_config(self):
+        """The generator config of the synthetic frames (None = the generator's default)."""
+        if self.look not in LOOKS:
+            raise ConfigError(f"synthetic look must be one of {LOOKS}, got {self.look!r}")
+        if self.look == "randomised" or (self.patches and "randomised look" in self.source):
+            from ..data.synth.config import SynthConfig
+
+            return SynthConfig.randomised()
+        return None
 
     def describe(self) -> str:
         if self.patches:
@@ -55,7 +69,8 @@ class DataSpec:
             return f"BOP folder {self.bop}"
         if self.toy:
             return f"{self.toy} toy frames (seed {self.synth_seed})"
-        return f"{self.synth} synthetic frames (iter_synth_frames, seed {self.synth_seed})"
+        look = ", randomised look" if self.look == "randomised" else ""
+        return f"{self.synth} synthetic frames (iter_synth_frames, seed {self.synth_seed}{look})"
 
 
 def build_patches(spec: DataSpec, library: ObjectLibrary, crop: CropConfig, keep_rgb: bool, progress: bool):
@@ -74,8 +89,8 @@ def build_patches(spec: DataSpec, library: ObjectLibrary, crop: CropConfig, keep
         raise ConfigError("no training data: give --data BOP_DIR or --synth N (N > 0)")
     from ..data.synth.generator import iter_synth_frames
 
-    return patches_from_samples(iter_synth_frames(library, spec.synth, seed=spec.synth_seed), index, crop,
-                                spec.min_visib, keep_rgb, progress, spec.synth, desc="render+patch")
+    return patches_from_samples(iter_synth_frames(library, spec.synth, seed=spec.synth_seed, config=spec.synth_config()),
+                                index, crop, spec.min_visib, keep_rgb, progress, spec.synth, desc="render+patch")
 
 
 def check_samples(data: DataSpec, library: ObjectLibrary, n: int) -> list | None:
@@ -92,7 +107,7 @@ def check_samples(data: DataSpec, library: ObjectLibrary, n: int) -> list | None
         return toy_samples(library, n, CHECK_SEED)
     from ..data.synth.generator import iter_synth_frames
 
-    return list(iter_synth_frames(library, n, seed=CHECK_SEED))
+    return list(iter_synth_frames(library, n, seed=CHECK_SEED, config=data.synth_config()))
 
 
 def run_check(est, ref, library: ObjectLibrary, data: DataSpec, n: int) -> dict[str, Any] | None:
@@ -102,7 +117,8 @@ def run_check(est, ref, library: ObjectLibrary, data: DataSpec, n: int) -> dict[
         return None
     res = evaluate_frames(est, {"learned": ref} if ref is not None else {}, library, samples, data.min_visib)
     source = "toy" if (data.toy or "toy" in data.source) else "synth"
-    return {"frames": n, "seed": CHECK_SEED, "source": source, "min_visib": data.min_visib,
+    look = "randomised" if data.synth_config() is not None else "default"
+    return {"frames": n, "seed": CHECK_SEED, "source": source, "look": look, "min_visib": data.min_visib,
             "results": res}
 
 
