@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-visib", type=float, default=0.3, help="skip GT instances less visible than this")
     p.add_argument("--oversample", default="", metavar="NAME=K[,NAME=K]",
                    help="draw these objects' training samples K times as often (hard parts)")
+    p.add_argument("--crop-jitter", default="", metavar="SHIFT,SCALE",
+                   help="training crop-box jitter: random shift up to SHIFT times the box side and log-scale "
+                        "up to SCALE (default 0.08,0.12; e.g. 0.25,0.25 for Dynamic-Zoom-In-style jitter)")
     p.add_argument("--sym-loss", choices=("min-add", "adds"), default="min-add",
                    help="loss of parts with only discrete symmetries: ADD to the closest symmetric GT pose "
                         "(default) or ADD-S as in the papers")
@@ -101,6 +104,17 @@ def run(args: argparse.Namespace) -> int:
                       batch_size=args.batch_size, lr=args.lr, refine_iters=args.refine_iters, seed=args.seed,
                       threads=args.threads, device=args.device, discrete_sym_loss=args.sym_loss, val_frac=args.val_frac, max_steps_per_epoch=args.max_steps, progress=not args.no_progress)
     crop = CropConfig(crop_size=args.crop_size, num_points=args.num_points)
+    augment = None
+    if args.crop_jitter:
+        from .data import AugmentConfig
+
+        try:
+            shift, scale = (float(x) for x in args.crop_jitter.split(","))
+        except ValueError:
+            raise ConfigError(f"--crop-jitter wants SHIFT,SCALE (two numbers), got {args.crop_jitter!r}") from None
+        if not (0 <= shift < 0.5 and 0 <= scale < 1):
+            raise ConfigError(f"--crop-jitter {args.crop_jitter!r}: expected 0 <= SHIFT < 0.5 and 0 <= SCALE < 1")
+        augment = AugmentConfig(shift=shift, scale=scale)
     command = "cellpose6d " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     net_kwargs = refiner_kwargs = None
     if args.tiny:
@@ -108,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
 
         net_kwargs, refiner_kwargs = tiny_net_kwargs(args.estimator), tiny_refiner_kwargs()
     m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
-                     refiner_kwargs=refiner_kwargs, resume=args.resume,
+                     refiner_kwargs=refiner_kwargs, augment=augment, resume=args.resume,
                      train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames,
                      init_weights=args.init)
     if args.install:

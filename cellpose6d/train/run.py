@@ -218,6 +218,7 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
     manifest: dict[str, Any] = {
         "estimator": estimator, "command": command, "seed": cfg.seed, "data": data.describe(), "objects": names,
         "n_train_instances": len(tr), "n_val_instances": len(va), "train_config": asdict(cfg), "crop": asdict(crop),
+        "augment": asdict(augment),
         "estimator_weights": est_path.name, "estimator_sha256_16": est.key,
         "estimator_size_mb": est_path.stat().st_size / 1e6,
         "estimator_val": (est_meta.get("metrics") or {}).get("val"),
