@@ -3,6 +3,7 @@
 Example::
 
     cellpose6d synth --objects builtin --frames 200 --seed 7 --out out/synth
+    cellpose6d synth --objects builtin --frames 200 --randomised --sensor kinect --out out/synth-kinect
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from ...errors import ConfigError
-from .config import SynthConfig
+from .config import SENSORS, SynthConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,6 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=None, help="image width in px (default 640)")
     p.add_argument("--height", type=int, default=None, help="image height in px (default 480)")
     p.add_argument("--no-noise", action="store_true", help="turn every depth-sensor noise effect off")
+    p.add_argument("--sensor", choices=SENSORS, default=None,
+                   help="depth-sensor model (docs/sensors.md); default basic, mixed with --randomised")
+    p.add_argument("--randomised", action="store_true",
+                   help="start from the training preset SynthConfig.randomised() (random looks, wider camera "
+                        "ranges, mixed sensor) instead of the defaults; a --config file is read on top of it")
     p.add_argument("--config", default=None, help="YAML file with SynthConfig fields (flags override it)")
     p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry); default: the built-in default cell")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -44,17 +50,24 @@ def _library(spec: str):
 
 
 def build_config(args: argparse.Namespace) -> SynthConfig:
-    cfg = SynthConfig()
+    cfg = SynthConfig.randomised() if args.randomised else SynthConfig()
     if args.config:
         p = Path(args.config)
         if not p.is_file():
             raise ConfigError(f"synth config {p} does not exist")
         try:
-            cfg = SynthConfig.from_dict(yaml.safe_load(p.read_text()) or {})
+            d = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as e:
             raise ConfigError(f"synth config {p} is not valid YAML: {e}") from e
+        if not isinstance(d, dict):
+            raise ConfigError(f"synth config {p}: expected a mapping, got {type(d).__name__}")
+        base = cfg.to_dict()
+        for k, v in d.items():  # file values replace the preset's, field by field
+            base[k] = {**base[k], **v} if isinstance(base.get(k), dict) and isinstance(v, dict) else v
+        cfg = SynthConfig.from_dict(base)
     over = {k: v for k, v in (("min_parts", args.min_parts), ("max_parts", args.max_parts),
-                               ("views_per_scene", args.views_per_scene)) if v is not None}
+                               ("views_per_scene", args.views_per_scene),
+                               ("sensor", args.sensor)) if v is not None}
     cfg = dataclasses.replace(cfg, **over)
     cam = {k: v for k, v in (("width", args.width), ("height", args.height)) if v is not None}
     if cam:

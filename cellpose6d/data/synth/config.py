@@ -1,7 +1,11 @@
 """Configuration of the synthetic bin-picking generator (typed dataclasses, YAML/dict friendly).
 
 Every sensor effect of :class:`DepthNoiseConfig` has its own switch so studies can turn
-effects on one at a time; ``SynthConfig.noise_free()`` turns them all off.
+effects on one at a time; ``SynthConfig.noise_free()`` turns them all off. ``SynthConfig.sensor``
+picks the depth-sensor model (``SENSORS``, docs/sensors.md): ``basic`` (DepthNoiseConfig alone),
+``kinect`` (structured light, :class:`KinectConfig`), ``stereo`` (active stereo,
+:class:`StereoConfig`), ``tof`` (time of flight, :class:`TofConfig`) or ``mixed`` (one of the
+three per view, drawn by their ``weight``).
 """
 from __future__ import annotations
 
@@ -64,6 +68,106 @@ class DepthNoiseConfig:
     def all_off(self) -> "DepthNoiseConfig":
         return dataclasses.replace(self, axial=False, disparity_quant=False, grazing=False, edge_dropout=False,
                                    holes=False, range_limits=False)
+
+
+SENSORS = ("basic", "kinect", "stereo", "tof", "mixed")
+
+
+@dataclass
+class KinectConfig:
+    """Structured light (Kinect v1, the YCB-Video sensor): :class:`DepthNoiseConfig` (axial
+    noise, disparity quantisation of ``disparity_step * z^2``, grazing, holes, range) plus
+
+    1. ``flying``: pixels within 1 px of a depth jump larger than ``flying_jump_m`` get, with
+       probability ``flying_p``, a depth uniformly between the near and the far side (the
+       correlation window straddles both surfaces).
+    2. ``shadow``: the projector sits ``projector_x_m`` along the camera's x axis; surfaces the
+       pattern cannot reach (occluded from the projector by a nearer one) return nothing: a band
+       of about ``f * |b| * (1/z_near - 1/z_far)`` px beside each object on the far side.
+    3. ``dark``: IR-dark surfaces return nothing: a pixel of albedo a (0..1, the grey level of its
+       surface colour) is missing with probability 1 at ``a <= dark_lo``, 0 at ``a >= dark_hi``,
+       linear between.
+    4. ``edge_erode_px``: the sensor's own validity filter removes the pixels within this many
+       px of a depth jump larger than ``flying_jump_m``, on both sides (0 = off).
+    """
+
+    weight: float = 1.0
+    flying: bool = True
+    flying_jump_m: float = 0.02
+    flying_p: float = 0.3
+    shadow: bool = True
+    projector_x_m: float = 0.075
+    dark: bool = True
+    dark_lo: float = 0.04
+    dark_hi: float = 0.12
+    edge_erode_px: int = 0
+
+
+@dataclass
+class StereoConfig:
+    """Active stereo (RealSense D4xx-like): depth from the disparity between two IR cameras
+    ``baseline_m`` apart (the second at +x), helped by a projected pattern.
+
+    1. disparity noise: ``d = f b / z`` gets N(0, ``disparity_sigma_px``^2) and is rounded to
+       ``subpixel`` px, so sigma_z = z^2 sigma_d / (f b) and the depth steps grow with z^2.
+    2. ``fatten_px``: block matching fattens near surfaces: a pixel within ``fatten_px`` of a
+       nearer surface (more than ``fatten_jump_m`` nearer) takes the nearer depth.
+    3. ``occlusion``: pixels the second camera cannot see (left-right check) are missing.
+    4. ``textureless``: matching fails where the image has no texture (grey std over a
+       ``texture_win_px`` window below ``texture_min`` levels) and the pattern is weak: the
+       projector (at ``projector_x_m``) cannot reach the pixel, or its strength
+       ``albedo * cos(incidence) / z^2`` is below ``pattern_min``.
+    5. depth outside [``min_range_m``, ``max_range_m``] is missing. The ``basic`` model's
+       grazing, holes and isolated dropouts apply as well.
+    """
+
+    weight: float = 1.0
+    baseline_m: float = 0.05
+    disparity_sigma_px: float = 0.08
+    subpixel: float = 1.0 / 32.0
+    fatten_px: int = 2
+    fatten_jump_m: float = 0.01
+    occlusion: bool = True
+    textureless: bool = True
+    texture_win_px: int = 7
+    texture_min: float = 3.0
+    projector_x_m: float = 0.025
+    pattern_min: float = 0.06
+    min_range_m: float = 0.2
+    max_range_m: float = 4.0
+
+
+@dataclass
+class TofConfig:
+    """Time of flight (continuous-wave, Azure-Kinect / Kinect v2-like).
+
+    1. intensity-dependent noise: the returned amplitude is ``A = albedo * cos(incidence) / z^2``
+       (1 for a white frontal surface at 1 m); sigma = ``sigma_ref_m / sqrt(A)`` capped at
+       ``sigma_max_m``; pixels with ``A < amp_min`` return nothing.
+    2. ``multipath``: light bounced off a second surface lengthens the path in concave corners:
+       the concavity ``c = (mean of 1/z over a (2 r + 1)^2 window) / (1/z) - 1`` (0 on any plane,
+       > 0 where the surroundings are nearer, as in a corner) adds ``multipath_gain * z * c``
+       (at most ``multipath_max_m``), with r = ``multipath_radius_px``; not within r of a depth
+       jump larger than ``flying_jump_m`` (occlusion edges are not corners).
+    3. ``flying``: as :class:`KinectConfig` (pixel footprints straddling an edge average both
+       returns), probability ``flying_p``.
+    4. depth outside [``min_range_m``, ``max_range_m``] is missing; the ``basic`` model's grazing,
+       holes and isolated dropouts apply as well.
+    """
+
+    weight: float = 1.0
+    sigma_ref_m: float = 0.0015
+    sigma_max_m: float = 0.03
+    amp_min: float = 0.01
+    multipath: bool = True
+    multipath_gain: float = 0.5
+    multipath_radius_px: int = 6
+    multipath_max_m: float = 0.03
+    flying: bool = True
+    flying_jump_m: float = 0.02
+    flying_p: float = 0.6
+    min_range_m: float = 0.25
+    max_range_m: float = 5.0
 
 
 @dataclass
@@ -181,7 +285,8 @@ class SynthConfig:
     pile (one BOP scene folder per pile); parts per pile uniform in [min_parts, max_parts],
     drawn from the library with replacement. ``depth_scale_mm``: written depth unit.
     ``look``: randomised colours, materials, lights and sensor strength (off by default;
-    :meth:`randomised` turns it on together with wider camera ranges)."""
+    :meth:`randomised` turns it on together with wider camera ranges). ``sensor``: the depth
+    sensor model (``SENSORS``; ``basic`` by default, ``mixed`` in :meth:`randomised`)."""
 
     min_parts: int = 1
     max_parts: int = 8
@@ -191,6 +296,10 @@ class SynthConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     rgb: RgbConfig = field(default_factory=RgbConfig)
     look: LookConfig = field(default_factory=LookConfig)
+    sensor: str = "basic"
+    kinect: KinectConfig = field(default_factory=KinectConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    tof: TofConfig = field(default_factory=TofConfig)
     rgb_enabled: bool = True
     depth_scale_mm: float = 0.1
     split: str = "train_synth"
@@ -216,15 +325,28 @@ class SynthConfig:
         if self.camera.distance_m[1] * 1000.0 / self.depth_scale_mm > 65535 * 0.9:
             raise ConfigError(f"depth_scale_mm {self.depth_scale_mm} cannot store depths up to "
                               f"{self.camera.distance_m[1]} m in uint16")
+        if self.sensor not in SENSORS:
+            raise ConfigError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
+        if self.sensor == "mixed" and not any(m.weight > 0 for m in (self.kinect, self.stereo, self.tof)):
+            raise ConfigError("sensor 'mixed' needs a positive weight for at least one of kinect, stereo, tof")
+        if min(self.kinect.weight, self.stereo.weight, self.tof.weight) < 0:
+            raise ConfigError("sensor weights (kinect/stereo/tof .weight) must be >= 0")
+        if not 0 <= self.kinect.dark_lo < self.kinect.dark_hi <= 1:
+            raise ConfigError(f"kinect: need 0 <= dark_lo < dark_hi <= 1, got {self.kinect.dark_lo}, {self.kinect.dark_hi}")
+        if self.stereo.baseline_m <= 0 or self.stereo.subpixel < 0 or self.stereo.disparity_sigma_px < 0:
+            raise ConfigError("stereo: baseline_m > 0, subpixel >= 0 and disparity_sigma_px >= 0 expected")
+        if self.tof.sigma_ref_m < 0 or self.tof.multipath_radius_px < 1 or self.tof.amp_min < 0:
+            raise ConfigError("tof: sigma_ref_m >= 0, amp_min >= 0 and multipath_radius_px >= 1 expected")
         self.look.validate()
         return self
 
     @classmethod
     def randomised(cls, **kw: Any) -> "SynthConfig":
         """Training preset: randomised look, focal lengths 480-720 px (at 640 px width), camera
-        0.35-1.3 m from the bin floor tilted up to 30 deg, piles of 1-12 parts."""
+        0.35-1.3 m from the bin floor tilted up to 30 deg, piles of 1-12 parts, the ``mixed``
+        depth sensor."""
         cam = CameraConfig(fx_range=(480.0, 720.0), distance_m=(0.35, 1.3), max_tilt_deg=30.0, pp_jitter_px=10.0)
-        base: dict[str, Any] = dict(camera=cam, look=LookConfig(enabled=True), max_parts=12)
+        base: dict[str, Any] = dict(camera=cam, look=LookConfig(enabled=True), max_parts=12, sensor="mixed")
         base.update(kw)
         return cls(**base).validate()
 
@@ -238,7 +360,7 @@ class SynthConfig:
     def from_dict(cls, d: dict[str, Any]) -> "SynthConfig":
         """From a (YAML) mapping; unknown keys raise ConfigError."""
         subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig,
-                "look": LookConfig}
+                "look": LookConfig, "kinect": KinectConfig, "stereo": StereoConfig, "tof": TofConfig}
         if not isinstance(d, dict):
             raise ConfigError(f"synth config: expected a mapping, got {type(d).__name__}")
         kw: dict[str, Any] = {}

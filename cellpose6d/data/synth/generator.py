@@ -27,8 +27,8 @@ from ...render.raycast import Renderer
 from ...types import Frame
 from ..bop import BopSample, BopSceneWriter, GTInstance
 from .config import SynthConfig
-from .look import PileLook, look_rng, sample_pile_look, shade_look, view_noise
-from .noise import apply_depth_noise
+from .look import PileLook, look_rng, sample_pile_look, shade_look, view_noise, view_sensor
+from .noise import apply_depth_noise, apply_sensor
 from .physics import PhysicsDropper
 from .scene import sample_camera, sample_intrinsics, static_meshes
 from .shading import random_light_dir, shade_rgb
@@ -103,8 +103,9 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 
 
     ``frame.depth`` is the noisy sensor depth exactly as the dataset writer stores it
     (0.1 mm uint16 by default); ``extras`` has ``depth_clean`` (noise-free z, float32 m),
-    ``depth_raw`` (uint16), ``depth_scale_mm``, ``px_count_all`` and ``bbox_obj`` per GT, and
-    ``obj_names``. GT instances are in drop order; ``obj_id`` = ObjectModel.obj_id.
+    ``depth_raw`` (uint16), ``depth_scale_mm``, ``px_count_all`` and ``bbox_obj`` per GT,
+    ``obj_names`` and ``sensor`` (the view's depth-sensor model). GT instances are in drop
+    order; ``obj_id`` = ObjectModel.obj_id.
     """
     cfg = (config or SynthConfig()).validate()
     if n_frames is not None and (not isinstance(n_frames, (int, np.integer)) or n_frames < 0):
@@ -152,6 +153,16 @@ def _palette(models: list[ObjectModel], static_ids: dict[str, int], cfg: SynthCo
     return pal
 
 
+def _albedo_map(ids: np.ndarray, colors: dict[int, np.ndarray]) -> np.ndarray:
+    """(H, W) float32 grey albedo in [0, 1] (mean of the 0..255 surface colour) per renderer id."""
+    lo = min(min(colors), int(ids.min(initial=-1)))
+    hi = max(max(colors), int(ids.max(initial=-1)))
+    lut = np.zeros(hi - lo + 1, np.float32)
+    for k, c in colors.items():
+        lut[k - lo] = float(np.mean(c)) / 255.0
+    return np.take(lut, ids - lo)
+
+
 def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.ndarray], renderer: Renderer,
                  statics: list, palette: dict[int, np.ndarray], light_base: np.ndarray, cell: Cell,
                  cfg: SynthConfig, rng: np.random.Generator, pile_look: PileLook | None = None,
@@ -163,17 +174,27 @@ def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.
     ids = out.ids
     clean = out.depth
     noise = cfg.noise if pile_look is None else view_noise(cfg.noise, cfg.look, lrng)
-    noisy = apply_depth_noise(clean, out.normals, K, noise, rng)
-    scale = cfg.depth_scale_mm
-    units = np.round(noisy * (1000.0 / scale))
-    units[(units < 0) | (units > 65535)] = 0
-    depth_raw = units.astype(np.uint16)
+    sensor, srng = "basic", None
+    if cfg.sensor == "basic":
+        noisy = apply_depth_noise(clean, out.normals, K, noise, rng)
+    else:  # its own stream, drawn where the basic model draws, so the other draws stay in order
+        srng = np.random.default_rng(int(rng.integers(2 ** 63)))
     rgb = None
     if cfg.rgb_enabled and pile_look is not None:
         rgb = shade_look(ids, out.normals, K, pile_look, cfg.look, T_cam_base[:3, :3], lrng)
     elif cfg.rgb_enabled:
         light_cam = T_cam_base[:3, :3] @ light_base
         rgb = shade_rgb(ids, out.normals, palette, light_cam, cfg.rgb, rng)
+    if srng is not None:
+        sensor, params = view_sensor(cfg, srng)
+        colors = pile_look.albedo if pile_look is not None else {-1: np.asarray(cfg.rgb.background_color, float), **palette}
+        albedo = _albedo_map(ids, colors)
+        grey = rgb.mean(axis=2, dtype=np.float32) if rgb is not None else albedo * np.float32(255.0)
+        noisy = apply_sensor(sensor, clean, out.normals, K, albedo, grey, noise, params, srng)
+    scale = cfg.depth_scale_mm
+    units = np.round(noisy * (1000.0 / scale))
+    units[(units < 0) | (units > 65535)] = 0
+    depth_raw = units.astype(np.uint16)
     frame = Frame.from_raw(depth_raw, K, depth_scale_m=scale / 1000.0, rgb=rgb, T_base_cam=T_base_cam,
                            frame_id=f"{scene:06d}/{im:06d}")
     gt, n_all, bboxes = [], [], []
@@ -186,7 +207,7 @@ def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.
         n_all.append(na)
         bboxes.append(_bbox_xywh(box, alone))
     extras = {"depth_clean": clean, "depth_raw": depth_raw, "depth_scale_mm": scale, "px_count_all": n_all,
-              "bbox_obj": bboxes, "obj_names": [m.name for m in models]}
+              "bbox_obj": bboxes, "obj_names": [m.name for m in models], "sensor": sensor}
     return BopSample(scene, im, frame, gt, extras)
 
 

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from ...types import CameraIntrinsics
-from .config import DepthNoiseConfig, LookConfig
+from .config import DepthNoiseConfig, KinectConfig, LookConfig, StereoConfig, SynthConfig, TofConfig
 from .shading import random_light_dir
 
 
@@ -68,6 +68,25 @@ def view_noise(base: DepthNoiseConfig, cfg: LookConfig, rng: np.random.Generator
                                holes_per_mpx=base.holes_per_mpx * d, pixel_dropout_p=min(0.2, base.pixel_dropout_p * d),
                                edge_p=float(rng.uniform(*cfg.edge_p)),
                                grazing_max_deg=float(rng.uniform(*cfg.grazing_max_deg)))
+
+
+def view_sensor(cfg: SynthConfig, rng: np.random.Generator) -> tuple[str, KinectConfig | StereoConfig | TofConfig]:
+    """The depth-sensor model of one view and its parameters: ``cfg.sensor``, or for ``mixed``
+    one of kinect / stereo / tof with probability proportional to its ``weight``. With the look
+    enabled the model's own value noise (stereo disparity sigma, ToF sigma) is scaled by a factor
+    drawn in ``look.depth_noise_scale`` (the structured-light model's axial noise is scaled by
+    :func:`view_noise`)."""
+    name = cfg.sensor
+    if name == "mixed":
+        names = ("kinect", "stereo", "tof")
+        w = np.array([getattr(cfg, n).weight for n in names], float)
+        name = names[int(np.searchsorted(np.cumsum(w / w.sum()), rng.random(), side="right").clip(0, 2))]
+    params = getattr(cfg, name)
+    if cfg.look.enabled and name != "kinect":
+        s = float(rng.uniform(*cfg.look.depth_noise_scale))
+        params = (dataclasses.replace(params, disparity_sigma_px=params.disparity_sigma_px * s) if name == "stereo"
+                  else dataclasses.replace(params, sigma_ref_m=params.sigma_ref_m * s))
+    return name, params
 
 
 def _smooth_field(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
