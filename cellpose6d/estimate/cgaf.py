@@ -181,18 +181,23 @@ class CGAFNet(PerPointPoseNet, nn.Module):
         coord_objects: indices of the objects posed by dense correspondences + weighted
             least squares instead of the regressed rotation (parts without symmetry; see
             :func:`cellpose6d.estimate.crops.correspondence_poses`).
+        graph_attention: the GAT fusion (False = the paper's ablation without graph
+            attention: the global feature is pooled from the pixel-wise features and the
+            embedding is [pixel-wise || global]).
     forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
         {"rot": (B,N,4) unit quaternions (w,x,y,z) R_cam_obj, "R": (B,N,3,3) per-point rotations,
          "trans": (B,N,3) m (point + offset), "conf": (B,N) in (0,1), "emb": (B,N,D) fused
          feature} (+ "coords", "coord_rows" with ``coord_objects``).
     """
 
+    settings = {"graph_attention": "the graph-attention fusion of colour and geometry features (III-C)"}
+
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), color_dim: int = 32,
                  decoder_widths: Sequence[int] = (64, 48, 32, 32),
                  geo_widths: Sequence[int] = (64, 64, 64), k: int = 10, gat_dim: int = 32, gat_heads: int = 2,
                  global_dim: int = 128, head_hidden: Sequence[int] = (128, 64), point_scale: float = 10.0,
-                 coord_objects: Sequence[int] = ()):
+                 coord_objects: Sequence[int] = (), graph_attention: bool = True):
         super().__init__()
         if num_objects < 1:
             raise InputError(f"CGAFNet: num_objects must be >= 1, got {num_objects}")
@@ -207,9 +212,10 @@ class CGAFNet(PerPointPoseNet, nn.Module):
         self.color = ColorEncoder(in_channels, trunk_widths, color_dim, decoder_widths)
         self.geometry = EdgeConvGeometry(3, geo_widths, k)
         node_dim = color_dim + self.geometry.out_channels
-        self.fusion = GraphAttentionFusion(node_dim, gat_dim, gat_heads)
-        self.global_feat = GlobalFeature(self.fusion.out_channels, global_dim)
-        self.emb_dim = node_dim + self.fusion.out_channels + global_dim
+        self.fusion = GraphAttentionFusion(node_dim, gat_dim, gat_heads) if graph_attention else None
+        att_dim = self.fusion.out_channels if graph_attention else 0
+        self.global_feat = GlobalFeature(att_dim or node_dim, global_dim)
+        self.emb_dim = node_dim + att_dim + global_dim
         self.heads = PoseHeads(num_objects, self.emb_dim, head_hidden, with_coords=len(coord_objects) > 0)
         self.register_buffer("coord_mask", coord_object_mask(num_objects, coord_objects), persistent=False)
 
@@ -236,10 +242,14 @@ class CGAFNet(PerPointPoseNet, nn.Module):
         p = points * self.point_scale
         geo, idx = self.geometry(p)  # (B, N, 64), graph (B, N, k)
         pixelwise = torch.cat([colour, geo], dim=-1)
-        attn_out = self.fusion(pixelwise, idx, return_attention=return_attention)
-        attentional, att = attn_out if return_attention else (attn_out, None)
-        glob = self.global_feat(attentional).unsqueeze(1).expand(-1, N, -1)
-        emb = torch.cat([pixelwise, attentional, glob], dim=-1)
+        if self.fusion is not None:
+            attn_out = self.fusion(pixelwise, idx, return_attention=return_attention)
+            attentional, att = attn_out if return_attention else (attn_out, None)
+            glob = self.global_feat(attentional).unsqueeze(1).expand(-1, N, -1)
+            emb = torch.cat([pixelwise, attentional, glob], dim=-1)
+        else:  # the ablation without graph attention
+            att = None
+            emb = torch.cat([pixelwise, self.global_feat(pixelwise).unsqueeze(1).expand(-1, N, -1)], dim=-1)
         q, offset, conf, coords = self.heads(emb, obj_idx)
         out = {"rot": q, "R": quat_to_matrix_torch(q), "trans": points + offset / self.point_scale, "conf": conf,
                "emb": emb}

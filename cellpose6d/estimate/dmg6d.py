@@ -229,31 +229,34 @@ class GlobalFeatureFusion(nn.Module):
     The fused features replace the streams as residual updates (x + MLP(...)).
 
     forward(dpt (B, C_img, h, w), nv (B, C_img, h, w), pts (B, n, C_pts), grid (B, n, 2)
-    normalised point pixels) -> (dpt', nv', pts') with unchanged shapes.
+    normalised point pixels) -> (dpt', nv', pts') with unchanged shapes. ``normal_angle=False``
+    (the ablation without the normal-angle stream): ``nv`` is None, eq. 6 is dropped and
+    eq. 3 fuses F_p2g with F_dpt only.
     """
 
-    def __init__(self, c_img: int, c_pts: int, c_global: int, k: int = 4):
+    def __init__(self, c_img: int, c_pts: int, c_global: int, k: int = 4, normal_angle: bool = True):
         super().__init__()
         self.k = int(k)
         self.p2g_feat = nn.Linear(c_pts, c_global)           # eq. 2, the neighbour-feature part
         self.p2g_rel = nn.Linear(2, c_global, bias=False)    # eq. 2, the pixel-to-point offset part
-        self.fuse_global = conv_bn_relu(c_global + 2 * c_img, c_global)
+        self.fuse_global = conv_bn_relu(c_global + (2 if normal_angle else 1) * c_img, c_global)
         self.fuse_pts = mlp((c_global + c_pts, c_pts))
         self.fuse_dpt = conv_bn_relu(c_global + c_img, c_img)
-        self.fuse_nv = conv_bn_relu(c_global + c_img, c_img)
+        self.fuse_nv = conv_bn_relu(c_global + c_img, c_img) if normal_angle else None
 
-    def forward(self, dpt: torch.Tensor, nv: torch.Tensor, pts: torch.Tensor, grid: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, dpt: torch.Tensor, nv: torch.Tensor | None, pts: torch.Tensor, grid: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         B, _, h, w = dpt.shape
         pix = map_grid(h, w, dpt.device).unsqueeze(0).expand(B, -1, -1)          # (B, hw, 2)
         _, idx = knn_indices(pix, grid, self.k)                                   # (B, hw, k)
         rel = (index_points(grid, idx) - pix.unsqueeze(2)) * torch.tensor([w / 2, h / 2], device=dpt.device)
         e = index_points(self.p2g_feat(pts), idx) + self.p2g_rel(rel)            # (B, hw, k, C_g)
         p2g = F.relu(e).amax(dim=2).transpose(1, 2).reshape(B, -1, h, w)          # eq. 2
-        glob = self.fuse_global(torch.cat([p2g, dpt, nv], dim=1))                 # eq. 3
+        glob = self.fuse_global(torch.cat([p2g, dpt] + ([nv] if nv is not None else []), dim=1))   # eq. 3
         pts = pts + self.fuse_pts(torch.cat([sample_map(glob, grid), pts], dim=-1))   # eq. 4
         dpt = dpt + self.fuse_dpt(torch.cat([glob, dpt], dim=1))                  # eq. 5
-        nv = nv + self.fuse_nv(torch.cat([glob, nv], dim=1))                      # eq. 6
+        if nv is not None:
+            nv = nv + self.fuse_nv(torch.cat([glob, nv], dim=1))                  # eq. 6
         return dpt, nv, pts
 
 
@@ -362,12 +365,19 @@ class DMG6DNet(nn.Module):
         seg_weight: weight of the segmentation focal loss; seg_tol: a point is "on the
             object" when within seg_tol x diameter of the GT model surface.
         pose_weight: weight of the fitted pose's ADD(-S) in the loss (0 = the paper's loss).
+        gff: the global feature fusion modules (False = the paper's ablation "w/o GFF": the
+            three streams run separately and meet only in the per-point embedding).
+        normal_angle: the normal-angle image stream (False = the paper's ablation without it:
+            the image encoder sees the depth image only and the embedding has no angle part).
     forward(img (B,C,S,S), points (B,N,3) m centred, choose (B,N) int64, obj_idx (B,) int64) ->
         {"R" (B,N,3,3) and "trans" (B,N,3) m: the fitted pose at every point, "conf" (B,N)
          segmentation probability (the vote weights), "emb" (B,N,D), "kp_offsets" (B,N,Kp,3) m,
          "ctr_offsets" (B,N,3) m, "seg_logit" (B,N), "keypoints" (B,Kp+1,3) m voted (centre
          last), "agreement" (B,Kp+1), "pose_score" (B,) in (0,1)}.
     """
+
+    settings = {"gff": "global feature fusion (III-D) after every encoder and decoder stage",
+                "normal_angle": "the normal-vector-angle image stream (III-B)"}
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  keypoints: Sequence | None = None, keypoint_centres: Sequence | None = None,
@@ -376,7 +386,8 @@ class DMG6DNet(nn.Module):
                  point_dec_widths: Sequence[int] = (64, 48, 32, 32), point_k: int = 8, point_ratio: int = 2,
                  global_widths: Sequence[int] = (32, 32, 48, 48, 48, 32, 32), fusion_k: int = 4,
                  head_hidden: Sequence[int] = (64, 32), point_scale: float = 10.0, vote_bandwidth: float = 0.15,
-                 vote_iters: int = 3, seg_weight: float = 1.0, seg_tol: float = 0.1, pose_weight: float = 0.0):
+                 vote_iters: int = 3, seg_weight: float = 1.0, seg_tol: float = 0.1, pose_weight: float = 0.0,
+                 gff: bool = True, normal_angle: bool = True):
         super().__init__()
         if num_objects < 1:
             raise InputError(f"DMG6DNet: num_objects must be >= 1, got {num_objects}")
@@ -389,6 +400,7 @@ class DMG6DNet(nn.Module):
         self.point_scale, self.vote_iters = float(point_scale), int(vote_iters)
         self.vote_bandwidth, self.seg_weight, self.seg_tol = float(vote_bandwidth), float(seg_weight), float(seg_tol)
         self.pose_weight = float(pose_weight)
+        self.gff, self.normal_angle = bool(gff), bool(normal_angle)
         self.fill_sizes = (3, 5, 9, 17)
         kp, ctr = self._keypoint_tensors(keypoints, keypoint_centres, num_objects)
         self.register_buffer("model_keypoints", kp, persistent=False)        # (K_obj, Kp, 3) m
@@ -404,11 +416,14 @@ class DMG6DNet(nn.Module):
         self.point_up = nn.ModuleList([PointUp(pw[4], pw[3], pdw[0]), PointUp(pdw[0], pw[2], pdw[1]),
                                        PointUp(pdw[1], pw[1], pdw[2])])
         self.point_final = PointUp(pdw[2], pw[0], pdw[3])
-        enc = [GlobalFeatureFusion(iw[i], pw[i + 1], gw[i], fusion_k) for i in range(4)]
-        dec = [GlobalFeatureFusion(dw[i + 1], pdw[i], gw[4 + i], fusion_k) for i in range(3)]
-        self.fusion = nn.ModuleList(enc + dec)
+        if self.gff:
+            enc = [GlobalFeatureFusion(iw[i], pw[i + 1], gw[i], fusion_k, self.normal_angle) for i in range(4)]
+            dec = [GlobalFeatureFusion(dw[i + 1], pdw[i], gw[4 + i], fusion_k, self.normal_angle) for i in range(3)]
+            self.fusion = nn.ModuleList(enc + dec)
+        else:
+            self.fusion = None
         self.img_head = nn.Linear(dw[3], img_dim)
-        self.emb_dim = 2 * int(img_dim) + pdw[3]
+        self.emb_dim = (2 if self.normal_angle else 1) * int(img_dim) + pdw[3]
         K = self.num_keypoints
         self.kp_head = KeypointDetectionHead(num_objects, self.emb_dim, head_hidden, 3 * K)
         self.ctr_head = KeypointDetectionHead(num_objects, self.emb_dim, head_hidden, 3)
@@ -477,15 +492,15 @@ class DMG6DNet(nn.Module):
         grid0 = point_grid(choose, S)                                         # (B, N, 2)
         # point levels: xyz, features and image-plane positions of each level
         xyz, grids, feats = [p], [grid0], [self.point_in(p)]
-        x = torch.cat([dimg, img], dim=0)                                     # depth | angle, shared encoder
+        n_img = 2 if self.normal_angle else 1
+        x = torch.cat([dimg, img], dim=0) if self.normal_angle else dimg     # depth | angle, shared encoder
         skips = []
         for i in range(4):
             x = self.image.stage(i, x)
             nx, nf = self.point_down[i](xyz[-1], feats[-1])
             xyz.append(nx)
             grids.append(grids[-1][:, ::self.point_down[i].ratio])
-            dpt, nv, nf = self.fusion[i](x[:B], x[B:], nf, grids[-1])
-            x = torch.cat([dpt, nv], dim=0)
+            x, nf = self._fuse(i, x, nf, grids[-1])
             feats.append(nf)
             skips.append(x)
         y = self.decoder.start(skips[3])
@@ -494,11 +509,10 @@ class DMG6DNet(nn.Module):
             lvl = 3 - i                                                       # point level 3, 2, 1
             y = self.decoder.up(i, y, skips[2 - i])
             pf = self.point_up[i](xyz[lvl], xyz[lvl + 1], pf, feats[lvl])
-            dpt, nv, pf = self.fusion[4 + i](y[:B], y[B:], pf, grids[lvl])
-            y = torch.cat([dpt, nv], dim=0)
+            y, pf = self._fuse(4 + i, y, pf, grids[lvl])
         pf = self.point_final(xyz[0], xyz[1], pf, feats[0])                    # (B, N, C)
-        f_img = self.img_head(sample_map(y, torch.cat([grid0, grid0], dim=0)))  # last bilinear up-sampling
-        emb = torch.cat([f_img[:B], f_img[B:], pf], dim=-1)                    # (B, N, D)
+        f_img = self.img_head(sample_map(y, torch.cat([grid0] * n_img, dim=0)))  # last bilinear up-sampling
+        emb = torch.cat([*f_img.split(B, dim=0), pf], dim=-1)                  # (B, N, D)
         K = self.num_keypoints
         kp_off = self.kp_head(emb, obj_idx).view(B, N, K, 3) / self.point_scale
         ctr_off = self.ctr_head(emb, obj_idx) / self.point_scale
@@ -508,6 +522,16 @@ class DMG6DNet(nn.Module):
         return {"R": fit["R"][:, None].expand(B, N, 3, 3), "trans": fit["t"][:, None].expand(B, N, 3),
                 "conf": conf, "emb": emb, "kp_offsets": kp_off, "ctr_offsets": ctr_off, "seg_logit": seg_logit,
                 "keypoints": fit["keypoints"], "agreement": fit["agreement"], "pose_score": fit["score"]}
+
+    def _fuse(self, i: int, x: torch.Tensor, pf: torch.Tensor, grid: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fusion ``i`` (0-3 encoder, 4-6 decoder) of the image batch x ((n_img B, C, h, w):
+        depth, then angle) with the point features pf (B, n, C_p); identity without GFF."""
+        if self.fusion is None:
+            return x, pf
+        B = pf.shape[0]
+        dpt, nv, pf = self.fusion[i](x[:B], x[B:] if self.normal_angle else None, pf, grid)
+        return (torch.cat([dpt, nv], dim=0) if nv is not None else dpt), pf
 
     # -- loss ----------------------------------------------------------------------------------
     def training_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs,

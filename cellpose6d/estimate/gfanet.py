@@ -144,9 +144,11 @@ class GeometryFeatureAggregation(nn.Module):
     Q = phi(F_in)^T, K = theta(F_in) (1x1 convs C -> C/2, flattened): w_ij = softmax_j(Q K /
     sqrt(C/2)) (HW x HW). G_in = concat_i SE_i(I_i) (each C/4 channels: C in all). V =
     lambda(G_in * F_in) (1x1, C -> C/2), F_att = tau(V w^T) (1x1, C/2 -> C), F_out = F_att + F_in.
-    forward([I_1..I_4]) -> F_out (B, C, H_1, W_1); ``return_attention``: also w (B, HW, HW)."""
+    forward([I_1..I_4]) -> F_out (B, C, H_1, W_1); ``return_attention``: also w (B, HW, HW).
+    ``attention=False``: F_out = F_in (no pixel-pixel or channel attention; w is None)."""
 
-    def __init__(self, in_widths: Sequence[int], scale_width: int = 16, channels: int = 64) -> None:
+    def __init__(self, in_widths: Sequence[int], scale_width: int = 16, channels: int = 64,
+                 attention: bool = True) -> None:
         super().__init__()
         if len(in_widths) != 4:
             raise InputError(f"GeometryFeatureAggregation: needs the 4 scales I_1..I_4, got {len(in_widths)} widths")
@@ -158,11 +160,13 @@ class GeometryFeatureAggregation(nn.Module):
         self.f_f = nn.Sequential(nn.Conv2d(4 * scale_width, channels, 1, bias=False), nn.BatchNorm2d(channels),
                                  nn.ReLU(inplace=True))
         half = channels // 2
-        self.theta = nn.Conv2d(channels, half, 1)   # key
-        self.phi = nn.Conv2d(channels, half, 1)     # query
-        self.se = nn.ModuleList(SqueezeExcitation(int(c), channels // 4) for c in in_widths)
-        self.lam = nn.Conv2d(channels, half, 1)     # value
-        self.tau = nn.Conv2d(half, channels, 1)
+        self.attention = bool(attention)
+        if self.attention:
+            self.theta = nn.Conv2d(channels, half, 1)   # key
+            self.phi = nn.Conv2d(channels, half, 1)     # query
+            self.se = nn.ModuleList(SqueezeExcitation(int(c), channels // 4) for c in in_widths)
+            self.lam = nn.Conv2d(channels, half, 1)     # value
+            self.tau = nn.Conv2d(half, channels, 1)
         self.channels = int(channels)
 
     def forward(self, feats: list[torch.Tensor], return_attention: bool = False):
@@ -170,6 +174,8 @@ class GeometryFeatureAggregation(nn.Module):
         scaled = [self.proj[0](feats[0])] + [
             F.interpolate(p(f), size=size, mode="bilinear", align_corners=False) for p, f in zip(self.proj[1:], feats[1:])]
         f_in = self.f_f(torch.cat(scaled, dim=1))                              # (B, C, H, W)
+        if not self.attention:   # the ablation without GFAM's attention
+            return (f_in, None) if return_attention else f_in
         B, C, H, W = f_in.shape
         q = self.phi(f_in).flatten(2).transpose(1, 2)                          # (B, HW, C/2)
         k = self.theta(f_in).flatten(2)                                        # (B, C/2, HW)
@@ -357,16 +363,23 @@ class GFANet(nn.Module):
             width D) and MLP width.
         coord_scale: metres per output unit of the coordinate head (O(1) outputs for ~5 cm parts).
         pnp_ransac_px, pnp_ransac_iters, pnp_refine_iters: weighted-PnP settings (crop px).
+        pfa: the PFA modules (False = the paper's ablation without PFA: I_1..I_4 go to GFAM as
+            they are). gfam: GFAM's attention (False = the ablation without GFAM: F_out = F_in,
+            the multi-scale fusion F_f alone, no pixel-pixel or channel attention).
     forward(img (B,3,S,S), points (B,N,3) [shape checks only], choose (B,N) int64, obj_idx (B,)
         int64) -> {"coords" (B,N,3) m object frame (M_GC), "conf" (B,N) in (0,1) (W_GA, the PnP
         weights), "emb" (B,N,D) per-point features, "R" (B,N,3,3) and "trans" (B,N,3) NaN
         (the pose comes from :meth:`select_poses`)}.
     """
 
+    settings = {"pfa": "the point-wise feature attention on each scale (3.3)",
+                "gfam": "GFAM's pixel-pixel and channel attention (3.4)"}
+
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), pfa_reduction: int = 4, scale_width: int = 16,
                  gfam_channels: int = 64, head_width: int = 32, head_hidden: int = 64, coord_scale: float = 0.05,
-                 pnp_ransac_px: float = 2.0, pnp_ransac_iters: int = 100, pnp_refine_iters: int = 10) -> None:
+                 pnp_ransac_px: float = 2.0, pnp_ransac_iters: int = 100, pnp_refine_iters: int = 10,
+                 pfa: bool = True, gfam: bool = True) -> None:
         super().__init__()
         if num_objects < 1:
             raise InputError(f"GFANet: num_objects must be >= 1, got {num_objects}")
@@ -378,8 +391,9 @@ class GFANet(nn.Module):
         self.pnp = dict(ransac_px=float(pnp_ransac_px), ransac_iters=int(pnp_ransac_iters),
                         refine_iters=int(pnp_refine_iters))
         self.features = FeatureExtractor(in_channels, trunk_widths)
-        self.pfa = nn.ModuleList(PointwiseFeatureAttention(w, pfa_reduction) for w in self.features.widths)
-        self.gfam = GeometryFeatureAggregation(self.features.widths, scale_width, gfam_channels)
+        self.pfa = (nn.ModuleList(PointwiseFeatureAttention(w, pfa_reduction) for w in self.features.widths)
+                    if pfa else None)
+        self.gfam = GeometryFeatureAggregation(self.features.widths, scale_width, gfam_channels, attention=gfam)
         self.head = CoordinateWeightHead(num_objects, gfam_channels, self.features.widths[0], head_width, head_hidden)
         self.emb_dim = int(head_width)
 
@@ -395,7 +409,8 @@ class GFANet(nn.Module):
         check_crop_inputs(img, points, choose, obj_idx, self.num_objects, S, self.in_channels, "GFANet")
         B, N = choose.shape
         stem, feats = self.features(img)
-        feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
+        if self.pfa is not None:
+            feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
         g = self.gfam(feats, return_attention=return_attention)
         f_out, att = g if return_attention else (g, None)
         coords, logit, emb = self.head(f_out, stem, choose, S, obj_idx)

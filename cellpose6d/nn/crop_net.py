@@ -14,7 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..geometry.rotations import quat_to_matrix_torch
 from .losses import pose_confidence_loss
 
@@ -70,6 +70,53 @@ def check_crop_inputs(img: torch.Tensor, points: torch.Tensor, choose: torch.Ten
                          f"[{int(choose.min())}, {int(choose.max())}]")
     if obj_idx.numel() and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= num_objects):
         raise InputError(f"{who}: obj_idx must lie in [0, {num_objects}), got {obj_idx.tolist()}")
+
+
+def declared_settings(network_cls: type) -> dict[str, Any]:
+    """A network's user-facing settings (the papers' ablation switches): ``{name: default}``
+    for each name in its ``settings`` class attribute (``{name: what it switches}``), the
+    default read from the constructor."""
+    import inspect
+
+    params = inspect.signature(network_cls.__init__).parameters
+    return {k: params[k].default for k in getattr(network_cls, "settings", {})}
+
+
+def parse_net_settings(network_cls: type, spec: str) -> dict[str, Any]:
+    """``"key=value,key=value"`` -> constructor kwargs of ``network_cls``, each key one of its
+    declared settings (:func:`declared_settings`), each value parsed as that setting's type
+    (bool: true/false, yes/no, on/off, 1/0). ConfigError names the accepted keys or the
+    expected value.
+
+    >>> class Net:
+    ...     settings = {"gff": "global feature fusion"}
+    ...     def __init__(self, gff: bool = True): ...
+    >>> parse_net_settings(Net, "gff=false")
+    {'gff': False}
+    """
+    known = declared_settings(network_cls)
+    who = network_cls.__name__
+    accepted = ", ".join(f"{k} (default {v!r}: {network_cls.settings[k]})" for k, v in known.items()) or "none"
+    out: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        key, eq, raw = (x.strip() for x in item.partition("="))
+        if not eq or not key:
+            raise ConfigError(f"network setting {item!r}: expected KEY=VALUE; {who} accepts: {accepted}")
+        if key not in known:
+            raise ConfigError(f"network setting {key!r} is not one of {who}'s; it accepts: {accepted}")
+        default = known[key]
+        if isinstance(default, bool):
+            words = {"true": True, "yes": True, "on": True, "1": True, "false": False, "no": False, "off": False,
+                     "0": False}
+            if raw.lower() not in words:
+                raise ConfigError(f"network setting {key}={raw!r}: expected true or false")
+            out[key] = words[raw.lower()]
+        else:
+            try:
+                out[key] = type(default)(raw)
+            except (TypeError, ValueError):
+                raise ConfigError(f"network setting {key}={raw!r}: expected a {type(default).__name__}") from None
+    return out
 
 
 def gather_pixels(feat: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:

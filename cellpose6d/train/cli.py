@@ -69,6 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--install", action="store_true",
                    help="copy the weights + manifest into objects/weights/ (the shipped defaults)")
     p.add_argument("--tiny", action="store_true", help="very narrow networks (smoke runs and tests only)")
+    p.add_argument("--net", default="", metavar="KEY=VALUE[,KEY=VALUE]",
+                   help="network settings, the papers' ablation switches: dmg6d-depth gff=false, normal_angle=false; "
+                        "cgaf-rgbd/-depth graph_attention=false; gfanet-rgbd pfa=false, gfam=false (kept in the "
+                        "checkpoint: the estimator rebuilds the same network)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
     p.add_argument("--workers", type=int, default=2, help="--segmenter: processes rendering the synthetic frames")
     p.add_argument("--seg-width", type=int, default=320, help="--segmenter: network input width (px)")
@@ -121,6 +125,12 @@ def run(args: argparse.Namespace) -> int:
         from .toy import tiny_net_kwargs, tiny_refiner_kwargs
 
         net_kwargs, refiner_kwargs = tiny_net_kwargs(args.estimator), tiny_refiner_kwargs()
+    if args.net:
+        from ..estimate.crops import estimator_class
+        from ..nn.crop_net import parse_net_settings
+
+        net_kwargs = {**(net_kwargs or {}), **parse_net_settings(estimator_class(args.estimator)[0].network_cls,
+                                                                 args.net)}
     m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
                      refiner_kwargs=refiner_kwargs, augment=augment, resume=args.resume,
                      train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames,

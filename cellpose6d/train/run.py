@@ -25,6 +25,7 @@ import torch
 
 from ..errors import CheckpointError, ConfigError, DatasetError
 from ..estimate.crops import CropConfig, estimator_class, repo_weights_dir
+from ..nn.crop_net import declared_settings
 from ..objects.model import ObjectLibrary
 from ..refine.learned import LearnedRefiner, PoseRefineNet
 from ..weights import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
@@ -218,6 +219,7 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
     manifest: dict[str, Any] = {
         "estimator": estimator, "command": command, "seed": cfg.seed, "data": data.describe(), "objects": names,
         "n_train_instances": len(tr), "n_val_instances": len(va), "train_config": asdict(cfg), "crop": asdict(crop),
+        "net_settings": {k: net_kwargs.get(k, v) for k, v in declared_settings(cls.network_cls).items()},
         "augment": asdict(augment),
         "estimator_weights": est_path.name, "estimator_sha256_16": est.key,
         "estimator_size_mb": est_path.stat().st_size / 1e6,
