@@ -38,6 +38,27 @@ random sampling, made deterministic); pixel-to-point kNN (eq. 2) uses image-plan
 distances (pixels and points of one depth image are aligned, paper III-D); the fusion
 updates are residual (``x + MLP(...)``), which trains from scratch more reliably.
 
+Deviations in idea (not only in scale):
+
+- **crop-based, not scene-level.** The paper's network takes the whole depth image,
+  segments it, votes for object centres and separates the instances by MeanShift, then
+  votes keypoints per instance. Here the segmenter stage (``cellpose6d.segment``) has
+  already separated the instances; the network sees one instance crop (its mask box and the
+  N points sampled in its mask) and its object class, and votes that one object's keypoints.
+- **the depth stream is re-scattered from the N sampled points**, not the hole-filled
+  depth image of the crop: only the pixels of the N (default 256) crop points carry depth,
+  the rest is the multiscale fill above. The network input is therefore the same N points
+  for all three streams, at the cost of the depth image's full resolution.
+- **per-crop binary segmentation, not multi-class scene segmentation.** The segmentation
+  head scores each crop point "on this crop's object (within ``seg_tol`` x diameter of its
+  GT surface) or not"; the class comes from the segmenter. Its probability is the vote
+  weight.
+
+Ablation switches (:attr:`DMG6DNet.settings`, ``cellpose6d train --net``): ``gff=false``
+removes the 7 global feature fusions (the streams meet only in the per-point embedding);
+``normal_angle=false`` removes the normal-angle stream (the encoder sees the depth image
+only, eq. 6 and the angle part of eq. 3 and of the embedding are dropped).
+
 Loss (:meth:`DMG6DNet.training_loss`, paper IV-C): L1 of the keypoint and centre offsets
 on the points that lie on the object (as PVN3D), plus a focal loss on the segmentation
 (point within 0.1 diameter of the GT model surface). **Symmetric parts**: the keypoint
