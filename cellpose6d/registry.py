@@ -35,6 +35,7 @@ REFINERS: dict[str, str] = {
     "icp-multiscale": "cellpose6d.refine.icp_open3d:Open3DICPRefiner.multi_scale",
     "kiss": "cellpose6d.refine.icp_kiss:KissICPRefiner",
     "learned": "cellpose6d.refine.learned:LearnedRefiner",
+    "learned-global": "cellpose6d.refine.learned:LearnedRefiner.global_head",
     "chain": "cellpose6d.refine.chain:ChainRefiner",
 }
 

@@ -5,6 +5,13 @@ Example (built-in parts, depth-only, 2000 synthetic frames)::
     cellpose6d train --estimator pixelfusion-depth --objects builtin --synth 2000 --out out/train/pf-depth \\
         --epochs 40 --refiner-epochs 15 --seed 0
 
+A refiner for already trained estimator weights, here the papers' global head (registry
+``learned-global``)::
+
+    cellpose6d train --estimator pixelfusion-rgbd --refiner-for objects/weights/pixelfusion-rgbd.pt \
+        --refiner-head global --objects builtin --synth 600 --look randomised --refiner-epochs 6 \
+        --out out/train/pf-rgbd-global --install
+
 Re-run with ``--resume`` to continue an interrupted run (patches, epochs and optimizer
 state are reloaded from OUT).
 """
@@ -38,6 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=40, help="estimator epochs (default 40)")
     p.add_argument("--refiner-epochs", type=int, default=15, help="refiner epochs after the estimator (default 15)")
     p.add_argument("--no-refiner", action="store_true", help="train the estimator only")
+    p.add_argument("--refiner-for", metavar="WEIGHTS", help="train only a refiner, on these frozen --estimator weights "
+                   "(e.g. objects/weights/pixelfusion-rgbd.pt); --install adds it beside them")
+    p.add_argument("--refiner-head", choices=("dense", "global"), default="dense",
+                   help="with --refiner-for: dense (per-point displacements + weighted Kabsch, registry 'learned') or "
+                        "global (the papers' regressed residual pose, registry 'learned-global')")
     p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     p.add_argument("--synth-seed", type=int, default=1000, help="seed of the rendered training frames (default 1000)")
     p.add_argument("--look", choices=("default", "randomised"), default="default",
@@ -131,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
         net_kwargs = {**(net_kwargs or {}), **parse_net_settings(estimator_class(args.estimator)[0].network_cls,
                                                                  args.net)}
+    if args.refiner_for or args.refiner_head != "dense":
+        return _refiner_only(args, library, data, cfg, refiner_kwargs, command)
     m = run_training(args.estimator, library, data, args.out, cfg, crop, net_kwargs=net_kwargs,
                      refiner_kwargs=refiner_kwargs, augment=augment, resume=args.resume,
                      train_refiner_too=not args.no_refiner, command=command, check_frames=args.check_frames,
@@ -144,6 +158,24 @@ def run(args: argparse.Namespace) -> int:
     v = m.get("estimator_val") or {}
     print(f"trained {args.estimator}: {m['n_train_instances']} train / {m['n_val_instances']} val instances, "
           f"val ADD(-S)@0.1d {v.get('recall_0.1d', float('nan')):.3f}; weights in {args.out}")
+    return 0
+
+
+def _refiner_only(args, library, data, cfg, refiner_kwargs, command) -> int:
+    from pathlib import Path
+
+    from .refiner import install_refiner, run_refiner_training
+
+    if not args.refiner_for:
+        raise ConfigError("--refiner-head needs --refiner-for WEIGHTS (the trained estimator the refiner is for)")
+    m = run_refiner_training(args.estimator, args.refiner_for, library, data, args.out, cfg, head=args.refiner_head,
+                             refiner_kwargs=refiner_kwargs, resume=args.resume, command=command,
+                             check_frames=args.check_frames)
+    if args.install:
+        print(f"installed into {install_refiner(Path(args.out), args.estimator, args.refiner_head)}")
+    v = (m.get("refiner_val") or {}).get(f"iters_{cfg.refine_iters}", {})
+    print(f"trained a {args.refiner_head}-head refiner for {args.estimator}: val ADD(-S)@0.1d after "
+          f"{cfg.refine_iters} iterations {v.get('recall_0.1d', float('nan')):.3f}; weights in {args.out}")
     return 0
 
 
