@@ -36,6 +36,12 @@ MAX_FRAME_PIXELS = 1280 * 1024
 # The frame's focal lengths and principal point must match the cell camera's within this
 # fraction (of the focal length / of the image size).
 INTRINSICS_RTOL = 0.05
+# The fallback's second opinion refines this many of its hypotheses per part (the best
+# verified ones before refinement).
+SECOND_OPINION_REFINED = 2
+# A flip of the main pose replaces the fallback for a part when its violation is at most this
+# (a true pose stays under 0.02 on 90 % of generated instances; wrong ones measured > 0.23).
+SECOND_OPINION_FLIP_MAX_VIOLATION = 0.1
 
 
 def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
@@ -252,6 +258,12 @@ class Pipeline:
         hypotheses get ``extras["second_opinion_skipped"]``)."""
         from .verify.depth import best_per_instance
 
+        if self.verifier is not None and frame.depth is None:  # RGB only: nothing to verify against
+            chosen = best_per_instance(hyps, [VerifyScores(free_space_violation=0.0, score=h.score) for h in hyps])
+            for h, _ in chosen:
+                h.extras["unverified"] = True
+                h.notes.append("verification skipped: the frame has no depth (RGB only); not grasp-ready")
+            return chosen
         with _timer(timings, "verify"):
             scores = (self.verifier.verify(frame, instances, hyps, self.library) if self.verifier is not None
                       else [VerifyScores(score=h.score) for h in hyps])
@@ -285,19 +297,24 @@ class Pipeline:
         T_base_cam = self._T_base_cam(frame)
         results = []
         for (h, vs), rep in zip(chosen, reports):
+            unverified = bool(h.extras.get("unverified"))
             r = PoseResult(
-                obj_id=h.obj_id, T_cam_obj=h.T_cam_obj, score=float(vs.score), fit=h.fit, verification=vs,
+                obj_id=h.obj_id, T_cam_obj=h.T_cam_obj, score=float(vs.score), fit=h.fit,
+                verification=None if unverified else vs,
                 instance_id=h.instance_id, estimator=h.estimator, notes=list(h.notes),
                 T_base_obj=None if T_base_cam is None else T_base_cam @ h.T_cam_obj,
             )
-            plausible_score = vs.score >= self.config.verify.min_score or self.verifier is None
-            if not plausible_score:
+            plausible_score = not unverified and (vs.score >= self.config.verify.min_score or self.verifier is None)
+            if not plausible_score and not unverified:
                 r.notes.append(f"verification score {vs.score:.2f} < min_score {self.config.verify.min_score}")
             if rep is not None:
                 r.collision_free = rep.plausible
                 r.penetration_m = rep.penetration_m
                 r.grasps = rep.grasps
                 r.notes.extend(rep.notes)
+                if frame.depth is None:
+                    r.notes.append("collision check on the poses and the cell only: the frame has no depth, so the "
+                                   "checks against the observed surface were skipped")
             r.grasp_ready = bool(plausible_score and r.collision_free and len(r.grasps) > 0)
             r.timings_ms = {
                 "segment": T.get("segment", 0.0) / n, "estimate": T.get("estimate", 0.0) / n,
@@ -496,11 +513,16 @@ class Pipeline:
         return None if self.cell is None else self.cell.T_base_cam
 
     @staticmethod
-    def _check_modalities(est, frame: Frame) -> None:
-        if est.needs_depth and frame.depth is None:
-            raise StageError(f"estimator {est.name!r} needs depth but the frame has none")
-        if est.needs_rgb and frame.rgb is None:
-            raise StageError(f"estimator {est.name!r} needs RGB but the frame has none")
+    def _lacks(est, frame: Frame) -> str:
+        """What of depth / RGB the estimator needs and the frame lacks ("" = nothing)."""
+        return " and ".join(n for n, need, have in (("depth", est.needs_depth, frame.depth is not None),
+                                                    ("RGB", est.needs_rgb, frame.rgb is not None)) if need and not have)
+
+    @classmethod
+    def _check_modalities(cls, est, frame: Frame) -> None:
+        lacks = cls._lacks(est, frame)
+        if lacks:
+            raise StageError(f"estimator {est.name!r} needs {lacks} but the frame has none")
 
     def _fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis]) -> list[Hypothesis]:
         """Re-run instances the main estimator could not handle (score 0) with the fallback."""
@@ -512,6 +534,12 @@ class Pipeline:
         if not failed:
             return hyps
         redo = [i for i in insts if i.instance_id in failed]
+        lacks = self._lacks(self.fallback, frame)
+        if lacks:
+            for h in hyps:
+                if h.instance_id in failed:
+                    h.notes.append(f"fallback {self.fallback.name} skipped: it needs {lacks}, the frame has none")
+            return hyps
         extra = self.fallback.estimate(frame, redo, self.library)
         for h in extra:
             h.notes.append(f"fallback to {self.fallback.name} (main estimator {self.estimator.name} failed)")
@@ -521,21 +549,57 @@ class Pipeline:
                            scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
                            ) -> list[tuple[Hypothesis, VerifyScores]]:
         """Second opinion for the instances whose chosen pose violates free space by more
-        than ``fallback_max_violation``: the fallback estimator's hypotheses, refined and
-        verified like the main ones; the better verified hypothesis per instance wins."""
+        than ``fallback_max_violation``, cheapest first: the half-turn flips of that pose
+        about the part's principal axes (a partial view fits a part turned round almost as
+        well), refined and verified; for the instances still above the threshold, the
+        fallback estimator's hypotheses, verified as they come (polished), the best
+        ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
+        ends the search for an instance when its violation is at most
+        ``SECOND_OPINION_FLIP_MAX_VIOLATION``). The best verified hypothesis per instance wins."""
+        from .estimate.hypotheses import plausible_flips
+        from .verify.depth import best_per_instance
+
         tau = float(self.config.fallback_max_violation)
         bad = {h.instance_id: vs.free_space_violation for h, vs in chosen if vs.free_space_violation > tau}
         if not bad:
             return chosen
-        from .verify.depth import best_per_instance
-
+        hyps, scores = list(hyps), list(scores)
+        flips = []
+        for h, vs in chosen:
+            if h.instance_id in bad:
+                for label, F in plausible_flips(self.library[h.obj_id]):
+                    f = Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score,
+                                   instance_id=h.instance_id, estimator=h.estimator,
+                                   notes=h.notes + [f"second opinion: {label} of the pose that saw through the model "
+                                                    f"on {vs.free_space_violation:.0%} of its pixels (> {tau:.0%})"],
+                                   extras={**h.extras, "second_opinion": label}, crop=h.crop)
+                    flips.append(f)
+        if flips:
+            flips = self.refiner.refine(frame, insts, flips, self.library)
+            hyps += flips
+            scores += self.verifier.verify(frame, insts, flips, self.library)
+            chosen = best_per_instance(hyps, scores)
+            # A flip ends the search only when it explains the view as a true pose does; a
+            # half-right flip (violation between that and tau) still gets the fallback.
+            bad = {h.instance_id: bad[h.instance_id] for h, vs in chosen
+                   if h.instance_id in bad and vs.free_space_violation > SECOND_OPINION_FLIP_MAX_VIOLATION}
+            if not bad:
+                return chosen
         redo = [i for i in insts if i.instance_id in bad]
-        extra = self.refiner.refine(frame, redo, self.fallback.estimate(frame, redo, self.library), self.library)
+        extra = self.fallback.estimate(frame, redo, self.library)
+        # Refine only the hypotheses that already verify best: the fallback offers several per
+        # part (restart modes, flips), most of them far off, and refining costs ~20 ms each.
+        pre = self.verifier.verify(frame, insts, extra, self.library)
+        rank: dict[int, list[int]] = {}
+        for k in sorted(range(len(extra)), key=lambda k: (-pre[k].score, -extra[k].score)):
+            rank.setdefault(extra[k].instance_id, []).append(k)
+        keep = sorted(k for ks in rank.values() for k in ks[:SECOND_OPINION_REFINED])
+        extra = self.refiner.refine(frame, redo, [extra[k] for k in keep], self.library)
         for h in extra:
             h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose saw through the model on "
                            f"{bad[h.instance_id]:.0%} of its pixels (> {tau:.0%})")
         extra_scores = self.verifier.verify(frame, insts, extra, self.library)
-        return best_per_instance(hyps + extra, list(scores) + extra_scores)
+        return best_per_instance(hyps + extra, scores + extra_scores)
 
     def close(self) -> None:
         """Release stage resources (nothing runs in the background; kept for symmetry)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..types import CameraIntrinsics
+from ..types import CameraIntrinsics, mask_box
 
 
 def make_pose(R: np.ndarray, t) -> np.ndarray:
@@ -51,11 +51,18 @@ def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None 
     H, W = depth.shape
     if not organised:
         # Only the selected pixels: a small instance mask costs microseconds, not a full-image grid.
+        u0 = v0 = 0
+        if mask is not None:
+            # Only the mask's box is scanned (np.nonzero of a whole frame costs ~2 ms).
+            mask = np.asarray(mask).astype(bool, copy=False)
+            u0, v0, u1, v1 = mask_box(mask)
+            depth, mask = depth[v0:v1, u0:u1], mask[v0:v1, u0:u1]
         valid = depth > 0
         if mask is not None:
-            valid &= mask.astype(bool)
+            valid &= mask
         vs, us = np.nonzero(valid)
         zs = depth[vs, us].astype(np.float64)
+        us, vs = us + u0, vs + v0
         return np.stack([(us - K.cx) * zs / K.fx, (vs - K.cy) * zs / K.fy, zs], axis=1)
     v, u = np.mgrid[0:H, 0:W]
     z = depth.astype(np.float64)

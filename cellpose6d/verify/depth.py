@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import InputError
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import projected_box, render_model_crop
-from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores
+from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
 
 # --------------------------------------------------------------------------------------
 # Scoring
@@ -103,8 +103,7 @@ class DepthVerifier:
         if mask is not None and mask.any():
             # Render over the union of the model's box and the mask's box so coverage sees every mask pixel.
             mb = projected_box(model.mesh, T_cam_obj, K)
-            vs, us = np.nonzero(mask)
-            ub = (int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1)
+            ub = mask_box(mask)
             box = ub if mb is None else (min(mb[0], ub[0]), min(mb[1], ub[1]), max(mb[2], ub[2]), max(mb[3], ub[3]))
         r = render_model_crop(model.mesh, T_cam_obj, K, box)
         if r is None:
