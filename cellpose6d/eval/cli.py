@@ -7,6 +7,11 @@ Examples::
         --estimators fpfh --refiners none,icp-p2p,icp-p2l,kiss --masks gt --out out/ycbv
     cellpose6d profile --study refine-basin --dataset DATA --objects builtin \\
         --refiners icp-p2p,icp-p2l,kiss --iterations 1,2,4,8,16,32 --max-frames 20 --out out/basin
+    cellpose6d profile --dataset DATA --objects builtin --estimators pixelfusion-rgbd \\
+        --refiners none,icp-p2l,kiss,learned,learned-global --out out/heads
+
+``learned`` is the learned refiner's dense head, ``learned-global`` the papers' global head
+(both for the pixelfusion-rgbd weights unless ``--params`` gives them another ``base``).
 
 ``--params FILE.yaml`` sets stage parameters by label; a label may also define a variant of a
 registered stage (then list the label in --refiners / --estimators)::
