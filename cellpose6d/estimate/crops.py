@@ -422,10 +422,12 @@ class CropPoseEstimator(Estimator):
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
         """One hypothesis per (instance, candidate object), in input order. Score = the
         winning point's confidence; 0 with a note when the instance cannot be handled."""
-        if frame.depth is None:
+        if self.needs_depth and frame.depth is None:
             raise StageError(f"{self.name} needs depth but the frame has none")
         if self.needs_rgb and frame.rgb is None:
-            raise StageError(f"{self.name} needs RGB but the frame has none; use {self.arch_name}-depth")
+            other = f"{self.arch_name}-depth"
+            raise StageError(f"{self.name} needs RGB but the frame has none" +
+                             (f"; use {other}" if other in registry.ESTIMATORS else ""))
         self.check_library(library)
         t0 = time.perf_counter()
         slots: list[Hypothesis | None] = []
@@ -461,7 +463,9 @@ class CropPoseEstimator(Estimator):
                     obj_id=obj, T_cam_obj=Ts[b], score=float(conf[b]), instance_id=inst.instance_id,
                     estimator=self.name, notes=[f"{self.name}: {why[b]}; no pose"] if why[b] else [],
                     extras={"conf": float(conf[b]), "n_valid_points": crop.n_valid},
-                    crop=CropFeatures(key=self.key, points=crop.points, centroid=crop.centroid, emb=emb[b]))
+                    # an RGB-only crop has no observed points for the learned refiner
+                    crop=CropFeatures(key=self.key, points=crop.points, centroid=crop.centroid, emb=emb[b])
+                    if self.needs_depth else None)
         dt = (time.perf_counter() - t0) * 1e3
         for h in slots:
             h.extras["estimate_ms"] = dt / max(1, len(slots))

@@ -21,18 +21,22 @@ Paper parts (section 3) and what they are here, CPU-scaled::
       reprojection error, each residual multiplied by its W_GA (EPro-PnP's weighting
       convention, 3.5.2) --> camera-frame pose --> centred frame (t - centroid).
 
-RGB-only: the network reads the RGB crop only. The crop framework still samples the N pixels
-of the mask *that have depth* (``choose``), and in training the depth points give the GT
-object coordinates of those pixels, ``R_gt^T (p - t_gt)``; ``points`` never enter a layer
-(tested). Hence the modality name ``rgbd`` of the framework (registry ``gfanet-rgbd``):
-depth selects pixels and supervises training, it is no network input.
+RGB-only: the network reads the RGB crop only, and inference reads the frame's RGB image and
+the instance mask only (:func:`rgb_crop`: the box from the mask, the N pixels spread over the
+mask): a frame without depth works, a frame with depth gives the same poses. In training
+(rendered frames), the sampled pixels are mask pixels with rendered depth, whose GT object
+coordinates ``R_gt^T (p - t_gt)`` are the targets; ``points`` never enter a layer (tested).
+The framework's modality name is ``rgbd`` (registry ``gfanet-rgbd``) for that reason only.
 
-Substitutions (CPU scale, documented): HRNet -> narrow ResNet-18 trunk; EPro-PnP (a
-probabilistic PnP trained end-to-end through a KL loss on the pose distribution) -> RANSAC
-EPnP + weighted LM at inference, with the weights trained by an eq.-6-style confidence loss
-(below); the paper's "f_ij up-sampled through stride-2 3x3 convolutions" is read as
-HRNet's low->high fusion: 1x1 conv + bilinear upsampling; softmax normalises w_ij (as in
-non-local blocks; the paper leaves the normalisation unstated).
+Deviation from the paper in idea (not only in scale): the paper trains through EPro-PnP, a
+probabilistic PnP layer whose KL loss on the pose distribution trains coordinates and
+weights end to end from the pose. Here nothing is differentiated through PnP: the
+coordinates are trained by their L1 loss, the weights by an eq.-6-style confidence loss
+(below), and the pose is RANSAC EPnP + a weighted Levenberg-Marquardt refinement at
+inference. Substitutions of scale (CPU): HRNet -> narrow ResNet-18 trunk; the paper's "f_ij
+up-sampled through stride-2 3x3 convolutions" is read as HRNet's low->high fusion: 1x1 conv
++ bilinear upsampling; softmax normalises w_ij (as in non-local blocks; the paper leaves the
+normalisation unstated).
 
 Loss (``GFANet.training_loss``): the paper's L1 on M_GC (3.5.1), per pixel, divided by the
 object diameter (so parts of all sizes weigh alike), plus the weight term
@@ -61,11 +65,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, InputError, StageError
 from ..nn.crop_net import check_crop_inputs
 from ..nn.heads import PerObjectLinear
 from ..nn.resnet import ResNet18Trunk
-from .crops import CropPoseEstimator
+from ..types import Frame, Instance
+from .crops import (Crop, CropConfig, CropPoseEstimator, box_affine, mask_box, normalise_image, sample_indices,
+                    warp)
 
 PNP_MIN_POINTS = 6
 
@@ -489,14 +495,41 @@ class GFANet(nn.Module):
         return loss, {"dis": e.detach(), "sym_k": k}
 
 
-class GFANetEstimator(CropPoseEstimator):
-    """Registry ``gfanet-rgbd``: GFA-Net in the generic crop estimator.
+def rgb_crop(rgb: np.ndarray, fx: float, fy: float, cx: float, cy: float, mask: np.ndarray, box: np.ndarray,
+             cfg: CropConfig) -> Crop | str:
+    """The RGB-only crop of one instance (inference), or a reason string when it cannot be made.
 
-    RGB-only network; the framework's modality name is "rgbd" because depth is still read,
-    only to pick the mask pixels with valid depth that the network samples (and, in
-    training, for their GT object coordinates). The pose is weighted PnP
-    (:meth:`GFANet.select_poses`); a crop whose PnP fails gets a score-0 hypothesis with the
-    reason in its notes. There is no depth-only variant (GFA-Net reads an RGB crop).
+    rgb (H, W, 3) uint8 with intrinsics fx, fy, cx, cy (px); mask (H, W) bool; box (cu, cv,
+    side) source px. The N pixels are spread evenly over the mask pixels inside the box
+    (no depth is read); ``points`` are zeros (the network never reads them) and
+    ``centroid`` is the camera origin, so the centred-frame pose is the camera-frame pose.
+    """
+    S, N = cfg.crop_size, cfg.num_points
+    s, bu, bv = box_affine(box, S)
+    cu, cv, side = box
+    vs, us = np.nonzero(mask)
+    inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
+    us, vs = us[inside], vs[inside]
+    n_valid = int(us.size)
+    if n_valid < cfg.min_points:
+        return f"only {n_valid} mask pixels (< {cfg.min_points} needed by the network)"
+    sel = sample_indices(n_valid, N, None)
+    us, vs = us[sel], vs[sel]
+    xu = np.clip(np.floor(s * us + bu + 0.5), 0, S - 1).astype(np.int64)
+    xv = np.clip(np.floor(s * vs + bv + 0.5), 0, S - 1).astype(np.int64)
+    return Crop(img=normalise_image(warp(rgb, box, S)), points=np.zeros((N, 3), np.float32), centroid=np.zeros(3),
+                choose=xv * S + xu, n_valid=n_valid, K_crop=np.array([fx * s, fy * s, s * cx + bu, s * cy + bv]))
+
+
+class GFANetEstimator(CropPoseEstimator):
+    """Registry ``gfanet-rgbd``: GFA-Net in the generic crop estimator, RGB only.
+
+    Inference reads the frame's RGB image and the instance mask only (:func:`rgb_crop`):
+    a frame without depth works, and a frame with depth gives the same poses (its depth is
+    never read). The pose is weighted PnP (:meth:`GFANet.select_poses`); a crop whose PnP
+    fails gets a score-0 hypothesis with the reason in its notes. The modality name "rgbd"
+    is the crop framework's: in training, rendered depth gives the GT object coordinates of
+    the sampled pixels (it is no network input). There is no depth-only variant.
     """
 
     network_cls = GFANet
@@ -507,4 +540,15 @@ class GFANetEstimator(CropPoseEstimator):
         if modality != "rgbd":
             raise ConfigError(f"gfanet is RGB-only: modality must be 'rgbd' (RGB crop), got {modality!r}")
         super().__init__(*args, **kw)
+        self.needs_depth = False
         self.needs_rgb = True
+
+    def crop_instance(self, frame: Frame, inst: Instance) -> Crop | str:
+        """The deterministic RGB-only crop of an instance (or a reason string)."""
+        if frame.rgb is None:
+            raise StageError(f"{self.name} needs RGB but the frame has none (GFA-Net reads an RGB crop)")
+        box = mask_box(inst.mask, self.crop_cfg.margin)
+        if box is None:
+            return "empty mask"
+        K = frame.intrinsics
+        return rgb_crop(frame.rgb, K.fx, K.fy, K.cx, K.cy, inst.mask, box, self.crop_cfg)
