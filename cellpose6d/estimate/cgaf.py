@@ -26,7 +26,7 @@ from torch import nn
 from ..errors import InputError
 from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.crop_net import PerPointPoseNet, check_crop_inputs
-from ..nn.edgeconv import EdgeConvGeometry
+from ..nn.edgeconv import EdgeConvGeometry, knn_graph
 from ..nn.gat import GraphAttentionLayer
 from ..nn.heads import PoseHeads
 from ..nn.resnet import ResNet18Trunk, fuse_trunk_
@@ -233,14 +233,28 @@ class CGAFNet(PerPointPoseNet, nn.Module):
         net.color.fuse_for_inference_()
         return net
 
-    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
-                return_attention: bool = False) -> dict[str, torch.Tensor]:
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
-                          "CGAFNet", self.k, f" (k={self.k} neighbours)")
+    # The forward pass in three parts (the split contract of nn.crop_net): the k-NN graph
+    # search before the layers, the layers (what an ONNX graph holds), the
+    # quaternion-to-matrix and least-squares pose fits after them.
+    graph_inputs = ("img", "points", "choose", "obj_idx", "knn")
+
+    @property
+    def graph_outputs(self) -> tuple[str, ...]:
+        return ("rot", "offset", "conf", "emb") + (("coords",) if self.heads.coords is not None else ())
+
+    def prepare(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The graph's inputs: the contract's four and the k-NN graph (B, N, k) of the points."""
+        knn = knn_graph(points * self.point_scale, min(self.k, points.shape[1]))
+        return dict(zip(self.graph_inputs, (img, points, choose, obj_idx, knn)))
+
+    def graph(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+              knn: torch.Tensor, return_attention: bool = False) -> tuple[torch.Tensor, ...]:
+        """The layers: tensors named by ``graph_outputs`` (+ the attention weights last)."""
         N = points.shape[1]
         colour = self.color.sample(img, choose)  # (B, N, d_rgb)
         p = points * self.point_scale
-        geo, idx = self.geometry(p)  # (B, N, 64), graph (B, N, k)
+        geo, idx = self.geometry(p, knn)  # (B, N, 64), graph (B, N, k)
         pixelwise = torch.cat([colour, geo], dim=-1)
         if self.fusion is not None:
             attn_out = self.fusion(pixelwise, idx, return_attention=return_attention)
@@ -251,13 +265,28 @@ class CGAFNet(PerPointPoseNet, nn.Module):
             att = None
             emb = torch.cat([pixelwise, self.global_feat(pixelwise).unsqueeze(1).expand(-1, N, -1)], dim=-1)
         q, offset, conf, coords = self.heads(emb, obj_idx)
-        out = {"rot": q, "R": quat_to_matrix_torch(q), "trans": points + offset / self.point_scale, "conf": conf,
-               "emb": emb}
-        if coords is not None:
-            correspondence_poses(out, coords / self.point_scale, points, self.coord_mask[obj_idx])
-        if att is not None:
-            out["attention"] = att
+        raw = (q, offset, conf, emb) + (() if coords is None else (coords,))
+        return raw + (() if att is None else (att,))
+
+    def finish(self, raw: dict[str, torch.Tensor], points: torch.Tensor, obj_idx: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+        """The contract's outputs from the graph's."""
+        q = raw["rot"]
+        out = {"rot": q, "R": quat_to_matrix_torch(q), "trans": points + raw["offset"] / self.point_scale,
+               "conf": raw["conf"], "emb": raw["emb"]}
+        if "coords" in raw:
+            correspondence_poses(out, raw["coords"] / self.point_scale, points, self.coord_mask[obj_idx])
+        if "attention" in raw:
+            out["attention"] = raw["attention"]
         return out
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+                return_attention: bool = False) -> dict[str, torch.Tensor]:
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "CGAFNet", self.k, f" (k={self.k} neighbours)")
+        raw = self.graph(*self.prepare(img, points, choose, obj_idx).values(), return_attention=return_attention)
+        names = self.graph_outputs + (("attention",) if return_attention else ())
+        return self.finish(dict(zip(names, raw)), points, obj_idx)
 
 
 class CGAFEstimator(CropPoseEstimator):
@@ -277,3 +306,4 @@ class CGAFEstimator(CropPoseEstimator):
         super().__init__(*args, **kw)
         if fuse or (fuse is None and from_weights):
             self.net = self.net.fused_for_inference().to(self.device)
+        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame

@@ -32,6 +32,7 @@ from ..errors import CheckpointError, ConfigError, StageError, UnknownObjectErro
 from ..geometry.normals import normal_angle_image
 from ..geometry.kabsch import kabsch_torch
 from ..nn.crop_net import CropNetwork
+from ..nn.onnx_backend import OnnxCropNet, check_backend, lazy_runner
 from ..objects.model import ObjectLibrary
 from ..types import CropFeatures, Frame, Hypothesis, Instance
 from .base import Estimator
@@ -300,6 +301,8 @@ class CropPoseEstimator(Estimator):
             UnknownObjectError instead of getting a score-0 hypothesis with a reason.
         batch_size: crops per forward pass.
         net, meta: a ready network + its meta (training and tests) instead of ``weights``.
+        backend: "torch" or "onnx" (the network's layers in onnxruntime, exported once and
+            cached on disk: :mod:`cellpose6d.nn.onnx_backend`; CPU only).
     """
 
     network_cls: Any = None
@@ -309,7 +312,8 @@ class CropPoseEstimator(Estimator):
 
     def __init__(self, weights: str | Path | None = None, modality: str = "rgbd", device: str = "cpu",
                  num_threads: int | None = 2, objects: list[str] | None = None, strict_objects: bool = False,
-                 batch_size: int = 32, net: torch.nn.Module | None = None, meta: dict | None = None) -> None:
+                 batch_size: int = 32, net: torch.nn.Module | None = None, meta: dict | None = None,
+                 backend: str = "torch") -> None:
         if modality not in MODALITIES:
             raise ConfigError(f"modality must be one of {MODALITIES}, got {modality!r}")
         self.modality = modality
@@ -317,6 +321,10 @@ class CropPoseEstimator(Estimator):
         self.needs_depth = True
         self.needs_rgb = modality == "rgbd"
         self.device = resolve_device(device)
+        self.backend = check_backend(backend, self.name)
+        if backend == "onnx" and self.device.type != "cpu":
+            raise ConfigError(f"{self.name}: backend 'onnx' runs on the CPU; use device='cpu' or backend='torch'")
+        self.num_threads = num_threads
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.strict_objects = bool(strict_objects)
@@ -397,14 +405,23 @@ class CropPoseEstimator(Estimator):
         return build_crop(frame.depth, K.fx, K.fy, K.cx, K.cy, inst.mask, box, self.crop_cfg, self.modality,
                           rgb=frame.rgb, rng=None)
 
+    def backend_net(self) -> Any:
+        """What runs the network: ``self.net`` (torch) or its onnxruntime runner (exported on
+        first use, again when ``self.net`` is replaced)."""
+        if self.backend == "torch":
+            return self.net
+        return lazy_runner(self, "_onnx", self.net,
+                           lambda: OnnxCropNet(self.net, self.name, self.meta.get("net_kwargs"), self.num_threads))
+
     def run_network(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Network outputs for a collated batch (inference mode, chunks of ``batch_size``)."""
         outs: list[dict[str, torch.Tensor]] = []
         B = batch["img"].shape[0]
+        net = self.backend_net()
         with torch.inference_mode():
             for i in range(0, B, self.batch_size):
                 sl = slice(i, i + self.batch_size)
-                outs.append(self.net(batch["img"][sl], batch["points"][sl], batch["choose"][sl],
+                outs.append(net(batch["img"][sl], batch["points"][sl], batch["choose"][sl],
                                      batch["obj_idx"][sl]))
         return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 

@@ -111,12 +111,32 @@ class PixelFusionNet(PerPointPoseNet, nn.Module):
         net.cnn.fuse_for_inference_()
         return net
 
-    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+    # The forward pass in three parts (the split contract of nn.crop_net): the index searches
+    # of the geometry branch before the layers, the layers (what an ONNX graph holds), the
+    # quaternion-to-matrix and least-squares pose fits after them.
+    @property
+    def graph_inputs(self) -> tuple[str, ...]:
+        lv = [f"sa{i}_{x}" for i in range(len(self.geometry.sa)) for x in ("centres", "groups", "weights")]
+        return ("img", "points", "choose", "obj_idx", *lv)
+
+    @property
+    def graph_outputs(self) -> tuple[str, ...]:
+        return ("rot", "offset", "conf", "emb", "img_emb") + (("coords",) if self.coord_head is not None else ())
+
+    def prepare(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                 obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
-                          "PixelFusionNet")
+        """The graph's inputs: the contract's four and, per set-abstraction level, its FPS
+        centres (B, m), kNN groups (B, m, k) and propagation weights (B, N, m)."""
+        plan = self.geometry.plan(points * self.point_scale)
+        lv = [t for level in plan for t in level]
+        return dict(zip(self.graph_inputs, (img, points, choose, obj_idx, *lv)))
+
+    def graph(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+              *plan: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The layers: tensors named by ``graph_outputs`` (emb, img_emb channels-first)."""
         img_emb = gather_pixels(self.cnn(img), choose)                # (B, img_dim, N)
-        g1, g2 = self.geometry(points * self.point_scale)
+        levels = [tuple(plan[3 * i:3 * i + 3]) for i in range(len(plan) // 3)]
+        g1, g2 = self.geometry(points * self.point_scale, levels)
         i1 = self.img_conv1(img_emb)
         i2 = self.img_conv2(i1)
         fuse1 = torch.cat([g1, i1], dim=1)                             # fusion feature 1
@@ -124,13 +144,28 @@ class PixelFusionNet(PerPointPoseNet, nn.Module):
         glob = F.adaptive_avg_pool1d(self.global_mlp(fuse2), 1)        # fusion feature 3
         emb = torch.cat([fuse1, fuse2, glob.expand(-1, -1, points.shape[1])], dim=1)
         out = self.heads(emb, obj_idx)
-        res = {"rot": out["rot"], "R": quat_to_matrix_torch(out["rot"]),
-               "trans": points + out["offset"] / self.point_scale, "conf": out["conf"],
-               "emb": emb.transpose(1, 2), "img_emb": img_emb.transpose(1, 2)}
+        raw = (out["rot"], out["offset"], out["conf"], emb, img_emb)
         if self.coord_head is not None:
-            coords = GroupedPoseHeads.select(self.coord_head(emb), obj_idx, 3) / self.point_scale   # (B, N, 3) m
+            raw += (GroupedPoseHeads.select(self.coord_head(emb), obj_idx, 3),)
+        return raw
+
+    def finish(self, raw: dict[str, torch.Tensor], points: torch.Tensor, obj_idx: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+        """The contract's outputs from the graph's."""
+        res = {"rot": raw["rot"], "R": quat_to_matrix_torch(raw["rot"]),
+               "trans": points + raw["offset"] / self.point_scale, "conf": raw["conf"],
+               "emb": raw["emb"].transpose(1, 2), "img_emb": raw["img_emb"].transpose(1, 2)}
+        if "coords" in raw:
+            coords = raw["coords"] / self.point_scale                     # (B, N, 3) m
             correspondence_poses(res, coords, points, self.coord_mask[obj_idx])
         return res
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "PixelFusionNet")
+        raw = self.graph(*self.prepare(img, points, choose, obj_idx).values())
+        return self.finish(dict(zip(self.graph_outputs, raw)), points, obj_idx)
 
 
 class PixelFusionEstimator(CropPoseEstimator):
@@ -148,3 +183,4 @@ class PixelFusionEstimator(CropPoseEstimator):
         super().__init__(*args, **kw)
         if fuse or (fuse is None and from_weights):
             self.net = self.net.fused_for_inference().to(self.device)
+        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame

@@ -83,10 +83,19 @@ class SetAbstraction(nn.Module):
         self.mlp = nn.Sequential(*layers)
         self.out_channels = c
 
-    def forward(self, xyz: torch.Tensor, feats: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def group(self, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(centre indices (B, m), group indices (B, m, k)) into the N points of ``xyz``."""
         cidx = farthest_point_sample(xyz, self.n_centres)
+        _, gidx = knn_indices(index_points(xyz, cidx), xyz, self.k)
+        return cidx, gidx
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor | None, cidx: torch.Tensor | None = None,
+                gidx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``cidx``/``gidx``: the grouping of :meth:`group` when computed beforehand (the
+        exported graph takes them as inputs: FPS and kNN are index searches, not layers)."""
+        if cidx is None or gidx is None:
+            cidx, gidx = self.group(xyz)
         centres = index_points(xyz, cidx)                              # (B, m, 3)
-        _, gidx = knn_indices(centres, xyz, self.k)                   # (B, m, k)
         rel = index_points(xyz, gidx) - centres.unsqueeze(2)          # (B, m, k, 3)
         parts = [rel]
         if feats is not None:
@@ -95,16 +104,21 @@ class SetAbstraction(nn.Module):
         return centres, self.mlp(g).max(dim=-1).values
 
 
+def propagation_weights(xyz: torch.Tensor, centres: torch.Tensor, k: int = 3) -> torch.Tensor:
+    """(B, N, m) inverse-distance weights of the ``k`` nearest centres (B, m, 3) of each point
+    (B, N, 3), each row summing to 1 (a sparse matrix, dense here: m is small)."""
+    dist, idx = knn_indices(xyz, centres, k)
+    w = 1.0 / (dist + 1e-8)
+    w = w / w.sum(-1, keepdim=True)                                   # (B, N, k)
+    W = torch.zeros(xyz.shape[0], xyz.shape[1], centres.shape[1], device=xyz.device, dtype=xyz.dtype)
+    return W.scatter_(2, idx, w)
+
+
 def propagate(xyz: torch.Tensor, centres: torch.Tensor, feats: torch.Tensor, k: int = 3) -> torch.Tensor:
     """Feature propagation: interpolate centre features (B, C, m) at points (B, N, 3) by
     inverse distance over the ``k`` nearest centres -> (B, C, N). (As a sparse (N, m) weight
     matrix times the features: one batched matmul instead of a gather.)"""
-    dist, idx = knn_indices(xyz, centres, k)
-    w = 1.0 / (dist + 1e-8)
-    w = w / w.sum(-1, keepdim=True)                                   # (B, N, k)
-    W = torch.zeros(xyz.shape[0], xyz.shape[1], centres.shape[1], device=xyz.device, dtype=feats.dtype)
-    W.scatter_(2, idx, w.to(feats.dtype))
-    return torch.bmm(feats, W.transpose(1, 2))
+    return torch.bmm(feats, propagation_weights(xyz, centres, k).to(feats.dtype).transpose(1, 2))
 
 
 class PointNetGeometry(nn.Module):
@@ -132,11 +146,26 @@ class PointNetGeometry(nn.Module):
         self.out1 = w1
         self.out2 = w2 + sum(int(w) for w in sa_widths)
 
-    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def plan(self, points: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The point-only part of the branch, per level: (centre indices (B, m), group indices
+        (B, m, k), propagation weights (B, N, m)). Farthest point sampling and the kNN searches
+        depend on the coordinates alone, so they run before the layers (and outside an
+        exported graph)."""
+        xyz, out = points, []
+        for sa in self.sa:
+            cidx, gidx = sa.group(xyz)
+            xyz = index_points(xyz, cidx)
+            out.append((cidx, gidx, propagation_weights(points, xyz)))
+        return out
+
+    def forward(self, points: torch.Tensor, plan: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``plan``: :meth:`plan` of ``points`` when computed beforehand."""
+        plan = self.plan(points) if plan is None else plan
         f1 = self.conv1(points.transpose(1, 2))
         f2 = self.conv2(f1)
         xyz, feats, levels = points, f1, [f2]
-        for sa in self.sa:
-            xyz, feats = sa(xyz, feats)
-            levels.append(propagate(points, xyz, feats))
+        for sa, (cidx, gidx, W) in zip(self.sa, plan):
+            xyz, feats = sa(xyz, feats, cidx, gidx)
+            levels.append(torch.bmm(feats, W.to(feats.dtype).transpose(1, 2)))
         return f1, torch.cat(levels, dim=1)

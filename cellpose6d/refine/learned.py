@@ -33,6 +33,7 @@ from ..errors import CheckpointError, ConfigError
 from ..estimate.crops import CropPoseEstimator, collate, repo_weights_dir, resolve_device
 from ..geometry.kabsch import kabsch_torch
 from ..geometry.rotations import quat_to_matrix_torch
+from ..nn.onnx_backend import OnnxRefineNet, check_backend, lazy_runner
 from ..nn.pointnet import shared_mlp1d
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Hypothesis, Instance, RefineFit
@@ -130,20 +131,42 @@ class PoseRefineNet(nn.Module):
         near = mp.gather(1, nn_idx.unsqueeze(-1).expand(-1, -1, 3))
         return near - points_obj
 
-    def forward(self, points_obj: torch.Tensor, emb_feat: torch.Tensor, obj_idx: torch.Tensor
+    # The forward pass in three parts (as the crop networks'): the nearest-model-point search
+    # before the layers, the layers (what an ONNX graph holds), the Kabsch fit after them.
+    @property
+    def graph_inputs(self) -> tuple[str, ...]:
+        return ("points_obj", "offsets", "emb_feat", "obj_idx") if self.head_type == "dense" else \
+            ("points_obj", "emb_feat", "obj_idx")
+
+    @property
+    def graph_outputs(self) -> tuple[str, ...]:
+        return ("disp", "w") if self.head_type == "dense" else ("pose",)
+
+    def prepare(self, points_obj: torch.Tensor, emb_feat: torch.Tensor, obj_idx: torch.Tensor
                 ) -> dict[str, torch.Tensor]:
+        """The graph's inputs; the dense head's add the offsets (B, N, 3) m from each point to
+        its nearest model point."""
+        if self.head_type != "dense":
+            return {"points_obj": points_obj, "emb_feat": emb_feat, "obj_idx": obj_idx}
+        return {"points_obj": points_obj, "offsets": self.nearest_model_offsets(points_obj, obj_idx),
+                "emb_feat": emb_feat, "obj_idx": obj_idx}
+
+    def graph(self, points_obj: torch.Tensor, *rest: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The layers: dense head (disp (B, N, 3) m, w (B, N)); global head (pose (B, 7):
+        quaternion, translation in point-scaled units)."""
+        dense = self.head_type == "dense"
+        offsets, emb_feat, obj_idx = rest if dense else (None, *rest)
         p = points_obj.transpose(1, 2) * self.point_scale                  # (B, 3, N)
-        if self.head_type == "dense":
-            off = self.nearest_model_offsets(points_obj, obj_idx).transpose(1, 2) * self.point_scale
+        if dense:
+            off = offsets.transpose(1, 2) * self.point_scale
             x = torch.cat([p, off, off.norm(dim=1, keepdim=True)], dim=1)
         else:
             x = p
         f = self.fuse(torch.cat([self.point_mlp(x), emb_feat], dim=1))      # (B, C, N)
         g = torch.cat([f.max(dim=-1).values, f.mean(dim=-1), p.mean(dim=-1)], dim=1)
         ar = torch.arange(p.shape[0], device=p.device)
-        if self.head_type == "global":
-            o = self.out(self.head(g)).reshape(-1, self.num_objects, 7)[ar, obj_idx]
-            return {"R": quat_to_matrix_torch(o[:, :4]), "t": o[:, 4:] / self.point_scale}
+        if not dense:
+            return (self.out(self.head(g)).reshape(-1, self.num_objects, 7)[ar, obj_idx],)
         N = p.shape[-1]
         h = self.head(torch.cat([f, g.unsqueeze(-1).expand(-1, -1, N), p], dim=1))
         o = self.out(h).reshape(p.shape[0], self.num_objects, 4, N)[ar, obj_idx]   # (B, 4, N)
@@ -152,8 +175,20 @@ class PoseRefineNet(nn.Module):
         # bleeding mask, flying pixels) start with little say in the fit.
         scale = self.point_scale * 0.1 * self.diameters()[obj_idx].unsqueeze(-1)
         w = torch.sigmoid(o[:, 3] + 2.0) / (1.0 + (off.norm(dim=1) / scale.clamp_min(1e-6)) ** 2)
-        R, t = kabsch_torch(points_obj + disp, points_obj, w)
-        return {"R": R, "t": t, "disp": disp, "w": w}
+        return disp, w
+
+    def finish(self, raw: dict[str, torch.Tensor], points_obj: torch.Tensor) -> dict[str, torch.Tensor]:
+        """{"R" (B, 3, 3), "t" (B, 3) m (+ "disp", "w")} from the graph's outputs."""
+        if "pose" in raw:
+            o = raw["pose"]
+            return {"R": quat_to_matrix_torch(o[:, :4]), "t": o[:, 4:] / self.point_scale}
+        R, t = kabsch_torch(points_obj + raw["disp"], points_obj, raw["w"])
+        return {"R": R, "t": t, "disp": raw["disp"], "w": raw["w"]}
+
+    def forward(self, points_obj: torch.Tensor, emb_feat: torch.Tensor, obj_idx: torch.Tensor
+                ) -> dict[str, torch.Tensor]:
+        raw = self.graph(*self.prepare(points_obj, emb_feat, obj_idx).values())
+        return self.finish(dict(zip(self.graph_outputs, raw)), points_obj)
 
 
 def refine_iterations(net: PoseRefineNet, points_cam: torch.Tensor, emb: torch.Tensor, obj_idx: torch.Tensor,
@@ -196,6 +231,8 @@ class LearnedRefiner(Refiner):
             so in its notes. A refiner should never make a pose fit the data worse, and the
             learned one sometimes turns a housing that was right.
         net, estimator, meta: in-memory construction (training, tests).
+        backend: "torch" or "onnx" (the network's layers in onnxruntime, CPU; the estimator the
+            weights name runs on it too: :mod:`cellpose6d.nn.onnx_backend`).
     """
 
     name = "learned"
@@ -206,7 +243,7 @@ class LearnedRefiner(Refiner):
                  estimator_weights: str | Path | None = None, iterations: int = 2, device: str = "cpu",
                  num_threads: int | None = 2, inlier_dist: float = 0.005, net: PoseRefineNet | None = None,
                  estimator: CropPoseEstimator | None = None, meta: dict | None = None,
-                 keep_better_fit: bool = True, head: str = "dense") -> None:
+                 keep_better_fit: bool = True, head: str = "dense", backend: str = "torch") -> None:
         if int(iterations) < 0:
             raise ConfigError(f"iterations must be >= 0, got {iterations}")
         if head not in HEAD_NAMES:
@@ -214,13 +251,17 @@ class LearnedRefiner(Refiner):
         self.name = HEAD_NAMES[head]
         self.iterations = int(iterations)
         self.device = resolve_device(device)
+        self.backend = check_backend(backend, "learned refiner")
+        if backend == "onnx" and self.device.type != "cpu":
+            raise ConfigError("learned refiner: backend 'onnx' runs on the CPU; use device='cpu' or backend='torch'")
+        self.num_threads = num_threads
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.inlier_dist = float(inlier_dist)
         self.keep_better_fit = bool(keep_better_fit)
         if net is None:
             path = Path(weights) if weights is not None else repo_weights_dir() / f"{base}-{HEAD_SUFFIX[head]}.pt"
-            net, estimator, meta = self._load(path, estimator_weights, device)
+            net, estimator, meta = self._load(path, estimator_weights, device, backend)
             if net.head_type != head:
                 raise CheckpointError(f"{path} holds a {net.head_type!r}-head refiner; {self.name!r} needs a "
                                       f"{head!r}-head one (registry name {HEAD_NAMES[net.head_type]!r})")
@@ -234,6 +275,15 @@ class LearnedRefiner(Refiner):
             raise CheckpointError(f"refiner objects {self.objects} differ from its estimator's {estimator.objects}")
         self.obj_index = {n: i for i, n in enumerate(self.objects)}
         self.min_points = estimator.crop_cfg.min_points
+        self.backend_net()  # an onnx backend exports (or loads) its graphs now, not on the first frame
+
+    def backend_net(self) -> Any:
+        """What runs the network: ``self.net`` (torch) or its onnxruntime runner."""
+        if self.backend == "torch":
+            return self.net
+        return lazy_runner(self, "_onnx", self.net, lambda: OnnxRefineNet(
+            self.net, self.estimator.crop_cfg.num_points, f"{self.estimator.name}-{self.name}",
+            self.meta.get("net_kwargs"), self.num_threads))
 
     @classmethod
     def global_head(cls, **kw: Any) -> "LearnedRefiner":
@@ -241,14 +291,16 @@ class LearnedRefiner(Refiner):
         return cls(head="global", **kw)
 
     @staticmethod
-    def _load(path: Path, estimator_weights, device) -> tuple[PoseRefineNet, CropPoseEstimator, dict]:
+    def _load(path: Path, estimator_weights, device, backend: str = "torch"
+              ) -> tuple[PoseRefineNet, CropPoseEstimator, dict]:
         from .. import registry
         from ..weights import FORMAT_REFINER, load_checkpoint, load_state_strict
 
         blob = load_checkpoint(path, fmt=FORMAT_REFINER, architecture="pose-refine-net")
         meta = blob["meta"]
         est_path = Path(estimator_weights) if estimator_weights is not None else path.parent / meta["base_weights"]
-        est = registry.create("estimator", meta["base_estimator"], weights=est_path, device=device, num_threads=None)
+        est = registry.create("estimator", meta["base_estimator"], weights=est_path, device=device, num_threads=None,
+                              backend=backend)
         if est.key != meta["base_key"]:
             raise CheckpointError(f"{path}: refiner was trained on estimator weights {meta['base_key']} but "
                                   f"{est_path} is {est.key}; use the estimator checkpoint it was trained with")
@@ -270,7 +322,7 @@ class LearnedRefiner(Refiner):
         R0 = torch.from_numpy(T_init[:, :3, :3].astype(np.float32)).to(self.device)
         t0 = torch.from_numpy((T_init[:, :3, 3] - c).astype(np.float32)).to(self.device)
         with torch.inference_mode():
-            R, t = refine_iterations(self.net, points.to(self.device), emb.to(self.device), obj_idx.to(self.device),
+            R, t = refine_iterations(self.backend_net(), points.to(self.device), emb.to(self.device), obj_idx.to(self.device),
                                      R0, t0, M)
         T = np.tile(np.eye(4), (len(T_init), 1, 1))
         Rn = R.double().cpu().numpy()

@@ -10,6 +10,7 @@ weights do not fit.
 from __future__ import annotations
 
 from ..errors import CheckpointError
+from ..nn.onnx_backend import check_backend
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Instance
 from .base import Segmenter
@@ -21,12 +22,14 @@ class AutoSegmenter(Segmenter):
     """Args: ``threads``: torch threads for the network (0 = leave torch's setting, which the
     Pipeline sets from its config; torch's count is process-wide, so changing it per call
     would race with other Pipelines' threads); ``classical``: keyword parameters of the
-    classical segmenter used as fallback."""
+    classical segmenter used as fallback; ``backend``: "torch" or "onnx" for the network
+    (:class:`~cellpose6d.segment.centervote.CenterVoteSegmenter`)."""
 
     name = "auto"
 
-    def __init__(self, threads: int = 0, classical: dict | None = None) -> None:
+    def __init__(self, threads: int = 0, classical: dict | None = None, backend: str = "torch") -> None:
         self.threads = int(threads)
+        self.backend = check_backend(backend, "auto segmenter")
         self.classical = ClassicalSegmenter(**(classical or {}))
         # modality -> the network segmenter of the shipped weights (None: none readable),
         # loaded on first use; whether it fits a library is a check of its object names.
@@ -38,7 +41,7 @@ class AutoSegmenter(Segmenter):
         modality = "rgbd" if frame.rgb is not None else "depth"
         if modality not in self._nets:
             try:
-                self._nets[modality] = (CenterVoteSegmenter(modality, threads=self.threads)
+                self._nets[modality] = (CenterVoteSegmenter(modality, threads=self.threads, backend=self.backend)
                                         if default_weights(modality).is_file() else None)
             except CheckpointError:  # unreadable or another format: the classical segmenter serves
                 self._nets[modality] = None

@@ -36,6 +36,7 @@ from torch import nn
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
 from ..nn.encdec import EncoderDecoder
+from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
 from ..objects.model import ObjectLibrary
 from ..types import CameraIntrinsics, Frame, Instance
@@ -256,12 +257,15 @@ class CenterVoteSegmenter(Segmenter):
             ``last_notes`` as unexplained, not returned.
         top_k, min_prob, cum_prob: the ranked class list (see :func:`rank_classes`).
         threads: torch CPU threads for the network (0 = leave torch's setting).
+        backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
+            :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
     """
 
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
-                 cum_prob: float = 0.95, threads: int = 0) -> None:
+                 cum_prob: float = 0.95, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
+        check_backend(backend, f"centervote-{modality}")
         self.modality = modality
         self.name = f"centervote-{modality}"
         path = Path(weights) if weights is not None else default_weights(modality)
@@ -274,6 +278,10 @@ class CenterVoteSegmenter(Segmenter):
         self.net = CenterVoteNet(in_channels(modality), len(self.obj_names) + 1, **meta.get("net_kwargs", {}))
         load_state_strict(self.net, blob["state_dict"], str(path))
         self.net = bn_fuser()(self.net.eval())  # BatchNorms folded into the convs: same outputs, faster
+        w, h = self.input_size
+        self.onnx = None if backend == "torch" else OnnxImageNet(
+            self.net, (1, in_channels(modality), h, w), ("logits", "offsets"), self.name,
+            {"meta": meta.get("net_kwargs", {}), "n_classes": len(self.obj_names) + 1}, threads or None)
         if bandwidth_m <= 0 or min_pixels < 1 or not 0 <= min_class_prob <= 1:
             raise InputError(f"need bandwidth_m > 0, min_pixels >= 1, 0 <= min_class_prob <= 1; got "
                              f"{bandwidth_m}, {min_pixels}, {min_class_prob}")
@@ -315,7 +323,7 @@ class CenterVoteSegmenter(Segmenter):
         x, zf = network_input(rgb, depth, K, self.modality)
         if self.threads > 0:
             torch.set_num_threads(self.threads)
-        logits, off = self.net(torch.from_numpy(x)[None])
+        logits, off = (self.net if self.onnx is None else self.onnx)(torch.from_numpy(x)[None])
         probs = torch.softmax(logits[0], 0).numpy()
         off = off[0].numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX

@@ -1,0 +1,153 @@
+"""The onnxruntime backend of the shipped networks against their torch networks: raw outputs
+within 1e-4, poses within 1e-4 m / 1e-3 rad, on the crops of one generated bin frame; the
+exported graph is cached and reused; a missing onnxruntime is a ConfigError saying how to
+install it. The comparison tests skip where onnxruntime / onnx are not installed."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from cellpose6d import registry
+from cellpose6d.errors import ConfigError
+from cellpose6d.nn.onnx_backend import FixedBinAvgPool2d, check_backend, onnx_dir
+
+HAVE_ORT = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
+needs_ort = pytest.mark.skipif(not HAVE_ORT, reason="onnxruntime / onnx not installed (pip install cellpose6d[onnx])")
+ESTIMATORS = ["pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth"]
+ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def onnx_cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        d = tmp_path_factory.mktemp("onnx")
+        mp.setenv("CELLPOSE6D_ONNX_DIR", str(d))
+        yield d
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from cellpose6d.data.bop import gt_instances
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.objects.library import load_builtin
+
+    lib = load_builtin(with_grasps=False)
+    s = next(iter(iter_synth_frames(lib, n_frames=1, seed=3, config=SynthConfig(min_parts=6, max_parts=6))))
+    given, _ = gt_instances(s, lib, min_px=100)
+    assert len(given) >= 4
+    return lib, s.frame, given
+
+
+def rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def assert_poses_close(Ta: np.ndarray, Tb: np.ndarray) -> None:
+    for a, b in zip(Ta, Tb):
+        assert np.abs(a[:3, 3] - b[:3, 3]).max() <= 1e-4, (a, b)
+        assert rot_angle(a[:3, :3], b[:3, :3]) <= 1e-3, (a, b)
+
+
+def test_fixed_bin_pool_is_torchs_adaptive_pool_on_uneven_bins():
+    x = torch.arange(2 * 3 * 8 * 10, dtype=torch.float64).reshape(2, 3, 8, 10).sin()
+    for bins in (1, 2, 3, 4, 6):
+        got = FixedBinAvgPool2d(bins)(x)
+        ref = np.zeros((2, 3, bins, bins))
+        xn = x.numpy()
+        for i in range(bins):       # bin i spans floor(i n / b) .. ceil((i + 1) n / b)
+            r0, r1 = (i * 8) // bins, -(-((i + 1) * 8) // bins)
+            for j in range(bins):
+                c0, c1 = (j * 10) // bins, -(-((j + 1) * 10) // bins)
+                ref[:, :, i, j] = xn[:, :, r0:r1, c0:c1].mean(axis=(2, 3))
+        np.testing.assert_allclose(got.numpy(), ref, rtol=0, atol=1e-12)
+
+
+def test_backend_names_and_missing_onnxruntime(monkeypatch):
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        check_backend("tensorrt", "test")
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        registry.create("estimator", "cgaf-depth", backend="jit")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)   # as if not installed
+    with pytest.raises(ConfigError, match=r"pip install cellpose6d\[onnx\]"):
+        registry.create("estimator", "cgaf-depth", backend="onnx")
+    with pytest.raises(ConfigError, match="onnxruntime"):
+        registry.create("segmenter", "centervote-depth", backend="onnx")
+    assert check_backend("torch", "test") == "torch"
+
+
+@needs_ort
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimator_and_refiner_onnx_match_torch(name, scene, onnx_cache):
+    from cellpose6d.estimate.crops import collate
+
+    lib, frame, given = scene
+    est_t = registry.create("estimator", name, num_threads=None)
+    est_o = registry.create("estimator", name, num_threads=None, backend="onnx")
+    crops = [est_t.crop_instance(frame, g) for g in given]
+    crops = [(c, g) for c, g in zip(crops, given) if not isinstance(c, str)]
+    batch = collate([c for c, _ in crops], [est_t.obj_index[g.obj_ids[0]] for _, g in crops])
+    a, b = est_t.run_network(batch), est_o.run_network(batch)
+    assert set(a) == set(b)
+    for k in ("rot", "trans", "conf", "emb", "coords"):
+        np.testing.assert_allclose(b[k].numpy(), a[k].numpy(), rtol=0, atol=ATOL, err_msg=k)
+    assert torch.equal(a["coord_rows"], b["coord_rows"])
+
+    ha, hb = est_t.estimate(frame, given, lib), est_o.estimate(frame, given, lib)
+    assert [h.obj_id for h in ha] == [h.obj_id for h in hb]
+    assert max(abs(x.score - y.score) for x, y in zip(ha, hb)) <= ATOL
+    assert_poses_close(np.stack([h.T_cam_obj for h in ha]), np.stack([h.T_cam_obj for h in hb]))
+
+    ref_t = registry.create("refiner", "learned", base=name, num_threads=None)
+    ref_o = registry.create("refiner", "learned", base=name, num_threads=None, backend="onnx")
+    pts, cen = batch["points"], batch["centroid"]
+    T0 = np.stack([h.T_cam_obj for h in ha])
+    Ta = ref_t.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
+    Tb = ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
+    assert np.abs(Ta - T0).max() > 1e-4          # the refiner moved the poses: the comparison means something
+    assert_poses_close(Ta, Tb)
+    # same inputs, same session: bitwise the same
+    assert np.array_equal(Tb, ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0))
+    assert torch.equal(b["conf"], est_o.run_network(batch)["conf"])
+
+
+@needs_ort
+@pytest.mark.parametrize("modality", ["rgbd", "depth"])
+def test_segmenter_onnx_matches_torch(modality, scene, onnx_cache):
+    lib, frame, _ = scene
+    seg_t = registry.create("segmenter", f"centervote-{modality}")
+    seg_o = registry.create("segmenter", f"centervote-{modality}", backend="onnx")
+    ma, mb = seg_t.predict_maps(frame), seg_o.predict_maps(frame)
+    np.testing.assert_allclose(mb["probs"], ma["probs"], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(mb["offsets"], ma["offsets"], rtol=0, atol=ATOL * 32)   # offsets in px (x 32)
+    ia, ib = seg_t.segment(frame, lib), seg_o.segment(frame, lib)
+    assert len(ia) == len(ib) > 0
+    assert [i.obj_ids for i in ia] == [i.obj_ids for i in ib]
+    for x, y in zip(ia, ib):
+        assert np.mean(x.mask != y.mask) < 1e-3
+
+
+@needs_ort
+def test_export_is_cached_by_weights(onnx_cache, tmp_path):
+    from cellpose6d.weights import load_checkpoint, save_checkpoint
+    from cellpose6d.estimate.crops import repo_weights_dir
+
+    est = registry.create("estimator", "cgaf-depth", num_threads=None, backend="onnx")
+    path = est.backend_net().graph.path
+    assert path.parent == onnx_dir() == onnx_cache and path.is_file()
+    stamp = path.stat().st_mtime_ns
+    again = registry.create("estimator", "cgaf-depth", num_threads=None, backend="onnx")
+    assert again.backend_net().graph.path == path and path.stat().st_mtime_ns == stamp   # reused, not re-exported
+    # other weights (one bias changed) -> another graph file
+    blob = load_checkpoint(repo_weights_dir() / "cgaf-depth.pt")
+    sd = dict(blob["state_dict"])
+    k = next(k for k in sd if k.endswith("bias"))
+    sd[k] = sd[k] + 0.01
+    w = save_checkpoint(tmp_path / "cgaf-depth.pt", sd, blob["meta"])
+    other = registry.create("estimator", "cgaf-depth", weights=w, num_threads=None, backend="onnx")
+    assert other.backend_net().graph.path != path
