@@ -7,6 +7,13 @@ features "emb" (B, N, D) for the learned refiner; ``select_poses(out, batch)`` g
 crop's pose and ``training_loss(out, batch, objs, model_pts, conf_weight,
 discrete_sym_loss)`` its loss. Networks whose pose is one of their per-point poses take both
 from :class:`PerPointPoseNet`.
+
+Split forward (the networks the onnx backend runs: the pixel-wise fusion network, C/G-AF):
+``forward = finish(graph(*prepare(img, points, choose, obj_idx).values()))`` after the input
+checks. ``prepare`` -> {name in ``graph_inputs``: tensor}: the contract's inputs plus index
+searches that are no layers (FPS, k-NN); ``graph`` -> the tensors named by ``graph_outputs``:
+the layers alone (what :mod:`cellpose6d.nn.onnx_backend` exports); ``finish(raw, points,
+obj_idx)`` -> the contract's outputs (rotation matrices, least-squares fits, ``nonzero``).
 """
 from __future__ import annotations
 
