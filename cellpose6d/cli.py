@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("cellpose6d.train.cli", "train a learned estimator (and its refiner) on synthetic data"),
     "profile": ("cellpose6d.eval.cli", "accuracy-vs-latency profiling and refinement studies"),
     "calibrate": ("cellpose6d.calibrate.cli", "calibrate the cell: camera intrinsics, hand-eye, depth registration"),
+    "export-onnx": ("cellpose6d.apps.export_onnx", "export the learned networks for the onnxruntime backend"),
 }
 
 
