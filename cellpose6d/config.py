@@ -101,7 +101,9 @@ def _default_refiner() -> StageConfig:
 
 
 def _default_fallback() -> StageConfig | None:
-    return StageConfig("fpfh") if _weights_exist(DEFAULT_ESTIMATOR) else None
+    # 3 RANSAC restarts (the classical estimator: 5): as the second opinion its hypotheses
+    # are verified before refinement; 3 gave the same poses on 12 held-out frames (docs/runtime.md).
+    return StageConfig("fpfh", {"restarts": 3}) if _weights_exist(DEFAULT_ESTIMATOR) else None
 
 
 def _default_violation() -> float | None:

@@ -42,7 +42,7 @@ from ..errors import ConfigError, InputError
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Grasp, Hypothesis, Instance, VerifyScores
 from ..objects.gripper import gripper_boxes
-from .scene import CollisionScene, Plausibility, ScenePart, quat_wxyz
+from .scene import CollisionScene, FclPool, Plausibility, ScenePart, box_object, quat_wxyz
 
 REASONS = ("width", "cone", "collision", "target", "inside", "occluded")
 
@@ -154,12 +154,17 @@ class GraspFilter:
         self.safety_margin_m = float(safety_margin_m)
         self.target_margin_m = self.safety_margin_m if target_margin_m is None else float(target_margin_m)
         self.scene_kw = scene_kw
+        # fcl objects reused by ``check`` (python-fcl leaks ~31 bytes per object it frees):
+        # the scene's static and part objects, and the gripper boxes of one part's grasps.
+        self._scene_pool = FclPool()
+        self._grip_pool = FclPool()
 
     # -- pipeline entry ----------------------------------------------------------------------
     def build_scene(self, frame: Frame | None, hypotheses: list[Hypothesis], library: ObjectLibrary,
-                    cell: Cell | None, instances: list[Instance] | None = None
+                    cell: Cell | None, instances: list[Instance] | None = None, pool: FclPool | None = None
                     ) -> tuple[CollisionScene, list[str]]:
-        """The CollisionScene of the posed hypotheses (one per instance) and their scene names."""
+        """The CollisionScene of the posed hypotheses (one per instance) and their scene names
+        (its fcl objects from ``pool`` when given, see CollisionScene)."""
         masks = {i.instance_id: i.mask for i in (instances or [])}
         parts, names = [], []
         for k, h in enumerate(hypotheses):
@@ -168,7 +173,7 @@ class GraspFilter:
                 n = f"{n}.{k}"
             names.append(n)
             parts.append(ScenePart(n, library[h.obj_id], h.T_cam_obj, masks.get(h.instance_id)))
-        return CollisionScene(cell, parts, frame, **self.scene_kw), names
+        return CollisionScene(cell, parts, frame, pool=pool, **self.scene_kw), names
 
     def check(self, frame: Frame | None, hypotheses: list[Hypothesis], library: ObjectLibrary,
               cell: Cell | None, instances: list[Instance] | None = None) -> list[GraspReport]:
@@ -177,7 +182,8 @@ class GraspFilter:
         if not hypotheses:
             return []
         t0 = time.perf_counter()
-        scene, names = self.build_scene(frame, hypotheses, library, cell, instances)
+        self._scene_pool.reset()  # the previous call's scene is gone
+        scene, names = self.build_scene(frame, hypotheses, library, cell, instances, pool=self._scene_pool)
         t_scene = (time.perf_counter() - t0) * 1e3 / max(1, len(names))
         gripper = self._gripper(cell)
         out = []
@@ -264,7 +270,11 @@ class GraspFilter:
         # 3. broad-phase batch against the scene without the target, boxes grown by the safety margin
         idx = np.nonzero(alive)[0]
         T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
-        grown = _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.safety_margin_m)
+        # A scene built by ``check`` takes pooled gripper boxes (used only within this call).
+        pool = self._grip_pool if scene.pool is self._scene_pool else None
+        if pool is not None:
+            pool.reset()
+        grown = _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.safety_margin_m, pool=pool)
         owner: dict[int, int] = {}
         for i, ob in zip(idx, grown):
             for geom, _ in ob:
@@ -278,10 +288,11 @@ class GraspFilter:
         idx = np.nonzero(alive)[0]
         objs: dict[int, list[fcl.CollisionObject]] = {
             int(i): [o for _, o in ob]
-            for i, ob in zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx]))}
+            for i, ob in zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], pool=pool))}
         grown_t = (objs if self.target_margin_m <= 0 else
                    {int(i): [o for _, o in ob] for i, ob in
-                    zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.target_margin_m))})
+                    zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.target_margin_m,
+                                                pool=pool))})
         tgt = scene.part_objs[name]
         req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
         bad = np.zeros(G, bool)
@@ -433,11 +444,12 @@ def _box_centres(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray
     return np.einsum("nij,nbj->nbi", T_ref_tcp[:, :3, :3], C) + T_ref_tcp[:, None, :3, 3]
 
 
-def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray, inflate: float = 0.0
-                       ) -> list[list[tuple[fcl.Box, fcl.CollisionObject]]]:
+def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray, inflate: float = 0.0,
+                       pool: FclPool | None = None) -> list[list[tuple[fcl.Box, fcl.CollisionObject]]]:
     """The boxes of ``gripper.gripper_boxes`` (same geometry as ``gripper_objects``), grown by
     ``inflate`` (m) on every side, for n grasps, each as (geometry, object): the geometry's id
-    names it in fcl contacts. Rotations go in as quaternions (python-fcl converts matrices slowly)."""
+    names it in fcl contacts. Rotations go in as quaternions (python-fcl converts matrices
+    slowly). ``pool``: take the objects from it (distinct objects within one pool reset)."""
     sizes = [np.asarray(s, float) + 2 * inflate for _, s, _ in gripper_boxes(g, 0.0)]
     centres = _box_centres(g, T_ref_tcp, openings)
     quats = quat_wxyz(T_ref_tcp[:, :3, :3])
@@ -445,7 +457,6 @@ def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.n
     for q, cs in zip(quats, centres):
         row = []
         for size, c in zip(sizes, cs):
-            geom = fcl.Box(*size)
-            row.append((geom, fcl.CollisionObject(geom, fcl.Transform(q, c))))
+            row.append(box_object(size, fcl.Transform(q, c), pool))
         out.append(row)
     return out

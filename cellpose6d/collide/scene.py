@@ -137,6 +137,54 @@ def fcl_transform(T: np.ndarray) -> fcl.Transform:
     return fcl.Transform(quat_wxyz(T[:3, :3]), np.asarray(T[:3, 3], dtype=np.float64))
 
 
+
+class FclPool:
+    """fcl collision objects reused from call to call. python-fcl releases a CollisionObject
+    with ``free()`` instead of its destructor, so the shared_ptr control block of its geometry
+    (~31 bytes) is never returned: creating thousands per frame (gripper boxes of every
+    grasp) makes a long-running process grow without bound. Objects taken from a pool are
+    re-posed (``setTransform``, which also updates their AABB) instead of created.
+
+    ``reset()`` hands every object out again, so whatever was taken before must no longer be
+    in use: one pool per owner (a GraspFilter; a Pipeline runs in one thread at a time)."""
+
+    def __init__(self) -> None:
+        self._objs: dict[tuple, list[tuple[object, fcl.CollisionObject]]] = {}
+        self._next: dict[tuple, int] = {}
+        self._pinned: dict[int, object] = {}  # meshes whose id is in a key: never reused while pooled
+
+    def reset(self) -> None:
+        self._next.clear()
+
+    def take(self, key: tuple, make_geom, tf: fcl.Transform) -> tuple[object, fcl.CollisionObject]:
+        """(geometry, object) of kind ``key`` posed at ``tf``; ``make_geom()`` builds the
+        geometry when the pool has no free object of that kind."""
+        objs = self._objs.setdefault(key, [])
+        k = self._next.get(key, 0)
+        if k == len(objs):
+            g = make_geom()
+            objs.append((g, fcl.CollisionObject(g, tf)))
+        else:
+            objs[k][1].setTransform(tf)
+        self._next[key] = k + 1
+        return objs[k]
+
+    def box(self, size, tf: fcl.Transform) -> tuple[fcl.Box, fcl.CollisionObject]:
+        size = tuple(float(x) for x in size)
+        return self.take(("box",) + size, lambda: fcl.Box(*size), tf)
+
+    def mesh(self, mesh: trimesh.Trimesh, tf: fcl.Transform) -> tuple[fcl.BVHModel, fcl.CollisionObject]:
+        self._pinned[id(mesh)] = mesh
+        return self.take(("mesh", id(mesh)), lambda: mesh_bvh(mesh), tf)
+
+
+def box_object(size, tf: fcl.Transform, pool: FclPool | None = None) -> tuple[fcl.Box, fcl.CollisionObject]:
+    """(fcl.Box of ``size`` (3,) m, its object at ``tf``): from ``pool`` when given, else new."""
+    if pool is not None:
+        return pool.box(size, tf)
+    g = fcl.Box(*size)
+    return g, fcl.CollisionObject(g, tf)
+
 def grid_surface_mesh(depth: np.ndarray, K: CameraIntrinsics, keep: np.ndarray, stride: int,
                       jump_abs_m: float = 0.01, jump_rel: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Triangulate the depth map on a grid of every ``stride``-th pixel.
@@ -235,13 +283,16 @@ class CollisionScene:
         occupancy_tol_m: a point counts as behind the observed surface when deeper than
             ``max(occupancy_tol_m, 3 sigma_1m z^2)``.
         n_part_points: surface samples per part for the penetration estimate.
+        pool: an FclPool the static and part objects are taken from (None: new objects);
+            the scene is then valid until the pool's next ``reset()``.
     """
 
     def __init__(self, cell: Cell | None, parts: list[ScenePart], frame: Frame | None = None, *,
                  T_base_cam: np.ndarray | None = None, surface_spacing_m: float = 0.006,
                  surface_stride: int | None = None, mask_dilate_px: int = 2,
                  static_explain_tol_m: float = 0.006, jump_abs_m: float = 0.01, jump_rel: float = 3.0,
-                 occupancy_tol_m: float = 0.006, sigma_1m: float = 0.0015, n_part_points: int = 400) -> None:
+                 occupancy_tol_m: float = 0.006, sigma_1m: float = 0.0015, n_part_points: int = 400,
+                 pool: FclPool | None = None) -> None:
         names = [p.name for p in parts]
         if len(set(names)) != len(names):
             raise InputError(f"scene part names must be unique, got {names}")
@@ -275,17 +326,22 @@ class CollisionScene:
         elif cell is not None:
             self.notes.append("no T_base_cam: static cell geometry (bin, table) skipped")
         self.static_objs: list[fcl.CollisionObject] = []
+        self.pool = pool
         for n, s, T in self.static:
-            g = fcl.Box(*s)
+            g, o = box_object(s, fcl_transform(self.T_world_cam @ T), pool)
             self._name(g, "static:" + n)
-            self.static_objs.append(fcl.CollisionObject(g, fcl_transform(self.T_world_cam @ T)))
+            self.static_objs.append(o)
 
         # posed parts
         self.part_objs: dict[str, fcl.CollisionObject] = {}
         for p in parts:
-            g = mesh_bvh(p.model.mesh)
+            tf = fcl_transform(self.T_world_cam @ p.T_cam_obj)
+            if pool is not None:
+                g, self.part_objs[p.name] = pool.mesh(p.model.mesh, tf)
+            else:
+                g = mesh_bvh(p.model.mesh)
+                self.part_objs[p.name] = fcl.CollisionObject(g, tf)
             self.geom_names.setdefault(id(g), "part:" + p.model.name)
-            self.part_objs[p.name] = fcl.CollisionObject(g, fcl_transform(self.T_world_cam @ p.T_cam_obj))
 
         # observed surface
         self.surface_obj: fcl.CollisionObject | None = None
