@@ -70,6 +70,7 @@ from ..nn.crop_net import check_crop_inputs
 from ..nn.heads import PerObjectLinear
 from ..nn.resnet import ResNet18Trunk
 from ..types import Frame, Instance
+from ..types import mask_box as pixel_box
 from .crops import (Crop, CropConfig, CropPoseEstimator, box_affine, mask_box, normalise_image, sample_indices,
                     warp)
 
@@ -507,7 +508,9 @@ def rgb_crop(rgb: np.ndarray, fx: float, fy: float, cx: float, cy: float, mask: 
     S, N = cfg.crop_size, cfg.num_points
     s, bu, bv = box_affine(box, S)
     cu, cv, side = box
-    vs, us = np.nonzero(mask)
+    u0, v0, u1, v1 = pixel_box(mask)   # np.nonzero of the mask's bounding box only: ~20x faster
+    vs, us = np.nonzero(mask[v0:v1, u0:u1])
+    us, vs = us + u0, vs + v0
     inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
     us, vs = us[inside], vs[inside]
     n_valid = int(us.size)
@@ -547,8 +550,10 @@ class GFANetEstimator(CropPoseEstimator):
         """The deterministic RGB-only crop of an instance (or a reason string)."""
         if frame.rgb is None:
             raise StageError(f"{self.name} needs RGB but the frame has none (GFA-Net reads an RGB crop)")
-        box = mask_box(inst.mask, self.crop_cfg.margin)
+        u0, v0, u1, v1 = pixel_box(inst.mask)
+        box = mask_box(inst.mask[v0:v1, u0:u1], self.crop_cfg.margin)
         if box is None:
             return "empty mask"
+        box = box + np.array([u0, v0, 0.0])
         K = frame.intrinsics
         return rgb_crop(frame.rgb, K.fx, K.fy, K.cx, K.cy, inst.mask, box, self.crop_cfg)

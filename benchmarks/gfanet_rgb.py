@@ -1,0 +1,110 @@
+"""GFA-Net (``gfanet-rgbd``) from RGB only: ADD(-S)@0.1d, 2-D projection error and latency.
+
+Every frame is given to the estimator without depth (``Frame.depth = None``), with the GT
+masks of the instances with visib_fract >= --min-visib. Frames: generated bin frames with a
+seed never used in training (``--frames N --seed S``, ``--look randomised`` by default), or
+a BOP dataset's real RGB images (``--dataset DIR --objects DIR/models``; its depth is not
+read). Reported: ADD(-S) < 0.1 d (ADD-S for the parts scored with ADD-S), mean 2-D
+projection error of the model points < 5 px (minimum over the symmetric GT poses), per
+object; and ms per part of ``estimate()`` (network + PnP) on calls of exactly --parts parts
+(the first --parts instances of the frames that have as many), median and p95.
+
+    python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --json out.json
+    python benchmarks/gfanet_rgb.py --dataset ../shared/data/lmo --objects ../shared/data/lmo/models \\
+        --weights out/train/gfa-lmo/gfanet-rgbd.pt
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", default=None, help="gfanet-rgbd checkpoint (default: the shipped one)")
+    ap.add_argument("--objects", default="builtin", help="object library: 'builtin' or a BOP models dir")
+    ap.add_argument("--dataset", default=None, help="BOP dataset folder (real RGB; default: generated frames)")
+    ap.add_argument("--frames", type=int, default=60, help="generated frames, or at most this many dataset frames")
+    ap.add_argument("--seed", type=int, default=777, help="seed of the generated frames (never a training seed)")
+    ap.add_argument("--look", choices=["default", "randomised"], default="randomised")
+    ap.add_argument("--min-visib", type=float, default=0.3)
+    ap.add_argument("--parts", type=int, default=5, help="parts per estimate() call in the latency figure")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from cellpose6d.data.bop import BopDataset, gt_instances
+    from cellpose6d.estimate.gfanet import GFANetEstimator
+    from cellpose6d.eval.metrics import add_or_adds, proj_2d
+    from cellpose6d.geometry.symmetry import symmetry_transforms
+    from cellpose6d.objects.library import load_library
+
+    lib = load_library(args.objects, with_grasps=False)
+    est = GFANetEstimator.rgbd(weights=args.weights, num_threads=args.threads)
+    if args.dataset:
+        ds = BopDataset(args.dataset, load_depth=False)
+        samples = [ds[i] for i in range(min(len(ds), args.frames))]
+        source = f"BOP dataset {args.dataset} (real RGB, {len(samples)} frames)"
+    else:
+        from cellpose6d.data.synth.config import SynthConfig
+        from cellpose6d.data.synth.generator import iter_synth_frames
+
+        cfg = SynthConfig.randomised() if args.look == "randomised" else None
+        samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, progress=True))
+        source = f"{args.frames} generated frames (seed {args.seed}, {args.look} look)"
+    syms = {m.name: symmetry_transforms(m) for m in lib}
+    rows, ms_part = [], []
+    for s in tqdm(samples, desc="frames"):
+        insts, gts = gt_instances(s, lib, args.min_visib)
+        if not insts:
+            continue
+        frame = dataclasses.replace(s.frame, depth=None)  # RGB only
+        hyps = est.estimate(frame, insts, lib)
+        if len(insts) >= args.parts:
+            t0 = time.perf_counter()
+            est.estimate(frame, insts[:args.parts], lib)
+            ms_part.append((time.perf_counter() - t0) * 1e3 / args.parts)
+        K = frame.intrinsics.K
+        for inst, g in zip(insts, gts):
+            m = lib[g.obj_id]
+            h = next((h for h in hyps if h.instance_id == inst.instance_id and h.obj_id == m.name), None)
+            Rg, tg = g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3]
+            if h is None or h.score <= 0:
+                e_add, e_px = np.inf, np.inf
+            else:
+                Re, te = h.T_cam_obj[:3, :3], h.T_cam_obj[:3, 3]
+                e_add = add_or_adds(Re, te, Rg, tg, m.points, m.adds_symmetric)
+                e_px = proj_2d(Re, te, Rg, tg, m.points, K, syms[m.name])
+            rows.append((m.name, e_add / m.diameter, e_px))
+    names = sorted({r[0] for r in rows})
+    rel = np.array([r[1] for r in rows])
+    px = np.array([r[2] for r in rows])
+    obj = np.array([r[0] for r in rows])
+    res = {
+        "command": "python " + " ".join(sys.argv), "source": source, "weights": str(est.weights_path),
+        "n": len(rows), "add(s)_0.1d": float(np.mean(rel < 0.1)), "proj_5px": float(np.mean(px < 5.0)),
+        "median_add(s)_rel_d": float(np.median(rel)), "median_proj_px": float(np.median(px)),
+        "per_object": {n: {"n": int((obj == n).sum()), "add(s)_0.1d": float(np.mean(rel[obj == n] < 0.1)),
+                           "proj_5px": float(np.mean(px[obj == n] < 5.0))} for n in names},
+        "parts_per_call": args.parts, "latency_calls": len(ms_part),
+        "ms_per_part_median": float(np.median(ms_part)) if ms_part else None,
+        "ms_per_part_p95": float(np.percentile(ms_part, 95)) if ms_part else None,
+        "threads": args.threads,
+    }
+    print(json.dumps(res, indent=2))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
