@@ -342,6 +342,10 @@ class CropPoseEstimator(Estimator):
             raise ConfigError(f"{self.name}: {type(net).__name__} is not a crop network (expected forward, "
                               "select_poses and training_loss, see cellpose6d.nn.crop_net.CropNetwork)")
         self.net, self.meta = net.to(self.device).eval(), meta
+        if backend == "onnx" and not callable(getattr(net, "graph", None)):
+            raise ConfigError(f"{self.name}: backend 'onnx' needs a network with a split forward (prepare, graph, "
+                              f"finish: the pixel-wise fusion network, C/G-AF); {type(net).__name__} has none; "
+                              "use backend='torch'")
         self.crop_cfg = CropConfig(**meta["crop"])
         self.objects: list[str] = list(meta["objects"])
         self.obj_index = {n: i for i, n in enumerate(self.objects)}
