@@ -1,9 +1,16 @@
 """Soak: many ``Pipeline.run`` calls on one generated frame; resident memory (RSS) after a
-warm-up, its growth and its slope per call, and whether the results stay bitwise the same.
-Writes the RSS curve as a PNG.
+warm-up, its growth and its slope per call (least squares over the samples after the
+warm-up), the process CPU time per call, and whether the results stay bitwise the same.
+Writes the RSS curve as a PNG (with the fitted slope) and, with ``--json``, the figures and
+every sample. ``--trace N`` also lists the N Python allocation sites (tracemalloc: numpy
+arrays included, C++ allocations of Open3D / fcl not) that grew most after the warm-up.
 
     python benchmarks/soak.py [--calls 10000] [--warmup 50] [--parts 6] [--config product|classical]
-        [--masks gt|auto] [--out docs/figures/soak_rss.png] [--json result.json]
+        [--masks gt|auto] [--every 10] [--save-every 500] [--trace 10] [--out docs/figures/soak_rss.png]
+        [--json result.json]
+
+The figure and the JSON are also written every ``--save-every`` calls, so a run stopped early
+leaves its curve so far.
 """
 from __future__ import annotations
 
@@ -13,6 +20,7 @@ import json
 import os
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +41,48 @@ def signature(results) -> bytes:
     return b"|".join(parts)
 
 
+def report(args, xs, ys, rss0, done: int, differ: int, t0: float, c0: float, grew: list) -> dict:
+    """The figures after ``done`` calls; writes the PNG (and the JSON with ``--json``)."""
+    rss_now = ys[-1] if ys else rss_mb()
+    if rss0 is None:
+        rss0 = ys[0] if ys else rss_now
+    after = [(x, y) for x, y in zip(xs, ys) if x >= args.warmup]
+    slope_kb = 0.0
+    fit = None
+    if len(after) >= 2:
+        a = np.asarray(after, dtype=float)
+        fit = np.polyfit(a[:, 0], a[:, 1], 1)
+        slope_kb = float(fit[0] * 1024)
+    out = {"calls": done, "calls_planned": args.calls, "warmup_calls": args.warmup, "config": args.config,
+           "masks": args.masks, "parts": args.parts, "threads": args.threads, "rss_after_warmup_mb": rss0,
+           "rss_end_mb": rss_now, "growth_after_warmup_mb": rss_now - rss0,
+           "rss_max_after_warmup_mb": max([y for _, y in after], default=rss_now), "slope_kb_per_call": slope_kb,
+           "results_differing_from_first": int(differ), "wall_s": time.perf_counter() - t0,
+           "cpu_ms_per_call": (time.process_time() - c0) * 1e3 / max(1, done), "loadavg": os.getloadavg()[0],
+           "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "trace": grew,
+           "samples": {"call": xs, "rss_mb": ys}}
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=120)
+    ax.plot(xs, ys, lw=1.2, label="RSS")
+    if fit is not None:
+        a = np.asarray(after, dtype=float)
+        ax.plot(a[:, 0], np.polyval(fit, a[:, 0]), color="C3", lw=0.8, ls=":", label=f"fit: {slope_kb:+.2f} KB per call")
+    ax.axvline(args.warmup, color="0.6", ls="--", lw=0.8, label="end of warm-up")
+    ax.set_xlabel("call")
+    ax.set_ylabel("RSS (MB)")
+    ax.set_title(f"{args.config}, {args.masks} masks, {args.parts} parts, {done} calls: "
+                 f"{out['growth_after_warmup_mb']:+.1f} MB after warm-up", fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out)
+    plt.close(fig)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--calls", type=int, default=10_000)
@@ -43,10 +93,16 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--every", type=int, default=10, help="sample RSS every N calls")
+    ap.add_argument("--save-every", type=int, default=500, help="write the figure (and JSON) every N calls too")
     ap.add_argument("--out", default="docs/figures/soak_rss.png", help="RSS curve (PNG)")
-    ap.add_argument("--json", default=None, help="write the figures as JSON")
+    ap.add_argument("--json", default=None, help="write the figures and the RSS samples as JSON")
+    ap.add_argument("--trace", type=int, default=0, help="list the N allocation sites that grew most (tracemalloc)")
     args = ap.parse_args()
+    import matplotlib
     import torch
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401 (imported before the reference RSS, not mid-run)
 
     torch.set_num_threads(args.threads)
     import cellpose6d as cp
@@ -61,7 +117,8 @@ def main() -> int:
     differ = 0
     xs, ys = [], []
     rss0 = None
-    t0 = time.perf_counter()
+    snap0 = None
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in tqdm(range(args.calls), desc="soak", unit="call"):
         sig = signature(pipe(frame, instances=given))
         if ref is None:
@@ -70,41 +127,25 @@ def main() -> int:
         if i + 1 == args.warmup:
             gc.collect()
             rss0 = rss_mb()
+            if args.trace:
+                tracemalloc.start(8)
+                snap0 = tracemalloc.take_snapshot()
         if (i + 1) % args.every == 0 or i + 1 == args.calls:
             xs.append(i + 1)
             ys.append(rss_mb())
+        if (i + 1) % args.save_every == 0 and i + 1 < args.calls:
+            report(args, xs, ys, rss0, i + 1, differ, t0, c0, [])
     gc.collect()
-    rss_end = rss_mb()
-    if rss0 is None:
-        rss0 = ys[0]
-    after = [(x, y) for x, y in zip(xs, ys) if x >= args.warmup]
-    slope_kb = 0.0
-    if len(after) >= 2:
-        a = np.asarray(after, dtype=float)
-        slope_kb = float(np.polyfit(a[:, 0], a[:, 1], 1)[0] * 1024)
-    out = {"calls": args.calls, "warmup_calls": args.warmup, "config": args.config, "masks": args.masks,
-           "parts": args.parts, "rss_after_warmup_mb": rss0, "rss_end_mb": rss_end,
-           "growth_after_warmup_mb": rss_end - rss0, "slope_kb_per_call": slope_kb,
-           "results_differing_from_first": int(differ), "wall_s": time.perf_counter() - t0}
-    print(json.dumps(out, indent=1))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=120)
-    ax.plot(xs, ys, lw=1.2)
-    ax.axvline(args.warmup, color="0.6", ls="--", lw=0.8, label="end of warm-up")
-    ax.set_xlabel("call")
-    ax.set_ylabel("RSS (MB)")
-    ax.set_title(f"{args.config}, {args.masks} masks, {args.parts} parts: "
-                 f"{out['growth_after_warmup_mb']:+.1f} MB after warm-up")
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+    ys[-1] = rss_mb()
+    grew = []
+    if snap0 is not None:
+        for st in tracemalloc.take_snapshot().compare_to(snap0, "traceback")[: args.trace]:
+            grew.append({"kb": st.size_diff / 1024, "count": st.count_diff, "where": st.traceback.format()[-6:]})
+        tracemalloc.stop()
+    out = report(args, xs, ys, rss0, args.calls, differ, t0, c0, grew)
+    print(json.dumps({k: v for k, v in out.items() if k not in ("samples", "trace")}, indent=1))
+    for g in grew:
+        print(f"{g['kb']:+9.1f} KB in {g['count']:+d} blocks:\n    " + "\n    ".join(g["where"]))
     return 0
 
 

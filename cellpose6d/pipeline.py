@@ -415,8 +415,7 @@ class Pipeline:
         from .types import CameraIntrinsics
 
         K = self.cell.intrinsics if self.cell is not None else CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
-        lo_hi = self.cell.plausible_depth_range() if self.cell is not None else None
-        z_floor = 2.0 * lo_hi[0] if lo_hi is not None else 0.7  # the nearest bin floor / table depth
+        z_floor = self._floor_depth()
         models = list(self.library)
         n = len(models)
         poses = []
@@ -437,6 +436,20 @@ class Pipeline:
                 insts.append(Instance(mask, [m.name], source="warmup", instance_id=i))
         T_base_cam = None if self.cell is None else self.cell.T_base_cam
         return Frame(depth, K, rgb=rgb, T_base_cam=T_base_cam, frame_id="warmup"), insts
+
+    def _floor_depth(self) -> float:
+        """Camera z (m) of the bin floor's centre (else the table's centre; 0.7 without a cell
+        or hand-eye): where the warm-up frame's parts lie. Not the nearest table corner: on an
+        oblique camera that is far nearer than the parts and fails the depth-unit check."""
+        c = self.cell
+        if c is not None and c.T_base_cam is not None:
+            p = (c.bin.T_base_bin @ np.array([0.0, 0.0, c.bin.floor, 1.0]) if c.bin is not None else
+                 np.array([*c.table.centre_xy, c.table.height, 1.0]) if c.table is not None else None)
+            if p is not None:
+                z = float((np.linalg.inv(c.T_base_cam) @ p)[2])
+                if z > 0.05:
+                    return z
+        return 0.7
 
     def with_stages(self, estimator=None, refiner=None) -> "Pipeline":
         """A Pipeline sharing this one's library, cell, segmenter, verifier, fallback and grasp

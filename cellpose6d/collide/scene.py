@@ -127,7 +127,12 @@ def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
 def quat_wxyz(R: np.ndarray) -> np.ndarray:
     """(..., 4) unit quaternions (w, x, y, z) of rotation matrices (..., 3, 3)."""
     R = np.asarray(R, dtype=np.float64)
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()  # scipy: (x, y, z, w)
+    Rf = R.reshape(-1, 3, 3)
+    # scipy orthogonalizes every matrix by an SVD first unless told they are rotations
+    # (~1 ms per 150 grasps); products of rotations are, up to rounding.
+    valid = bool(np.abs(np.einsum("nij,nkj->nik", Rf, Rf) - np.eye(3)).max(initial=0.0) < 1e-9
+                 and (np.linalg.det(Rf) > 0).all())
+    q = Rotation.from_matrix(Rf, assume_valid=valid).as_quat()  # scipy: (x, y, z, w)
     return q[:, [3, 0, 1, 2]].reshape(R.shape[:-2] + (4,))
 
 
