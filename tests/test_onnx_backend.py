@@ -4,6 +4,7 @@ exported graph is cached and reused; a missing onnxruntime is a ConfigError sayi
 install it. The comparison tests skip where onnxruntime / onnx are not installed."""
 from __future__ import annotations
 
+import copy
 import importlib.util
 import sys
 
@@ -12,8 +13,12 @@ import pytest
 import torch
 
 from cellpose6d import registry
+from cellpose6d.cli import main as cli_main
 from cellpose6d.errors import ConfigError
+from cellpose6d.estimate.crops import repo_weights_dir
 from cellpose6d.nn.onnx_backend import FixedBinAvgPool2d, check_backend, onnx_dir
+from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet
+from cellpose6d.weights import load_checkpoint, save_checkpoint
 
 HAVE_ORT = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
 needs_ort = pytest.mark.skipif(not HAVE_ORT, reason="onnxruntime / onnx not installed (pip install cellpose6d[onnx])")
@@ -81,6 +86,22 @@ def test_backend_names_and_missing_onnxruntime(monkeypatch):
     assert check_backend("torch", "test") == "torch"
 
 
+def test_backend_is_a_stage_parameter():
+    for kind, name in [("estimator", n) for n in ESTIMATORS] + [("refiner", "learned"), ("segmenter", "auto"),
+                                                               ("segmenter", "centervote-rgbd")]:
+        assert "backend" in registry.accepted_params(registry.resolve(kind, name)), (kind, name)
+
+
+def test_export_cli_checks_before_work(tmp_path, capsys):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    assert cli_main(["export-onnx", "--all", "--out", str(f)]) == 2
+    assert "OutputError" in capsys.readouterr().err
+    if HAVE_ORT:
+        assert cli_main(["export-onnx", "--out", str(tmp_path / "graphs")]) == 2
+        assert "nothing to export" in capsys.readouterr().err
+
+
 @needs_ort
 @pytest.mark.parametrize("name", ESTIMATORS)
 def test_estimator_and_refiner_onnx_match_torch(name, scene, onnx_cache):
@@ -103,8 +124,12 @@ def test_estimator_and_refiner_onnx_match_torch(name, scene, onnx_cache):
     assert max(abs(x.score - y.score) for x, y in zip(ha, hb)) <= ATOL
     assert_poses_close(np.stack([h.T_cam_obj for h in ha]), np.stack([h.T_cam_obj for h in hb]))
 
-    ref_t = registry.create("refiner", "learned", base=name, num_threads=None)
-    ref_o = registry.create("refiner", "learned", base=name, num_threads=None, backend="onnx")
+    blob = load_checkpoint(repo_weights_dir() / f"{name}-refiner.pt")
+    net = PoseRefineNet(**blob["meta"]["net_kwargs"])
+    net.load_state_dict(blob["state_dict"])
+    ref_t = LearnedRefiner(net=net, estimator=est_t, meta=blob["meta"], num_threads=None)
+    ref_o = LearnedRefiner(net=copy.deepcopy(net), estimator=est_o, meta=blob["meta"], num_threads=None,
+                           backend="onnx")
     pts, cen = batch["points"], batch["centroid"]
     T0 = np.stack([h.T_cam_obj for h in ha])
     Ta = ref_t.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
@@ -134,9 +159,6 @@ def test_segmenter_onnx_matches_torch(modality, scene, onnx_cache):
 
 @needs_ort
 def test_export_is_cached_by_weights(onnx_cache, tmp_path):
-    from cellpose6d.weights import load_checkpoint, save_checkpoint
-    from cellpose6d.estimate.crops import repo_weights_dir
-
     est = registry.create("estimator", "cgaf-depth", num_threads=None, backend="onnx")
     path = est.backend_net().graph.path
     assert path.parent == onnx_dir() == onnx_cache and path.is_file()
@@ -151,3 +173,7 @@ def test_export_is_cached_by_weights(onnx_cache, tmp_path):
     w = save_checkpoint(tmp_path / "cgaf-depth.pt", sd, blob["meta"])
     other = registry.create("estimator", "cgaf-depth", weights=w, num_threads=None, backend="onnx")
     assert other.backend_net().graph.path != path
+    # the refiner from the registry runs its estimator (for features of other hypotheses) on onnx too
+    ref = registry.create("refiner", "learned", base="cgaf-depth", num_threads=None, backend="onnx")
+    assert ref.estimator.backend == "onnx" and ref.estimator.backend_net().graph.path == path
+    assert ref.backend_net().step_graph.path.is_file()

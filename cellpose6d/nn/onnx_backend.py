@@ -15,7 +15,7 @@ they are: the torch backend's outputs do not change.
 
 Exported graphs are written to :func:`onnx_dir` (``$CELLPOSE6D_ONNX_DIR``, else
 ``$CELLPOSE6D_CACHE/onnx``, else ``~/.cache/cellpose6d/onnx``) under a name keyed by a hash
-of the weights, the network class and settings, the input shapes, torch's version and the
+of the weights, the network's code and settings, the input shapes, torch's version and the
 export format: exported once (when the stage is built), reused by every later process,
 never downloaded. ``cellpose6d export-onnx`` writes them ahead of time.
 
@@ -37,7 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from torch import nn
+from torch import fx, nn
 
 from ..errors import CheckpointError, ConfigError, InputError
 from ..weights import state_fingerprint
@@ -111,6 +111,23 @@ def export_copy(module: nn.Module) -> nn.Module:
     return m
 
 
+def code_fingerprint(module: nn.Module) -> str:
+    """sha256 (16 hex) of the code a module runs: the source files of its submodules' classes
+    in this package and the generated code of torch.fx modules (BatchNorm-folded blocks), so
+    that a changed layer never reuses a graph exported from the old code."""
+    import sys
+
+    h = hashlib.sha256()
+    files = sorted({sys.modules[type(m).__module__].__file__ for m in module.modules()
+                    if type(m).__module__.startswith(__name__.split(".")[0] + ".")})
+    for f in files:
+        h.update(Path(f).read_bytes())
+    for m in module.modules():
+        if isinstance(m, fx.GraphModule):
+            h.update(m.code.encode())
+    return h.hexdigest()[:16]
+
+
 class _Method(nn.Module):
     """One method of a network as a module's forward (the unit torch.onnx.export traces)."""
 
@@ -151,7 +168,7 @@ class OnnxGraph:
         key = hashlib.sha256(json.dumps({
             "format": EXPORT_FORMAT, "opset": OPSET, "torch": torch.__version__.split("+")[0],
             "class": f"{type(net).__module__}.{type(net).__qualname__}", "method": method,
-            "signature": signature, "weights": state_fingerprint(target.state_dict()),
+            "signature": signature, "weights": state_fingerprint(target.state_dict()), "code": code_fingerprint(target),
             "inputs": self.specs, "outputs": self.outputs, "batch_dim": batch_dim,
         }, sort_keys=True, default=str).encode()).hexdigest()[:16]
         self.path = onnx_dir() / f"{name}-{method}-{key}.onnx"
