@@ -16,7 +16,12 @@ Reported:
   scene (what the robot would do); also the looser "the part has some GT-free grasp"
   precision; recall = grasp-ready parts with a free top grasp / parts with a GT-free grasp;
 - ``--pose-noise-*`` perturbs the observed poses (estimation error), ``--poses pipeline``
-  judges the full pipeline's output (estimated poses; GT masks);
+  judges the full pipeline's output: ``--config default|classical`` and ``--masks gt|auto``
+  (auto = the pipeline's own segmenter). A grasp-ready part succeeds when its top grasp at
+  the returned TCP and opening touches nothing in the true scene *and* a true part of the
+  reported class lies where it was reported (ADD(-S) < 0.1 d), i.e. the fingers close on it;
+  ``--look randomised`` randomises the look (colours, lights, background; the cell's camera
+  stays, since the pipeline checks frames against it);
 - ms per part: verification and grasp filtering (scene build shared over the frame's parts),
   medians over the frames.
 
@@ -34,6 +39,8 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from cellpose6d.config import VerifyConfig
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -42,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-visib", type=float, default=0.1, help="parts less visible are not instances")
     ap.add_argument("--min-parts", type=int, default=3)
     ap.add_argument("--max-parts", type=int, default=8)
-    ap.add_argument("--min-score", type=float, default=0.6, help="verification score of grasp-ready")
+    ap.add_argument("--min-score", type=float, default=VerifyConfig().min_score,
+                    help="verification score of grasp-ready (default: the product's)")
     ap.add_argument("--pose-noise-mm", type=float, default=0.0,
                     help="perturb the observed poses (translation std per axis, mm) to mimic estimation error")
     ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="rotation perturbation std (deg)")
@@ -50,6 +58,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", choices=["gt", "pipeline"], default="gt",
                     help="gt: the filter sees ground-truth poses; pipeline: the poses, scores and grasps of "
                          "cellpose6d.Pipeline (GT masks, default estimator/refiner) are judged")
+    ap.add_argument("--config", choices=["default", "classical"], default="classical",
+                    help="pipeline mode: the product default or the network-free configuration")
+    ap.add_argument("--masks", choices=["gt", "auto"], default="gt",
+                    help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
+    ap.add_argument("--look", choices=["default", "randomised"], default="default",
+                    help="pipeline mode: the generator's default look or randomised looks")
+    ap.add_argument("--threads", type=int, default=1, help="pipeline mode: CPU threads")
+    ap.add_argument("--sweep", default="0.5,0.6,0.65,0.7,0.75,0.8,0.85",
+                    help="pipeline mode: verification thresholds to report precision/recall at")
     ap.add_argument("--json", default="", help="write the numbers here")
     args = ap.parse_args(argv)
 
@@ -156,17 +173,30 @@ def main(argv: list[str] | None = None) -> int:
 
 def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
-    from cellpose6d.pipeline import Pipeline
     from cellpose6d.collide.scene import CollisionScene, ScenePart
-    from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig, VerifyConfig
+    from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig
+    from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.eval.metrics import add_or_adds
+    from cellpose6d.pipeline import Pipeline
 
     by_id = {m.obj_id: m for m in lib}
-    pcfg = PipelineConfig.classical().replace(
-        segmenter=StageConfig("gt"), verify=VerifyConfig(min_score=args.min_score),
-        grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
-    ready = ok = gt_pos = ready_ok_gt = n = 0
-    terr_ready, ms_collide, ms_verify = [], [], []
+    by_name = {m.name: m for m in lib}
+    base = PipelineConfig.classical() if args.config == "classical" else PipelineConfig()
+    pcfg = base.replace(num_threads=args.threads,
+                        grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
+    if args.masks == "gt":
+        pcfg = pcfg.replace(segmenter=StageConfig("gt"))
+    # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
+    cam = CameraConfig(fx_range=(580.0, 620.0))
+    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
+                      look=LookConfig(enabled=args.look == "randomised"))
+    # the pipeline runs with no score threshold; grasp-ready at threshold t = ready at 0 and score >= t,
+    # so one run gives the whole precision/recall curve of the verification threshold
+    pcfg = pcfg.replace(verify=VerifyConfig(min_score=0.0))
+    cands: list[tuple[float, bool, bool, str]] = []  # (score, collision-free, where reported, true part)
+    gt_pos = n_reported = 0
+    ms_frame: list[float] = []
     with Pipeline(lib, cell, pcfg) as pipe:
         for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
                       total=args.frames, desc="frames"):
@@ -177,30 +207,41 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
             vis = [g for g in s.gt if g.mask_visib is not None and g.visib_fract >= args.min_visib]
             if not vis:
                 continue
-            gt_of = {g.gt_index: g for g in vis}
-            for r in pipe.run(f, vis):
-                g = gt_of.get(r.instance_id)
-                if g is None:
+            gt_pos += sum(gt_filter.evaluate(gt_scene, names[g.gt_index]).n_feasible > 0 for g in vis)
+            t0 = time.perf_counter()
+            results = pipe.run(f, vis if args.masks == "gt" else None)
+            ms_frame.append((time.perf_counter() - t0) * 1e3)
+            n_reported += len(results)
+            for r in results:
+                if not (r.grasp_ready and r.grasps):
                     continue
-                n += 1
-                ms_collide.append(r.timings_ms.get("collide", 0.0))
-                ms_verify.append(r.timings_ms.get("verify", 0.0))
-                has_free = gt_filter.evaluate(gt_scene, names[g.gt_index]).n_feasible > 0
-                gt_pos += has_free
-                if r.grasp_ready and r.grasps:
-                    ready += 1
-                    top = r.grasps[0]
-                    free = not gt_filter.gripper_collides(gt_scene, top.T_cam_tcp, top.width)
-                    ok += free
-                    ready_ok_gt += free and has_free
-                    terr_ready.append(float(np.linalg.norm(r.T_cam_obj[:3, 3] - g.T_cam_obj[:3, 3])))
+                top = r.grasps[0]
+                free = not gt_filter.gripper_collides(gt_scene, top.T_cam_tcp, top.width)
+                # the true part this result stands for: one of the reported class within 0.1 d
+                m = by_name[r.obj_id]
+                err = {g.gt_index: add_or_adds(r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3],
+                                               g.T_cam_obj[:3, 3], m.points, m.adds_symmetric)
+                       for g in s.gt if g.obj_id == m.obj_id}
+                hit = min(err, key=err.get) if err else None
+                placed = hit is not None and err[hit] < 0.1 * m.diameter
+                score = r.verification.score if r.verification is not None else r.score
+                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}"))
+
+    def at(t: float) -> dict:
+        ready = [c for c in cands if c[0] >= t]
+        good = [c for c in ready if c[1] and c[2]]
+        return {"min_score": t, "ready_parts": len(ready), "ready_precision": len(good) / max(len(ready), 1),
+                "ready_collision_free": sum(c[1] for c in ready) / max(len(ready), 1),
+                "ready_not_where_reported": sum(not c[2] for c in ready),
+                "ready_recall": len({c[3] for c in good}) / max(gt_pos, 1)}
+
+    sweep = sorted({float(x) for x in args.sweep.split(",")} | {args.min_score})
     return {
-        "mode": "pipeline", "frames": args.frames, "seed": args.seed, "parts": n, "safety_mm": args.safety_mm,
-        "min_score": args.min_score, "ready_parts": ready, "gt_graspable_parts": gt_pos,
-        "ready_precision_top_grasp": ok / max(ready, 1), "ready_recall": ready_ok_gt / max(gt_pos, 1),
-        "ready_translation_error_mm_median": float(np.median(terr_ready) * 1e3) if terr_ready else None,
-        "ms_per_part_collide_median": float(np.median(ms_collide)) if ms_collide else 0.0,
-        "ms_per_part_verify_median": float(np.median(ms_verify)) if ms_verify else 0.0,
+        "mode": "pipeline", "config": args.config, "masks": args.masks, "look": args.look,
+        "frames": args.frames, "seed": args.seed, "safety_mm": args.safety_mm,
+        "reported_parts": n_reported, "gt_graspable_parts": gt_pos, **at(args.min_score),
+        "sweep": [at(t) for t in sweep],
+        "ms_per_frame_median": float(np.median(ms_frame)) if ms_frame else 0.0,
     }
 
 

@@ -65,9 +65,11 @@ class StageConfig(_Strict):
 
 class VerifyConfig(_Strict):
     enabled: bool = True
-    # Below this verification score a part is reported but never grasp-ready (0.6: a 1 cm / 5 deg
-    # error scores ~0.27 and a 3 mm / 3 deg error ~0.83 on generated scenes).
-    min_score: float = Field(0.6, ge=0.0, le=1.0)
+    # Below this verification score a part is reported but never grasp-ready. 0.75 is calibrated
+    # on held-out generated scenes with randomised looks (benchmarks/grasp_filter.py --poses
+    # pipeline, docs/benchmarks.md): with the pipeline's own segmentation, grasp-ready parts
+    # scoring 0.60-0.75 include wrong classes and flipped poses; above 0.75 none failed.
+    min_score: float = Field(0.75, ge=0.0, le=1.0)
     params: dict[str, Any] = Field(default_factory=dict)
 
 

@@ -130,7 +130,7 @@ class GraspFilter:
                  clearance_cap: float = 0.02, w_clearance: float = 0.4, w_angle: float = 0.3,
                  w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
                  max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
-                 min_verify_score: float = 0.6, occupancy_spacing_m: float = 0.005,
+                 min_verify_score: float = 0.75, occupancy_spacing_m: float = 0.005,
                  occupancy_min_points: int = 3, safety_margin_m: float = 0.002,
                  target_margin_m: float | None = None, **scene_kw) -> None:
         unknown = set(scene_kw) - _SCENE_KW
