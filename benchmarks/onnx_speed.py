@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     frame = s.frame
     results: dict = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "estimator": args.estimator,
                      "segmenter": args.segmenter, "parts": len(given), "machine": f"{os.cpu_count()}-core CPU",
-                     "cases": {}}
+                     "load_average_start": os.getloadavg(), "cases": {}}
     for n in args.threads:
         torch.set_num_threads(n)
         est = {b: registry.create("estimator", args.estimator, num_threads=n, backend=b) for b in ("torch", "onnx")}
@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             st = {b: stats(v) for b, v in times.items()}
             st["ratio"] = st["torch"]["median"] / st["onnx"]["median"]
             results["cases"][f"{part}/{scope}/threads={n}"] = st
+    results["load_average_end"] = os.getloadavg()
+    print(f"load average (1, 5, 15 min) at start {results['load_average_start']}, at end {results['load_average_end']}")
     for k, v in results["cases"].items():
         print(f"{k:32s} torch {v['torch']['median']:8.2f} / {v['torch']['p95']:8.2f} ms   "
               f"onnx {v['onnx']['median']:8.2f} / {v['onnx']['p95']:8.2f} ms   torch/onnx {v['ratio']:.2f}")
