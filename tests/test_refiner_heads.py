@@ -1,0 +1,196 @@
+"""The learned refiner's two heads: ``learned`` (dense: per-point displacements + weighted
+Kabsch) and ``learned-global`` (the papers' regressed residual pose). Selection by name,
+loading, a tiny training of the global head, and the fit guard on a hand-set residual."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+
+from cellpose6d import registry
+from cellpose6d.data.bop import gt_instances
+from cellpose6d.errors import CheckpointError, ConfigError
+from cellpose6d.estimate.crops import CropConfig
+from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
+from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet
+from cellpose6d.train.loop import ObjectTensors
+from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_datasets
+from cellpose6d.types import Hypothesis
+from cellpose6d.weights import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
+
+torch.set_num_threads(1)
+CROP = CropConfig(crop_size=32, num_points=64, min_points=16)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """Toy data, an (untrained, fixed) tiny estimator, and the meta of refiners tied to it."""
+    d = tmp_path_factory.mktemp("heads")
+    ts = toy_datasets(CROP, "rgbd", n_frames=40, seed=0)
+    lib = ts.library
+    kw = {"num_objects": 2, "num_points": CROP.num_points, "crop_size": CROP.crop_size, **tiny_pixelfusion_kwargs()}
+    torch.manual_seed(0)
+    net = PixelFusionNet(**kw)
+    save_checkpoint(d / "est.pt", net.state_dict(),
+                    {"format": FORMAT_ESTIMATOR, "architecture": "pixelfusion", "network_class": "PixelFusionNet",
+                     "modality": "rgbd", "objects": lib.names, "diameters": [m.diameter for m in lib],
+                     "net_kwargs": kw, "crop": asdict(CROP)})
+    est = PixelFusionEstimator.rgbd(weights=d / "est.pt", num_threads=None)
+
+    def meta(head):
+        rk = {"num_objects": 2, "emb_dim": net.emb_dim, **tiny_refiner_kwargs(), "head": head}
+        return {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": lib.names,
+                "base_estimator": "pixelfusion-rgbd", "base_weights": "est.pt", "base_key": est.key, "net_kwargs": rk}
+
+    return dict(d=d, ts=ts, lib=lib, est=est, meta=meta)
+
+
+def _global_net(setup, shift_m=0.0):
+    """A global-head refiner whose residual is the identity rotation and an object-frame
+    translation of ``shift_m`` along x (set in the output bias, the weights zero)."""
+    m = setup["meta"]("global")
+    net = PoseRefineNet(**m["net_kwargs"])
+    net.set_model_points(ObjectTensors.from_models(list(setup["lib"])).points[:, :500])
+    with torch.no_grad():
+        net.out.bias.view(2, 7)[:, 4] = shift_m * net.point_scale
+    return net, m
+
+
+def test_global_head_selected_by_name_and_loads_its_weights(setup, tmp_path):
+    net, meta = _global_net(setup, shift_m=0.002)
+    save_checkpoint(setup["d"] / "g.pt", net.state_dict(), meta)
+    ref = registry.create("refiner", "learned-global", weights=setup["d"] / "g.pt", num_threads=None)
+    assert isinstance(ref, LearnedRefiner) and ref.name == "learned-global" and ref.net.head_type == "global"
+    for k, v in net.state_dict().items():
+        assert torch.equal(ref.net.state_dict()[k], v), k
+    assert float(ref.net.out.bias.detach().view(2, 7)[1, 4]) == pytest.approx(0.02)
+    # The dense name refuses global weights and the global name dense ones.
+    with pytest.raises(CheckpointError, match="'global'-head refiner; 'learned' needs"):
+        registry.create("refiner", "learned", weights=setup["d"] / "g.pt", num_threads=None)
+    dm = setup["meta"]("dense")
+    save_checkpoint(setup["d"] / "dense.pt", PoseRefineNet(**dm["net_kwargs"]).state_dict(), dm)
+    assert registry.create("refiner", "learned", weights=setup["d"] / "dense.pt", num_threads=None).name == "learned"
+    with pytest.raises(CheckpointError, match="'dense'-head refiner; 'learned-global' needs"):
+        registry.create("refiner", "learned-global", weights=setup["d"] / "dense.pt", num_threads=None)
+    with pytest.raises(ConfigError, match="head"):
+        registry.create("refiner", "learned-global", weights=setup["d"] / "g.pt", head="dense")
+    with pytest.raises(ConfigError, match="head must be one of"):
+        LearnedRefiner(weights=setup["d"] / "g.pt", head="pointwise")
+
+
+def _toy_batch(objs, gen, n_points=64, shift_m=None):
+    """A batch of the toy parts seen whole: each sample is 64 of its object's model points at a
+    random pose (R_gt, t_gt) in the crop's centred frame, 0.5 mm noise, and a start pose off by
+    a pure translation (random direction; length ``shift_m`` or uniform in 0..12 mm), so that
+    the start's ADD is exactly that length. Returns (points, obj_idx, R0, t0, R_gt, t_gt)."""
+    from cellpose6d.train.loop import random_rotations_torch
+
+    B = 16
+    oi = torch.randint(0, 2, (B,), generator=gen)
+    sel = torch.randperm(objs.points.shape[1], generator=gen)[:n_points]
+    R = random_rotations_torch(B, math.pi, gen)
+    t = (torch.rand(B, 3, generator=gen) - 0.5) * 0.04
+    pts = torch.einsum("bij,bnj->bni", R, objs.points[oi][:, sel]) + t.unsqueeze(1)
+    pts = pts + 0.0005 * torch.randn(pts.shape, generator=gen)
+    d = torch.randn(B, 3, generator=gen)
+    d = d / d.norm(dim=-1, keepdim=True)
+    length = torch.full((B, 1), shift_m) if shift_m is not None else 0.012 * torch.rand(B, 1, generator=gen)
+    return pts, oi, R, t + d * length, R, t
+
+
+def test_tiny_trained_global_refiner_reduces_a_known_translation_error(setup):
+    """The global head trained with the refiner's own loss (``refine_step_losses``, two
+    unrolled iterations, Adam at the refiner's learning rate 5e-4) for 300 steps on whole toy
+    parts whose start poses are off by a translation of 0..12 mm. On fresh draws off by
+    exactly 8 mm (ADD = 8 mm by construction; the untrained head, an identity residual,
+    leaves exactly 8 mm), two iterations bring the mean translation error below 6.4 mm
+    (80 %): the residual is regressed from the pose-corrected points, whose mean is the
+    model centroid minus it. (The regressed head learns slowly: about 5.7 mm here, where the
+    dense head's nearest-model-point offsets would give the answer at once.)"""
+    from cellpose6d.refine.learned import refine_iterations
+    from cellpose6d.train.loop import refine_step_losses
+
+    objs = setup["ts"].objs
+    net, meta = _global_net(setup)
+    untrained = PoseRefineNet(**meta["net_kwargs"]).eval()
+    emb = torch.zeros(16, 64, meta["net_kwargs"]["emb_dim"])
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    opt = torch.optim.Adam(net.parameters(), lr=5e-4)
+    net.train()
+    for _ in range(300):
+        pts, oi, R0, t0, Rg, tg = _toy_batch(objs, gen)
+        mp = objs.sample(oi, 64, gen)
+        losses, _, _ = refine_step_losses(net, emb, pts, oi, R0, t0, Rg, tg, mp, objs, 2)
+        opt.zero_grad()
+        torch.stack(losses).sum().backward()
+        opt.step()
+    net.eval()
+    test_gen = torch.Generator().manual_seed(99)
+    before, after, same = [], [], []
+    with torch.no_grad():
+        for _ in range(4):
+            pts, oi, R0, t0, Rg, tg = _toy_batch(objs, test_gen, shift_m=0.008)
+            _, t1 = refine_iterations(net, pts, emb, oi, R0, t0, 2)
+            _, t2 = refine_iterations(untrained, pts, emb, oi, R0, t0, 2)
+            before += (t0 - tg).norm(dim=-1).tolist()
+            after += (t1 - tg).norm(dim=-1).tolist()
+            same += (t2 - tg).norm(dim=-1).tolist()
+    assert np.allclose(before, 0.008, atol=1e-6) and np.allclose(same, 0.008, atol=1e-6)
+    assert np.mean(after) < 0.8 * 0.008, (np.mean(before), np.mean(after))
+
+
+def test_fit_guard_rejects_a_step_that_raises_the_fit_residual(setup):
+    """A global head whose residual is a 2 mm object-frame x shift, from the GT poses of a
+    toy frame (1 mm depth noise). With a 2 cm inlier distance every observed point is an
+    inlier before and after (fitness 1 both), but the inlier RMSE grows: the guard keeps the
+    incoming pose with a note. Unguarded, two iterations move the pose by exactly
+    2 x 2 mm along the object's x axis in the camera frame (R[:, 0])."""
+    lib = setup["lib"]
+    net, meta = _global_net(setup, shift_m=0.002)
+    kw = dict(net=net, estimator=setup["est"], meta=meta, head="global", num_threads=None, inlier_dist=0.02)
+    guarded, plain = LearnedRefiner(**kw), LearnedRefiner(**kw, keep_better_fit=False)
+    s = setup["ts"].samples[-1]
+    insts, _ = gt_instances(s, lib)
+    hyps = [Hypothesis(lib[g.obj_id].name, g.T_cam_obj.copy(), 0.5, k) for k, g in enumerate(s.gt)]
+    for h0, g, p in zip(hyps, guarded.refine(s.frame, insts, hyps, lib), plain.refine(s.frame, insts, hyps, lib)):
+        R = h0.T_cam_obj[:3, :3]
+        assert np.allclose(p.T_cam_obj[:3, 3] - h0.T_cam_obj[:3, 3], 0.004 * R[:, 0], atol=1e-6)
+        assert np.allclose(p.T_cam_obj[:3, :3], R, atol=1e-6)
+        assert g.fit.fitness == p.fit.fitness == 1.0
+        assert g.fit.inlier_rmse < p.fit.inlier_rmse
+        assert np.array_equal(g.T_cam_obj, h0.T_cam_obj) and any("kept the incoming pose" in n for n in g.notes)
+        assert g.fit.iterations == 0
+
+
+@pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth"])
+def test_shipped_global_refiner_reproduces_its_manifest(name):
+    """The shipped global-head refiner loads by its registry name for its estimator and gives
+    its manifest's check figure again (the same fresh frames, seed CHECK_SEED)."""
+    import json
+
+    from cellpose6d.estimate.crops import repo_weights_dir
+    from cellpose6d.objects.library import load_builtin
+    from cellpose6d.train.run import DataSpec, check_samples
+    from cellpose6d.train.validate import evaluate_frames
+    from cellpose6d.weights import fingerprint
+
+    d = repo_weights_dir()
+    r, m = d / f"{name}-refiner-global.pt", d / f"{name}.manifest.json"
+    if not (r.is_file() and m.is_file()):
+        pytest.skip(f"no shipped global-head refiner for {name}")
+    man = json.loads(m.read_text())["refiner_global"]
+    assert fingerprint(r) == man["refiner_sha256_16"] and r.stat().st_size < 10e6
+    lib = load_builtin(with_grasps=False)
+    est = registry.create("estimator", name, num_threads=None)
+    assert est.key == man["estimator_sha256_16"]
+    ref = registry.create("refiner", "learned-global", base=name, num_threads=None)
+    assert ref.net.head_type == "global" and ref.name == "learned-global"
+    chk = man["check"]
+    spec = DataSpec(synth=1, look=chk["look"], min_visib=chk["min_visib"])
+    again = evaluate_frames(est, {ref.name: ref}, lib, check_samples(spec, lib, chk["frames"]), chk["min_visib"])
+    for stage, v in chk["results"].items():
+        assert abs(again[stage]["add(s)_0.1d"] - v["add(s)_0.1d"]) <= 0.03, (stage, again[stage], v)
