@@ -7,15 +7,16 @@ pixels; the fraction of missing depth over the image, on the object pixels, on t
 (``ring_out``, where a projector's shadow falls); the residual of the measured depth against
 the depth rendered at the ground-truth poses on object pixels (median, robust sigma = 1.4826
 MAD, p99 of |r|, fraction beyond 1 cm and 3 cm; on real frames the GT poses' own error is part
-of it); the depth quantisation step (most frequent spacing of the distinct depth values of the
-object pixels within 2.5 cm of 0.6 / 0.8 / 1.0 / 1.2 / 1.5 m). Object pixels: the GT visible masks.
+of it); the depth quantisation step (per frame the most frequent spacing of the distinct depth
+values of the object pixels within 2.5 cm of 0.6 / 0.8 / 1.0 / 1.2 / 1.5 m, median over the frames
+with at least 20 such values, shown from 3 frames). Object pixels: the GT visible masks.
 
 The renders use ``SynthConfig.randomised()`` with the model's ``sensor``; ``--like-real`` takes the
 real frames' median focal length and image size for the renders (so pixel-sized effects compare
 like for like) and their object distances for the camera range.
 
     python benchmarks/sensor_stats.py [--data DATASET_DIR] [--synth 40] [--seed 4242]
-        [--sensors basic,kinect,stereo,tof,mixed] [--like-real] [--json OUT.json] [--png OUT.png]
+        [--sensors basic,kinect,stereo,tof,mixed] [--like-real] [--override JSON] [--json OUT.json] [--png OUT.png]
 """
 from __future__ import annotations
 
@@ -65,6 +66,7 @@ class Acc:
         self.n = {k: 0 for k in ("img", "img_miss", "obj", "obj_miss", "edge", "edge_miss", "inner", "inner_miss",
                                  "ring", "ring_miss")}
         self.by_dist = np.zeros((2, EDGE_BINS))  # [pixels, missing] per distance to the mask border (px, inside)
+        self.steps: dict[float, list[float]] = {z0: [] for z0 in Q_BANDS}
         self.frames = 0
 
     def add(self, depth: np.ndarray, K, masks: list[np.ndarray], ref: np.ndarray) -> None:
@@ -77,6 +79,14 @@ class Acc:
         self.n["img_miss"] += int(miss.sum())
         self.z_all.append(depth[~miss][::16])
         k5 = np.ones((5, 5), np.uint8)
+        on_obj = np.zeros(depth.shape, bool)
+        for m in masks:
+            on_obj |= m
+        zf = depth[on_obj & ~miss]
+        for z0 in Q_BANDS:  # per frame: a randomised sensor may use another step in each view
+            step = quant_step(zf[np.abs(zf - z0) < 0.025])
+            if step is not None:
+                self.steps[z0].append(step)
         for m in masks:
             if m.sum() < 50:
                 continue
@@ -118,9 +128,8 @@ class Acc:
                "missing_by_edge_distance": (self.by_dist[1] / np.maximum(self.by_dist[0], 1)).tolist(),
                "quant_step_mm": {}}
         for z0 in Q_BANDS:
-            step = quant_step(z_obj[np.abs(z_obj - z0) < 0.025])
-            if step is not None:
-                out["quant_step_mm"][str(z0)] = 1e3 * step
+            if len(self.steps[z0]) >= 3:
+                out["quant_step_mm"][str(z0)] = 1e3 * float(np.median(self.steps[z0]))
         return out
 
     def hist_arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -144,8 +153,14 @@ def real_stats(data: Path, lib, max_frames: int | None, progress: bool) -> Acc:
     return acc
 
 
-def synth_stats(lib, sensor: str, n: int, seed: int, camera: CameraConfig | None, progress: bool) -> Acc:
-    cfg = dataclasses.replace(SynthConfig.randomised(), sensor=sensor, rgb_enabled=True)
+def synth_stats(lib, sensor: str, n: int, seed: int, camera: CameraConfig | None, progress: bool,
+                override: dict | None = None) -> Acc:
+    """Renders of ``SynthConfig.randomised()`` with ``sensor``; ``override``: SynthConfig fields
+    on top of it, field by field (e.g. ``{"kinect": {"flying_p": 0.5}}``)."""
+    base = dataclasses.replace(SynthConfig.randomised(), sensor=sensor, rgb_enabled=True).to_dict()
+    for k, v in (override or {}).items():
+        base[k] = {**base[k], **v} if isinstance(base.get(k), dict) and isinstance(v, dict) else v
+    cfg = SynthConfig.from_dict(base)
     if camera is not None:
         cfg = dataclasses.replace(cfg, camera=camera)
     acc = Acc(f"render {sensor}")
@@ -156,11 +171,12 @@ def synth_stats(lib, sensor: str, n: int, seed: int, camera: CameraConfig | None
 
 
 def like_real_camera(real: dict) -> CameraConfig:
-    """The renders' camera at the real frames' focal length, size and object distances."""
+    """The renders' camera at the real frames' focal length and size; camera-to-floor distances
+    from the real object depths, farther by the parts' height above the floor (0.1-0.25 m)."""
     fx = real["fx_median"] * 640.0 / real["size"][0]
     w, h = real["size"]
     return dataclasses.replace(SynthConfig.randomised().camera, fx_range=(fx, fx), width=w, height=h,
-                               distance_m=(max(0.3, real["z_obj_p5_m"]), real["z_obj_p95_m"] + 0.1))
+                               distance_m=(max(0.3, real["z_obj_p5_m"] + 0.1), real["z_obj_p95_m"] + 0.25))
 
 
 ROWS = [("fx (px), median [range]", lambda s: f"{s['fx_median']:.0f} [{s['fx_range'][0]:.0f}-{s['fx_range'][1]:.0f}]"),
@@ -229,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=4242)
     ap.add_argument("--sensors", default="basic,kinect,stereo,tof,mixed")
     ap.add_argument("--like-real", action="store_true", help="renders at the real focal length, size and distances")
+    ap.add_argument("--override", default=None,
+                    help='JSON of SynthConfig fields for the renders, e.g. \'{"kinect": {"flying_p": 0.5}}\'')
     ap.add_argument("--json", default=None)
     ap.add_argument("--png", default=None, help="histograms (default: next to --json, else none)")
     ap.add_argument("--no-progress", action="store_true")
@@ -240,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     sums = {"real": accs[0].summary()}
     cam = like_real_camera(sums["real"]) if args.like_real else None
     for sensor in [s.strip() for s in args.sensors.split(",") if s.strip()]:
-        a = synth_stats(lib, sensor, args.synth, args.seed, cam, prog)
+        a = synth_stats(lib, sensor, args.synth, args.seed, cam, prog, json.loads(args.override) if args.override else None)
         accs.append(a)
         sums[a.name] = a.summary()
     print(table(sums))

@@ -12,9 +12,10 @@ import pytest
 from cellpose6d.cli import main as cli_main
 from cellpose6d.data.synth.config import DepthNoiseConfig, KinectConfig, StereoConfig, SynthConfig, TofConfig
 from cellpose6d.data.synth.look import view_sensor
-from cellpose6d.data.synth.noise import (apply_sensor, dark_dropout, disparity_quantise, emitter_shadow,
-                                         fatten_edges, flying_pixels, intensity_noise, multipath_bias,
-                                         stereo_depth, textureless_holes, tof_amplitude)
+from cellpose6d.data.synth.noise import (apply_sensor, dark_dropout, disparity_quantise, edge_decay_dropout,
+                                         emitter_shadow, fatten_edges, flying_pixels, intensity_noise,
+                                         multipath_bias, shift_image, stereo_depth, textureless_holes,
+                                         tof_amplitude)
 from cellpose6d.errors import ConfigError
 from cellpose6d.types import CameraIntrinsics
 
@@ -41,6 +42,23 @@ def test_structured_light_quantisation_grows_with_z_squared():
     for z0, expect in ((1.0, 2.9e-3), (2.0, 11.6e-3)):
         z = np.linspace(z0 - 0.05, z0 + 0.05, 4001, dtype=np.float32)[None, :]
         assert steps_of(disparity_quantise(z, step)) == pytest.approx(expect, rel=0.03)
+
+
+def test_structured_light_output_in_whole_millimetres_without_disparity_lattice():
+    # the fitted default: no z^2 lattice, the driver's 1 mm output steps at 1 m and at 2 m alike
+    off = KinectConfig(flying=False, shadow=False, dark=False, edge_decay=False, misregistration_px=0.0)
+    for z0 in (1.0, 2.0):
+        z = np.tile(np.linspace(z0 - 0.05, z0 + 0.05, 400, dtype=np.float32), (10, 1))
+        out = apply_sensor("kinect", z, np.broadcast_to(FRONT[:1, :1], (10, 400, 3)), K, np.ones_like(z), z,
+                           DepthNoiseConfig().all_off(), off, np.random.default_rng(0))
+        assert steps_of(out) == pytest.approx(1e-3, rel=1e-3)
+        np.testing.assert_allclose(out, np.round(z * 1000) / 1000, atol=1e-6)
+    lattice = dataclasses.replace(off, disparity_quant=True, output_step_m=0.0)
+    base = dataclasses.replace(DepthNoiseConfig().all_off(), disparity_quant=True)
+    z = np.tile(np.linspace(1.95, 2.05, 400, dtype=np.float32), (10, 1))
+    out = apply_sensor("kinect", z, np.broadcast_to(FRONT[:1, :1], (10, 400, 3)), K, np.ones_like(z), z, base,
+                       lattice, np.random.default_rng(0))
+    assert steps_of(out) == pytest.approx(11.6e-3, rel=0.03)
 
 
 def test_stereo_disparity_rounding_steps_and_noise():
@@ -100,6 +118,28 @@ def test_dark_surfaces_drop_by_their_albedo():
     d = dark_dropout(a, 0.04, 0.12, rng)
     assert d[:, :50].all() and not d[:, 100:].any()
     assert d[:, 50:100].mean() == pytest.approx(0.5, abs=0.03)  # half way between 0.04 and 0.12
+
+
+def test_structured_light_edge_dropout_decays_with_distance_from_the_jump():
+    # a vertical jump at column 80 of a large image: pixels d px away miss with p exp(-(d - 1) / L)
+    z = np.full((2000, 160), 1.0, np.float32)
+    z[:, 80:] = 1.5
+    d = edge_decay_dropout(z, 0.02, 0.4, 2.0, np.random.default_rng(4))
+    # depth_edges marks columns 79 and 80; column 80 + k is k px from column 80
+    for k, expect in ((0, 0.4), (1, 0.4), (2, 0.4 * np.exp(-0.5)), (4, 0.4 * np.exp(-1.5))):
+        assert d[:, 80 + k].mean() == pytest.approx(expect, abs=0.03)
+        assert d[:, 79 - k].mean() == pytest.approx(expect, abs=0.03)
+    assert d[:, :40].mean() < 0.001  # 39+ px away: exp(-19) * 0.4
+    assert not edge_decay_dropout(np.full((50, 50), 1.0, np.float32), 0.02, 0.4, 2.0, np.random.default_rng(0)).any()
+
+
+def test_misregistration_shifts_the_depth_image_by_whole_pixels():
+    z = box_scene()
+    s = shift_image(z, np.array([2.0, -1.0]))  # 2 px right, 1 px up
+    np.testing.assert_array_equal(s[39:79, 52:62], 1.0)
+    assert (s[:, :2] == 0).all() and (s[-1] == 0).all()  # uncovered: missing
+    np.testing.assert_array_equal(s[:-1, 2:], z[1:, :-2])
+    np.testing.assert_array_equal(shift_image(z, np.array([0.4, -0.4])), z)  # nearest pixel: no shift
 
 
 def test_stereo_fattens_the_near_surface_into_the_background():

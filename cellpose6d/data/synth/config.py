@@ -75,8 +75,9 @@ SENSORS = ("basic", "kinect", "stereo", "tof", "mixed")
 
 @dataclass
 class KinectConfig:
-    """Structured light (Kinect v1, the YCB-Video sensor): :class:`DepthNoiseConfig` (axial
-    noise, disparity quantisation of ``disparity_step * z^2``, grazing, holes, range) plus
+    """Structured light (Kinect v1 / PrimeSense, the YCB-Video sensor): :class:`DepthNoiseConfig`
+    (axial noise, grazing, silhouette dropout, holes, range; its disparity quantisation of
+    ``disparity_step * z^2`` only with ``disparity_quant``) plus
 
     1. ``flying``: pixels within 1 px of a depth jump larger than ``flying_jump_m`` get, with
        probability ``flying_p``, a depth uniformly between the near and the far side (the
@@ -87,11 +88,23 @@ class KinectConfig:
     3. ``dark``: IR-dark surfaces return nothing: a pixel of albedo a (0..1, the grey level of its
        surface colour) is missing with probability 1 at ``a <= dark_lo``, 0 at ``a >= dark_hi``,
        linear between.
-    4. ``edge_erode_px``: the sensor's own validity filter removes the pixels within this many
-       px of a depth jump larger than ``flying_jump_m``, on both sides (0 = off).
+    4. ``edge_decay``: besides the basic model's 1-px silhouette dropout, missing depth reaches
+       several px from a depth jump larger than ``flying_jump_m`` (the correlation window does
+       not fit there): a pixel d px from the jump is missing with probability
+       ``edge_decay_p * exp(-(d - 1) / edge_decay_px)``.
+    5. ``misregistration_px``: the depth image, registered to the colour camera by the driver,
+       lands shifted against it by a per-view offset uniform in [-m, m] px in x and y (nearest
+       pixel), so silhouettes in depth and colour (and the masks) disagree by up to m px.
+    6. ``output_step_m``: the driver writes depth in these steps (whole millimetres; 0 = off).
+
+    Defaults fitted to the real YCB-Video dev frames (docs/sensors.md): they show whole-mm
+    steps at every depth and no z^2 disparity lattice (the driver interpolates), so
+    ``disparity_quant`` is off and ``output_step_m`` 1 mm.
     """
 
     weight: float = 1.0
+    disparity_quant: bool = False
+    output_step_m: float = 0.001
     flying: bool = True
     flying_jump_m: float = 0.02
     flying_p: float = 0.3
@@ -100,7 +113,10 @@ class KinectConfig:
     dark: bool = True
     dark_lo: float = 0.04
     dark_hi: float = 0.12
-    edge_erode_px: int = 0
+    edge_decay: bool = True
+    edge_decay_p: float = 0.15
+    edge_decay_px: float = 4.0
+    misregistration_px: float = 1.0
 
 
 @dataclass

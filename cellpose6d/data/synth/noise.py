@@ -8,6 +8,8 @@ albedo (H, W) grey reflectance in [0, 1].
 """
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 
@@ -138,6 +140,27 @@ def emitter_shadow(z: np.ndarray, K: CameraIntrinsics, offset_x_m: float) -> np.
     return valid & (col < before - 1e-6)
 
 
+def edge_decay_dropout(z: np.ndarray, jump_m: float, p: float, decay_px: float,
+                       rng: np.random.Generator) -> np.ndarray:
+    """Missing near depth jumps: a pixel at distance d px (>= 1) from the nearest pixel of a jump
+    larger than ``jump_m`` (:func:`depth_edges`, width 1) is dropped with probability
+    ``p exp(-(d - 1) / decay_px)``; the jump pixels themselves (d = 0) with probability p. Bool."""
+    edges = depth_edges(z, jump_m, 1)
+    if not edges.any():
+        return np.zeros(z.shape, bool)
+    d = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5)
+    prob = np.float32(p) * np.exp(-np.maximum(d - 1.0, 0.0) / np.float32(decay_px))
+    return (z > 0) & (rng.random(z.shape, dtype=np.float32) < prob)
+
+
+def shift_image(z: np.ndarray, offset_px: np.ndarray) -> np.ndarray:
+    """``z`` moved by ``offset_px`` = (dx, dy) px (out(u + dx, v + dy) = z(u, v)), nearest pixel;
+    uncovered pixels are missing (0)."""
+    H, W = z.shape
+    M = np.array([[1.0, 0.0, float(offset_px[0])], [0.0, 1.0, float(offset_px[1])]], np.float64)
+    return cv2.warpAffine(z, M, (W, H), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
 def dark_dropout(albedo: np.ndarray, lo: float, hi: float, rng: np.random.Generator) -> np.ndarray:
     """Missing where the surface is too dark for the sensor: probability 1 at albedo <= lo, 0 at
     albedo >= hi, linear between. Bool (H, W)."""
@@ -241,18 +264,26 @@ def _base_dropout(depth: np.ndarray, normals: np.ndarray, K: CameraIntrinsics, b
 def apply_kinect(depth: np.ndarray, normals: np.ndarray, K: CameraIntrinsics, albedo: np.ndarray,
                  base: DepthNoiseConfig, cfg: KinectConfig, rng: np.random.Generator) -> np.ndarray:
     """Structured light: flying pixels on the clean depth, then the ``basic`` model (axial noise,
-    disparity quantisation, grazing, silhouette dropout, holes, range), then projector shadows,
-    dark surfaces and the edge erosion of the sensor's validity filter."""
+    disparity quantisation if ``cfg.disparity_quant``, grazing, silhouette dropout, holes, range)
+    and the driver's output steps, then projector shadows,
+    dark surfaces, dropout decaying with the distance to depth jumps, and the misregistration
+    shift of the depth image."""
     values = flying_pixels(depth, cfg.flying_jump_m, cfg.flying_p, rng) if cfg.flying else None
+    if not cfg.disparity_quant:
+        base = dataclasses.replace(base, disparity_quant=False)
     z = apply_depth_noise(depth, normals, K, base, rng, values=values)
+    if cfg.output_step_m > 0:
+        z = (np.round(z / np.float32(cfg.output_step_m)) * np.float32(cfg.output_step_m)).astype(np.float32)
     drop = np.zeros(depth.shape, bool)
     if cfg.shadow:
         drop |= emitter_shadow(depth, K, cfg.projector_x_m)
     if cfg.dark:
         drop |= (depth > 0) & dark_dropout(albedo, cfg.dark_lo, cfg.dark_hi, rng)
-    if cfg.edge_erode_px > 0:
-        drop |= depth_edges(depth, cfg.flying_jump_m, cfg.edge_erode_px)
+    if cfg.edge_decay and cfg.edge_decay_p > 0:
+        drop |= edge_decay_dropout(depth, cfg.flying_jump_m, cfg.edge_decay_p, cfg.edge_decay_px, rng)
     z[drop] = 0.0
+    if cfg.misregistration_px > 0:
+        z = shift_image(z, rng.uniform(-cfg.misregistration_px, cfg.misregistration_px, 2))
     return z
 
 
