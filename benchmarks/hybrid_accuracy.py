@@ -3,8 +3,9 @@ without the verification-gated classical fallback, against FPFH + RANSAC + ICP.
 
 Each configuration runs ``Pipeline`` (estimate -> refine -> verify [-> fallback]) on the same
 generated frames (seed never used in training, visib_fract >= 0.3), collision and grasps off.
-Per configuration: ADD(-S)@0.1d (all and per object), ADD-S AUC, the share of instances sent
-to the fallback, and the per-object pipeline time (median and p95 over frames of frame time /
+Per configuration: ADD(-S)@0.1d (all and per object), ADD-S AUC, the share of instances whose
+pose came from the fallback estimator and the share that got any second opinion (the flips of
+the learned pose first, see ``Pipeline.verify_and_choose``), and the per-object pipeline time (median and p95 over frames of frame time /
 instances), with its ratio to the FPFH pipeline.
 
     python benchmarks/hybrid_accuracy.py --frames 100 --seed 777 --taus 0.1 0.2 0.3 0.5 --threads 1
@@ -55,14 +56,16 @@ def main() -> int:
     configs = {f"fpfh + {args.refiner}": PipelineConfig(estimator=StageConfig("fpfh"), **off, **no_fb),
                f"{args.estimator} + {args.refiner}": PipelineConfig(estimator=StageConfig(args.estimator, est_params),
                                                                    **off, **no_fb)}
+    # The product default's second-opinion estimator (its FPFH parameters), else plain FPFH.
+    fallback = PipelineConfig.product_default().fallback_estimator or StageConfig("fpfh")
     for tau in args.taus:
         configs[f"{args.estimator} + {args.refiner}, fallback fpfh @ viol > {tau:g}"] = PipelineConfig(
-            estimator=StageConfig(args.estimator, est_params), fallback_estimator=StageConfig("fpfh"),
+            estimator=StageConfig(args.estimator, est_params), fallback_estimator=fallback,
             fallback_max_violation=tau, **off)
     table = {}
     for name, cfg in configs.items():
         pipe = Pipeline(lib, None, cfg)
-        e_s, e_a, sym, diam, objs, fb, ms = [], [], [], [], [], [], []
+        e_s, e_a, sym, diam, objs, fb, so, ms = [], [], [], [], [], [], [], []
         for s in tqdm(samples, desc=name[:40], unit="frame"):
             insts, gts = gt_instances(s, lib, args.min_visib)
             if not insts:
@@ -74,23 +77,26 @@ def main() -> int:
                 m, r = lib[g.obj_id], res.get(inst.instance_id)
                 objs.append(m.name), sym.append(m.adds_symmetric), diam.append(m.diameter)
                 if r is None:
-                    e_s.append(np.inf), e_a.append(np.inf), fb.append(False)
+                    e_s.append(np.inf), e_a.append(np.inf), fb.append(False), so.append(False)
                     continue
                 Re, te, Rg, tg = r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3]
                 e_s.append(adds(Re, te, Rg, tg, m.points)), e_a.append(add(Re, te, Rg, tg, m.points))
                 fb.append(r.estimator != pipe.estimator.name)
+                so.append(fb[-1] or any(n.startswith("second opinion") for n in r.notes))
         e = np.where(np.asarray(sym), e_s, e_a)
         d, o = np.asarray(diam), np.asarray(objs)
         table[name] = {"n": len(e), "add(s)_0.1d": float(recall_at(e, d, 0.1)), "adds_auc": float(auc(np.asarray(e_s))),
                        "add(s)_0.1d_per_object": {k: float(recall_at(e[o == k], d[o == k], 0.1)) for k in sorted(set(objs))},
-                       "fallback_share": float(np.mean(fb)), "ms_per_object_median": float(np.median(ms)),
+                       "fallback_share": float(np.mean(fb)), "second_opinion_share": float(np.mean(so)),
+                       "ms_per_object_median": float(np.median(ms)),
                        "ms_per_object_p95": float(np.percentile(ms, 95))}
     base = table[f"fpfh + {args.refiner}"]["ms_per_object_median"]
-    print(f"\n{'pipeline':60s} {'n':>4s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'fallback':>8s} "
+    print(f"\n{'pipeline':60s} {'n':>4s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'fallback':>8s} {'2nd op.':>7s} "
           f"{'ms/obj med':>10s} {'p95':>6s} {'speed-up':>8s}")
     for name, r in table.items():
         r["speedup_vs_fpfh"] = base / r["ms_per_object_median"]
         print(f"{name:60s} {r['n']:4d} {r['add(s)_0.1d']:11.3f} {r['adds_auc']:9.3f} {r['fallback_share']:8.3f} "
+              f"{r['second_opinion_share']:7.3f} "
               f"{r['ms_per_object_median']:10.1f} {r['ms_per_object_p95']:6.1f} {r['speedup_vs_fpfh']:8.2f}")
     print("\nADD(S)<0.1d per object:")
     for name, r in table.items():

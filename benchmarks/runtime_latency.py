@@ -1,5 +1,5 @@
 """Per-frame latency of the call a cell controller makes: ``Pipeline.run`` on one generated
-bin frame, median / p95 per frame and per stage, the first call of a fresh Pipeline (cold
+bin frame, median / p95 per frame and per stage (wall, and process CPU time), the first call of a fresh Pipeline (cold
 caches) against the first call after ``warmup()`` and the warm calls.
 
 Wall time depends on what else runs on the machine: the load average at start and end is
@@ -49,6 +49,28 @@ def build(args, library=None):
     return lib, s.frame, cell, cfg, (given if args.masks == "gt" else None)
 
 
+def cpu_per_stage(pipe) -> dict[str, float]:
+    """Wrap ``pipe``'s stage methods to add their process CPU time (ms) to the returned dict
+    (``verify`` without the fallback's second opinion, which is ``fallback``)."""
+    acc: dict[str, float] = {}
+
+    def wrap(name: str, key: str):
+        fn = getattr(pipe, name)
+
+        def timed(*a, **k):
+            c0 = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[key] = acc.get(key, 0.0) + (time.process_time() - c0) * 1e3
+        setattr(pipe, name, timed)
+
+    for name, key in (("segment", "segment"), ("estimate", "estimate"), ("refine", "refine"),
+                      ("verify_and_choose", "verify"), ("_verified_fallback", "fallback"), ("collide", "collide")):
+        wrap(name, key)
+    return acc
+
+
 def timed_call(pipe, frame, given):
     w0, c0 = time.perf_counter(), time.process_time()
     res = pipe(frame, instances=given)
@@ -94,14 +116,20 @@ def main() -> int:
     print(f"Pipeline() + warmup() {(time.perf_counter() - t0) * 1e3 - first_after_warmup_ms:.0f} ms "
           f"(warmup {warmup_ms:.0f}); first call after warmup {first_after_warmup_ms:.0f} ms", flush=True)
 
-    wall, cpu, stages = [], [], {}
+    wall, cpu, stages, stages_cpu = [], [], {}, {}
+    acc = cpu_per_stage(pipe)
     prof = cProfile.Profile(time.process_time) if args.profile else None  # CPU time: robust to load
     from tqdm import tqdm
 
     for _ in tqdm(range(args.calls), desc="warm calls", unit="call"):
         if prof:
             prof.enable()
+        acc.clear()
         res, w, c = timed_call(pipe, frame, given)
+        if "verify" in acc:
+            acc["verify"] -= acc.get("fallback", 0.0)
+        for k, v in acc.items():
+            stages_cpu.setdefault(k, []).append(v)
         if prof:
             prof.disable()
         wall.append(w)
@@ -117,6 +145,7 @@ def main() -> int:
         "first_call_after_warmup_ms": first_after_warmup_ms,
         "frame_wall_ms": _stats(wall), "frame_cpu_ms": _stats(cpu),
         "stage_ms": {k: _stats(v) for k, v in stages.items()},
+        "stage_cpu_ms": {k: _stats(v + [0.0] * (args.calls - len(v))) for k, v in stages_cpu.items()},
         "per_part_wall_ms": float(np.median(wall)) / max(1, len(res)),
         "loadavg_start": load0[0], "loadavg_end": load1[0], "cpus": os.cpu_count(),
     }
@@ -124,7 +153,9 @@ def main() -> int:
     print(f"per frame: median {f['median']:.1f} ms, p95 {f['p95']:.1f} ms (cpu median {out['frame_cpu_ms']['median']:.1f} ms); "
           f"per part {out['per_part_wall_ms']:.1f} ms; load average {load0[0]:.1f} -> {load1[0]:.1f}")
     for k, v in out["stage_ms"].items():
-        print(f"  {k:<9} median {v['median']:7.1f} ms  p95 {v['p95']:7.1f} ms")
+        c = out["stage_cpu_ms"].get(k, {"median": 0.0, "p95": 0.0})
+        print(f"  {k:<9} median {v['median']:7.1f} ms  p95 {v['p95']:7.1f} ms   cpu median {c['median']:7.1f} ms  "
+              f"p95 {c['p95']:7.1f} ms")
     out["budgets"] = []
     for b in args.budgets:
         w0 = time.perf_counter()

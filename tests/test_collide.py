@@ -200,3 +200,26 @@ def test_without_masks_the_rendered_silhouettes_stand_in():
     without = gf.check(frame, hyps, LIB, CELL)
     assert [r.feasible.tolist() for r in with_masks] == [r.feasible.tolist() for r in without]
     assert gf.check(frame, [], LIB, CELL) == []
+
+
+def test_reused_fcl_objects_give_a_fresh_filters_results_and_stop_growing():
+    # The filter re-poses pooled fcl objects from call to call (python-fcl leaks what it frees):
+    # a second scene checked by the same filter must come out as a fresh filter's, with the
+    # first scene's objects re-posed rather than stale, and the pools must not grow.
+    a = [_T(-0.05, 0.0), _T(0.06, 0.02)]
+    b = [_T(0.0, -0.04), _T(0.09, 0.05)]
+    fa, ia, ha = _frame(a)
+    fb, ib, hb = _frame(b)
+    reused = GraspFilter()
+    reused.check(fa, ha, LIB, CELL, ia)
+    sizes = [sum(len(v) for v in p._objs.values()) for p in (reused._scene_pool, reused._grip_pool)]
+    got = reused.check(fb, hb, LIB, CELL, ib)
+    want = GraspFilter().check(fb, hb, LIB, CELL, ib)
+
+    def sig(reps):
+        return [(r.plausible, r.penetration_m, r.feasible.tolist(),
+                 [(g.grasp_index, g.clearance, g.T_cam_tcp.tobytes()) for g in r.grasps]) for r in reps]
+    assert sig(got) == sig(want)
+    assert sig(want) != sig(GraspFilter().check(fa, ha, LIB, CELL, ia))  # the two scenes differ
+    reused.check(fa, ha, LIB, CELL, ia)
+    assert [sum(len(v) for v in p._objs.values()) for p in (reused._scene_pool, reused._grip_pool)] == sizes
