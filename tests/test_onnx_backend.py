@@ -177,3 +177,29 @@ def test_export_is_cached_by_weights(onnx_cache, tmp_path):
     ref = registry.create("refiner", "learned", base="cgaf-depth", num_threads=None, backend="onnx")
     assert ref.estimator.backend == "onnx" and ref.estimator.backend_net().graph.path == path
     assert ref.backend_net().step_graph.path.is_file()
+
+
+@needs_ort
+@pytest.mark.parametrize("head", ["dense", "global"])
+def test_refiner_step_heads_onnx_match_torch(head, onnx_cache):
+    from cellpose6d.nn.onnx_backend import OnnxRefineNet
+    from cellpose6d.refine.learned import refine_iterations
+
+    torch.manual_seed(0)
+    net = PoseRefineNet(num_objects=3, emb_dim=16, head=head, n_model_points=50).eval()
+    with torch.no_grad():
+        for p in net.parameters():   # the untrained heads output the identity: make them say something
+            p.normal_(0.0, 0.1)
+        net.set_model_points(torch.randn(3, 50, 3) * 0.03)
+    runner = OnnxRefineNet(net, num_points=64, name=f"tiny-{head}", signature={"head": head}, threads=1)
+    pts = torch.randn(4, 64, 3) * 0.03
+    emb = torch.randn(4, 64, 16)
+    oi = torch.tensor([0, 2, 1, 2])
+    R0 = torch.eye(3).expand(4, 3, 3).contiguous()
+    t0 = torch.full((4, 3), 0.01)
+    with torch.inference_mode():
+        Ra, ta = refine_iterations(net, pts, emb, oi, R0, t0, 2)
+        Rb, tb = refine_iterations(runner, pts, emb, oi, R0, t0, 2)
+    assert (ta - t0).abs().max() > 1e-3                    # the steps moved the pose
+    np.testing.assert_allclose(tb.numpy(), ta.numpy(), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(Rb.numpy(), Ra.numpy(), rtol=0, atol=1e-4)
