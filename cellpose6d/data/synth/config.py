@@ -88,7 +88,8 @@ class KinectConfig:
     3. ``dark``: IR-dark surfaces return nothing: a pixel of albedo a (0..1, the grey level of its
        surface colour) is missing with probability 1 at ``a <= dark_lo``, 0 at ``a >= dark_hi``,
        linear between.
-    4. ``edge_decay``: besides the basic model's 1-px silhouette dropout, missing depth reaches
+    4. ``edge_decay``: besides the basic model's 1-px silhouette dropout (its ``edge_p`` scaled
+       by ``silhouette_scale``), missing depth reaches
        several px from a depth jump larger than ``flying_jump_m`` (the correlation window does
        not fit there): a pixel d px from the jump is missing with probability
        ``edge_decay_p * exp(-(d - 1) / edge_decay_px)``.
@@ -113,10 +114,11 @@ class KinectConfig:
     dark: bool = True
     dark_lo: float = 0.04
     dark_hi: float = 0.12
+    silhouette_scale: float = 0.4
     edge_decay: bool = True
     edge_decay_p: float = 0.15
     edge_decay_px: float = 4.0
-    misregistration_px: float = 1.0
+    misregistration_px: float = 1.5
 
 
 @dataclass

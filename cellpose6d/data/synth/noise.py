@@ -269,8 +269,8 @@ def apply_kinect(depth: np.ndarray, normals: np.ndarray, K: CameraIntrinsics, al
     dark surfaces, dropout decaying with the distance to depth jumps, and the misregistration
     shift of the depth image."""
     values = flying_pixels(depth, cfg.flying_jump_m, cfg.flying_p, rng) if cfg.flying else None
-    if not cfg.disparity_quant:
-        base = dataclasses.replace(base, disparity_quant=False)
+    base = dataclasses.replace(base, disparity_quant=base.disparity_quant and cfg.disparity_quant,
+                               edge_p=base.edge_p * cfg.silhouette_scale)
     z = apply_depth_noise(depth, normals, K, base, rng, values=values)
     if cfg.output_step_m > 0:
         z = (np.round(z / np.float32(cfg.output_step_m)) * np.float32(cfg.output_step_m)).astype(np.float32)
