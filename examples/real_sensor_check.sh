@@ -57,7 +57,7 @@ if [ ! -f "$OUT_DIR/synth/synth_config.json" ]; then
 fi
 
 WEIGHTS="$OUT_DIR/train/pixelfusion-depth.pt"
-if [ ! -f "$WEIGHTS" ]; then
+if [ ! -f "$OUT_DIR/train/manifest.json" ]; then  # written when the training has finished
     step "training pixelfusion-depth, $EPOCHS epochs"
     rm -rf "$OUT_DIR/train"
     "$CELLPOSE6D" train --estimator pixelfusion-depth --objects "$MODELS_DIR" --data "$OUT_DIR/synth" \
