@@ -81,13 +81,14 @@ def main(argv: list[str] | None = None) -> int:
             T[:, :3, 3] = b["centroid"].numpy()
             return T
 
+        def refine(r, b, e):
+            return lambda: r.refine_tensors(b["points"], b["centroid"], e, b["obj_idx"], T_init(b))
+
         calls = {
             ("estimator", "part"): {k: (lambda e=e: e.run_network(one)) for k, e in est.items()},
             ("estimator", "frame"): {k: (lambda e=e: e.run_network(full)) for k, e in est.items()},
-            ("refiner", "part"): {k: (lambda r=r: r.refine_tensors(one["points"], one["centroid"], emb["part"],
-                                                                   one["obj_idx"], T_init(one))) for k, r in ref.items()},
-            ("refiner", "frame"): {k: (lambda r=r: r.refine_tensors(full["points"], full["centroid"], emb["frame"],
-                                                                    full["obj_idx"], T_init(full))) for k, r in ref.items()},
+            ("refiner", "part"): {k: refine(r, one, emb["part"]) for k, r in ref.items()},
+            ("refiner", "frame"): {k: refine(r, full, emb["frame"]) for k, r in ref.items()},
             ("segmenter", "frame"): {"torch": lambda: seg["torch"].net(x), "onnx": lambda: seg["onnx"].onnx(x)},
         }
         for (part, scope), fns in tqdm(calls.items(), desc=f"{n} thread(s)", file=sys.stderr):

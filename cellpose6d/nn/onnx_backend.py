@@ -9,7 +9,7 @@ least-squares (Kabsch) pose fits, the selection of correspondence-posed rows), r
 around the onnxruntime session. Its torch ``forward`` is ``finish(graph(prepare(...)))``.
 
 Adaptive average pooling with bins that do not divide the map (PSPNet's 3 x 3 and 6 x 6
-bins on a 8 x 8 map) has no ONNX operator; the exported copy pools the same bins by slicing
+bins on an 8 x 8 map) has no ONNX operator; the exported copy pools the same bins by slicing
 (:class:`FixedBinAvgPool2d`) at the fixed crop / input size. The torch networks are left as
 they are: the torch backend's outputs do not change.
 
@@ -162,7 +162,8 @@ class OnnxGraph:
                  name: str, signature: Any, threads: int, batch_dim: bool = True) -> None:
         ort = onnxruntime()
         self.inputs, self.outputs = tuple(example), tuple(outputs)
-        self.specs = {k: (tuple(v.shape[1:]) if batch_dim else tuple(v.shape), str(v.dtype)) for k, v in example.items()}
+        self.specs = {k: (tuple(v.shape[1:]) if batch_dim else tuple(v.shape), str(v.dtype))
+                      for k, v in example.items()}
         self.batch_dim = batch_dim
         target = export_copy(net)
         key = hashlib.sha256(json.dumps({

@@ -322,8 +322,8 @@ class LearnedRefiner(Refiner):
         R0 = torch.from_numpy(T_init[:, :3, :3].astype(np.float32)).to(self.device)
         t0 = torch.from_numpy((T_init[:, :3, 3] - c).astype(np.float32)).to(self.device)
         with torch.inference_mode():
-            R, t = refine_iterations(self.backend_net(), points.to(self.device), emb.to(self.device), obj_idx.to(self.device),
-                                     R0, t0, M)
+            R, t = refine_iterations(self.backend_net(), points.to(self.device), emb.to(self.device),
+                                     obj_idx.to(self.device), R0, t0, M)
         T = np.tile(np.eye(4), (len(T_init), 1, 1))
         Rn = R.double().cpu().numpy()
         # Re-orthonormalise: float32 products drift by ~1e-7 per iteration.
