@@ -9,8 +9,8 @@ arrays included, C++ allocations of Open3D / fcl not) that grew most after the w
         [--masks gt|auto] [--every 10] [--save-every 500] [--trace 10] [--out docs/figures/soak_rss.png]
         [--json result.json]
 
-The figure and the JSON are also written every ``--save-every`` calls, so a run stopped early
-leaves its curve so far.
+The JSON is also written every ``--save-every`` calls, so a run stopped early leaves its
+samples (``--plot JSON`` draws them).
 """
 from __future__ import annotations
 
@@ -41,18 +41,16 @@ def signature(results) -> bytes:
     return b"|".join(parts)
 
 
-def report(args, xs, ys, rss0, done: int, differ: int, t0: float, c0: float, grew: list) -> dict:
-    """The figures after ``done`` calls; writes the PNG (and the JSON with ``--json``)."""
+def report(args, xs, ys, rss0, done: int, differ: int, t0: float, c0: float, grew: list, plot: bool = True) -> dict:
+    """The figures after ``done`` calls; writes the JSON (``--json``) and, with ``plot``, the PNG."""
     rss_now = ys[-1] if ys else rss_mb()
     if rss0 is None:
         rss0 = ys[0] if ys else rss_now
     after = [(x, y) for x, y in zip(xs, ys) if x >= args.warmup]
     slope_kb = 0.0
-    fit = None
     if len(after) >= 2:
         a = np.asarray(after, dtype=float)
-        fit = np.polyfit(a[:, 0], a[:, 1], 1)
-        slope_kb = float(fit[0] * 1024)
+        slope_kb = float(np.polyfit(a[:, 0], a[:, 1], 1)[0] * 1024)
     out = {"calls": done, "calls_planned": args.calls, "warmup_calls": args.warmup, "config": args.config,
            "masks": args.masks, "parts": args.parts, "threads": args.threads, "rss_after_warmup_mb": rss0,
            "rss_end_mb": rss_now, "growth_after_warmup_mb": rss_now - rss0,
@@ -61,26 +59,37 @@ def report(args, xs, ys, rss0, done: int, differ: int, t0: float, c0: float, gre
            "cpu_ms_per_call": (time.process_time() - c0) * 1e3 / max(1, done), "loadavg": os.getloadavg()[0],
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "trace": grew,
            "samples": {"call": xs, "rss_mb": ys}}
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    if plot:
+        plot_rss(out, args.out)
+    return out
+
+
+def plot_rss(out: dict, path: str) -> None:
+    """The RSS curve of a report (``out``) with its fitted slope, as a PNG."""
     import matplotlib.pyplot as plt
+
+    xs, ys = out["samples"]["call"], out["samples"]["rss_mb"]
+    after = [(x, y) for x, y in zip(xs, ys) if x >= out["warmup_calls"]]
+    fit = np.polyfit(*np.asarray(after, dtype=float).T, 1) if len(after) >= 2 else None
+    slope_kb = out["slope_kb_per_call"]
 
     fig, ax = plt.subplots(figsize=(6, 3.2), dpi=120)
     ax.plot(xs, ys, lw=1.2, label="RSS")
     if fit is not None:
         a = np.asarray(after, dtype=float)
         ax.plot(a[:, 0], np.polyval(fit, a[:, 0]), color="C3", lw=0.8, ls=":", label=f"fit: {slope_kb:+.2f} KB per call")
-    ax.axvline(args.warmup, color="0.6", ls="--", lw=0.8, label="end of warm-up")
+    ax.axvline(out["warmup_calls"], color="0.6", ls="--", lw=0.8, label="end of warm-up")
     ax.set_xlabel("call")
     ax.set_ylabel("RSS (MB)")
-    ax.set_title(f"{args.config}, {args.masks} masks, {args.parts} parts, {done} calls: "
+    ax.set_title(f"{out['config']}, {out['masks']} masks, {out['parts']} parts, {out['calls']} calls: "
                  f"{out['growth_after_warmup_mb']:+.1f} MB after warm-up", fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
     plt.close(fig)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
-    return out
 
 
 def main() -> int:
@@ -93,11 +102,16 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--every", type=int, default=10, help="sample RSS every N calls")
-    ap.add_argument("--save-every", type=int, default=500, help="write the figure (and JSON) every N calls too")
+    ap.add_argument("--save-every", type=int, default=500,
+                    help="also write the JSON every N calls (the PNG only at the end: drawing mid-run adds to the RSS)")
+    ap.add_argument("--plot", default=None, metavar="JSON", help="only draw --out from a saved --json (e.g. of a stopped run)")
     ap.add_argument("--out", default="docs/figures/soak_rss.png", help="RSS curve (PNG)")
     ap.add_argument("--json", default=None, help="write the figures and the RSS samples as JSON")
     ap.add_argument("--trace", type=int, default=0, help="list the N allocation sites that grew most (tracemalloc)")
     args = ap.parse_args()
+    if args.plot:
+        plot_rss(json.loads(Path(args.plot).read_text()), args.out)
+        return 0
     import matplotlib
     import torch
 
@@ -134,7 +148,7 @@ def main() -> int:
             xs.append(i + 1)
             ys.append(rss_mb())
         if (i + 1) % args.save_every == 0 and i + 1 < args.calls:
-            report(args, xs, ys, rss0, i + 1, differ, t0, c0, [])
+            report(args, xs, ys, rss0, i + 1, differ, t0, c0, [], plot=False)
     gc.collect()
     ys[-1] = rss_mb()
     grew = []
