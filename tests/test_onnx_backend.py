@@ -124,20 +124,25 @@ def test_estimator_and_refiner_onnx_match_torch(name, scene, onnx_cache):
     assert max(abs(x.score - y.score) for x, y in zip(ha, hb)) <= ATOL
     assert_poses_close(np.stack([h.T_cam_obj for h in ha]), np.stack([h.T_cam_obj for h in hb]))
 
-    blob = load_checkpoint(repo_weights_dir() / f"{name}-refiner.pt")
-    net = PoseRefineNet(**blob["meta"]["net_kwargs"])
-    net.load_state_dict(blob["state_dict"])
-    ref_t = LearnedRefiner(net=net, estimator=est_t, meta=blob["meta"], num_threads=None)
-    ref_o = LearnedRefiner(net=copy.deepcopy(net), estimator=est_o, meta=blob["meta"], num_threads=None,
-                           backend="onnx")
     pts, cen = batch["points"], batch["centroid"]
     T0 = np.stack([h.T_cam_obj for h in ha])
-    Ta = ref_t.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
-    Tb = ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
-    assert np.abs(Ta - T0).max() > 1e-4          # the refiner moved the poses: the comparison means something
-    assert_poses_close(Ta, Tb)
-    # same inputs, same session: bitwise the same
-    assert np.array_equal(Tb, ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0))
+    # the shipped refiners of this estimator (dense head; the global head where shipped)
+    heads = [h for h, f in (("dense", "refiner"), ("global", "refiner-global"))
+             if (repo_weights_dir() / f"{name}-{f}.pt").is_file()]
+    assert "dense" in heads
+    for head in heads:
+        blob = load_checkpoint(repo_weights_dir() / f"{name}-{'refiner' if head == 'dense' else 'refiner-global'}.pt")
+        net = PoseRefineNet(**blob["meta"]["net_kwargs"])
+        net.load_state_dict(blob["state_dict"])
+        ref_t = LearnedRefiner(net=net, estimator=est_t, meta=blob["meta"], num_threads=None, head=head)
+        ref_o = LearnedRefiner(net=copy.deepcopy(net), estimator=est_o, meta=blob["meta"], num_threads=None,
+                               head=head, backend="onnx")
+        Ta = ref_t.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
+        Tb = ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0)
+        assert np.abs(Ta - T0).max() > 1e-4      # the refiner moved the poses: the comparison means something
+        assert_poses_close(Ta, Tb)
+        # same inputs, same session: bitwise the same
+        assert np.array_equal(Tb, ref_o.refine_tensors(pts, cen, a["emb"], batch["obj_idx"], T0))
     assert torch.equal(b["conf"], est_o.run_network(batch)["conf"])
 
 
