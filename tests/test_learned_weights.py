@@ -16,7 +16,8 @@ from cellpose6d.train.run import DataSpec, run_check
 torch.set_num_threads(1)
 
 
-@pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth"])
+@pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth", "gfanet-rgbd",
+                                  "dmg6d-depth"])
 def test_shipped_weights_reproduce_manifest(name):
     d = repo_weights_dir()
     w, r, m = d / f"{name}.pt", d / f"{name}-refiner.pt", d / f"{name}.manifest.json"
@@ -34,7 +35,8 @@ def test_shipped_weights_reproduce_manifest(name):
     if chk is None:
         pytest.skip(f"{name}: manifest has no check figure")
     toy = chk["source"] == "toy"
-    spec = DataSpec(synth=0 if toy else 1, toy=1 if toy else 0, min_visib=chk["min_visib"])
+    spec = DataSpec(synth=0 if toy else 1, toy=1 if toy else 0, min_visib=chk["min_visib"],
+                    look=chk.get("look", "default"))
     again = run_check(est, ref, lib, spec, chk["frames"])
     for stage, v in chk["results"].items():
         assert abs(again["results"][stage]["add(s)_0.1d"] - v["add(s)_0.1d"]) <= 0.03, (stage, again, chk)
