@@ -46,7 +46,7 @@ from .crop_net import check_crop_inputs
 BACKENDS = ("torch", "onnx")
 OPSET = 17                      # GridSample (C/G-AF's per-point colour features) needs >= 16
 EXPORT_FORMAT = "cellpose6d-onnx/1"
-INSTALL_HINT = "install it with `pip install cellpose6d[onnx]` (onnxruntime), or use backend='torch'"
+INSTALL_HINT = "install it with `pip install cellpose6d[onnx]` (onnxruntime and onnx), or use backend='torch'"
 
 
 def check_backend(backend: str, who: str) -> str:
