@@ -5,8 +5,9 @@ Each ``--weights NAME=PATH`` is loaded through the registry estimator NAME (the 
 net_kwargs rebuild its architecture, ablation switches included). Frames come from the
 synthetic generator with ``--seed`` (never a training seed) and the look ``--look``; GT
 masks, visib_fract >= 0.3. Per variant: ADD(-S)@0.1d (also per object), parameters, the
-network settings, ms per part (median, p95; whole ``estimate()``, then the ICP step), and the
-training time and validation figure from the manifest beside the weights (if any).
+network settings, ms per part (median, p95; whole ``estimate()``, then the ICP step; and the
+network alone on batches of ``--parts`` prepared crops), and the training time and
+validation figure from the manifest beside the weights (if any).
 
     python benchmarks/network_variants.py --weights dmg6d-depth=objects/weights/dmg6d-depth.pt \\
         --frames 60 --seed 777 --look randomised --icp icp-p2l icp-multiscale --json out/dmg6d_variants.json
@@ -34,6 +35,7 @@ def main() -> int:
     ap.add_argument("--icp", nargs="*", default=["icp-p2l"],
                     help="registered ICP refiners, each from the same initial poses (none given = initial poses only)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--parts", type=int, default=5, help="crops per batch of the network-alone latency")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -41,7 +43,9 @@ def main() -> int:
     from cellpose6d import registry
     from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.data.bop import gt_instances
     from cellpose6d.errors import ConfigError
+    from cellpose6d.estimate.crops import collate
     from cellpose6d.nn.crop_net import declared_settings
     from cellpose6d.objects.library import load_library
     from cellpose6d.train.validate import evaluate_frames
@@ -73,10 +77,14 @@ def main() -> int:
                "net_settings": {k: kw.get(k, v) for k, v in declared_settings(type(est.net)).items()},
                "train_time_s": man.get("train_time_s"),
                "val_recall_0.1d": (man.get("estimator_val") or {}).get("recall_0.1d"),
-               "results": evaluate_frames(est, refiners, lib, samples, args.min_visib)}
+               "results": evaluate_frames(est, refiners, lib, samples, args.min_visib),
+               "network_ms_per_part": network_latency(est, samples, lib, args.parts, args.min_visib, gt_instances,
+                                                      collate)}
         table[label] = row
         r = row["results"]
-        print(f"{label}: " + ", ".join(f"{k} {v['add(s)_0.1d']:.3f}" for k, v in r.items()), flush=True)
+        nl = row["network_ms_per_part"]
+        print(f"{label}: " + ", ".join(f"{k} {v['add(s)_0.1d']:.3f}" for k, v in r.items()) +
+              f"; network alone {nl['median']:.1f} ms per part (p95 {nl['p95']:.1f}, {args.parts} per batch)", flush=True)
 
     print(f"\n{'variant':34s} {'params':>8s} {'stage':14s} {'n':>5s} {'ADD(S)<0.1d':>11s} {'ms/part med':>11s} "
           f"{'p95':>6s} {'train s':>8s}")
@@ -94,6 +102,28 @@ def main() -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"args": vars(args), "table": table}, indent=2))
     return 0
+
+
+def network_latency(est, samples, lib, parts: int, min_visib: float, gt_instances, collate) -> dict[str, float]:
+    """ms per part of ``est.run_network`` on batches of ``parts`` prepared crops (crop
+    building excluded): median and p95 over the batches."""
+    import numpy as np
+
+    crops, idx = [], []
+    for s in samples:
+        insts, _ = gt_instances(s, lib, min_visib)
+        for inst in insts:
+            c = est.crop_instance(s.frame, inst)
+            if not isinstance(c, str) and inst.obj_ids and inst.obj_ids[0] in est.obj_index:
+                crops.append(c)
+                idx.append(est.obj_index[inst.obj_ids[0]])
+    ts = []
+    for i in range(0, len(crops) - parts + 1, parts):
+        batch = collate(crops[i:i + parts], idx[i:i + parts], est.device)
+        t0 = time.perf_counter()
+        est.run_network(batch)
+        ts.append((time.perf_counter() - t0) * 1e3 / parts)
+    return {"median": float(np.median(ts)), "p95": float(np.percentile(ts, 95)), "batches": len(ts)}
 
 
 if __name__ == "__main__":
