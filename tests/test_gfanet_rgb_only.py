@@ -185,3 +185,25 @@ def test_predict_on_an_rgb_only_bop_dataset(tmp_path, capsys):
     assert len(rows) == n_gt == 6
     for r in rows:
         assert np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-6)
+
+
+def test_train_cli_crop_jitter_reaches_the_run_and_the_weights_run_rgb_only(tmp_path, capsys):
+    args = ["train", "--estimator", "gfanet-rgbd", "--objects", "toy", "--toy", "6", "--tiny", "--crop-size", "32",
+            "--num-points", "64", "--max-steps", "2", "--batch-size", "4", "--epochs", "1", "--no-refiner",
+            "--check-frames", "0", "--threads", "1", "--no-progress"]
+    assert main(args + ["--crop-jitter", "0.2", "--out", str(tmp_path / "bad")]) == 2
+    assert "--crop-jitter wants SHIFT,SCALE" in capsys.readouterr().err
+    assert main(args + ["--crop-jitter", "0.6,0.2", "--out", str(tmp_path / "bad2")]) == 2
+    assert "0 <= SHIFT < 0.5" in capsys.readouterr().err
+    out = tmp_path / "run"
+    assert main(args + ["--crop-jitter", "0.2,0.25", "--out", str(out)]) == 0
+    import json
+
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["augment"]["shift"] == 0.2 and m["augment"]["scale"] == 0.25
+    lib = toy_library()
+    est = GFANetEstimator.rgbd(weights=out / "gfanet-rgbd.pt", num_threads=None)
+    s = toy_samples(lib, 1, seed=11)[0]
+    insts, _ = gt_instances(s, lib)
+    hyps = est.estimate(_rgb_only(s.frame), insts, lib)
+    assert len(hyps) == len(insts) and all(np.isfinite(h.T_cam_obj).all() for h in hyps)
