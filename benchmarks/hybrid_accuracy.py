@@ -65,7 +65,7 @@ def main() -> int:
     table = {}
     for name, cfg in configs.items():
         pipe = Pipeline(lib, None, cfg)
-        e_s, e_a, sym, diam, objs, fb, so, ms = [], [], [], [], [], [], [], []
+        e_s, e_a, sym, diam, objs, fb, so, ms, viol = [], [], [], [], [], [], [], [], []
         for s in tqdm(samples, desc=name[:40], unit="frame"):
             insts, gts = gt_instances(s, lib, args.min_visib)
             if not insts:
@@ -77,8 +77,9 @@ def main() -> int:
                 m, r = lib[g.obj_id], res.get(inst.instance_id)
                 objs.append(m.name), sym.append(m.adds_symmetric), diam.append(m.diameter)
                 if r is None:
-                    e_s.append(np.inf), e_a.append(np.inf), fb.append(False), so.append(False)
+                    e_s.append(np.inf), e_a.append(np.inf), fb.append(False), so.append(False), viol.append(np.nan)
                     continue
+                viol.append(r.verification.free_space_violation if r.verification is not None else np.nan)
                 Re, te, Rg, tg = r.T_cam_obj[:3, :3], r.T_cam_obj[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3]
                 e_s.append(adds(Re, te, Rg, tg, m.points)), e_a.append(add(Re, te, Rg, tg, m.points))
                 fb.append(r.estimator != pipe.estimator.name)
@@ -90,6 +91,16 @@ def main() -> int:
                        "fallback_share": float(np.mean(fb)), "second_opinion_share": float(np.mean(so)),
                        "ms_per_object_median": float(np.median(ms)),
                        "ms_per_object_p95": float(np.percentile(ms, 95))}
+        if cfg.fallback_estimator is None and args.estimator in name:
+            # Which poses a second opinion would be asked for: the violation of each refined
+            # learned pose against its error.
+            v, err = np.asarray(viol), e / d
+            for tau in args.taus:
+                hit = v > tau
+                table[name][f"trigger_{tau:g}"] = {"n": int(hit.sum()), "err_over_d": sorted(err[hit].round(3).tolist()),
+                                                   "missed_over_0.1d": int(((err > 0.1) & ~hit).sum())}
+                print(f"{name}: violation > {tau:g} on {int(hit.sum())} of {len(v)} poses, ADD(S)/d of those "
+                      f"{sorted(err[hit].round(3).tolist())}; poses > 0.1 d below it: {int(((err > 0.1) & ~hit).sum())}")
     base = table[f"fpfh + {args.refiner}"]["ms_per_object_median"]
     print(f"\n{'pipeline':60s} {'n':>4s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'fallback':>8s} {'2nd op.':>7s} "
           f"{'ms/obj med':>10s} {'p95':>6s} {'speed-up':>8s}")

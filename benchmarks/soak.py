@@ -6,6 +6,7 @@ every sample. ``--trace N`` also lists the N Python allocation sites (tracemallo
 arrays included, C++ allocations of Open3D / fcl not) that grew most after the warm-up.
 
     python benchmarks/soak.py [--calls 10000] [--warmup 50] [--parts 6] [--config product|classical]
+        [--stage pipeline|collide]
         [--masks gt|auto] [--every 10] [--save-every 500] [--trace 10] [--out docs/figures/soak_rss.png]
         [--json result.json]
 
@@ -92,6 +93,21 @@ def plot_rss(out: dict, path: str) -> None:
     plt.close(fig)
 
 
+def collide_call(args, pipe):
+    """A call of the collision / grasp check alone on the generated frame's true poses."""
+    from cellpose6d.data.bop import gt_instances
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.types import Hypothesis, VerifyScores
+
+    s = next(iter(iter_synth_frames(pipe.library, n_frames=1, seed=args.seed,
+                                    config=SynthConfig(min_parts=args.parts, max_parts=args.parts))))
+    insts, gts = gt_instances(s, pipe.library, min_px=100)
+    chosen = [(Hypothesis(i.obj_ids[0], g.T_cam_obj, 1.0, i.instance_id), VerifyScores(score=1.0))
+              for i, g in zip(insts, gts)]
+    return lambda: pipe.collide(s.frame, insts, chosen)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--calls", type=int, default=10_000)
@@ -108,6 +124,8 @@ def main() -> int:
     ap.add_argument("--out", default="docs/figures/soak_rss.png", help="RSS curve (PNG)")
     ap.add_argument("--json", default=None, help="write the figures and the RSS samples as JSON")
     ap.add_argument("--trace", type=int, default=0, help="list the N allocation sites that grew most (tracemalloc)")
+    ap.add_argument("--stage", choices=["pipeline", "collide"], default="pipeline",
+                    help="what each call runs: Pipeline.run, or only its collision / grasp check of the true poses")
     args = ap.parse_args()
     if args.plot:
         plot_rss(json.loads(Path(args.plot).read_text()), args.out)
@@ -126,7 +144,10 @@ def main() -> int:
     from runtime_latency import build
 
     lib, frame, cell, cfg, given = build(args)
-    pipe = cp.Pipeline(lib, cell, cfg, warmup=True)
+    pipe = cp.Pipeline(lib, cell, cfg, warmup=args.stage == "pipeline")
+    call = lambda: pipe(frame, instances=given)  # noqa: E731
+    if args.stage == "collide":
+        call = collide_call(args, pipe)
     ref = None
     differ = 0
     xs, ys = [], []
@@ -134,7 +155,7 @@ def main() -> int:
     snap0 = None
     t0, c0 = time.perf_counter(), time.process_time()
     for i in tqdm(range(args.calls), desc="soak", unit="call"):
-        sig = signature(pipe(frame, instances=given))
+        sig = signature(call())
         if ref is None:
             ref = sig
         differ += sig != ref
