@@ -194,3 +194,41 @@ def test_shipped_global_refiner_reproduces_its_manifest(name):
     again = evaluate_frames(est, {ref.name: ref}, lib, check_samples(spec, lib, chk["frames"]), chk["min_visib"])
     for stage, v in chk["results"].items():
         assert abs(again[stage]["add(s)_0.1d"] - v["add(s)_0.1d"]) <= 0.03, (stage, again[stage], v)
+
+
+def test_train_command_trains_a_global_refiner_for_given_estimator_weights(tmp_path, capsys):
+    """``cellpose6d train --refiner-for W --refiner-head global``: the estimator weights are
+    used as given (same fingerprint), only the refiner is trained; its manifest names the
+    head, and installing it beside other estimator weights is refused."""
+    import json
+
+    from cellpose6d.cli import main
+    from cellpose6d.train.refiner import install_refiner
+    from cellpose6d.weights import fingerprint
+
+    common = ["train", "--estimator", "pixelfusion-depth", "--objects", "toy", "--toy", "8", "--tiny", "--threads", "1",
+              "--max-steps", "2", "--batch-size", "4", "--no-progress", "--check-frames", "2"]
+    est = tmp_path / "est"
+    assert main(common + ["--crop-size", "32", "--num-points", "64", "--epochs", "1", "--no-refiner",
+                          "--out", str(est)]) == 0
+    assert main(common + ["--refiner-head", "global", "--out", str(tmp_path / "x")]) != 0
+    assert "ConfigError: --refiner-head needs --refiner-for" in capsys.readouterr().err
+    out = tmp_path / "ref"
+    assert main(common + ["--refiner-for", str(est / "pixelfusion-depth.pt"), "--refiner-head", "global",
+                          "--refiner-epochs", "1", "--out", str(out)]) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["head"] == "global" and m["refiner_weights"] == "pixelfusion-depth-refiner-global.pt"
+    assert m["estimator_sha256_16"] == fingerprint(est / "pixelfusion-depth.pt") == fingerprint(out / m["estimator_weights"])
+    assert set(m["check"]["results"]) == {"initial", "learned-global"}
+    ref = LearnedRefiner(weights=out / m["refiner_weights"], head="global", num_threads=None)
+    assert ref.net.head_type == "global" and ref.estimator.key == m["estimator_sha256_16"]
+    dest = tmp_path / "weights"
+    install_refiner(out, "pixelfusion-depth", "global", dest)
+    assert json.loads((dest / "pixelfusion-depth.manifest.json").read_text())["refiner_global"]["head"] == "global"
+    assert fingerprint(dest / "pixelfusion-depth.pt") == m["estimator_sha256_16"]
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "pixelfusion-depth.pt").write_bytes(b"not these weights")
+    with pytest.raises(CheckpointError, match="not the estimator"):
+        install_refiner(out, "pixelfusion-depth", "global", other)
+    assert not (other / "pixelfusion-depth-refiner-global.pt").exists()
