@@ -15,8 +15,8 @@
 # OUT_DIR/synth. A finished step is reused when the script runs again on the same OUT_DIR.
 # Deterministic: the same arguments and settings give the same weights and results.
 #
-# Settings (environment; defaults = the full budget, about 60 min on 2 CPU cores):
-#   FRAMES=800 EPOCHS=12 SEED=0 THREADS=2 MAX_FRAMES= (predict only the first N frames)
+# Settings (environment; the defaults fit about 60 min on 2 CPU cores, docs/real_sensor.md):
+#   FRAMES=600 EPOCHS=8 SEED=0 THREADS=2 MAX_FRAMES= (predict only the first N frames)
 #   CELLPOSE6D=cellpose6d PYTHON=python (the commands to run)
 set -euo pipefail
 
@@ -27,8 +27,8 @@ fi
 MODELS_DIR=$1
 DATASET_DIR=$2
 OUT_DIR=$3
-FRAMES=${FRAMES:-800}
-EPOCHS=${EPOCHS:-12}
+FRAMES=${FRAMES:-600}
+EPOCHS=${EPOCHS:-8}
 SEED=${SEED:-0}
 THREADS=${THREADS:-2}
 MAX_FRAMES=${MAX_FRAMES:-}
