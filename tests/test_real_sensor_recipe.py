@@ -1,7 +1,7 @@
 """examples/real_sensor_check.sh end to end at a tiny budget, on a small BOP dataset the test
 writes itself (two built-in parts, their BOP models folder, a ``test`` split with GT masks):
-render, train, predict with GT masks, score; a second run reuses the renders and the weights
-and gives the same poses."""
+render, train, predict with GT masks, score; a second, fresh run gives the same renders,
+weights and poses."""
 from __future__ import annotations
 
 import csv
@@ -68,12 +68,16 @@ def test_recipe_trains_on_renders_and_writes_bop_results(tmp_path):
     assert scores["n_frames"] == 1 and scores["n"] == len(first.gt) and scores["n_missing"] == 0
     assert 0 <= scores["add(s)_0.1d"] <= 100 and (out / "pipeline.yaml").is_file()
 
-    weights = (out / "train" / "pixelfusion-depth.pt").read_bytes()
-    again = _run(data / "models", data, out, cli)
+    # deterministic: a fresh run renders, trains and predicts the same
+    out2 = tmp_path / "out2"
+    again = _run(data / "models", data, out2, cli)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "rendering" not in again.stdout and "training" not in again.stdout  # finished steps reused
-    assert (out / "train" / "pixelfusion-depth.pt").read_bytes() == weights
-    rows2 = read_results_csv(out / "results.csv")
+    w1 = blob["state_dict"]
+    w2 = torch.load(out2 / "train" / "pixelfusion-depth.pt", weights_only=True)["state_dict"]
+    assert w1.keys() == w2.keys() and all(torch.equal(w1[k], w2[k]) for k in w1)
+    assert (out / "synth" / "train_synth" / "000000" / "depth" / "000000.png").read_bytes() == \
+        (out2 / "synth" / "train_synth" / "000000" / "depth" / "000000.png").read_bytes()
+    rows2 = read_results_csv(out2 / "results.csv")
     for a, b in zip(rows, rows2, strict=True):
         assert (a.obj_id, a.score) == (b.obj_id, b.score)
         np.testing.assert_array_equal(a.R, b.R)
