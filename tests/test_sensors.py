@@ -261,3 +261,22 @@ def test_cli_synth_sensor_flag_writes_that_model(tmp_path):
     with pytest.raises(SystemExit) as e:  # argparse refuses an unknown model by name
         cli_main(["synth", "--objects", "hex_nut", "--frames", "1", "--out", str(tmp_path / "p"), "--sensor", "sonar"])
     assert e.value.code == 2
+
+
+def test_cli_config_file_is_read_on_top_of_the_randomised_preset(tmp_path):
+    import argparse
+
+    from cellpose6d.data.synth.cli import add_arguments, build_config
+
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    (tmp_path / "s.yaml").write_text("tof: {multipath_gain: 0.2}\ncamera: {max_tilt_deg: 5.0}\n")
+    base = ["--frames", "1", "--out", str(tmp_path / "o"), "--config", str(tmp_path / "s.yaml")]
+    cfg = build_config(ap.parse_args(base + ["--randomised"]))
+    assert cfg.sensor == "mixed" and cfg.look.enabled and cfg.tof.multipath_gain == 0.2
+    assert cfg.camera.max_tilt_deg == 5.0 and cfg.camera.fx_range == SynthConfig.randomised().camera.fx_range
+    cfg = build_config(ap.parse_args(base + ["--sensor", "stereo"]))  # without the preset: the defaults
+    assert cfg.sensor == "stereo" and not cfg.look.enabled and cfg.tof.multipath_gain == 0.2
+    (tmp_path / "bad.yaml").write_text("stereo: {baseline: 0.05}\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        build_config(ap.parse_args(["--frames", "1", "--out", "x", "--config", str(tmp_path / "bad.yaml")]))
