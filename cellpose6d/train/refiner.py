@@ -33,11 +33,11 @@ import torch
 from ..errors import CheckpointError, ConfigError, DatasetError
 from ..estimate.crops import repo_weights_dir
 from ..objects.model import ObjectLibrary
-from ..refine.learned import HEAD_SUFFIX, LearnedRefiner, PoseRefineNet
-from ..weights import FORMAT_REFINER, fingerprint
+from ..refine.learned import HEAD_SUFFIX
+from ..weights import fingerprint
 from .data import AugmentConfig, CropDataset, load_patches, save_patches, split_by_group, usable_patches
-from .loop import Logger, ObjectTensors, TrainConfig, evaluate_refiner, train_refiner
-from .run import DataSpec, build_patches, check_samples
+from .loop import Logger, ObjectTensors, TrainConfig
+from .run import DataSpec, build_patches, check_samples, fit_refiner
 from .validate import CHECK_SEED, evaluate_frames
 
 
@@ -92,21 +92,8 @@ def run_refiner_training(estimator: str, estimator_weights: str | Path, library:
     val_ds = CropDataset(va, crop, est.modality, None) if va else None
     objs = ObjectTensors.from_models(models)
 
-    torch.manual_seed(cfg.seed + 1)
-    rk = {"num_objects": len(models), "emb_dim": int(est.net.emb_dim), **(refiner_kwargs or {}), "head": head}
-    refnet = PoseRefineNet(**rk)
-    rmeta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": names,
-             "base_estimator": estimator, "base_weights": est_path.name, "base_key": est.key, "net_kwargs": rk,
-             "iterations": cfg.refine_iters, "seed": cfg.seed, "command": command}
-    ref_path = out / f"{estimator}-{HEAD_SUFFIX[head]}.pt"
-    train_refiner(refnet, est.net, rmeta, train_ds, val_ds, objs, cfg, ref_path, resume=resume, log=log)
-    ref = LearnedRefiner(weights=ref_path, head=head, device=cfg.device, num_threads=None)
-    val = None
-    if val_ds is not None:
-        val = evaluate_refiner(ref.net, est.net, val_ds, objs, names, (0, 1, 2, 4), batch_size=cfg.batch_size,
-                               device=cfg.device, seed=cfg.seed)
-        log("val ADD(-S)@0.1d after 0/1/2/4 refiner iterations: " +
-            " / ".join(f"{val[f'iters_{m}']['recall_0.1d']:.3f}" for m in (0, 1, 2, 4)))
+    ref, ref_path, val = fit_refiner(est, estimator, est_path, models, train_ds, val_ds, objs, cfg, out, head=head,
+                                     refiner_kwargs=refiner_kwargs, resume=resume, log=log, command=command)
     manifest: dict[str, Any] = {
         "estimator": estimator, "head": head, "command": command, "seed": cfg.seed, "data": data.describe(),
         "objects": names, "n_train_instances": len(tr), "n_val_instances": len(va), "train_config": asdict(cfg),

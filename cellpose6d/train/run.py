@@ -27,7 +27,7 @@ from ..errors import CheckpointError, ConfigError, DatasetError
 from ..estimate.crops import CropConfig, estimator_class, repo_weights_dir
 from ..nn.crop_net import declared_settings
 from ..objects.model import ObjectLibrary
-from ..refine.learned import LearnedRefiner, PoseRefineNet
+from ..refine.learned import HEAD_SUFFIX, LearnedRefiner, PoseRefineNet
 from ..weights import FORMAT_ESTIMATOR, FORMAT_REFINER, fingerprint, load_checkpoint
 from .data import (AugmentConfig, CropDataset, load_patches, patches_from_samples, save_patches, split_by_group,
                    usable_patches)
@@ -229,21 +229,8 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
         "torch": torch.__version__, "python": platform.python_version()}
 
     if train_refiner_too:
-        torch.manual_seed(cfg.seed + 1)
-        rk = {"num_objects": len(models), "emb_dim": int(est.net.emb_dim), **(refiner_kwargs or {})}
-        refnet = PoseRefineNet(**rk)
-        rmeta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": names,
-                 "base_estimator": estimator, "base_weights": est_path.name, "base_key": est.key, "net_kwargs": rk,
-                 "iterations": cfg.refine_iters, "seed": cfg.seed, "command": command}
-        ref_path = out / f"{estimator}-refiner.pt"
-        train_refiner(refnet, est.net, rmeta, train_ds, val_ds, objs, cfg, ref_path, resume=resume, log=log)
-        ref = LearnedRefiner(weights=ref_path, device=cfg.device, num_threads=None)
-        final = None
-        if val_ds is not None:
-            final = evaluate_refiner(ref.net, est.net, val_ds, objs, names, (0, 1, 2, 4), batch_size=cfg.batch_size,
-                                     device=cfg.device, seed=cfg.seed)
-            log("val ADD(-S)@0.1d after 0/1/2/4 refiner iterations: " +
-                " / ".join(f"{final[f'iters_{m}']['recall_0.1d']:.3f}" for m in (0, 1, 2, 4)))
+        ref, ref_path, final = fit_refiner(est, estimator, est_path, models, train_ds, val_ds, objs, cfg, out,
+                                           refiner_kwargs=refiner_kwargs, resume=resume, log=log, command=command)
         manifest.update({"refiner_weights": ref_path.name, "refiner_size_mb": ref_path.stat().st_size / 1e6,
                          "refiner_sha256_16": fingerprint(ref_path), "refiner_val": final})
     else:
@@ -257,6 +244,31 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     log(f"done in {manifest['train_time_s']:.0f} s; manifest {out / 'manifest.json'}")
     return manifest
+
+
+def fit_refiner(est, estimator: str, est_path: Path, models: list, train_ds, val_ds, objs, cfg: TrainConfig,
+                out: Path, *, head: str = "dense", refiner_kwargs: dict | None = None, resume: bool = False,
+                log, command: str) -> tuple[LearnedRefiner, Path, dict | None]:
+    """Train a ``head`` refiner on the frozen estimator ``est`` (weights ``est_path``) and
+    save it as ``out/{estimator}-{suffix}.pt``; returns the loaded refiner, its path and its
+    validation ADD(-S) figures after 0/1/2/4 iterations (None without validation data)."""
+    names = [m.name for m in models]
+    torch.manual_seed(cfg.seed + 1)
+    rk = {"num_objects": len(models), "emb_dim": int(est.net.emb_dim), **(refiner_kwargs or {}), "head": head}
+    refnet = PoseRefineNet(**rk)
+    rmeta = {"format": FORMAT_REFINER, "architecture": "pose-refine-net", "objects": names,
+             "base_estimator": estimator, "base_weights": est_path.name, "base_key": est.key, "net_kwargs": rk,
+             "iterations": cfg.refine_iters, "seed": cfg.seed, "command": command}
+    ref_path = out / f"{estimator}-{HEAD_SUFFIX[head]}.pt"
+    train_refiner(refnet, est.net, rmeta, train_ds, val_ds, objs, cfg, ref_path, resume=resume, log=log)
+    ref = LearnedRefiner(weights=ref_path, head=head, device=cfg.device, num_threads=None)
+    val = None
+    if val_ds is not None:
+        val = evaluate_refiner(ref.net, est.net, val_ds, objs, names, (0, 1, 2, 4), batch_size=cfg.batch_size,
+                               device=cfg.device, seed=cfg.seed)
+        log("val ADD(-S)@0.1d after 0/1/2/4 refiner iterations: " +
+            " / ".join(f"{val[f'iters_{m}']['recall_0.1d']:.3f}" for m in (0, 1, 2, 4)))
+    return ref, ref_path, val
 
 
 def default_net_kwargs(network_cls: type, models: list) -> dict[str, Any]:
