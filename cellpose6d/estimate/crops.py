@@ -35,6 +35,7 @@ from ..nn.crop_net import CropNetwork
 from ..nn.onnx_backend import OnnxCropNet, check_backend, lazy_runner
 from ..objects.model import ObjectLibrary
 from ..types import CropFeatures, Frame, Hypothesis, Instance
+from ..types import mask_box as pixel_box
 from .base import Estimator
 
 # The image branch sees RGB and the normal-angle image normalised the same way.
@@ -82,10 +83,10 @@ class Crop:
 
 def mask_box(mask: np.ndarray, margin: float) -> np.ndarray | None:
     """(cu, cv, side) square box around a (H, W) bool mask (pixel-edge extent), None if empty."""
-    vs, us = np.nonzero(mask)
-    if us.size == 0:
+    pu0, pv0, pu1, pv1 = pixel_box(mask)
+    if pu1 == 0:
         return None
-    u0, u1, v0, v1 = us.min() - 0.5, us.max() + 0.5, vs.min() - 0.5, vs.max() + 0.5
+    u0, u1, v0, v1 = pu0 - 0.5, pu1 - 0.5, pv0 - 0.5, pv1 - 0.5
     side = max(u1 - u0, v1 - v0) * (1.0 + margin)
     return np.array([(u0 + u1) / 2, (v0 + v1) / 2, max(side, 4.0)])
 
@@ -197,7 +198,10 @@ def build_crop(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, ma
     S, N = cfg.crop_size, cfg.num_points
     s, bu, bv = box_affine(box, S)
     cu, cv, side = box
-    vs, us = np.nonzero(mask & (depth > 0))
+    # only the mask's bounding box is searched (same pixels, same row-major order as the whole frame)
+    u0, v0, u1, v1 = pixel_box(mask)
+    vs, us = np.nonzero(mask[v0:v1, u0:u1] & (depth[v0:v1, u0:u1] > 0))
+    vs, us = vs + v0, us + u0
     inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
     us, vs = us[inside], vs[inside]
     if cfg.depth_window_m > 0 and us.size:
