@@ -3,7 +3,6 @@ ties to its estimator. (Learning itself: test_train_learning.py.)"""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -17,9 +16,9 @@ from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
 from cellpose6d.geometry.rotations import perturb_pose, random_rotations
 from cellpose6d.refine.base import Refiner
 from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet, refine_iterations
-from cellpose6d.weights import FORMAT_ESTIMATOR, FORMAT_REFINER, save_checkpoint
+from cellpose6d.weights import FORMAT_REFINER, save_checkpoint
 from cellpose6d.train.loop import ObjectTensors
-from cellpose6d.train.toy import tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
+from cellpose6d.train.toy import crop_net_meta, tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_library, toy_samples
 from cellpose6d.types import Hypothesis
 
 torch.set_num_threads(1)
@@ -33,10 +32,7 @@ def setup(tmp_path_factory):
     kw = {"num_objects": 2, "num_points": 64, "crop_size": 32, **tiny_pixelfusion_kwargs()}
     torch.manual_seed(0)
     net = PixelFusionNet(**kw)
-    save_checkpoint(d / "est.pt", net.state_dict(),
-                    {"format": FORMAT_ESTIMATOR, "architecture": "pixelfusion", "network_class": "PixelFusionNet",
-                     "modality": "rgbd", "objects": lib.names, "diameters": [m.diameter for m in lib],
-                     "net_kwargs": kw, "crop": asdict(CROP)})
+    save_checkpoint(d / "est.pt", net.state_dict(), crop_net_meta(PixelFusionNet, "pixelfusion", "rgbd", lib, kw, CROP))
     est = PixelFusionEstimator.rgbd(weights=d / "est.pt", num_threads=None)
     rk = {"num_objects": 2, "emb_dim": net.emb_dim, **tiny_refiner_kwargs()}
     refnet = PoseRefineNet(**rk)
