@@ -603,11 +603,8 @@ class Pipeline:
         # Refine only the hypotheses that already verify best: the fallback offers several per
         # part (restart modes, flips), most of them far off, and refining costs ~20 ms each.
         pre = self.verifier.verify(frame, insts, extra, self.library)
-        rank: dict[int, list[int]] = {}
-        for k in sorted(range(len(extra)), key=lambda k: (-pre[k].score, -extra[k].score)):
-            rank.setdefault(extra[k].instance_id, []).append(k)
-        keep = sorted(k for ks in rank.values() for k in ks[:SECOND_OPINION_REFINED])
-        extra = self.refiner.refine(frame, redo, [extra[k] for k in keep], self.library)
+        best = top_candidates(extra, SECOND_OPINION_REFINED, key=lambda k: (-pre[k].score, -extra[k].score))
+        extra = self.refiner.refine(frame, redo, best, self.library)
         for h in extra:
             h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose saw through the model on "
                            f"{bad[h.instance_id]:.0%} of its pixels (> {tau:.0%})")
@@ -627,16 +624,19 @@ class Pipeline:
         self.close()
 
 
-def top_candidates(hyps: list[Hypothesis], k: int) -> list[Hypothesis]:
-    """At most ``k`` hypotheses per instance, the highest estimator scores, order kept."""
+def top_candidates(hyps: list[Hypothesis], k: int, key=None) -> list[Hypothesis]:
+    """At most ``k`` hypotheses per instance, order kept: the first by ``key`` (a function of
+    the index into ``hyps``; default: highest estimator score first), ties by position."""
     if k <= 0:
         return hyps
+    if key is None:
+        key = lambda i: -hyps[i].score  # noqa: E731
     by_inst: dict[int, list[int]] = {}
     for i, h in enumerate(hyps):
         by_inst.setdefault(h.instance_id, []).append(i)
     keep = set()
     for idx in by_inst.values():
-        keep.update(sorted(idx, key=lambda i: -hyps[i].score)[:k])
+        keep.update(sorted(idx, key=key)[:k])
     return [h for i, h in enumerate(hyps) if i in keep]
 
 
