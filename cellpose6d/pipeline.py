@@ -149,7 +149,15 @@ class Pipeline:
 
     def _create(self, kind: str, stage: StageConfig):
         # Stages declaring ``uses_device`` take the pipeline config's device unless set per stage.
-        return registry.create(kind, stage.name, default_device=self.config.device, **dict(stage.params))
+        params = dict(stage.params)
+        if params.get("backend") == "onnx":
+            # an onnxruntime session's thread count is fixed when it is made: the pipeline's,
+            # unless the stage sets one (estimators, learned refiner: num_threads; segmenters: threads)
+            accepted = registry.accepted_params(registry.resolve(kind, stage.name)) or set()
+            key = next((k for k in ("num_threads", "threads") if k in accepted), None)
+            if key is not None and not params.get(key):
+                params[key] = self.config.num_threads
+        return registry.create(kind, stage.name, default_device=self.config.device, **params)
 
     @staticmethod
     def _set_threads(n: int) -> None:

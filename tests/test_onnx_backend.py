@@ -208,3 +208,32 @@ def test_refiner_step_heads_onnx_match_torch(head, onnx_cache):
     assert (ta - t0).abs().max() > 1e-3                    # the steps moved the pose
     np.testing.assert_allclose(tb.numpy(), ta.numpy(), rtol=0, atol=1e-5)
     np.testing.assert_allclose(Rb.numpy(), Ra.numpy(), rtol=0, atol=1e-4)
+
+
+@needs_ort
+def test_pipeline_gives_its_thread_count_to_the_onnx_sessions(onnx_cache):
+    from cellpose6d.config import PipelineConfig
+    from cellpose6d.pipeline import Pipeline
+
+    def threads(graph):
+        return graph.session.get_session_options().intra_op_num_threads
+
+    before = torch.get_num_threads()
+    onnx = {"backend": "onnx"}
+    cfg = PipelineConfig(segmenter={"name": "centervote-depth", "params": onnx},
+                         estimator={"name": "cgaf-depth", "params": onnx},
+                         refiner={"name": "learned", "params": {"base": "cgaf-depth", **onnx}},
+                         # a thread count set in the stage's params is kept
+                         fallback_estimator={"name": "cgaf-depth", "params": {"num_threads": 1, **onnx}},
+                         fallback_max_violation=None, num_threads=3)   # neither the stages' default (2) nor 1
+    try:
+        p = Pipeline(config=cfg)
+        ref = p.refiner.backend_net()
+        assert threads(p.segmenter.onnx.graph) == 3
+        assert threads(p.estimator.backend_net().graph) == 3
+        assert threads(ref.embed_graph) == threads(ref.step_graph) == 3
+        assert threads(p.refiner.estimator.backend_net().graph) == 3   # the refiner's own estimator
+        assert threads(p.fallback.backend_net().graph) == 1
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)

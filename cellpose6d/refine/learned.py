@@ -261,7 +261,7 @@ class LearnedRefiner(Refiner):
         self.keep_better_fit = bool(keep_better_fit)
         if net is None:
             path = Path(weights) if weights is not None else repo_weights_dir() / f"{base}-{HEAD_SUFFIX[head]}.pt"
-            net, estimator, meta = self._load(path, estimator_weights, device, backend)
+            net, estimator, meta = self._load(path, estimator_weights, device, backend, num_threads)
             if net.head_type != head:
                 raise CheckpointError(f"{path} holds a {net.head_type!r}-head refiner; {self.name!r} needs a "
                                       f"{head!r}-head one (registry name {HEAD_NAMES[net.head_type]!r})")
@@ -291,7 +291,7 @@ class LearnedRefiner(Refiner):
         return cls(head="global", **kw)
 
     @staticmethod
-    def _load(path: Path, estimator_weights, device, backend: str = "torch"
+    def _load(path: Path, estimator_weights, device, backend: str = "torch", num_threads: int | None = None
               ) -> tuple[PoseRefineNet, CropPoseEstimator, dict]:
         from .. import registry
         from ..weights import FORMAT_REFINER, load_checkpoint, load_state_strict
@@ -299,8 +299,9 @@ class LearnedRefiner(Refiner):
         blob = load_checkpoint(path, fmt=FORMAT_REFINER, architecture="pose-refine-net")
         meta = blob["meta"]
         est_path = Path(estimator_weights) if estimator_weights is not None else path.parent / meta["base_weights"]
-        est = registry.create("estimator", meta["base_estimator"], weights=est_path, device=device, num_threads=None,
-                              backend=backend)
+        # the estimator's onnxruntime session takes the refiner's thread count (torch's is already set)
+        est = registry.create("estimator", meta["base_estimator"], weights=est_path, device=device,
+                              num_threads=num_threads, backend=backend)
         if est.key != meta["base_key"]:
             raise CheckpointError(f"{path}: refiner was trained on estimator weights {meta['base_key']} but "
                                   f"{est_path} is {est.key}; use the estimator checkpoint it was trained with")
