@@ -1,7 +1,7 @@
 """One model alone, ray-cast in a pixel box: the cached per-mesh ray-casting scene, the
 pixel box of projected points (``points_box``; of a posed mesh's bounding box,
 ``projected_box``) and the mesh's depth crop. Used by depth verification, the collision
-stage (and the scene's signed distances), the renderer's one-mesh masks, the synthetic
+stage (and the scene's signed distances), the colour-edge verifier (with normals), the renderer's one-mesh masks, the synthetic
 scenes' interpenetration check and the profiler's VSD.
 
 The rays are cast in the object frame, so one Open3D ``RaycastingScene`` per mesh serves
@@ -66,17 +66,10 @@ def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrins
     return box
 
 
-def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
-                      box: tuple[int, int, int, int] | None = None
-                      ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-    """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
-    inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
-    are cast in the object frame so the cached per-mesh scene is reused for every pose.
-    Returns None when the part is out of view."""
-    if box is None:
-        box = projected_box(mesh, T_cam_obj, K)
-        if box is None:
-            return None
+def _crop_rays(T_cam_obj: np.ndarray, K: CameraIntrinsics, box: tuple[int, int, int, int]) -> np.ndarray:
+    """(h, w, 6) float32 object-frame rays (origin, direction) of the pixels in ``box``;
+    the directions are the camera rays with z = 1 rotated into the object frame, so the
+    hit distance is camera z."""
     u0, v0, u1, v1 = box
     v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
     d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
@@ -85,6 +78,43 @@ def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraInt
     rays = np.empty(d.shape[:-1] + (6,), dtype=np.float32)
     rays[..., :3] = o
     rays[..., 3:] = d @ T_obj_cam_R.T  # rotation keeps the length: t_hit stays camera z
-    t = mesh_scene(mesh).cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
-    depth = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
-    return depth, box
+    return rays
+
+
+def _cast_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+               box: tuple[int, int, int, int] | None) -> tuple[dict, tuple[int, int, int, int]] | None:
+    if box is None:
+        box = projected_box(mesh, T_cam_obj, K)
+        if box is None:
+            return None
+    return mesh_scene(mesh).cast_rays(o3c.Tensor(_crop_rays(T_cam_obj, K, box))), box
+
+
+def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                      box: tuple[int, int, int, int] | None = None
+                      ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
+    inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
+    are cast in the object frame so the cached per-mesh scene is reused for every pose.
+    Returns None when the part is out of view."""
+    r = _cast_crop(mesh, T_cam_obj, K, box)
+    if r is None:
+        return None
+    t = r[0]["t_hit"].numpy()
+    return np.where(np.isfinite(t), t, 0.0).astype(np.float32), r[1]
+
+
+def render_model_crop_normals(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
+                              box: tuple[int, int, int, int] | None = None
+                              ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]] | None:
+    """As :func:`render_model_crop`, also with the hit triangles' unit normals: (depth (h, w)
+    float32 m, normals (h, w, 3) float32 in the camera frame (zeros where no hit), box)."""
+    r = _cast_crop(mesh, T_cam_obj, K, box)
+    if r is None:
+        return None
+    ans, box = r
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t)
+    normals = ans["primitive_normals"].numpy() @ T_cam_obj[:3, :3].T.astype(np.float32)
+    normals[~hit] = 0.0
+    return np.where(hit, t, 0.0).astype(np.float32), normals.astype(np.float32), box
