@@ -354,12 +354,15 @@ class VerifyScores:
     the model surface (the model would occlude what the camera saw: impossible).
     coverage: fraction of the instance's observed pixels explained by the rendered model.
     score: combined in [0, 1].
+    edge: colour-edge agreement in [0, 1] (:mod:`cellpose6d.verify.edges`) where it was
+    measured (a hypothesis close to its part's best on a frame with RGB), else None.
     """
 
     inlier_fraction: float = 0.0
     free_space_violation: float = 1.0
     coverage: float = 0.0
     score: float = 0.0
+    edge: float | None = None
 
 
 @dataclass

@@ -28,10 +28,20 @@ explains within tau. Combined score::
 
 Scores depend only on the rendered geometry, so symmetric poses of a symmetric part (same
 rendering) get the same score: the verifier is symmetry-aware by construction.
+
+Colour edges: on frames with RGB and ``edge_weight`` > 0, the hypotheses of one part whose
+depth scores lie within ``edge_margin`` of that part's best are also scored by colour-edge
+agreement (:mod:`cellpose6d.verify.edges`), and among them the highest
+
+    (1 - edge_weight) * depth score + edge_weight * edge score
+
+is chosen. Depth cannot tell a box-like part's front from its back when the silhouettes
+agree; its internal edges can. The reported ``score`` stays the depth score (thresholds such
+as ``min_score`` keep their meaning); the edge score is in ``VerifyScores.edge``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -40,6 +50,11 @@ from ..errors import InputError
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
+from .edges import pose_edge_score
+
+# Colour-edge tie-break defaults (module doc): set from benchmarks/edge_verify.py, docs/benchmarks.md.
+EDGE_WEIGHT = 0.0
+EDGE_MARGIN = 0.05
 
 # --------------------------------------------------------------------------------------
 # Scoring
@@ -76,15 +91,25 @@ class DepthVerifier:
         edge_px: silhouette erosion (px) before counting inliers/violations.
         min_pixels: fewer usable rendered pixels -> score 0 ("cannot be verified").
         violation_power: exponent of (1 - free_space_violation) in the score.
+        edge_weight: weight of the colour-edge score among close hypotheses (0: depth only).
+        edge_margin: hypotheses of a part within this of its best depth score are close.
+        edge_tau_px: chamfer truncation distance (px).
+        edge_crease_deg: model edges where neighbouring triangle normals differ by more (deg).
     """
 
     name = "depth"
 
     def __init__(self, tau_min_m: float = 0.005, tau_diam_frac: float = 0.02, sigma_1m: float = 0.0015,
                  noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
-                 violation_power: float = 1.0) -> None:
+                 violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
+                 edge_tau_px: float = 4.0, edge_crease_deg: float = 30.0) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
+        if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
+                and 0.0 < edge_crease_deg < 180.0):
+            raise InputError(f"DepthVerifier edge settings: expected edge_weight and edge_margin in [0, 1], "
+                             f"edge_tau_px > 0 px, edge_crease_deg in (0, 180) degrees; got {edge_weight}, "
+                             f"{edge_margin}, {edge_tau_px}, {edge_crease_deg}")
         self.tau_min_m = float(tau_min_m)
         self.tau_diam_frac = float(tau_diam_frac)
         self.sigma_1m = float(sigma_1m)
@@ -92,6 +117,10 @@ class DepthVerifier:
         self.edge_px = int(edge_px)
         self.min_pixels = int(min_pixels)
         self.violation_power = float(violation_power)
+        self.edge_weight = float(edge_weight)
+        self.edge_margin = float(edge_margin)
+        self.edge_tau_px = float(edge_tau_px)
+        self.edge_crease_deg = float(edge_crease_deg)
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -172,23 +201,54 @@ class DepthVerifier:
                     library: ObjectLibrary, scores: list[VerifyScores] | None = None
                     ) -> list[tuple[Hypothesis, VerifyScores]]:
         """Best (hypothesis, scores) per instance, by verification score (ties: higher
-        estimator score), sorted by instance_id. Picks the object class as well as the pose
-        when an instance has hypotheses of several objects. Every instance with at least one
-        hypothesis is returned, however low its score."""
+        estimator score), sorted by instance_id; with RGB and ``edge_weight`` > 0 the close
+        ones are decided by the combined score (module doc). Picks the object class as well
+        as the pose when an instance has hypotheses of several objects. Every instance with
+        at least one hypothesis is returned, however low its score."""
         if scores is None:
             scores = self.verify(frame, instances, hypotheses, library)
         if len(scores) != len(hypotheses):
             raise InputError(f"got {len(scores)} scores for {len(hypotheses)} hypotheses")
-        return best_per_instance(hypotheses, scores)
+        if self.edge_weight <= 0.0 or frame.rgb is None or frame.depth is None:
+            return best_per_instance(hypotheses, scores)
+        masks = {inst.instance_id: inst.mask for inst in instances}
+        scores = [s if s.edge is None else replace(s, edge=None) for s in scores]  # measured below, afresh
+        for i in close_contenders(hypotheses, scores, self.edge_margin):
+            h = hypotheses[i]
+            e = pose_edge_score(frame.rgb, frame.intrinsics, library[h.obj_id].mesh, h.T_cam_obj,
+                                masks.get(h.instance_id), self.edge_tau_px, self.edge_crease_deg)
+            scores[i] = replace(scores[i], edge=e)
+        return best_per_instance(hypotheses, scores, self.edge_weight)
 
 
-def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores]
+def close_contenders(hypotheses: list[Hypothesis], scores: list[VerifyScores], margin: float) -> list[int]:
+    """Indices of the hypotheses whose depth score is within ``margin`` of the best of their
+    instance, for the instances with at least two such (the others have a clear winner)."""
+    best: dict[int, float] = {}
+    for h, s in zip(hypotheses, scores):
+        best[h.instance_id] = max(best.get(h.instance_id, -1.0), s.score)
+    close: dict[int, list[int]] = {}
+    for i, (h, s) in enumerate(zip(hypotheses, scores)):
+        if s.score >= best[h.instance_id] - margin:
+            close.setdefault(h.instance_id, []).append(i)
+    return [i for idx in close.values() if len(idx) > 1 for i in idx]
+
+
+def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores], edge_weight: float = 0.0
                       ) -> list[tuple[Hypothesis, VerifyScores]]:
     """Best (hypothesis, scores) per instance by verification score (ties: higher estimator
-    score), sorted by instance_id; every instance with a hypothesis is kept."""
+    score), sorted by instance_id; every instance with a hypothesis is kept. When some of an
+    instance's scores carry an edge score, the best of those by ``(1 - edge_weight) * score +
+    edge_weight * edge`` wins (they are the close contenders; the rest are beaten on depth)."""
     best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
+
+    def key(h: Hypothesis, s: VerifyScores) -> tuple[bool, float, float]:
+        if s.edge is None:
+            return (False, s.score, h.score)
+        return (True, (1.0 - edge_weight) * s.score + edge_weight * s.edge, h.score)
+
     for h, s in zip(hypotheses, scores):
         cur = best.get(h.instance_id)
-        if cur is None or (s.score, h.score) > (cur[1].score, cur[0].score):
+        if cur is None or key(h, s) > key(*cur):
             best[h.instance_id] = (h, s)
     return [best[k] for k in sorted(best)]
