@@ -275,7 +275,8 @@ class Pipeline:
         with _timer(timings, "verify"):
             scores = (self.verifier.verify(frame, instances, hyps, self.library) if self.verifier is not None
                       else [VerifyScores(score=h.score) for h in hyps])
-            chosen = best_per_instance(hyps, scores)
+            chosen = (self.verifier.choose_best(frame, instances, hyps, self.library, scores)
+                      if self.verifier is not None else best_per_instance(hyps, scores))
         if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
             tau = float(self.config.fallback_max_violation)
             n_bad = sum(vs.free_space_violation > tau for _, vs in chosen)
@@ -576,9 +577,9 @@ class Pipeline:
         fallback estimator's hypotheses, verified as they come (polished), the best
         ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
         ends the search for an instance when its violation is at most
-        ``SECOND_OPINION_FLIP_MAX_VIOLATION``). The best verified hypothesis per instance wins."""
+        ``SECOND_OPINION_FLIP_MAX_VIOLATION``). The best verified hypothesis per instance wins
+        (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
         from .estimate.hypotheses import plausible_flips
-        from .verify.depth import best_per_instance
 
         tau = float(self.config.fallback_max_violation)
         bad = {h.instance_id: vs.free_space_violation for h, vs in chosen if vs.free_space_violation > tau}
@@ -599,7 +600,7 @@ class Pipeline:
             flips = self.refiner.refine(frame, insts, flips, self.library)
             hyps += flips
             scores += self.verifier.verify(frame, insts, flips, self.library)
-            chosen = best_per_instance(hyps, scores)
+            chosen = self.verifier.choose_best(frame, insts, hyps, self.library, scores)
             # A flip ends the search only when it explains the view as a true pose does; a
             # half-right flip (violation between that and tau) still gets the fallback.
             bad = {h.instance_id: bad[h.instance_id] for h, vs in chosen
@@ -617,7 +618,7 @@ class Pipeline:
             h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose saw through the model on "
                            f"{bad[h.instance_id]:.0%} of its pixels (> {tau:.0%})")
         extra_scores = self.verifier.verify(frame, insts, extra, self.library)
-        return best_per_instance(hyps + extra, scores + extra_scores)
+        return self.verifier.choose_best(frame, insts, hyps + extra, self.library, scores + extra_scores)
 
     def close(self) -> None:
         """Release stage resources (nothing runs in the background; kept for symmetry)."""
