@@ -237,3 +237,65 @@ def test_pipeline_gives_its_thread_count_to_the_onnx_sessions(onnx_cache):
         assert torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
+
+
+def tiny_estimator(arch: str, lib, backend: str, settings: dict | None = None):
+    """An untrained tiny network of ``arch`` ("dmg6d" or "gfanet") for ``lib`` behind its crop
+    estimator (32 px crops, 64 points); the same weights for every call (seed 0)."""
+    from cellpose6d.estimate.crops import CropConfig
+    from cellpose6d.estimate.dmg6d import DMG6DEstimator, DMG6DNet
+    from cellpose6d.estimate.gfanet import GFANet, GFANetEstimator
+    from cellpose6d.train.run import default_net_kwargs
+    from cellpose6d.train.toy import crop_net_meta
+
+    est_cls, net_cls, modality = {"dmg6d": (DMG6DEstimator, DMG6DNet, "depth"),
+                                  "gfanet": (GFANetEstimator, GFANet, "rgbd")}[arch]
+    crop = CropConfig(crop_size=32, num_points=64, min_points=16)
+    kw = {"num_objects": len(lib), "num_points": crop.num_points, "crop_size": crop.crop_size,
+          **net_cls.tiny_kwargs(), **default_net_kwargs(net_cls, list(lib)), **(settings or {})}
+    torch.manual_seed(0)
+    net = net_cls(**kw)
+    return est_cls(modality=modality, net=net, meta=crop_net_meta(net_cls, arch, modality, lib, kw, crop),
+                   num_threads=None, backend=backend)
+
+
+def crop_batch(est, frame, given):
+    from cellpose6d.estimate.crops import collate
+
+    crops = [(est.crop_instance(frame, g), g) for g in given]
+    crops = [(c, g) for c, g in crops if not isinstance(c, str)]
+    assert len(crops) >= 4
+    return collate([c for c, _ in crops], [est.obj_index[g.obj_ids[0]] for _, g in crops])
+
+
+@needs_ort
+@pytest.mark.parametrize("settings", [{}, {"gff": False, "normal_angle": False}], ids=["full", "no-gff-no-angle"])
+def test_dmg6d_onnx_matches_torch(settings, scene, onnx_cache):
+    lib, frame, given = scene
+    est_t, est_o = (tiny_estimator("dmg6d", lib, b, settings) for b in ("torch", "onnx"))
+    batch = crop_batch(est_t, frame, given)
+    a, b = est_t.run_network(batch), est_o.run_network(batch)   # 6 crops: another batch size than exported
+    assert set(a) == set(b)
+    for k in ("conf", "emb", "kp_offsets", "ctr_offsets", "seg_logit", "keypoints", "agreement", "pose_score",
+              "R", "trans"):
+        np.testing.assert_allclose(b[k].numpy(), a[k].numpy(), rtol=0, atol=ATOL, err_msg=k)
+    assert a["kp_offsets"].abs().max() > 1e-3 and a["keypoints"].std() > 1e-3   # the votes say something
+    ha, hb = est_t.estimate(frame, given, lib), est_o.estimate(frame, given, lib)
+    Ta, Tb = (np.stack([h.T_cam_obj for h in hs]) for hs in (ha, hb))
+    assert max(rot_angle(Ta[0, :3, :3], T[:3, :3]) for T in Ta) > 0.1          # poses differ from crop to crop
+    assert_poses_close(Ta, Tb)
+    assert max(abs(x.score - y.score) for x, y in zip(ha, hb)) <= ATOL
+
+
+@needs_ort
+def test_gfanet_onnx_matches_torch(scene, onnx_cache):
+    lib, frame, given = scene
+    est_t, est_o = (tiny_estimator("gfanet", lib, b) for b in ("torch", "onnx"))
+    batch = crop_batch(est_t, frame, given)
+    a, b = est_t.run_network(batch), est_o.run_network(batch)
+    assert set(a) == set(b)
+    for k in ("coords", "conf", "emb"):
+        np.testing.assert_allclose(b[k].numpy(), a[k].numpy(), rtol=0, atol=ATOL, err_msg=k)
+    assert a["coords"].std() > 1e-3
+    assert b["R"].isnan().all() and b["trans"].isnan().all()       # the pose is select_poses' PnP
+    assert "points" not in est_o.backend_net().graph.inputs        # RGB only: the graph never sees points

@@ -16,7 +16,7 @@ from .common import check_output
 
 # The shipped networks with an onnx export (the learned refiners' files are {base}-refiner.pt and
 # {base}-refiner-global.pt).
-SHIPPED_ESTIMATORS = ("pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth")
+SHIPPED_ESTIMATORS = ("pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth", "dmg6d-depth", "gfanet-rgbd")
 SHIPPED_SEGMENTERS = ("centervote-rgbd", "centervote-depth")
 REFINER_FILES = (("learned", "refiner"), ("learned-global", "refiner-global"))   # registry name, weights suffix
 

@@ -348,7 +348,7 @@ class CropPoseEstimator(Estimator):
         self.net, self.meta = net.to(self.device).eval(), meta
         if backend == "onnx" and not callable(getattr(net, "graph", None)):
             raise ConfigError(f"{self.name}: backend 'onnx' needs a network with a split forward (prepare, graph, "
-                              f"finish: the pixel-wise fusion network, C/G-AF); {type(net).__name__} has none; "
+                              f"finish: every shipped crop network has it); {type(net).__name__} has none; "
                               "use backend='torch'")
         self.crop_cfg = CropConfig(**meta["crop"])
         self.objects: list[str] = list(meta["objects"])

@@ -175,6 +175,16 @@ class SharedImageEncoder(nn.Module):
             return t.layer1(t.stem(x))
         return (t.layer2, t.layer3, t.layer4)[i - 1](x)
 
+    @staticmethod
+    def stage_sizes(S: int) -> list[int]:
+        """Side (px) of each stage's output for an S x S input: every stage halves it (3x3
+        convolutions of stride 2, padding 1: ceil(n / 2))."""
+        sizes, n = [], int(S)
+        for _ in range(4):
+            n = -(-n // 2)
+            sizes.append(n)
+        return sizes
+
 
 class UperDecoder(nn.Module):
     """UperNet-style decoder (III-B): pyramid pooling on the last encoder stage, then 3 x2
@@ -206,17 +216,20 @@ class UperDecoder(nn.Module):
 class PointDown(nn.Module):
     """RandLA-Net-style encoder layer (III-C): keep every ``ratio``-th point, aggregate each
     kept point's k nearest neighbours among the previous points (relative xyz + features,
-    shared MLP, max-pool). xyz (B, n, 3), feats (B, n, C_in) -> (xyz (B, n / r, 3),
-    feats (B, n / r, C_out))."""
+    shared MLP, max-pool). xyz (B, n, 3), feats (B, n, C_in), idx (B, n / r, k) from
+    :meth:`neighbours` -> (xyz (B, n / r, 3), feats (B, n / r, C_out))."""
 
     def __init__(self, c_in: int, c_out: int, k: int = 8, ratio: int = 2):
         super().__init__()
         self.k, self.ratio = int(k), max(1, int(ratio))
         self.mlp = mlp((c_in + 3, c_out, c_out))
 
-    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def neighbours(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(B, n / r, k) indices of the kept points' k nearest points of xyz (B, n, 3)."""
+        return knn_indices(xyz[:, ::self.ratio], xyz, self.k)[1]
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         centres = xyz[:, ::self.ratio]
-        _, idx = knn_indices(centres, xyz, self.k)                       # (B, m, k)
         rel = index_points(xyz, idx) - centres.unsqueeze(2)              # (B, m, k, 3)
         g = torch.cat([rel, index_points(feats, idx)], dim=-1)
         return centres, self.mlp(g).amax(dim=2)
@@ -225,16 +238,19 @@ class PointDown(nn.Module):
 class PointUp(nn.Module):
     """RandLA-Net-style decoder layer: each finer point takes the features of its nearest
     coarser point, concatenated with its own encoder features, shared MLP.
-    (fine xyz (B, n, 3), coarse xyz (B, m, 3), coarse (B, m, C_c), skip (B, n, C_s)) -> (B, n, C_out)."""
+    (coarse (B, m, C_c), skip (B, n, C_s), idx (B, n) from :meth:`nearest`) -> (B, n, C_out)."""
 
     def __init__(self, c_coarse: int, c_skip: int, c_out: int):
         super().__init__()
         self.mlp = mlp((c_coarse + c_skip, c_out))
 
-    def forward(self, xyz: torch.Tensor, coarse_xyz: torch.Tensor, coarse: torch.Tensor,
-                skip: torch.Tensor) -> torch.Tensor:
-        _, idx = knn_indices(xyz, coarse_xyz, 1)
-        return self.mlp(torch.cat([index_points(coarse, idx[..., 0]), skip], dim=-1))
+    @staticmethod
+    def nearest(xyz: torch.Tensor, coarse_xyz: torch.Tensor) -> torch.Tensor:
+        """(B, n) index of each fine point's (B, n, 3) nearest coarse point (B, m, 3)."""
+        return knn_indices(xyz, coarse_xyz, 1)[1][..., 0]
+
+    def forward(self, coarse: torch.Tensor, skip: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([index_points(coarse, idx), skip], dim=-1))
 
 
 # ------------------------------------------------------------------------------ fusion
@@ -250,7 +266,8 @@ class GlobalFeatureFusion(nn.Module):
     The fused features replace the streams as residual updates (x + MLP(...)).
 
     forward(dpt (B, C_img, h, w), nv (B, C_img, h, w), pts (B, n, C_pts), grid (B, n, 2)
-    normalised point pixels) -> (dpt', nv', pts') with unchanged shapes. ``normal_angle=False``
+    normalised point pixels, idx (B, hw, k) from :meth:`neighbours`) -> (dpt', nv', pts') with
+    unchanged shapes. ``normal_angle=False``
     (the ablation without the normal-angle stream): ``nv`` is None, eq. 6 is dropped and
     eq. 3 fuses F_p2g with F_dpt only.
     """
@@ -265,14 +282,19 @@ class GlobalFeatureFusion(nn.Module):
         self.fuse_dpt = conv_bn_relu(c_global + c_img, c_img)
         self.fuse_nv = conv_bn_relu(c_global + c_img, c_img) if normal_angle else None
 
-    def forward(self, dpt: torch.Tensor, nv: torch.Tensor | None, pts: torch.Tensor, grid: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-        B, _, h, w = dpt.shape
-        pix = map_grid(h, w, dpt.device).unsqueeze(0).expand(B, -1, -1)          # (B, hw, 2)
-        _, idx = knn_indices(pix, grid, self.k)                                   # (B, hw, k)
-        rel = (index_points(grid, idx) - pix.unsqueeze(2)) * torch.tensor([w / 2, h / 2], device=dpt.device)
+    def neighbours(self, grid: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        """(B, hw, k) indices of the k points (grid (B, n, 2)) nearest each pixel of an h x w map
+        (image-plane distance)."""
+        pix = map_grid(h, w, grid.device).unsqueeze(0).expand(grid.shape[0], -1, -1)
+        return knn_indices(pix, grid, self.k)[1]
+
+    def forward(self, dpt: torch.Tensor, nv: torch.Tensor | None, pts: torch.Tensor, grid: torch.Tensor,
+                idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        h, w = dpt.shape[-2:]
+        pix = map_grid(h, w, dpt.device)[None, :, None]                          # (1, hw, 1, 2)
+        rel = (index_points(grid, idx) - pix) * torch.tensor([w / 2, h / 2], device=dpt.device)
         e = index_points(self.p2g_feat(pts), idx) + self.p2g_rel(rel)            # (B, hw, k, C_g)
-        p2g = F.relu(e).amax(dim=2).transpose(1, 2).reshape(B, -1, h, w)          # eq. 2
+        p2g = F.relu(e).amax(dim=2).transpose(1, 2).unflatten(2, (h, w))          # eq. 2
         glob = self.fuse_global(torch.cat([p2g, dpt] + ([nv] if nv is not None else []), dim=1))   # eq. 3
         pts = pts + self.fuse_pts(torch.cat([sample_map(glob, grid), pts], dim=-1))   # eq. 4
         dpt = dpt + self.fuse_dpt(torch.cat([glob, dpt], dim=1))                  # eq. 5
@@ -483,17 +505,23 @@ class DMG6DNet(nn.Module):
         """(B, Kp + 1, 3) model keypoints (m, object frame) of each crop's object, centre last."""
         return torch.cat([self.model_keypoints[obj_idx], self.model_centres[obj_idx].unsqueeze(1)], dim=1)
 
-    def vote_and_fit(self, points: torch.Tensor, kp_offsets: torch.Tensor, ctr_offsets: torch.Tensor,
-                     conf: torch.Tensor, obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Keypoint voting + least squares: points (B, N, 3) m, kp_offsets (B, N, Kp, 3) m,
-        ctr_offsets (B, N, 3) m, conf (B, N) -> {"R" (B,3,3), "t" (B,3) centred frame,
-        "keypoints" (B,Kp+1,3) m, "agreement" (B,Kp+1), "score" (B,)}."""
+    def vote(self, points: torch.Tensor, kp_offsets: torch.Tensor, ctr_offsets: torch.Tensor, conf: torch.Tensor,
+             obj_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Keypoint voting: points (B, N, 3) m, kp_offsets (B, N, Kp, 3) m, ctr_offsets (B, N, 3)
+        m, conf (B, N) -> (keypoints (B, Kp+1, 3) m voted, centre last; agreement (B, Kp+1);
+        pose score (B,) in (0, 1))."""
         votes = points.unsqueeze(2) + torch.cat([kp_offsets, ctr_offsets.unsqueeze(2)], dim=2)
         model = self.object_keypoints(obj_idx)
         radius = (model - model[:, -1:]).norm(dim=-1).amax(-1).clamp_min(1e-3)
         kps, agree = vote_keypoints(votes, conf, self.vote_bandwidth * radius, self.vote_iters)
-        R, t = fit_pose(model, kps)
-        score = (agree.mean(-1) * conf.mean(-1)).clamp(1e-6, 1 - 1e-6)
+        return kps, agree, (agree.mean(-1) * conf.mean(-1)).clamp(1e-6, 1 - 1e-6)
+
+    def vote_and_fit(self, points: torch.Tensor, kp_offsets: torch.Tensor, ctr_offsets: torch.Tensor,
+                     conf: torch.Tensor, obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Keypoint voting (:meth:`vote`) + least squares (:func:`fit_pose`): {"R" (B,3,3), "t"
+        (B,3) centred frame, "keypoints" (B,Kp+1,3) m, "agreement" (B,Kp+1), "score" (B,)}."""
+        kps, agree, score = self.vote(points, kp_offsets, ctr_offsets, conf, obj_idx)
+        R, t = fit_pose(self.object_keypoints(obj_idx), kps)
         return {"R": R, "t": t, "keypoints": kps, "agreement": agree, "score": score}
 
     def select_poses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor] | None = None
@@ -502,26 +530,58 @@ class DMG6DNet(nn.Module):
         return out["R"][:, 0], out["trans"][:, 0], out["pose_score"]
 
     # -- forward -------------------------------------------------------------------------------
-    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+    # In three parts (the split contract of nn.crop_net): the k-NN searches of the point
+    # layers and of the fusions (they depend on the points and their pixels only), the layers
+    # with the voting (what an ONNX graph holds), the least-squares fit (SVD) after them.
+    graph_outputs = ("conf", "emb", "kp_offsets", "ctr_offsets", "seg_logit", "keypoints", "agreement",
+                     "pose_score")
+    min_points = 3   # fewest points per crop
+
+    @property
+    def graph_inputs(self) -> tuple[str, ...]:
+        fuse = tuple(f"knn_fuse{i}" for i in range(7)) if self.fusion is not None else ()
+        return (("img", "points", "choose", "obj_idx") + tuple(f"knn_down{i}" for i in range(4))
+                + tuple(f"knn_up{i}" for i in range(4)) + fuse)
+
+    def point_levels(self, points: torch.Tensor, choose: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """xyz (x point_scale) and normalised pixel positions (B, n_l, 2) of the 5 point levels."""
+        xyz, grids = [points * self.point_scale], [point_grid(choose, self.crop_size)]
+        for layer in self.point_down:
+            xyz.append(xyz[-1][:, ::layer.ratio])
+            grids.append(grids[-1][:, ::layer.ratio])
+        return xyz, grids
+
+    def prepare(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
                 obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
-                          "DMG6DNet", 3)
+        """The graph's inputs: the contract's four, each encoder layer's k-NN (B, n_l+1, k) among
+        the previous level, each decoder layer's nearest coarser point (B, n_l) (levels 3, 2,
+        1, 0) and each fusion's k points nearest every map pixel (B, hw, k)."""
+        xyz, grids = self.point_levels(points, choose)
+        knn = [layer.neighbours(xyz[i]) for i, layer in enumerate(self.point_down)]
+        knn += [PointUp.nearest(xyz[lvl], xyz[lvl + 1]) for lvl in (3, 2, 1, 0)]
+        if self.fusion is not None:
+            sizes = self.image.stage_sizes(self.crop_size)
+            # encoder fusion i: stage i's map and point level i + 1; decoder fusion 4 + i: level 3 - i
+            at = [(sizes[i], grids[i + 1]) for i in range(4)] + [(sizes[2 - i], grids[3 - i]) for i in range(3)]
+            knn += [f.neighbours(g, n, n) for f, (n, g) in zip(self.fusion, at)]
+        return dict(zip(self.graph_inputs, (img, points, choose, obj_idx, *knn)))
+
+    def graph(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+              *knn: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The layers and the voting: tensors named by ``graph_outputs``; ``knn`` from :meth:`prepare`."""
         B, N, _ = points.shape
         S = self.crop_size
+        down, up, fuse = knn[:4], knn[4:8], knn[8:]
         dimg = depth_image_from_points(points, choose, S, self.point_scale, self.fill_sizes).to(img.dtype)
-        p = points * self.point_scale
-        grid0 = point_grid(choose, S)                                         # (B, N, 2)
-        # point levels: xyz, features and image-plane positions of each level
-        xyz, grids, feats = [p], [grid0], [self.point_in(p)]
+        xyz, grids = self.point_levels(points, choose)
+        feats = [self.point_in(xyz[0])]
         n_img = 2 if self.normal_angle else 1
         x = torch.cat([dimg, img], dim=0) if self.normal_angle else dimg     # depth | angle, shared encoder
         skips = []
         for i in range(4):
             x = self.image.stage(i, x)
-            nx, nf = self.point_down[i](xyz[-1], feats[-1])
-            xyz.append(nx)
-            grids.append(grids[-1][:, ::self.point_down[i].ratio])
-            x, nf = self._fuse(i, x, nf, grids[-1])
+            _, nf = self.point_down[i](xyz[i], feats[-1], down[i])
+            x, nf = self._fuse(i, x, nf, grids[i + 1], fuse)
             feats.append(nf)
             skips.append(x)
         y = self.decoder.start(skips[3])
@@ -529,29 +589,47 @@ class DMG6DNet(nn.Module):
         for i in range(3):
             lvl = 3 - i                                                       # point level 3, 2, 1
             y = self.decoder.up(i, y, skips[2 - i])
-            pf = self.point_up[i](xyz[lvl], xyz[lvl + 1], pf, feats[lvl])
-            y, pf = self._fuse(4 + i, y, pf, grids[lvl])
-        pf = self.point_final(xyz[0], xyz[1], pf, feats[0])                    # (B, N, C)
-        f_img = self.img_head(sample_map(y, torch.cat([grid0] * n_img, dim=0)))  # last bilinear up-sampling
-        emb = torch.cat([*f_img.split(B, dim=0), pf], dim=-1)                  # (B, N, D)
+            pf = self.point_up[i](pf, feats[lvl], up[i])
+            y, pf = self._fuse(4 + i, y, pf, grids[lvl], fuse)
+        pf = self.point_final(pf, feats[0], up[3])                            # (B, N, C)
+        f_img = self.img_head(sample_map(y, torch.cat([grids[0]] * n_img, dim=0)))  # last bilinear up-sampling
+        emb = torch.cat([*f_img.unflatten(0, (n_img, -1)).unbind(0), pf], dim=-1)   # (B, N, D)
         K = self.num_keypoints
         kp_off = self.kp_head(emb, obj_idx).view(B, N, K, 3) / self.point_scale
         ctr_off = self.ctr_head(emb, obj_idx) / self.point_scale
         seg_logit = self.seg_head(emb, obj_idx).squeeze(-1)
         conf = torch.sigmoid(seg_logit)
-        fit = self.vote_and_fit(points, kp_off, ctr_off, conf, obj_idx)
-        return {"R": fit["R"][:, None].expand(B, N, 3, 3), "trans": fit["t"][:, None].expand(B, N, 3),
-                "conf": conf, "emb": emb, "kp_offsets": kp_off, "ctr_offsets": ctr_off, "seg_logit": seg_logit,
-                "keypoints": fit["keypoints"], "agreement": fit["agreement"], "pose_score": fit["score"]}
+        kps, agree, score = self.vote(points, kp_off, ctr_off, conf, obj_idx)
+        return conf, emb, kp_off, ctr_off, seg_logit, kps, agree, score
 
-    def _fuse(self, i: int, x: torch.Tensor, pf: torch.Tensor, grid: torch.Tensor
+    def finish(self, raw: dict[str, torch.Tensor], points: torch.Tensor, obj_idx: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+        """The contract's outputs from the graph's: the least-squares fit of the voted keypoints
+        becomes every point's "R" / "trans"."""
+        B, N, _ = points.shape
+        R, t = fit_pose(self.object_keypoints(obj_idx), raw["keypoints"])
+        return {"R": R[:, None].expand(B, N, 3, 3), "trans": t[:, None].expand(B, N, 3), "conf": raw["conf"],
+                "emb": raw["emb"], "kp_offsets": raw["kp_offsets"], "ctr_offsets": raw["ctr_offsets"],
+                "seg_logit": raw["seg_logit"], "keypoints": raw["keypoints"], "agreement": raw["agreement"],
+                "pose_score": raw["pose_score"]}
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels,
+                          "DMG6DNet", self.min_points)
+        raw = self.graph(*self.prepare(img, points, choose, obj_idx).values())
+        return self.finish(dict(zip(self.graph_outputs, raw)), points, obj_idx)
+
+    def _fuse(self, i: int, x: torch.Tensor, pf: torch.Tensor, grid: torch.Tensor, knn: Sequence[torch.Tensor]
               ) -> tuple[torch.Tensor, torch.Tensor]:
         """Fusion ``i`` (0-3 encoder, 4-6 decoder) of the image batch x ((n_img B, C, h, w):
-        depth, then angle) with the point features pf (B, n, C_p); identity without GFF."""
+        depth, then angle) with the point features pf (B, n, C_p), ``knn[i]`` its pixels' nearest
+        points; identity without GFF."""
         if self.fusion is None:
             return x, pf
-        B = pf.shape[0]
-        dpt, nv, pf = self.fusion[i](x[:B], x[B:] if self.normal_angle else None, pf, grid)
+        # depth | angle halves of the batch, without the batch size as a constant (ONNX)
+        xs = x.unflatten(0, (2 if self.normal_angle else 1, -1))
+        dpt, nv, pf = self.fusion[i](xs[0], xs[1] if self.normal_angle else None, pf, grid, knn[i])
         return (torch.cat([dpt, nv], dim=0) if nv is not None else dpt), pf
 
     # -- loss ----------------------------------------------------------------------------------

@@ -410,24 +410,46 @@ class GFANet(nn.Module):
         return dict(trunk_widths=(8, 16, 16, 32), pfa_reduction=4, scale_width=8, gfam_channels=32, head_width=16,
                     head_hidden=32)
 
-    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
-                return_attention: bool = False) -> dict[str, torch.Tensor]:
-        S = self.crop_size
-        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, S, self.in_channels, "GFANet")
-        B, N = choose.shape
+    # The forward pass in three parts (the split contract of nn.crop_net): ``points`` never
+    # enter the layers (RGB only), the layers are the whole graph, the NaN pose fields after it.
+    graph_inputs = ("img", "choose", "obj_idx")
+    graph_outputs = ("coords", "conf", "emb")
+
+    def prepare(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor,
+                obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The graph's inputs: the contract's minus ``points``."""
+        return dict(zip(self.graph_inputs, (img, choose, obj_idx)))
+
+    def graph(self, img: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor, return_attention: bool = False
+              ) -> tuple[torch.Tensor, ...]:
+        """The layers: coords (B, N, 3) m, conf (B, N), emb (B, N, D) (+ GFAM's w last)."""
         stem, feats = self.features(img)
         if self.pfa is not None:
             feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
         g = self.gfam(feats, return_attention=return_attention)
         f_out, att = g if return_attention else (g, None)
-        coords, logit, emb = self.head(f_out, stem, choose, S, obj_idx)
+        coords, logit, emb = self.head(f_out, stem, choose, self.crop_size, obj_idx)
+        return (coords * self.coord_scale, torch.sigmoid(logit), emb) + (() if att is None else (att,))
+
+    def finish(self, raw: dict[str, torch.Tensor], points: torch.Tensor, obj_idx: torch.Tensor
+               ) -> dict[str, torch.Tensor]:
+        """The contract's outputs from the graph's: "R" / "trans" NaN (see the module doc)."""
+        coords = raw["coords"]
+        B, N = coords.shape[:2]
         nan = float("nan")
-        out = {"coords": coords * self.coord_scale, "conf": torch.sigmoid(logit), "emb": emb,
-               "R": torch.full((B, N, 3, 3), nan, dtype=img.dtype, device=img.device),
-               "trans": torch.full((B, N, 3), nan, dtype=img.dtype, device=img.device)}
-        if att is not None:
-            out["attention"] = att
+        out = {"coords": coords, "conf": raw["conf"], "emb": raw["emb"],
+               "R": torch.full((B, N, 3, 3), nan, dtype=coords.dtype, device=coords.device),
+               "trans": torch.full((B, N, 3), nan, dtype=coords.dtype, device=coords.device)}
+        if "attention" in raw:
+            out["attention"] = raw["attention"]
         return out
+
+    def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
+                return_attention: bool = False) -> dict[str, torch.Tensor]:
+        check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels, "GFANet")
+        raw = self.graph(*self.prepare(img, points, choose, obj_idx).values(), return_attention=return_attention)
+        names = self.graph_outputs + (("attention",) if return_attention else ())
+        return self.finish(dict(zip(names, raw)), points, obj_idx)
 
     # -- pose ------------------------------------------------------------------------------
     def select_poses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]

@@ -8,7 +8,8 @@ crop's pose and ``training_loss(out, batch, objs, model_pts, conf_weight,
 discrete_sym_loss)`` its loss. Networks whose pose is one of their per-point poses take both
 from :class:`PerPointPoseNet`.
 
-Split forward (the networks the onnx backend runs: the pixel-wise fusion network, C/G-AF):
+Split forward (the networks the onnx backend runs: the pixel-wise fusion network, C/G-AF,
+DMG6D, GFA-Net):
 ``forward = finish(graph(*prepare(img, points, choose, obj_idx).values()))`` after the input
 checks. ``prepare`` -> {name in ``graph_inputs``: tensor}: the contract's inputs plus index
 searches that are no layers (FPS, k-NN); ``graph`` -> the tensors named by ``graph_outputs``:

@@ -3,10 +3,13 @@ on-disk cache of the exported graphs, and runners that stand in for the torch ne
 
 A network that can run here splits its forward pass in three (see :mod:`cellpose6d.nn.crop_net`):
 ``prepare`` (index searches that are no layers: farthest point sampling, k-NN graphs, the
-nearest model point), ``graph`` (the layers: what the ONNX graph holds; no data-dependent
-checks, no ``cdist``, SVD or ``nonzero``) and ``finish`` (quaternions to matrices, the
-least-squares (Kabsch) pose fits, the selection of correspondence-posed rows), run in torch
-around the onnxruntime session. Its torch ``forward`` is ``finish(graph(prepare(...)))``.
+nearest model point, DMG6D's point and pixel-to-point neighbours), ``graph`` (the layers:
+what the ONNX graph holds; no data-dependent checks, no ``cdist``, SVD or ``nonzero``) and
+``finish`` (quaternions to matrices, the least-squares (Kabsch) pose fits, the selection of
+correspondence-posed rows), run in torch around the onnxruntime session. Its torch
+``forward`` is ``finish(graph(prepare(...)))``. DMG6D's keypoint voting (a fixed number of
+mean-shift steps) is in its graph, the least-squares fit of the voted keypoints in
+``finish``; GFA-Net's graph is its whole network (the weighted PnP is ``select_poses``).
 
 Adaptive average pooling with bins that do not divide the map (PSPNet's 3 x 3 and 6 x 6
 bins on an 8 x 8 map) has no ONNX operator; the exported copy pools the same bins by slicing
@@ -188,6 +191,9 @@ class OnnxGraph:
         except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
             raise CheckpointError(f"{self.path}: onnxruntime cannot load the exported graph ({type(e).__name__}: "
                                   f"{e}); delete the file to export it again") from e
+        # an input the layers never read is not in the exported graph (e.g. DMG6D's angle image
+        # in its ablation without that stream): it is not fed
+        self.inputs = tuple(i.name for i in self.session.get_inputs())
 
     def _export(self, target: nn.Module, method: str, example: dict[str, torch.Tensor]) -> None:
         try:
@@ -227,14 +233,14 @@ def _threads(threads: int | None) -> int:
 
 class OnnxCropNet:
     """A split crop network (``prepare`` / ``graph`` / ``finish``; the pixel-wise fusion
-    network, C/G-AF) called like the torch network: ``(img, points, choose, obj_idx) ->`` the
+    network, C/G-AF, DMG6D, GFA-Net) called like the torch network: ``(img, points, choose, obj_idx) ->`` the
     contract's outputs (:mod:`cellpose6d.nn.crop_net`), the layers in onnxruntime."""
 
     def __init__(self, net: nn.Module, name: str, signature: Any, threads: int | None = None) -> None:
         for m in ("prepare", "graph", "finish"):
             if not callable(getattr(net, m, None)):
                 raise ConfigError(f"{name}: backend 'onnx' needs a network with a split forward (prepare, graph, "
-                                  f"finish; the pixel-wise fusion network, C/G-AF); {type(net).__name__} has no "
+                                  f"finish; every shipped crop network has it); {type(net).__name__} has no "
                                   f"{m!r}; use backend='torch'")
         self.net = net
         S, N, C = net.crop_size, net.num_points, net.in_channels
@@ -249,7 +255,7 @@ class OnnxCropNet:
                  obj_idx: torch.Tensor) -> dict[str, torch.Tensor]:
         net = self.net
         check_crop_inputs(img, points, choose, obj_idx, net.num_objects, net.crop_size, net.in_channels,
-                          type(net).__name__, int(getattr(net, "k", 1)))
+                          type(net).__name__, int(getattr(net, "min_points", getattr(net, "k", 1))))
         raw = self.graph.run(net.prepare(img, points, choose, obj_idx))
         return net.finish(raw, points, obj_idx)
 
