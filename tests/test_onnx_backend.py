@@ -299,3 +299,19 @@ def test_gfanet_onnx_matches_torch(scene, onnx_cache):
     assert a["coords"].std() > 1e-3
     assert b["R"].isnan().all() and b["trans"].isnan().all()       # the pose is select_poses' PnP
     assert "points" not in est_o.backend_net().graph.inputs        # RGB only: the graph never sees points
+
+
+def test_export_all_covers_every_shipped_crop_estimator():
+    from cellpose6d.apps.export_onnx import SHIPPED_ESTIMATORS
+    from cellpose6d.estimate.crops import estimator_class
+
+    shipped = []
+    for name in registry.ESTIMATORS:
+        try:
+            cls, _ = estimator_class(name)
+        except ConfigError:   # not a learned crop estimator
+            continue
+        if (repo_weights_dir() / f"{name}.pt").is_file():
+            shipped.append(name)
+            assert callable(getattr(cls.network_cls, "graph", None)), name   # has the split forward
+    assert sorted(shipped) == sorted(SHIPPED_ESTIMATORS)
