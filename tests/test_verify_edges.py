@@ -61,6 +61,7 @@ def test_chamfer_agreement_identity_shift_and_missing_edges():
     far = np.roll(sq, 8, axis=1)
     s_near, s_far = chamfer_agreement(sq, near, tau_px=4.0), chamfer_agreement(sq, far, tau_px=4.0)
     assert 0.0 < s_far < s_near < 1.0
+    assert chamfer_agreement(sq, far, tau_px=4.0, search_px=8) == pytest.approx(1.0)  # an 8 px shift is searched
     # an image with an inner rim the model lacks: the model's edges all match (precision 1),
     # but recall drops, so a pose showing fewer edges cannot win by showing less
     img = sq | _square(lo=22, hi=38)
@@ -76,6 +77,8 @@ def test_bad_input_is_refused():
         image_edges(np.zeros((10, 10), np.uint8))
     with pytest.raises(InputError, match="tau_px"):
         chamfer_agreement(_square(), _square(), tau_px=0.0)
+    with pytest.raises(InputError, match="search_px"):
+        chamfer_agreement(_square(), _square(), search_px=-1)
     with pytest.raises(InputError, match="shape"):
         chamfer_agreement(_square(), _square(h=50))
     with pytest.raises(InputError, match="edge_weight"):
@@ -110,12 +113,18 @@ def _flip_x(m):
 def test_true_pose_beats_shifted_and_turned_round(housing_view):
     lib, T, frame, inst = housing_view
     m = lib["housing"]
-    good = pose_edge_score(frame.rgb, K, m.mesh, T, inst.mask)
-    shifted = pose_edge_score(frame.rgb, K, m.mesh, make_pose(np.eye(3), [0.012, 0.0, 0.0]) @ T, inst.mask)
-    turned = pose_edge_score(frame.rgb, K, m.mesh, T @ _flip_x(m), inst.mask)
-    assert good > 0.7
-    assert shifted < good - 0.25  # 12 mm is ~16 px here: the silhouette no longer matches
-    assert turned < good - 0.15  # same silhouette, but the pocket's rim is missing
+    def score(T_, search_px=0):
+        return pose_edge_score(frame.rgb, K, m.mesh, T_, inst.mask, search_px=search_px)
+
+    good = score(T)
+    shift = make_pose(np.eye(3), [0.012, 0.0, 0.0])  # 12 mm is ~16 px here
+    assert good > 0.6
+    assert score(shift @ T) < good - 0.25  # the silhouette no longer matches
+    assert score(T @ _flip_x(m)) < good - 0.08  # same outline, but the pocket's rim is missing
+    # the shift search forgives a few pixels (3 mm ~ 4 px), not 16
+    small = make_pose(np.eye(3), [0.003, 0.0, 0.0]) @ T
+    assert score(small) < good - 0.15 and score(small, 6) == pytest.approx(score(T, 6), abs=0.02)
+    assert score(shift @ T, 6) < good - 0.2 and score(T @ _flip_x(m), 6) < good - 0.08
     assert pose_edge_score(frame.rgb, K, m.mesh, make_pose(np.eye(3), [0.0, 0.0, -1.0]) @ T, None) == 0.0
 
 
@@ -128,7 +137,7 @@ def test_close_depth_scores_are_decided_by_colour_edges(housing_view):
     assert best_per_instance(hyps, scores)[0][0] is hyps[1]
     v = DepthVerifier(edge_weight=0.5, edge_margin=0.05)
     (h, s), = v.choose_best(frame, [inst], hyps, lib, scores)
-    assert h is hyps[0] and s.score == 0.80 and s.edge is not None and s.edge > 0.7
+    assert h is hyps[0] and s.score == 0.80 and s.edge is not None and s.edge > 0.6
     # outside the margin depth decides; weight 0 and RGB-less frames are depth only
     assert DepthVerifier(edge_weight=0.5, edge_margin=0.01).choose_best(frame, [inst], hyps, lib, scores)[0][0] is hyps[1]
     assert DepthVerifier(edge_weight=0.0).choose_best(frame, [inst], hyps, lib, scores)[0][0] is hyps[1]

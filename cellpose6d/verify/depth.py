@@ -54,7 +54,8 @@ from .edges import pose_edge_score
 
 # Colour-edge tie-break defaults (module doc): set from benchmarks/edge_verify.py, docs/benchmarks.md.
 EDGE_WEIGHT = 0.0
-EDGE_MARGIN = 0.05
+EDGE_MARGIN = 0.1
+EDGE_SEARCH_PX = 6
 
 # --------------------------------------------------------------------------------------
 # Scoring
@@ -94,6 +95,7 @@ class DepthVerifier:
         edge_weight: weight of the colour-edge score among close hypotheses (0: depth only).
         edge_margin: hypotheses of a part within this of its best depth score are close.
         edge_tau_px: chamfer truncation distance (px).
+        edge_search_px: the model's edges are matched at image shifts up to this (px).
         edge_crease_deg: model edges where neighbouring triangle normals differ by more (deg).
     """
 
@@ -102,14 +104,14 @@ class DepthVerifier:
     def __init__(self, tau_min_m: float = 0.005, tau_diam_frac: float = 0.02, sigma_1m: float = 0.0015,
                  noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
                  violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
-                 edge_tau_px: float = 4.0, edge_crease_deg: float = 30.0) -> None:
+                 edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
         if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
-                and 0.0 < edge_crease_deg < 180.0):
+                and edge_search_px >= 0 and 0.0 < edge_crease_deg < 180.0):
             raise InputError(f"DepthVerifier edge settings: expected edge_weight and edge_margin in [0, 1], "
-                             f"edge_tau_px > 0 px, edge_crease_deg in (0, 180) degrees; got {edge_weight}, "
-                             f"{edge_margin}, {edge_tau_px}, {edge_crease_deg}")
+                             f"edge_tau_px > 0 px, edge_search_px >= 0 px, edge_crease_deg in (0, 180) degrees; "
+                             f"got {edge_weight}, {edge_margin}, {edge_tau_px}, {edge_search_px}, {edge_crease_deg}")
         self.tau_min_m = float(tau_min_m)
         self.tau_diam_frac = float(tau_diam_frac)
         self.sigma_1m = float(sigma_1m)
@@ -120,6 +122,7 @@ class DepthVerifier:
         self.edge_weight = float(edge_weight)
         self.edge_margin = float(edge_margin)
         self.edge_tau_px = float(edge_tau_px)
+        self.edge_search_px = int(edge_search_px)
         self.edge_crease_deg = float(edge_crease_deg)
 
     # -- one hypothesis -------------------------------------------------------------------
@@ -216,7 +219,8 @@ class DepthVerifier:
         for i in close_contenders(hypotheses, scores, self.edge_margin):
             h = hypotheses[i]
             e = pose_edge_score(frame.rgb, frame.intrinsics, library[h.obj_id].mesh, h.T_cam_obj,
-                                masks.get(h.instance_id), self.edge_tau_px, self.edge_crease_deg)
+                                masks.get(h.instance_id), self.edge_tau_px, self.edge_search_px,
+                                self.edge_crease_deg)
             scores[i] = replace(scores[i], edge=e)
         return best_per_instance(hypotheses, scores, self.edge_weight)
 

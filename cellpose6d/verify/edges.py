@@ -41,12 +41,16 @@ from ..render.model_crop import projected_box, render_model_crop_normals
 from ..types import CameraIntrinsics, mask_box
 
 
-def image_edges(rgb: np.ndarray, low: float = 30.0, high: float = 90.0) -> np.ndarray:
-    """(h, w) bool Canny edges of an (h, w, 3) uint8 RGB crop (hysteresis thresholds ``low``
-    / ``high`` on the L2 Sobel gradient magnitude, 3x3 aperture, of the strongest channel)."""
+def image_edges(rgb: np.ndarray, low: float = 30.0, high: float = 90.0, blur_px: float = 1.0) -> np.ndarray:
+    """(h, w) bool Canny edges of an (h, w, 3) uint8 RGB crop, Gaussian-blurred by ``blur_px``
+    (px; 0 = not) against pixel noise first; hysteresis thresholds ``low`` / ``high`` on the
+    L2 Sobel gradient magnitude (3x3 aperture) of the strongest channel."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise InputError(f"rgb must be (h, w, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    return cv2.Canny(np.ascontiguousarray(rgb), float(low), float(high), L2gradient=True) > 0
+    img = np.ascontiguousarray(rgb)
+    if blur_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+    return cv2.Canny(img, float(low), float(high), L2gradient=True) > 0
 
 
 def model_edges(depth: np.ndarray, normals: np.ndarray, crease_deg: float = 30.0,
@@ -97,39 +101,61 @@ def _nearest(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dist, flat[np.maximum(lab, 1) - 1]
 
 
-def _directed(src: np.ndarray, src_theta: np.ndarray, dst: np.ndarray, dst_theta: np.ndarray,
-              region: np.ndarray, tau_px: float) -> float | None:
-    """Mean oriented truncated chamfer agreement of ``src``'s edge pixels in ``region`` with
-    ``dst``'s edges; None when there are no such pixels."""
-    sel = src & region
-    if not sel.any():
+def _agreement(pts: np.ndarray, theta: np.ndarray, dist: np.ndarray, nearest: np.ndarray,
+               other_theta: np.ndarray, region: np.ndarray, tau_px: float) -> float | None:
+    """Mean oriented truncated chamfer agreement of edge pixels ``pts`` ((N, 2) int rows,
+    cols; orientations ``theta`` (N,)) with the other map (its distance transform ``dist``,
+    nearest edge pixel ``nearest`` (flat index), orientations ``other_theta``; all (h, w)),
+    over the pixels inside the crop and ``region``; None when there are none."""
+    h, w = dist.shape
+    r, c = pts[:, 0], pts[:, 1]
+    keep = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    keep[keep] = region[r[keep], c[keep]]
+    if not keep.any():
         return None
-    if not dst.any():
-        return 0.0
-    dist, idx = _nearest(dst)
-    near = np.clip(1.0 - dist[sel] / tau_px, 0.0, None)
-    align = np.abs(np.cos(src_theta[sel] - dst_theta.ravel()[idx[sel]]))
+    r, c = r[keep], c[keep]
+    near = np.clip(1.0 - dist[r, c] / tau_px, 0.0, None)
+    align = np.abs(np.cos(theta[keep] - other_theta.ravel()[nearest[r, c]]))
     return float(np.mean(near * align))
 
 
 def chamfer_agreement(model: np.ndarray, image: np.ndarray, region: np.ndarray | None = None,
-                      tau_px: float = 4.0, sigma_px: float = 1.5) -> float:
+                      tau_px: float = 4.0, sigma_px: float = 1.5, search_px: int = 0, step_px: int = 2) -> float:
     """Edge score in [0, 1] of (h, w) bool ``model`` edges against (h, w) bool ``image`` edges
     (module doc): F-measure of the two directed oriented truncated chamfer agreements, counted
     inside ``region`` ((h, w) bool; None: everywhere); ``tau_px`` the truncation distance (px),
-    ``sigma_px`` the orientation window. 0 when either map has no edge pixel in ``region``."""
+    ``sigma_px`` the orientation window. With ``search_px`` > 0 the best over image-plane
+    shifts of the model edges by up to ``search_px`` px (every ``step_px``) in u and v, as
+    chamfer matching searches over translations: a pose right to a few pixels (a refined
+    pose within 0.1 d can be 10-20 px off) is judged by its edges' layout, not its
+    registration. 0 when either map has no edge pixel in ``region``."""
     if model.shape != image.shape or model.ndim != 2 or (region is not None and region.shape != model.shape):
         raise InputError(f"edge maps and region must share one (h, w) shape, got {model.shape}, {image.shape}"
                          f"{'' if region is None else ', ' + str(region.shape)}")
-    if tau_px <= 0:
-        raise InputError(f"tau_px must be > 0 pixels, got {tau_px}")
+    if tau_px <= 0 or search_px < 0 or step_px < 1:
+        raise InputError(f"expected tau_px > 0, search_px >= 0 and step_px >= 1 pixels, got {tau_px}, {search_px}, "
+                         f"{step_px}")
     region = np.ones(model.shape, bool) if region is None else region
-    t_m, t_i = edge_orientation(model, sigma_px), edge_orientation(image, sigma_px)
-    p = _directed(model, t_m, image, t_i, region, tau_px)
-    r = _directed(image, t_i, model, t_m, region, tau_px)
-    if not p or not r:
+    if not (model & region).any() or not (image & region).any():
         return 0.0
-    return float(2.0 * p * r / (p + r))
+    t_m, t_i = edge_orientation(model, sigma_px), edge_orientation(image, sigma_px)
+    d_m, n_m = _nearest(model)
+    d_i, n_i = _nearest(image)
+    pm, pi = np.argwhere(model), np.argwhere(image)
+    th_m, th_i = t_m[model], t_i[image]
+    # recall counts the image's edges in the region; they move by -s against the model
+    pi, th_i = pi[region[image]], th_i[region[image]]
+    everywhere = np.ones_like(region)
+    offsets = range(-search_px, search_px + 1, step_px) if search_px > 0 else [0]
+    best = 0.0
+    for dv in offsets:
+        for du in offsets:
+            s = np.array([dv, du])
+            p = _agreement(pm + s, th_m, d_i, n_i, t_i, region, tau_px)
+            r = _agreement(pi - s, th_i, d_m, n_m, t_m, everywhere, tau_px)
+            if p and r:
+                best = max(best, 2.0 * p * r / (p + r))
+    return float(best)
 
 
 def dilate(mask: np.ndarray, px: int) -> np.ndarray:
@@ -140,16 +166,17 @@ def dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
-def pose_edge_score(rgb: np.ndarray, K: CameraIntrinsics, mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, mask: np.ndarray | None,
-                    tau_px: float = 4.0, crease_deg: float = 30.0, jump_m: float = 0.01,
-                    canny: tuple[float, float] = (30.0, 90.0)) -> float:
+def pose_edge_score(rgb: np.ndarray, K: CameraIntrinsics, mesh: trimesh.Trimesh, T_cam_obj: np.ndarray,
+                    mask: np.ndarray | None, tau_px: float = 4.0, search_px: int = 0, crease_deg: float = 30.0,
+                    jump_m: float = 0.01, canny: tuple[float, float] = (30.0, 90.0), blur_px: float = 1.0) -> float:
     """Edge score in [0, 1] of ``mesh`` (trimesh, m) at ``T_cam_obj`` (4x4, m) against the
     (H, W, 3) uint8 ``rgb`` with intrinsics ``K``: the model is ray-cast alone over its
     projected box joined with the instance ``mask``'s ((H, W) bool; None: the rendered
-    silhouette stands in) box, widened by ``tau_px`` + 2 px, and its edges are matched with
-    the crop's Canny edges (``canny`` thresholds) inside the mask dilated by ``tau_px``.
-    0 when the part is out of view."""
-    pad = int(np.ceil(tau_px)) + 2
+    silhouette stands in) box, widened by ``tau_px`` + ``search_px`` + 2 px, and its edges
+    are matched (:func:`chamfer_agreement`, shifts up to ``search_px``) with the crop's Canny
+    edges (``canny`` thresholds after a ``blur_px`` blur) inside the mask dilated by
+    ``tau_px``. 0 when the part is out of view."""
+    pad = int(np.ceil(tau_px)) + int(search_px) + 2
     box = projected_box(mesh, T_cam_obj, K, margin_px=pad)
     if mask is not None and mask.any():
         mb = mask_box(mask)
@@ -162,6 +189,6 @@ def pose_edge_score(rgb: np.ndarray, K: CameraIntrinsics, mesh: trimesh.Trimesh,
         return 0.0
     depth, normals, (u0, v0, u1, v1) = r
     m_edges = model_edges(depth, normals, crease_deg, jump_m)
-    i_edges = image_edges(rgb[v0:v1, u0:u1], *canny)
+    i_edges = image_edges(rgb[v0:v1, u0:u1], canny[0], canny[1], blur_px)
     seen = mask[v0:v1, u0:u1] if mask is not None and mask.any() else depth > 0
-    return chamfer_agreement(m_edges, i_edges, dilate(seen, int(np.ceil(tau_px))), tau_px)
+    return chamfer_agreement(m_edges, i_edges, dilate(seen, int(np.ceil(tau_px))), tau_px, search_px=int(search_px))
