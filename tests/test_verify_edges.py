@@ -151,3 +151,32 @@ def test_close_contenders_per_instance():
     scores = [VerifyScores(score=s) for s in (0.80, 0.77, 0.60, 0.9, 0.5)]
     assert close_contenders(hyps, scores, 0.05) == [0, 1]  # instance 1 has a clear winner
     assert close_contenders(hyps, scores, 0.5) == [0, 1, 2, 3, 4]
+
+
+def test_pipeline_uses_the_edge_term_only_with_rgb():
+    import cellpose6d as cp
+    from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig, VerifyConfig
+    from cellpose6d.data.bop import gt_instances
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+
+    lib = load_library("builtin", with_grasps=False)
+    s = next(iter(iter_synth_frames(lib, 1, seed=11, config=SynthConfig(min_parts=3, max_parts=3))))
+    given, _ = gt_instances(s, lib, min_visib=0.3)
+
+    def run(weight, frame):
+        cfg = PipelineConfig(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh"), refiner=StageConfig("icp-p2l"),
+                             collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False),
+                             verify=VerifyConfig(params={"edge_weight": weight}))
+        pipe = cp.Pipeline(lib, None, cfg)
+        assert pipe.verifier.edge_weight == weight
+        return {r.instance_id: r for r in pipe(frame, instances=given)}
+
+    on = run(0.5, s.frame)
+    measured = [r.verification.edge for r in on.values() if r.verification.edge is not None]
+    assert measured and all(0.0 <= e <= 1.0 for e in measured)  # FPFH offers close flips: some were decided
+    depth_only = run(0.0, s.frame)
+    assert all(r.verification.edge is None for r in depth_only.values())
+    no_rgb = run(0.5, Frame(s.frame.depth, s.frame.intrinsics, T_base_cam=s.frame.T_base_cam))
+    for k, r in no_rgb.items():  # without RGB: the depth-only choice
+        assert r.verification.edge is None and np.allclose(r.T_cam_obj, depth_only[k].T_cam_obj)
