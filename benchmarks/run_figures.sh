@@ -30,6 +30,11 @@ python benchmarks/learned_accuracy.py --estimators cgaf-rgbd cgaf-depth --icp ic
   --frames 100 --seed 777 --threads 1 --json out/learned_accuracy_cgaf.json
 # 5a. Whole pipelines (GT masks): learned + ICP with and without the verification-gated FPFH fallback, vs FPFH + ICP.
 python benchmarks/hybrid_accuracy.py --frames 100 --seed 777 --taus 0.1 0.2 0.3 0.5 --threads 1 --json out/hybrid.json
+# 5c. Colour-edge verification: flips of the true pose, and the product default with / without the edge term.
+python benchmarks/edge_verify.py --frames 40 --seed 4242 --pipeline-frames 20 --pipeline-seed 4343 \
+  --weights 0.25 0.5 0.75 --margins 0.05 0.1 0.2 --weight 0.5 --margin 0.1 \
+  --variants '[{"tau_px":4,"search_px":6},{"tau_px":4,"search_px":0,"blur_px":0},{"tau_px":4,"search_px":0},{"tau_px":6,"search_px":6}]' \
+  --json out/edge_verify.json
 # 5b. Latency of the networks and the learned refiner on the idle machine.
 python benchmarks/learned_latency.py --threads 2 --repeats 20
 python benchmarks/cgaf_latency.py --threads 2 --runs 30
