@@ -198,7 +198,8 @@ def pipeline_part(args, lib) -> dict:
     # offline: the product default's poses with their flips offered, decided by each rule
     out["flips_offered"] = flip_table(offered, args.weights, args.margins, len(args.variants))
     out["flips_offered"]["wrong_chosen"] = [
-        {**rule, "wrong_chosen": sum(decide(r["hyps"], rule["weight"], rule["margin"], rule["variant"]) for r in offered)}
+        {**rule, "wrong_chosen": sum(decide(r["hyps"], rule["weight"], rule["margin"], rule["variant"])
+                                     for r in offered)}
         for rule in out["flips_offered"]["rules"]]
     a, b = (recs[f"edge_weight {w:g}"] for w in (0.0, args.weight))
     out["instances_changed"] = sum(x != y for x, y in zip(a, b))
@@ -238,7 +239,8 @@ def main() -> int:
               f"a wrong refined hypothesis")
         tab["edge_ms"] = {}
         for v, t in fp["edge_ms"].items():
-            tab["edge_ms"][json.dumps(args.variants[v])] = {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))}
+            tab["edge_ms"][json.dumps(args.variants[v])] = {"median": float(np.median(t)),
+                                                            "p95": float(np.percentile(t, 95))}
             print(f"edge score {json.dumps(args.variants[v])}: {np.median(t):.1f} ms median, "
                   f"p95 {np.percentile(t, 95):.1f} ms per hypothesis")
         print("per part: " + ", ".join(f"{p} {k}" for p, k in tab["n_per_part"].items()))

@@ -139,7 +139,8 @@ def test_close_depth_scores_are_decided_by_colour_edges(housing_view):
     (h, s), = v.choose_best(frame, [inst], hyps, lib, scores)
     assert h is hyps[0] and s.score == 0.80 and s.edge is not None and s.edge > 0.6
     # outside the margin depth decides; weight 0 and RGB-less frames are depth only
-    assert DepthVerifier(edge_weight=0.5, edge_margin=0.01).choose_best(frame, [inst], hyps, lib, scores)[0][0] is hyps[1]
+    narrow = DepthVerifier(edge_weight=0.5, edge_margin=0.01)
+    assert narrow.choose_best(frame, [inst], hyps, lib, scores)[0][0] is hyps[1]
     assert DepthVerifier(edge_weight=0.0).choose_best(frame, [inst], hyps, lib, scores)[0][0] is hyps[1]
     no_rgb = Frame(frame.depth, K)
     (h, s), = v.choose_best(no_rgb, [inst], hyps, lib, scores)

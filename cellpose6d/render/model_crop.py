@@ -1,8 +1,9 @@
 """One model alone, ray-cast in a pixel box: the cached per-mesh ray-casting scene, the
 pixel box of projected points (``points_box``; of a posed mesh's bounding box,
-``projected_box``) and the mesh's depth crop. Used by depth verification, the collision
-stage (and the scene's signed distances), the colour-edge verifier (with normals), the renderer's one-mesh masks, the synthetic
-scenes' interpenetration check and the profiler's VSD.
+``projected_box``) and the mesh's depth crop (with its normals: ``render_model_crop_normals``).
+Used by depth verification, the collision stage (and the scene's signed distances), the
+colour-edge verifier, the renderer's one-mesh masks, the synthetic scenes' interpenetration
+check and the profiler's VSD.
 
 The rays are cast in the object frame, so one Open3D ``RaycastingScene`` per mesh serves
 every pose. Depth is camera z in metres (0 = no hit); poses are 4x4 ``T_cam_obj``.

@@ -9,8 +9,9 @@ oriented faces are lit differently, so those creases are edges in the colour ima
 Model edges (:func:`model_edges`) are the pixels of the model rendered alone where a
 4-neighbour is background (silhouette), lies more than ``jump_m`` deeper or nearer
 (self-occlusion), or has a triangle normal more than ``crease_deg`` away (crease). Image
-edges (:func:`image_edges`) are Canny edges of the RGB crop (OpenCV takes the strongest
-channel's gradient per pixel, so edges between equally bright colours count). Each edge
+edges (:func:`image_edges`) are Canny edges of the RGB crop after a small Gaussian blur
+against pixel noise (OpenCV takes the strongest channel's gradient per pixel, so edges
+between equally bright colours count). Each edge
 pixel gets an undirected orientation from the structure tensor of its edge map
 (:func:`edge_orientation`).
 
@@ -24,7 +25,11 @@ precision = mean a over the model's edge pixels, recall = mean a over the image'
 pixels, both counted only inside ``region`` (the instance's visible mask, dilated by
 ``tau_px``: occluders' and neighbours' edges say nothing about this pose), and
 
-    edge score = 2 precision recall / (precision + recall).
+    edge score = 2 precision recall / (precision + recall),
+
+the best over image shifts of the model's edges up to ``search_px`` (chamfer matching's
+search over translations): a refined pose within 0.1 d may still be a few pixels off, and
+the score is to judge which way round the part lies, not its registration.
 
 Precision alone would favour a pose showing fewer internal edges (pocket-down); recall
 penalises it for leaving the pocket's image edges unexplained.
@@ -33,7 +38,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-
 import trimesh
 
 from ..errors import InputError
