@@ -224,3 +224,67 @@ def test_weights_fit_library_tells_which_library_the_weights_serve(toy_weights, 
     assert not weights_fit_library(load_builtin(with_grasps=False), "rgbd", toy_weights)
     assert not weights_fit_library(toy_library(), "depth", toy_weights)
     assert not weights_fit_library(toy_library(), "rgbd", tmp_path / "missing.pt")
+
+
+def test_class_geometry_is_the_diameter_and_cauchy_mean_silhouette():
+    import trimesh
+    from types import SimpleNamespace
+
+    from cellpose6d.segment.centervote import class_geometry
+
+    # a 10 cm cube: hull area 6 a^2, mean projected area a quarter of it (1.5 a^2)
+    lib = {"cube": SimpleNamespace(diameter=0.1 * 3 ** 0.5, mesh=trimesh.creation.box((0.1, 0.1, 0.1)))}
+    diam, area = class_geometry(lib, ["cube"])
+    assert diam[0] == pytest.approx(0.1732, abs=1e-4) and area[0] == pytest.approx(0.015)
+
+
+def _planted_maps(discs, shape=(60, 80), z=0.5, fx=150.0):
+    """Network outputs by hand: on a plane at ``z`` m, each disc (u, v, radius in output cells,
+    class index) is foreground of that class and every one of its pixels votes for its centre."""
+    from cellpose6d.types import CameraIntrinsics
+
+    h, w = shape
+    Kin = CameraIntrinsics(fx, fx, w, h, 2 * w, 2 * h)  # the input grid is twice the output grid
+    n_cls = 1 + max(d[3] for d in discs) + 1
+    probs = np.zeros((n_cls, h, w), np.float32)
+    probs[0] = 1.0
+    off = np.zeros((3, h, w))
+    yy, xx = np.mgrid[0:h, 0:w]
+    for cu, cv, r, c in discs:
+        m = (xx - cu) ** 2 + (yy - cv) ** 2 <= r * r
+        probs[:, m] = 0.0
+        probs[1 + c, m] = 1.0
+        off[0][m] = (cu - xx[m]) * 2.0  # input pixels
+        off[1][m] = (cv - yy[m]) * 2.0
+    return {"probs": probs, "offsets": off, "depth_filled": np.full((2 * h, 2 * w), z, np.float32), "K": Kin}
+
+
+def test_masks_are_cut_to_the_reach_of_their_class_and_fragments_are_dropped(toy_weights):
+    from cellpose6d.segment.centervote import class_geometry
+
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, min_pixels=10)
+    seg.check_library(lib)
+    diam, area = class_geometry(lib, seg.obj_names)
+    fx_full, z = 300.0, 0.3  # the frame is twice the input grid
+    reach_px = fx_full * (seg.sphere_factor * diam[0] + 0.003) / z
+    # class 0 bleeds over a disc of twice its reach; class 1 shows a fragment of ~1/10 of its silhouette
+    frag_limit_px = seg.min_area_frac * fx_full ** 2 * area[1] / z ** 2
+    r_frag = 1.0  # 5 output cells of 4 x 4 px
+    assert 5 * 16 < 0.8 * frag_limit_px
+    maps = _planted_maps([(25, 30, 2 * reach_px / 4.0, 0), (68, 30, r_frag, 1)], z=z)
+    seg.last_notes = []
+    out = seg.instances_from_maps(maps, (240, 320))
+    assert [p.obj_ids[0] for p in out] == [seg.obj_names[0]]
+    vs, us = np.nonzero(out[0].mask)
+    cu, cv = (25 + 0.5) * 4 - 0.5, (30 + 0.5) * 4 - 0.5
+    assert np.sqrt((us - cu) ** 2 + (vs - cv) ** 2).max() <= reach_px + 2
+    assert out[0].mask.sum() > 0.8 * np.pi * reach_px ** 2  # cut to the reach, not below it
+    assert any("fragment" in n and seg.obj_names[1] in n for n in seg.last_notes)
+    # both checks off: the whole bleeding disc and the fragment come back
+    seg_off = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, min_pixels=10, sphere_factor=0, min_area_frac=0)
+    seg_off.check_library(lib)
+    out = seg_off.instances_from_maps(maps, (240, 320))
+    assert len(out) == 2 and out[0].mask.sum() > 3 * np.pi * reach_px ** 2
+    with pytest.raises(InputError):
+        CenterVoteSegmenter(modality="rgbd", weights=toy_weights, min_area_frac=1.5)

@@ -13,9 +13,17 @@ per pixel (at half its input resolution):
 Votes ``(u + du, v + dv, z + dz)`` are back-projected to camera-frame points (m) and grouped
 by a deterministic flat-kernel mean shift (:func:`cluster_votes`); touching parts of one class
 have distinct centres and so come apart. Each cluster becomes an :class:`Instance` whose mask
-is upsampled to the frame's full resolution and whose ``obj_ids``/``obj_probs`` are the
-ranked classes (mean softmax over its pixels). A cluster no class explains is reported in
-``last_notes``, not returned.
+is upsampled to the frame's full resolution (the foreground probability bilinearly, so edges
+are not 4-pixel blocks) and whose ``obj_ids``/``obj_probs`` are the ranked classes (mean
+softmax over its pixels). A cluster no class explains is reported in ``last_notes``, not
+returned.
+
+The parts' geometry is known, so each cluster is checked against its class (:func:`class_geometry`):
+pixels farther from the cluster's vote centre than the part can reach (``sphere_factor`` x its
+diameter) are dropped (the foreground bleeding onto the floor around a small part), and a
+cluster far smaller than the part's mean silhouette at its depth (``min_area_frac``) is a
+fragment, reported in ``last_notes``. With a cell that describes the bin or table and a
+hand-eye calibration, pixels on the bin walls, floor and table are removed too.
 
 Inputs (channels, at ``input_size``): RGB-D = RGB/255, DMG6D normal-angle image/255,
 relative depth, depth validity, apparent scale; depth-only drops the RGB. A frame of any size
@@ -42,6 +50,7 @@ from ..objects.model import ObjectLibrary
 from ..types import CameraIntrinsics, Frame, Instance
 from ..weights import load_checkpoint, load_state_strict
 from .base import Segmenter
+from .classical import ClassicalSegmenter
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +234,15 @@ def rank_classes(probs: np.ndarray, names: list[str], top_k: int, min_prob: floa
     return out_n, out_p
 
 
+def class_geometry(library: ObjectLibrary, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(diameters (n,) m, mean silhouette areas (n,) m^2) of the objects ``names`` of ``library``.
+    The mean area of a convex body's projection over all directions is a quarter of its surface
+    area (Cauchy), taken of the mesh's convex hull."""
+    diam = np.array([float(library[n].diameter) for n in names])
+    area = np.array([float(library[n].mesh.convex_hull.area) / 4.0 for n in names])
+    return diam, area
+
+
 # ------------------------------------------------------------------------------ segmenter
 
 def default_weights(modality: str) -> Path:
@@ -256,6 +274,12 @@ class CenterVoteSegmenter(Segmenter):
         min_class_prob: a cluster whose best class is less probable than this is reported in
             ``last_notes`` as unexplained, not returned.
         top_k, min_prob, cum_prob: the ranked class list (see :func:`rank_classes`).
+        sphere_factor: a pixel farther than this times the top class's diameter (+ 3 mm) from
+            its cluster's vote centre is dropped from the mask (0 = off).
+        min_area_frac: a cluster smaller than this fraction of its top class's mean
+            silhouette area at the centre's depth is a fragment and not returned (0 = off).
+        cell_tol_m: with a cell describing the bin/table and ``T_base_cam``, pixels within
+            this distance of the bin's walls and floor or below the table top are removed.
         threads: torch CPU threads for the network (0 = leave torch's setting).
         backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
             :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
@@ -263,7 +287,8 @@ class CenterVoteSegmenter(Segmenter):
 
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
-                 cum_prob: float = 0.95, threads: int = 0, backend: str = "torch") -> None:
+                 cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
+                 cell_tol_m: float = 0.004, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -287,6 +312,12 @@ class CenterVoteSegmenter(Segmenter):
                              f"{bandwidth_m}, {min_pixels}, {min_class_prob}")
         self.bandwidth_m, self.min_pixels, self.min_class_prob = float(bandwidth_m), int(min_pixels), float(min_class_prob)
         self.top_k, self.min_prob, self.cum_prob = int(top_k), float(min_prob), float(cum_prob)
+        if sphere_factor < 0 or not 0 <= min_area_frac < 1 or cell_tol_m < 0:
+            raise InputError(f"need sphere_factor >= 0, 0 <= min_area_frac < 1, cell_tol_m >= 0 m; got "
+                             f"{sphere_factor}, {min_area_frac}, {cell_tol_m}")
+        self.sphere_factor, self.min_area_frac = float(sphere_factor), float(min_area_frac)
+        self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
+        self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
         self.last_notes: list[str] = []
         self._checked: set[tuple[str, ...]] = set()
@@ -314,6 +345,7 @@ class CenterVoteSegmenter(Segmenter):
                 f"{list(names)}; train weights for this library with `cellpose6d train --segmenter {self.name} "
                 "--objects LIB --synth N --out DIR` and pass them as weights=DIR/" f"{self.name}.pt")
         self._checked.add(names)
+        self._geometry = class_geometry(library, self.obj_names)
 
     @torch.no_grad()
     def predict_maps(self, frame: Frame) -> dict[str, Any]:
@@ -334,13 +366,29 @@ class CenterVoteSegmenter(Segmenter):
                 given: list[Instance] | None = None) -> list[Instance]:
         """Instances ordered by vote support; masks (H, W) bool at the frame's resolution;
         ``obj_ids`` ranked classes with their ``obj_probs``; ``score`` = the best class probability
-        times the mean foreground probability of the mask. ``given`` is ignored."""
+        times the mean foreground probability of the mask. ``cell``: its bin/table (with the
+        hand-eye ``T_base_cam`` of the frame or cell) are removed from the masks. ``given`` is ignored."""
         self.check_library(library)
         self.last_notes = []
         maps = self.predict_maps(frame)
-        return self.instances_from_maps(maps, frame.shape)
+        keep = self._not_cell_background(frame, cell)
+        return self.instances_from_maps(maps, frame.shape, keep)
 
-    def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int]) -> list[Instance]:
+    def _not_cell_background(self, frame: Frame, cell) -> np.ndarray | None:
+        """(H, W) bool pixels that are not on the cell's bin or table; None without cell geometry."""
+        T_base_cam = frame.T_base_cam if frame.T_base_cam is not None else getattr(cell, "T_base_cam", None)
+        if cell is None or T_base_cam is None or (getattr(cell, "bin", None) is None and getattr(cell, "table", None) is None):
+            return None
+        from ..geometry.transforms import backproject
+
+        valid = frame.depth > 0
+        bg = self._background.background_mask(backproject(frame.depth, frame.intrinsics, organised=True), valid, frame, cell)
+        return ~bg
+
+    def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int],
+                            keep: np.ndarray | None = None) -> list[Instance]:
+        """Instances of the network outputs ``maps`` (:meth:`predict_maps`) at ``full_shape``
+        (H, W); ``keep``: (H, W) bool pixels allowed in a mask (None = all)."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
@@ -356,10 +404,18 @@ class CenterVoteSegmenter(Segmenter):
         pts = votes_to_points(uc, vc, zc, K)
         H, W = full_shape
         px_per_cell = (H / h) * (W / w)
-        _, lab = cluster_votes(pts, self.bandwidth_m, min_votes=max(3, int(np.ceil(self.min_pixels / px_per_cell / 2))))
+        modes, lab = cluster_votes(pts, self.bandwidth_m, min_votes=max(3, int(np.ceil(self.min_pixels / px_per_cell / 2))))
         label_map = np.full((h, w), -1, np.int32)
         label_map[iy, ix] = lab
         full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
+        full[cv2.resize(np.ascontiguousarray(probs[0]), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
+        if keep is not None:
+            full[~keep] = -1
+        # full-resolution camera points (of the network's hole-filled depth) for the reach test
+        zfull = cv2.resize(zf, (W, H), interpolation=cv2.INTER_NEAREST)
+        fx, fy = K.fx * W / K.width, K.fy * H / K.height
+        cx, cy = (K.cx + 0.5) * W / K.width - 0.5, (K.cy + 0.5) * H / K.height - 0.5
+        diam, area = self._geometry if self._geometry is not None else (None, None)
         out: list[Instance] = []
         obj_probs = probs[1:]
         for k in range(int(lab.max(initial=-1)) + 1):
@@ -367,13 +423,28 @@ class CenterVoteSegmenter(Segmenter):
             if not sel.any():
                 continue
             mask = full == k
-            n_px = int(mask.sum())
-            if n_px < self.min_pixels:
-                continue
             p = obj_probs[:, iy[sel], ix[sel]].mean(1)
             fg_p = float(1.0 - probs[0, iy[sel], ix[sel]].mean())
             p = p / max(float(p.sum()), 1e-12)
+            c = int(np.argmax(p))
+            if diam is not None and self.sphere_factor > 0:
+                vs, us = np.nonzero(mask)
+                z = zfull[vs, us]
+                X = np.stack([(us - cx) * z / fx, (vs - cy) * z / fy, z], 1)
+                far = np.sum((X - modes[k]) ** 2, 1) > (self.sphere_factor * diam[c] + 0.003) ** 2
+                mask[vs[far], us[far]] = False
+            n_px = int(mask.sum())
+            if n_px < self.min_pixels:
+                continue
             u0, v0, u1, v1 = Instance(mask=mask).bbox
+            if area is not None and self.min_area_frac > 0:
+                expected = fx * fy * area[c] / max(float(modes[k][2]), 0.05) ** 2
+                if n_px < self.min_area_frac * expected:
+                    note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) is a fragment: {self.obj_names[c]} would show "
+                            f"~{expected:.0f} px at {modes[k][2]:.2f} m; not reported")
+                    self.last_notes.append(note)
+                    log.info(note)
+                    continue
             if float(p.max()) < self.min_class_prob:
                 note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) is explained by no library class "
                         f"(best {self.obj_names[int(np.argmax(p))]} p={float(p.max()):.2f} < {self.min_class_prob}); not reported")
