@@ -126,6 +126,10 @@ class PipelineConfig(_Strict):
     # A true pose stays under 0.02 on 90 % of generated instances; every wrong pose of the
     # learned estimator + multiscale ICP measured was above 0.23 (docs/benchmarks.md).
     fallback_max_violation: float | None = Field(default_factory=_default_violation, ge=0.0, lt=1.0)
+    # Challenge every part's chosen pose with its plausible half-turn flips (not the declared
+    # symmetries; estimate/hypotheses.py), refined and verified, the best verified one wins:
+    # a one-pose estimator leaves parts turned round that depth alone would reject.
+    flip_challenge: bool = False
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     collision: CollisionConfig = Field(default_factory=CollisionConfig)
     grasps: GraspConfig = Field(default_factory=GraspConfig)

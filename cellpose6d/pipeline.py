@@ -260,10 +260,12 @@ class Pipeline:
                           timings: dict[str, float] | None = None, deadline: float | None = None
                           ) -> list[tuple[Hypothesis, VerifyScores]]:
         """One (hypothesis, verification) per instance: the best verified one (by estimator
-        score without a verifier); instances whose pose sees through the model on more than
-        ``fallback_max_violation`` of its pixels get the fallback's second opinion (timed as
-        ``fallback``), unless ``time.perf_counter()`` is past ``deadline`` by then (those
-        hypotheses get ``extras["second_opinion_skipped"]``)."""
+        score without a verifier); with ``flip_challenge`` each chosen pose then contends with
+        its flips (timed as ``flips``; see ``_flip_challenge``); instances whose pose sees
+        through the model on more than ``fallback_max_violation`` of its pixels get the
+        fallback's second opinion (timed as ``fallback``), unless ``time.perf_counter()`` is
+        past ``deadline`` by then (those hypotheses get ``extras["second_opinion_skipped"]``;
+        a skipped flip challenge: ``extras["flip_challenge_skipped"]``)."""
         from .verify.depth import best_per_instance
 
         if self.verifier is not None and frame.depth is None:  # RGB only: nothing to verify against
@@ -277,6 +279,9 @@ class Pipeline:
                       else [VerifyScores(score=h.score) for h in hyps])
             chosen = (self.verifier.choose_best(frame, instances, hyps, self.library, scores)
                       if self.verifier is not None else best_per_instance(hyps, scores))
+        if self.config.flip_challenge and self.verifier is not None:
+            with _timer(timings, "flips"):
+                hyps, scores, chosen = self._flip_challenge(frame, instances, hyps, scores, chosen, deadline)
         if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
             tau = float(self.config.fallback_max_violation)
             n_bad = sum(vs.free_space_violation > tau for _, vs in chosen)
@@ -354,6 +359,7 @@ class Pipeline:
 
         chosen: list[tuple[Hypothesis, VerifyScores]] = []
         partial: dict[int, str] = {}  # instance_id -> what it missed
+        unchallenged = False  # a flip challenge was skipped (noted on the part; still grasp-ready)
         done = 0
         for inst in insts:
             if not fits("estimate"):
@@ -369,6 +375,7 @@ class Pipeline:
                                                                           deadline=deadline))
                     if any(h.extras.get("second_opinion_skipped") for h, _ in got):
                         partial[inst.instance_id] = "its pose sees through the model and the fallback was skipped"
+                    unchallenged |= any(h.extras.get("flip_challenge_skipped") for h, _ in got)
                     chosen += got
                     continue
                 partial[inst.instance_id] = "refined but not verified"
@@ -380,7 +387,7 @@ class Pipeline:
         if checked:
             est["collide"] = T.get("collide", 0.0) / 1e3
         unchecked = self.grasp_filter is not None and not checked
-        timed_out = done < len(insts) or bool(partial) or unchecked
+        timed_out = done < len(insts) or bool(partial) or unchecked or unchallenged
         self.last_timed_out = timed_out
         for r in results:
             if r.instance_id in partial:
@@ -567,6 +574,41 @@ class Pipeline:
             h.notes.append(f"fallback to {self.fallback.name} (main estimator {self.estimator.name} failed)")
         return [h for h in hyps if h.instance_id not in failed] + extra
 
+    def _flip_challenge(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
+                        scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]],
+                        deadline: float | None = None
+                        ) -> tuple[list[Hypothesis], list[VerifyScores], list[tuple[Hypothesis, VerifyScores]]]:
+        """Every chosen pose against its plausible half-turn flips (``plausible_flips``: not
+        the part's declared symmetries; parts without any are skipped), each flip refined by
+        the pipeline's refiner and verified; ``choose_best`` over all of an instance's
+        hypotheses decides. Returns (hyps, scores) with the flips appended and the new choice.
+        The challenged hypotheses get ``extras["flips_offered"]`` (the second opinion does not
+        try them again). Skipped, with a note, when the last measured time per part would
+        pass ``deadline``."""
+        from .estimate.hypotheses import plausible_flips
+
+        todo = [h for h, _ in chosen if plausible_flips(self.library[h.obj_id])]
+        if not todo:
+            return hyps, scores, chosen
+        if deadline is not None and time.perf_counter() + len(todo) * self._part_s.get("flips", 0.0) >= deadline:
+            for h in todo:
+                h.extras["flip_challenge_skipped"] = True
+                h.notes.append("flip challenge skipped: the time budget ran out")
+            return hyps, scores, chosen
+        t0 = time.perf_counter()
+        flips = [Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score, instance_id=h.instance_id,
+                            estimator=h.estimator, notes=h.notes + [f"flip challenge: {label} of the chosen pose"],
+                            extras={**h.extras, "flip_challenge": label, "flips_offered": True}, crop=h.crop)
+                 for h in todo for label, F in plausible_flips(self.library[h.obj_id])]
+        for h in todo:
+            h.extras["flips_offered"] = True
+        flips = self.refiner.refine(frame, insts, flips, self.library)
+        hyps = list(hyps) + flips
+        scores = list(scores) + self.verifier.verify(frame, insts, flips, self.library)
+        chosen = self.verifier.choose_best(frame, insts, hyps, self.library, scores)
+        self._part_s["flips"] = (time.perf_counter() - t0) / len(todo)
+        return hyps, scores, chosen
+
     def _verified_fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
                            scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
                            ) -> list[tuple[Hypothesis, VerifyScores]]:
@@ -577,7 +619,8 @@ class Pipeline:
         fallback estimator's hypotheses, verified as they come (polished), the best
         ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
         ends the search for an instance when its violation is at most
-        ``SECOND_OPINION_FLIP_MAX_VIOLATION``). The best verified hypothesis per instance wins
+        ``SECOND_OPINION_FLIP_MAX_VIOLATION``; parts whose flips the flip challenge offered
+        skip straight to the fallback). The best verified hypothesis per instance wins
         (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
         from .estimate.hypotheses import plausible_flips
 
@@ -588,7 +631,7 @@ class Pipeline:
         hyps, scores = list(hyps), list(scores)
         flips = []
         for h, vs in chosen:
-            if h.instance_id in bad:
+            if h.instance_id in bad and not h.extras.get("flips_offered"):
                 for label, F in plausible_flips(self.library[h.obj_id]):
                     f = Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score,
                                    instance_id=h.instance_id, estimator=h.estimator,
