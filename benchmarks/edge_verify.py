@@ -15,7 +15,13 @@ kind of frames, ADD(-S)@0.1d and the parts turned round with the edge term off a
 depth-verified) are offered as contenders, chosen by depth only and with the edge term:
 what offering the flips for every part would change.
 
+Part 3, flip challenge (``--challenge-frames``): the product default with
+``flip_challenge`` off and on (the pipeline itself offers every chosen pose its flips),
+frame by frame on the same frames (both Pipelines warmed up first): ADD(-S)@0.1d, turned
+round, wrong, ms per frame and the flips stage's ms per frame.
+
     python benchmarks/edge_verify.py --frames 30 --seed 4242 --pipeline-frames 20 --pipeline-seed 4343
+    python benchmarks/edge_verify.py --frames 0 --challenge-frames 20 --pipeline-seed 4343
 """
 from __future__ import annotations
 
@@ -206,6 +212,45 @@ def pipeline_part(args, lib) -> dict:
     return out
 
 
+def challenge_part(args, lib) -> dict:
+    import torch
+
+    from cellpose6d import Pipeline
+    from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
+    from cellpose6d.data.bop import gt_instances
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+
+    torch.set_num_threads(args.threads)
+    samples = list(iter_synth_frames(lib, args.challenge_frames, seed=args.pipeline_seed,
+                                     config=SynthConfig.randomised(), progress=True))
+    base = PipelineConfig.classical() if args.config == "classical" else PipelineConfig()
+    base = base.replace(segmenter=StageConfig("gt"), collision=CollisionConfig(enabled=False),
+                        grasps=GraspConfig(enabled=False), num_threads=args.threads)
+    names = {False: "flip_challenge off", True: "flip_challenge on"}
+    pipes = {on: Pipeline(lib, None, base.replace(flip_challenge=on), warmup=True) for on in names}
+    recs: dict[bool, list] = {on: [] for on in names}
+    ms: dict[bool, list] = {on: [] for on in names}
+    flips_ms: list[float] = []
+    for s in samples:
+        insts, gts = gt_instances(s, lib, args.min_visib)
+        if not insts:
+            continue
+        for on, pipe in pipes.items():  # interleaved: both see the same machine load
+            t0 = time.perf_counter()
+            res = {r.instance_id: r for r in pipe(s.frame, instances=insts)}
+            ms[on].append((time.perf_counter() - t0) * 1e3)
+            recs[on] += [_record(lib[g.obj_id], res[g.gt_index].T_cam_obj, g.T_cam_obj) for g in gts]
+            if on:
+                flips_ms.append(pipe.last_timings_ms.get("flips", 0.0))
+    out = {names[on]: {**_summary(recs[on]), "ms_per_frame_median": float(np.median(ms[on])),
+                       "ms_per_frame_p95": float(np.percentile(ms[on], 95))} for on in names}
+    out[names[True]]["flips_ms_per_frame_median"] = float(np.median(flips_ms))
+    out["frame_time_ratio_median"] = float(np.median(np.array(ms[True]) / np.array(ms[False])))
+    out["instances_changed"] = sum(a != b for a, b in zip(recs[False], recs[True]))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=30)
@@ -218,6 +263,8 @@ def main() -> int:
                     help='JSON list of pose_edge_score settings to compare, e.g. \'[{"tau_px": 4, "search_px": 0}]\'')
     ap.add_argument("--pipeline-frames", type=int, default=0)
     ap.add_argument("--pipeline-seed", type=int, default=4343)
+    ap.add_argument("--challenge-frames", type=int, default=0,
+                    help="part 3: frames (seed --pipeline-seed) for flip_challenge off vs on")
     ap.add_argument("--weight", type=float, default=0.5, help="edge_weight of the pipeline comparison")
     ap.add_argument("--margin", type=float, default=0.1, help="edge_margin of the pipeline comparison")
     ap.add_argument("--config", choices=["default", "classical"], default="default",
@@ -264,6 +311,12 @@ def main() -> int:
             kw = json.dumps(args.variants[r["variant"]]) if r["weight"] > 0 else "depth only"
             print(f"  {kw:28s} w {r['weight']:.2f} margin {r['margin']:.2f}: {r['wrong_chosen']} / {r['wrong_wins']}  "
                   + ", ".join(f"{p} {k}" for p, k in r["per_part"].items()))
+    if args.challenge_frames > 0:
+        cp_ = challenge_part(args, lib)
+        res["challenge"] = cp_
+        print(f"\nflip challenge ({args.config}, GT masks, seed {args.pipeline_seed}, {args.challenge_frames} frames):")
+        for k, v in cp_.items():
+            print(f"  {k}: {v}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0
