@@ -21,7 +21,9 @@ Reported:
   the returned TCP and opening touches nothing in the true scene *and* a true part of the
   reported class lies where it was reported (ADD(-S) < 0.1 d), i.e. the fingers close on it;
   ``--look randomised`` randomises the look (colours, lights, background; the cell's camera
-  stays, since the pipeline checks frames against it);
+  stays, since the pipeline checks frames against it); ``--flip-challenge on|off`` sets the
+  config's ``flip_challenge``; grasp-ready parts more than 30 deg from every symmetric
+  equivalent of their true part's pose (turned round, which ADD-S does not see) are counted;
 - ms per part: verification and grasp filtering (scene build shared over the frame's parts),
   medians over the frames.
 
@@ -65,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--look", choices=["default", "randomised"], default="default",
                     help="pipeline mode: the generator's default look or randomised looks")
     ap.add_argument("--threads", type=int, default=1, help="pipeline mode: CPU threads")
+    ap.add_argument("--flip-challenge", choices=["config", "on", "off"], default="config",
+                    help="pipeline mode: the config's flip_challenge, or set it")
     ap.add_argument("--sweep", default="0.5,0.6,0.65,0.7,0.75,0.8,0.85",
                     help="pipeline mode: verification thresholds to report precision/recall at")
     ap.add_argument("--json", default="", help="write the numbers here")
@@ -178,6 +182,7 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.metrics import add_or_adds
+    from cellpose6d.geometry.symmetry import symmetric_pose_distance
     from cellpose6d.pipeline import Pipeline
 
     by_id = {m.obj_id: m for m in lib}
@@ -187,6 +192,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                         grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
     if args.masks == "gt":
         pcfg = pcfg.replace(segmenter=StageConfig("gt"))
+    if args.flip_challenge != "config":
+        pcfg = pcfg.replace(flip_challenge=args.flip_challenge == "on")
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
     cam = CameraConfig(fx_range=(580.0, 620.0))
     cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
@@ -194,7 +201,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     # the pipeline runs with no score threshold; grasp-ready at threshold t = ready at 0 and score >= t,
     # so one run gives the whole precision/recall curve of the verification threshold
     pcfg = pcfg.replace(verify=VerifyConfig(min_score=0.0))
-    cands: list[tuple[float, bool, bool, str]] = []  # (score, collision-free, where reported, true part)
+    # (score, collision-free, where reported, true part, turned round)
+    cands: list[tuple[float, bool, bool, str, bool]] = []
     gt_pos = n_reported = 0
     ms_frame: list[float] = []
     with Pipeline(lib, cell, pcfg) as pipe:
@@ -224,8 +232,10 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                        for g in s.gt if g.obj_id == m.obj_id}
                 hit = min(err, key=err.get) if err else None
                 placed = hit is not None and err[hit] < 0.1 * m.diameter
+                turned = hit is not None and bool(symmetric_pose_distance(
+                    r.T_cam_obj, next(g.T_cam_obj for g in s.gt if g.gt_index == hit), m)[0] > np.radians(30.0))
                 score = r.verification.score if r.verification is not None else r.score
-                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}"))
+                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned))
 
     def at(t: float) -> dict:
         ready = [c for c in cands if c[0] >= t]
@@ -233,6 +243,7 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
         return {"min_score": t, "ready_parts": len(ready), "ready_precision": len(good) / max(len(ready), 1),
                 "ready_collision_free": sum(c[1] for c in ready) / max(len(ready), 1),
                 "ready_not_where_reported": sum(not c[2] for c in ready),
+                "ready_turned_round": sum(c[4] for c in ready),
                 "ready_recall": len({c[3] for c in good}) / max(gt_pos, 1)}
 
     sweep = sorted({float(x) for x in args.sweep.split(",")} | {args.min_score})
@@ -241,7 +252,9 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
         "frames": args.frames, "seed": args.seed, "safety_mm": args.safety_mm,
         "reported_parts": n_reported, "gt_graspable_parts": gt_pos, **at(args.min_score),
         "sweep": [at(t) for t in sweep],
+        "flip_challenge": pcfg.flip_challenge,
         "ms_per_frame_median": float(np.median(ms_frame)) if ms_frame else 0.0,
+        "ms_per_frame_p95": float(np.percentile(ms_frame, 95)) if ms_frame else 0.0,
     }
 
 
