@@ -18,7 +18,11 @@ what offering the flips for every part would change.
 Part 3, flip challenge (``--challenge-frames``): the product default with
 ``flip_challenge`` off and on (the pipeline itself offers every chosen pose its flips),
 frame by frame on the same frames (both Pipelines warmed up first): ADD(-S)@0.1d, turned
-round, wrong, ms per frame and the flips stage's ms per frame.
+round, wrong, ms per frame and the flips stage's ms per frame. Then, offline on the
+poses with the option off, cheaper variants: the flips refined at reduced ICP budgets
+(``--challenge-iterations``: iterations per scale of ``icp-multiscale``), only the flip that
+verifies best unrefined, and only flips whose unrefined depth score is within 0.3 of the
+chosen pose's (wrong parts, flips refined, refine ms per frame).
 
     python benchmarks/edge_verify.py --frames 30 --seed 4242 --pipeline-frames 20 --pipeline-seed 4343
     python benchmarks/edge_verify.py --frames 0 --challenge-frames 20 --pipeline-seed 4343
@@ -26,6 +30,7 @@ round, wrong, ms per frame and the flips stage's ms per frame.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import time
@@ -212,6 +217,44 @@ def pipeline_part(args, lib) -> dict:
     return out
 
 
+def _challenge_rows(pipe, refiners: dict, lib, frame, insts, results, gt_by, ms: dict) -> list[dict]:
+    """Per chosen pose: its depth score and whether it is wrong; with plausible flips, their
+    unrefined depth scores and (depth score, wrong) after each of ``refiners`` (refine time
+    added to ``ms`` under the refiner's key)."""
+    from cellpose6d.estimate.hypotheses import plausible_flips
+    from cellpose6d.types import Hypothesis
+
+    rows = []
+    for r in results:
+        m, T_gt = lib[r.obj_id], gt_by[r.instance_id].T_cam_obj
+        row = {"s0": r.score, "w0": _wrong(m, r.T_cam_obj, T_gt)}
+        flips = [Hypothesis(r.obj_id, r.T_cam_obj @ F, r.score, r.instance_id) for _, F in plausible_flips(m)]
+        if flips:
+            row["raw"] = [v.score for v in pipe.verifier.verify(frame, insts, flips, lib)]
+            for key, ref in refiners.items():
+                t0 = time.perf_counter()
+                hs = ref.refine(frame, insts, flips, lib)
+                ms[key] = ms.get(key, 0.0) + (time.perf_counter() - t0) * 1e3
+                row[key] = [(v.score, _wrong(m, h.T_cam_obj, T_gt))
+                            for h, v in zip(hs, pipe.verifier.verify(frame, insts, hs, lib))]
+        rows.append(row)
+    return rows
+
+
+def _challenge_wrong(rows: list[dict], key: str, pick) -> tuple[int, int]:
+    """(wrong parts, flips refined) when ``pick(row)`` gives the indices of the flips refined
+    (by refiner ``key``) and the best depth score wins (the chosen pose on ties)."""
+    wrong = n = 0
+    for r in rows:
+        best = (r["s0"], r["w0"])
+        for i in (pick(r) if "raw" in r else []):
+            n += 1
+            if r[key][i][0] > best[0]:
+                best = r[key][i]
+        wrong += best[1]
+    return wrong, n
+
+
 def challenge_part(args, lib) -> dict:
     import torch
 
@@ -232,6 +275,12 @@ def challenge_part(args, lib) -> dict:
     recs: dict[bool, list] = {on: [] for on in names}
     ms: dict[bool, list] = {on: [] for on in names}
     flips_ms: list[float] = []
+    refiners = {"full": pipes[False].refiner}
+    for n in args.challenge_iterations:  # icp-multiscale's budget per scale, reduced
+        ref = copy.copy(pipes[False].refiner)
+        ref.iterations_per_scale = [n] * len(ref.scales)
+        refiners[f"{n} per scale"] = ref
+    rows, refine_ms = [], {}
     for s in samples:
         insts, gts = gt_instances(s, lib, args.min_visib)
         if not insts:
@@ -243,11 +292,21 @@ def challenge_part(args, lib) -> dict:
             recs[on] += [_record(lib[g.obj_id], res[g.gt_index].T_cam_obj, g.T_cam_obj) for g in gts]
             if on:
                 flips_ms.append(pipe.last_timings_ms.get("flips", 0.0))
+            else:
+                rows += _challenge_rows(pipe, refiners, lib, s.frame, insts, list(res.values()),
+                                        {g.gt_index: g for g in gts}, refine_ms)
     out = {names[on]: {**_summary(recs[on]), "ms_per_frame_median": float(np.median(ms[on])),
                        "ms_per_frame_p95": float(np.percentile(ms[on], 95))} for on in names}
     out[names[True]]["flips_ms_per_frame_median"] = float(np.median(flips_ms))
     out["frame_time_ratio_median"] = float(np.median(np.array(ms[True]) / np.array(ms[False])))
     out["instances_changed"] = sum(a != b for a, b in zip(recs[False], recs[True]))
+    every = lambda r: range(len(r["raw"]))  # noqa: E731
+    variants = {f"every flip, {k}": (k, every) for k in refiners}
+    variants["best unrefined flip, full"] = ("full", lambda r: [int(np.argmax(r["raw"]))])
+    variants["unrefined within 0.3, full"] = ("full", lambda r: [i for i, a in enumerate(r["raw"]) if a >= r["s0"] - 0.3])
+    out["offline_variants"] = {name: dict(zip(("wrong", "flips_refined"), _challenge_wrong(rows, k, pick)),
+                                          refine_ms_per_frame_all_flips=refine_ms[k] / len(ms[False]))
+                               for name, (k, pick) in variants.items()}
     return out
 
 
@@ -265,6 +324,8 @@ def main() -> int:
     ap.add_argument("--pipeline-seed", type=int, default=4343)
     ap.add_argument("--challenge-frames", type=int, default=0,
                     help="part 3: frames (seed --pipeline-seed) for flip_challenge off vs on")
+    ap.add_argument("--challenge-iterations", type=int, nargs="*", default=[5, 3],
+                    help="part 3: reduced icp-multiscale iterations per scale to compare offline")
     ap.add_argument("--weight", type=float, default=0.5, help="edge_weight of the pipeline comparison")
     ap.add_argument("--margin", type=float, default=0.1, help="edge_margin of the pipeline comparison")
     ap.add_argument("--config", choices=["default", "classical"], default="default",
