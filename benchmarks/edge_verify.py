@@ -303,7 +303,8 @@ def challenge_part(args, lib) -> dict:
     every = lambda r: range(len(r["raw"]))  # noqa: E731
     variants = {f"every flip, {k}": (k, every) for k in refiners}
     variants["best unrefined flip, full"] = ("full", lambda r: [int(np.argmax(r["raw"]))])
-    variants["unrefined within 0.3, full"] = ("full", lambda r: [i for i, a in enumerate(r["raw"]) if a >= r["s0"] - 0.3])
+    variants["unrefined within 0.3, full"] = ("full", lambda r: [i for i, a in enumerate(r["raw"])
+                                                                 if a >= r["s0"] - 0.3])
     out["offline_variants"] = {name: dict(zip(("wrong", "flips_refined"), _challenge_wrong(rows, k, pick)),
                                           refine_ms_per_frame_all_flips=refine_ms[k] / len(ms[False]))
                                for name, (k, pick) in variants.items()}
