@@ -14,6 +14,9 @@ estimator was trained on). Each required GT part is scored with the unused resul
 object that fits it best (ADD(-S)); a part without one counts as a miss. Also the frame time
 (median) of both.
 
+``--cell`` gives the segmenters (and the pipeline) the generator's cell, as a calibrated grasp
+cell would: its bin, table and hand-eye calibration.
+
     python benchmarks/segmentation.py --segmenter centervote-rgbd --frames 40 --pipeline-frames 30 --threads 2
 """
 from __future__ import annotations
@@ -83,6 +86,8 @@ def main() -> int:
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--classical", action="store_true", help="also score the classical segmenter (class-agnostic)")
+    ap.add_argument("--cell", action="store_true",
+                    help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
     ap.add_argument("--json", default=None)
     ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
     args = ap.parse_args()
@@ -91,6 +96,7 @@ def main() -> int:
     import cv2
     from tqdm import tqdm
 
+    from cellpose6d.cell import default_cell
     from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.segmentation import SegCounts, match_frame
@@ -100,6 +106,7 @@ def main() -> int:
 
     print(f"command: python {' '.join(sys.argv)}")
     lib = load_library("builtin", with_grasps=False)
+    cell = default_cell() if args.cell else None  # the generator renders its bin from default_cell()
     idn = {int(m.obj_id): m.name for m in lib}
     seg = create("segmenter", args.segmenter, **({"weights": args.weights} if args.weights else {}), threads=args.threads)
     segs = {args.segmenter: seg}
@@ -114,10 +121,10 @@ def main() -> int:
         samples = list(iter_synth_frames(lib, args.frames, seed=seed, config=cfg, progress=True))
         for name, sg in segs.items():
             tot = SegCounts()
-            sg.segment(samples[0].frame, lib)  # warm-up
+            sg.segment(samples[0].frame, lib, cell)  # warm-up
             for s in tqdm(samples, desc=f"{name} / {look}"[:40], unit="frame"):
                 t0 = time.perf_counter()
-                pred = sg.segment(s.frame, lib)
+                pred = sg.segment(s.frame, lib, cell)
                 ms = (time.perf_counter() - t0) * 1e3
                 tot.add(match_frame(pred, gt_masks(s, idn), min_visib=args.min_visib, ms=ms))
                 if args.overlay and name == args.segmenter and s is samples[0]:
@@ -155,7 +162,7 @@ def main() -> int:
         for mode in modes:
             segc = {"gt masks": StageConfig("gt"), "classical masks": StageConfig("classical")}.get(
                 mode, StageConfig(args.segmenter, seg_params))
-            pipe = Pipeline(lib, None, PipelineConfig(segmenter=segc, **common))
+            pipe = Pipeline(lib, cell, PipelineConfig(segmenter=segc, **common))
             errs, diams, names, ms, n_res = [], [], [], [], 0
             for s in tqdm(samples, desc=mode, unit="frame"):
                 insts, _ = gt_instances(s, lib, 0.0)

@@ -418,25 +418,31 @@ class CenterVoteSegmenter(Segmenter):
         diam, area = self._geometry if self._geometry is not None else (None, None)
         out: list[Instance] = []
         obj_probs = probs[1:]
-        for k in range(int(lab.max(initial=-1)) + 1):
+        # all labelled full-resolution pixels once, grouped by cluster (not one frame scan per cluster)
+        fv, fu = np.nonzero(full >= 0)
+        flab = full[fv, fu]
+        order = np.argsort(flab, kind="stable")
+        fv, fu, flab = fv[order], fu[order], flab[order]
+        n_lab = int(lab.max(initial=-1)) + 1
+        starts = np.searchsorted(flab, np.arange(n_lab + 1))
+        for k in range(n_lab):
             sel = lab == k
             if not sel.any():
                 continue
-            mask = full == k
+            vs, us = fv[starts[k]:starts[k + 1]], fu[starts[k]:starts[k + 1]]
             p = obj_probs[:, iy[sel], ix[sel]].mean(1)
             fg_p = float(1.0 - probs[0, iy[sel], ix[sel]].mean())
             p = p / max(float(p.sum()), 1e-12)
             c = int(np.argmax(p))
             if diam is not None and self.sphere_factor > 0:
-                vs, us = np.nonzero(mask)
                 z = zfull[vs, us]
-                X = np.stack([(us - cx) * z / fx, (vs - cy) * z / fy, z], 1)
-                far = np.sum((X - modes[k]) ** 2, 1) > (self.sphere_factor * diam[c] + 0.003) ** 2
-                mask[vs[far], us[far]] = False
-            n_px = int(mask.sum())
+                d2 = ((us - cx) * z / fx - modes[k][0]) ** 2 + ((vs - cy) * z / fy - modes[k][1]) ** 2 + (z - modes[k][2]) ** 2
+                near = d2 <= (self.sphere_factor * diam[c] + 0.003) ** 2
+                vs, us = vs[near], us[near]
+            n_px = int(vs.size)
             if n_px < self.min_pixels:
                 continue
-            u0, v0, u1, v1 = Instance(mask=mask).bbox
+            u0, v0, u1, v1 = int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1
             if area is not None and self.min_area_frac > 0:
                 expected = fx * fy * area[c] / max(float(modes[k][2]), 0.05) ** 2
                 if n_px < self.min_area_frac * expected:
@@ -451,6 +457,8 @@ class CenterVoteSegmenter(Segmenter):
                 self.last_notes.append(note)
                 log.info(note)
                 continue
+            mask = np.zeros((H, W), bool)
+            mask[vs, us] = True
             names, ps = rank_classes(p, self.obj_names, self.top_k, self.min_prob, self.cum_prob)
             out.append(Instance(mask=mask, obj_ids=names, obj_probs=ps, score=float(ps[0] * fg_p),
                                 source=self.name, instance_id=len(out)))
