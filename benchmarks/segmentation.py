@@ -86,6 +86,7 @@ def main() -> int:
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--classical", action="store_true", help="also score the classical segmenter (class-agnostic)")
+    ap.add_argument("--params", default="{}", help='segmenter parameters as JSON, e.g. \'{"min_area_frac": 0}\'')
     ap.add_argument("--cell", action="store_true",
                     help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
     ap.add_argument("--json", default=None)
@@ -108,7 +109,8 @@ def main() -> int:
     lib = load_library("builtin", with_grasps=False)
     cell = default_cell() if args.cell else None  # the generator renders its bin from default_cell()
     idn = {int(m.obj_id): m.name for m in lib}
-    seg = create("segmenter", args.segmenter, **({"weights": args.weights} if args.weights else {}), threads=args.threads)
+    seg_params = ({"weights": args.weights} if args.weights else {}) | json.loads(args.params) | {"threads": args.threads}
+    seg = create("segmenter", args.segmenter, **seg_params)
     segs = {args.segmenter: seg}
     if args.classical:
         segs["classical"] = create("segmenter", "classical")
@@ -153,7 +155,6 @@ def main() -> int:
         from cellpose6d.data.bop import gt_instances
 
         samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, progress=True))
-        seg_params = ({"weights": args.weights} if args.weights else {}) | {"threads": args.threads}
         common = dict(estimator=StageConfig("pixelfusion-rgbd", {"num_threads": args.threads}),
                       refiner=StageConfig("icp-multiscale"), collision=CollisionConfig(enabled=False),
                       grasps=GraspConfig(enabled=False), num_threads=args.threads)
