@@ -371,24 +371,25 @@ class CenterVoteSegmenter(Segmenter):
         self.check_library(library)
         self.last_notes = []
         maps = self.predict_maps(frame)
-        keep = self._not_cell_background(frame, cell)
-        return self.instances_from_maps(maps, frame.shape, keep)
-
-    def _not_cell_background(self, frame: Frame, cell) -> np.ndarray | None:
-        """(H, W) bool pixels that are not on the cell's bin or table; None without cell geometry."""
         T_base_cam = frame.T_base_cam if frame.T_base_cam is not None else getattr(cell, "T_base_cam", None)
         if cell is None or T_base_cam is None or (getattr(cell, "bin", None) is None and getattr(cell, "table", None) is None):
-            return None
+            return self.instances_from_maps(maps, frame.shape)
+        return self.instances_from_maps(maps, frame.shape, lambda cand: self._not_cell_background(frame, cell, cand))
+
+    def _not_cell_background(self, frame: Frame, cell, candidates: np.ndarray) -> np.ndarray:
+        """(H, W) bool: False where a ``candidates`` pixel lies on the cell's bin or table (only
+        the candidates are tested: the labelled foreground, a few percent of the frame)."""
         from ..geometry.transforms import backproject
 
-        valid = frame.depth > 0
+        valid = candidates & (frame.depth > 0)
         bg = self._background.background_mask(backproject(frame.depth, frame.intrinsics, organised=True), valid, frame, cell)
         return ~bg
 
     def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int],
-                            keep: np.ndarray | None = None) -> list[Instance]:
+                            keep=None) -> list[Instance]:
         """Instances of the network outputs ``maps`` (:meth:`predict_maps`) at ``full_shape``
-        (H, W); ``keep``: (H, W) bool pixels allowed in a mask (None = all)."""
+        (H, W); ``keep``: None, or a function of the (H, W) bool candidate pixels giving the
+        (H, W) bool pixels allowed in a mask."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
@@ -410,7 +411,7 @@ class CenterVoteSegmenter(Segmenter):
         full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
         full[cv2.resize(np.ascontiguousarray(probs[0]), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
         if keep is not None:
-            full[~keep] = -1
+            full[~keep(full >= 0)] = -1
         # full-resolution camera points (of the network's hole-filled depth) for the reach test
         zfull = cv2.resize(zf, (W, H), interpolation=cv2.INTER_NEAREST)
         fx, fy = K.fx * W / K.width, K.fy * H / K.height
