@@ -596,9 +596,7 @@ class Pipeline:
                 h.notes.append("flip challenge skipped: the time budget ran out")
             return hyps, scores, chosen
         t0 = time.perf_counter()
-        flips = [Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score, instance_id=h.instance_id,
-                            estimator=h.estimator, notes=h.notes + [f"flip challenge: {label} of the chosen pose"],
-                            extras={**h.extras, "flip_challenge": label, "flips_offered": True}, crop=h.crop)
+        flips = [flipped(h, F, f"flip challenge: {label} of the chosen pose", flip_challenge=label, flips_offered=True)
                  for h in todo for label, F in plausible_flips(self.library[h.obj_id])]
         for h in todo:
             h.extras["flips_offered"] = True
@@ -633,12 +631,9 @@ class Pipeline:
         for h, vs in chosen:
             if h.instance_id in bad and not h.extras.get("flips_offered"):
                 for label, F in plausible_flips(self.library[h.obj_id]):
-                    f = Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score,
-                                   instance_id=h.instance_id, estimator=h.estimator,
-                                   notes=h.notes + [f"second opinion: {label} of the pose that saw through the model "
-                                                    f"on {vs.free_space_violation:.0%} of its pixels (> {tau:.0%})"],
-                                   extras={**h.extras, "second_opinion": label}, crop=h.crop)
-                    flips.append(f)
+                    flips.append(flipped(h, F, f"second opinion: {label} of the pose that saw through the model "
+                                               f"on {vs.free_space_violation:.0%} of its pixels (> {tau:.0%})",
+                                         second_opinion=label))
         if flips:
             flips = self.refiner.refine(frame, insts, flips, self.library)
             hyps += flips
@@ -674,6 +669,13 @@ class Pipeline:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def flipped(h: Hypothesis, F: np.ndarray, note: str, **extras) -> Hypothesis:
+    """``h`` turned by the object-frame transform ``F`` (4, 4): pose ``T_cam_obj @ F``, same
+    object, instance, score, estimator and crop, ``note`` added to its notes, ``extras`` to its extras."""
+    return Hypothesis(obj_id=h.obj_id, T_cam_obj=h.T_cam_obj @ F, score=h.score, instance_id=h.instance_id,
+                      estimator=h.estimator, notes=h.notes + [note], extras={**h.extras, **extras}, crop=h.crop)
 
 
 def top_candidates(hyps: list[Hypothesis], k: int, key=None) -> list[Hypothesis]:
