@@ -75,7 +75,9 @@ def toy_weights(tmp_path_factory) -> Path:
     items = [sample_targets(_toy_sample(rng), names, idn, (W, H)) for _ in range(40)]
     data = {k: np.stack([it[k] for it in items]) for k in items[0]}
     out = tmp_path_factory.mktemp("cv")
-    cfg = SegTrainConfig(epochs=20, batch_size=8, lr=1e-2, seed=0, threads=1, input_size=(W, H), progress=False)
+    # no photometric jitter: the touching pair is told apart by the colour of its seam
+    cfg = SegTrainConfig(epochs=20, batch_size=8, lr=1e-2, seed=0, threads=1, input_size=(W, H), progress=False,
+                         augment=False)
     return train_segmenter("centervote-rgbd", lib, data, out, cfg,
                            net_kwargs={"widths": [8, 16, 16, 16], "dec_widths": [16, 16, 16, 16], "ppm_bins": [1]})
 
@@ -288,3 +290,20 @@ def test_masks_are_cut_to_the_reach_of_their_class_and_fragments_are_dropped(toy
     assert len(out) == 2 and out[0].mask.sum() > 3 * np.pi * reach_px ** 2
     with pytest.raises(InputError):
         CenterVoteSegmenter(modality="rgbd", weights=toy_weights, min_area_frac=1.5)
+
+
+def test_augment_rgb_jitters_colours_deterministically_and_keeps_range():
+    import torch
+
+    from cellpose6d.train.segmenter import augment_rgb
+
+    rgb = torch.rand(6, 3, 8, 10, generator=torch.Generator().manual_seed(0))
+    a = augment_rgb(rgb, np.random.default_rng(3))
+    b = augment_rgb(rgb, np.random.default_rng(3))
+    assert a.shape == rgb.shape and torch.equal(a, b)
+    assert float(a.min()) >= 0.0 and float(a.max()) <= 1.0
+    assert float((a - rgb).abs().mean()) > 0.02  # colours really change
+    # a hue rotation leaves grey grey: only the per-channel gains (+-15 %) and noise separate the channels
+    grey = torch.full((1, 3, 4, 4), 0.5)
+    g = augment_rgb(grey, np.random.default_rng(1))
+    assert float((g[0, 0] - g[0, 1]).abs().max()) < 0.35

@@ -88,6 +88,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
     p.add_argument("--workers", type=int, default=2, help="--segmenter: processes rendering the synthetic frames")
     p.add_argument("--seg-width", type=int, default=320, help="--segmenter: network input width (px)")
+    p.add_argument("--no-seg-augment", action="store_true",
+                   help="--segmenter: no photometric jitter of the RGB input (hue, gains, contrast, gamma, noise)")
     p.add_argument("--seg-height", type=int, default=240, help="--segmenter: network input height (px)")
 
 

@@ -53,6 +53,7 @@ class SegTrainConfig:
     offset_weight: float = 2.0
     max_steps_per_epoch: int = 0
     progress: bool = True
+    augment: bool = True  # photometric jitter of the RGB channels (augment_rgb), rgbd only
 
 
 def heldout_look_config() -> SynthConfig:
@@ -189,6 +190,37 @@ def batch_tensors(data: dict[str, np.ndarray], idx: np.ndarray, modality: str) -
             torch.from_numpy(data["wpix"][idx].astype(np.float32)))
 
 
+def augment_rgb(rgb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """Photometric jitter of a batch ``rgb`` (B, 3, H, W) in [0, 1], per image: a hue rotation
+    (a rotation about the grey axis of RGB space, any angle for half the images), per-channel
+    gains, brightness, contrast about the image mean, gamma, grey for 15 %, pixel noise.
+
+    The renders already randomise part colours and lights; this widens what a class may look
+    like beyond any one renderer's palette, so the classes are learned from shape and depth.
+    """
+    b = rgb.shape[0]
+    out = []
+    axis = np.ones(3) / np.sqrt(3.0)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    for i in range(b):
+        th = rng.uniform(-np.pi, np.pi) if rng.random() < 0.5 else rng.uniform(-0.3, 0.3)
+        rot = np.cos(th) * np.eye(3) + np.sin(th) * cross + (1 - np.cos(th)) * np.outer(axis, axis)
+        m = rot * rng.uniform(0.85, 1.15, size=(3, 1))
+        if rng.random() < 0.15:
+            m = np.full((3, 3), 1.0 / 3.0)
+        x = torch.einsum("ij,jhw->ihw", torch.from_numpy(m).float(), rgb[i])
+        x = x * float(rng.uniform(0.6, 1.4))
+        mean = x.mean()
+        x = (x - mean) * float(rng.uniform(0.7, 1.3)) + mean
+        x = x.clamp(0.0, 1.0) ** float(rng.uniform(0.7, 1.4))
+        sigma = float(rng.uniform(0.0, 0.03))
+        if sigma > 0:
+            noise = torch.from_numpy(rng.standard_normal(x.shape).astype(np.float32))
+            x = x + sigma * noise
+        out.append(x.clamp(0.0, 1.0))
+    return torch.stack(out)
+
+
 def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
                    wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Weighted CE over background + classes (background pixels weight 1, foreground 1 + 2 wpix)
@@ -234,6 +266,7 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.05)
     rng = np.random.default_rng(cfg.seed)
+    aug_rng = np.random.default_rng([cfg.seed, 1])  # its own stream: the batch order is the same with augment off
     history: list[dict[str, float]] = []
     bar = tqdm(total=total, desc=f"train {name}", unit="step", disable=not cfg.progress)
     t0 = time.perf_counter()
@@ -244,6 +277,8 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
         for s in range(steps_per_epoch):
             idx = np.sort(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             x, cls, off_t, wpix = batch_tensors(data, idx, modality)
+            if cfg.augment and modality == "rgbd":
+                x = torch.cat([augment_rgb(x[:, :3], aug_rng), x[:, 3:]], 1)
             logits, off = net(x)
             loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight)
             opt.zero_grad(set_to_none=True)
@@ -345,7 +380,7 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     data = load_cache(paths)
     cfg = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          threads=args.threads, input_size=size, max_steps_per_epoch=args.max_steps,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, augment=not args.no_seg_augment)
     net_kwargs = {"widths": [8, 8, 16, 16], "dec_widths": [16, 8, 8, 8], "ppm_bins": [1]} if args.tiny else None
     t0 = time.perf_counter()
     w = train_segmenter(name, library, data, out, cfg, net_kwargs,
