@@ -69,9 +69,9 @@ def test_untrained_refiner_is_identity_and_reports_fit(setup):
 
 
 def test_refined_pose_that_fits_worse_is_not_kept(setup):
-    """The fit guard: a refinement that moves the pose off the observed points (here a
-    refiner whose residual is a 3 cm shift) leaves the incoming pose, with a note; without
-    the guard the shifted pose is returned."""
+    """The fit guard (alone: the verify guard off): a refinement that moves the pose off the
+    observed points (here a refiner whose residual is a 3 cm shift) leaves the incoming pose,
+    with a note; without the guard the shifted pose is returned."""
     lib, s = setup["lib"], setup["samples"][0]
     insts, hyps = _hyps(s, lib, np.random.default_rng(1), rot=math.radians(2), trans=0.001)
 
@@ -83,8 +83,8 @@ def test_refined_pose_that_fits_worse_is_not_kept(setup):
         ref.refine_tensors = refine_tensors
         return ref
 
-    guarded = shifted(LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None))
-    plain = shifted(LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=None, keep_better_fit=False))
+    kw = dict(weights=setup["d"] / "ref.pt", num_threads=None, verify_guard=False)
+    guarded, plain = shifted(LearnedRefiner(**kw)), shifted(LearnedRefiner(**kw, keep_better_fit=False))
     for h0, g, p in zip(hyps, guarded.refine(s.frame, insts, hyps, lib), plain.refine(s.frame, insts, hyps, lib)):
         assert np.allclose(g.T_cam_obj, h0.T_cam_obj) and any("kept the incoming pose" in n for n in g.notes)
         assert np.allclose(p.T_cam_obj[:3, 3] - h0.T_cam_obj[:3, 3], [0.03, 0.0, 0.0])

@@ -1,6 +1,6 @@
 """The learned refiner's two heads: ``learned`` (dense: per-point displacements + weighted
 Kabsch) and ``learned-global`` (the papers' regressed residual pose). Selection by name,
-loading, a tiny training of the global head, and the fit guard on a hand-set residual."""
+loading, a tiny training of the global head, and the fit and verify guards on hand-set residuals."""
 from __future__ import annotations
 
 import math
@@ -16,6 +16,7 @@ from cellpose6d.estimate.crops import CropConfig
 from cellpose6d.estimate.pixelfusion import PixelFusionEstimator, PixelFusionNet
 from cellpose6d.refine.learned import LearnedRefiner, PoseRefineNet
 from cellpose6d.train.loop import ObjectTensors
+from cellpose6d.verify.depth import DepthVerifier
 from cellpose6d.train.toy import crop_net_meta, tiny_pixelfusion_kwargs, tiny_refiner_kwargs, toy_datasets
 from cellpose6d.types import Hypothesis
 from cellpose6d.weights import FORMAT_REFINER, save_checkpoint
@@ -147,7 +148,8 @@ def test_fit_guard_rejects_a_step_that_raises_the_fit_residual(setup):
     2 x 2 mm along the object's x axis in the camera frame (R[:, 0])."""
     lib = setup["lib"]
     net, meta = _global_net(setup, shift_m=0.002)
-    kw = dict(net=net, estimator=setup["est"], meta=meta, head="global", num_threads=None, inlier_dist=0.02)
+    kw = dict(net=net, estimator=setup["est"], meta=meta, head="global", num_threads=None, inlier_dist=0.02,
+              verify_guard=False)
     guarded, plain = LearnedRefiner(**kw), LearnedRefiner(**kw, keep_better_fit=False)
     s = setup["ts"].samples[-1]
     insts, _ = gt_instances(s, lib)
@@ -160,6 +162,39 @@ def test_fit_guard_rejects_a_step_that_raises_the_fit_residual(setup):
         assert g.fit.inlier_rmse < p.fit.inlier_rmse
         assert np.array_equal(g.T_cam_obj, h0.T_cam_obj) and any("kept the incoming pose" in n for n in g.notes)
         assert g.fit.iterations == 0
+
+
+def test_verify_guard_keeps_a_step_that_explains_the_depth_better_and_rejects_a_worse_one(setup):
+    """A global head whose residual is a 1 cm object-frame x shift, M = 2, from poses 1 cm
+    off the GT along -x (toy frame, 1 mm depth noise). Iteration 1 moves each pose onto the
+    GT (the depth-verification score rises: kept); iteration 2 moves it 1 cm past the GT
+    (the score falls: rejected), so the guarded refiner returns the GT pose after one
+    iteration, with a note. Unguarded, the pose ends 1 cm past the GT. From the GT pose
+    itself the first step is already worse: the pose is returned unchanged."""
+    lib, s = setup["lib"], setup["ts"].samples[-1]
+    net, meta = _global_net(setup, shift_m=0.01)
+    kw = dict(net=net, estimator=setup["est"], meta=meta, head="global", num_threads=None)
+    guarded, plain = LearnedRefiner(**kw), LearnedRefiner(**kw, verify_guard=False)
+    insts, _ = gt_instances(s, lib)
+    back = np.eye(4)
+    back[0, 3] = -0.01
+    off = [Hypothesis(lib[g.obj_id].name, g.T_cam_obj @ back, 0.5, k) for k, g in enumerate(s.gt)]
+    at_gt = [Hypothesis(lib[g.obj_id].name, g.T_cam_obj.copy(), 0.5, k) for k, g in enumerate(s.gt)]
+    verifier = DepthVerifier()
+    runs = (guarded.refine(s.frame, insts, off, lib), plain.refine(s.frame, insts, off, lib),
+            guarded.refine(s.frame, insts, at_gt, lib))
+    for g, h0, a, p, h1, b in zip(s.gt, off, runs[0], runs[1], at_gt, runs[2]):
+        def score(T):
+            return verifier.score_pose(s.frame.depth, s.frame.intrinsics, lib[g.obj_id], T, g.mask_visib).score
+
+        past = g.T_cam_obj @ np.linalg.inv(back)
+        assert score(h0.T_cam_obj) < score(g.T_cam_obj) and score(past) < score(g.T_cam_obj)   # the hand-made case
+        np.testing.assert_allclose(a.T_cam_obj, g.T_cam_obj, atol=1e-5)
+        assert a.fit.iterations == 1 and any("iteration 2 explained the depth worse" in n for n in a.notes)
+        np.testing.assert_allclose(p.T_cam_obj, past, atol=1e-5)
+        assert p.fit.iterations == 2 and not any("depth worse" in n for n in p.notes)
+        assert np.array_equal(b.T_cam_obj, h1.T_cam_obj) and b.fit.iterations == 0
+        assert any("iteration 1 explained the depth worse" in n for n in b.notes)
 
 
 @pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth"])

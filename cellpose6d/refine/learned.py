@@ -35,8 +35,9 @@ from ..geometry.kabsch import kabsch_torch
 from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.onnx_backend import OnnxRefineNet, check_backend, lazy_runner
 from ..nn.pointnet import shared_mlp1d
-from ..objects.model import ObjectLibrary
+from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
+from ..verify.depth import DepthVerifier
 from .base import Refiner
 from .common import fit_stats
 
@@ -230,6 +231,13 @@ class LearnedRefiner(Refiner):
             worse (lower fitness, or equal fitness and higher inlier RMSE); the hypothesis says
             so in its notes. A refiner should never make a pose fit the data worse, and the
             learned one sometimes turns a housing that was right.
+        verify_guard: after each iteration, keep the new pose only if it explains the frame's
+            depth at least as well as the pose the iteration started from, scored by
+            render-and-compare (:class:`~cellpose6d.verify.depth.DepthVerifier` with its
+            defaults, against the instance mask); otherwise stop at the previous pose, with a
+            note. The fit guard above only sees the crop's points, which a pose can fit while
+            putting model surface where the camera saw through (free space) or leaving the
+            mask unexplained. Needs the instance (mask) and depth, which refine() has anyway.
         net, estimator, meta: in-memory construction (training, tests).
         backend: "torch" or "onnx" (the network's layers in onnxruntime, CPU; the estimator the
             weights name runs on it too: :mod:`cellpose6d.nn.onnx_backend`).
@@ -243,7 +251,8 @@ class LearnedRefiner(Refiner):
                  estimator_weights: str | Path | None = None, iterations: int = 2, device: str = "cpu",
                  num_threads: int | None = 2, inlier_dist: float = 0.005, net: PoseRefineNet | None = None,
                  estimator: CropPoseEstimator | None = None, meta: dict | None = None,
-                 keep_better_fit: bool = True, head: str = "dense", backend: str = "torch") -> None:
+                 keep_better_fit: bool = True, head: str = "dense", backend: str = "torch",
+                 verify_guard: bool = True) -> None:
         if int(iterations) < 0:
             raise ConfigError(f"iterations must be >= 0, got {iterations}")
         if head not in HEAD_NAMES:
@@ -259,6 +268,7 @@ class LearnedRefiner(Refiner):
             torch.set_num_threads(int(num_threads))
         self.inlier_dist = float(inlier_dist)
         self.keep_better_fit = bool(keep_better_fit)
+        self.verifier = DepthVerifier() if verify_guard else None
         if net is None:
             path = Path(weights) if weights is not None else repo_weights_dir() / f"{base}-{HEAD_SUFFIX[head]}.pt"
             net, estimator, meta = self._load(path, estimator_weights, device, backend, num_threads)
@@ -333,6 +343,34 @@ class LearnedRefiner(Refiner):
         T[:, :3, 3] = t.double().cpu().numpy() + c
         return T
 
+    def _verified_iterations(self, frame: Frame, masks: list[np.ndarray], models: list[ObjectModel],
+                             points: torch.Tensor, centroid: torch.Tensor, emb: torch.Tensor, obj_idx: torch.Tensor,
+                             T_init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One iteration at a time; a crop's new pose is kept only if its depth-verification
+        score is >= that of the pose it started from, else the crop stops there (the next
+        iteration from the same pose would propose the same step). Returns (T (B, 4, 4),
+        accepted iterations (B,) int)."""
+        def score(b: int, T: np.ndarray) -> float:
+            return self.verifier.score_pose(frame.depth, frame.intrinsics, models[b], T, masks[b]).score
+
+        T = np.array(T_init, dtype=np.float64, copy=True)
+        best = np.array([score(b, T[b]) for b in range(len(T))])
+        steps = np.zeros(len(T), dtype=np.int64)
+        active = np.arange(len(T))
+        for _ in range(self.iterations):
+            if not active.size:
+                break
+            sel = torch.from_numpy(active)
+            T_try = self.refine_tensors(points[sel], centroid[sel], emb[sel], obj_idx[sel], T[active], iterations=1)
+            keep = []
+            for j, b in enumerate(active):
+                s = score(b, T_try[j])
+                if s >= best[b]:
+                    T[b], best[b], steps[b] = T_try[j], s, steps[b] + 1
+                    keep.append(b)
+            active = np.asarray(keep, dtype=np.int64)
+        return T, steps
+
     def _fit(self, model, pts_cam: np.ndarray, T: np.ndarray) -> RefineFit:
         f, rmse = fit_stats(pts_cam, model, T, self.inlier_dist, dense=False)
         return RefineFit(fitness=f, inlier_rmse=rmse, iterations=self.iterations, refiner=self.name)
@@ -379,11 +417,21 @@ class LearnedRefiner(Refiner):
             emb = torch.stack([r[3] for r in ready])
             oi = torch.as_tensor([self.obj_index[out[r[0]].obj_id] for r in ready], dtype=torch.long)
             T_init = np.stack([out[r[0]].T_cam_obj for r in ready])
-            T_new = self.refine_tensors(pts, cen, emb, oi, T_init)
+            if self.verifier is None:
+                T_new, steps = self.refine_tensors(pts, cen, emb, oi, T_init), np.full(len(ready), self.iterations)
+            else:
+                hyps = [out[r[0]] for r in ready]
+                T_new, steps = self._verified_iterations(frame, [by_id[h.instance_id].mask for h in hyps],
+                                                         [library[h.obj_id] for h in hyps], pts, cen, emb, oi, T_init)
+                for h, n in zip(hyps, steps):
+                    if n < self.iterations:
+                        h.notes.append(f"{self.name}: iteration {n + 1} explained the depth worse (verify score); "
+                                       f"kept the pose after {n} iteration(s)")
             for b, (k, p, c, _) in enumerate(ready):
                 h = out[k]
                 obs = p.astype(np.float64) + c
                 fit = self._fit(library[h.obj_id], obs, T_new[b])
+                fit.iterations = int(steps[b])
                 if self.keep_better_fit:
                     before = self._fit(library[h.obj_id], obs, T_init[b])
                     if (before.fitness, -before.inlier_rmse) > (fit.fitness, -fit.inlier_rmse):
