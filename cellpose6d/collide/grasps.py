@@ -10,8 +10,8 @@ closing), ``T_cam_tcp = T_cam_obj @ T_obj_grasp`` and the jaw opening is
                   the camera's viewing direction +z stands in for it);
 3. ``collision``: a gripper box (palm, fingers; fcl primitives, grown by
                   ``safety_margin_m``) intersects the scene without the target (static
-                  boxes, observed-surface BVH, other parts), batch-tested with fcl's
-                  ``DynamicAABBTreeCollisionManager``;
+                  boxes, observed-surface BVH, other parts): fcl's narrow phase on the
+                  pairs whose axis-aligned world bounds overlap (a numpy broad phase);
 4. ``target``:    a gripper box (grown by ``target_margin_m``) intersects the target's own mesh;
 5. ``inside``:    a gripper box centre lies inside a part mesh (BVHs are surfaces: a box
                   entirely inside a mesh would otherwise pass);
@@ -267,38 +267,41 @@ class GraspFilter:
         drop(angle > g.max_approach_angle, "cone")
         openings = np.minimum(widths + self.margin, g.max_opening)
 
-        # 3. broad-phase batch against the scene without the target, boxes grown by the safety margin
-        idx = np.nonzero(alive)[0]
-        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
+        # 3. the scene without the target, boxes grown by the safety margin: fcl's narrow phase
+        #    on the (box, scene object) pairs whose world bounds overlap
+        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
         # A scene built by ``check`` takes pooled gripper boxes (used only within this call).
         pool = self._grip_pool if scene.pool is self._scene_pool else None
         if pool is not None:
             pool.reset()
-        grown = _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.safety_margin_m, pool=pool)
-        owner: dict[int, int] = {}
-        for i, ob in zip(idx, grown):
-            for geom, _ in ob:
-                owner[id(geom)] = int(i)
-        id_of_obj = {id(o): id(geom) for ob in grown for geom, o in ob}
-        hits = self._batch_collide(scene.manager(exclude=name), [o for ob in grown for _, o in ob], owner,
-                                   id_of_obj)
-        drop(np.isin(np.arange(G), list(hits)), "collision")
+        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
+        idx = np.nonzero(alive)[0]
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool)
+        sobjs, slo, shi = scene.world_bounds(exclude=name)
+        near = _overlapping(*boxes.bounds(self.safety_margin_m), slo, shi)  # (n, boxes, objects)
+        hit = np.zeros(G, bool)
+        for k in np.nonzero(near.any(axis=(1, 2)))[0]:
+            for b, m in zip(*np.nonzero(near[k])):
+                res = fcl.CollisionResult()
+                fcl.collide(sobjs[m], boxes.obj(k, b, self.safety_margin_m), req, res)
+                if res.is_collision and res.contacts:
+                    hit[idx[k]] = True
+                    break
+        drop(hit, "collision")
         # 4. the target's own mesh, boxes grown by the target margin (a palm that only just clears
         #    the part at the estimated pose lands on it when the pose is a little off)
         idx = np.nonzero(alive)[0]
-        objs: dict[int, list[fcl.CollisionObject]] = {
-            int(i): [o for _, o in ob]
-            for i, ob in zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], pool=pool))}
-        grown_t = (objs if self.target_margin_m <= 0 else
-                   {int(i): [o for _, o in ob] for i, ob in
-                    zip(idx, _gripper_fcl_batch(g, T_world_tcp[idx], openings[idx], inflate=self.target_margin_m,
-                                                pool=pool))})
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool)
         tgt = scene.part_objs[name]
-        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        t_lo, t_hi = scene.part_world_bounds(name)
+        inflate_t = max(self.target_margin_m, 0.0)
+        near_t = _overlapping(*boxes.bounds(inflate_t), t_lo[None], t_hi[None])[..., 0]  # (n, boxes)
         bad = np.zeros(G, bool)
-        for i in idx:
-            bad[i] = any(fcl.collide(tgt, o, req, fcl.CollisionResult()) > 0 for o in grown_t[int(i)])
+        for k in np.nonzero(near_t.any(axis=1))[0]:
+            bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
+                              for b in np.nonzero(near_t[k])[0])
         drop(bad, "target")
+        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi)
         # 5. box centres inside any part mesh
         idx = np.nonzero(alive)[0]
         if idx.size:
@@ -316,10 +319,10 @@ class GraspFilter:
             bad[idx[n_behind >= self.occupancy_min_points]] = True
             drop(bad, "occluded")
         feasible = alive.copy()
-        return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, objs, feasible, top_k), rejected
+        return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, ranked, feasible, top_k), rejected
 
     def _rank(self, scene: CollisionScene, name: str, g: GripperGeometry, T_cam_tcp: np.ndarray,
-              openings: np.ndarray, angle: np.ndarray, objs: dict[int, list[fcl.CollisionObject]],
+              openings: np.ndarray, angle: np.ndarray, boxes: "_RankedBoxes",
               feasible: np.ndarray, top_k: int | None) -> list[Grasp]:
         """The ``top_k`` best feasible grasps, exactly ranked, best first. Branch and bound:
         candidates are visited by their score with clearance at its cap (an upper bound) and
@@ -333,12 +336,11 @@ class GraspFilter:
         sc = np.asarray(gs.scores, float)[idx] if len(gs.scores) else np.zeros(idx.size)
         base = self.w[1] * (1.0 - angle[idx] / max(g.max_approach_angle, 1e-9)) + self.w[2] * sc
         upper = base + self.w[0]
-        mgr = scene.manager(exclude=name)
         done: list[tuple[float, int, float]] = []   # (rank score, grasp index, clearance)
         for j in np.argsort(-upper, kind="stable"):
             if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[j]:
                 break
-            c = self._clearance(mgr, objs[int(idx[j])], cap)
+            c = boxes.clearance(int(idx[j]), cap)
             done.append((float(base[j] + self.w[0] * c / cap), int(idx[j]), c))
         done.sort(key=lambda x: -x[0])
         out = []
@@ -359,63 +361,6 @@ class GraspFilter:
             d = np.array([0.0, 0.0, 1.0])
         d = d / np.linalg.norm(d)
         return np.arccos(np.clip(a @ d / np.linalg.norm(a, axis=1), -1.0, 1.0))
-
-    @staticmethod
-    def _batch_collide(mgr: fcl.DynamicAABBTreeCollisionManager, objs: list[fcl.CollisionObject],
-                       owner: dict[int, int], id_of_obj: dict[int, int]) -> set[int]:
-        """Grasp indices whose boxes collide with anything in ``mgr`` (fresh result per pair)."""
-        if not objs or mgr.size() == 0:
-            return set()
-        q = fcl.DynamicAABBTreeCollisionManager()
-        q.registerObjects(objs)
-        q.setup()
-        hits: set[int] = set()
-        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
-        # Query boxes by exact translation, to skip pairs of grasps already known to collide
-        # (callback objects are fresh wrappers: the contact's geometry ids are the exact key).
-        by_t: dict[bytes, list[int]] = {}
-        for o in objs:
-            gi = owner.get(id_of_obj.get(id(o), -1))
-            if gi is not None:
-                by_t.setdefault(o.getTranslation().tobytes(), []).append(gi)
-
-        def cb(o1, o2, _data):
-            cand = by_t.get(o1.getTranslation().tobytes()) or by_t.get(o2.getTranslation().tobytes())
-            if cand is not None and all(c in hits for c in cand):
-                return False
-            res = fcl.CollisionResult()
-            fcl.collide(o1, o2, req, res)
-            if res.is_collision and res.contacts:
-                c = res.contacts[0]
-                gi = owner.get(id(c.o1), owner.get(id(c.o2)))
-                if gi is not None:
-                    hits.add(gi)
-            return False
-
-        mgr.collide(q, fcl.CollisionData(req), cb)
-        return hits
-
-    @staticmethod
-    def _clearance(mgr: fcl.DynamicAABBTreeCollisionManager, objs: list[fcl.CollisionObject], cap: float) -> float:
-        """Smallest fcl distance (m) of the boxes to the scene in ``mgr``, capped at ``cap``.
-        The callback hands the running minimum (starting at ``cap``) back to the broad phase,
-        which prunes every pair whose bounding boxes are farther apart."""
-        if mgr.size() == 0:
-            return cap
-        req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
-        best = [cap]
-
-        def cb(o1, o2, _data):
-            d = fcl.distance(o1, o2, req, fcl.DistanceResult())
-            if d < best[0]:
-                best[0] = max(d, 0.0)  # BVH pairs in contact report 0 or -1
-            return best[0] <= 0.0, best[0]
-
-        for o in objs:
-            mgr.distance(o, None, cb)
-            if best[0] <= 0.0:
-                break
-        return float(best[0])
 
     def _gripper_points(self, g: GripperGeometry, T_cam_tcp: np.ndarray, openings: np.ndarray,
                         inflate: float = 0.0) -> np.ndarray:
@@ -460,3 +405,78 @@ def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.n
             row.append(box_object(size, fcl.Transform(q, c), pool))
         out.append(row)
     return out
+
+
+# Slack (m) of the vectorised broad phases: far wider than fcl's narrow-phase tolerances, so
+# no pair fcl would find touching (or nearer than the running clearance) is left out.
+BROAD_PHASE_PAD_M = 1e-4
+
+
+def _overlapping(lo: np.ndarray, hi: np.ndarray, o_lo: np.ndarray, o_hi: np.ndarray) -> np.ndarray:
+    """(n, B, M) bool: box bounds lo, hi (n, B, 3) overlap object bounds o_lo, o_hi (M, 3),
+    within BROAD_PHASE_PAD_M."""
+    p = BROAD_PHASE_PAD_M
+    return np.all((lo[:, :, None] <= o_hi[None, None] + p) & (hi[:, :, None] >= o_lo[None, None] - p), axis=-1)
+
+
+class _GripperBoxes:
+    """The gripper boxes of n grasps (TCP poses ``T_ref_tcp`` (n, 4, 4), ``openings`` (n,) m):
+    their axis-aligned bounds, and their fcl objects made on demand (from ``pool`` when
+    given), the same objects ``_gripper_fcl_batch`` makes for the batch."""
+
+    def __init__(self, g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray,
+                 pool: FclPool | None) -> None:
+        self.sizes = np.stack([np.asarray(s, float) for _, s, _ in gripper_boxes(g, 0.0)])  # (B, 3)
+        self.R = T_ref_tcp[:, :3, :3]
+        self.centres = _box_centres(g, T_ref_tcp, openings)  # (n, B, 3)
+        self.quats = quat_wxyz(self.R) if len(openings) else np.zeros((0, 4))
+        self.pool = pool
+        self._objs: dict[tuple[int, int, float], fcl.CollisionObject] = {}
+        self._bounds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def bounds(self, inflate: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (n, B, 3) bounds of the boxes grown by ``inflate`` m on every side."""
+        if inflate not in self._bounds:
+            h = np.einsum("nij,bj->nbi", np.abs(self.R), (self.sizes + 2 * inflate) / 2)
+            self._bounds[inflate] = (self.centres - h, self.centres + h)
+        return self._bounds[inflate]
+
+    def obj(self, k: int, b: int, inflate: float) -> fcl.CollisionObject:
+        """fcl object of box ``b`` of grasp ``k`` grown by ``inflate`` m (made once)."""
+        key = (k, b, inflate)
+        o = self._objs.get(key)
+        if o is None:
+            o = box_object(self.sizes[b] + 2 * inflate, fcl.Transform(self.quats[k], self.centres[k, b]), self.pool)[1]
+            self._objs[key] = o
+        return o
+
+
+class _RankedBoxes:
+    """Clearances of the exact gripper boxes of the grasps in ``boxes`` (``pos``: grasp index
+    -> row) to the scene objects ``objs`` with world bounds ``lo``, ``hi`` (M, 3)."""
+
+    def __init__(self, boxes: _GripperBoxes, pos: dict[int, int], objs: list, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
+        self.req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
+
+    def clearance(self, grasp: int, cap: float) -> float:
+        """Smallest fcl distance (m) of grasp ``grasp``'s boxes to the scene, capped at ``cap``.
+        Objects are visited nearest bounds first; one whose bounds are at least the running
+        minimum away cannot lower it (bounds distances are lower bounds, less the pad)."""
+        if not self.objs:
+            return cap
+        k = self.pos[grasp]
+        lo, hi = self.boxes.bounds(0.0)
+        best = cap
+        for b in range(lo.shape[1]):
+            gap = np.maximum(np.maximum(self.lo - hi[k, b], lo[k, b] - self.hi), 0.0)
+            lower = np.sqrt((gap ** 2).sum(axis=1)) - BROAD_PHASE_PAD_M
+            for m in np.argsort(lower, kind="stable"):
+                if lower[m] >= best:
+                    break
+                d = fcl.distance(self.objs[m], self.boxes.obj(k, b, 0.0), self.req, fcl.DistanceResult())
+                if d < best:
+                    best = max(d, 0.0)  # BVH pairs in contact report 0 or -1
+                    if best <= 0.0:
+                        return 0.0
+        return float(best)

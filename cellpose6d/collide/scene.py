@@ -357,6 +357,7 @@ class CollisionScene:
             self._build_surface(frame, surface_spacing_m, surface_stride)
         self._managers: dict[str | None, fcl.DynamicAABBTreeCollisionManager] = {}
         self._points: dict[str, np.ndarray] = {}
+        self._bounds: tuple[list[fcl.CollisionObject], list[str | None], np.ndarray, np.ndarray] | None = None
 
     def _name(self, geom, name: str) -> None:
         self.geom_names[id(geom)] = name
@@ -406,9 +407,11 @@ class CollisionScene:
         self.surface_triangles = int(len(F))
         if len(F) == 0:
             return
-        g = bvh_model(transform_points(self.T_world_cam, V), F)
+        Vw = transform_points(self.T_world_cam, V)
+        g = bvh_model(Vw, F)
         self._name(g, "surface")
         self.surface_obj = fcl.CollisionObject(g, fcl.Transform())
+        self._surface_bounds = (Vw.min(axis=0), Vw.max(axis=0))
 
     def _static_scene(self) -> o3d.t.geometry.RaycastingScene:
         """RaycastingScene of the static boxes in the camera frame (cached per geometry)."""
@@ -453,6 +456,36 @@ class CollisionScene:
             m.setup()
             self._managers[exclude] = m
         return m
+
+    def world_bounds(self, exclude: str | None = None
+                     ) -> tuple[list[fcl.CollisionObject], np.ndarray, np.ndarray]:
+        """The objects of ``manager(exclude)`` (static boxes, surface, parts but ``exclude``)
+        with their tight axis-aligned bounds in the world frame: (objects, lo (M, 3), hi (M, 3)) m.
+        Vectorised broad phases test these instead of calling back into Python per pair."""
+        if self._bounds is None:
+            objs, owner, lo, hi = [], [], [], []
+            for (_, s, T), o in zip(self.static, self.static_objs):
+                Tw = self.T_world_cam @ T
+                h = np.abs(Tw[:3, :3]) @ (np.asarray(s, float) / 2)
+                objs.append(o), owner.append(None), lo.append(Tw[:3, 3] - h), hi.append(Tw[:3, 3] + h)
+            if self.surface_obj is not None:
+                objs.append(self.surface_obj), owner.append(None)
+                lo.append(self._surface_bounds[0]), hi.append(self._surface_bounds[1])
+            for n, o in self.part_objs.items():
+                p = self.parts[n]
+                V = transform_points(self.T_world_cam @ p.T_cam_obj, np.asarray(p.model.mesh.vertices))
+                objs.append(o), owner.append(n), lo.append(V.min(axis=0)), hi.append(V.max(axis=0))
+            self._bounds = (objs, owner, np.reshape(lo, (-1, 3)), np.reshape(hi, (-1, 3)))
+        objs, owner, lo, hi = self._bounds
+        keep = [k for k, n in enumerate(owner) if n is None or n != exclude]
+        return [objs[k] for k in keep], lo[keep], hi[keep]
+
+    def part_world_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Tight axis-aligned bounds (lo (3,), hi (3,)) m of part ``name``'s mesh in the world frame."""
+        self.world_bounds()
+        _, owner, lo, hi = self._bounds  # type: ignore[misc]
+        k = owner.index(name)
+        return lo[k], hi[k]
 
     def part_points(self, name: str) -> np.ndarray:
         """(n_part_points, 3) surface samples of part ``name`` in the camera frame."""
