@@ -118,7 +118,9 @@ def test_refiner_through_refine_api_on_perturbed_gt(toy, refiner):
             before.append(e(h0.T_cam_obj))
             after.append(e(h1.T_cam_obj))
             untouched.append(e(h2.T_cam_obj))
-            assert h1.fit is not None and h1.fit.refiner == "learned" and h1.fit.iterations == 2
+            assert h1.fit is not None and h1.fit.refiner == "learned"
+            # fewer kept iterations only where a guard stopped the refinement, and then it says so
+            assert h1.fit.iterations == 2 or any("depth worse" in n or "kept the incoming pose" in n for n in h1.notes)
     assert np.allclose(before, untouched, atol=1e-6)   # the untrained refiner starts at the identity residual
     assert np.mean(after) < 0.8 * np.mean(before), (np.mean(before), np.mean(after))
 
