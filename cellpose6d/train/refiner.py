@@ -12,7 +12,7 @@ Steps, all in ``out_dir``:
    the other half from perturbed ground truth (``TrainConfig.refiner_est_frac``).
 4. ``manifest.json``: command, seed, data, sizes, validation figures after 0/1/2/4
    iterations and the check on fresh generated frames (seed CHECK_SEED) of the estimator
-   and the refiner through ``refine()`` with its fit guard.
+   and the refiner through ``refine()`` with its guards (fit, verify).
 
 ``install_refiner`` copies the refiner into ``objects/weights/`` and records its manifest
 in ``{name}.manifest.json`` under ``refiner_global`` (or ``refiner_dense``), beside the
