@@ -200,16 +200,20 @@ class Pipeline:
         self._check_modalities(self.estimator, frame)  # before any stage runs
         T: dict[str, float] = {}
         self.last_timings_ms = T
-        insts = self.segment(frame, instances, timings=T)
-        if not insts:
-            return []
-        self.last_timed_out = False
-        if time_budget_ms is not None:
-            return self._run_within(frame, insts, T, t_start + float(time_budget_ms) / 1e3, float(time_budget_ms))
-        hyps = self.estimate(frame, insts, timings=T)
-        hyps = self.refine(frame, insts, hyps, timings=T)
-        chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
-        return self.collide(frame, insts, chosen, timings=T)
+        from .render.model_crop import render_cache
+
+        with render_cache():  # a pose verified is not ray-cast again for the collision scene
+            insts = self.segment(frame, instances, timings=T)
+            if not insts:
+                return []
+            self.last_timed_out = False
+            if time_budget_ms is not None:
+                return self._run_within(frame, insts, T, t_start + float(time_budget_ms) / 1e3,
+                                        float(time_budget_ms))
+            hyps = self.estimate(frame, insts, timings=T)
+            hyps = self.refine(frame, insts, hyps, timings=T)
+            chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
+            return self.collide(frame, insts, chosen, timings=T)
 
     def prepare(self, frame: Frame, instances: list[Instance] | None = None
                 ) -> tuple[Frame, list[Instance] | None]:

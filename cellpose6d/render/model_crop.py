@@ -10,6 +10,10 @@ every pose. Depth is camera z in metres (0 = no hit); poses are 4x4 ``T_cam_obj`
 """
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
+from typing import Iterator
+
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -18,6 +22,23 @@ import trimesh
 from ..types import CameraIntrinsics
 
 _SCENES: dict[int, tuple[trimesh.Trimesh, o3d.t.geometry.RaycastingScene]] = {}
+_LOCAL = threading.local()  # .renders: this thread's render_cache, None outside one
+
+
+@contextmanager
+def render_cache() -> Iterator[None]:
+    """Within the block, :func:`render_model_crop` ray-casts each (mesh, pose, intrinsics)
+    once on this thread (one pipeline call: verification and the collision scene render the
+    chosen poses alike); dropped on exit, so nothing outlives the call. A nested block
+    shares the outer one's cache."""
+    if getattr(_LOCAL, "renders", None) is not None:
+        yield
+        return
+    _LOCAL.renders = {}
+    try:
+        yield
+    finally:
+        _LOCAL.renders = None
 
 
 def mesh_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
@@ -96,13 +117,44 @@ def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraInt
                       ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
     """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
     inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
-    are cast in the object frame so the cached per-mesh scene is reused for every pose.
-    Returns None when the part is out of view."""
-    r = _cast_crop(mesh, T_cam_obj, K, box)
-    if r is None:
-        return None
-    t = r[0]["t_hit"].numpy()
-    return np.where(np.isfinite(t), t, 0.0).astype(np.float32), r[1]
+    are cast in the object frame so the cached per-mesh scene is reused for every pose, and
+    only inside the projected bounding box (no ray outside it can hit; a pixel's ray does not
+    depend on the box). Returns None when the part is out of view and no ``box`` is given.
+    Inside :func:`render_cache` the depth without ``box`` is the cached array (read-only)."""
+    r = _render_projected(mesh, T_cam_obj, K)
+    if box is None:
+        return r
+    u0, v0, u1, v1 = box
+    out = np.zeros((max(v1 - v0, 0), max(u1 - u0, 0)), np.float32)
+    if r is not None:
+        R, (a0, b0, a1, b1) = r
+        x0, y0, x1, y1 = max(u0, a0), max(v0, b0), min(u1, a1), min(v1, b1)
+        if x1 > x0 and y1 > y0:
+            out[y0 - v0:y1 - v0, x0 - u0:x1 - u0] = R[y0 - b0:y1 - b0, x0 - a0:x1 - a0]
+    return out, box
+
+
+def _render_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics
+                      ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """render_model_crop in the projected bounding box (from this thread's render_cache when open)."""
+    cache = getattr(_LOCAL, "renders", None)
+    key = None
+    if cache is not None:
+        key = (id(mesh), np.ascontiguousarray(T_cam_obj, np.float64).tobytes(),
+               K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+        hit = cache.get(key)
+        if hit is not None and hit[0] is mesh:
+            return hit[1]
+    r = _cast_crop(mesh, T_cam_obj, K, None)
+    if r is not None:
+        t = r[0]["t_hit"].numpy()
+        R = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+        r = (R, r[1])
+    if cache is not None:
+        if r is not None:
+            r[0].flags.writeable = False
+        cache[key] = (mesh, r)
+    return r
 
 
 def render_model_crop_normals(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
