@@ -433,6 +433,7 @@ class _GripperBoxes:
         self.pool = pool
         self._objs: dict[tuple[int, int, float], fcl.CollisionObject] = {}
         self._bounds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._size: dict[tuple[int, float], tuple[float, float, float]] = {}
 
     def bounds(self, inflate: float) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) (n, B, 3) bounds of the boxes grown by ``inflate`` m on every side."""
@@ -446,7 +447,10 @@ class _GripperBoxes:
         key = (k, b, inflate)
         o = self._objs.get(key)
         if o is None:
-            o = box_object(self.sizes[b] + 2 * inflate, fcl.Transform(self.quats[k], self.centres[k, b]), self.pool)[1]
+            size = self._size.get((b, inflate))
+            if size is None:
+                size = self._size[(b, inflate)] = tuple(float(x) for x in self.sizes[b] + 2 * inflate)
+            o = box_object(size, fcl.Transform(self.quats[k], self.centres[k, b]), self.pool)[1]
             self._objs[key] = o
         return o
 
@@ -467,16 +471,17 @@ class _RankedBoxes:
             return cap
         k = self.pos[grasp]
         lo, hi = self.boxes.bounds(0.0)
+        gap = np.maximum(np.maximum(self.lo[None] - hi[k][:, None], lo[k][:, None] - self.hi[None]), 0.0)
+        lower = (np.sqrt((gap ** 2).sum(axis=2)) - BROAD_PHASE_PAD_M).ravel()  # (boxes x objects,)
+        n_obj = len(self.objs)
         best = cap
-        for b in range(lo.shape[1]):
-            gap = np.maximum(np.maximum(self.lo - hi[k, b], lo[k, b] - self.hi), 0.0)
-            lower = np.sqrt((gap ** 2).sum(axis=1)) - BROAD_PHASE_PAD_M
-            for m in np.argsort(lower, kind="stable"):
-                if lower[m] >= best:
-                    break
-                d = fcl.distance(self.objs[m], self.boxes.obj(k, b, 0.0), self.req, fcl.DistanceResult())
-                if d < best:
-                    best = max(d, 0.0)  # BVH pairs in contact report 0 or -1
-                    if best <= 0.0:
-                        return 0.0
+        for j in np.argsort(lower, kind="stable"):
+            if lower[j] >= best:
+                break
+            b, m = divmod(int(j), n_obj)
+            d = fcl.distance(self.objs[m], self.boxes.obj(k, b, 0.0), self.req, fcl.DistanceResult())
+            if d < best:
+                best = max(d, 0.0)  # BVH pairs in contact report 0 or -1
+                if best <= 0.0:
+                    return 0.0
         return float(best)
