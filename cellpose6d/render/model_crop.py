@@ -93,13 +93,16 @@ def _crop_rays(T_cam_obj: np.ndarray, K: CameraIntrinsics, box: tuple[int, int, 
     the directions are the camera rays with z = 1 rotated into the object frame, so the
     hit distance is camera z."""
     u0, v0, u1, v1 = box
-    v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
-    d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
-    T_obj_cam_R = T_cam_obj[:3, :3].T
-    o = -T_obj_cam_R @ T_cam_obj[:3, 3]
-    rays = np.empty(d.shape[:-1] + (6,), dtype=np.float32)
-    rays[..., :3] = o
-    rays[..., 3:] = d @ T_obj_cam_R.T  # rotation keeps the length: t_hit stays camera z
+    du = (np.arange(u0, u1, dtype=np.float64) - K.cx) / K.fx
+    dv = (np.arange(v0, v1, dtype=np.float64) - K.cy) / K.fy
+    R = T_cam_obj[:3, :3].T  # R_obj_cam
+    rays = np.empty((len(dv), len(du), 6), dtype=np.float32)
+    rays[..., :3] = -R @ T_cam_obj[:3, 3]
+    # (du, dv, 1) rotated, one component at a time from its row and column terms (the same
+    # sums, in the same order, as the (h, w, 3) x (3, 3) product; a third of its time).
+    # The rotation keeps the length: t_hit stays camera z.
+    for i in range(3):
+        rays[..., 3 + i] = (du[None, :] * R[i, 0] + dv[:, None] * R[i, 1]) + R[i, 2]
     return rays
 
 
