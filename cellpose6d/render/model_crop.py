@@ -68,11 +68,28 @@ def points_box(pc: np.ndarray, K: CameraIntrinsics, margin_px: int) -> tuple[int
         return (0, 0, K.width, K.height)
     u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
     v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
-    u0 = int(np.clip(np.floor(u.min()) - margin_px, 0, K.width))
-    u1 = int(np.clip(np.ceil(u.max()) + margin_px + 1, 0, K.width))
-    v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, K.height))
-    v1 = int(np.clip(np.ceil(v.max()) + margin_px + 1, 0, K.height))
-    return (u0, v0, u1, v1)
+
+    def clip(x: float, hi: int) -> int:
+        return int(min(max(float(x), 0.0), hi))
+
+    return (clip(np.floor(u.min()) - margin_px, K.width), clip(np.floor(v.min()) - margin_px, K.height),
+            clip(np.ceil(u.max()) + margin_px + 1, K.width), clip(np.ceil(v.max()) + margin_px + 1, K.height))
+
+
+_CORNERS: dict[int, tuple[trimesh.Trimesh, np.ndarray]] = {}
+
+
+def _box_corners(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(8, 3) corners of the mesh's bounding box (object frame), cached per mesh like mesh_scene."""
+    hit = _CORNERS.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    lo, hi = mesh.bounds
+    c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    if len(_CORNERS) > 256:
+        _CORNERS.clear()
+    _CORNERS[id(mesh)] = (mesh, c)
+    return c
 
 
 def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
@@ -80,9 +97,7 @@ def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrins
     """(u0, v0, u1, v1) pixel box (end exclusive) covering the posed mesh's bounding box;
     the full image when the box straddles the camera plane; None when it is behind the
     camera or out of view."""
-    lo, hi = mesh.bounds
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    box = points_box(corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3], K, margin_px)
+    box = points_box(_box_corners(mesh) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3], K, margin_px)
     if box is None or box[2] <= box[0] or box[3] <= box[1]:
         return None
     return box
