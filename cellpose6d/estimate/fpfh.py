@@ -30,7 +30,7 @@ import open3d as o3d
 
 from ..errors import ConfigError
 from ..geometry.clouds import open3d_threads, voxel_subsample
-from ..geometry.transforms import backproject, invert, make_pose
+from ..geometry.transforms import instance_points, invert, make_pose
 from ..objects.cache import dense_model_points, model_cache
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance
@@ -238,7 +238,8 @@ class FPFHRansacEstimator(Estimator):
         out: list[Hypothesis] = []
         for inst in instances:
             names = list(inst.obj_ids) if inst.obj_ids else library.names
-            pts = backproject(frame.depth, frame.intrinsics, inst.mask) if frame.depth is not None else np.zeros((0, 3))
+            pts = (instance_points(frame.depth, frame.intrinsics, inst.mask) if frame.depth is not None
+                   else np.zeros((0, 3)))
             out.extend(self._estimate_instance(inst, pts, [library[n] for n in names]))
         return out
 

@@ -77,6 +77,15 @@ def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None 
     return P[valid]
 
 
+def instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray) -> np.ndarray:
+    """``backproject(depth, K, mask)``, once per (depth, mask) within a ``call_memo``: the
+    refiners and FPFH take the same instance points (and must not write into them)."""
+    from .memo import memoised
+
+    return memoised(("instance_points", id(depth), id(mask), K.fx, K.fy, K.cx, K.cy), (depth, mask),
+                    lambda: backproject(depth, K, mask))
+
+
 def project(K: CameraIntrinsics, pts: np.ndarray) -> np.ndarray:
     """Project (N, 3) camera-frame points (z > 0) to (N, 2) pixel coordinates (u, v)."""
     pts = np.asarray(pts, dtype=np.float64)

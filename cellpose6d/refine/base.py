@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from ..geometry.transforms import backproject
+from ..geometry.transforms import instance_points
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
 
@@ -52,7 +52,7 @@ class PointRefiner(Refiner):
             pts = observed.get(h.instance_id)
             if pts is None:
                 inst = by_id.get(h.instance_id)
-                pts = (backproject(frame.depth, frame.intrinsics, inst.mask)
+                pts = (instance_points(frame.depth, frame.intrinsics, inst.mask)
                        if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
                 observed[h.instance_id] = pts
             if len(pts) < self.min_points:

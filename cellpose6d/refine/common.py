@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry.clouds import check_points, check_pose, voxel_subsample  # noqa: F401 (re-export)
+from ..geometry.memo import memoised
 from ..geometry.transforms import invert, transform_points
 from ..objects.cache import dense_model_points, model_cache, model_points, model_sample_tree, model_tree  # noqa: F401
 from ..objects.model import ObjectModel
@@ -54,7 +55,9 @@ def prepare_observed(refiner, observed: np.ndarray, model: ObjectModel, T_init: 
     early): ``early`` is the unrefined (T, fit) when fewer than ``min_points`` remain, else None."""
     obs = check_points(observed)
     T_init = check_pose(T_init)
-    obs = voxel_subsample(obs, refiner.voxel_m, refiner.max_points, refiner.seed)
+    v, n, sd = refiner.voxel_m, refiner.max_points, refiner.seed
+    # once per observed array, voxel, cap and seed within a call_memo (each hypothesis of an instance)
+    obs = memoised(("voxel_subsample", id(obs), v, n, sd), (obs,), lambda: voxel_subsample(obs, v, n, sd))
     if len(obs) < refiner.min_points:
         f, r = fit_stats(obs, model, T_init, refiner.fit_inlier_m)
         return obs, T_init, (T_init.copy(), RefineFit(fitness=f, inlier_rmse=r, iterations=0))
