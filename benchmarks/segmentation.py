@@ -9,8 +9,9 @@ default look.
 
 Part 2, end to end (``--pipeline-frames N``): ADD(-S)@0.1d of the product pipeline
 (pixelfusion-rgbd + multiscale ICP + the gated FPFH fallback; collision and grasps off) with
-the segmenter's instances vs with the GT masks, on N default-look frames (the look the
-estimator was trained on). Each required GT part is scored with the unused result of its
+the segmenter's instances vs with the GT masks, on N frames of ``--pipeline-look`` (default:
+the generator's default look; with ``--cell`` and a look of random cameras each frame gets the
+cell calibrated for its camera, and its first-call time). Each required GT part is scored with the unused result of its
 object that fits it best (ADD(-S)); a part without one counts as a miss. Also the frame time
 (median) of both.
 
@@ -22,6 +23,7 @@ cell would: its bin, table and hand-eye calibration.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -89,6 +91,10 @@ def main() -> int:
     ap.add_argument("--params", default="{}", help='segmenter parameters as JSON, e.g. \'{"min_area_frac": 0}\'')
     ap.add_argument("--cell", action="store_true",
                     help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
+    ap.add_argument("--looks", nargs="+", default=["randomised", "heldout", "default"],
+                    choices=["randomised", "heldout", "default"], help="frame sets of the segmentation figures")
+    ap.add_argument("--pipeline-look", default="default", choices=["randomised", "heldout", "default"],
+                    help="look of the end-to-end frames")
     ap.add_argument("--json", default=None)
     ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
     args = ap.parse_args()
@@ -114,9 +120,10 @@ def main() -> int:
     segs = {args.segmenter: seg}
     if args.classical:
         segs["classical"] = create("segmenter", "classical")
-    looks = {"randomised (training ranges)": (args.seed, SynthConfig.randomised()),
-             "held-out look (outside the ranges)": (args.seed + 1, heldout_look_config()),
-             "default look": (args.seed + 2, SynthConfig())}
+    configs = {"randomised": SynthConfig.randomised(), "heldout": heldout_look_config(), "default": SynthConfig()}
+    looks = {title: (args.seed + k, configs[key]) for k, (key, title) in enumerate(
+        (("randomised", "randomised (training ranges)"), ("heldout", "held-out look (outside the ranges)"),
+         ("default", "default look"))) if key in args.looks}
     out: dict = {"args": vars(args), "segmentation": {}}
     rows_img = []
     for look, (seed, cfg) in looks.items():
@@ -154,7 +161,8 @@ def main() -> int:
         from cellpose6d.eval.metrics import recall_at
         from cellpose6d.data.bop import gt_instances
 
-        samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, progress=True))
+        samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, config=configs[args.pipeline_look],
+                                         progress=True))
         common = dict(estimator=StageConfig("pixelfusion-rgbd", {"num_threads": args.threads}),
                       refiner=StageConfig("icp-multiscale"), collision=CollisionConfig(enabled=False),
                       grasps=GraspConfig(enabled=False), num_threads=args.threads)
@@ -163,10 +171,15 @@ def main() -> int:
         for mode in modes:
             segc = {"gt masks": StageConfig("gt"), "classical masks": StageConfig("classical")}.get(
                 mode, StageConfig(args.segmenter, seg_params))
-            pipe = Pipeline(lib, cell, PipelineConfig(segmenter=segc, **common))
+            pcfg = PipelineConfig(segmenter=segc, **common)
+            pipe = Pipeline(lib, cell, pcfg)
             errs, diams, names, ms, n_res = [], [], [], [], 0
             for s in tqdm(samples, desc=mode, unit="frame"):
                 insts, _ = gt_instances(s, lib, 0.0)
+                if cell is not None and s.frame.intrinsics != cell.intrinsics:
+                    # randomised cameras: the cell as calibrated for this frame's camera
+                    pipe = Pipeline(lib, dataclasses.replace(cell, intrinsics=s.frame.intrinsics,
+                                                             T_base_cam=s.frame.T_base_cam), pcfg)
                 t0 = time.perf_counter()
                 res = pipe(s.frame, instances=insts if mode == "gt masks" else None)
                 ms.append((time.perf_counter() - t0) * 1e3)
@@ -177,7 +190,7 @@ def main() -> int:
             rows[mode] = {"parts": int(len(e)), "results": n_res, "add(s)_0.1d": float(recall_at(e, d, 0.1)),
                           "frame_ms_median": float(np.median(ms)),
                           "per_object": {k: float(recall_at(e[o == k], d[o == k], 0.1)) for k in sorted(set(names))}}
-        out["pipeline"] = rows | {"seed": args.seed + 3}
+        out["pipeline"] = rows | {"seed": args.seed + 3, "look": args.pipeline_look}
         print(f"\n{'pipeline (product default, collision/grasps off)':50s} {'parts':>5s} {'results':>7s} "
               f"{'ADD(-S)@0.1d':>12s} {'frame ms':>8s}")
         for k, r in rows.items():

@@ -25,6 +25,13 @@ cluster far smaller than the part's mean silhouette at its depth (``min_area_fra
 fragment, reported in ``last_notes``. With a cell that describes the bin or table and a
 hand-eye calibration, pixels on the bin walls, floor and table are removed too.
 
+Geometric growth (``grow_px``, with such a cell): on looks far from training the network's
+masks cover only the core of a part. Each mask grows, one pixel ring per step, into free
+foreground pixels (valid depth, not the cell's geometry, no other mask) whose depth is
+continuous with the neighbour it grows from (the classical segmenter's depth-step rule) and
+that lie within the class's reach of the mask's median point. All masks grow one ring per
+step, so touching parts share the free pixels between them.
+
 Inputs (channels, at ``input_size``): RGB-D = RGB/255, DMG6D normal-angle image/255,
 relative depth, depth validity, apparent scale; depth-only drops the RGB. A frame of any size
 is resized to ``input_size``.
@@ -280,6 +287,8 @@ class CenterVoteSegmenter(Segmenter):
             silhouette area at the centre's depth is a fragment and not returned (0 = off).
         cell_tol_m: with a cell describing the bin/table and ``T_base_cam``, pixels within
             this distance of the bin's walls and floor or below the table top are removed.
+        grow_px: with such a cell, masks grow by up to this many pixels (at 480 rows, scaled)
+            into depth-continuous free foreground (module doc; 0 = off).
         threads: torch CPU threads for the network (0 = leave torch's setting).
         backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
             :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
@@ -288,7 +297,7 @@ class CenterVoteSegmenter(Segmenter):
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
-                 cell_tol_m: float = 0.004, threads: int = 0, backend: str = "torch") -> None:
+                 cell_tol_m: float = 0.004, grow_px: int = 12, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -316,6 +325,9 @@ class CenterVoteSegmenter(Segmenter):
             raise InputError(f"need sphere_factor >= 0, 0 <= min_area_frac < 1, cell_tol_m >= 0 m; got "
                              f"{sphere_factor}, {min_area_frac}, {cell_tol_m}")
         self.sphere_factor, self.min_area_frac = float(sphere_factor), float(min_area_frac)
+        if grow_px < 0:
+            raise InputError(f"need grow_px >= 0, got {grow_px}")
+        self.grow_px = int(grow_px)
         self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
@@ -367,23 +379,88 @@ class CenterVoteSegmenter(Segmenter):
         """Instances ordered by vote support; masks (H, W) bool at the frame's resolution;
         ``obj_ids`` ranked classes with their ``obj_probs``; ``score`` = the best class probability
         times the mean foreground probability of the mask. ``cell``: its bin/table (with the
-        hand-eye ``T_base_cam`` of the frame or cell) are removed from the masks. ``given`` is ignored."""
+        hand-eye ``T_base_cam`` of the frame or cell) are removed from the masks and the masks
+        grown into the depth-continuous foreground around them (``grow_px``). ``given`` is ignored."""
         self.check_library(library)
         self.last_notes = []
         maps = self.predict_maps(frame)
         T_base_cam = frame.T_base_cam if frame.T_base_cam is not None else getattr(cell, "T_base_cam", None)
         if cell is None or T_base_cam is None or (getattr(cell, "bin", None) is None and getattr(cell, "table", None) is None):
             return self.instances_from_maps(maps, frame.shape)
-        return self.instances_from_maps(maps, frame.shape, lambda cand: self._not_cell_background(frame, cell, cand))
-
-    def _not_cell_background(self, frame: Frame, cell, candidates: np.ndarray) -> np.ndarray:
-        """(H, W) bool: False where a ``candidates`` pixel lies on the cell's bin or table (only
-        the candidates are tested: the labelled foreground, a few percent of the frame)."""
         from ..geometry.transforms import backproject
 
-        valid = candidates & (frame.depth > 0)
-        bg = self._background.background_mask(backproject(frame.depth, frame.intrinsics, organised=True), valid, frame, cell)
-        return ~bg
+        P = backproject(frame.depth, frame.intrinsics, organised=True)  # once per frame, for both tests
+
+        def not_cell(candidates: np.ndarray) -> np.ndarray:
+            """(H, W) bool: False where a ``candidates`` pixel lies on the cell's bin or table
+            (only the candidates are tested, a few percent of the frame)."""
+            return ~self._background.background_mask(P, candidates & (frame.depth > 0), frame, cell)
+
+        out = self.instances_from_maps(maps, frame.shape, not_cell)
+        if self.grow_px > 0 and out:
+            out = self._grow(frame, not_cell, out)
+        return out
+
+    def _grow(self, frame: Frame, not_cell, found: list[Instance]) -> list[Instance]:
+        """``found`` with masks grown into depth-continuous free foreground (module doc);
+        ``not_cell``: (H, W) bool candidates -> (H, W) bool pixels off the cell's geometry. Works
+        on the flat indices of the free pixels within ``grow_px`` of a mask only."""
+        H, W = frame.shape
+        steps = max(1, int(round(self.grow_px * H / 480.0)))
+        lab = np.full(H * W, -1, np.int32)
+        for k, inst in enumerate(found):
+            m = inst.mask.reshape(-1)
+            lab[m & (lab < 0)] = k
+        band = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), np.ones((2 * steps + 1,) * 2, np.uint8)).astype(bool)
+        depth = frame.depth.reshape(-1).astype(np.float64)
+        cand = band & (lab.reshape(H, W) < 0) & (frame.depth > 0)
+        if not cand.any():
+            return found
+        free = np.flatnonzero(cand & not_cell(cand))
+        if free.size == 0:
+            return found
+        K = frame.intrinsics
+
+        def points(idx: np.ndarray) -> np.ndarray:
+            v, u = np.divmod(idx, W)
+            z = depth[idx]
+            return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], -1)
+
+        diam = self._geometry[0]
+        centre = np.zeros((len(found), 3))
+        reach2 = np.zeros(len(found))
+        for k, inst in enumerate(found):
+            idx = np.flatnonzero(inst.mask.reshape(-1))
+            idx = idx[depth[idx] > 0]
+            centre[k] = np.median(points(idx), 0) if idx.size else np.inf
+            reach2[k] = (self.sphere_factor * diam[self.obj_names.index(inst.obj_ids[0])] + 0.003) ** 2
+        col = free % W
+        for _ in range(steps):
+            take = np.full(free.size, -1, np.int32)
+            for off, inside in ((1, col < W - 1), (-1, col > 0), (W, free < (H - 1) * W), (-W, free >= W)):
+                nb = np.where(inside, free + off, free)
+                src = lab[nb]
+                jump = 0.004 + 0.01 * depth[free]  # the classical segmenter's depth step between neighbours
+                ok = inside & (take < 0) & (src >= 0) & (np.abs(depth[nb] - depth[free]) < jump)
+                take[ok] = src[ok]
+            got = take >= 0
+            if not got.any():
+                break
+            gi = np.flatnonzero(got)
+            far = ((points(free[gi]) - centre[take[gi]]) ** 2).sum(1) > reach2[take[gi]]
+            gi = gi[~far]
+            if gi.size == 0:
+                break
+            lab[free[gi]] = take[gi]
+            keep = np.ones(free.size, bool)
+            keep[gi] = False
+            free, col = free[keep], col[keep]
+        out = []
+        lab = lab.reshape(H, W)
+        for k, inst in enumerate(found):
+            out.append(Instance(mask=inst.mask | (lab == k), obj_ids=inst.obj_ids, obj_probs=inst.obj_probs,
+                                score=inst.score, source=inst.source, instance_id=inst.instance_id))
+        return out
 
     def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int],
                             keep=None) -> list[Instance]:
