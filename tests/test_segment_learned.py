@@ -307,3 +307,37 @@ def test_augment_rgb_jitters_colours_deterministically_and_keeps_range():
     grey = torch.full((1, 3, 4, 4), 0.5)
     g = augment_rgb(grey, np.random.default_rng(1))
     assert float((g[0, 0] - g[0, 1]).abs().max()) < 0.35
+
+
+def test_masks_grow_into_depth_continuous_free_foreground_within_reach(toy_weights):
+    from cellpose6d.segment.centervote import class_geometry
+
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=60)
+    seg.check_library(lib)
+    diam, _ = class_geometry(lib, seg.obj_names)
+    H, W, fx, z_floor, z_a, z_b = 240, 320, 300.0, 0.30, 0.28, 0.25
+    Kf = CameraIntrinsics(fx, fx, (W - 1) / 2, (H - 1) / 2, W, H)
+    reach_px = fx * (seg.sphere_factor * diam[0] + 0.003) / z_a
+    S = int(reach_px * 1.2)  # square part A: its corners within reach of its centre
+    u0, v0 = 60, (H - S) // 2
+    depth = np.full((H, W), z_floor, np.float32)
+    depth[v0:v0 + S, u0:u0 + S] = z_a
+    depth[v0 + S // 2 - 2:v0 + S // 2 + 2, 0:u0] = z_a  # a bar at A's height, continuous with it, out of reach
+    depth[v0:v0 + S, u0 + S:u0 + 2 * S] = z_b  # part B touching A, 3 cm higher: a depth step
+    core = np.zeros((H, W), bool)
+    core[v0 + S // 4:v0 + 3 * S // 4, u0 + S // 4:u0 + 3 * S // 4] = True
+    frame = Frame(depth=depth, intrinsics=Kf)
+    out = seg._grow(frame, lambda cand: depth < z_floor - 0.002, [Instance(mask=core, obj_ids=[seg.obj_names[0]])])
+    m = out[0].mask
+    square = np.zeros((H, W), bool)
+    square[v0:v0 + S, u0:u0 + S] = True
+    assert m[square].mean() > 0.97  # A's whole face
+    assert not m[:, u0 + S:].any()  # not across the depth step into B
+    assert not m[depth >= z_floor - 0.002].any()  # not onto the floor
+    vs, us = np.nonzero(m)
+    cu, cv = u0 + S / 2 - 0.5, v0 + S / 2 - 0.5
+    assert np.sqrt((us - cu) ** 2 + (vs - cv) ** 2).max() <= reach_px + 2  # the bar only up to the reach
+    assert m[:, :u0].any()
+    with pytest.raises(InputError):
+        CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=-1)
