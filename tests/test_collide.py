@@ -223,3 +223,61 @@ def test_reused_fcl_objects_give_a_fresh_filters_results_and_stop_growing():
     assert sig(want) != sig(GraspFilter().check(fa, ha, LIB, CELL, ia))  # the two scenes differ
     reused.check(fa, ha, LIB, CELL, ia)
     assert [sum(len(v) for v in p._objs.values()) for p in (reused._scene_pool, reused._grip_pool)] == sizes
+
+
+def test_broad_phase_keeps_every_touching_pair_and_the_nearest_distance():
+    # The filter tests gripper boxes against the scene by their world bounds in numpy before
+    # fcl's narrow phase: over random gripper poses around a block (neighbour, bin, observed
+    # surface nearby), it must reject for collision exactly the grasps whose grown boxes fcl's
+    # own tree manager finds touching, and give each kept grasp the manager's nearest distance.
+    import fcl
+
+    from cellpose6d.cell import GripperGeometry
+    from cellpose6d.collide.grasps import _gripper_fcl_batch
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    n = 200
+    R = Rotation.from_rotvec(rng.normal(0, 0.6, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])  # ~top-down
+    p = np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-0.05, 0.05, n), rng.uniform(0.0, 0.07, n)], 1)
+    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
+    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
+    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
+                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    g = GripperGeometry(max_approach_angle=float(np.pi))
+    frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01)])
+    gf = GraspFilter(gripper=g)
+    scene, names = gf.build_scene(frame, hyps, ObjectLibrary([block]), CELL, insts)
+    feasible, ranked, rejected = gf.filter_grasps(scene, names[0], g, top_k=None)
+
+    mgr = scene.manager(exclude=names[0])
+    T_world_tcp = scene.T_world_cam @ hyps[0].T_cam_obj @ T_obj_grasp
+    openings = np.minimum(block.grasps.widths + gf.margin, g.max_opening)
+
+    def touches(o):
+        data = fcl.CollisionData(fcl.CollisionRequest())
+        mgr.collide(o, data, fcl.defaultCollisionCallback)
+        return data.result.is_collision
+
+    grown = _gripper_fcl_batch(g, T_world_tcp, openings, inflate=gf.safety_margin_m)
+    hit = np.array([any(touches(o) for _, o in row) for row in grown])
+    assert 0 < hit.sum() < n and rejected["width"] == rejected["cone"] == 0
+    assert rejected["collision"] == hit.sum() and not (feasible & hit).any()
+
+    req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)
+
+    def nearest(objs, cap=gf.clearance_cap):
+        best = [cap]
+
+        def cb(o1, o2, _):
+            d = fcl.distance(o1, o2, req, fcl.DistanceResult())
+            best[0] = min(best[0], max(d, 0.0))
+            return best[0] <= 0.0, best[0]
+        for o in objs:
+            mgr.distance(o, None, cb)
+        return best[0]
+
+    assert len(ranked) == feasible.sum() > 0
+    exact = _gripper_fcl_batch(g, T_world_tcp, openings)
+    for gr in ranked:
+        assert gr.clearance == pytest.approx(nearest([o for _, o in exact[gr.grasp_index]]), abs=1e-9)

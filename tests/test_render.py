@@ -1,4 +1,5 @@
-"""Ray-cast renderer: depth is z (not ray length), ids, normals, occlusion, caching, errors."""
+"""Ray-cast renderer: depth is z (not ray length), ids, normals, occlusion, caching, errors; model crops
+and the per-call caches."""
 import numpy as np
 import pytest
 import trimesh
@@ -78,3 +79,37 @@ def test_bad_inputs():
         Renderer([sphere]).render([np.eye(4), np.eye(4)], K)
     with pytest.raises(ModelError):
         Renderer([trimesh.Trimesh()])
+
+
+def test_model_crop_in_a_larger_box_and_once_per_pose_within_a_render_cache():
+    from cellpose6d.render.model_crop import render_cache, render_model_crop
+
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.03)
+    T = make_pose(_rot_x(0.4), [0.01, -0.02, 0.4])
+    R, (u0, v0, u1, v1) = render_model_crop(mesh, T, K)
+    assert (R > 0).sum() > 100 and R.min() == 0.0  # the projected box has misses round the sphere
+    # a larger box: the same depths inside the projected box, zeros (no hit) around it
+    big, box = render_model_crop(mesh, T, K, (u0 - 7, v0 - 5, u1 + 9, v1 + 3))
+    assert box == (u0 - 7, v0 - 5, u1 + 9, v1 + 3) and big.shape == (v1 - v0 + 8, u1 - u0 + 16)
+    np.testing.assert_array_equal(big[5:-3, 7:-9], R)
+    assert (big > 0).sum() == (R > 0).sum()
+    assert render_model_crop(mesh, make_pose(np.eye(3), [0, 0, -0.4]), K) is None  # behind the camera
+    # outside a render_cache each call casts afresh; inside, a pose is cast once (read-only)
+    assert render_model_crop(mesh, T, K)[0] is not R
+    with render_cache():
+        a = render_model_crop(mesh, T, K)[0]
+        assert render_model_crop(mesh, T.copy(), K)[0] is a and not a.flags.writeable
+        np.testing.assert_array_equal(a, R)
+        assert render_model_crop(mesh, T @ make_pose(_rot_x(0.1), [0, 0, 0]), K)[0] is not a
+    assert render_model_crop(mesh, T, K)[0] is not a
+
+
+def test_call_memo_computes_once_per_key_within_the_block():
+    from cellpose6d.geometry.memo import call_memo, memoised
+
+    calls = []
+    with call_memo():
+        pin = np.zeros(3)
+        for _ in range(3):
+            memoised(("k", id(pin)), (pin,), lambda: calls.append(1) or len(calls))
+    assert memoised(("k", id(pin)), (pin,), lambda: calls.append(1) or len(calls)) == 2 and len(calls) == 2
