@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pipeline mode: the product default or the network-free configuration")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt",
                     help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
+    ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
+                    "instead of the product's segmenter")
     ap.add_argument("--look", choices=["default", "randomised"], default="default",
                     help="pipeline mode: the generator's default look or randomised looks")
     ap.add_argument("--threads", type=int, default=1, help="pipeline mode: CPU threads")
@@ -192,6 +194,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                         grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
     if args.masks == "gt":
         pcfg = pcfg.replace(segmenter=StageConfig("gt"))
+    elif args.seg_weights:
+        pcfg = pcfg.replace(segmenter=StageConfig("centervote-rgbd", {"weights": args.seg_weights}))
     if args.flip_challenge != "config":
         pcfg = pcfg.replace(flip_challenge=args.flip_challenge == "on")
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
