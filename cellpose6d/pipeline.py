@@ -201,11 +201,10 @@ class Pipeline:
         T: dict[str, float] = {}
         self.last_timings_ms = T
         from .geometry.memo import call_memo
-        from .render.model_crop import render_cache
 
         # within the call: a pose verified is not ray-cast again for the collision scene, an
         # instance's points are back-projected and subsampled once for all its refinements
-        with render_cache(), call_memo():
+        with call_memo():
             insts = self.segment(frame, instances, timings=T)
             if not insts:
                 return []

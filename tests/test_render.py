@@ -81,8 +81,9 @@ def test_bad_inputs():
         Renderer([trimesh.Trimesh()])
 
 
-def test_model_crop_in_a_larger_box_and_once_per_pose_within_a_render_cache():
-    from cellpose6d.render.model_crop import render_cache, render_model_crop
+def test_model_crop_in_a_larger_box_and_once_per_pose_within_a_call_memo():
+    from cellpose6d.geometry.memo import call_memo
+    from cellpose6d.render.model_crop import render_model_crop
 
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.03)
     T = make_pose(_rot_x(0.4), [0.01, -0.02, 0.4])
@@ -94,9 +95,9 @@ def test_model_crop_in_a_larger_box_and_once_per_pose_within_a_render_cache():
     np.testing.assert_array_equal(big[5:-3, 7:-9], R)
     assert (big > 0).sum() == (R > 0).sum()
     assert render_model_crop(mesh, make_pose(np.eye(3), [0, 0, -0.4]), K) is None  # behind the camera
-    # outside a render_cache each call casts afresh; inside, a pose is cast once (read-only)
+    # outside a call_memo each call casts afresh; inside, a pose is cast once (read-only)
     assert render_model_crop(mesh, T, K)[0] is not R
-    with render_cache():
+    with call_memo():
         a = render_model_crop(mesh, T, K)[0]
         assert render_model_crop(mesh, T.copy(), K)[0] is a and not a.flags.writeable
         np.testing.assert_array_equal(a, R)

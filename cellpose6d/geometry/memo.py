@@ -1,7 +1,7 @@
 """Per-call memo (this thread): within :func:`call_memo` (one ``Pipeline.run``) a pure
 function of the call's arrays is computed once for every stage that asks, e.g. an instance's
-back-projected points (refiners, FPFH) and their voxel subsample (every refinement of the
-instance's hypotheses). Dropped when the block exits, so nothing outlives the call.
+back-projected points (refiners, FPFH), their voxel subsample (every refinement of the
+instance's hypotheses) and a mesh's depth at a pose (verification and the collision scene). Dropped when the block exits, so nothing outlives the call.
 
 Keys name their input arrays by identity; the memo keeps those arrays alive (an id is not
 reused while it is held). The stages do not write into their inputs or into memoised
@@ -28,6 +28,11 @@ def call_memo() -> Iterator[None]:
         yield
     finally:
         _LOCAL.memo = None
+
+
+def memo_open() -> bool:
+    """True inside a :func:`call_memo` block on this thread."""
+    return getattr(_LOCAL, "memo", None) is not None
 
 
 def memoised(key: tuple, pins: tuple, fn: Callable[[], Any]) -> Any:

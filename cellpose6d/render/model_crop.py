@@ -10,37 +10,15 @@ every pose. Depth is camera z in metres (0 = no hit); poses are 4x4 ``T_cam_obj`
 """
 from __future__ import annotations
 
-import threading
-from contextlib import contextmanager
-from typing import Iterator
-
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 import trimesh
 
+from ..geometry.memo import memo_open, memoised
 from ..types import CameraIntrinsics
 
 _SCENES: dict[int, tuple[trimesh.Trimesh, o3d.t.geometry.RaycastingScene]] = {}
-_LOCAL = threading.local()  # .renders: this thread's render_cache, None outside one
-
-
-@contextmanager
-def render_cache() -> Iterator[None]:
-    """Within the block, :func:`render_model_crop` ray-casts each (mesh, pose, intrinsics)
-    once on this thread (one pipeline call: verification and the collision scene render the
-    chosen poses alike); dropped on exit, so nothing outlives the call. A nested block
-    shares the outer one's cache."""
-    if getattr(_LOCAL, "renders", None) is not None:
-        yield
-        return
-    _LOCAL.renders = {}
-    try:
-        yield
-    finally:
-        _LOCAL.renders = None
-
-
 def mesh_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
     """Cached RaycastingScene of ``mesh`` in its own (object) frame; keyed by id(mesh) and
     holding a reference to the mesh so the id is not reused while cached."""
@@ -138,7 +116,9 @@ def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraInt
     are cast in the object frame so the cached per-mesh scene is reused for every pose, and
     only inside the projected bounding box (no ray outside it can hit; a pixel's ray does not
     depend on the box). Returns None when the part is out of view and no ``box`` is given.
-    Inside :func:`render_cache` the depth without ``box`` is the cached array (read-only)."""
+    Inside a :func:`~cellpose6d.geometry.memo.call_memo` block (one pipeline call:
+    verification and the collision scene render the chosen poses alike) each (mesh, pose,
+    intrinsics) is cast once and the depth without ``box`` is the memoised array (read-only)."""
     r = _render_projected(mesh, T_cam_obj, K)
     if box is None:
         return r
@@ -154,25 +134,21 @@ def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraInt
 
 def _render_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics
                       ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-    """render_model_crop in the projected bounding box (from this thread's render_cache when open)."""
-    cache = getattr(_LOCAL, "renders", None)
-    key = None
-    if cache is not None:
-        key = (id(mesh), np.ascontiguousarray(T_cam_obj, np.float64).tobytes(),
-               K.fx, K.fy, K.cx, K.cy, K.width, K.height)
-        hit = cache.get(key)
-        if hit is not None and hit[0] is mesh:
-            return hit[1]
+    """render_model_crop in the projected bounding box (once per call within a call_memo)."""
+    key = ("render_projected", id(mesh), np.ascontiguousarray(T_cam_obj, np.float64).tobytes(),
+           K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+    return memoised(key, (mesh,), lambda: _cast_projected(mesh, T_cam_obj, K, frozen=memo_open()))
+
+
+def _cast_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics, frozen: bool
+                    ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
     r = _cast_crop(mesh, T_cam_obj, K, None)
-    if r is not None:
-        t = r[0]["t_hit"].numpy()
-        R = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
-        r = (R, r[1])
-    if cache is not None:
-        if r is not None:
-            r[0].flags.writeable = False
-        cache[key] = (mesh, r)
-    return r
+    if r is None:
+        return None
+    t = r[0]["t_hit"].numpy()
+    R = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
+    R.flags.writeable = not frozen  # a memoised depth is shared by every stage of the call
+    return R, r[1]
 
 
 def render_model_crop_normals(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
