@@ -5,7 +5,7 @@ caches) against the first call after ``warmup()`` and the warm calls.
 Wall time depends on what else runs on the machine: the load average at start and end is
 printed with the figures; ``cpu`` is the process CPU time per call (all threads).
 
-    python benchmarks/runtime_latency.py [--config product|classical] [--masks gt|auto]
+    python benchmarks/runtime_latency.py [--config product|fast|classical] [--masks gt|auto]
         [--parts 6] [--calls 100] [--threads 2] [--budgets 50 100 200] [--profile 25] [--out result.json]
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ def build(args, library=None):
     s = next(iter(iter_synth_frames(lib, n_frames=1, seed=args.seed,
                                     config=SynthConfig(min_parts=args.parts, max_parts=args.parts))))
     cell = default_cell().with_camera(s.frame.intrinsics, s.frame.T_base_cam)
-    cfg = PipelineConfig.product_default() if args.config == "product" else PipelineConfig.classical()
+    cfg = PipelineConfig.named(args.config)
     if args.masks == "gt":
         cfg = cfg.replace(segmenter="gt")
     cfg = cfg.replace(num_threads=args.threads)
@@ -79,7 +79,7 @@ def timed_call(pipe, frame, given):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", choices=["product", "classical"], default="product")
+    ap.add_argument("--config", choices=["product", "fast", "classical"], default="product")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt", help="GT instance masks or the config's segmenter")
     ap.add_argument("--parts", type=int, default=6)
     ap.add_argument("--calls", type=int, default=100, help="warm calls")

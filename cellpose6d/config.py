@@ -130,6 +130,10 @@ class PipelineConfig(_Strict):
     # symmetries; estimate/hypotheses.py), refined and verified, the best verified one wins:
     # a one-pose estimator leaves parts turned round that depth alone would reject.
     flip_challenge: bool = False
+    # Whether the second opinion goes on to the fallback estimator for the parts whose
+    # half-turn flips do not settle them; False: flips only (those parts stay low-scored,
+    # never grasp-ready; the fallback still handles instances the main estimator fails on).
+    second_opinion_fallback: bool = True
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     collision: CollisionConfig = Field(default_factory=CollisionConfig)
     grasps: GraspConfig = Field(default_factory=GraspConfig)
@@ -156,6 +160,31 @@ class PipelineConfig(_Strict):
         on > 30 % of its pixels. Without the estimator's weights: :meth:`classical`.
         Figures in docs/benchmarks.md (whole-pipeline table)."""
         return cls()
+
+    @classmethod
+    def fast(cls) -> "PipelineConfig":
+        """The learned path at the cell controller's per-frame budget: the product default's
+        segmenter and pixel-wise fusion network on onnxruntime (``backend: onnx``), refined by
+        single-scale point-to-plane ICP (8 iterations in 2 visibility rounds, <= 500 observed
+        points), and a second opinion of half-turn flips only (no FPFH + RANSAC) for parts whose
+        pose sees through the model on > 30 % of its pixels. Needs the estimator's weights and
+        onnxruntime (else ConfigError). Latency and accuracy against the product default in
+        docs/runtime.md."""
+        if not _weights_exist(DEFAULT_ESTIMATOR):
+            raise ConfigError(f"the fast configuration needs the {DEFAULT_ESTIMATOR} weights in {WEIGHTS_DIR}; "
+                              "expected them there (or use PipelineConfig.classical())")
+        return cls(estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
+                   refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 500}),
+                   fallback_max_violation=0.3, second_opinion_fallback=False)
+
+    @classmethod
+    def named(cls, name: str) -> "PipelineConfig":
+        """The configuration called ``name``: "product" (:meth:`product_default`), "fast"
+        (:meth:`fast`) or "classical" (:meth:`classical`)."""
+        makers = {"product": cls.product_default, "fast": cls.fast, "classical": cls.classical}
+        if name not in makers:
+            raise ConfigError(f"unknown configuration {name!r}; expected one of {sorted(makers)}")
+        return makers[name]()
 
     @classmethod
     def classical(cls) -> "PipelineConfig":

@@ -624,7 +624,8 @@ class Pipeline:
         ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
         ends the search for an instance when its violation is at most
         ``SECOND_OPINION_FLIP_MAX_VIOLATION``; parts whose flips the flip challenge offered
-        skip straight to the fallback). The best verified hypothesis per instance wins
+        skip straight to the fallback; with ``second_opinion_fallback`` off the flips are the
+        whole second opinion). The best verified hypothesis per instance wins
         (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
         from .estimate.hypotheses import plausible_flips
 
@@ -651,6 +652,8 @@ class Pipeline:
                    if h.instance_id in bad and vs.free_space_violation > SECOND_OPINION_FLIP_MAX_VIOLATION}
             if not bad:
                 return chosen
+        if not self.config.second_opinion_fallback:
+            return chosen
         redo = [i for i in insts if i.instance_id in bad]
         extra = self.fallback.estimate(frame, redo, self.library)
         # Refine only the hypotheses that already verify best: the fallback offers several per
