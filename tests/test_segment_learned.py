@@ -2,6 +2,7 @@
 that learns to separate two touching parts of one class, resizing, bad input, metrics."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -341,3 +342,56 @@ def test_masks_grow_into_depth_continuous_free_foreground_within_reach(toy_weigh
     assert m[:, :u0].any()
     with pytest.raises(InputError):
         CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=-1)
+
+
+def test_cell_roi_holds_the_bin_and_crops_keep_the_camera():
+    from cellpose6d.cell import default_cell, default_T_base_cam
+    from cellpose6d.segment.centervote import cell_roi, resize_frame
+
+    cell = default_cell()
+    Kf = CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
+    far = default_T_base_cam(height=1.6)
+    roi = cell_roi(Kf, far, cell, above_m=0.1, aspect=4 / 3, max_zoom=2.0)
+    assert roi is not None
+    u0, v0, u1, v1 = roi
+    assert 0 <= u0 < u1 <= 640 and 0 <= v0 < v1 <= 480
+    assert abs((u1 - u0) / (v1 - v0) - 4 / 3) < 0.02 and u1 - u0 >= 320  # the input's ratio, <= 2x zoom
+    b = cell.bin
+    L, Wb, Hb = b.inner_size
+    for sx in (-1, 1):  # every corner of the bin's rim projects into the box
+        for sy in (-1, 1):
+            p = np.linalg.inv(far) @ b.T_base_bin @ np.array([sx * (L / 2 + b.wall), sy * (Wb / 2 + b.wall), b.floor + Hb, 1])
+            u, v = Kf.fx * p[0] / p[2] + Kf.cx, Kf.fy * p[1] / p[2] + Kf.cy
+            assert u0 <= u <= u1 and v0 <= v <= v1
+    assert cell_roi(Kf, default_T_base_cam(height=0.5), cell, 0.1, 4 / 3, 2.0) is None  # the bin fills the frame
+    assert cell_roi(Kf, far, dataclasses.replace(cell, bin=None), 0.1, 4 / 3, 2.0) is None
+    # a crop resized to the input is the same camera: a point projects to the same place
+    depth = np.full((480, 640), 1.5, np.float32)
+    _, d, Kc = resize_frame(Frame(depth=depth, intrinsics=Kf), (320, 240), roi)
+    assert d.shape == (240, 320)
+    X = np.array([0.05, -0.03, 1.5])
+    u_full = Kf.fx * X[0] / X[2] + Kf.cx
+    assert abs((Kc.fx * X[0] / X[2] + Kc.cx) - (u_full - u0) * 320 / (u1 - u0)) < 1e-9
+
+
+@pytest.mark.skipif(not (REPO / "objects/weights/centervote-rgbd.pt").is_file(), reason="no shipped segmenter weights")
+def test_zoomed_segmentation_returns_frame_masks_inside_the_bin_box():
+    from cellpose6d.cell import default_cell
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.segment.centervote import cell_roi
+    from cellpose6d.train.segmenter import gt_masks, heldout_look_config
+
+    lib = load_builtin(with_grasps=False)
+    cell = default_cell()
+    seg = CenterVoteSegmenter(modality="rgbd")
+    idn = {int(m.obj_id): m.name for m in lib}
+    s = next(iter(iter_synth_frames(lib, 1, seed=9911, config=heldout_look_config())))  # camera 1.3-1.5 m away
+    seg.check_library(lib)
+    roi = cell_roi(s.frame.intrinsics, s.frame.T_base_cam, cell, float(seg._geometry[0].max()), 4 / 3, 2.0)
+    assert roi is not None
+    out = seg.segment(s.frame, lib, cell)
+    assert out and all(i.mask.shape == s.frame.shape for i in out)
+    inside = np.zeros(s.frame.shape, bool)
+    inside[roi[1]:roi[3], roi[0]:roi[2]] = True
+    assert all(i.mask[inside].sum() > 0.9 * i.mask.sum() for i in out)  # growth may step a little past it
+    assert match_frame(out, gt_masks(s, idn)).summary()["recall"] > 0.3

@@ -38,7 +38,9 @@ is resized to ``input_size``.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -96,21 +98,71 @@ class CenterVoteNet(nn.Module):
 
 # ------------------------------------------------------------------------------ input
 
-def resize_frame(frame: Frame, size: tuple[int, int]) -> tuple[np.ndarray | None, np.ndarray, CameraIntrinsics]:
-    """(rgb (h, w, 3) uint8 or None, depth (h, w) float32 m with 0 = missing, intrinsics) of the
-    frame resized to ``size = (w, h)`` (area-averaged colour, nearest depth: no mixed depths)."""
+@dataclass(frozen=True)
+class Pinhole:
+    """The camera of a network input (a resized frame or crop), pixels. Unlike
+    :class:`CameraIntrinsics` its principal point may lie outside the image (an off-centre crop)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+def resize_frame(frame: Frame, size: tuple[int, int],
+                 roi: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray | None, np.ndarray, Pinhole]:
+    """(rgb (h, w, 3) uint8 or None, depth (h, w) float32 m with 0 = missing, camera) of the
+    frame, or of its pixels ``roi = (u0, v0, u1, v1)``, resized to ``size = (w, h)``
+    (area-averaged colour, nearest depth: no mixed depths)."""
     w, h = size
-    W, H = frame.intrinsics.width, frame.intrinsics.height
     if frame.depth is None:
         raise InputError("the centre-voting segmenter needs depth (Frame.depth is None)")
+    depth, rgb, K0 = frame.depth, frame.rgb, frame.intrinsics
+    u0, v0, u1, v1 = roi if roi is not None else (0, 0, K0.width, K0.height)
+    if roi is not None:
+        depth = depth[v0:v1, u0:u1]
+        rgb = None if rgb is None else rgb[v0:v1, u0:u1]
+    W, H = u1 - u0, v1 - v0
     sx, sy = w / W, h / H
-    K0 = frame.intrinsics
-    K = CameraIntrinsics(K0.fx * sx, K0.fy * sy, min(K0.cx * sx, w), min(K0.cy * sy, h), w, h)
-    depth = frame.depth if (W, H) == (w, h) else cv2.resize(frame.depth, (w, h), interpolation=cv2.INTER_NEAREST)
-    rgb = None
-    if frame.rgb is not None:
-        rgb = frame.rgb if (W, H) == (w, h) else cv2.resize(frame.rgb, (w, h), interpolation=cv2.INTER_AREA)
+    K = Pinhole(K0.fx * sx, K0.fy * sy, (K0.cx - u0) * sx, (K0.cy - v0) * sy, w, h)
+    if (W, H) != (w, h):
+        depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        rgb = None if rgb is None else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
     return rgb, depth, K
+
+
+def cell_roi(K: CameraIntrinsics, T_base_cam: np.ndarray, cell, above_m: float, aspect: float,
+             max_zoom: float, margin: float = 0.03, min_gain: float = 1.1) -> tuple[int, int, int, int] | None:
+    """Pixel box (u0, v0, u1, v1) of a ``K`` frame that holds the cell's bin: its outer walls
+    from the floor up to ``above_m`` above the rim (parts piled higher), widened by ``margin`` x
+    the frame size, then to the width / height ratio ``aspect`` (square pixels after resizing)
+    and to at least 1 / ``max_zoom`` of the frame's width. None where there is no bin, a corner
+    lies behind the camera, or the box would magnify less than ``min_gain`` (it fills the frame)."""
+    b = getattr(cell, "bin", None)
+    if b is None:
+        return None
+    L, Wb, Hb = b.inner_size
+    x, y = L / 2 + b.wall, Wb / 2 + b.wall
+    corners = np.array([[sx * x, sy * y, z, 1.0] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, b.floor + Hb + above_m)])
+    P = (np.linalg.inv(T_base_cam) @ b.T_base_bin @ corners.T)[:3]
+    if (P[2] < 0.05).any():
+        return None
+    u, v = K.fx * P[0] / P[2] + K.cx, K.fy * P[1] / P[2] + K.cy
+    W, H = K.width, K.height
+    u0, u1 = max(u.min() - margin * W, 0.0), min(u.max() + margin * W, float(W))
+    v0, v1 = max(v.min() - margin * H, 0.0), min(v.max() + margin * H, float(H))
+    if u1 <= u0 or v1 <= v0:
+        return None  # the bin is not in view
+    w = min(max(u1 - u0, (v1 - v0) * aspect, W / max_zoom), float(W))
+    h = min(max(v1 - v0, w / aspect), float(H))  # the input's ratio where the frame has room for it
+    if W * H / (w * h) < min_gain ** 2:
+        return None
+    cu = min(max((u0 + u1) / 2, w / 2), W - w / 2)
+    cv = min(max((v0 + v1) / 2, h / 2), H - h / 2)
+    a, c = int(round(cu - w / 2)), int(round(cv - h / 2))
+    return a, c, min(a + int(round(w)), W), min(c + int(round(h)), H)
 
 
 def normal_angles_fast(zf: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
@@ -250,6 +302,13 @@ def class_geometry(library: ObjectLibrary, names: list[str]) -> tuple[np.ndarray
     return diam, area
 
 
+def _embed(crop: np.ndarray, shape: tuple[int, int], roi: tuple[int, int, int, int]) -> np.ndarray:
+    """(H, W) bool ``shape`` frame holding the bool ``crop`` at ``roi`` = (u0, v0, u1, v1)."""
+    out = np.zeros(shape, bool)
+    out[roi[1]:roi[3], roi[0]:roi[2]] = crop
+    return out
+
+
 # ------------------------------------------------------------------------------ segmenter
 
 def default_weights(modality: str) -> Path:
@@ -289,6 +348,9 @@ class CenterVoteSegmenter(Segmenter):
             this distance of the bin's walls and floor or below the table top are removed.
         grow_px: with such a cell, masks grow by up to this many pixels (at 480 rows, scaled)
             into depth-continuous free foreground (module doc; 0 = off).
+        max_zoom: with a cell that has a bin and ``T_base_cam``, the network sees only the part
+            of the frame that holds the bin (:func:`cell_roi`), magnified up to this factor
+            (1 = always the whole frame).
         threads: torch CPU threads for the network (0 = leave torch's setting).
         backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
             :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
@@ -297,7 +359,8 @@ class CenterVoteSegmenter(Segmenter):
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
-                 cell_tol_m: float = 0.004, grow_px: int = 12, threads: int = 0, backend: str = "torch") -> None:
+                 cell_tol_m: float = 0.004, grow_px: int = 12, max_zoom: float = 2.0, threads: int = 0,
+                 backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -328,6 +391,9 @@ class CenterVoteSegmenter(Segmenter):
         if grow_px < 0:
             raise InputError(f"need grow_px >= 0, got {grow_px}")
         self.grow_px = int(grow_px)
+        if not 1.0 <= max_zoom <= 8.0:
+            raise InputError(f"need 1 <= max_zoom <= 8, got {max_zoom}")
+        self.max_zoom = float(max_zoom)
         self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
@@ -360,10 +426,11 @@ class CenterVoteSegmenter(Segmenter):
         self._geometry = class_geometry(library, self.obj_names)
 
     @torch.no_grad()
-    def predict_maps(self, frame: Frame) -> dict[str, Any]:
-        """Network outputs at half the input resolution: ``probs`` (n_classes, h, w) softmax,
-        ``offsets`` (3, h, w) (du, dv input px; dz m), the resized depth, intrinsics and input."""
-        rgb, depth, K = resize_frame(frame, self.input_size)
+    def predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None = None) -> dict[str, Any]:
+        """Network outputs at half the input resolution for the frame or its pixels ``roi``
+        (u0, v0, u1, v1): ``probs`` (n_classes, h, w) softmax, ``offsets`` (3, h, w) (du, dv
+        input px; dz m), the resized depth ``depth_filled``, the input's camera ``K`` and ``roi``."""
+        rgb, depth, K = resize_frame(frame, self.input_size, roi)
         x, zf = network_input(rgb, depth, K, self.modality)
         if self.threads > 0:
             torch.set_num_threads(self.threads)
@@ -372,7 +439,7 @@ class CenterVoteSegmenter(Segmenter):
         off = off[0].numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX
         off[2] *= DZ_SCALE_M
-        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K}
+        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K, "roi": roi}
 
     def segment(self, frame: Frame, library: ObjectLibrary, cell=None,
                 given: list[Instance] | None = None) -> list[Instance]:
@@ -383,10 +450,14 @@ class CenterVoteSegmenter(Segmenter):
         grown into the depth-continuous foreground around them (``grow_px``). ``given`` is ignored."""
         self.check_library(library)
         self.last_notes = []
-        maps = self.predict_maps(frame)
         T_base_cam = frame.T_base_cam if frame.T_base_cam is not None else getattr(cell, "T_base_cam", None)
         if cell is None or T_base_cam is None or (getattr(cell, "bin", None) is None and getattr(cell, "table", None) is None):
-            return self.instances_from_maps(maps, frame.shape)
+            return self.instances_from_maps(self.predict_maps(frame), frame.shape)
+        roi = None
+        if self.max_zoom > 1.0:
+            w, h = self.input_size
+            roi = cell_roi(frame.intrinsics, T_base_cam, cell, float(self._geometry[0].max()), w / h, self.max_zoom)
+        maps = self.predict_maps(frame, roi)
         from ..geometry.transforms import backproject
 
         P = backproject(frame.depth, frame.intrinsics, organised=True)  # once per frame, for both tests
@@ -463,11 +534,18 @@ class CenterVoteSegmenter(Segmenter):
         return out
 
     def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int],
-                            keep=None) -> list[Instance]:
-        """Instances of the network outputs ``maps`` (:meth:`predict_maps`) at ``full_shape``
-        (H, W); ``keep``: None, or a function of the (H, W) bool candidate pixels giving the
-        (H, W) bool pixels allowed in a mask."""
+                            keep=None, origin: tuple[int, int] = (0, 0)) -> list[Instance]:
+        """Instances of the network outputs ``maps`` (:meth:`predict_maps`) with masks at the
+        frame's ``full_shape`` (H, W); ``keep``: None, or a function of the (H, W) bool candidate
+        pixels giving the (H, W) bool pixels allowed in a mask; ``origin``: the (u, v) of these
+        maps' pixel (0, 0) in the frame (for the notes)."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
+        roi = maps.get("roi")
+        if roi is not None:  # clusters of the crop, masks placed back into the frame
+            u0, v0, u1, v1 = roi
+            crop_keep = None if keep is None else (lambda cand: keep(_embed(cand, full_shape, roi))[v0:v1, u0:u1])
+            out = self.instances_from_maps(maps | {"roi": None}, (v1 - v0, u1 - u0), crop_keep, (u0, v0))
+            return [dataclasses.replace(inst, mask=_embed(inst.mask, full_shape, roi)) for inst in out]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
         if not fg.any():
@@ -520,7 +598,8 @@ class CenterVoteSegmenter(Segmenter):
             n_px = int(vs.size)
             if n_px < self.min_pixels:
                 continue
-            u0, v0, u1, v1 = int(us.min()), int(vs.min()), int(us.max()) + 1, int(vs.max()) + 1
+            u0, v0 = int(us.min()) + origin[0], int(vs.min()) + origin[1]  # in the frame's pixels, for notes
+            u1, v1 = int(us.max()) + 1 + origin[0], int(vs.max()) + 1 + origin[1]
             if area is not None and self.min_area_frac > 0:
                 expected = fx * fy * area[c] / max(float(modes[k][2]), 0.05) ** 2
                 if n_px < self.min_area_frac * expected:
