@@ -6,9 +6,13 @@ generated frames (seed never used in training, visib_fract >= 0.3), collision an
 Per configuration: ADD(-S)@0.1d (all and per object), ADD-S AUC, the share of instances whose
 pose came from the fallback estimator and the share that got any second opinion (the flips of
 the learned pose first, see ``Pipeline.verify_and_choose``), and the per-object pipeline time (median and p95 over frames of frame time /
-instances), with its ratio to the FPFH pipeline.
+instances), with its ratio to the first configuration's (the FPFH pipeline in the default set).
 
     python benchmarks/hybrid_accuracy.py --frames 100 --seed 777 --taus 0.1 0.2 0.3 0.5 --threads 1
+    python benchmarks/hybrid_accuracy.py --frames 12 --seed 777 --configs product fast --threads 1
+
+``--configs`` runs named configurations (``PipelineConfig.named``) instead, with GT masks and
+collision and grasps off, each with its own stages and second opinion.
 """
 from __future__ import annotations
 
@@ -33,6 +37,8 @@ def main() -> int:
     ap.add_argument("--taus", type=float, nargs="*", default=[0.1, 0.2, 0.3, 0.5],
                     help="fallback_max_violation values to run")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--configs", nargs="*", default=None,
+                    help="named configurations (product, fast, classical) instead of the estimator / tau set")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -62,6 +68,9 @@ def main() -> int:
         configs[f"{args.estimator} + {args.refiner}, fallback fpfh @ viol > {tau:g}"] = PipelineConfig(
             estimator=StageConfig(args.estimator, est_params), fallback_estimator=fallback,
             fallback_max_violation=tau, **off)
+    if args.configs:
+        off.pop("refiner")
+        configs = {name: PipelineConfig.named(name).replace(**off) for name in args.configs}
     table = {}
     for name, cfg in configs.items():
         pipe = Pipeline(lib, None, cfg)
@@ -101,7 +110,7 @@ def main() -> int:
                                                    "missed_over_0.1d": int(((err > 0.1) & ~hit).sum())}
                 print(f"{name}: violation > {tau:g} on {int(hit.sum())} of {len(v)} poses, ADD(S)/d of those "
                       f"{sorted(err[hit].round(3).tolist())}; poses > 0.1 d below it: {int(((err > 0.1) & ~hit).sum())}")
-    base = table[f"fpfh + {args.refiner}"]["ms_per_object_median"]
+    base = table.get(f"fpfh + {args.refiner}", next(iter(table.values())))["ms_per_object_median"]
     print(f"\n{'pipeline':60s} {'n':>4s} {'ADD(S)<0.1d':>11s} {'ADD-S AUC':>9s} {'fallback':>8s} {'2nd op.':>7s} "
           f"{'ms/obj med':>10s} {'p95':>6s} {'speed-up':>8s}")
     for name, r in table.items():

@@ -166,8 +166,10 @@ class PipelineConfig(_Strict):
         """The learned path at the cell controller's per-frame budget: the product default's
         segmenter and pixel-wise fusion network on onnxruntime (``backend: onnx``), refined by
         single-scale point-to-plane ICP (8 iterations in 2 visibility rounds, <= 500 observed
-        points), and a second opinion of half-turn flips only (no FPFH + RANSAC) for parts whose
-        pose sees through the model on > 30 % of its pixels. Needs the estimator's weights and
+        points), verification and the collision scene's part silhouettes ray-cast on every
+        second pixel row and column (a quarter of the rays), and a second opinion of half-turn
+        flips only (no FPFH + RANSAC) for parts whose pose sees through the model on > 30 % of
+        its pixels. Needs the estimator's weights and
         onnxruntime (else ConfigError). Latency and accuracy against the product default in
         docs/runtime.md."""
         if not _weights_exist(DEFAULT_ESTIMATOR):
@@ -175,7 +177,9 @@ class PipelineConfig(_Strict):
                               "expected them there (or use PipelineConfig.classical())")
         return cls(estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 500}),
-                   fallback_max_violation=0.3, second_opinion_fallback=False)
+                   fallback_max_violation=0.3, second_opinion_fallback=False,
+                   verify=VerifyConfig(params={"ray_stride": 2}),
+                   collision=CollisionConfig(params={"render_stride": 2}))
 
     @classmethod
     def named(cls, name: str) -> "PipelineConfig":

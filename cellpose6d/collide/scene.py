@@ -62,7 +62,7 @@ from ..errors import InputError
 from ..geometry.transforms import invert, transform_points
 from ..objects.model import ObjectModel
 from ..types import CameraIntrinsics, Frame
-from ..render.model_crop import mesh_scene, render_model_crop
+from ..render.model_crop import grid_slices, mesh_scene, render_model_crop
 
 # --------------------------------------------------------------------------------------
 # Small pure helpers
@@ -231,6 +231,26 @@ def grid_surface_mesh(depth: np.ndarray, K: CameraIntrinsics, keep: np.ndarray, 
     return V, F
 
 
+def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, int], stride: int) -> None:
+    """Set the pixels of ``own`` (H, W) bool where the render ``R`` of ``box`` (on the
+    ``stride`` grid, see ``render_model_crop``) hits: with a stride, each hit sample's
+    stride x stride block centred on it."""
+    if stride == 1:
+        u0, v0, u1, v1 = box
+        own[v0:v1, u0:u1] |= R > 0
+        return
+    rows, cols = grid_slices(box, stride)
+    vv, uu = np.nonzero(R > 0)
+    lo = stride // 2
+    H, W = own.shape
+    for dv in range(stride):
+        for du in range(stride):
+            v = rows.start + vv * stride + dv - lo
+            u = cols.start + uu * stride + du - lo
+            ok = (v >= 0) & (v < H) & (u >= 0) & (u < W)
+            own[v[ok], u[ok]] = True
+
+
 def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     if px <= 0 or not mask.any():
         return mask
@@ -290,6 +310,10 @@ class CollisionScene:
         n_part_points: surface samples per part for the penetration estimate.
         pool: an FclPool the static and part objects are taken from (None: new objects);
             the scene is then valid until the pool's next ``reset()``.
+        render_stride: the parts' silhouettes (removed from the surface) are ray-cast on the
+            pixels whose row and column are multiples of this, each sample standing for its
+            stride x stride block (before the ``mask_dilate_px`` dilation); 1 = every pixel.
+            The same stride as the verifier's ``ray_stride`` reuses its renders.
     """
 
     def __init__(self, cell: Cell | None, parts: list[ScenePart], frame: Frame | None = None, *,
@@ -297,7 +321,7 @@ class CollisionScene:
                  surface_stride: int | None = None, mask_dilate_px: int = 2,
                  static_explain_tol_m: float = 0.006, jump_abs_m: float = 0.01, jump_rel: float = 3.0,
                  occupancy_tol_m: float = 0.006, sigma_1m: float = 0.0015, n_part_points: int = 400,
-                 pool: FclPool | None = None) -> None:
+                 pool: FclPool | None = None, render_stride: int = 1) -> None:
         names = [p.name for p in parts]
         if len(set(names)) != len(names):
             raise InputError(f"scene part names must be unique, got {names}")
@@ -319,6 +343,9 @@ class CollisionScene:
         self.n_part_points = int(n_part_points)
         self.jump_abs_m, self.jump_rel = float(jump_abs_m), float(jump_rel)
         self.static_explain_tol_m = float(static_explain_tol_m)
+        if int(render_stride) < 1:
+            raise InputError(f"render_stride must be an integer >= 1 (pixels), got {render_stride}")
+        self.render_stride = int(render_stride)
 
         # names of fcl geometries (contacts report geometries, not objects)
         self.geom_names: dict[int, str] = {}
@@ -374,10 +401,9 @@ class CollisionScene:
                 if p.mask.shape != (H, W):
                     raise InputError(f"part {p.name}: mask is {p.mask.shape}, depth is {(H, W)}")
                 own |= p.mask
-            r = render_model_crop(p.model.mesh, p.T_cam_obj, K)
+            r = render_model_crop(p.model.mesh, p.T_cam_obj, K, stride=self.render_stride)
             if r is not None:
-                R, (u0, v0, u1, v1) = r
-                own[v0:v1, u0:u1] |= R > 0
+                _stamp_silhouette(own, *r, self.render_stride)
             own = _dilate(own, self.mask_dilate_px)
             self.own_pixels[p.name] = own
             removed |= own

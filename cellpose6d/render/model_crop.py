@@ -81,13 +81,27 @@ def projected_box(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrins
     return box
 
 
-def _crop_rays(T_cam_obj: np.ndarray, K: CameraIntrinsics, box: tuple[int, int, int, int]) -> np.ndarray:
-    """(h, w, 6) float32 object-frame rays (origin, direction) of the pixels in ``box``;
-    the directions are the camera rays with z = 1 rotated into the object frame, so the
-    hit distance is camera z."""
+def grid_start(a: int, stride: int) -> int:
+    """The first multiple of ``stride`` at or after pixel ``a``."""
+    return -(-int(a) // stride) * stride
+
+
+def grid_slices(box: tuple[int, int, int, int], stride: int = 1) -> tuple[slice, slice]:
+    """(rows, columns) slices of the pixels of ``box`` on the ``stride`` grid (every pixel
+    whose row and column are multiples of ``stride``): the pixels a render with that stride
+    holds, e.g. ``depth[grid_slices(box, s)]`` beside it."""
     u0, v0, u1, v1 = box
-    du = (np.arange(u0, u1, dtype=np.float64) - K.cx) / K.fx
-    dv = (np.arange(v0, v1, dtype=np.float64) - K.cy) / K.fy
+    return slice(grid_start(v0, stride), v1, stride), slice(grid_start(u0, stride), u1, stride)
+
+
+def _crop_rays(T_cam_obj: np.ndarray, K: CameraIntrinsics, box: tuple[int, int, int, int],
+               stride: int = 1) -> np.ndarray:
+    """(h, w, 6) float32 object-frame rays (origin, direction) of the pixels in ``box`` on
+    the ``stride`` grid (see ``grid_slices``); the directions are the camera rays with z = 1
+    rotated into the object frame, so the hit distance is camera z."""
+    u0, v0, u1, v1 = box
+    du = (np.arange(grid_start(u0, stride), u1, stride, dtype=np.float64) - K.cx) / K.fx
+    dv = (np.arange(grid_start(v0, stride), v1, stride, dtype=np.float64) - K.cy) / K.fy
     R = T_cam_obj[:3, :3].T  # R_obj_cam
     rays = np.empty((len(dv), len(du), 6), dtype=np.float32)
     rays[..., :3] = -R @ T_cam_obj[:3, 3]
@@ -100,49 +114,59 @@ def _crop_rays(T_cam_obj: np.ndarray, K: CameraIntrinsics, box: tuple[int, int, 
 
 
 def _cast_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
-               box: tuple[int, int, int, int] | None) -> tuple[dict, tuple[int, int, int, int]] | None:
+               box: tuple[int, int, int, int] | None, stride: int = 1
+               ) -> tuple[dict, tuple[int, int, int, int]] | None:
     if box is None:
         box = projected_box(mesh, T_cam_obj, K)
         if box is None:
             return None
-    return mesh_scene(mesh).cast_rays(o3c.Tensor(_crop_rays(T_cam_obj, K, box))), box
+    return mesh_scene(mesh).cast_rays(o3c.Tensor(_crop_rays(T_cam_obj, K, box, stride))), box
 
 
 def render_model_crop(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics,
-                      box: tuple[int, int, int, int] | None = None
+                      box: tuple[int, int, int, int] | None = None, stride: int = 1
                       ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
     """Depth (h, w) float32 camera z in metres (0 = no hit) of ``mesh`` alone at ``T_cam_obj``
     inside pixel box ``box`` (default: its projected bounding box), with the box. The rays
     are cast in the object frame so the cached per-mesh scene is reused for every pose, and
     only inside the projected bounding box (no ray outside it can hit; a pixel's ray does not
     depend on the box). Returns None when the part is out of view and no ``box`` is given.
-    Inside a :func:`~cellpose6d.geometry.memo.call_memo` block (one pipeline call:
-    verification and the collision scene render the chosen poses alike) each (mesh, pose,
-    intrinsics) is cast once and the depth without ``box`` is the memoised array (read-only)."""
-    r = _render_projected(mesh, T_cam_obj, K)
+    ``stride`` > 1: only the box's pixels on the ``stride`` grid (``grid_slices(box,
+    stride)``), 1 / stride^2 of the rays. Inside a
+    :func:`~cellpose6d.geometry.memo.call_memo` block (one pipeline call: verification and
+    the collision scene render the chosen poses alike) each (mesh, pose, intrinsics, stride)
+    is cast once and the depth without ``box`` is the memoised array (read-only)."""
+    s = max(1, int(stride))
+    r = _render_projected(mesh, T_cam_obj, K, s)
     if box is None:
         return r
-    u0, v0, u1, v1 = box
-    out = np.zeros((max(v1 - v0, 0), max(u1 - u0, 0)), np.float32)
+    rows, cols = grid_slices(box, s)
+    out = np.zeros((len(range(rows.start, rows.stop, s)), len(range(cols.start, cols.stop, s))), np.float32)
     if r is not None:
-        R, (a0, b0, a1, b1) = r
-        x0, y0, x1, y1 = max(u0, a0), max(v0, b0), min(u1, a1), min(v1, b1)
+        R, rbox = r
+        r_rows, r_cols = grid_slices(rbox, s)
+        # the grid pixels both boxes hold, as index ranges into each
+        x0, y0 = max(cols.start, r_cols.start), max(rows.start, r_rows.start)
+        x1, y1 = min(cols.stop, r_cols.stop), min(rows.stop, r_rows.stop)
         if x1 > x0 and y1 > y0:
-            out[y0 - v0:y1 - v0, x0 - u0:x1 - u0] = R[y0 - b0:y1 - b0, x0 - a0:x1 - a0]
+            nx, ny = len(range(x0, x1, s)), len(range(y0, y1, s))
+            i, j = (y0 - rows.start) // s, (x0 - cols.start) // s
+            a, b = (y0 - r_rows.start) // s, (x0 - r_cols.start) // s
+            out[i:i + ny, j:j + nx] = R[a:a + ny, b:b + nx]
     return out, box
 
 
-def _render_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics
+def _render_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics, stride: int = 1
                       ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
     """render_model_crop in the projected bounding box (once per call within a call_memo)."""
     key = ("render_projected", id(mesh), np.ascontiguousarray(T_cam_obj, np.float64).tobytes(),
-           K.fx, K.fy, K.cx, K.cy, K.width, K.height)
-    return memoised(key, (mesh,), lambda: _cast_projected(mesh, T_cam_obj, K, frozen=memo_open()))
+           K.fx, K.fy, K.cx, K.cy, K.width, K.height, stride)
+    return memoised(key, (mesh,), lambda: _cast_projected(mesh, T_cam_obj, K, frozen=memo_open(), stride=stride))
 
 
-def _cast_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics, frozen: bool
-                    ) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
-    r = _cast_crop(mesh, T_cam_obj, K, None)
+def _cast_projected(mesh: trimesh.Trimesh, T_cam_obj: np.ndarray, K: CameraIntrinsics, frozen: bool,
+                    stride: int = 1) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    r = _cast_crop(mesh, T_cam_obj, K, None, stride)
     if r is None:
         return None
     t = r[0]["t_hit"].numpy()

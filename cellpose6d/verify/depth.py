@@ -48,7 +48,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..objects.model import ObjectLibrary, ObjectModel
-from ..render.model_crop import projected_box, render_model_crop
+from ..render.model_crop import grid_slices, projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
 from .edges import pose_edge_score
 
@@ -97,6 +97,9 @@ class DepthVerifier:
         edge_tau_px: chamfer truncation distance (px).
         edge_search_px: the model's edges are matched at image shifts up to this (px).
         edge_crease_deg: model edges where neighbouring triangle normals differ by more (deg).
+        ray_stride: score on the pixels whose row and column are multiples of this (1: every
+            pixel; 2: a quarter of the rays); ``edge_px`` then counts grid steps, each grid
+            pixel stands for ray_stride^2 pixels against ``min_pixels``.
     """
 
     name = "depth"
@@ -104,7 +107,8 @@ class DepthVerifier:
     def __init__(self, tau_min_m: float = 0.005, tau_diam_frac: float = 0.02, sigma_1m: float = 0.0015,
                  noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
                  violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
-                 edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0) -> None:
+                 edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0,
+                 ray_stride: int = 1) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
         if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
@@ -124,6 +128,9 @@ class DepthVerifier:
         self.edge_tau_px = float(edge_tau_px)
         self.edge_search_px = int(edge_search_px)
         self.edge_crease_deg = float(edge_crease_deg)
+        if int(ray_stride) < 1:
+            raise InputError(f"DepthVerifier ray_stride must be an integer >= 1 (pixels), got {ray_stride}")
+        self.ray_stride = int(ray_stride)
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -137,12 +144,13 @@ class DepthVerifier:
             mb = projected_box(model.mesh, T_cam_obj, K)
             ub = mask_box(mask)
             box = ub if mb is None else (min(mb[0], ub[0]), min(mb[1], ub[1]), max(mb[2], ub[2]), max(mb[3], ub[3]))
-        r = render_model_crop(model.mesh, T_cam_obj, K, box)
+        r = render_model_crop(model.mesh, T_cam_obj, K, box, self.ray_stride)
         if r is None:
             return VerifyScores(0.0, 1.0, 0.0, 0.0)
-        R, (u0, v0, u1, v1) = r
-        D = depth[v0:v1, u0:u1]
-        M = mask[v0:v1, u0:u1] if mask is not None else None
+        R, box = r
+        grid = grid_slices(box, self.ray_stride)
+        D = depth[grid]
+        M = mask[grid] if mask is not None else None
         st = self._stats(R, D, M, model.diameter)
         return self._combine(st)
 
@@ -167,7 +175,7 @@ class DepthVerifier:
         return _PixelStats(int(considered.sum()), int(inl.sum()), int(viol.sum()), n_mask, n_expl)
 
     def _combine(self, st: _PixelStats) -> VerifyScores:
-        if st.n_considered < self.min_pixels:
+        if st.n_considered * self.ray_stride ** 2 < self.min_pixels:  # min_pixels counts full-resolution pixels
             # Out of view, entirely occluded or no depth: cannot be verified -> low score.
             return VerifyScores(0.0, 1.0, st.n_mask_explained / max(st.n_mask, 1), 0.0)
         inl = st.n_inlier / st.n_considered
