@@ -16,7 +16,7 @@ Reported:
   scene (what the robot would do); also the looser "the part has some GT-free grasp"
   precision; recall = grasp-ready parts with a free top grasp / parts with a GT-free grasp;
 - ``--pose-noise-*`` perturbs the observed poses (estimation error), ``--poses pipeline``
-  judges the full pipeline's output: ``--config default|classical`` and ``--masks gt|auto``
+  judges the full pipeline's output: ``--config default|fast|classical`` and ``--masks gt|auto``
   (auto = the pipeline's own segmenter). A grasp-ready part succeeds when its top grasp at
   the returned TCP and opening touches nothing in the true scene *and* a true part of the
   reported class lies where it was reported (ADD(-S) < 0.1 d), i.e. the fingers close on it;
@@ -60,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", choices=["gt", "pipeline"], default="gt",
                     help="gt: the filter sees ground-truth poses; pipeline: the poses, scores and grasps of "
                          "cellpose6d.Pipeline (GT masks, default estimator/refiner) are judged")
-    ap.add_argument("--config", choices=["default", "classical"], default="classical",
-                    help="pipeline mode: the product default or the network-free configuration")
+    ap.add_argument("--config", choices=["default", "fast", "classical"], default="classical",
+                    help="pipeline mode: the product default, PipelineConfig.fast or the network-free configuration")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt",
                     help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
     ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
@@ -189,7 +189,7 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
 
     by_id = {m.obj_id: m for m in lib}
     by_name = {m.name: m for m in lib}
-    base = PipelineConfig.classical() if args.config == "classical" else PipelineConfig()
+    base = PipelineConfig.named("product" if args.config == "default" else args.config)
     pcfg = base.replace(num_threads=args.threads,
                         grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
     if args.masks == "gt":

@@ -5,7 +5,7 @@ Writes the RSS curve as a PNG (with the fitted slope) and, with ``--json``, the 
 every sample. ``--trace N`` also lists the N Python allocation sites (tracemalloc: numpy
 arrays included, C++ allocations of Open3D / fcl not) that grew most after the warm-up.
 
-    python benchmarks/soak.py [--calls 10000] [--warmup 50] [--parts 6] [--config product|classical]
+    python benchmarks/soak.py [--calls 10000] [--warmup 50] [--parts 6] [--config product|fast|classical]
         [--stage pipeline|collide]
         [--masks gt|auto] [--every 10] [--save-every 500] [--trace 10] [--out docs/figures/soak_rss.png]
         [--json result.json]
@@ -113,7 +113,7 @@ def main() -> int:
     ap.add_argument("--calls", type=int, default=10_000)
     ap.add_argument("--warmup", type=int, default=50, help="calls before the reference RSS is taken")
     ap.add_argument("--parts", type=int, default=6)
-    ap.add_argument("--config", choices=["product", "classical"], default="product")
+    ap.add_argument("--config", choices=["product", "fast", "classical"], default="product")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt")
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
