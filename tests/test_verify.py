@@ -113,3 +113,23 @@ def test_crop_render_matches_full_renderer(scene):
     d, (u0, v0, u1, v1) = render_model_crop(lib["block"].mesh, poses[0], K)
     np.testing.assert_allclose(d, full[v0:v1, u0:u1], atol=1e-5)
     assert (full > 0).sum() == (d > 0).sum()
+
+
+def test_class_prior_lets_the_segmenters_belief_and_the_fit_decide_together():
+    from cellpose6d.types import Hypothesis, Instance, VerifyScores
+    from cellpose6d.verify.depth import best_per_instance, class_prior
+
+    mask = np.zeros((4, 4), bool)
+    mask[1:3, 1:3] = True
+    open_cls = Instance(mask=mask, obj_ids=["a", "b"], obj_probs=[0.7, 0.3], instance_id=0)
+    gt_cls = Instance(mask=mask, obj_ids=["a"], instance_id=1)
+    hyps = [Hypothesis("a", np.eye(4), 0.5, 0), Hypothesis("b", np.eye(4), 0.5, 0),
+            Hypothesis("a", np.eye(4), 0.5, 1), Hypothesis("b", np.eye(4), 0.5, 1)]
+    scores = [VerifyScores(score=0.60), VerifyScores(score=0.70), VerifyScores(score=0.60), VerifyScores(score=0.70)]
+    prior = class_prior([open_cls, gt_cls], hyps, 0.2)
+    # hand-worked: a 0.60 + 0.2 ln 0.7 = 0.529 beats b 0.70 + 0.2 ln 0.3 = 0.459; instance 1 has one class: no prior
+    assert np.allclose(prior, [0.2 * np.log(0.7), 0.2 * np.log(0.3), 0.0, 0.0])
+    chosen = best_per_instance(hyps, scores, prior=prior)
+    assert [h.obj_id for h, _ in chosen] == ["a", "b"] and chosen[0][1].score == 0.60  # the reported score is the fit's
+    assert [h.obj_id for h, _ in best_per_instance(hyps, scores)] == ["b", "b"]  # the fit alone
+    assert class_prior([open_cls], hyps[:2], 0.0) is None and class_prior([gt_cls], hyps[2:], 0.2) is None

@@ -38,6 +38,11 @@ agreement (:mod:`cellpose6d.verify.edges`), and among them the highest
 is chosen. Depth cannot tell a box-like part's front from its back when the silhouettes
 agree; its internal edges can. The reported ``score`` stays the depth score (thresholds such
 as ``min_score`` keep their meaning); the edge score is in ``VerifyScores.edge``.
+
+Classes: where the segmenter leaves an instance's class open (several ``obj_ids`` with their
+``obj_probs``), each class's hypotheses compete on ``score + class_prior_weight * ln(p)``: a
+class the segmenter finds unlikely must fit clearly better to win. The reported ``score`` is
+unchanged.
 """
 from __future__ import annotations
 
@@ -56,6 +61,9 @@ from .edges import pose_edge_score
 EDGE_WEIGHT = 0.0
 EDGE_MARGIN = 0.1
 EDGE_SEARCH_PX = 6
+# Class prior among a segmented instance's candidate classes (module doc): set on generated
+# frames of three looks, benchmarks/segmentation.py --pipeline-frames, docs/segmentation.md.
+CLASS_PRIOR_WEIGHT = 0.2
 
 # --------------------------------------------------------------------------------------
 # Scoring
@@ -100,6 +108,10 @@ class DepthVerifier:
         ray_stride: score on the pixels whose row and column are multiples of this (1: every
             pixel; 2: a quarter of the rays); ``edge_px`` then counts grid steps, each grid
             pixel stands for ray_stride^2 pixels against ``min_pixels``.
+        class_prior_weight: where a segmenter left an instance's class open (``obj_probs``
+            over several ``obj_ids``), the hypotheses of its classes are ranked by score +
+            this x ln(class probability): the segmenter's belief and the fit decide together
+            (0: the fit alone). Instances with one class (GT masks) are unaffected.
     """
 
     name = "depth"
@@ -108,7 +120,7 @@ class DepthVerifier:
                  noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
                  violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
                  edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0,
-                 ray_stride: int = 1) -> None:
+                 ray_stride: int = 1, class_prior_weight: float = CLASS_PRIOR_WEIGHT) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
         if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
@@ -131,6 +143,9 @@ class DepthVerifier:
         if int(ray_stride) < 1:
             raise InputError(f"DepthVerifier ray_stride must be an integer >= 1 (pixels), got {ray_stride}")
         self.ray_stride = int(ray_stride)
+        if not 0.0 <= class_prior_weight <= 10.0:
+            raise InputError(f"DepthVerifier class_prior_weight must be in [0, 10], got {class_prior_weight}")
+        self.class_prior_weight = float(class_prior_weight)
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -220,8 +235,9 @@ class DepthVerifier:
             scores = self.verify(frame, instances, hypotheses, library)
         if len(scores) != len(hypotheses):
             raise InputError(f"got {len(scores)} scores for {len(hypotheses)} hypotheses")
+        prior = class_prior(instances, hypotheses, self.class_prior_weight)
         if self.edge_weight <= 0.0 or frame.rgb is None or frame.depth is None:
-            return best_per_instance(hypotheses, scores)
+            return best_per_instance(hypotheses, scores, prior=prior)
         masks = {inst.instance_id: inst.mask for inst in instances}
         scores = [s if s.edge is None else replace(s, edge=None) for s in scores]  # measured below, afresh
         for i in close_contenders(hypotheses, scores, self.edge_margin):
@@ -230,7 +246,18 @@ class DepthVerifier:
                                 masks.get(h.instance_id), self.edge_tau_px, self.edge_search_px,
                                 self.edge_crease_deg)
             scores[i] = replace(scores[i], edge=e)
-        return best_per_instance(hypotheses, scores, self.edge_weight)
+        return best_per_instance(hypotheses, scores, self.edge_weight, prior)
+
+
+def class_prior(instances: list[Instance], hypotheses: list[Hypothesis], weight: float) -> list[float] | None:
+    """Per hypothesis ``weight`` x ln(p) of its class under its instance's ``obj_probs``
+    (p floored at 1e-3), or None where no instance has probabilities over several classes."""
+    probs = {i.instance_id: dict(zip(i.obj_ids, i.obj_probs)) for i in instances
+             if len(i.obj_probs) > 1 and len(set(i.obj_ids)) > 1}
+    if weight <= 0.0 or not probs:
+        return None
+    return [weight * float(np.log(max(probs[h.instance_id].get(h.obj_id, 0.0), 1e-3))) if h.instance_id in probs else 0.0
+            for h in hypotheses]
 
 
 def close_contenders(hypotheses: list[Hypothesis], scores: list[VerifyScores], margin: float) -> list[int]:
@@ -246,21 +273,23 @@ def close_contenders(hypotheses: list[Hypothesis], scores: list[VerifyScores], m
     return [i for idx in close.values() if len(idx) > 1 for i in idx]
 
 
-def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores], edge_weight: float = 0.0
-                      ) -> list[tuple[Hypothesis, VerifyScores]]:
+def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores], edge_weight: float = 0.0,
+                      prior: list[float] | None = None) -> list[tuple[Hypothesis, VerifyScores]]:
     """Best (hypothesis, scores) per instance by verification score (ties: higher estimator
     score), sorted by instance_id; every instance with a hypothesis is kept. When some of an
     instance's scores carry an edge score, the best of those by ``(1 - edge_weight) * score +
-    edge_weight * edge`` wins (they are the close contenders; the rest are beaten on depth)."""
-    best: dict[int, tuple[Hypothesis, VerifyScores]] = {}
+    edge_weight * edge`` wins (they are the close contenders; the rest are beaten on depth).
+    ``prior``: per hypothesis, a term added to the ranking value (:func:`class_prior`)."""
+    best: dict[int, tuple[float, tuple]] = {}
 
-    def key(h: Hypothesis, s: VerifyScores) -> tuple[bool, float, float]:
+    def key(h: Hypothesis, s: VerifyScores, a: float) -> tuple[bool, float, float]:
         if s.edge is None:
-            return (False, s.score, h.score)
-        return (True, (1.0 - edge_weight) * s.score + edge_weight * s.edge, h.score)
+            return (False, s.score + a, h.score)
+        return (True, (1.0 - edge_weight) * s.score + edge_weight * s.edge + a, h.score)
 
-    for h, s in zip(hypotheses, scores):
+    for i, (h, s) in enumerate(zip(hypotheses, scores)):
+        k = key(h, s, 0.0 if prior is None else prior[i])
         cur = best.get(h.instance_id)
-        if cur is None or key(h, s) > key(*cur):
-            best[h.instance_id] = (h, s)
-    return [best[k] for k in sorted(best)]
+        if cur is None or k > cur[0]:
+            best[h.instance_id] = (k, (h, s))
+    return [best[k][1] for k in sorted(best)]
