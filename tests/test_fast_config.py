@@ -100,3 +100,20 @@ def test_strided_verification_scores_as_the_full_one(setup, lib):
         assert half.score_pose(frame.depth, frame.intrinsics, m, T, inst.mask).free_space_violation > 0.3
     with pytest.raises(InputError, match="ray_stride"):
         DepthVerifier(ray_stride=0)
+
+
+def test_a_strided_silhouette_stamp_is_the_full_silhouette_within_a_pixel(setup, lib):
+    import cv2
+
+    from cellpose6d.collide.scene import _stamp_silhouette
+
+    _, frame, _, gts = setup
+    K = frame.intrinsics
+    grow = lambda m: cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)  # noqa: E731
+    for g in gts:
+        full = np.zeros(frame.shape, bool)
+        _stamp_silhouette(full, *render_model_crop(lib[g.obj_id].mesh, g.T_cam_obj, K), 1)
+        half = np.zeros(frame.shape, bool)
+        _stamp_silhouette(half, *render_model_crop(lib[g.obj_id].mesh, g.T_cam_obj, K, stride=2), 2)
+        assert full.sum() > 100 and abs(int(half.sum()) - int(full.sum())) < 0.2 * full.sum()
+        assert not (full & ~grow(half)).any() and not (half & ~grow(full)).any()

@@ -240,15 +240,13 @@ def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, 
         own[v0:v1, u0:u1] |= R > 0
         return
     rows, cols = grid_slices(box, stride)
-    vv, uu = np.nonzero(R > 0)
-    lo = stride // 2
+    blocks = np.repeat(np.repeat(R > 0, stride, axis=0), stride, axis=1)
+    v0, u0 = rows.start - stride // 2, cols.start - stride // 2  # the first block's corner
     H, W = own.shape
-    for dv in range(stride):
-        for du in range(stride):
-            v = rows.start + vv * stride + dv - lo
-            u = cols.start + uu * stride + du - lo
-            ok = (v >= 0) & (v < H) & (u >= 0) & (u < W)
-            own[v[ok], u[ok]] = True
+    a, b = max(0, -v0), max(0, -u0)
+    v1, u1 = min(H, v0 + blocks.shape[0]), min(W, u0 + blocks.shape[1])
+    if v1 > v0 + a and u1 > u0 + b:
+        own[v0 + a:v1, u0 + b:u1] |= blocks[a:v1 - v0, b:u1 - u0]
 
 
 def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
