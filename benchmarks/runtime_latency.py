@@ -144,6 +144,8 @@ def main() -> int:
         "pipeline_ms": build_ms, "first_call_cold_ms": cold_ms, "warmup_ms": warmup_ms,
         "first_call_after_warmup_ms": first_after_warmup_ms,
         "frame_wall_ms": _stats(wall), "frame_cpu_ms": _stats(cpu),
+        "calls_wall_ms": wall, "calls_cpu_ms": cpu,
+        "calls_stage_cpu_ms": {k: v + [0.0] * (args.calls - len(v)) for k, v in stages_cpu.items()},
         "stage_ms": {k: _stats(v) for k, v in stages.items()},
         "stage_cpu_ms": {k: _stats(v + [0.0] * (args.calls - len(v))) for k, v in stages_cpu.items()},
         "per_part_wall_ms": float(np.median(wall)) / max(1, len(res)),
