@@ -395,3 +395,22 @@ def test_zoomed_segmentation_returns_frame_masks_inside_the_bin_box():
     inside[roi[1]:roi[3], roi[0]:roi[2]] = True
     assert all(i.mask[inside].sum() > 0.9 * i.mask.sum() for i in out)  # growth may step a little past it
     assert match_frame(out, gt_masks(s, idn)).summary()["recall"] > 0.3
+
+
+def test_mirrored_input_is_the_input_of_the_mirrored_frame():
+    import torch
+
+    from cellpose6d.segment.centervote import mirrored_input
+
+    h, w = 60, 80
+    Kp = CameraIntrinsics(70.0, 70.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    depth = (0.8 + 0.002 * u + 0.001 * v + 0.03 * np.sin(u / 9.0) * np.cos(v / 7.0)).astype(np.float32)  # tilted, curved
+    rgb = np.random.default_rng(0).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    x, _ = network_input(rgb, depth, Kp, "rgbd")
+    xm, _ = network_input(np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(depth[:, ::-1]), Kp, "rgbd")
+    got = mirrored_input(torch.from_numpy(x)[None], "rgbd")[0].numpy()
+    inner = (slice(None), slice(2, -2), slice(2, -2))
+    assert np.abs(got[inner] - xm[inner]).max() <= 2.0 / 255 + 1e-6  # 8-bit angles: one level either way
+    assert torch.allclose(mirrored_input(mirrored_input(torch.from_numpy(x)[None], "rgbd"), "rgbd")[0], torch.from_numpy(x), atol=1e-6)

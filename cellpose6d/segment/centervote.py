@@ -211,6 +211,17 @@ def network_input(rgb: np.ndarray | None, depth: np.ndarray, K: CameraIntrinsics
     return np.concatenate(chans, 0).astype(np.float32, copy=False), zf
 
 
+def mirrored_input(x: torch.Tensor, modality: str) -> torch.Tensor:
+    """The network input (1, C, h, w) of the left-right mirrored image: every channel flipped
+    along w, and the normal's angle to the camera x axis a -> 1 - a (in units of pi), since
+    mirroring negates the normals' x components (0 = undefined stays 0)."""
+    xm = x.flip(-1)
+    c = 3 if modality == "rgbd" else 0
+    ax = xm[:, c]
+    xm[:, c] = torch.where((xm[:, c:c + 3] == 0).all(1), ax, 1.0 - ax)
+    return xm
+
+
 # ------------------------------------------------------------------------------ clustering
 
 def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max_iter: int = 10,
@@ -351,6 +362,8 @@ class CenterVoteSegmenter(Segmenter):
         max_zoom: with a cell that has a bin and ``T_base_cam``, the network sees only the part
             of the frame that holds the bin (:func:`cell_roi`), magnified up to this factor
             (1 = always the whole frame).
+        mirror: the network also sees its input mirrored left-right (:func:`mirrored_input`);
+            class probabilities and centre offsets are the mean of both passes.
         threads: torch CPU threads for the network (0 = leave torch's setting).
         backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
             :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
@@ -359,8 +372,8 @@ class CenterVoteSegmenter(Segmenter):
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
-                 cell_tol_m: float = 0.004, grow_px: int = 12, max_zoom: float = 2.0, threads: int = 0,
-                 backend: str = "torch") -> None:
+                 cell_tol_m: float = 0.004, grow_px: int = 12, max_zoom: float = 2.0, mirror: bool = True,
+                 threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -394,6 +407,7 @@ class CenterVoteSegmenter(Segmenter):
         if not 1.0 <= max_zoom <= 8.0:
             raise InputError(f"need 1 <= max_zoom <= 8, got {max_zoom}")
         self.max_zoom = float(max_zoom)
+        self.mirror = bool(mirror)
         self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
@@ -434,9 +448,23 @@ class CenterVoteSegmenter(Segmenter):
         x, zf = network_input(rgb, depth, K, self.modality)
         if self.threads > 0:
             torch.set_num_threads(self.threads)
-        logits, off = (self.net if self.onnx is None else self.onnx)(torch.from_numpy(x)[None])
-        probs = torch.softmax(logits[0], 0).numpy()
-        off = off[0].numpy().astype(np.float64)
+        xt = torch.from_numpy(x)[None]
+        if not self.mirror:
+            logits, off = (self.net if self.onnx is None else self.onnx)(xt)
+            probs, off = torch.softmax(logits[0], 0), off[0]
+        else:
+            xm = mirrored_input(xt, self.modality)
+            if self.onnx is None:
+                logits, off = self.net(torch.cat([xt, xm]))
+            else:  # the exported graph takes one image
+                (la, oa), (lb, ob) = self.onnx(xt), self.onnx(xm)
+                logits, off = torch.cat([la, lb]), torch.cat([oa, ob])
+            probs = 0.5 * (torch.softmax(logits[0], 0) + torch.softmax(logits[1], 0).flip(-1))
+            om = off[1].flip(-1)
+            om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
+            off = 0.5 * (off[0] + om)
+        probs = probs.numpy()
+        off = off.numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX
         off[2] *= DZ_SCALE_M
         return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K, "roi": roi}
