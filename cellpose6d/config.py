@@ -163,19 +163,20 @@ class PipelineConfig(_Strict):
 
     @classmethod
     def fast(cls) -> "PipelineConfig":
-        """The learned path at the cell controller's per-frame budget: the product default's
-        segmenter and pixel-wise fusion network on onnxruntime (``backend: onnx``), refined by
+        """The learned path made cheaper per frame: the product default's segmenter (``auto``)
+        and pixel-wise fusion network, both on onnxruntime (``backend: onnx``), refined by
         single-scale point-to-plane ICP (8 iterations in 2 visibility rounds, <= 250 observed
-        points on a 4 mm voxel grid), verification and the collision scene's part silhouettes ray-cast on every
-        second pixel row and column (a quarter of the rays), and a second opinion of half-turn
-        flips only (no FPFH + RANSAC) for parts whose pose sees through the model on > 30 % of
-        its pixels. Needs the estimator's weights and
-        onnxruntime (else ConfigError). Latency and accuracy against the product default in
-        docs/runtime.md."""
+        points on a 4 mm voxel grid), verification and the collision scene's part silhouettes
+        ray-cast on every second pixel row and column (a quarter of the rays), and a second
+        opinion of half-turn flips only (no FPFH + RANSAC) for parts whose pose sees through
+        the model on > 30 % of its pixels. The grasp filter is the product default's. Needs the
+        estimator's weights (else ConfigError here) and onnxruntime (else ConfigError when the
+        Pipeline is built). Latency and accuracy against the product default: docs/runtime.md."""
         if not _weights_exist(DEFAULT_ESTIMATOR):
             raise ConfigError(f"the fast configuration needs the {DEFAULT_ESTIMATOR} weights in {WEIGHTS_DIR}; "
                               "expected them there (or use PipelineConfig.classical())")
-        return cls(estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
+        return cls(segmenter=StageConfig(DEFAULT_SEGMENTER, {"backend": "onnx"}),
+                   estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004}),
                    fallback_max_violation=0.3, second_opinion_fallback=False,
                    verify=VerifyConfig(params={"ray_stride": 2}),
