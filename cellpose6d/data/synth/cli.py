@@ -4,6 +4,7 @@ Example::
 
     cellpose6d synth --objects builtin --frames 200 --seed 7 --out out/synth
     cellpose6d synth --objects builtin --frames 200 --randomised --sensor kinect --out out/synth-kinect
+    cellpose6d synth --objects builtin --frames 200 --randomised --distractors 1 4 --out out/synth-distractors
 """
 from __future__ import annotations
 
@@ -35,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--randomised", action="store_true",
                    help="start from the training preset SynthConfig.randomised() (random looks, wider camera "
                         "ranges, mixed sensor) instead of the defaults; a --config file is read on top of it")
+    p.add_argument("--distractors", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="objects outside the library per pile, uniform in [LOW, HIGH] (default 0 0: none; "
+                        "they occlude the parts but are not ground truth)")
     p.add_argument("--config", default=None, help="YAML file with SynthConfig fields (flags override it)")
     p.add_argument("--cell", default=None, help="cell YAML (bin/table geometry); default: the built-in default cell")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -72,6 +76,9 @@ def build_config(args: argparse.Namespace) -> SynthConfig:
     cam = {k: v for k, v in (("width", args.width), ("height", args.height)) if v is not None}
     if cam:
         cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, **cam))
+    if args.distractors is not None:
+        cfg = cfg.with_distractors(tuple(args.distractors), size_m=cfg.distractors.size_m,
+                                   kinds=cfg.distractors.kinds)
     if args.no_noise:
         cfg = cfg.noise_free()
     return cfg.validate()

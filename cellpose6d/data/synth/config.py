@@ -297,6 +297,34 @@ class LookConfig:
         return self
 
 
+DISTRACTOR_KINDS = ("box", "plate", "cylinder", "sphere", "capsule", "hull")
+
+
+@dataclass
+class DistractorConfig:
+    """Objects that are not in the library (packaging, foreign parts, tools), dropped into the
+    bin with the parts (:mod:`cellpose6d.data.synth.distractors`): ``count`` per pile uniform
+    in (low, high), default (0, 0) = none; each of a kind uniform in ``kinds``
+    (``DISTRACTOR_KINDS``) with its largest extent uniform in ``size_m`` (m). They occlude the
+    parts but are not ground-truth instances."""
+
+    count: tuple[int, int] = (0, 0)
+    size_m: tuple[float, float] = (0.02, 0.2)
+    kinds: tuple[str, ...] = DISTRACTOR_KINDS
+
+    def validate(self) -> "DistractorConfig":
+        lo, hi = self.count
+        if not 0 <= lo <= hi <= 64:
+            raise ConfigError(f"distractors.count: need 0 <= low <= high <= 64, got ({lo}, {hi})")
+        if not 0.005 <= self.size_m[0] <= self.size_m[1] <= 1.0:
+            raise ConfigError(f"distractors.size_m: need 0.005 <= low <= high <= 1.0 m, got {self.size_m}")
+        bad = [k for k in self.kinds if k not in DISTRACTOR_KINDS]
+        if bad or not self.kinds:
+            raise ConfigError(f"distractors.kinds: expected a non-empty subset of {', '.join(DISTRACTOR_KINDS)}, "
+                              f"got {list(self.kinds)}")
+        return self
+
+
 @dataclass
 class SynthConfig:
     """Whole generator config. ``views_per_scene`` camera views are rendered of each dropped
@@ -304,7 +332,10 @@ class SynthConfig:
     drawn from the library with replacement. ``depth_scale_mm``: written depth unit.
     ``look``: randomised colours, materials, lights and sensor strength (off by default;
     :meth:`randomised` turns it on together with wider camera ranges). ``sensor``: the depth
-    sensor model (``SENSORS``; ``basic`` by default, ``mixed`` in :meth:`randomised`)."""
+    sensor model (``SENSORS``; ``basic`` by default, ``mixed`` in :meth:`randomised`).
+    ``distractors``: objects not in the library in the pile (:class:`DistractorConfig`; none by
+    default and in :meth:`randomised`; :meth:`with_distractors` and :meth:`distractor_look`
+    switch them on)."""
 
     min_parts: int = 1
     max_parts: int = 8
@@ -318,6 +349,7 @@ class SynthConfig:
     kinect: KinectConfig = field(default_factory=KinectConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
     tof: TofConfig = field(default_factory=TofConfig)
+    distractors: DistractorConfig = field(default_factory=DistractorConfig)
     rgb_enabled: bool = True
     depth_scale_mm: float = 0.1
     split: str = "train_synth"
@@ -356,6 +388,7 @@ class SynthConfig:
         if self.tof.sigma_ref_m < 0 or self.tof.multipath_radius_px < 1 or self.tof.amp_min < 0:
             raise ConfigError("tof: sigma_ref_m >= 0, amp_min >= 0 and multipath_radius_px >= 1 expected")
         self.look.validate()
+        self.distractors.validate()
         return self
 
     @classmethod
@@ -368,6 +401,16 @@ class SynthConfig:
         base.update(kw)
         return cls(**base).validate()
 
+    def with_distractors(self, count: tuple[int, int] = (1, 4), **kw: Any) -> "SynthConfig":
+        """This config with ``count`` (low, high) distractors per pile; ``kw``: other
+        :class:`DistractorConfig` fields."""
+        return dataclasses.replace(self, distractors=DistractorConfig(count=tuple(count), **kw)).validate()
+
+    @classmethod
+    def distractor_look(cls, count: tuple[int, int] = (1, 4)) -> "SynthConfig":
+        """Benchmark look: :meth:`randomised` with ``count`` distractors per pile."""
+        return cls.randomised().with_distractors(count)
+
     def noise_free(self) -> "SynthConfig":
         return dataclasses.replace(self, noise=self.noise.all_off())
 
@@ -378,7 +421,8 @@ class SynthConfig:
     def from_dict(cls, d: dict[str, Any]) -> "SynthConfig":
         """From a (YAML) mapping; unknown keys raise ConfigError."""
         subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig,
-                "look": LookConfig, "kinect": KinectConfig, "stereo": StereoConfig, "tof": TofConfig}
+                "look": LookConfig, "distractors": DistractorConfig, "kinect": KinectConfig, "stereo": StereoConfig,
+                "tof": TofConfig}
         if not isinstance(d, dict):
             raise ConfigError(f"synth config: expected a mapping, got {type(d).__name__}")
         kw: dict[str, Any] = {}

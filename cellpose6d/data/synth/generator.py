@@ -27,6 +27,7 @@ from ...render.raycast import Renderer
 from ...types import Frame
 from ..bop import BopSample, BopSceneWriter, GTInstance
 from .config import SynthConfig
+from .distractors import distractor_materials, distractor_rng, drop_slots, sample_distractors
 from .look import PileLook, look_rng, sample_pile_look, shade_look, view_noise, view_sensor
 from .noise import apply_depth_noise, apply_sensor
 from .physics import PhysicsDropper
@@ -75,24 +76,41 @@ class SceneSampler:
     def close(self) -> None:
         self.dropper.close()
 
-    def sample(self, rng: np.random.Generator) -> tuple[list[ObjectModel], list[np.ndarray]]:
-        """(models, T_base_obj) of one settled pile; parts that left the bin are removed,
-        and piles whose true meshes interpenetrate are re-dropped (then thinned greedily)."""
+    def sample(self, rng: np.random.Generator, distractors: list[ObjectModel] | None = None,
+               drng: np.random.Generator | None = None) -> tuple[list[ObjectModel], list[np.ndarray],
+                                                                 list[ObjectModel], list[np.ndarray]]:
+        """(models, T_base_obj, distractors, T_base_distractor) of one settled pile; bodies that
+        left the bin are removed, and piles whose true meshes interpenetrate are re-dropped (then
+        thinned greedily). ``distractors`` are dropped with the parts at random positions of the
+        drop order (:func:`drop_slots`, drawn from ``drng``)."""
         c = self.cfg
         n = int(rng.integers(c.min_parts, c.max_parts + 1))
-        models = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
-        best: tuple[list[ObjectModel], list[np.ndarray]] = ([], [])
+        parts = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
+        extra = list(distractors or [])
+        is_part = np.ones(n + len(extra), bool)
+        if extra:
+            is_part[drop_slots(n, len(extra), drng)] = False
+        models: list[ObjectModel] = []
+        it_p, it_d = iter(parts), iter(extra)
+        for p in is_part:
+            models.append(next(it_p) if p else next(it_d))
+
+        def split(idx: list[int], poses: list[np.ndarray]):
+            return ([models[i] for i in idx if is_part[i]], [poses[i] for i in idx if is_part[i]],
+                    [models[i] for i in idx if not is_part[i]], [poses[i] for i in idx if not is_part[i]])
+
+        best: tuple = ([], [], [], [])
         for _ in range(c.physics.retries + 1):
             poses = self.dropper.drop(models, rng)
             keep = [i for i, (m, T) in enumerate(zip(models, poses)) if self.dropper.inside_bin(m, T)]
-            if not keep:
+            if not is_part[keep].any():
                 continue
             ms, ps = [models[i] for i in keep], [poses[i] for i in keep]
             if self.dropper.max_penetration(ms, ps) <= c.physics.max_penetration_m:
-                return ms, ps
+                return split(keep, poses)
             ok = _penetration_pairs(self.dropper, models, poses, keep)
-            if len(ok) > len(best[0]):
-                best = ([models[i] for i in ok], [poses[i] for i in ok])
+            if is_part[ok].sum() > len(best[0]):
+                best = split(ok, poses)
         return best
 
 
@@ -104,8 +122,11 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 
     ``frame.depth`` is the noisy sensor depth exactly as the dataset writer stores it
     (0.1 mm uint16 by default); ``extras`` has ``depth_clean`` (noise-free z, float32 m),
     ``depth_raw`` (uint16), ``depth_scale_mm``, ``px_count_all`` and ``bbox_obj`` per GT,
-    ``obj_names`` and ``sensor`` (the view's depth-sensor model). GT instances are in drop
-    order; ``obj_id`` = ObjectModel.obj_id.
+    ``obj_names`` and ``sensor`` (the view's depth-sensor model), and the pile's distractors
+    (:class:`DistractorConfig`; not GT instances): ``distractors`` (their ObjectModels, meshes
+    in their own frames), ``distractor_poses`` (T_cam_obj per distractor) and
+    ``distractor_labels`` ((H, W) int16: j where distractor j is the visible surface, -1
+    elsewhere). GT instances are in drop order; ``obj_id`` = ObjectModel.obj_id.
     """
     cfg = (config or SynthConfig()).validate()
     if n_frames is not None and (not isinstance(n_frames, (int, np.integer)) or n_frames < 0):
@@ -120,8 +141,10 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 
         produced, scene = 0, 0
         while produced < total:
             rng = np.random.default_rng(np.random.SeedSequence([int(seed), scene]))
-            models, poses = sampler.sample(rng)
-            renderer = Renderer([m.mesh for m in models], nthreads=0)
+            drng = distractor_rng(seed, scene)
+            extra = sample_distractors(cfg.distractors, cfg.look, drng)
+            models, poses, dis, dis_poses = sampler.sample(rng, extra, drng)
+            renderer = Renderer([m.mesh for m in models + dis], nthreads=0)
             n_views = int(min(cfg.views_per_scene, total - produced))
             palette_base = _palette(models, static_ids, cfg, rng)
             light_base = random_light_dir(cfg.rgb.light_cone_deg, rng)
@@ -129,9 +152,10 @@ def iter_synth_frames(library: ObjectLibrary, n_frames: int | None, seed: int = 
             if cfg.look.enabled:
                 lrng = look_rng(seed, scene)
                 pile_look = sample_pile_look([m.color for m in models], list(static_ids.values()), cfg.look, lrng)
+            _add_distractor_looks(len(models), dis, palette_base, pile_look, cfg, drng)
             for im in range(n_views):
                 yield _render_view(scene, im, models, poses, renderer, statics, palette_base, light_base, cell, cfg, rng,
-                                   pile_look, lrng)
+                                   pile_look, lrng, dis, dis_poses)
                 produced += 1
                 bar.update(1)
             scene += 1
@@ -153,6 +177,17 @@ def _palette(models: list[ObjectModel], static_ids: dict[str, int], cfg: SynthCo
     return pal
 
 
+def _add_distractor_looks(n_parts: int, distractors: list[ObjectModel], palette: dict[int, np.ndarray],
+                          pile_look: PileLook | None, cfg: SynthConfig, rng: np.random.Generator) -> None:
+    """Colour (their ``ObjectModel.color``) and, with the look, material of the distractors,
+    renderer ids ``n_parts + j``, added to ``palette`` and ``pile_look`` in place."""
+    for j, (d, (spec, shin)) in enumerate(zip(distractors, distractor_materials(len(distractors), cfg.look, rng))):
+        k = n_parts + j
+        palette[k] = np.asarray(d.color, np.float64)
+        if pile_look is not None:
+            pile_look.albedo[k], pile_look.specular[k], pile_look.shininess[k] = palette[k], spec, shin
+
+
 def _albedo_map(ids: np.ndarray, colors: dict[int, np.ndarray]) -> np.ndarray:
     """(H, W) float32 grey albedo in [0, 1] (mean of the 0..255 surface colour) per renderer id."""
     lo = min(min(colors), int(ids.min(initial=-1)))
@@ -166,11 +201,13 @@ def _albedo_map(ids: np.ndarray, colors: dict[int, np.ndarray]) -> np.ndarray:
 def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.ndarray], renderer: Renderer,
                  statics: list, palette: dict[int, np.ndarray], light_base: np.ndarray, cell: Cell,
                  cfg: SynthConfig, rng: np.random.Generator, pile_look: PileLook | None = None,
-                 lrng: np.random.Generator | None = None) -> BopSample:
+                 lrng: np.random.Generator | None = None, distractors: list[ObjectModel] | None = None,
+                 distractor_poses: list[np.ndarray] | None = None) -> BopSample:
+    distractors, distractor_poses = distractors or [], distractor_poses or []
     K = sample_intrinsics(cfg.camera, rng)
     T_base_cam = sample_camera(cell, cfg.camera, rng)
     T_cam_base = _invert(T_base_cam)
-    out = renderer.render(poses, K, extra_static=statics, T_cam_world=T_cam_base)
+    out = renderer.render(poses + distractor_poses, K, extra_static=statics, T_cam_world=T_cam_base)
     ids = out.ids
     clean = out.depth
     noise = cfg.noise if pile_look is None else view_noise(cfg.noise, cfg.look, lrng)
@@ -206,8 +243,12 @@ def _render_view(scene: int, im: int, models: list[ObjectModel], poses: list[np.
         gt.append(GTInstance(int(m.obj_id), T_cam_base @ T, mask, float(nv / na) if na > 0 else 0.0, k))
         n_all.append(na)
         bboxes.append(_bbox_xywh(box, alone))
+    n = len(models)
+    labels = np.where(ids >= n, ids - n, -1).astype(np.int16)
     extras = {"depth_clean": clean, "depth_raw": depth_raw, "depth_scale_mm": scale, "px_count_all": n_all,
-              "bbox_obj": bboxes, "obj_names": [m.name for m in models], "sensor": sensor}
+              "bbox_obj": bboxes, "obj_names": [m.name for m in models], "sensor": sensor,
+              "distractors": distractors, "distractor_poses": [T_cam_base @ T for T in distractor_poses],
+              "distractor_labels": labels}
     return BopSample(scene, im, frame, gt, extras)
 
 

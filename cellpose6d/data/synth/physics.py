@@ -60,7 +60,7 @@ class PhysicsDropper:
             raise ConfigError("the synthetic generator needs a cell with a bin (cell.bin is None)")
         self.cell, self.cfg = cell, cfg
         self.client = pb.connect(pb.DIRECT)
-        self._shapes: dict[str, _BodyShape] = {}
+        self._shapes: dict[int, tuple[trimesh.Trimesh, _BodyShape]] = {}
 
     def close(self) -> None:
         if self.client is not None and pb.isConnected(self.client):
@@ -74,9 +74,15 @@ class PhysicsDropper:
             pass
 
     def _shape(self, model: ObjectModel) -> _BodyShape:
-        if model.name not in self._shapes:
-            self._shapes[model.name] = _shape_of(model, self.cfg.density)
-        return self._shapes[model.name]
+        """Cached by mesh identity (holding the mesh, so its id is not reused while cached):
+        generated distractors are new meshes in every pile, so the cache is bounded."""
+        hit = self._shapes.get(id(model.mesh))
+        if hit is None or hit[0] is not model.mesh:
+            if len(self._shapes) > 256:
+                self._shapes.clear()
+            hit = (model.mesh, _shape_of(model, self.cfg.density))
+            self._shapes[id(model.mesh)] = hit
+        return hit[1]
 
     def _static(self) -> None:
         c, cid = self.cell, self.client
