@@ -24,6 +24,10 @@ Reported:
   stays, since the pipeline checks frames against it); ``--flip-challenge on|off`` sets the
   config's ``flip_challenge``; grasp-ready parts more than 30 deg from every symmetric
   equivalent of their true part's pose (turned round, which ADD-S does not see) are counted;
+- ``--distractors LOW HIGH`` drops that many objects outside the library into each pile
+  (``SynthConfig.with_distractors``): they are obstacles of the true scene (a grasp touching one
+  is not free) but no parts; pipeline mode counts the results whose part centre projects onto a
+  seen distractor (reported on a foreign object) and the grasp-ready parts whose top grasp hits one;
 - ms per part: verification and grasp filtering (scene build shared over the frame's parts),
   medians over the frames.
 
@@ -73,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pipeline mode: the config's flip_challenge, or set it")
     ap.add_argument("--sweep", default="0.5,0.6,0.65,0.7,0.75,0.8,0.85",
                     help="pipeline mode: verification thresholds to report precision/recall at")
+    ap.add_argument("--distractors", type=int, nargs=2, default=(0, 0), metavar=("LOW", "HIGH"),
+                    help="objects outside the library per pile (obstacles of the true scene, not parts)")
     ap.add_argument("--json", default="", help="write the numbers here")
     args = ap.parse_args(argv)
 
@@ -80,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from cellpose6d.cell import default_cell
     from cellpose6d.collide.grasps import GraspFilter, grasp_ready_decision
-    from cellpose6d.collide.scene import CollisionScene, ScenePart
     from cellpose6d.data.bop import gt_instances
     from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
@@ -92,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     lib = load_builtin()
     by_id = {m.obj_id: m for m in lib}
     cell = default_cell()
-    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts)
+    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts).with_distractors(tuple(args.distractors))
     gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3)
     gt_filter = GraspFilter(safety_margin_m=0.0)  # exact geometry for the ground truth
     ver = DepthVerifier()
@@ -116,9 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
                   total=args.frames, desc="frames"):
         f = s.frame
-        names = [f"{by_id[g.obj_id].name}#{g.gt_index}" for g in s.gt]
-        gt_scene = CollisionScene(cell, [ScenePart(n, by_id[g.obj_id], g.T_cam_obj) for n, g in zip(names, s.gt)],
-                                  None, T_base_cam=f.T_base_cam)
+        gt_scene = _true_scene(cell, s, by_id)
         insts, vis = gt_instances(s, lib, args.min_visib, min_px=1)
         if not vis:
             continue
@@ -156,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
             ready_and_gt += int(free and has_free)
 
     res = {
-        "frames": args.frames, "seed": args.seed, "parts": n_parts,
+        "frames": args.frames, "seed": args.seed, "parts": n_parts, "distractors": list(args.distractors),
         "pose_noise": {"mm": args.pose_noise_mm, "deg": args.pose_noise_deg}, "safety_mm": args.safety_mm,
         "grasp_precision": tp / max(tp + fp, 1), "grasp_recall": tp / max(tp + fn, 1),
         "grasps": {"tp": tp, "fp": fp, "fn": fn, "tn": tn},
@@ -179,7 +182,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
-    from cellpose6d.collide.scene import CollisionScene, ScenePart
     from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig
     from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
@@ -201,21 +203,21 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
     cam = CameraConfig(fx_range=(580.0, 620.0))
     cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
-                      look=LookConfig(enabled=args.look == "randomised"))
+                      look=LookConfig(enabled=args.look == "randomised")).with_distractors(tuple(args.distractors))
     # the pipeline runs with no score threshold; grasp-ready at threshold t = ready at 0 and score >= t,
     # so one run gives the whole precision/recall curve of the verification threshold
     pcfg = pcfg.replace(verify=VerifyConfig(min_score=0.0))
-    # (score, collision-free, where reported, true part, turned round)
-    cands: list[tuple[float, bool, bool, str, bool]] = []
-    gt_pos = n_reported = 0
+    # (score, collision-free, where reported, true part, turned round, top grasp hits a distractor,
+    #  reported where a distractor is seen)
+    cands: list[tuple[float, bool, bool, str, bool, bool, bool]] = []
+    gt_pos = n_reported = n_on_dis = 0
     ms_frame: list[float] = []
     with Pipeline(lib, cell, pcfg) as pipe:
         for s in tqdm(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, cell=cell),
                       total=args.frames, desc="frames"):
             f = s.frame
             names = {g.gt_index: f"{by_id[g.obj_id].name}#{g.gt_index}" for g in s.gt}
-            gt_scene = CollisionScene(cell, [ScenePart(names[g.gt_index], by_id[g.obj_id], g.T_cam_obj) for g in s.gt],
-                                      None, T_base_cam=f.T_base_cam)
+            gt_scene = _true_scene(cell, s, by_id)
             vis = [g for g in s.gt if g.mask_visib is not None and g.visib_fract >= args.min_visib]
             if not vis:
                 continue
@@ -225,6 +227,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
             ms_frame.append((time.perf_counter() - t0) * 1e3)
             n_reported += len(results)
             for r in results:
+                on_dis_px = _centre_on_distractor(r.T_cam_obj, by_name[r.obj_id], s)
+                n_on_dis += on_dis_px
                 if not (r.grasp_ready and r.grasps):
                     continue
                 top = r.grasps[0]
@@ -239,7 +243,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                 turned = hit is not None and bool(symmetric_pose_distance(
                     r.T_cam_obj, next(g.T_cam_obj for g in s.gt if g.gt_index == hit), m)[0] > np.radians(30.0))
                 score = r.verification.score if r.verification is not None else r.score
-                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned))
+                on_dis = not free and "distractor" in _gt_reason(gt_filter, gt_scene, "", top)
+                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned, on_dis, on_dis_px))
 
     def at(t: float) -> dict:
         ready = [c for c in cands if c[0] >= t]
@@ -248,18 +253,46 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                 "ready_collision_free": sum(c[1] for c in ready) / max(len(ready), 1),
                 "ready_not_where_reported": sum(not c[2] for c in ready),
                 "ready_turned_round": sum(c[4] for c in ready),
+                "ready_top_grasp_hits_distractor": sum(c[5] for c in ready),
+                "ready_on_distractor": sum(c[6] for c in ready),
                 "ready_recall": len({c[3] for c in good}) / max(gt_pos, 1)}
 
     sweep = sorted({float(x) for x in args.sweep.split(",")} | {args.min_score})
     return {
         "mode": "pipeline", "config": args.config, "masks": args.masks, "look": args.look,
+        "distractors": list(args.distractors),
         "frames": args.frames, "seed": args.seed, "safety_mm": args.safety_mm,
-        "reported_parts": n_reported, "gt_graspable_parts": gt_pos, **at(args.min_score),
+        "reported_parts": n_reported, "reported_on_distractor": n_on_dis, "gt_graspable_parts": gt_pos, **at(args.min_score),
         "sweep": [at(t) for t in sweep],
         "flip_challenge": pcfg.flip_challenge,
         "ms_per_frame_median": float(np.median(ms_frame)) if ms_frame else 0.0,
         "ms_per_frame_p95": float(np.percentile(ms_frame, 95)) if ms_frame else 0.0,
     }
+
+
+def _true_scene(cell, s, by_id):
+    """The exact ground-truth scene of sample ``s``: the cell's static geometry, every part at
+    its true pose (``<name>#<gt_index>``, hidden ones included) and every distractor
+    (``distractor_<j>_<kind>#d``)."""
+    from cellpose6d.collide.scene import CollisionScene, ScenePart
+
+    parts = [ScenePart(f"{by_id[g.obj_id].name}#{g.gt_index}", by_id[g.obj_id], g.T_cam_obj) for g in s.gt]
+    parts += [ScenePart(f"{d.name}#d", d, T) for d, T in zip(s.extras.get("distractors", []),
+                                                            s.extras.get("distractor_poses", []))]
+    return CollisionScene(cell, parts, None, T_base_cam=s.frame.T_base_cam)
+
+
+def _centre_on_distractor(T_cam_obj: np.ndarray, model, s) -> bool:
+    """Whether the reported part's centre projects onto a pixel where a distractor is seen."""
+    lab = s.extras.get("distractor_labels")
+    if lab is None:
+        return False
+    K = s.frame.intrinsics
+    c = T_cam_obj[:3, :3] @ model.keypoint_centre + T_cam_obj[:3, 3]
+    if c[2] <= 0:
+        return False
+    u, v = int(round(K.fx * c[0] / c[2] + K.cx)), int(round(K.fy * c[1] / c[2] + K.cy))
+    return bool(0 <= v < lab.shape[0] and 0 <= u < lab.shape[1] and lab[v, u] >= 0)
 
 
 def _perturb(T: np.ndarray, args, rng: np.random.Generator) -> np.ndarray:
@@ -290,7 +323,7 @@ def _gt_reason(gf, gt_scene, name: str, grasp) -> str:
             hit.append("static")
         for n, po in gt_scene.part_objs.items():
             if fcl.collide(o, po, req, fcl.CollisionResult()):
-                hit.append("target" if n == name else "other part")
+                hit.append("target" if n == name else "distractor" if n.startswith("distractor_") else "other part")
     return "+".join(sorted(set(hit))) or "box inside a part"
 
 

@@ -2,10 +2,12 @@
 
 Part 1, segmentation (``cellpose6d.eval.segmentation``): per-part recall and precision at mask
 IoU >= 0.5 (parts with visib_fract >= 0.3 required), class accuracy of matched parts, mean IoU,
-ms per frame (median, p95) of ``segment()`` on 640x480 frames, on three frame sets whose
+ms per frame (median, p95) of ``segment()`` on 640x480 frames, on frame sets whose
 seeds were never trained on: the randomised training look (``SynthConfig.randomised()``),
-a look outside its ranges (``train.segmenter.heldout_look_config()``) and the generator's
-default look.
+a look outside its ranges (``train.segmenter.heldout_look_config()``), the generator's
+default look, and (``--looks distractors``) the randomised look with 1-4 objects outside the
+library in each pile (``SynthConfig.distractor_look()``): for it also the predicted instances
+lying mostly (> 50 % of their pixels) on distractors, i.e. foreign objects reported as parts.
 
 Part 2, end to end (``--pipeline-frames N``): ADD(-S)@0.1d of the product pipeline
 (pixelfusion-rgbd + multiscale ICP + the gated FPFH fallback; collision and grasps off) with
@@ -60,6 +62,14 @@ def _score_results(results, gts, lib, min_visib):
     return errs, diams, names
 
 
+def _on_distractors(pred, labels, frac: float = 0.5) -> int:
+    """Predicted instances whose mask lies more than ``frac`` on distractor pixels."""
+    if labels is None:
+        return 0
+    on = labels >= 0
+    return sum(int(np.count_nonzero(p.mask & on) > frac * max(np.count_nonzero(p.mask), 1)) for p in pred)
+
+
 def _overlay(rgb, masks, labels):
     """RGB with each mask tinted in its own colour, outlined in white and labelled."""
     import cv2
@@ -92,8 +102,9 @@ def main() -> int:
     ap.add_argument("--cell", action="store_true",
                     help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
     ap.add_argument("--looks", nargs="+", default=["randomised", "heldout", "default"],
-                    choices=["randomised", "heldout", "default"], help="frame sets of the segmentation figures")
-    ap.add_argument("--pipeline-look", default="default", choices=["randomised", "heldout", "default"],
+                    choices=["randomised", "heldout", "default", "distractors"],
+                    help="frame sets of the segmentation figures")
+    ap.add_argument("--pipeline-look", default="default", choices=["randomised", "heldout", "default", "distractors"],
                     help="look of the end-to-end frames")
     ap.add_argument("--json", default=None)
     ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
@@ -120,22 +131,26 @@ def main() -> int:
     segs = {args.segmenter: seg}
     if args.classical:
         segs["classical"] = create("segmenter", "classical")
-    configs = {"randomised": SynthConfig.randomised(), "heldout": heldout_look_config(), "default": SynthConfig()}
+    configs = {"randomised": SynthConfig.randomised(), "heldout": heldout_look_config(), "default": SynthConfig(),
+               "distractors": SynthConfig.distractor_look()}
     looks = {title: (args.seed + k, configs[key]) for k, (key, title) in enumerate(
         (("randomised", "randomised (training ranges)"), ("heldout", "held-out look (outside the ranges)"),
-         ("default", "default look"))) if key in args.looks}
+         ("default", "default look"), ("distractors", "randomised + 1-4 distractors"))) if key in args.looks}
     out: dict = {"args": vars(args), "segmentation": {}}
     rows_img = []
     for look, (seed, cfg) in looks.items():
         samples = list(iter_synth_frames(lib, args.frames, seed=seed, config=cfg, progress=True))
         for name, sg in segs.items():
             tot = SegCounts()
+            on_dis = n_dis = 0
             sg.segment(samples[0].frame, lib, cell)  # warm-up
             for s in tqdm(samples, desc=f"{name} / {look}"[:40], unit="frame"):
                 t0 = time.perf_counter()
                 pred = sg.segment(s.frame, lib, cell)
                 ms = (time.perf_counter() - t0) * 1e3
                 tot.add(match_frame(pred, gt_masks(s, idn), min_visib=args.min_visib, ms=ms))
+                on_dis += _on_distractors(pred, s.extras.get("distractor_labels"))
+                n_dis += len(s.extras.get("distractors", []))
                 if args.overlay and name == args.segmenter and s is samples[0]:
                     g = gt_masks(s, idn)
                     rows_img.append(np.concatenate([
@@ -144,6 +159,8 @@ def main() -> int:
                                  [f"{p.obj_ids[0]} {p.obj_probs[0]:.2f}" for p in pred])], axis=1))
             r = tot.summary()
             r["per_object_recall"] = {k: v[1] / v[0] for k, v in sorted(tot.per_object.items()) if v[0]}
+            if n_dis:
+                r |= {"distractors": n_dis, "pred_on_distractors": on_dis}
             out["segmentation"][f"{name} / {look}"] = r | {"seed": seed}
     if args.overlay and rows_img:
         cv2.imwrite(args.overlay, np.concatenate(rows_img, axis=0)[..., ::-1])
@@ -152,6 +169,10 @@ def main() -> int:
     for k, r in out["segmentation"].items():
         print(f"{k:62s} {r['n_required']:5d} {r['recall']:6.3f} {r['precision']:6.3f} {r['class_accuracy']:6.3f} "
               f"{r['mean_iou']:6.3f} {r['ms_median']:6.1f} {r['ms_p95']:6.1f}")
+    for k, r in out["segmentation"].items():
+        if "distractors" in r:
+            print(f"{k}: {r['pred_on_distractors']} of {r['n_pred']} predicted instances lie mostly on distractors "
+                  f"({r['distractors']} distractors in the frames)")
     for k, r in out["segmentation"].items():
         print(f"recall per object, {k}: " + " ".join(f"{o} {v:.2f}" for o, v in r["per_object_recall"].items()))
 
