@@ -10,9 +10,10 @@ import pytest
 
 from cellpose6d.cell import default_cell
 from cellpose6d.data.bop import BopDataset
-from cellpose6d.data.synth.config import CameraConfig, DistractorConfig, SynthConfig
+from cellpose6d.data.synth.config import CameraConfig, DistractorConfig, PhysicsConfig, SynthConfig
 from cellpose6d.data.synth.distractors import DISTRACTOR_OBJ_ID, distractor_mesh
 from cellpose6d.data.synth.generator import generate_dataset, iter_synth_frames
+from cellpose6d.data.synth.physics import PhysicsDropper
 from cellpose6d.data.synth.scene import static_meshes
 from cellpose6d.errors import ConfigError
 from cellpose6d.geometry.transforms import invert
@@ -112,12 +113,19 @@ def test_distractors_occlude_parts_and_reduce_their_visibility(lib, samples):
 
 
 def test_distractors_rest_in_the_bin_and_are_repeatable(lib, samples, tmp_path):
-    b = default_cell().bin
-    for s in samples:
+    cell = default_cell()
+    b, by_id = cell.bin, {m.obj_id: m for m in lib}
+    dropper = PhysicsDropper(cell, PhysicsConfig())
+    for s in samples[::2]:  # one view per pile
         for d, T in zip(s.extras["distractors"], s.extras["distractor_poses"]):
             T_bin = invert(b.T_base_bin) @ s.frame.T_base_cam @ T
             z = (np.asarray(d.mesh.vertices) @ T_bin[:3, :3].T + T_bin[:3, 3])[:, 2]
             assert z.min() > b.floor - 0.004 and z.min() < b.floor + b.inner_size[2]
+        # parts and distractors do not interpenetrate (true meshes)
+        models = [by_id[g.obj_id] for g in s.gt] + s.extras["distractors"]
+        poses = [s.frame.T_base_cam @ T for T in [g.T_cam_obj for g in s.gt] + s.extras["distractor_poses"]]
+        assert dropper.max_penetration(models, poses) <= PhysicsConfig().max_penetration_m + 1e-6
+    dropper.close()
     again = list(iter_synth_frames(lib, 6, seed=21, config=_cfg()))
     assert _digest(again) == _digest(samples)
     for a, c in zip(samples, again):
