@@ -11,11 +11,11 @@ import pytest
 from cellpose6d.cell import default_cell
 from cellpose6d.data.bop import BopDataset
 from cellpose6d.data.synth.config import CameraConfig, DistractorConfig, PhysicsConfig, SynthConfig
-from cellpose6d.data.synth.distractors import DISTRACTOR_OBJ_ID, distractor_mesh
+from cellpose6d.data.synth.distractors import DISTRACTOR_OBJ_ID, distractor_mesh, read_distractors
 from cellpose6d.data.synth.generator import generate_dataset, iter_synth_frames
 from cellpose6d.data.synth.physics import PhysicsDropper
 from cellpose6d.data.synth.scene import static_meshes
-from cellpose6d.errors import ConfigError
+from cellpose6d.errors import ConfigError, DatasetError
 from cellpose6d.geometry.transforms import invert
 from cellpose6d.objects.library import load_builtin
 from cellpose6d.render.raycast import Renderer
@@ -134,13 +134,23 @@ def test_distractors_rest_in_the_bin_and_are_repeatable(lib, samples, tmp_path):
             assert Ta.tobytes() == Tc.tobytes()
         for da, dc in zip(a.extras["distractors"], c.extras["distractors"]):
             assert np.asarray(da.mesh.vertices).tobytes() == np.asarray(dc.mesh.vertices).tobytes()
-    # the BOP writer lists library parts only; frames on disk are the frames in memory
+    # the BOP writer lists library parts only; frames on disk are the frames in memory, and the
+    # distractors are recorded beside them
     out = generate_dataset(lib, tmp_path / "ds", 2, seed=21, config=_cfg(), progress=False, write_models=False)
     for m, r in zip(samples[:2], BopDataset(out).samples()):
         np.testing.assert_array_equal(m.frame.depth, r.frame.depth)
         assert [g.obj_id for g in r.gt] == [g.obj_id for g in m.gt]
         for gm, gr in zip(m.gt, r.gt):
             np.testing.assert_array_equal(gm.mask_visib, gr.mask_visib)
+        dis, poses, lab = read_distractors(out / "train_synth" / f"{r.scene_id:06d}", r.im_id)
+        np.testing.assert_array_equal(lab, m.extras["distractor_labels"])
+        assert [d.name for d in dis] == [d.name for d in m.extras["distractors"]]
+        for d, dm, T, Tm in zip(dis, m.extras["distractors"], poses, m.extras["distractor_poses"]):
+            np.testing.assert_allclose(T, Tm, atol=1e-9)
+            assert d.mesh.volume == pytest.approx(dm.mesh.volume, rel=1e-9)
+    with pytest.raises(DatasetError):
+        read_distractors(generate_dataset(lib, tmp_path / "plain", 1, seed=21, config=SynthConfig(camera=CAM),
+                                          progress=False, write_models=False) / "train_synth" / "000000", 0)
 
 
 def test_shapes_and_config_validation():

@@ -10,15 +10,21 @@ a box of L x (0.3..1) L x (0.3..1) L), with L, the largest extent, uniform in
 (:class:`LookConfig`), in the default look too.
 
 Every draw comes from the distractors' own stream (``distractor_rng``), so a configuration
-without distractors draws nothing and renders what it always rendered.
+without distractors draws nothing and renders what it always rendered. A written dataset
+records them beside the BOP files (:class:`DistractorSceneWriter`, :func:`read_distractors`).
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+import cv2
 import numpy as np
 import trimesh
 
-from ...errors import ConfigError
+from ...errors import ConfigError, DatasetError
 from ...objects.model import ObjectModel
+from ..bop import pose_from_bop, pose_to_bop
 from .config import DISTRACTOR_KINDS, DistractorConfig, LookConfig
 from .look import random_color
 
@@ -104,3 +110,51 @@ def drop_slots(n_parts: int, n_distractors: int, rng: np.random.Generator) -> np
     if n_distractors == 0:
         return np.zeros(0, int)
     return np.sort(rng.choice(n_parts + n_distractors, n_distractors, replace=False))
+
+
+class DistractorSceneWriter:
+    """The distractors of one written scene folder, beside its BOP files (which list library
+    parts only): ``scene_distractors.json`` (per image a list of ``{name, color, cam_R_m2c,
+    cam_t_m2c (mm), vertices_m}``; the shapes are convex, so a mesh is the convex hull of its
+    vertices) and ``mask_distractors/NNNNNN.png`` (uint8: j + 1 where distractor j is the
+    visible surface, 0 elsewhere)."""
+
+    def __init__(self, scene_dir: str | Path) -> None:
+        self.dir = Path(scene_dir)
+        (self.dir / "mask_distractors").mkdir(parents=True, exist_ok=True)
+        self.rows: dict[str, list[dict]] = {}
+
+    def add(self, im_id: int, distractors: list[ObjectModel], poses: list[np.ndarray], labels: np.ndarray) -> None:
+        """``poses``: T_cam_obj (4x4, m) per distractor; ``labels``: (H, W) int16 (-1 = none)."""
+        cv2.imwrite(str(self.dir / "mask_distractors" / f"{im_id:06d}.png"), (labels + 1).astype(np.uint8),
+                    [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        rows = []
+        for d, T in zip(distractors, poses):
+            R, t = pose_to_bop(T)
+            rows.append({"name": d.name, "color": [int(c) for c in d.color], "cam_R_m2c": R, "cam_t_m2c": t,
+                         "vertices_m": np.asarray(d.mesh.convex_hull.vertices, float).tolist()})
+        self.rows[str(im_id)] = rows
+
+    def close(self) -> None:
+        (self.dir / "scene_distractors.json").write_text(json.dumps(self.rows) + "\n")
+
+
+def read_distractors(scene_dir: str | Path, im_id: int) -> tuple[list[ObjectModel], list[np.ndarray], np.ndarray]:
+    """(distractors, T_cam_obj each, (H, W) int16 labels, -1 = none) of image ``im_id`` of a
+    scene folder written with distractors; DatasetError when it has none recorded."""
+    p = Path(scene_dir) / "scene_distractors.json"
+    m = Path(scene_dir) / "mask_distractors" / f"{int(im_id):06d}.png"
+    if not p.is_file() or not m.is_file():
+        raise DatasetError(f"{scene_dir}: no distractors recorded for image {im_id} (expected {p.name} and {m})")
+    rows = json.loads(p.read_text()).get(str(int(im_id)))
+    if rows is None:
+        raise DatasetError(f"{p}: no entry for image {im_id}")
+    models, poses = [], []
+    for r in rows:
+        mesh = trimesh.convex.convex_hull(np.asarray(r["vertices_m"], float))
+        v = np.asarray(mesh.vertices)
+        diam = float(np.sqrt(((v[:, None] - v[None]) ** 2).sum(-1).max()))
+        models.append(ObjectModel(r["name"], DISTRACTOR_OBJ_ID, mesh, diam, color=np.asarray(r["color"], np.uint8)))
+        poses.append(pose_from_bop(r["cam_R_m2c"], r["cam_t_m2c"], f"{p}: image {im_id} {r['name']}"))
+    labels = cv2.imread(str(m), cv2.IMREAD_UNCHANGED).astype(np.int16) - 1
+    return models, poses, labels

@@ -27,7 +27,8 @@ from ...render.raycast import Renderer
 from ...types import Frame
 from ..bop import BopSample, BopSceneWriter, GTInstance
 from .config import SynthConfig
-from .distractors import distractor_materials, distractor_rng, drop_slots, sample_distractors
+from .distractors import (DistractorSceneWriter, distractor_materials, distractor_rng, drop_slots,
+                          sample_distractors)
 from .look import PileLook, look_rng, sample_pile_look, shade_look, view_noise, view_sensor
 from .noise import apply_depth_noise, apply_sensor
 from .physics import PhysicsDropper
@@ -260,7 +261,9 @@ def generate_dataset(library: ObjectLibrary, out_dir: str | Path, n_frames: int,
     Layout: ``out_dir/<config.split>/NNNNNN/{scene_camera,scene_gt,scene_gt_info}.json,
     rgb/, depth/, mask_visib/`` (one scene folder per pile), ``out_dir/models/`` (the
     library as BOP models, when ``write_models``), ``out_dir/synth_config.json``
-    (seed + config + object names, for provenance). Refuses a non-empty split folder.
+    (seed + config + object names, for provenance); with distractors on, each scene folder
+    also holds ``scene_distractors.json`` and ``mask_distractors/``
+    (:class:`DistractorSceneWriter`). Refuses a non-empty split folder.
     """
     cfg = (config or SynthConfig()).validate()
     out = Path(out_dir)
@@ -274,20 +277,28 @@ def generate_dataset(library: ObjectLibrary, out_dir: str | Path, n_frames: int,
     pending: deque[Future] = deque()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="bop-writer") as pool:
         writer: BopSceneWriter | None = None
+        dwriter: DistractorSceneWriter | None = None
         current = -1
         for s in iter_synth_frames(library, n_frames, seed, cfg, cell, progress=progress):
             if s.scene_id != current:
-                if writer is not None:
-                    pending.append(pool.submit(writer.close))
+                for w in (writer, dwriter):
+                    if w is not None:
+                        pending.append(pool.submit(w.close))
                 writer = BopSceneWriter(split / f"{s.scene_id:06d}", depth_scale_mm=cfg.depth_scale_mm,
                                         png_compression=cfg.png_compression, rgb_ext=cfg.rgb_ext)
+                if cfg.distractors.count[1] > 0:
+                    dwriter = DistractorSceneWriter(split / f"{s.scene_id:06d}")
                 current = s.scene_id
             pending.append(pool.submit(writer.add, s.im_id, s.frame, s.gt, px_count_all=s.extras["px_count_all"],
                                        bbox_obj=s.extras["bbox_obj"], depth_raw=s.extras["depth_raw"]))
+            if dwriter is not None:
+                pending.append(pool.submit(dwriter.add, s.im_id, s.extras["distractors"], s.extras["distractor_poses"],
+                                           s.extras["distractor_labels"]))
             while len(pending) > 2:
                 pending.popleft().result()  # re-raises a writer error here
-        if writer is not None:
-            pending.append(pool.submit(writer.close))
+        for w in (writer, dwriter):
+            if w is not None:
+                pending.append(pool.submit(w.close))
         while pending:
             pending.popleft().result()
     if write_models:
