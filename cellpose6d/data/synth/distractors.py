@@ -10,7 +10,7 @@ a box of L x (0.3..1) L x (0.3..1) L), with L, the largest extent, uniform in
 (:class:`LookConfig`), in the default look too.
 
 Every draw comes from the distractors' own stream (``distractor_rng``), so a configuration
-without distractors draws nothing and renders what it always rendered. A written dataset
+without distractors draws nothing from it and its frames depend on the other streams alone. A written dataset
 records them beside the BOP files (:class:`DistractorSceneWriter`, :func:`read_distractors`).
 """
 from __future__ import annotations
