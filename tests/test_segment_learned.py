@@ -414,3 +414,22 @@ def test_mirrored_input_is_the_input_of_the_mirrored_frame():
     inner = (slice(None), slice(2, -2), slice(2, -2))
     assert np.abs(got[inner] - xm[inner]).max() <= 2.0 / 255 + 1e-6  # 8-bit angles: one level either way
     assert torch.allclose(mirrored_input(mirrored_input(torch.from_numpy(x)[None], "rgbd"), "rgbd")[0], torch.from_numpy(x), atol=1e-6)
+
+
+def test_distractor_frames_are_cached_apart_and_their_pixels_are_background(tmp_path):
+    import cv2
+
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.train.segmenter import build_synth_cache
+
+    lib = toy_library()
+    cfg = SynthConfig.randomised().with_distractors((2, 3))
+    paths = build_synth_cache("toy", lib, 1, 5, tmp_path, (64, 48), workers=1, config=cfg)
+    assert [p.name for p in paths] == ["cache-s5-n1-d2-3.npz"]  # never mistaken for a cache without them
+    s = next(iter(iter_synth_frames(lib, 1, seed=5, config=cfg)))
+    names = [m.name for m in lib]
+    t = sample_targets(s, names, {int(m.obj_id): m.name for m in lib}, (64, 48))
+    lab = cv2.resize(s.extras["distractor_labels"].astype(np.int32), (32, 24), interpolation=cv2.INTER_NEAREST)
+    parts = cv2.resize(np.any([g.mask_visib for g in s.gt], 0).astype(np.uint8), (32, 24), interpolation=cv2.INTER_NEAREST)
+    assert (lab >= 0).any() and (t["cls"][(lab >= 0) & (parts == 0)] == 0).all()

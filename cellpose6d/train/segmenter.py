@@ -147,11 +147,12 @@ def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synt
                       input_size: tuple[int, int], workers: int = 2, config: SynthConfig | None = None) -> list[Path]:
     """Render ``n_frames`` randomised frames into ``out_dir/cache-w{w}.npz`` (reused when present)."""
     cfg = config or SynthConfig.randomised()
+    tag = "-d{}-{}".format(*cfg.distractors.count) if cfg.distractors.count[1] > 0 else ""
     names = [m.name for m in library]
     per = [n_frames // workers + (1 if w < n_frames % workers else 0) for w in range(workers)]
     jobs, paths = [], []
     for w, n in enumerate(per):
-        p = out_dir / f"cache-s{synth_seed + w}-n{n}.npz"
+        p = out_dir / f"cache-s{synth_seed + w}-n{n}{tag}.npz"
         paths.append(p)
         if n and not p.is_file():
             jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), names, input_size, str(p)))
@@ -364,10 +365,14 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     out.mkdir(parents=True, exist_ok=True)
     size = (int(args.seg_width), int(args.seg_height))
     if args.synth:
+        synth, desc = SynthConfig.randomised(), "SynthConfig.randomised()"
+        if getattr(args, "distractors", None):
+            synth = synth.with_distractors(tuple(int(v) for v in args.distractors))
+            desc += ".with_distractors(({}, {}))".format(*args.distractors)
         paths = build_synth_cache(args.objects, library, int(args.synth), int(args.synth_seed), out, size,
-                                  workers=int(args.workers))
+                                  workers=int(args.workers), config=synth)
         data_desc = {"synth_frames": int(args.synth), "synth_seeds": [int(args.synth_seed) + w for w in range(int(args.workers))],
-                     "synth_config": "SynthConfig.randomised()"}
+                     "synth_config": desc}
     elif args.data:
         from ..data.bop import BopDataset
 
