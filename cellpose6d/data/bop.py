@@ -29,7 +29,7 @@ from ..types import CameraIntrinsics, Frame, Instance
 if TYPE_CHECKING:
     from ..objects.model import ObjectLibrary
 
-SPLIT_PREFERENCE = ("test", "val", "train_pbr", "train", "train_real", "train_synt")
+SPLIT_PREFERENCE = ("test", "val", "train_pbr", "train", "train_real", "train_synt", "train_synth")
 RGB_DIRS = ("rgb", "gray")
 IMG_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
