@@ -200,6 +200,10 @@ def test_train_cli_rejects_an_unknown_segmenter(tmp_path, capsys):
     assert rc != 0 and "trainable segmenters are centervote-rgbd, centervote-depth" in capsys.readouterr().err
     with pytest.raises(ConfigError):
         run_cli(type("A", (), {"segmenter": "nope"})(), toy_library(), "")
+    missing = tmp_path / "cache-none.npz"
+    rc = cli_main(["train", "--segmenter", "centervote-rgbd", "--objects", "toy", "--synth", "2", "--cache", str(missing),
+                   "--out", str(tmp_path / "run")])
+    assert rc != 0 and "no such file" in capsys.readouterr().err and not (tmp_path / "run").exists()  # refused before rendering
 
 
 @pytest.mark.skipif(not (REPO / "objects/weights/centervote-rgbd.pt").is_file(), reason="no shipped segmenter weights")

@@ -361,6 +361,10 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     name = args.segmenter
     if name not in ("centervote-rgbd", "centervote-depth"):
         raise ConfigError(f"--segmenter {name!r}: trainable segmenters are centervote-rgbd, centervote-depth")
+    extra = [Path(c) for c in getattr(args, "cache", None) or []]
+    for c in extra:  # before any rendering
+        if not c.is_file():
+            raise ConfigError(f"--cache {c}: no such file; expected an OUT/cache-*.npz written by an earlier --segmenter run")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     size = (int(args.seg_width), int(args.seg_height))
@@ -382,7 +386,9 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
         paths, data_desc = [p], {"bop_dir": str(args.data)}
     else:
         raise ConfigError("--segmenter trains on --synth N or --data BOP_DIR")
-    data = load_cache(paths)
+    if extra:
+        data_desc["extra_caches"] = [str(c) for c in extra]
+    data = load_cache(paths + extra)
     cfg = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          threads=args.threads, input_size=size, max_steps_per_epoch=args.max_steps,
                          progress=not args.no_progress, augment=not args.no_seg_augment)
