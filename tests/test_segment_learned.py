@@ -430,10 +430,34 @@ def test_distractor_frames_are_cached_apart_and_their_pixels_are_background(tmp_
     lib = toy_library()
     cfg = SynthConfig.randomised().with_distractors((2, 3))
     paths = build_synth_cache("toy", lib, 1, 5, tmp_path, (64, 48), workers=1, config=cfg)
-    assert [p.name for p in paths] == ["cache-s5-n1-d2-3.npz"]  # never mistaken for a cache without them
+    assert len(paths) == 1 and paths[0].name.startswith("cache-s5-n1-") and paths[0].is_file()  # named apart
+    assert build_synth_cache("toy", lib, 1, 5, tmp_path, (64, 48), workers=1, config=cfg) == paths  # and reused
     s = next(iter(iter_synth_frames(lib, 1, seed=5, config=cfg)))
     names = [m.name for m in lib]
     t = sample_targets(s, names, {int(m.obj_id): m.name for m in lib}, (64, 48))
     lab = cv2.resize(s.extras["distractor_labels"].astype(np.int32), (32, 24), interpolation=cv2.INTER_NEAREST)
     parts = cv2.resize(np.any([g.mask_visib for g in s.gt], 0).astype(np.uint8), (32, 24), interpolation=cv2.INTER_NEAREST)
     assert (lab >= 0).any() and (t["cls"][(lab >= 0) & (parts == 0)] == 0).all()
+
+
+def test_train_segmenter_renders_with_a_synth_config_file_and_a_cell(tmp_path):
+    import dataclasses as dc
+
+    import yaml
+
+    from cellpose6d.cell import BinGeometry, default_cell
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.train.segmenter import build_synth_cache, load_cache
+
+    y = tmp_path / "synth.yaml"
+    y.write_text(yaml.safe_dump({"camera": {"width": 96, "height": 72}, "max_parts": 2}))
+    cfg = SynthConfig.randomised().updated_from_yaml(y)
+    assert (cfg.camera.width, cfg.camera.height, cfg.max_parts) == (96, 72, 2)
+    assert cfg.camera.fx_range == SynthConfig.randomised().camera.fx_range  # the rest of the preset kept
+    cell = dc.replace(default_cell(), bin=BinGeometry(inner_size=(0.3, 0.25, 0.05)))
+    lib = toy_library()
+    a = build_synth_cache("toy", lib, 1, 3, tmp_path, (64, 48), workers=1, config=cfg)
+    b = build_synth_cache("toy", lib, 1, 3, tmp_path, (64, 48), workers=1, config=cfg, cell=cell)
+    assert a != b and load_cache(a)["cls"].shape == (1, 24, 32)  # another cell, another cache
+    with pytest.raises(ConfigError):
+        SynthConfig.randomised().updated_from_yaml(tmp_path / "missing.yaml")

@@ -91,6 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-seg-augment", action="store_true",
                    help="--segmenter: no photometric jitter of the RGB input (hue, gains, contrast, gamma, noise)")
     p.add_argument("--seg-height", type=int, default=240, help="--segmenter: network input height (px)")
+    p.add_argument("--synth-config", default=None, metavar="YAML",
+                   help="--segmenter --synth: SynthConfig fields on top of the randomised look (e.g. a dataset's camera)")
+    p.add_argument("--synth-cell", default=None, metavar="YAML",
+                   help="--segmenter --synth: cell file whose bin / table the frames are rendered in (default: the built-in cell)")
     p.add_argument("--cache", nargs="+", default=[], metavar="NPZ",
                    help="--segmenter: cached training frames of earlier runs (OUT/cache-*.npz) to train on too")
     p.add_argument("--distractors", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),

@@ -1,7 +1,8 @@
 """Training of the centre-voting scene segmenter (``cellpose6d train --segmenter centervote-rgbd ...``).
 
-Data: synthetic bin scenes with the randomised look (:meth:`SynthConfig.randomised`), or a BOP
-dataset's GT visible masks. Every frame is turned once into the network input at
+Data: synthetic bin scenes with the randomised look (:meth:`SynthConfig.randomised`; a YAML of
+SynthConfig fields on top, a cell file and distractors are options), or a BOP dataset's GT
+visible masks. Every frame is turned once into the network input at
 ``input_size`` and its targets at half that resolution (class per pixel; offset to the
 instance centre: mean pixel of the visible mask, median measured depth), cached as
 ``OUT/cache-*.npz``. Synthetic frames are rendered by ``workers`` processes, worker ``w``
@@ -15,6 +16,7 @@ ranges (:func:`heldout_look_config`), scored with :mod:`cellpose6d.eval.segmenta
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -28,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from ..cell import Cell
 from ..data.bop import BopSample
 from ..data.synth.config import CameraConfig, LookConfig, SynthConfig
 from ..errors import CheckpointError, ConfigError, InputError
@@ -129,7 +132,7 @@ def _stack(items: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 
 def _synth_worker(args: tuple) -> str:
-    lib_spec, n, seed, cfg_dict, names, input_size, path = args
+    lib_spec, n, seed, cfg_dict, cell_dict, names, input_size, path = args
     from ..data.synth.generator import iter_synth_frames
     from ..objects.library import load_library
     from .toy import toy_library
@@ -137,17 +140,24 @@ def _synth_worker(args: tuple) -> str:
     library = toy_library() if lib_spec == "toy" else load_library(lib_spec, with_grasps=False)
     id_to_name = {int(m.obj_id): m.name for m in library}
     cfg = SynthConfig.from_dict(cfg_dict)
+    cell = None if cell_dict is None else Cell.from_dict(cell_dict)
     items = [sample_targets(s, names, id_to_name, input_size)
-             for s in iter_synth_frames(library, n, seed=seed, config=cfg, progress=seed % 1000 == 0)]
+             for s in iter_synth_frames(library, n, seed=seed, config=cfg, cell=cell, progress=seed % 1000 == 0)]
     np.savez(path, **_stack(items))
     return path
 
 
 def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synth_seed: int, out_dir: Path,
-                      input_size: tuple[int, int], workers: int = 2, config: SynthConfig | None = None) -> list[Path]:
-    """Render ``n_frames`` randomised frames into ``out_dir/cache-w{w}.npz`` (reused when present)."""
+                      input_size: tuple[int, int], workers: int = 2, config: SynthConfig | None = None,
+                      cell: Cell | None = None) -> list[Path]:
+    """Render ``n_frames`` frames of ``config`` (default: the randomised look) in ``cell`` (default:
+    the built-in one) into ``out_dir/cache-s{seed}-n{n}[-{hash}].npz``, reused when present; the
+    hash of the config and cell names every cache that is not the default's."""
     cfg = config or SynthConfig.randomised()
-    tag = "-d{}-{}".format(*cfg.distractors.count) if cfg.distractors.count[1] > 0 else ""
+    cell_dict = None if cell is None else json.loads(json.dumps(cell.to_dict()))
+    key = json.dumps([cfg.to_dict(), cell_dict], sort_keys=True, default=str)
+    default = json.dumps([SynthConfig.randomised().to_dict(), None], sort_keys=True, default=str)
+    tag = "" if key == default else "-" + hashlib.sha256(key.encode()).hexdigest()[:10]
     names = [m.name for m in library]
     per = [n_frames // workers + (1 if w < n_frames % workers else 0) for w in range(workers)]
     jobs, paths = [], []
@@ -155,7 +165,8 @@ def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synt
         p = out_dir / f"cache-s{synth_seed + w}-n{n}{tag}.npz"
         paths.append(p)
         if n and not p.is_file():
-            jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), names, input_size, str(p)))
+            jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), cell_dict, names, input_size,
+                         str(p)))
     if jobs:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
             list(pool.map(_synth_worker, jobs))
@@ -370,11 +381,17 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     size = (int(args.seg_width), int(args.seg_height))
     if args.synth:
         synth, desc = SynthConfig.randomised(), "SynthConfig.randomised()"
+        if getattr(args, "synth_config", None):
+            synth = synth.updated_from_yaml(args.synth_config)
+            desc += f" updated from {args.synth_config}"
         if getattr(args, "distractors", None):
             synth = synth.with_distractors(tuple(int(v) for v in args.distractors))
             desc += ".with_distractors(({}, {}))".format(*args.distractors)
+        cell = Cell.from_yaml(args.synth_cell) if getattr(args, "synth_cell", None) else None
+        if cell is not None:
+            desc += f", cell {args.synth_cell}"
         paths = build_synth_cache(args.objects, library, int(args.synth), int(args.synth_seed), out, size,
-                                  workers=int(args.workers), config=synth)
+                                  workers=int(args.workers), config=synth.validate(), cell=cell)
         data_desc = {"synth_frames": int(args.synth), "synth_seeds": [int(args.synth_seed) + w for w in range(int(args.workers))],
                      "synth_config": desc}
     elif args.data:

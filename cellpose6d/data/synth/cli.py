@@ -13,8 +13,6 @@ import dataclasses
 import time
 from pathlib import Path
 
-import yaml
-
 from ...errors import ConfigError
 from .config import SENSORS, SynthConfig
 
@@ -56,19 +54,7 @@ def _library(spec: str):
 def build_config(args: argparse.Namespace) -> SynthConfig:
     cfg = SynthConfig.randomised() if args.randomised else SynthConfig()
     if args.config:
-        p = Path(args.config)
-        if not p.is_file():
-            raise ConfigError(f"synth config {p} does not exist")
-        try:
-            d = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"synth config {p} is not valid YAML: {e}") from e
-        if not isinstance(d, dict):
-            raise ConfigError(f"synth config {p}: expected a mapping, got {type(d).__name__}")
-        base = cfg.to_dict()
-        for k, v in d.items():  # file values replace the preset's, field by field
-            base[k] = {**base[k], **v} if isinstance(base.get(k), dict) and isinstance(v, dict) else v
-        cfg = SynthConfig.from_dict(base)
+        cfg = cfg.updated_from_yaml(args.config)
     over = {k: v for k, v in (("min_parts", args.min_parts), ("max_parts", args.max_parts),
                                ("views_per_scene", args.views_per_scene),
                                ("sensor", args.sensor)) if v is not None}
