@@ -52,6 +52,7 @@ from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
+from ..geometry.transforms import backproject, invert, project, transform_points
 from ..nn.encdec import EncoderDecoder
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
@@ -145,11 +146,11 @@ def cell_roi(K: CameraIntrinsics, T_base_cam: np.ndarray, cell, above_m: float, 
         return None
     L, Wb, Hb = b.inner_size
     x, y = L / 2 + b.wall, Wb / 2 + b.wall
-    corners = np.array([[sx * x, sy * y, z, 1.0] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, b.floor + Hb + above_m)])
-    P = (np.linalg.inv(T_base_cam) @ b.T_base_bin @ corners.T)[:3]
-    if (P[2] < 0.05).any():
+    corners = np.array([[sx * x, sy * y, z] for sx in (-1, 1) for sy in (-1, 1) for z in (0.0, b.floor + Hb + above_m)])
+    P = transform_points(invert(T_base_cam) @ b.T_base_bin, corners)
+    if (P[:, 2] < 0.05).any():
         return None
-    u, v = K.fx * P[0] / P[2] + K.cx, K.fy * P[1] / P[2] + K.cy
+    u, v = project(K, P).T
     W, H = K.width, K.height
     u0, u1 = max(u.min() - margin * W, 0.0), min(u.max() + margin * W, float(W))
     v0, v1 = max(v.min() - margin * H, 0.0), min(v.max() + margin * H, float(H))
@@ -443,7 +444,7 @@ class CenterVoteSegmenter(Segmenter):
     def predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None = None) -> dict[str, Any]:
         """Network outputs at half the input resolution for the frame or its pixels ``roi``
         (u0, v0, u1, v1): ``probs`` (n_classes, h, w) softmax, ``offsets`` (3, h, w) (du, dv
-        input px; dz m), the resized depth ``depth_filled``, the input's camera ``K`` and ``roi``."""
+        input px; dz m), the resized depth ``depth_filled`` and the input's camera ``K``."""
         rgb, depth, K = resize_frame(frame, self.input_size, roi)
         x, zf = network_input(rgb, depth, K, self.modality)
         if self.threads > 0:
@@ -467,7 +468,7 @@ class CenterVoteSegmenter(Segmenter):
         off = off.numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX
         off[2] *= DZ_SCALE_M
-        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K, "roi": roi}
+        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K}
 
     def segment(self, frame: Frame, library: ObjectLibrary, cell=None,
                 given: list[Instance] | None = None) -> list[Instance]:
@@ -486,8 +487,6 @@ class CenterVoteSegmenter(Segmenter):
             w, h = self.input_size
             roi = cell_roi(frame.intrinsics, T_base_cam, cell, float(self._geometry[0].max()), w / h, self.max_zoom)
         maps = self.predict_maps(frame, roi)
-        from ..geometry.transforms import backproject
-
         P = backproject(frame.depth, frame.intrinsics, organised=True)  # once per frame, for both tests
 
         def not_cell(candidates: np.ndarray) -> np.ndarray:
@@ -495,7 +494,13 @@ class CenterVoteSegmenter(Segmenter):
             (only the candidates are tested, a few percent of the frame)."""
             return ~self._background.background_mask(P, candidates & (frame.depth > 0), frame, cell)
 
-        out = self.instances_from_maps(maps, frame.shape, not_cell)
+        if roi is None:
+            out = self.instances_from_maps(maps, frame.shape, not_cell)
+        else:  # clusters of the crop, their masks placed back into the frame
+            u0, v0, u1, v1 = roi
+            out = self.instances_from_maps(maps, (v1 - v0, u1 - u0),
+                                           lambda cand: not_cell(_embed(cand, frame.shape, roi))[v0:v1, u0:u1], (u0, v0))
+            out = [dataclasses.replace(inst, mask=_embed(inst.mask, frame.shape, roi)) for inst in out]
         if self.grow_px > 0 and out:
             out = self._grow(frame, not_cell, out)
         return out
@@ -563,17 +568,11 @@ class CenterVoteSegmenter(Segmenter):
 
     def instances_from_maps(self, maps: dict[str, Any], full_shape: tuple[int, int],
                             keep=None, origin: tuple[int, int] = (0, 0)) -> list[Instance]:
-        """Instances of the network outputs ``maps`` (:meth:`predict_maps`) with masks at the
-        frame's ``full_shape`` (H, W); ``keep``: None, or a function of the (H, W) bool candidate
-        pixels giving the (H, W) bool pixels allowed in a mask; ``origin``: the (u, v) of these
-        maps' pixel (0, 0) in the frame (for the notes)."""
+        """Instances of the network outputs ``maps`` (:meth:`predict_maps`) with masks at
+        ``full_shape`` (H, W), the frame's or its crop's; ``keep``: None, or a function of the
+        (H, W) bool candidate pixels giving the (H, W) bool pixels allowed in a mask; ``origin``:
+        the (u, v) in the frame of the crop's pixel (0, 0) (for the notes)."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
-        roi = maps.get("roi")
-        if roi is not None:  # clusters of the crop, masks placed back into the frame
-            u0, v0, u1, v1 = roi
-            crop_keep = None if keep is None else (lambda cand: keep(_embed(cand, full_shape, roi))[v0:v1, u0:u1])
-            out = self.instances_from_maps(maps | {"roi": None}, (v1 - v0, u1 - u0), crop_keep, (u0, v0))
-            return [dataclasses.replace(inst, mask=_embed(inst.mask, full_shape, roi)) for inst in out]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
         if not fg.any():
