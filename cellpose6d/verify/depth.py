@@ -252,9 +252,11 @@ class DepthVerifier:
 def class_prior(instances: list[Instance], hypotheses: list[Hypothesis], weight: float) -> list[float] | None:
     """Per hypothesis ``weight`` x ln(p) of its class under its instance's ``obj_probs``
     (p floored at 1e-3), or None where no instance has probabilities over several classes."""
+    if weight <= 0.0:
+        return None
     probs = {i.instance_id: dict(zip(i.obj_ids, i.obj_probs)) for i in instances
              if len(i.obj_probs) > 1 and len(set(i.obj_ids)) > 1}
-    if weight <= 0.0 or not probs:
+    if not probs:
         return None
     return [weight * float(np.log(max(probs[h.instance_id].get(h.obj_id, 0.0), 1e-3))) if h.instance_id in probs else 0.0
             for h in hypotheses]
@@ -280,7 +282,7 @@ def best_per_instance(hypotheses: list[Hypothesis], scores: list[VerifyScores], 
     instance's scores carry an edge score, the best of those by ``(1 - edge_weight) * score +
     edge_weight * edge`` wins (they are the close contenders; the rest are beaten on depth).
     ``prior``: per hypothesis, a term added to the ranking value (:func:`class_prior`)."""
-    best: dict[int, tuple[float, tuple]] = {}
+    best: dict[int, tuple[tuple, tuple[Hypothesis, VerifyScores]]] = {}  # instance -> (ranking key, choice)
 
     def key(h: Hypothesis, s: VerifyScores, a: float) -> tuple[bool, float, float]:
         if s.edge is None:
