@@ -22,7 +22,7 @@ settings (``--render-config``, ``--render-cell``, a seed never trained on) besid
 to tell what it has not learned from what does not carry over to the sensor.
 
     python benchmarks/segmentation_real.py --data ../shared/data/ycbv \\
-        --weights out/ycbv-seg/train/centervote-depth.pt --json /tmp/segmentation_real.json
+        --weights out/ycbv-seg/train/centervote-depth.pt --json out/segmentation_real.json
 """
 from __future__ import annotations
 
