@@ -12,7 +12,13 @@ instances), with its ratio to the first configuration's (the FPFH pipeline in th
     python benchmarks/hybrid_accuracy.py --frames 12 --seed 777 --configs product fast --threads 1
 
 ``--configs`` runs named configurations (``PipelineConfig.named``) instead, with GT masks and
-collision and grasps off, each with its own stages and second opinion.
+collision and grasps off, each with its own stages and second opinion. ``--layout upright``
+renders the frames with ``SynthConfig.tabletop()`` (parts standing apart in stable poses,
+oblique table-top cameras) instead of the default piles; ``--cell`` and ``--synth-config`` give
+the cell and SynthConfig fields on top:
+
+    python benchmarks/hybrid_accuracy.py --frames 20 --seed 777 --configs product --threads 1 \
+        --layout upright --cell examples/tabletop_cell.yaml
 """
 from __future__ import annotations
 
@@ -39,6 +45,10 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--configs", nargs="*", default=None,
                     help="named configurations (product, fast, classical) instead of the estimator / tau set")
+    ap.add_argument("--layout", choices=("pile", "upright"), default="pile",
+                    help="pile: SynthConfig() (default); upright: SynthConfig.tabletop()")
+    ap.add_argument("--cell", default=None, help="cell YAML to render in (default: the built-in cell)")
+    ap.add_argument("--synth-config", default=None, help="YAML of SynthConfig fields on top of the layout's config")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -46,15 +56,23 @@ def main() -> int:
     from tqdm import tqdm
 
     from cellpose6d import Pipeline
+    from cellpose6d.cell import Cell
     from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
     from cellpose6d.data.bop import gt_instances
+    from cellpose6d.data.synth.config import SynthConfig
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.metrics import add, adds, auc, recall_at
     from cellpose6d.objects.library import load_library
 
     lib = load_library("builtin", with_grasps=False)
     print(f"command: python {' '.join(sys.argv)}")
-    samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, progress=True))
+    synth = SynthConfig.tabletop() if args.layout == "upright" else None
+    if args.synth_config:
+        synth = (synth or SynthConfig()).updated_from_yaml(args.synth_config)
+    cell = Cell.from_yaml(args.cell) if args.cell else None
+    t0, c0 = time.perf_counter(), time.process_time()
+    samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=synth, cell=cell, progress=True))
+    print(f"rendered {len(samples)} frames in {time.perf_counter() - t0:.1f} s wall, {time.process_time() - c0:.1f} s CPU")
     est_params = {"num_threads": args.threads} | ({"weights": args.weights} if args.weights else {})
     off = dict(segmenter=StageConfig("gt"), refiner=StageConfig(args.refiner), collision=CollisionConfig(enabled=False),
                grasps=GraspConfig(enabled=False), num_threads=args.threads)

@@ -5,6 +5,7 @@ Example::
     cellpose6d synth --objects builtin --frames 200 --seed 7 --out out/synth
     cellpose6d synth --objects builtin --frames 200 --randomised --sensor kinect --out out/synth-kinect
     cellpose6d synth --objects builtin --frames 200 --randomised --distractors 1 4 --out out/synth-distractors
+    cellpose6d synth --objects builtin --frames 200 --tabletop --cell examples/tabletop_cell.yaml --out out/synth-upright
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import time
 from pathlib import Path
 
 from ...errors import ConfigError
-from .config import SENSORS, SynthConfig
+from .config import LAYOUTS, SENSORS, SynthConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,6 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--randomised", action="store_true",
                    help="start from the training preset SynthConfig.randomised() (random looks, wider camera "
                         "ranges, mixed sensor) instead of the defaults; a --config file is read on top of it")
+    p.add_argument("--tabletop", action="store_true",
+                   help="start from the table-top preset SynthConfig.tabletop() (parts standing apart in stable "
+                        "poses, oblique cameras 0.5-1.5 m away) instead of the defaults; not with --randomised")
+    p.add_argument("--layout", choices=LAYOUTS, default=None,
+                   help="pile: dropped into the bin with physics (default); upright: standing apart in stable "
+                        "poses on the bin floor, or on the table in a cell without a bin")
     p.add_argument("--distractors", type=int, nargs=2, default=None, metavar=("LOW", "HIGH"),
                    help="objects outside the library per pile, uniform in [LOW, HIGH] (default 0 0: none; "
                         "they occlude the parts but are not ground truth)")
@@ -52,12 +59,17 @@ def _library(spec: str):
 
 
 def build_config(args: argparse.Namespace) -> SynthConfig:
-    cfg = SynthConfig.randomised() if args.randomised else SynthConfig()
+    if args.randomised and args.tabletop:
+        raise ConfigError("--randomised and --tabletop are two starting presets; choose one (a --config YAML "
+                          "can add the other's fields)")
+    cfg = (SynthConfig.randomised() if args.randomised else
+           SynthConfig.tabletop() if args.tabletop else SynthConfig())
     if args.config:
         cfg = cfg.updated_from_yaml(args.config)
     over = {k: v for k, v in (("min_parts", args.min_parts), ("max_parts", args.max_parts),
                                ("views_per_scene", args.views_per_scene),
-                               ("sensor", args.sensor)) if v is not None}
+                               ("sensor", args.sensor), ("layout", args.layout))
+            if v is not None}
     cfg = dataclasses.replace(cfg, **over)
     cam = {k: v for k, v in (("width", args.width), ("height", args.height)) if v is not None}
     if cam:

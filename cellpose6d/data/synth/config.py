@@ -194,8 +194,11 @@ class CameraConfig:
     """Camera placement and intrinsics.
 
     The camera looks at a target point on the bin floor (bin centre + uniform jitter of
-    ``target_jitter_m`` in x/y) from ``distance_m`` away, tilted up to ``max_tilt_deg`` from
-    vertical, rolled uniformly in ``roll_deg`` about its optical axis. Focal length is
+    ``target_jitter_m`` in x/y; the table's centre in a cell without a bin) from ``distance_m``
+    away, tilted ``min_tilt_deg`` to ``max_tilt_deg`` from vertical (uniform over that band of
+    the sphere), rolled uniformly in ``roll_deg`` about its optical axis. Roll 0 puts image up
+    along base +x; with ``level_roll`` it puts image up along base +z instead (a level horizon,
+    as a person holds a camera over a table; views within 1 deg of vertical keep base +x). Focal length is
     uniform in ``fx_range`` at a 640 px wide image (scaled to ``width``), fy = fx (1 + N(0, aspect_jitter)),
     principal point = image centre + N(0, pp_jitter_px)."""
 
@@ -208,6 +211,8 @@ class CameraConfig:
     max_tilt_deg: float = 20.0
     roll_deg: tuple[float, float] = (-180.0, 180.0)
     target_jitter_m: float = 0.05
+    min_tilt_deg: float = 0.0
+    level_roll: bool = False
 
 
 @dataclass
@@ -298,6 +303,43 @@ class LookConfig:
         return self
 
 
+LAYOUTS = ("pile", "upright")
+
+
+@dataclass
+class UprightConfig:
+    """The ``upright`` layout (:mod:`cellpose6d.data.synth.upright`): parts stand apart on the
+    support (the bin floor, or the table top in a cell without a bin), each in one of its
+    quasi-static stable poses on a plane (``trimesh.poses.compute_stable_poses``: the convex
+    hull's faces the centre of mass rolls to, with the probability of landing on each when
+    dropped at a uniformly random orientation), drawn by that probability, at a uniformly random
+    yaw and position. Poses less likely than ``min_probability`` are left out (the rest
+    renormalised). Parts touch the plane at their lowest vertex and do not overlap: their
+    footprints (the convex hull of the mesh projected onto the plane) keep ``gap_m`` apart and
+    ``margin_m`` inside the support (the bin's inner walls or the table's edge), and within the
+    centred ``area_m`` (length x, width y, m) of it when given (a cluster of parts on a large
+    table, as in table-top datasets; None: the whole support); a part gets
+    ``attempts`` random positions, and is left out when none is free (a crowded support holds
+    fewer than the drawn number of parts). Nothing leans on or stands on anything else."""
+
+    min_probability: float = 0.0
+    gap_m: float = 0.005
+    margin_m: float = 0.01
+    area_m: tuple[float, float] | None = None
+    attempts: int = 40
+
+    def validate(self) -> "UprightConfig":
+        if not 0 <= self.min_probability < 1:
+            raise ConfigError(f"upright.min_probability must be in [0, 1), got {self.min_probability}")
+        if not 0 <= self.gap_m <= 0.5 or not 0 <= self.margin_m <= 0.5:
+            raise ConfigError(f"upright.gap_m and margin_m: need 0..0.5 m, got {self.gap_m}, {self.margin_m}")
+        if self.area_m is not None and (len(self.area_m) != 2 or not all(0 < a <= 10 for a in self.area_m)):
+            raise ConfigError(f"upright.area_m: expected (length, width) in (0, 10] m or None, got {self.area_m}")
+        if not isinstance(self.attempts, (int,)) or isinstance(self.attempts, bool) or not 1 <= self.attempts <= 10000:
+            raise ConfigError(f"upright.attempts must be an integer in [1, 10000], got {self.attempts!r}")
+        return self
+
+
 DISTRACTOR_KINDS = ("box", "plate", "cylinder", "sphere", "capsule", "hull")
 
 
@@ -336,7 +378,9 @@ class SynthConfig:
     sensor model (``SENSORS``; ``basic`` by default, ``mixed`` in :meth:`randomised`).
     ``distractors``: objects not in the library in the pile (:class:`DistractorConfig`; none by
     default and in :meth:`randomised`; :meth:`with_distractors` and :meth:`distractor_look`
-    switch them on)."""
+    switch them on). ``layout``: how the parts are laid out (``LAYOUTS``): ``pile`` (default) drops
+    them into the bin with physics (:class:`PhysicsConfig`); ``upright`` stands them apart in
+    stable resting poses (:class:`UprightConfig`, :meth:`tabletop` with table-top cameras)."""
 
     min_parts: int = 1
     max_parts: int = 8
@@ -351,6 +395,8 @@ class SynthConfig:
     stereo: StereoConfig = field(default_factory=StereoConfig)
     tof: TofConfig = field(default_factory=TofConfig)
     distractors: DistractorConfig = field(default_factory=DistractorConfig)
+    layout: str = "pile"
+    upright: UprightConfig = field(default_factory=UprightConfig)
     rgb_enabled: bool = True
     depth_scale_mm: float = 0.1
     split: str = "train_synth"
@@ -367,6 +413,11 @@ class SynthConfig:
             raise ConfigError(f"image size {c.width}x{c.height} too small; expected at least 8x8")
         if not 0 < c.distance_m[0] <= c.distance_m[1]:
             raise ConfigError(f"camera distance range must be positive and ordered, got {c.distance_m}")
+        if not 0 <= c.min_tilt_deg <= c.max_tilt_deg <= 90:
+            raise ConfigError(f"camera tilt: need 0 <= min_tilt_deg <= max_tilt_deg <= 90, got "
+                              f"{c.min_tilt_deg}..{c.max_tilt_deg}")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         if not 0 < c.fx_range[0] <= c.fx_range[1]:
             raise ConfigError(f"fx_range must be positive and ordered, got {c.fx_range}")
         if self.rgb_ext not in (".jpg", ".png"):
@@ -390,6 +441,7 @@ class SynthConfig:
             raise ConfigError("tof: sigma_ref_m >= 0, amp_min >= 0 and multipath_radius_px >= 1 expected")
         self.look.validate()
         self.distractors.validate()
+        self.upright.validate()
         return self
 
     @classmethod
@@ -399,6 +451,18 @@ class SynthConfig:
         depth sensor."""
         cam = CameraConfig(fx_range=(480.0, 720.0), distance_m=(0.35, 1.3), max_tilt_deg=30.0, pp_jitter_px=10.0)
         base: dict[str, Any] = dict(camera=cam, look=LookConfig(enabled=True), max_parts=12, sensor="mixed")
+        base.update(kw)
+        return cls(**base).validate()
+
+    @classmethod
+    def tabletop(cls, **kw: Any) -> "SynthConfig":
+        """Table-top preset: the ``upright`` layout seen the way table-top datasets are filmed
+        (YCB-Video-like): parts within 0.5 x 0.4 m of the support's centre, camera 0.5-1.5 m
+        from it, 20-70 deg from vertical, level horizon rolled within +-15 deg; the default look
+        and sensor (``kw`` overrides any field)."""
+        cam = CameraConfig(distance_m=(0.5, 1.5), min_tilt_deg=20.0, max_tilt_deg=70.0, level_roll=True,
+                           roll_deg=(-15.0, 15.0), target_jitter_m=0.05)
+        base: dict[str, Any] = dict(camera=cam, layout="upright", upright=UprightConfig(area_m=(0.5, 0.4)))
         base.update(kw)
         return cls(**base).validate()
 
@@ -442,7 +506,7 @@ class SynthConfig:
         """From a (YAML) mapping; unknown keys raise ConfigError."""
         subs = {"camera": CameraConfig, "noise": DepthNoiseConfig, "physics": PhysicsConfig, "rgb": RgbConfig,
                 "look": LookConfig, "distractors": DistractorConfig, "kinect": KinectConfig, "stereo": StereoConfig,
-                "tof": TofConfig}
+                "tof": TofConfig, "upright": UprightConfig}
         if not isinstance(d, dict):
             raise ConfigError(f"synth config: expected a mapping, got {type(d).__name__}")
         kw: dict[str, Any] = {}

@@ -1,8 +1,10 @@
 """Synthetic bin-picking frames: physics drop -> camera views -> ray cast -> noise/shading -> BOP.
 
-Each *scene* is one pybullet drop of 1..N parts into the cell's bin; ``views_per_scene``
-cameras then look at the same pile (amortises physics; one BOP scene folder per pile,
-world = robot base, so every image has ``cam_R_w2c``/``cam_t_w2c``).
+Each *scene* is one pybullet drop of 1..N parts into the cell's bin (``layout: pile``), or
+1..N parts standing apart in stable poses on the bin floor or table top (``layout: upright``,
+:mod:`cellpose6d.data.synth.upright`); ``views_per_scene`` cameras then look at the same
+layout (amortises physics; one BOP scene folder per layout, world = robot base, so every
+image has ``cam_R_w2c``/``cam_t_w2c``).
 
 Determinism: scene ``s`` draws everything from ``np.random.SeedSequence([seed, s])``, so a
 scene does not depend on how many frames are requested, and the same seed gives
@@ -34,6 +36,7 @@ from .noise import apply_depth_noise, apply_sensor
 from .physics import PhysicsDropper
 from .scene import sample_camera, sample_intrinsics, static_meshes
 from .shading import random_light_dir, shade_rgb
+from .upright import UprightPlacer
 
 
 def _invert(T: np.ndarray) -> np.ndarray:
@@ -65,17 +68,34 @@ def _penetration_pairs(dropper: PhysicsDropper, models: list[ObjectModel], poses
 
 
 class SceneSampler:
-    """Samples piles (object choice + physics) for a library in a cell."""
+    """Samples layouts (object choice + physics drop, or upright placement) for a library in a cell."""
 
     def __init__(self, library: ObjectLibrary, cell: Cell, config: SynthConfig) -> None:
         if len(library) == 0:
             raise InputError("object library is empty; expected at least one part to drop")
         self.models = list(library)
         self.cell, self.cfg = cell, config
-        self.dropper = PhysicsDropper(cell, config.physics)
+        self.dropper = self.placer = None
+        if config.layout == "upright":
+            self.placer = UprightPlacer(library, cell, config.upright)
+        else:
+            self.dropper = PhysicsDropper(cell, config.physics)
 
     def close(self) -> None:
-        self.dropper.close()
+        if self.dropper is not None:
+            self.dropper.close()
+
+    def sample_upright(self, parts: list[ObjectModel], rng: np.random.Generator,
+                       distractors: list[ObjectModel], drng: np.random.Generator | None):
+        """The ``upright`` layout: the parts placed first (drawing from ``rng``), then the
+        distractors in the space left (from ``drng``, their stable poses computed per layout),
+        so the parts do not depend on the distractors."""
+        idx, poses, taken = self.placer.place(parts, rng)
+        out: tuple = ([parts[i] for i in idx], poses, [], [])
+        if distractors:
+            didx, dposes, _ = self.placer.place(distractors, drng, occupied=taken, cached=False)
+            out = (out[0], out[1], [distractors[i] for i in didx], dposes)
+        return out
 
     def sample(self, rng: np.random.Generator, distractors: list[ObjectModel] | None = None,
                drng: np.random.Generator | None = None) -> tuple[list[ObjectModel], list[np.ndarray],
@@ -88,6 +108,8 @@ class SceneSampler:
         n = int(rng.integers(c.min_parts, c.max_parts + 1))
         parts = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
         extra = list(distractors or [])
+        if self.placer is not None:
+            return self.sample_upright(parts, rng, extra, drng)
         is_part = np.ones(n + len(extra), bool)
         if extra:
             is_part[drop_slots(n, len(extra), drng)] = False

@@ -37,13 +37,17 @@ def static_meshes(cell: Cell) -> tuple[list[trimesh.Trimesh], list[str]]:
     return meshes, names
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float, level: bool = False) -> np.ndarray:
     """T_base_cam of a camera at ``eye`` whose optical axis (+z) points at ``target``,
     rotated by ``roll`` (rad) about that axis. Image "up" (-y) is as close as possible to
-    base +x before the roll (any fixed choice works; the roll randomises it)."""
+    base +x before the roll (any fixed choice works when the roll is uniform), or with
+    ``level`` to base +z (a level horizon; not for axes within 1 deg of vertical, which keep +x)."""
     z = np.asarray(target, float) - np.asarray(eye, float)
     z /= np.linalg.norm(z)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    if level and abs(z[2]) < np.cos(np.deg2rad(1.0)):
+        ref = np.array([0.0, 0.0, 1.0])
+    else:
+        ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     y = -(ref - z * (ref @ z))  # image down = -ref projected onto the image plane
     y /= np.linalg.norm(y)
     x = np.cross(y, z)
@@ -68,8 +72,9 @@ def sample_intrinsics(cfg: CameraConfig, rng: np.random.Generator) -> CameraIntr
 
 def sample_camera(cell: Cell, cfg: CameraConfig, rng: np.random.Generator) -> np.ndarray:
     """T_base_cam above the bin: looks at the bin floor centre (+ jitter) from a distance
-    uniform in ``cfg.distance_m``, tilted from vertical by up to ``cfg.max_tilt_deg``
-    (uniform over the spherical cap), rolled uniformly in ``cfg.roll_deg``."""
+    uniform in ``cfg.distance_m``, tilted from vertical by ``cfg.min_tilt_deg`` to
+    ``cfg.max_tilt_deg`` (uniform over that band of the sphere), rolled uniformly in
+    ``cfg.roll_deg`` (about a level horizon with ``cfg.level_roll``)."""
     if cell.bin is not None:
         T_bin = cell.bin.T_base_bin
         target = T_bin[:3, 3] + T_bin[:3, 2] * cell.bin.floor
@@ -79,10 +84,10 @@ def sample_camera(cell: Cell, cfg: CameraConfig, rng: np.random.Generator) -> np
         target = np.zeros(3)
     target = target + np.array([*rng.uniform(-cfg.target_jitter_m, cfg.target_jitter_m, 2), 0.0])
     cos_max = np.cos(np.deg2rad(cfg.max_tilt_deg))
-    cos_t = rng.uniform(cos_max, 1.0)
+    cos_t = rng.uniform(cos_max, np.cos(np.deg2rad(cfg.min_tilt_deg)))
     phi = rng.uniform(0, 2 * np.pi)
     sin_t = np.sqrt(max(0.0, 1 - cos_t ** 2))
     direction = np.array([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t])  # target -> eye
     d = rng.uniform(*cfg.distance_m)
     roll = np.deg2rad(rng.uniform(*cfg.roll_deg))
-    return look_at(target + d * direction, target, roll)
+    return look_at(target + d * direction, target, roll, level=cfg.level_roll)
