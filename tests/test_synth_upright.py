@@ -219,3 +219,19 @@ def test_bad_supports_raise_config_error(lib):
         SceneSampler(lib, bare, upright_cfg())
     with pytest.raises(ConfigError, match="no room"):
         SceneSampler(lib, cell, upright_cfg(upright=UprightConfig(margin_m=0.2)))
+
+
+def test_ycbv_examples_upright_and_pile(lib):
+    cfg = SynthConfig.randomised().updated_from_yaml(EXAMPLES / "ycbv_tabletop_synth.yaml")
+    pile = SynthConfig.randomised().updated_from_yaml(EXAMPLES / "ycbv_tabletop_pile.yaml")
+    assert cfg.layout == "upright" and cfg.camera.level_roll and cfg.camera.min_tilt_deg > 0
+    assert pile.layout == "pile" and pile.camera.max_tilt_deg == 55.0 and pile.camera.min_tilt_deg == 0.0
+    assert cfg.camera.fx_range == pile.camera.fx_range and cfg.look == pile.look and cfg.sensor == pile.sensor
+    cell = Cell.from_yaml(EXAMPLES / "ycbv_tabletop_cell.yaml")
+    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, width=160, height=120))
+    s = next(iter(iter_synth_frames(lib, 1, seed=3, config=cfg, cell=cell)))
+    assert len(s.gt) >= cfg.min_parts
+    for g in s.gt:
+        T = s.frame.T_base_cam @ g.T_cam_obj
+        v = np.asarray(lib[g.obj_id].mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+        assert abs(v[:, 2].min() - cell.bin.floor_height_base) < 1e-3  # standing on the tray's floor
