@@ -321,3 +321,54 @@ def test_failed_pnp_is_a_score_zero_hypothesis_with_reason(trained):
     h = est.estimate(s.frame, [Instance(s.gt[0].mask_visib, [lib[s.gt[0].obj_id].name], instance_id=0)], lib)[0]
     assert h.score == 0.0 and np.array_equal(h.T_cam_obj[:3, :3], np.eye(3))
     assert len(h.notes) == 1 and "PnP needs" in h.notes[0] and h.notes[0].startswith("gfanet-rgbd")
+
+
+# ------------------------------------------------------------------------------ input channels, coordinate boxes
+
+def test_mask_and_coordconv_channels():
+    """The trunk reads RGB + the instance mask rasterised from ``choose`` (closed by 5 x 5) +
+    x / y crop coordinates; the ablation without them reads RGB only."""
+    net = GFANet(2, 64, 32, **TINY)
+    b = _batch(B=1)
+    choose = torch.tensor([[5 * 32 + 7, 20 * 32 + 30]])
+    x = net.network_input(b["img"], choose)
+    assert x.shape == (1, 6, 32, 32) and torch.equal(x[:, :3], b["img"])
+    m = x[0, 3]
+    assert m[5, 7] == 1 and m[3:8, 5:10].min() == 1 and m[20, 30] == 1 and m[22, 31] == 1
+    assert m.sum() == 25 + 5 * 4 and m[5, 10] == 0 and m[12, 12] == 0
+    assert torch.allclose(x[0, 4, 0], (torch.arange(32) + 0.5) / 16 - 1) and torch.equal(x[0, 4, :, 3], x[0, 4, 9, 3].expand(32))
+    assert torch.allclose(x[0, 5, :, 0], (torch.arange(32) + 0.5) / 16 - 1)
+    plain = GFANet(2, 64, 32, mask_input=False, coord_input=False, **TINY)
+    assert plain.network_input(b["img"], choose) is b["img"]
+    b2 = _batch(B=2)
+    assert plain.eval()(b2["img"], b2["points"], b2["choose"], b2["obj_idx"])["coords"].shape == (2, 64, 3)
+
+
+def test_coordinate_boxes_scale_the_outputs_per_object():
+    boxes = [[[-0.01, -0.02, -0.03], [0.01, 0.02, 0.05]], [[-0.1, -0.1, 0.0], [0.1, 0.1, 0.02]]]
+    net = GFANet(2, 64, 32, coord_boxes=boxes, **TINY).eval()
+    with torch.no_grad():
+        net.head.out.weight.zero_()
+        net.head.out.bias.zero_()
+        net.head.out.bias[:, 0] = 1.0            # x output +1: the box's max x
+    b = _batch(B=2)
+    out = net(b["img"], b["points"], b["choose"], torch.tensor([0, 1]))
+    assert torch.allclose(out["coords"][0], torch.tensor([0.01, 0.0, 0.01]).expand(64, 3), atol=1e-6)
+    assert torch.allclose(out["coords"][1], torch.tensor([0.1, 0.0, 0.01]).expand(64, 3), atol=1e-6)
+    with pytest.raises(InputError, match="coord_boxes"):
+        GFANet(2, 64, 32, coord_boxes=boxes[:1], **TINY)
+
+
+def test_checkpoint_of_the_rgb_only_input_is_refused(tmp_path):
+    """Weights of the network without the mask / CoordConv channels and coordinate boxes (the
+    earlier layout) do not fit: a CheckpointError, never silently wrong inputs."""
+    from cellpose6d.errors import CheckpointError
+    from cellpose6d.weights import save_checkpoint
+
+    lib = toy_library()
+    kw = {"num_objects": len(lib), "num_points": CROP.num_points, "crop_size": CROP.crop_size, **TINY}
+    old = GFANet(**kw, mask_input=False, coord_input=False).state_dict()
+    old = {k: v for k, v in old.items() if not k.startswith("coord_")}
+    save_checkpoint(tmp_path / "old.pt", old, _meta(lib, kw))
+    with pytest.raises(CheckpointError, match="do not fit"):
+        GFANetEstimator.rgbd(weights=tmp_path / "old.pt", num_threads=None)

@@ -2,7 +2,7 @@
 
 Paper parts (section 3) and what they are here, CPU-scaled::
 
-    img (B,3,S,S) RGB crop
+    img (B,3,S,S) RGB crop [+ instance-mask channel + CoordConv x / y channels]
       --FeatureExtractor (3.2; HRNet in the paper, here the ResNet-18-structured trunk of
         cellpose6d.nn.resnet, stage outputs at strides 4/8/16/32 = HRNet's 4 branches)-->
         I_1..I_4 multi-scale maps
@@ -14,8 +14,9 @@ Paper parts (section 3) and what they are here, CPU-scaled::
         concatenated to G_in; V = lambda(G_in * F_in); F_att = tau(V w^T); F_out = F_att + F_in)-->
       --CoordinateWeightHead (the "separation" of F_out into M_GC and W_GA): x2 upsampling
         with the stride-2 stem feature, sampled at the ``choose`` pixels, per-point MLP with
-        per-object outputs --> object coordinates M_GC (B,N,3) m (object frame) and
-        weights W_GA = sigmoid(logit) (B,N) in (0, 1)
+        per-object outputs --> object coordinates M_GC (B,N,3) m (object frame; the outputs
+        are in units of the object's coordinate box: centre + half-extent * o) and weights
+        W_GA = sigmoid(logit) (B,N) in (0, 1)
     select_poses: 2D crop pixels (choose % S, choose // S) + M_GC with the crop intrinsics
       K_crop --> cv2.solvePnPRansac (EPnP) --> weighted Gauss-Newton / LM on the inliers'
       reprojection error, each residual multiplied by its W_GA (EPro-PnP's weighting
@@ -37,6 +38,19 @@ inference. Substitutions of scale (CPU): HRNet -> narrow ResNet-18 trunk; the pa
 up-sampled through stride-2 3x3 convolutions" is read as HRNet's low->high fusion: 1x1 conv
 + bilinear upsampling; softmax normalises w_ij (as in non-local blocks; the paper leaves the
 normalisation unstated).
+
+Inputs beyond the paper's RGB crop (``mask_input``, ``coord_input``, both on by default; off
+= the RGB-only trunk input). A crop of a part in a bin holds its neighbours too, and the RGB
+crop alone does not say which of them the pixels belong to: a fourth channel is the target
+instance's mask, rasterised from the ``choose`` pixels (which inference spreads over the
+instance mask and training samples from it) and closed by a 5 x 5 max-pool, so training and
+inference build it the same way and no depth is read. The paper gets the same cue from its
+zoomed-in detection crop. Two CoordConv channels (x, y of the pixel in the crop, in [-1, 1])
+tell the fully convolutional trunk where a pixel lies, which dense coordinate regression
+needs (a translation-equivariant trunk otherwise has to infer it from padding). The
+coordinate head's outputs are normalised per object (``coord_boxes``: each object's [min,
+max] of its model points, set by training from the library; GDR-Net / CDPN normalise their
+coordinate maps the same way), so every part's targets span about [-1, 1] whatever its size.
 
 Loss (``GFANet.training_loss``): the paper's L1 on M_GC (3.5.1), per pixel, divided by the
 object diameter (so parts of all sizes weigh alike), plus the weight term
@@ -362,13 +376,18 @@ class GFANet(nn.Module):
         num_objects: objects with their own output layers.
         num_points: N points per crop used in training (checks only; any N works).
         crop_size: S (>= 32: the trunk's stride-32 stage needs >= 1 px).
-        in_channels: 3 (RGB).
+        in_channels: 3 (RGB; the image channels of the contract's ``img``, without the added
+            mask / CoordConv channels).
         trunk_widths: the 4 stage widths of the feature extractor.
         pfa_reduction: r of the PFA modules.
         scale_width, gfam_channels: GFAM's per-scale projection width and C.
         head_width, head_hidden: the coordinate/weight head's pixel-feature width (= emb
             width D) and MLP width.
-        coord_scale: metres per output unit of the coordinate head (O(1) outputs for ~5 cm parts).
+        coord_scale: metres per output unit of the coordinate head where ``coord_boxes`` is None.
+        mask_input: the instance-mask channel (rasterised from ``choose``, see the module doc).
+        coord_input: the two CoordConv channels (crop x / y in [-1, 1]).
+        coord_boxes: per object [[xmin, ymin, zmin], [xmax, ymax, zmax]] m, (num_objects, 2,
+            3): the coordinate output o maps to centre + half-extent * o (None: coord_scale * o).
         pnp_ransac_px, pnp_ransac_iters, pnp_refine_iters: weighted-PnP settings (crop px).
         pfa: the PFA modules (False = the paper's ablation without PFA: I_1..I_4 go to GFAM as
             they are). gfam: GFAM's attention (False = the ablation without GFAM: F_out = F_in,
@@ -386,7 +405,8 @@ class GFANet(nn.Module):
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), pfa_reduction: int = 4, scale_width: int = 16,
                  gfam_channels: int = 64, head_width: int = 32, head_hidden: int = 64, coord_scale: float = 0.05,
                  pnp_ransac_px: float = 2.0, pnp_ransac_iters: int = 100, pnp_refine_iters: int = 10,
-                 pfa: bool = True, gfam: bool = True) -> None:
+                 pfa: bool = True, gfam: bool = True, mask_input: bool = True, coord_input: bool = True,
+                 coord_boxes: Sequence | None = None) -> None:
         super().__init__()
         if num_objects < 1:
             raise InputError(f"GFANet: num_objects must be >= 1, got {num_objects}")
@@ -395,9 +415,22 @@ class GFANet(nn.Module):
         self.num_objects, self.num_points = int(num_objects), int(num_points)
         self.crop_size, self.in_channels = int(crop_size), int(in_channels)
         self.coord_scale = float(coord_scale)
+        self.mask_input, self.coord_input = bool(mask_input), bool(coord_input)
+        # per-object box of the object coordinates: output o in about [-1, 1] -> centre + half * o (m)
+        if coord_boxes is None:
+            centre, half = torch.zeros(num_objects, 3), torch.full((num_objects, 3), float(coord_scale))
+        else:
+            b = torch.as_tensor(np.asarray(coord_boxes, dtype=np.float32))
+            if tuple(b.shape) != (num_objects, 2, 3) or not bool((b[:, 1] > b[:, 0]).all()):
+                raise InputError(f"GFANet: coord_boxes must be (num_objects={num_objects}, 2, 3) [min, max] per "
+                                 f"object with max > min, got {tuple(b.shape)}")
+            centre, half = (b[:, 0] + b[:, 1]) / 2, (b[:, 1] - b[:, 0]) / 2
+        self.register_buffer("coord_centre", centre)
+        self.register_buffer("coord_half", half)
+        n_in = int(in_channels) + int(self.mask_input) + 2 * int(self.coord_input)
         self.pnp = dict(ransac_px=float(pnp_ransac_px), ransac_iters=int(pnp_ransac_iters),
                         refine_iters=int(pnp_refine_iters))
-        self.features = FeatureExtractor(in_channels, trunk_widths)
+        self.features = FeatureExtractor(n_in, trunk_widths)
         self.pfa = (nn.ModuleList(PointwiseFeatureAttention(w, pfa_reduction) for w in self.features.widths)
                     if pfa else None)
         self.gfam = GeometryFeatureAggregation(self.features.widths, scale_width, gfam_channels, attention=gfam)
@@ -423,13 +456,31 @@ class GFANet(nn.Module):
     def graph(self, img: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor, return_attention: bool = False
               ) -> tuple[torch.Tensor, ...]:
         """The layers: coords (B, N, 3) m, conf (B, N), emb (B, N, D) (+ GFAM's w last)."""
-        stem, feats = self.features(img)
+        stem, feats = self.features(self.network_input(img, choose))
         if self.pfa is not None:
             feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
         g = self.gfam(feats, return_attention=return_attention)
         f_out, att = g if return_attention else (g, None)
         coords, logit, emb = self.head(f_out, stem, choose, self.crop_size, obj_idx)
-        return (coords * self.coord_scale, torch.sigmoid(logit), emb) + (() if att is None else (att,))
+        coords = self.coord_centre[obj_idx].unsqueeze(1) + coords * self.coord_half[obj_idx].unsqueeze(1)
+        return (coords, torch.sigmoid(logit), emb) + (() if att is None else (att,))
+
+    def network_input(self, img: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
+        """The trunk's input (B, 3 [+1] [+2], S, S): the RGB crop, then (``mask_input``) the
+        target instance's mask, rasterised from the ``choose`` pixels (all of them lie on the
+        instance's mask) and closed by a 5 x 5 max-pool, so the network knows which of the
+        parts in a bin crop it is to map, then (``coord_input``) CoordConv's x / y crop
+        coordinates in [-1, 1]."""
+        B, _, S, _ = img.shape
+        parts = [img]
+        if self.mask_input:
+            m = torch.zeros(B, S * S, dtype=img.dtype, device=img.device).scatter(
+                1, choose, torch.ones(choose.shape, dtype=img.dtype, device=img.device))
+            parts.append(F.max_pool2d(m.view(B, 1, S, S), 5, stride=1, padding=2))
+        if self.coord_input:
+            r = (torch.arange(S, dtype=img.dtype, device=img.device) + 0.5) / S * 2 - 1
+            parts += [r.view(1, 1, 1, S).expand(B, 1, S, S), r.view(1, 1, S, 1).expand(B, 1, S, S)]
+        return torch.cat(parts, 1) if len(parts) > 1 else img
 
     def finish(self, raw: dict[str, torch.Tensor], points: torch.Tensor, obj_idx: torch.Tensor
                ) -> dict[str, torch.Tensor]:

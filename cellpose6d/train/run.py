@@ -281,6 +281,12 @@ def default_net_kwargs(network_cls: type, models: list) -> dict[str, Any]:
     kw: dict[str, Any] = {}
     if "coord_objects" in params:
         kw["coord_objects"] = [i for i, m in enumerate(models) if not m.adds_symmetric]
+    if "coord_boxes" in params:   # per-object [min, max] of the object coordinates (m): normalised targets
+        import numpy as np
+
+        kw["coord_boxes"] = [np.stack([np.asarray(m.points if len(m.points) else m.mesh.vertices, float).min(0),
+                                       np.asarray(m.points if len(m.points) else m.mesh.vertices, float).max(0)]
+                                      ).tolist() for m in models]
     if "keypoints" in params:
         import numpy as np
 
