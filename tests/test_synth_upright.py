@@ -235,3 +235,11 @@ def test_ycbv_examples_upright_and_pile(lib):
         T = s.frame.T_base_cam @ g.T_cam_obj
         v = np.asarray(lib[g.obj_id].mesh.vertices) @ T[:3, :3].T + T[:3, 3]
         assert abs(v[:, 2].min() - cell.bin.floor_height_base) < 1e-3  # standing on the tray's floor
+
+
+def test_tabletop_config_survives_the_json_round_trip_of_the_render_workers():
+    import json
+
+    cfg = SynthConfig.tabletop()
+    assert SynthConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert SynthConfig.from_dict(json.loads(json.dumps(SynthConfig().to_dict()))) == SynthConfig()
