@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from .errors import CellPoseError, ConfigError, InputError, UnitsError
 from .types import CameraIntrinsics, _as_pose
+from .yamlio import read_yaml
 
 # Cell lengths are metres: a cell, bin or table larger than this (or a pose translation
 # farther) is a length in millimetres.
@@ -171,14 +171,7 @@ class Cell:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "Cell":
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"cell file {path} does not exist")
-        try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"cell file {path} is not valid YAML: {e}") from e
-        return cls.from_dict(data, where=str(path))
+        return cls.from_dict(read_yaml(path, "cell file"), where=str(path))
 
     @classmethod
     def from_dict(cls, d: Any, where: str = "cell") -> "Cell":

@@ -24,6 +24,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
+from .yamlio import read_yaml
 
 # Shipped network weights + manifests (written by ``cellpose6d train ... --install``).
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "objects" / "weights"
@@ -208,14 +209,7 @@ class PipelineConfig(_Strict):
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "PipelineConfig":
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file {path} does not exist")
-        try:
-            data = yaml.safe_load(path.read_text())
-        except (yaml.YAMLError, UnicodeDecodeError) as e:
-            raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
-        return cls.from_dict(data, where=str(path))
+        return cls.from_dict(read_yaml(path, "config file"), where=str(path))
 
     def to_dict(self) -> dict[str, Any]:
         return self.model_dump()

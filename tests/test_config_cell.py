@@ -112,3 +112,19 @@ def test_default_config_is_the_product_default_and_the_pipeline_uses_it():
     classical = PipelineConfig.classical()
     assert (classical.estimator.name, classical.segmenter.name, classical.fallback_estimator) == \
         ("fpfh", "classical", None)
+
+
+def test_yaml_files_are_read_as_mappings_or_refused(tmp_path):
+    from cellpose6d.errors import InputError
+    from cellpose6d.yamlio import read_yaml_mapping
+
+    (tmp_path / "empty.yaml").write_text("")
+    assert read_yaml_mapping(tmp_path / "empty.yaml", "cell file") == {}
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="expected a mapping at top level, got list"):
+        read_yaml_mapping(tmp_path / "list.yaml", "cell file")
+    (tmp_path / "bytes.yaml").write_bytes(b"\xff\xfe\x00bad")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        read_yaml_mapping(tmp_path / "bytes.yaml", "cell file")
+    with pytest.raises(InputError, match="depth camera file .* does not exist"):
+        read_yaml_mapping(tmp_path / "nope.yaml", "depth camera file", missing=InputError)

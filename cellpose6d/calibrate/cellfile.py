@@ -27,6 +27,7 @@ import yaml
 
 from ..cell import Cell, default_cell
 from ..errors import ConfigError
+from ..yamlio import read_yaml_mapping
 
 HEADER = ("# Grasp cell. Units: metres; T_* are 4x4 row-major poses T_a_b (maps frame-b points to frame a).\n"
           "# camera.dist: OpenCV order (k1, k2, p1, p2, k3[, k4, k5, k6]). Written by cellpose6d calibrate.\n")
@@ -87,12 +88,7 @@ def merge_cell(path: str | Path, values: dict[str, Any], step: str, residuals: d
     """
     path = Path(path)
     if path.exists():
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"cell file {path} is not valid YAML: {e}") from e
-        if not isinstance(data, dict):
-            raise ConfigError(f"cell file {path}: expected a mapping at top level")
+        data = read_yaml_mapping(path, "cell file")
     else:
         data = dict(base) if base is not None else new_cell_dict()
     values = _plain(values)

@@ -11,6 +11,7 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError, InputError
+from ..yamlio import read_yaml_mapping
 
 BOARD_HELP = ("board spec, lengths in mm: charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT[:legacy] "
               "(e.g. charuco:8x6:30:22:DICT_5X5_100) or chessboard:COLSxROWS:SQUARE_MM")
@@ -191,9 +192,7 @@ def _load_depth_camera(path: str):
     from ..types import CameraIntrinsics, _as_pose
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"depth camera file {p} does not exist")
-    d = yaml.safe_load(p.read_text())
+    d = read_yaml_mapping(p, "depth camera file", missing=InputError)
     try:
         K = CameraIntrinsics.from_K(d["K"], int(d["width"]), int(d["height"]), d.get("dist"))
         T = _as_pose(d["T_color_depth"], f"{p}: T_color_depth")

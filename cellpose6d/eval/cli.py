@@ -26,9 +26,9 @@ import json
 import sys
 from pathlib import Path
 
-import yaml
 
 from ..errors import ConfigError
+from ..yamlio import read_yaml_mapping
 
 
 def _csv(s: str) -> list[str]:
@@ -97,11 +97,7 @@ def load_params(path: str | None) -> dict[str, dict]:
     if not path:
         return {}
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"--params {p}: file not found")
-    data = yaml.safe_load(p.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"--params {p}: expected a mapping label -> parameters")
+    data = read_yaml_mapping(p, "--params file", missing=ConfigError)
     out = {}
     for label, v in data.items():
         if v is None:
