@@ -42,7 +42,8 @@ from ..errors import ConfigError, InputError
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Grasp, Hypothesis, Instance, VerifyScores
 from ..objects.gripper import gripper_boxes
-from .scene import CollisionScene, FclPool, Plausibility, ScenePart, box_object, quat_wxyz
+from .scene import (CollisionScene, FclPool, Plausibility, ScenePart, box_object, quat_wxyz, quat_wxyz_as,
+                    rotations_valid)
 
 REASONS = ("width", "cone", "collision", "target", "inside", "occluded")
 
@@ -275,15 +276,26 @@ class GraspFilter:
         if pool is not None:
             pool.reset()
         T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
+        quats = _Quats(T_world_tcp[:, :3, :3])
         idx = np.nonzero(alive)[0]
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool)
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
         sobjs, slo, shi = scene.world_bounds(exclude=name)
-        near = _overlapping(*boxes.bounds(self.safety_margin_m), slo, shi)  # (n, boxes, objects)
+        obbs = scene.world_obbs(exclude=name)
+        sm = self.safety_margin_m
+        near = _overlapping(*boxes.bounds(sm), slo, shi)  # (n, boxes, objects)
+        # Oriented boxes settle most pairs without fcl: separated beyond the pad (no contact),
+        # or, for a static box, overlapping beyond it on every axis (a box-box intersection).
+        sep = boxes.separation(sm, *obbs[:3], near)
+        near &= sep <= BROAD_PHASE_PAD_M
+        sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
         hit = np.zeros(G, bool)
-        for k in np.nonzero(near.any(axis=(1, 2)))[0]:
+        hit[idx[sure]] = True
+        todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
+        boxes.prepare(todo)
+        for k in todo:
             for b, m in zip(*np.nonzero(near[k])):
                 res = fcl.CollisionResult()
-                fcl.collide(sobjs[m], boxes.obj(k, b, self.safety_margin_m), req, res)
+                fcl.collide(sobjs[m], boxes.obj(k, b, sm), req, res)
                 if res.is_collision and res.contacts:
                     hit[idx[k]] = True
                     break
@@ -291,17 +303,22 @@ class GraspFilter:
         # 4. the target's own mesh, boxes grown by the target margin (a palm that only just clears
         #    the part at the estimated pose lands on it when the pose is a little off)
         idx = np.nonzero(alive)[0]
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool)
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
         tgt = scene.part_objs[name]
         t_lo, t_hi = scene.part_world_bounds(name)
         inflate_t = max(self.target_margin_m, 0.0)
         near_t = _overlapping(*boxes.bounds(inflate_t), t_lo[None], t_hi[None])[..., 0]  # (n, boxes)
+        t_c, t_R, t_h = scene.part_world_obb(name)
+        near_t &= boxes.separation(inflate_t, t_c[None], t_R[None], t_h[None], near_t[..., None])[..., 0] \
+            <= BROAD_PHASE_PAD_M
         bad = np.zeros(G, bool)
-        for k in np.nonzero(near_t.any(axis=1))[0]:
+        todo = np.nonzero(near_t.any(axis=1))[0]
+        boxes.prepare(todo)
+        for k in todo:
             bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
                               for b in np.nonzero(near_t[k])[0])
         drop(bad, "target")
-        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi)
+        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi, obbs[:3])
         # 5. box centres inside any part mesh
         idx = np.nonzero(alive)[0]
         if idx.size:
@@ -419,21 +436,91 @@ def _overlapping(lo: np.ndarray, hi: np.ndarray, o_lo: np.ndarray, o_hi: np.ndar
     return np.all((lo[:, :, None] <= o_hi[None, None] + p) & (hi[:, :, None] >= o_lo[None, None] - p), axis=-1)
 
 
+def obb_separation(ca: np.ndarray, Ra: np.ndarray, ha: np.ndarray,
+                   cb: np.ndarray, Rb: np.ndarray, hb: np.ndarray) -> np.ndarray:
+    """Largest gap (m) between the projections of oriented boxes A and B on the separating-axis
+    test's 15 axes (each box's 3 face normals, the 9 cross products of their edges; unit
+    length, near-parallel edge pairs left out): > 0 = separated by a plane, and then a lower
+    bound of their distance; < 0 = overlapping along every axis by at least its magnitude
+    (for two boxes that is intersection). Centres c (..., 3), rotations R (..., 3, 3) box ->
+    world, half sizes h (..., 3), broadcast against each other (Gottschalk et al., OBBTree,
+    SIGGRAPH 1996)."""
+    Rat = np.swapaxes(Ra, -1, -2)
+    C = Rat @ Rb                                                           # B's axes in A's frame
+    t = (Rat @ (cb - ca)[..., None])[..., 0]                               # centre offset in A
+    aC = np.abs(C)
+    ha, hb = np.asarray(ha, float), np.asarray(hb, float)
+    face_a = np.abs(t) - ha - (aC @ hb[..., None])[..., 0]                 # A's axes (..., 3)
+    face_b = (np.abs((np.swapaxes(C, -1, -2) @ t[..., None])[..., 0])
+              - (np.swapaxes(aC, -1, -2) @ ha[..., None])[..., 0] - hb)     # B's axes
+    i1, i2 = [1, 2, 0], [2, 0, 1]                                          # (i + 1, i + 2) mod 3
+    # A_i x B_j for all 9 (i, j) at once, as (..., 3, 3) arrays indexed [i, j]
+    g = (np.abs(t[..., i2, None] * C[..., i1, :] - t[..., i1, None] * C[..., i2, :])
+         - ha[..., i1, None] * aC[..., i2, :] - ha[..., i2, None] * aC[..., i1, :]
+         - hb[..., None, i1] * aC[..., :, i2] - hb[..., None, i2] * aC[..., :, i1])
+    n = np.sqrt(np.maximum(1.0 - C * C, 0.0))                              # |A_i x B_j|
+    ok = n > 1e-6
+    cross = np.where(ok, g / np.where(ok, n, 1.0), -np.inf).max(axis=(-2, -1))
+    return np.maximum(np.maximum(face_a.max(axis=-1), face_b.max(axis=-1)), cross)
+
+
+class _Quats:
+    """Quaternions of G rotations ``R`` (G, 3, 3) as ``quat_wxyz`` gives them in batches of
+    some of them (a row's quaternion depends only on the batch's validity test), each
+    computed once per (row, test outcome) and only when an fcl object needs it."""
+
+    def __init__(self, R: np.ndarray) -> None:
+        self.R = R
+        self.ok = rotations_valid(R)
+        self.q = {flag: np.zeros((len(R), 4)) for flag in (True, False)}
+        self.has = {flag: np.zeros(len(R), bool) for flag in (True, False)}
+
+    def batch(self, rows: np.ndarray) -> tuple["_Quats", np.ndarray, bool]:
+        """(self, rows, the validity test of the batch ``R[rows]``)."""
+        return self, np.asarray(rows, int), bool(self.ok[rows].all())
+
+    def get(self, rows: np.ndarray, flag: bool) -> np.ndarray:
+        """(len(rows), 4) quaternions of ``R[rows]`` in a batch whose test came out ``flag``."""
+        need = rows[~self.has[flag][rows]]
+        if need.size:
+            self.q[flag][need] = quat_wxyz_as(self.R[need], flag)
+            self.has[flag][need] = True
+        return self.q[flag][rows]
+
+
 class _GripperBoxes:
     """The gripper boxes of n grasps (TCP poses ``T_ref_tcp`` (n, 4, 4), ``openings`` (n,) m):
     their axis-aligned bounds, and their fcl objects made on demand (from ``pool`` when
-    given), the same objects ``_gripper_fcl_batch`` makes for the batch."""
+    given), the same objects ``_gripper_fcl_batch`` makes for the batch. ``quats``: (a
+    ``_Quats`` of the grasps' rotations, the rows of this batch in it, the batch's validity
+    test), the quaternions ``quat_wxyz`` gives the batch, computed only for the grasps that
+    need an fcl object (default: from ``T_ref_tcp``)."""
 
     def __init__(self, g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray,
-                 pool: FclPool | None) -> None:
+                 pool: FclPool | None, quats: tuple["_Quats", np.ndarray, bool] | None = None) -> None:
         self.sizes = np.stack([np.asarray(s, float) for _, s, _ in gripper_boxes(g, 0.0)])  # (B, 3)
         self.R = T_ref_tcp[:, :3, :3]
         self.centres = _box_centres(g, T_ref_tcp, openings)  # (n, B, 3)
-        self.quats = quat_wxyz(self.R) if len(openings) else np.zeros((0, 4))
+        n = len(openings)
+        if quats is None:
+            q = _Quats(self.R)
+            quats = q.batch(np.arange(n))
+        self._q, self._rows, self.valid = quats
+        self.quats = np.zeros((n, 4))
+        self._has_q = np.zeros(n, bool)
         self.pool = pool
         self._objs: dict[tuple[int, int, float], fcl.CollisionObject] = {}
         self._bounds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._size: dict[tuple[int, float], tuple[float, float, float]] = {}
+        self._sep: dict[tuple[float, int], np.ndarray] = {}
+
+    def prepare(self, rows: np.ndarray) -> None:
+        """Compute the quaternions of grasps ``rows`` (one scipy call for all of them)."""
+        rows = np.asarray(rows, int)
+        rows = rows[~self._has_q[rows]]
+        if rows.size:
+            self.quats[rows] = self._q.get(self._rows[rows], self.valid)
+            self._has_q[rows] = True
 
     def bounds(self, inflate: float) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) (n, B, 3) bounds of the boxes grown by ``inflate`` m on every side."""
@@ -441,6 +528,17 @@ class _GripperBoxes:
             h = np.einsum("nij,bj->nbi", np.abs(self.R), (self.sizes + 2 * inflate) / 2)
             self._bounds[inflate] = (self.centres - h, self.centres + h)
         return self._bounds[inflate]
+
+    def separation(self, inflate: float, c: np.ndarray, R: np.ndarray, h: np.ndarray,
+                   pairs: np.ndarray | None = None) -> np.ndarray:
+        """(n, B, M) ``obb_separation`` of the boxes grown by ``inflate`` m and M oriented
+        boxes (centres c (M, 3), rotations R (M, 3, 3), half sizes h (M, 3)); only where
+        ``pairs`` (n, B, M) bool is set when given (+inf elsewhere)."""
+        out = np.full((len(self.R), len(self.sizes), len(c)), np.inf)
+        k, b, m = np.nonzero(np.ones(out.shape, bool) if pairs is None else pairs)
+        if k.size:
+            out[k, b, m] = obb_separation(self.centres[k, b], self.R[k], self.sizes[b] / 2 + inflate, c[m], R[m], h[m])
+        return out
 
     def obj(self, k: int, b: int, inflate: float) -> fcl.CollisionObject:
         """fcl object of box ``b`` of grasp ``k`` grown by ``inflate`` m (made once)."""
@@ -450,6 +548,8 @@ class _GripperBoxes:
             size = self._size.get((b, inflate))
             if size is None:
                 size = self._size[(b, inflate)] = tuple(float(x) for x in self.sizes[b] + 2 * inflate)
+            if not self._has_q[k]:
+                self.prepare(np.array([k]))
             o = box_object(size, fcl.Transform(self.quats[k], self.centres[k, b]), self.pool)[1]
             self._objs[key] = o
         return o
@@ -457,22 +557,33 @@ class _GripperBoxes:
 
 class _RankedBoxes:
     """Clearances of the exact gripper boxes of the grasps in ``boxes`` (``pos``: grasp index
-    -> row) to the scene objects ``objs`` with world bounds ``lo``, ``hi`` (M, 3)."""
+    -> row) to the scene objects ``objs`` with world bounds ``lo``, ``hi`` (M, 3) and oriented
+    bounding boxes ``obbs`` (centres, rotations, half sizes: ``CollisionScene.world_obbs``)."""
 
-    def __init__(self, boxes: _GripperBoxes, pos: dict[int, int], objs: list, lo: np.ndarray, hi: np.ndarray) -> None:
+    def __init__(self, boxes: _GripperBoxes, pos: dict[int, int], objs: list, lo: np.ndarray, hi: np.ndarray,
+                 obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
+        self.obbs = obbs
+        self._sep: np.ndarray | None = None
         self.req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
 
     def clearance(self, grasp: int, cap: float) -> float:
         """Smallest fcl distance (m) of grasp ``grasp``'s boxes to the scene, capped at ``cap``.
         Objects are visited nearest bounds first; one whose bounds are at least the running
-        minimum away cannot lower it (bounds distances are lower bounds, less the pad)."""
+        minimum away cannot lower it (bounds distances - the axis-aligned boxes' distance and
+        the oriented boxes' separating-axis gap - are lower bounds, less the pad)."""
         if not self.objs:
             return cap
         k = self.pos[grasp]
         lo, hi = self.boxes.bounds(0.0)
         gap = np.maximum(np.maximum(self.lo[None] - hi[k][:, None], lo[k][:, None] - self.hi[None]), 0.0)
-        lower = (np.sqrt((gap ** 2).sum(axis=2)) - BROAD_PHASE_PAD_M).ravel()  # (boxes x objects,)
+        lower = np.sqrt((gap ** 2).sum(axis=2))  # (boxes, objects)
+        if self.obbs is not None:
+            if self._sep is None:  # every grasp of the batch at once: one vectorised test
+                self._sep = self.boxes.separation(0.0, *self.obbs)
+                self.boxes.prepare(np.arange(len(self.boxes.R)))
+            lower = np.maximum(lower, self._sep[k])
+        lower = (lower - BROAD_PHASE_PAD_M).ravel()  # (boxes x objects,)
         n_obj = len(self.objs)
         best = cap
         for j in np.argsort(lower, kind="stable"):

@@ -62,7 +62,7 @@ from ..errors import InputError
 from ..geometry.transforms import invert, transform_points
 from ..objects.model import ObjectModel
 from ..types import CameraIntrinsics, Frame
-from ..render.model_crop import grid_slices, mesh_scene, render_model_crop
+from ..render.model_crop import grid_slices, mesh_bounds, mesh_scene, render_model_crop
 
 # --------------------------------------------------------------------------------------
 # Small pure helpers
@@ -110,6 +110,7 @@ def bvh_model(vertices: np.ndarray, faces: np.ndarray) -> fcl.BVHModel:
 
 _BVH_CACHE: dict[int, tuple[trimesh.Trimesh, fcl.BVHModel]] = {}
 _STATIC_SCENE_CACHE: dict[tuple, o3d.t.geometry.RaycastingScene] = {}
+_STATIC_DEPTH_CACHE: dict[tuple, np.ndarray] = {}
 
 
 def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
@@ -124,23 +125,66 @@ def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
     return b
 
 
+def rotations_valid(R: np.ndarray) -> np.ndarray:
+    """(n,) bool per rotation matrix of ``R`` (n, 3, 3): orthonormal within 1e-9 and right-handed
+    (the test ``quat_wxyz`` applies to its whole batch)."""
+    Rf = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    err = np.abs(np.einsum("nij,nkj->nik", Rf, Rf) - np.eye(3)).max(axis=(1, 2), initial=0.0)
+    return (err < 1e-9) & (np.linalg.det(Rf) > 0)
+
+
+def quat_wxyz_as(R: np.ndarray, valid: bool) -> np.ndarray:
+    """(n, 4) quaternions (w, x, y, z) of (n, 3, 3) rotations, each row as ``quat_wxyz``
+    gives it in a batch whose validity test came out ``valid`` (scipy converts row by row:
+    a row's quaternion depends on nothing else in its batch)."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3), assume_valid=bool(valid)).as_quat()
+    return q[:, [3, 0, 1, 2]]
+
+
 def quat_wxyz(R: np.ndarray) -> np.ndarray:
     """(..., 4) unit quaternions (w, x, y, z) of rotation matrices (..., 3, 3)."""
     R = np.asarray(R, dtype=np.float64)
     Rf = R.reshape(-1, 3, 3)
     # scipy orthogonalizes every matrix by an SVD first unless told they are rotations
     # (~1 ms per 150 grasps); products of rotations are, up to rounding.
-    valid = bool(np.abs(np.einsum("nij,nkj->nik", Rf, Rf) - np.eye(3)).max(initial=0.0) < 1e-9
-                 and (np.linalg.det(Rf) > 0).all())
-    q = Rotation.from_matrix(Rf, assume_valid=valid).as_quat()  # scipy: (x, y, z, w)
-    return q[:, [3, 0, 1, 2]].reshape(R.shape[:-2] + (4,))
+    valid = bool(rotations_valid(Rf).all())
+    return quat_wxyz_as(Rf, valid).reshape(R.shape[:-2] + (4,))
 
 
-def fcl_transform(T: np.ndarray) -> fcl.Transform:
+def quat_wxyz_each(R: np.ndarray) -> np.ndarray:
+    """(n, 4) quaternions of (n, 3, 3) rotations, each as ``quat_wxyz`` of that matrix alone,
+    in two scipy calls instead of n."""
+    Rf = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    ok = rotations_valid(Rf)
+    q = np.empty((len(Rf), 4))
+    for flag in (True, False):
+        rows = np.nonzero(ok == flag)[0]
+        if rows.size:
+            q[rows] = quat_wxyz_as(Rf[rows], flag)
+    return q
+
+
+_QUAT_CACHE: dict[bytes, np.ndarray] = {}
+
+
+def fcl_transform(T: np.ndarray, q: np.ndarray | None = None) -> fcl.Transform:
     """fcl.Transform of a 4x4 pose. Built from a quaternion: python-fcl converts a rotation
-    matrix ~10x slower (about 50 us here)."""
-    return fcl.Transform(quat_wxyz(T[:3, :3]), np.asarray(T[:3, 3], dtype=np.float64))
+    matrix ~10x slower (about 50 us here). ``q``: the rotation's quaternion (w, x, y, z) when
+    already known (``quat_wxyz`` of it)."""
+    return fcl.Transform(quat_wxyz(T[:3, :3]) if q is None else q, np.asarray(T[:3, 3], dtype=np.float64))
 
+
+def fcl_transform_cached(T: np.ndarray) -> fcl.Transform:
+    """``fcl_transform(T)`` with the quaternion remembered by the matrix's bytes (the cell's
+    static boxes: the same poses frame after frame)."""
+    R = np.ascontiguousarray(T[:3, :3], dtype=np.float64)
+    key = R.tobytes()
+    q = _QUAT_CACHE.get(key)
+    if q is None:
+        if len(_QUAT_CACHE) > 256:
+            _QUAT_CACHE.clear()
+        q = _QUAT_CACHE[key] = quat_wxyz(R)
+    return fcl_transform(T, q)
 
 
 class FclPool:
@@ -358,14 +402,16 @@ class CollisionScene:
         self.static_objs: list[fcl.CollisionObject] = []
         self.pool = pool
         for n, s, T in self.static:
-            g, o = box_object(s, fcl_transform(self.T_world_cam @ T), pool)
+            g, o = box_object(s, fcl_transform_cached(self.T_world_cam @ T), pool)
             self._name(g, "static:" + n)
             self.static_objs.append(o)
 
         # posed parts
         self.part_objs: dict[str, fcl.CollisionObject] = {}
-        for p in parts:
-            tf = fcl_transform(self.T_world_cam @ p.T_cam_obj)
+        T_world_parts = [self.T_world_cam @ p.T_cam_obj for p in parts]
+        q_parts = quat_wxyz_each(np.reshape([T[:3, :3] for T in T_world_parts], (-1, 3, 3)))
+        for p, T, q in zip(parts, T_world_parts, q_parts):
+            tf = fcl_transform(T, q)
             if pool is not None:
                 g, self.part_objs[p.name] = pool.mesh(p.model.mesh, tf)
             else:
@@ -419,7 +465,7 @@ class CollisionScene:
             s = self.surface_stride
             vs, us = np.arange(s // 2, H, s), np.arange(s // 2, W, s)
             uu, vv = np.meshgrid(us, vs)
-            Sg = self.static_depth_at(uu, vv)
+            Sg = self._static_depth_grid(uu, vv, H, W, s)
             Dg = D[np.ix_(vs, us)]
             explained = (Sg > 0) & (np.abs(Dg - Sg) <= self.static_explain_tol_m)
             # observed points *behind* the static surface are mixed/noisy pixels: drop them too
@@ -439,7 +485,7 @@ class CollisionScene:
 
     def _static_scene(self) -> o3d.t.geometry.RaycastingScene:
         """RaycastingScene of the static boxes in the camera frame (cached per geometry)."""
-        key = tuple((n, tuple(np.round(s, 9)), tuple(np.round(T, 9).ravel())) for n, s, T in self.static)
+        key = self._static_key()
         sc = _STATIC_SCENE_CACHE.get(key)
         if sc is None:
             sc = o3d.t.geometry.RaycastingScene()
@@ -450,6 +496,24 @@ class CollisionScene:
                 _STATIC_SCENE_CACHE.clear()
             _STATIC_SCENE_CACHE[key] = sc
         return sc
+
+    def _static_key(self) -> tuple:
+        return tuple((n, tuple(np.round(s, 9)), tuple(np.round(T, 9).ravel())) for n, s, T in self.static)
+
+    def _static_depth_grid(self, uu: np.ndarray, vv: np.ndarray, H: int, W: int, s: int) -> np.ndarray:
+        """``static_depth_at(uu, vv)`` on the surface grid of stride ``s`` of an (H, W) image,
+        remembered per static geometry, intrinsics and grid (the cell does not move between
+        frames; read-only)."""
+        K = self.frame.intrinsics  # type: ignore[union-attr]
+        key = (self._static_key(), K.fx, K.fy, K.cx, K.cy, K.width, K.height, H, W, s)
+        d = _STATIC_DEPTH_CACHE.get(key)
+        if d is None:
+            d = self.static_depth_at(uu, vv)
+            d.flags.writeable = False
+            if len(_STATIC_DEPTH_CACHE) > 8:
+                _STATIC_DEPTH_CACHE.clear()
+            _STATIC_DEPTH_CACHE[key] = d
+        return d
 
     def static_depth_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Ray-cast depth (camera z, m; 0 = no hit) of the static boxes at pixels (u, v) (any shape)."""
@@ -486,30 +550,66 @@ class CollisionScene:
         """The objects of ``manager(exclude)`` (static boxes, surface, parts but ``exclude``)
         with their tight axis-aligned bounds in the world frame: (objects, lo (M, 3), hi (M, 3)) m.
         Vectorised broad phases test these instead of calling back into Python per pair."""
-        if self._bounds is None:
-            objs, owner, lo, hi = [], [], [], []
-            for (_, s, T), o in zip(self.static, self.static_objs):
-                Tw = self.T_world_cam @ T
-                h = np.abs(Tw[:3, :3]) @ (np.asarray(s, float) / 2)
-                objs.append(o), owner.append(None), lo.append(Tw[:3, 3] - h), hi.append(Tw[:3, 3] + h)
-            if self.surface_obj is not None:
-                objs.append(self.surface_obj), owner.append(None)
-                lo.append(self._surface_bounds[0]), hi.append(self._surface_bounds[1])
-            for n, o in self.part_objs.items():
-                p = self.parts[n]
-                V = transform_points(self.T_world_cam @ p.T_cam_obj, np.asarray(p.model.mesh.vertices))
-                objs.append(o), owner.append(n), lo.append(V.min(axis=0)), hi.append(V.max(axis=0))
-            self._bounds = (objs, owner, np.reshape(lo, (-1, 3)), np.reshape(hi, (-1, 3)))
-        objs, owner, lo, hi = self._bounds
-        keep = [k for k, n in enumerate(owner) if n is None or n != exclude]
+        self._build_bounds()
+        objs, owner, lo, hi = self._bounds  # type: ignore[misc]
+        keep = self._keep_rows(exclude)
         return [objs[k] for k in keep], lo[keep], hi[keep]
+
+    def world_obbs(self, exclude: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Oriented bounding boxes of the objects of ``world_bounds(exclude)``, in its order:
+        (centres (M, 3) m, rotations (M, 3, 3) world <- box, half sizes (M, 3) m, exact (M,)
+        bool: the object is this box itself, an fcl Box). Static boxes are themselves, a part
+        is the bounding box of its mesh in the object frame, the surface its world bounds."""
+        self._build_bounds()
+        c, R, h, exact = self._obbs  # type: ignore[misc]
+        keep = self._keep_rows(exclude)
+        return c[keep], R[keep], h[keep], exact[keep]
+
+    def _keep_rows(self, exclude: str | None) -> list[int]:
+        owner = self._bounds[1]  # type: ignore[index]
+        return [k for k, n in enumerate(owner) if n is None or n != exclude]
+
+    def _build_bounds(self) -> None:
+        if self._bounds is not None:
+            return
+        objs, owner, lo, hi = [], [], [], []
+        oc, oR, oh, exact = [], [], [], []
+        for (_, s, T), o in zip(self.static, self.static_objs):
+            Tw = self.T_world_cam @ T
+            h = np.abs(Tw[:3, :3]) @ (np.asarray(s, float) / 2)
+            objs.append(o), owner.append(None), lo.append(Tw[:3, 3] - h), hi.append(Tw[:3, 3] + h)
+            oc.append(Tw[:3, 3]), oR.append(Tw[:3, :3]), oh.append(np.asarray(s, float) / 2), exact.append(True)
+        if self.surface_obj is not None:
+            objs.append(self.surface_obj), owner.append(None)
+            lo.append(self._surface_bounds[0]), hi.append(self._surface_bounds[1])
+            oc.append((self._surface_bounds[0] + self._surface_bounds[1]) / 2), oR.append(np.eye(3))
+            oh.append((self._surface_bounds[1] - self._surface_bounds[0]) / 2), exact.append(False)
+        for n, o in self.part_objs.items():
+            p = self.parts[n]
+            Tw = self.T_world_cam @ p.T_cam_obj
+            V = transform_points(Tw, np.asarray(p.model.mesh.vertices))
+            objs.append(o), owner.append(n), lo.append(V.min(axis=0)), hi.append(V.max(axis=0))
+            b_lo, b_hi = mesh_bounds(p.model.mesh)
+            oc.append(Tw[:3, :3] @ ((b_lo + b_hi) / 2) + Tw[:3, 3]), oR.append(Tw[:3, :3])
+            oh.append((b_hi - b_lo) / 2), exact.append(False)
+        self._bounds = (objs, owner, np.reshape(lo, (-1, 3)), np.reshape(hi, (-1, 3)))
+        self._obbs = (np.reshape(oc, (-1, 3)), np.reshape(oR, (-1, 3, 3)), np.reshape(oh, (-1, 3)),
+                      np.asarray(exact, bool))
 
     def part_world_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Tight axis-aligned bounds (lo (3,), hi (3,)) m of part ``name``'s mesh in the world frame."""
-        self.world_bounds()
+        self._build_bounds()
         _, owner, lo, hi = self._bounds  # type: ignore[misc]
         k = owner.index(name)
         return lo[k], hi[k]
+
+    def part_world_obb(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centre (3,), rotation (3, 3), half sizes (3,)) of part ``name``'s mesh bounding box
+        in the world frame (see ``world_obbs``)."""
+        self._build_bounds()
+        k = self._bounds[1].index(name)  # type: ignore[index]
+        c, R, h, _ = self._obbs  # type: ignore[misc]
+        return c[k], R[k], h[k]
 
     def part_points(self, name: str) -> np.ndarray:
         """(n_part_points, 3) surface samples of part ``name`` in the camera frame."""
@@ -561,7 +661,7 @@ class CollisionScene:
             if n == exclude:
                 continue
             q = transform_points(invert(p.T_cam_obj), points)
-            lo, hi = p.model.mesh.bounds
+            lo, hi = mesh_bounds(p.model.mesh)
             cand = np.all((q >= lo) & (q <= hi), axis=1)
             if not cand.any():
                 continue
@@ -619,7 +719,7 @@ class CollisionScene:
     @staticmethod
     def _depth_inside(points_cam: np.ndarray, part: ScenePart) -> float:
         q = transform_points(invert(part.T_cam_obj), points_cam)
-        lo, hi = part.model.mesh.bounds
+        lo, hi = mesh_bounds(part.model.mesh)
         cand = np.all((q >= lo) & (q <= hi), axis=1)
         if not cand.any():
             return 0.0
@@ -633,7 +733,7 @@ class CollisionScene:
         part_tol = 1.6 * tol if part_tol is None else part_tol
         p = self.parts[name]
         P = self.part_points(name)
-        centre = transform_points(p.T_cam_obj, p.model.mesh.bounds.mean(axis=0)[None])[0]
+        centre = transform_points(p.T_cam_obj, mesh_bounds(p.model.mesh).mean(axis=0)[None])[0]
         s = self.static_penetration(P, centre)
         pp, who = self.part_penetration(name)
         notes = []

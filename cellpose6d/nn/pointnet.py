@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -29,9 +30,21 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
         return torch.arange(m, device=xyz.device).remainder(N).unsqueeze(0).expand(B, m).contiguous()
     with torch.no_grad():
         D = torch.cdist(xyz, xyz)
+        far = (xyz - xyz.mean(1, keepdim=True)).pow(2).sum(-1).argmax(-1)
+        if D.device.type == "cpu":
+            # The same steps in numpy: a few microseconds each instead of torch's dispatch
+            # (minimum is exact and both argmax take the first maximum: the same indices).
+            Dn, f = D.numpy(), far.numpy()
+            out = np.empty((B, m), np.int64)
+            rows = np.arange(B)
+            d = np.full((B, N), np.inf, dtype=Dn.dtype)
+            for i in range(m):
+                out[:, i] = f
+                np.minimum(d, Dn[rows, f], out=d)
+                f = d.argmax(-1)
+            return torch.from_numpy(out)
         idx = torch.empty(B, m, dtype=torch.long, device=xyz.device)
         ar = torch.arange(B, device=xyz.device)
-        far = (xyz - xyz.mean(1, keepdim=True)).pow(2).sum(-1).argmax(-1)
         dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
         for i in range(m):
             idx[:, i] = far

@@ -55,6 +55,21 @@ def points_box(pc: np.ndarray, K: CameraIntrinsics, margin_px: int) -> tuple[int
 
 
 _CORNERS: dict[int, tuple[trimesh.Trimesh, np.ndarray]] = {}
+_BOUNDS: dict[int, tuple[trimesh.Trimesh, np.ndarray]] = {}
+
+
+def mesh_bounds(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(2, 3) ``mesh.bounds`` (object frame, m; read-only), cached per mesh like mesh_scene:
+    trimesh re-hashes the vertices to validate its cache at every access (~50 us here)."""
+    hit = _BOUNDS.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    b = np.array(mesh.bounds, dtype=np.float64)
+    b.flags.writeable = False
+    if len(_BOUNDS) > 256:
+        _BOUNDS.clear()
+    _BOUNDS[id(mesh)] = (mesh, b)
+    return b
 
 
 def _box_corners(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -62,7 +77,7 @@ def _box_corners(mesh: trimesh.Trimesh) -> np.ndarray:
     hit = _CORNERS.get(id(mesh))
     if hit is not None and hit[0] is mesh:
         return hit[1]
-    lo, hi = mesh.bounds
+    lo, hi = mesh_bounds(mesh)
     c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     if len(_CORNERS) > 256:
         _CORNERS.clear()
