@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ...errors import ConfigError
+from ...yamlio import read_yaml_mapping
 
 
 @dataclass
@@ -485,17 +486,7 @@ class SynthConfig:
     def updated_from_yaml(self, path: str | Path) -> "SynthConfig":
         """This config with the fields of a YAML file (safe_load) on top, field by field (a
         sub-mapping such as ``camera`` replaces only the keys it names)."""
-        import yaml
-
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"synth config {p} does not exist")
-        try:
-            d = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"synth config {p} is not valid YAML: {e}") from e
-        if not isinstance(d, dict):
-            raise ConfigError(f"synth config {p}: expected a mapping, got {type(d).__name__}")
+        d = read_yaml_mapping(path, "synth config")
         base = self.to_dict()
         for k, v in d.items():
             base[k] = {**base[k], **v} if isinstance(base.get(k), dict) and isinstance(v, dict) else v
