@@ -7,7 +7,8 @@ a BOP dataset's real RGB images (``--dataset DIR --objects DIR/models``; its dep
 read). Reported: ADD(-S) < 0.1 d (ADD-S for the parts scored with ADD-S), mean 2-D
 projection error of the model points < 5 px (minimum over the symmetric GT poses), per
 object; and ms per part of ``estimate()`` (network + PnP) on calls of exactly --parts parts
-(the first --parts instances of the frames that have as many), median and p95.
+(the first --parts instances of the frames that have as many), median and p95 of the wall
+time, and the median of the process's CPU time (a loaded machine inflates the wall time).
 
     python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --json out.json
     python benchmarks/gfanet_rgb.py --dataset ../shared/data/lmo --objects ../shared/data/lmo/models \\
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, progress=True))
         source = f"{args.frames} generated frames (seed {args.seed}, {args.look} look)"
     syms = {m.name: symmetry_transforms(m) for m in lib}
-    rows, ms_part = [], []
+    rows, ms_part, cpu_part = [], [], []
     for s in tqdm(samples, desc="frames"):
         insts, gts = gt_instances(s, lib, args.min_visib)
         if not insts:
@@ -69,9 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         frame = dataclasses.replace(s.frame, depth=None)  # RGB only
         hyps = est.estimate(frame, insts, lib)
         if len(insts) >= args.parts:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             est.estimate(frame, insts[:args.parts], lib)
             ms_part.append((time.perf_counter() - t0) * 1e3 / args.parts)
+            cpu_part.append((time.process_time() - c0) * 1e3 / args.parts)
         K = frame.intrinsics.K
         for inst, g in zip(insts, gts):
             m = lib[g.obj_id]
@@ -97,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         "parts_per_call": args.parts, "latency_calls": len(ms_part),
         "ms_per_part_median": float(np.median(ms_part)) if ms_part else None,
         "ms_per_part_p95": float(np.percentile(ms_part, 95)) if ms_part else None,
+        "cpu_ms_per_part_median": float(np.median(cpu_part)) if cpu_part else None,
         "threads": args.threads,
     }
     print(json.dumps(res, indent=2))
