@@ -279,6 +279,7 @@ class GraspFilter:
         quats = _Quats(T_world_tcp[:, :3, :3])
         idx = np.nonzero(alive)[0]
         boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
+        boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
         sobjs, slo, shi = scene.world_bounds(exclude=name)
         obbs = scene.world_obbs(exclude=name)
         sm = self.safety_margin_m

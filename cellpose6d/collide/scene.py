@@ -428,6 +428,7 @@ class CollisionScene:
             self._build_surface(frame, surface_spacing_m, surface_stride)
         self._managers: dict[str | None, fcl.DynamicAABBTreeCollisionManager] = {}
         self._points: dict[str, np.ndarray] = {}
+        self._pair_depths: dict[tuple[str, str], float] = {}
         self._bounds: tuple[list[fcl.CollisionObject], list[str | None], np.ndarray, np.ndarray] | None = None
 
     def _name(self, geom, name: str) -> None:
@@ -709,12 +710,21 @@ class CollisionScene:
             B = self.part_points(n)
             if np.any(B.min(0) > hi_a) or np.any(B.max(0) < lo_a):
                 continue
-            d1 = self._depth_inside(A, q)
-            d2 = self._depth_inside(B, p)
+            d1 = self._pair_depth(name, n, A, q)
+            d2 = self._pair_depth(n, name, B, p)
             d = max(d1, d2)
             if d > best:
                 best, who = d, n
         return best, who
+
+    def _pair_depth(self, of: str, into: str, points_cam: np.ndarray, part: ScenePart) -> float:
+        """``_depth_inside`` of part ``of``'s samples in part ``into``, once per scene (the
+        plausibility of either part of a pair asks for both directions)."""
+        key = (of, into)
+        d = self._pair_depths.get(key)
+        if d is None:
+            d = self._pair_depths[key] = self._depth_inside(points_cam, part)
+        return d
 
     @staticmethod
     def _depth_inside(points_cam: np.ndarray, part: ScenePart) -> float:
