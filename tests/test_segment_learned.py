@@ -333,7 +333,7 @@ def test_masks_grow_into_depth_continuous_free_foreground_within_reach(toy_weigh
     core = np.zeros((H, W), bool)
     core[v0 + S // 4:v0 + 3 * S // 4, u0 + S // 4:u0 + 3 * S // 4] = True
     frame = Frame(depth=depth, intrinsics=Kf)
-    out = seg._grow(frame, lambda cand: depth < z_floor - 0.002, [Instance(mask=core, obj_ids=[seg.obj_names[0]])])
+    out = seg._grow(frame, lambda idx: depth.reshape(-1)[idx] < z_floor - 0.002, [Instance(mask=core, obj_ids=[seg.obj_names[0]])])
     m = out[0].mask
     square = np.zeros((H, W), bool)
     square[v0:v0 + S, u0:u0 + S] = True

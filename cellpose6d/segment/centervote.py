@@ -52,7 +52,7 @@ from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
-from ..geometry.transforms import backproject, invert, project, transform_points
+from ..geometry.transforms import invert, project, transform_points
 from ..nn.encdec import EncoderDecoder
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
@@ -248,37 +248,53 @@ def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max
     if N == 0:
         return np.zeros((0, 3)), np.zeros(0, int)
     keys = np.floor(P / bandwidth).astype(np.int64)
-    uniq, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    # one int64 code per cube, ordered as its (x, y, z) cube indices lexicographically
+    kmin = keys.min(0)
+    span = keys.max(0) - kmin + 1
+    code = ((keys[:, 0] - kmin[0]) * span[1] + (keys[:, 1] - kmin[1])) * span[2] + (keys[:, 2] - kmin[2])
+    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
-    sums = np.zeros((len(uniq), 3))
-    np.add.at(sums, inv, P)
-    order = np.lexsort((np.arange(len(uniq)), -counts))[:max_seeds]
+    n_cubes = len(counts)
+    sums = np.stack([np.bincount(inv, P[:, j], n_cubes) for j in range(3)], 1)
+    order = np.lexsort((np.arange(n_cubes), -counts))[:max_seeds]
     seeds = sums[order] / counts[order, None]
     Q = P[:: max(1, int(np.ceil(N / max_points)))]
     b2 = bandwidth * bandwidth
 
-    def sqdist(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        return (A * A).sum(1)[:, None] + (B * B).sum(1)[None, :] - 2.0 * A @ B.T
+    def within(A: np.ndarray, B: np.ndarray, BB: np.ndarray) -> np.ndarray:
+        """(len(A), len(B)) bool: squared distance |a|^2 + |b|^2 - 2 a.b <= b2 (BB = |b|^2)."""
+        ab = A @ B.T
+        ab *= 2.0
+        d = (A * A).sum(1)[:, None] + BB[None, :]
+        d -= ab
+        return d <= b2
 
+    QQ = (Q * Q).sum(1)
     for _ in range(max_iter):
-        Wm = (sqdist(seeds, Q) <= b2).astype(np.float64)
-        n = Wm.sum(1)
-        new = np.where(n[:, None] > 0, (Wm @ Q) / np.maximum(n, 1)[:, None], seeds)
+        Wm = within(seeds, Q, QQ)
+        n = Wm.sum(1).astype(np.float64)
+        new = np.where(n[:, None] > 0, (Wm.astype(np.float64) @ Q) / np.maximum(n, 1)[:, None], seeds)
         shift = np.abs(new - seeds).max()
         seeds = new
         if shift < 1e-4 * bandwidth:
             break
-    support = (sqdist(seeds, P) <= b2).sum(1)
-    modes: list[np.ndarray] = []
-    for i in np.lexsort((np.arange(len(seeds)), -support)):
-        if support[i] < min_votes:
-            break
-        if all(np.sum((seeds[i] - m) ** 2) > b2 for m in modes):
-            modes.append(seeds[i])
-    if not modes:
+    PP = (P * P).sum(1)
+    support = within(seeds, P, PP).sum(1)
+    # greedy in support order: a mode is kept unless within the bandwidth of a kept one
+    ranked = np.lexsort((np.arange(len(seeds)), -support))
+    ranked = ranked[support[ranked] >= min_votes]
+    close = (((seeds[ranked, None, :] - seeds[None, ranked, :]) ** 2).sum(-1) <= b2)
+    kept: list[int] = []
+    for j in range(len(ranked)):
+        if not close[j, kept].any():
+            kept.append(j)
+    if not kept:
         return np.zeros((0, 3)), np.full(N, -1, int)
-    M = np.stack(modes)
-    d2 = sqdist(M, P)
+    M = seeds[ranked[kept]]
+    ab = M @ P.T
+    ab *= 2.0
+    d2 = (M * M).sum(1)[:, None] + PP[None, :]
+    d2 -= ab
     lab = np.argmin(d2, axis=0)
     lab[d2[lab, np.arange(N)] > 4.0 * b2] = -1
     return M, lab
@@ -487,47 +503,52 @@ class CenterVoteSegmenter(Segmenter):
             w, h = self.input_size
             roi = cell_roi(frame.intrinsics, T_base_cam, cell, float(self._geometry[0].max()), w / h, self.max_zoom)
         maps = self.predict_maps(frame, roi)
-        P = backproject(frame.depth, frame.intrinsics, organised=True)  # once per frame, for both tests
+        H, W = frame.shape
+        depth = frame.depth.reshape(-1)
+        K = frame.intrinsics
+        known = np.zeros(H * W, np.int8)  # per pixel: 0 not tested yet, 1 off the cell's geometry, 2 on it
 
-        def not_cell(candidates: np.ndarray) -> np.ndarray:
-            """(H, W) bool: False where a ``candidates`` pixel lies on the cell's bin or table
-            (only the candidates are tested, a few percent of the frame)."""
-            return ~self._background.background_mask(P, candidates & (frame.depth > 0), frame, cell)
+        def free_of_cell(idx: np.ndarray) -> np.ndarray:
+            """(n,) bool: the frame's pixels ``idx`` (flat, int) are not on the cell's bin or table
+            (pixels without depth count as free). Each pixel is tested once per frame, and only
+            the pixels asked about: a few percent of the frame."""
+            todo = idx[known[idx] == 0]
+            if todo.size:
+                z = depth[todo].astype(np.float64)
+                has = z > 0
+                t, z = todo[has], z[has]
+                v, u = np.divmod(t, W)
+                pts = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)  # as geometry.backproject
+                known[t] = np.where(self._background.cell_hits(pts, T_base_cam, cell), 2, 1)
+                known[todo[~has]] = 1
+            return known[idx] == 1
 
         if roi is None:
-            out = self.instances_from_maps(maps, frame.shape, not_cell)
+            out = self.instances_from_maps(maps, frame.shape, lambda vs, us: free_of_cell(vs * W + us))
         else:  # clusters of the crop, their masks placed back into the frame
             u0, v0, u1, v1 = roi
             out = self.instances_from_maps(maps, (v1 - v0, u1 - u0),
-                                           lambda cand: not_cell(_embed(cand, frame.shape, roi))[v0:v1, u0:u1], (u0, v0))
+                                           lambda vs, us: free_of_cell((vs + v0) * W + (us + u0)), (u0, v0))
             out = [dataclasses.replace(inst, mask=_embed(inst.mask, frame.shape, roi)) for inst in out]
         if self.grow_px > 0 and out:
-            out = self._grow(frame, not_cell, out)
+            out = self._grow(frame, free_of_cell, out)
         return out
 
-    def _grow(self, frame: Frame, not_cell, found: list[Instance]) -> list[Instance]:
+    def _grow(self, frame: Frame, free_of_cell, found: list[Instance]) -> list[Instance]:
         """``found`` with masks grown into depth-continuous free foreground (module doc);
-        ``not_cell``: (H, W) bool candidates -> (H, W) bool pixels off the cell's geometry. Works
-        on the flat indices of the free pixels within ``grow_px`` of a mask only."""
+        ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry. Works on
+        the flat indices of the free pixels within ``grow_px`` of a mask only, and after the
+        first ring only on those beside a pixel the last ring took: a pixel whose neighbours
+        did not change would be refused again."""
         H, W = frame.shape
         steps = max(1, int(round(self.grow_px * H / 480.0)))
         lab = np.full(H * W, -1, np.int32)
-        for k, inst in enumerate(found):
-            m = inst.mask.reshape(-1)
-            lab[m & (lab < 0)] = k
-        band = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), np.ones((2 * steps + 1,) * 2, np.uint8)).astype(bool)
-        depth = frame.depth.reshape(-1).astype(np.float64)
-        cand = band & (lab.reshape(H, W) < 0) & (frame.depth > 0)
-        if not cand.any():
-            return found
-        free = np.flatnonzero(cand & not_cell(cand))
-        if free.size == 0:
-            return found
+        depth32 = frame.depth.reshape(-1)
         K = frame.intrinsics
 
         def points(idx: np.ndarray) -> np.ndarray:
             v, u = np.divmod(idx, W)
-            z = depth[idx]
+            z = depth32[idx].astype(np.float64)
             return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], -1)
 
         diam = self._geometry[0]
@@ -535,34 +556,55 @@ class CenterVoteSegmenter(Segmenter):
         reach2 = np.zeros(len(found))
         for k, inst in enumerate(found):
             idx = np.flatnonzero(inst.mask.reshape(-1))
-            idx = idx[depth[idx] > 0]
+            lab[idx[lab[idx] < 0]] = k
+            idx = idx[depth32[idx] > 0]
             centre[k] = np.median(points(idx), 0) if idx.size else np.inf
             reach2[k] = (self.sphere_factor * diam[self.obj_names.index(inst.obj_ids[0])] + 0.003) ** 2
-        col = free % W
+        band = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), np.ones((2 * steps + 1,) * 2, np.uint8))
+        cand = np.flatnonzero(band.reshape(-1).astype(bool) & (lab < 0) & (depth32 > 0))
+        if cand.size == 0:
+            return found
+        free = cand[free_of_cell(cand)]
+        if free.size == 0:
+            return found
+        is_free = np.zeros(H * W, bool)
+        is_free[free] = True
+        grown_px, grown_lab = [], []
+        ev = free  # the free pixels whose neighbourhood changed (all, for the first ring)
         for _ in range(steps):
-            take = np.full(free.size, -1, np.int32)
-            for off, inside in ((1, col < W - 1), (-1, col > 0), (W, free < (H - 1) * W), (-W, free >= W)):
-                nb = np.where(inside, free + off, free)
+            col = ev % W
+            dz = depth32[ev].astype(np.float64)
+            jump = 0.004 + 0.01 * dz  # the classical segmenter's depth step between neighbours
+            take = np.full(ev.size, -1, np.int32)
+            for off, inside in ((1, col < W - 1), (-1, col > 0), (W, ev < (H - 1) * W), (-W, ev >= W)):
+                nb = np.where(inside, ev + off, ev)
                 src = lab[nb]
-                jump = 0.004 + 0.01 * depth[free]  # the classical segmenter's depth step between neighbours
-                ok = inside & (take < 0) & (src >= 0) & (np.abs(depth[nb] - depth[free]) < jump)
+                ok = inside & (take < 0) & (src >= 0) & (np.abs(depth32[nb].astype(np.float64) - dz) < jump)
                 take[ok] = src[ok]
-            got = take >= 0
-            if not got.any():
+            gi = np.flatnonzero(take >= 0)
+            if gi.size == 0:
                 break
-            gi = np.flatnonzero(got)
-            far = ((points(free[gi]) - centre[take[gi]]) ** 2).sum(1) > reach2[take[gi]]
+            far = ((points(ev[gi]) - centre[take[gi]]) ** 2).sum(1) > reach2[take[gi]]
             gi = gi[~far]
             if gi.size == 0:
                 break
-            lab[free[gi]] = take[gi]
-            keep = np.ones(free.size, bool)
-            keep[gi] = False
-            free, col = free[keep], col[keep]
+            new, new_lab = ev[gi], take[gi]
+            lab[new] = new_lab
+            is_free[new] = False
+            grown_px.append(new)
+            grown_lab.append(new_lab)
+            c = new % W
+            nb = np.concatenate([new[c < W - 1] + 1, new[c > 0] - 1, new[new < (H - 1) * W] + W, new[new >= W] - W])
+            nb = np.sort(nb[is_free[nb]])
+            ev = nb[np.r_[True, nb[1:] != nb[:-1]]] if nb.size else nb
+        if not grown_px:
+            return found
+        grown, glab = np.concatenate(grown_px), np.concatenate(grown_lab)
         out = []
-        lab = lab.reshape(H, W)
         for k, inst in enumerate(found):
-            out.append(Instance(mask=inst.mask | (lab == k), obj_ids=inst.obj_ids, obj_probs=inst.obj_probs,
+            mask = inst.mask.copy()
+            mask.reshape(-1)[grown[glab == k]] = True
+            out.append(Instance(mask=mask, obj_ids=inst.obj_ids, obj_probs=inst.obj_probs,
                                 score=inst.score, source=inst.source, instance_id=inst.instance_id))
         return out
 
@@ -570,8 +612,9 @@ class CenterVoteSegmenter(Segmenter):
                             keep=None, origin: tuple[int, int] = (0, 0)) -> list[Instance]:
         """Instances of the network outputs ``maps`` (:meth:`predict_maps`) with masks at
         ``full_shape`` (H, W), the frame's or its crop's; ``keep``: None, or a function of the
-        (H, W) bool candidate pixels giving the (H, W) bool pixels allowed in a mask; ``origin``:
-        the (u, v) in the frame of the crop's pixel (0, 0) (for the notes)."""
+        candidate pixels' rows and columns ((n,) int each, at ``full_shape``) giving the (n,) bool
+        pixels allowed in a mask; ``origin``: the (u, v) in the frame of the crop's pixel (0, 0)
+        (for the notes)."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
@@ -592,22 +635,23 @@ class CenterVoteSegmenter(Segmenter):
         label_map[iy, ix] = lab
         full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
         full[cv2.resize(np.ascontiguousarray(probs[0]), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
+        # all labelled full-resolution pixels once, grouped by cluster (not one frame scan per cluster)
+        fv, fu = np.nonzero(full >= 0)
         if keep is not None:
-            full[~keep(full >= 0)] = -1
-        # full-resolution camera points (of the network's hole-filled depth) for the reach test
+            ok = keep(fv, fu)
+            fv, fu = fv[ok], fu[ok]
+        n_lab = int(lab.max(initial=-1)) + 1
+        flab = full[fv, fu].astype(np.int16 if n_lab < 2 ** 15 else np.int64)  # 16 bits: a radix sort
+        order = np.argsort(flab, kind="stable")
+        fv, fu, flab = fv[order], fu[order], flab[order]
+        starts = np.searchsorted(flab, np.arange(n_lab + 1))
+        # camera of the full-resolution pixels (the network's hole-filled depth) for the reach test
         zfull = cv2.resize(zf, (W, H), interpolation=cv2.INTER_NEAREST)
         fx, fy = K.fx * W / K.width, K.fy * H / K.height
         cx, cy = (K.cx + 0.5) * W / K.width - 0.5, (K.cy + 0.5) * H / K.height - 0.5
         diam, area = self._geometry if self._geometry is not None else (None, None)
         out: list[Instance] = []
         obj_probs = probs[1:]
-        # all labelled full-resolution pixels once, grouped by cluster (not one frame scan per cluster)
-        fv, fu = np.nonzero(full >= 0)
-        flab = full[fv, fu]
-        order = np.argsort(flab, kind="stable")
-        fv, fu, flab = fv[order], fu[order], flab[order]
-        n_lab = int(lab.max(initial=-1)) + 1
-        starts = np.searchsorted(flab, np.arange(n_lab + 1))
         for k in range(n_lab):
             sel = lab == k
             if not sel.any():

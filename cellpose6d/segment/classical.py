@@ -143,9 +143,14 @@ class ClassicalSegmenter(Segmenter):
     def _cell_background(self, P, valid, T_base_cam, cell) -> np.ndarray:
         bg = np.zeros(valid.shape, dtype=bool)
         idx = np.flatnonzero(valid)
-        pc = P.reshape(-1, 3)[idx]
+        bg.reshape(-1)[idx[self.cell_hits(P.reshape(-1, 3)[idx], T_base_cam, cell)]] = True
+        return bg
+
+    def cell_hits(self, pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
+        """(N,) bool: camera-frame points ``pc`` (N, 3) m within ``cell_tol_m`` of one of the
+        cell's bin boxes or the table box, or below the table top."""
         tol = self.cell_tol_m
-        hit = np.zeros(len(idx), dtype=bool)
+        hit = np.zeros(len(pc), dtype=bool)
         # Boxes are tested in the frame they are axis-aligned in (bin boxes in the bin frame,
         # the table in base): one point transform per frame, not one per box; float32 is
         # plenty for a millimetre tolerance and halves the memory traffic.
@@ -155,24 +160,28 @@ class ClassicalSegmenter(Segmenter):
             groups.append((cell.bin.T_base_bin, [(sz, T_bin_base @ T) for sz, T in cell.bin.boxes()], False))
         if cell.table is not None:
             groups.append((np.eye(4), [cell.table.box()], True))
+        eye = np.eye(3)
         for T_base_frame, boxes, is_table in groups:
             q = transform_points(invert(T_base_frame) @ T_base_cam, pc).astype(np.float32)
+            qx, qy, qz = np.ascontiguousarray(q.T)  # one contiguous row per axis
             if is_table:
                 # Anything below the table top (floor, table legs) is not a part.
-                hit |= q[:, 2] < cell.table.height + tol
+                hit |= qz < cell.table.height + tol
             for size, T_frame_box in boxes:
                 half = (np.asarray(size) / 2 + tol).astype(np.float32)
-                if np.allclose(T_frame_box[:3, :3], np.eye(3)):
-                    d = q - T_frame_box[:3, 3].astype(np.float32)
+                # np.allclose(R, I) without its per-call overhead (same tolerances)
+                if (np.abs(T_frame_box[:3, :3] - eye) <= 1e-8 + 1e-5 * eye).all():
+                    t = T_frame_box[:3, 3].astype(np.float32)
+                    # Test z first and only look at x, y of the points that pass.
+                    cand = np.flatnonzero(np.abs(qz - t[2]) <= half[2])
+                    dx, dy = qx[cand] - t[0], qy[cand] - t[1]
                 else:
                     d = transform_points(invert(T_frame_box), q).astype(np.float32)
-                # Test z first and only look at x, y of the points that pass.
-                cand = np.flatnonzero(np.abs(d[:, 2]) <= half[2])
-                dc = d[cand]
-                inside = (np.abs(dc[:, 0]) <= half[0]) & (np.abs(dc[:, 1]) <= half[1])
+                    cand = np.flatnonzero(np.abs(d[:, 2]) <= half[2])
+                    dx, dy = d[cand, 0], d[cand, 1]
+                inside = (np.abs(dx) <= half[0]) & (np.abs(dy) <= half[1])
                 hit[cand[inside]] = True
-        bg.reshape(-1)[idx[hit]] = True
-        return bg
+        return hit
 
     def _plane_background(self, P, valid) -> np.ndarray:
         import open3d as o3d
