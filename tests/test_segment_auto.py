@@ -35,3 +35,16 @@ def test_empty_bin_gives_no_instances_and_names_the_choice(lib):
     seg = AutoSegmenter()
     assert seg.segment(_frame(True), lib) == []
     assert seg.last_notes[0].startswith("segmenter: ")
+
+
+def test_network_parameters_reach_the_network_segmenter(lib):
+    from cellpose6d.errors import ConfigError
+
+    if not default_weights("rgbd").is_file():
+        pytest.skip("no shipped centervote-rgbd weights")
+    seg = AutoSegmenter(network={"mirror": False, "input_size": [256, 192]})
+    net = seg.choose(_frame(True), lib)
+    assert net.mirror is False and net.input_size == (256, 192)
+    assert net.predict_maps(_frame(True))["probs"].shape[1:] == (96, 128)  # half the input
+    with pytest.raises(ConfigError):
+        AutoSegmenter(network={"threads": 2})

@@ -348,6 +348,69 @@ def test_masks_grow_into_depth_continuous_free_foreground_within_reach(toy_weigh
         CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=-1)
 
 
+def _grow_by_rings(lab, depth, free, centre, reach2, steps, K):
+    """The growth rule of ``CenterVoteSegmenter._grow`` pixel by pixel: each ring, every free
+    pixel takes the label of its first labelled, depth-continuous 4-neighbour (right, left,
+    down, up; labels as before the ring) if it lies within that label's reach."""
+    H, W = lab.shape
+    lab, free = lab.copy(), free.copy()
+    for _ in range(steps):
+        took = {}
+        for v, u in zip(*np.nonzero(free)):
+            z = float(depth[v, u])
+            for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                vn, un = v + dv, u + du
+                if 0 <= vn < H and 0 <= un < W and lab[vn, un] >= 0 and abs(float(depth[vn, un]) - z) < 0.004 + 0.01 * z:
+                    k = lab[vn, un]
+                    p = np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z])
+                    if ((p - centre[k]) ** 2).sum() <= reach2[k]:
+                        took[(v, u)] = k
+                    break
+        if not took:
+            break
+        for (v, u), k in took.items():
+            lab[v, u], free[v, u] = k, False
+    return lab
+
+
+def test_growth_matches_the_ring_by_ring_rule_on_a_cluttered_patch(toy_weights):
+    lib = toy_library()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=40)
+    seg.check_library(lib)
+    H, W, fx = 48, 64, 120.0
+    Kf = CameraIntrinsics(fx, fx, (W - 1) / 2, (H - 1) / 2, W, H)
+    rng = np.random.default_rng(5)
+    # terraces of random height (some steps continuous, some not), holes, a forbidden strip
+    depth = (0.30 + 0.004 * rng.integers(0, 3, (H // 4, W // 4))).astype(np.float32).repeat(4, 0).repeat(4, 1)
+    depth[rng.random((H, W)) < 0.05] = 0.0
+    on_cell = np.zeros((H, W), bool)
+    on_cell[:, 30:32] = True
+    masks = [np.zeros((H, W), bool) for _ in range(3)]
+    masks[0][20:26, 8:14] = True
+    masks[1][20:26, 40:46] = True
+    masks[2][4:8, 24:28] = True
+    found = [Instance(mask=m, obj_ids=[seg.obj_names[k % 2]]) for k, m in enumerate(masks)]
+    out = seg._grow(Frame(depth=depth, intrinsics=Kf), lambda idx: ~on_cell.reshape(-1)[idx], found)
+    # the reference, from the same centres and reaches
+    diam = seg._geometry[0]
+    lab = np.full((H, W), -1)
+    centre, reach2 = np.zeros((3, 3)), np.zeros(3)
+    v, u = np.mgrid[0:H, 0:W]
+    P = np.stack([(u - Kf.cx) * depth / Kf.fx, (v - Kf.cy) * depth / Kf.fy, depth], -1).astype(np.float64)
+    for k, m in enumerate(masks):
+        lab[m] = k
+        centre[k] = np.median(P[m & (depth > 0)], 0)
+        reach2[k] = (seg.sphere_factor * diam[seg.obj_names.index(found[k].obj_ids[0])] + 0.003) ** 2
+    steps = int(round(40 * H / 480.0))
+    band = np.zeros((H, W), bool)
+    for vv, uu in zip(*np.nonzero(lab >= 0)):
+        band[max(vv - steps, 0):vv + steps + 1, max(uu - steps, 0):uu + steps + 1] = True
+    ref = _grow_by_rings(lab, depth, band & (lab < 0) & (depth > 0) & ~on_cell, centre, reach2, steps, Kf)
+    for k in range(3):
+        assert out[k].mask.sum() > masks[k].sum()  # they grew
+        np.testing.assert_array_equal(out[k].mask, ref == k)
+
+
 def test_cell_roi_holds_the_bin_and_crops_keep_the_camera():
     from cellpose6d.cell import default_cell, default_T_base_cam
     from cellpose6d.segment.centervote import cell_roi, resize_frame

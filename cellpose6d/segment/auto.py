@@ -9,7 +9,7 @@ weights do not fit.
 """
 from __future__ import annotations
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, ConfigError
 from ..nn.onnx_backend import check_backend
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Instance
@@ -23,14 +23,22 @@ class AutoSegmenter(Segmenter):
     Pipeline sets from its config; torch's count is process-wide, so changing it per call
     would race with other Pipelines' threads); ``classical``: keyword parameters of the
     classical segmenter used as fallback; ``backend``: "torch" or "onnx" for the network
-    (:class:`~cellpose6d.segment.centervote.CenterVoteSegmenter`)."""
+    (:class:`~cellpose6d.segment.centervote.CenterVoteSegmenter`); ``network``: further keyword
+    parameters of the network segmenter (e.g. ``mirror``, ``input_size``)."""
 
     name = "auto"
 
-    def __init__(self, threads: int = 0, classical: dict | None = None, backend: str = "torch") -> None:
+    def __init__(self, threads: int = 0, classical: dict | None = None, backend: str = "torch",
+                 network: dict | None = None) -> None:
         self.threads = int(threads)
         self.backend = check_backend(backend, "auto segmenter")
         self.classical = ClassicalSegmenter(**(classical or {}))
+        self.network = dict(network or {})
+        for k in ("modality", "threads", "backend", "weights"):
+            if k in self.network:
+                raise ConfigError(f"auto segmenter: network parameter {k!r} is not settable here "
+                                  "(the modality follows the frame, threads and backend are the auto segmenter's own, "
+                                  "the weights are the shipped ones)")
         # modality -> the network segmenter of the shipped weights (None: none readable),
         # loaded on first use; whether it fits a library is a check of its object names.
         self._nets: dict[str, CenterVoteSegmenter | None] = {}
@@ -41,7 +49,8 @@ class AutoSegmenter(Segmenter):
         modality = "rgbd" if frame.rgb is not None else "depth"
         if modality not in self._nets:
             try:
-                self._nets[modality] = (CenterVoteSegmenter(modality, threads=self.threads, backend=self.backend)
+                self._nets[modality] = (CenterVoteSegmenter(modality, threads=self.threads, backend=self.backend,
+                                                            **self.network)
                                         if default_weights(modality).is_file() else None)
             except CheckpointError:  # unreadable or another format: the classical segmenter serves
                 self._nets[modality] = None

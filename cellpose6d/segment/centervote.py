@@ -381,6 +381,9 @@ class CenterVoteSegmenter(Segmenter):
             (1 = always the whole frame).
         mirror: the network also sees its input mirrored left-right (:func:`mirrored_input`);
             class probabilities and centre offsets are the mean of both passes.
+        input_size: (w, h) pixels the network sees, None = the size it was trained at (the
+            checkpoint's); a smaller input is faster (the network's cost grows with its
+            pixels) and sees the parts smaller (docs/segmentation.md: what it costs).
         threads: torch CPU threads for the network (0 = leave torch's setting).
         backend: "torch" or "onnx" (the network in onnxruntime at the fixed input size, CPU;
             :mod:`cellpose6d.nn.onnx_backend`; ``threads`` 0 = torch's current count).
@@ -390,7 +393,7 @@ class CenterVoteSegmenter(Segmenter):
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
                  cell_tol_m: float = 0.004, grow_px: int = 12, max_zoom: float = 2.0, mirror: bool = True,
-                 threads: int = 0, backend: str = "torch") -> None:
+                 input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -402,6 +405,10 @@ class CenterVoteSegmenter(Segmenter):
         self.weights_path = path
         self.obj_names: list[str] = list(meta["objects"])
         self.input_size = (int(meta["input_size"][0]), int(meta["input_size"][1]))
+        if input_size is not None:
+            if len(input_size) != 2 or min(int(x) for x in input_size) < 32:
+                raise InputError(f"input_size must be (w, h) pixels, each >= 32; got {input_size}")
+            self.input_size = (int(input_size[0]), int(input_size[1]))
         self.net = CenterVoteNet(in_channels(modality), len(self.obj_names) + 1, **meta.get("net_kwargs", {}))
         load_state_strict(self.net, blob["state_dict"], str(path))
         self.net = bn_fuser()(self.net.eval())  # BatchNorms folded into the convs: same outputs, faster
