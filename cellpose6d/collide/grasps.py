@@ -468,7 +468,7 @@ def obb_separation(ca: np.ndarray, Ra: np.ndarray, ha: np.ndarray,
 class _Quats:
     """Quaternions of G rotations ``R`` (G, 3, 3) as ``quat_wxyz`` gives them in batches of
     some of them (a row's quaternion depends only on the batch's validity test), each
-    computed once per (row, test outcome) and only when an fcl object needs it."""
+    computed once per (row, test outcome), when first asked for."""
 
     def __init__(self, R: np.ndarray) -> None:
         self.R = R
@@ -494,8 +494,8 @@ class _GripperBoxes:
     their axis-aligned bounds, and their fcl objects made on demand (from ``pool`` when
     given), the same objects ``_gripper_fcl_batch`` makes for the batch. ``quats``: (a
     ``_Quats`` of the grasps' rotations, the rows of this batch in it, the batch's validity
-    test), the quaternions ``quat_wxyz`` gives the batch, computed only for the grasps that
-    need an fcl object (default: from ``T_ref_tcp``)."""
+    test), the quaternions ``quat_wxyz`` gives the batch, computed on ``prepare`` or for the
+    first fcl object of a grasp (default: from ``T_ref_tcp``)."""
 
     def __init__(self, g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray,
                  pool: FclPool | None, quats: tuple["_Quats", np.ndarray, bool] | None = None) -> None:
