@@ -514,6 +514,7 @@ class CenterVoteSegmenter(Segmenter):
         depth = frame.depth.reshape(-1)
         K = frame.intrinsics
         known = np.zeros(H * W, np.int8)  # per pixel: 0 not tested yet, 1 off the cell's geometry, 2 on it
+        tests = self._background.cell_tests(T_base_cam, cell)
 
         def free_of_cell(idx: np.ndarray) -> np.ndarray:
             """(n,) bool: the frame's pixels ``idx`` (flat, int) are not on the cell's bin or table
@@ -526,7 +527,7 @@ class CenterVoteSegmenter(Segmenter):
                 t, z = todo[has], z[has]
                 v, u = np.divmod(t, W)
                 pts = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)  # as geometry.backproject
-                known[t] = np.where(self._background.cell_hits(pts, T_base_cam, cell), 2, 1)
+                known[t] = np.where(self._background.cell_hits(pts, tests=tests), 2, 1)
                 known[todo[~has]] = 1
             return known[idx] == 1
 
@@ -543,10 +544,14 @@ class CenterVoteSegmenter(Segmenter):
 
     def _grow(self, frame: Frame, free_of_cell, found: list[Instance]) -> list[Instance]:
         """``found`` with masks grown into depth-continuous free foreground (module doc);
-        ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry. Works on
-        the flat indices of the free pixels within ``grow_px`` of a mask only, and after the
-        first ring only on those beside a pixel the last ring took: a pixel whose neighbours
-        did not change would be refused again."""
+        ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry.
+
+        Ring by ring, a free pixel (valid depth, in no mask, off the cell) takes the label of
+        its first labelled 4-neighbour (right, left, down, up; labels as before the ring) whose
+        depth is continuous with it, if it lies within that label's reach. Only the pixels
+        beside a pixel the last ring took (beside a mask, for the first) are looked at: a
+        pixel whose neighbours did not change would be refused again; ``grow_px`` rings reach
+        no farther than ``grow_px`` pixels from a mask."""
         H, W = frame.shape
         steps = max(1, int(round(self.grow_px * H / 480.0)))
         lab = np.full(H * W, -1, np.int32)
@@ -567,18 +572,20 @@ class CenterVoteSegmenter(Segmenter):
             idx = idx[depth32[idx] > 0]
             centre[k] = np.median(points(idx), 0) if idx.size else np.inf
             reach2[k] = (self.sphere_factor * diam[self.obj_names.index(inst.obj_ids[0])] + 0.003) ** 2
-        band = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), np.ones((2 * steps + 1,) * 2, np.uint8))
-        cand = np.flatnonzero(band.reshape(-1).astype(bool) & (lab < 0) & (depth32 > 0))
-        if cand.size == 0:
-            return found
-        free = cand[free_of_cell(cand)]
-        if free.size == 0:
-            return found
-        is_free = np.zeros(H * W, bool)
-        is_free[free] = True
+        free = (lab < 0) & (depth32 > 0)  # (H * W,) off the cell too where tested (``tested``)
+        tested = np.zeros(H * W, bool)
+        cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+        beside = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), cross).reshape(-1).astype(bool)
+        ev = np.flatnonzero(beside & free)
         grown_px, grown_lab = [], []
-        ev = free  # the free pixels whose neighbourhood changed (all, for the first ring)
         for _ in range(steps):
+            new = ev[~tested[ev]]
+            if new.size:
+                tested[new] = True
+                free[new[~free_of_cell(new)]] = False
+                ev = ev[free[ev]]
+            if ev.size == 0:
+                break
             col = ev % W
             dz = depth32[ev].astype(np.float64)
             jump = 0.004 + 0.01 * dz  # the classical segmenter's depth step between neighbours
@@ -595,14 +602,14 @@ class CenterVoteSegmenter(Segmenter):
             gi = gi[~far]
             if gi.size == 0:
                 break
-            new, new_lab = ev[gi], take[gi]
-            lab[new] = new_lab
-            is_free[new] = False
-            grown_px.append(new)
-            grown_lab.append(new_lab)
-            c = new % W
-            nb = np.concatenate([new[c < W - 1] + 1, new[c > 0] - 1, new[new < (H - 1) * W] + W, new[new >= W] - W])
-            nb = np.sort(nb[is_free[nb]])
+            got, got_lab = ev[gi], take[gi]
+            lab[got] = got_lab
+            free[got] = False
+            grown_px.append(got)
+            grown_lab.append(got_lab)
+            c = got % W
+            nb = np.concatenate([got[c < W - 1] + 1, got[c > 0] - 1, got[got < (H - 1) * W] + W, got[got >= W] - W])
+            nb = np.sort(nb[free[nb]])
             ev = nb[np.r_[True, nb[1:] != nb[:-1]]] if nb.size else nb
         if not grown_px:
             return found

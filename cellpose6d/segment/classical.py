@@ -146,14 +146,12 @@ class ClassicalSegmenter(Segmenter):
         bg.reshape(-1)[idx[self.cell_hits(P.reshape(-1, 3)[idx], T_base_cam, cell)]] = True
         return bg
 
-    def cell_hits(self, pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
-        """(N,) bool: camera-frame points ``pc`` (N, 3) m within ``cell_tol_m`` of one of the
-        cell's bin boxes or the table box, or below the table top."""
+    def cell_tests(self, T_base_cam: np.ndarray, cell) -> list[tuple]:
+        """The cell's box tests for camera-frame points, prepared once per camera pose: per
+        frame the boxes are axis-aligned in (the bin's, the base for the table), (T_frame_cam
+        4x4, the table top + ``cell_tol_m`` in that frame or None, [(half sizes + tol (3,)
+        float32, box centre (3,) float32 or None, T_box_frame 4x4 where the box is rotated)])."""
         tol = self.cell_tol_m
-        hit = np.zeros(len(pc), dtype=bool)
-        # Boxes are tested in the frame they are axis-aligned in (bin boxes in the bin frame,
-        # the table in base): one point transform per frame, not one per box; float32 is
-        # plenty for a millimetre tolerance and halves the memory traffic.
         groups: list[tuple[np.ndarray, list, bool]] = []
         if cell.bin is not None:
             T_bin_base = invert(cell.bin.T_base_bin)
@@ -161,22 +159,42 @@ class ClassicalSegmenter(Segmenter):
         if cell.table is not None:
             groups.append((np.eye(4), [cell.table.box()], True))
         eye = np.eye(3)
+        tests = []
         for T_base_frame, boxes, is_table in groups:
-            q = transform_points(invert(T_base_frame) @ T_base_cam, pc).astype(np.float32)
-            qx, qy, qz = np.ascontiguousarray(q.T)  # one contiguous row per axis
-            if is_table:
-                # Anything below the table top (floor, table legs) is not a part.
-                hit |= qz < cell.table.height + tol
+            prepared = []
             for size, T_frame_box in boxes:
                 half = (np.asarray(size) / 2 + tol).astype(np.float32)
-                # np.allclose(R, I) without its per-call overhead (same tolerances)
-                if (np.abs(T_frame_box[:3, :3] - eye) <= 1e-8 + 1e-5 * eye).all():
-                    t = T_frame_box[:3, 3].astype(np.float32)
+                if np.allclose(T_frame_box[:3, :3], eye):
+                    prepared.append((half, T_frame_box[:3, 3].astype(np.float32), None))
+                else:
+                    prepared.append((half, None, invert(T_frame_box)))
+            tests.append((invert(T_base_frame) @ T_base_cam, cell.table.height + tol if is_table else None, prepared))
+        return tests
+
+    def cell_hits(self, pc: np.ndarray, T_base_cam: np.ndarray | None = None, cell=None,
+                  tests: list[tuple] | None = None) -> np.ndarray:
+        """(N,) bool: camera-frame points ``pc`` (N, 3) m within ``cell_tol_m`` of one of the
+        cell's bin boxes or the table box, or below the table top; ``tests``: those of
+        :meth:`cell_tests` (else prepared from ``T_base_cam`` and ``cell``)."""
+        if tests is None:
+            tests = self.cell_tests(T_base_cam, cell)
+        hit = np.zeros(len(pc), dtype=bool)
+        # Boxes are tested in the frame they are axis-aligned in (bin boxes in the bin frame,
+        # the table in base): one point transform per frame, not one per box; float32 is
+        # plenty for a millimetre tolerance and halves the memory traffic.
+        for T_frame_cam, below, boxes in tests:
+            q = transform_points(T_frame_cam, pc).astype(np.float32)
+            qx, qy, qz = np.ascontiguousarray(q.T)  # one contiguous row per axis
+            if below is not None:
+                # Anything below the table top (floor, table legs) is not a part.
+                hit |= qz < below
+            for half, t, T_box_frame in boxes:
+                if t is not None:
                     # Test z first and only look at x, y of the points that pass.
                     cand = np.flatnonzero(np.abs(qz - t[2]) <= half[2])
                     dx, dy = qx[cand] - t[0], qy[cand] - t[1]
                 else:
-                    d = transform_points(invert(T_frame_box), q).astype(np.float32)
+                    d = transform_points(T_box_frame, q).astype(np.float32)
                     cand = np.flatnonzero(np.abs(d[:, 2]) <= half[2])
                     dx, dy = d[cand, 0], d[cand, 1]
                 inside = (np.abs(dx) <= half[0]) & (np.abs(dy) <= half[1])
