@@ -188,16 +188,18 @@ class ClassicalSegmenter(Segmenter):
             if below is not None:
                 # Anything below the table top (floor, table legs) is not a part.
                 hit |= qz < below
+            axes = (qx, qy, qz)
             for half, t, T_box_frame in boxes:
                 if t is not None:
-                    # Test z first and only look at x, y of the points that pass.
-                    cand = np.flatnonzero(np.abs(qz - t[2]) <= half[2])
-                    dx, dy = qx[cand] - t[0], qy[cand] - t[1]
+                    # The box's thinnest axis first (a wall's), then the others on the points that pass.
+                    a, b, c = np.argsort(half, kind="stable")
+                    cand = np.flatnonzero(np.abs(axes[a] - t[a]) <= half[a])
+                    cand = cand[np.abs(axes[b][cand] - t[b]) <= half[b]]
+                    inside = np.abs(axes[c][cand] - t[c]) <= half[c]
                 else:
                     d = transform_points(T_box_frame, q).astype(np.float32)
                     cand = np.flatnonzero(np.abs(d[:, 2]) <= half[2])
-                    dx, dy = d[cand, 0], d[cand, 1]
-                inside = (np.abs(dx) <= half[0]) & (np.abs(dy) <= half[1])
+                    inside = (np.abs(d[cand, 0]) <= half[0]) & (np.abs(d[cand, 1]) <= half[1])
                 hit[cand[inside]] = True
         return hit
 
