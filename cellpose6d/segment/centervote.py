@@ -649,37 +649,48 @@ class CenterVoteSegmenter(Segmenter):
         label_map[iy, ix] = lab
         full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
         full[cv2.resize(np.ascontiguousarray(probs[0]), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
-        # all labelled full-resolution pixels once, grouped by cluster (not one frame scan per cluster)
-        fv, fu = np.nonzero(full >= 0)
-        if keep is not None:
-            ok = keep(fv, fu)
-            fv, fu = fv[ok], fu[ok]
+        fv, fu = np.nonzero(full >= 0)  # all labelled full-resolution pixels once, not one frame scan per cluster
         n_lab = int(lab.max(initial=-1)) + 1
-        flab = full[fv, fu].astype(np.int16 if n_lab < 2 ** 15 else np.int64)  # 16 bits: a radix sort
-        order = np.argsort(flab, kind="stable")
-        fv, fu, flab = fv[order], fu[order], flab[order]
-        starts = np.searchsorted(flab, np.arange(n_lab + 1))
+        flab = full[fv, fu]
         # camera of the full-resolution pixels (the network's hole-filled depth) for the reach test
         zfull = cv2.resize(zf, (W, H), interpolation=cv2.INTER_NEAREST)
         fx, fy = K.fx * W / K.width, K.fy * H / K.height
         cx, cy = (K.cx + 0.5) * W / K.width - 0.5, (K.cy + 0.5) * H / K.height - 0.5
         diam, area = self._geometry if self._geometry is not None else (None, None)
-        out: list[Instance] = []
         obj_probs = probs[1:]
+        # each cluster's class distribution (from its votes) and so its reach, before its pixels
+        cls: dict[int, tuple[np.ndarray, float, int]] = {}
+        reach2 = np.full(max(n_lab, 1), np.inf)
         for k in range(n_lab):
             sel = lab == k
             if not sel.any():
                 continue
-            vs, us = fv[starts[k]:starts[k + 1]], fu[starts[k]:starts[k + 1]]
             p = obj_probs[:, iy[sel], ix[sel]].mean(1)
             fg_p = float(1.0 - probs[0, iy[sel], ix[sel]].mean())
             p = p / max(float(p.sum()), 1e-12)
             c = int(np.argmax(p))
+            cls[k] = (p, fg_p, c)
             if diam is not None and self.sphere_factor > 0:
-                z = zfull[vs, us]
-                d2 = ((us - cx) * z / fx - modes[k][0]) ** 2 + ((vs - cy) * z / fy - modes[k][1]) ** 2 + (z - modes[k][2]) ** 2
-                near = d2 <= (self.sphere_factor * diam[c] + 0.003) ** 2
-                vs, us = vs[near], us[near]
+                reach2[k] = (self.sphere_factor * diam[c] + 0.003) ** 2
+        # the reach test on every labelled pixel, then the cell test on those within reach only
+        if diam is not None and self.sphere_factor > 0 and fv.size:
+            z = zfull[fv, fu]
+            m = modes[flab]
+            d2 = ((fu - cx) * z / fx - m[:, 0]) ** 2 + ((fv - cy) * z / fy - m[:, 1]) ** 2 + (z - m[:, 2]) ** 2
+            ok = d2 <= reach2[flab]
+            fv, fu, flab = fv[ok], fu[ok], flab[ok]
+        if keep is not None:
+            ok = keep(fv, fu)
+            fv, fu, flab = fv[ok], fu[ok], flab[ok]
+        order = np.argsort(flab.astype(np.int16 if n_lab < 2 ** 15 else np.int64), kind="stable")  # 16 bits: a radix sort
+        fv, fu, flab = fv[order], fu[order], flab[order]
+        starts = np.searchsorted(flab, np.arange(n_lab + 1))
+        out: list[Instance] = []
+        for k in range(n_lab):
+            if k not in cls:
+                continue
+            p, fg_p, c = cls[k]
+            vs, us = fv[starts[k]:starts[k + 1]], fu[starts[k]:starts[k + 1]]
             n_px = int(vs.size)
             if n_px < self.min_pixels:
                 continue
