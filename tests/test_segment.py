@@ -150,3 +150,26 @@ def test_classical_empty_scenes(lib, bin_scene):
     zero = Frame(depth=np.zeros_like(frame.depth), intrinsics=frame.intrinsics)
     assert seg.segment(zero, lib, cell) == []
     assert "all zero" in seg.last_notes[0]
+
+
+def test_cell_hits_are_the_bin_walls_floor_and_below_the_table():
+    from cellpose6d.segment.classical import ClassicalSegmenter
+
+    cell = default_cell()
+    seg = ClassicalSegmenter(background="cell", cell_tol_m=0.004)
+    b = cell.bin
+    L, W, H = b.inner_size
+    # points in the bin frame: on the floor, in the +x wall, 3 mm beside that wall (within
+    # the tolerance), 2 cm inside the bin, above the rim, and far below everything
+    pts_bin = np.array([[0.0, 0.0, b.floor - 0.001], [L / 2 + b.wall / 2, 0.0, b.floor + H / 2],
+                        [L / 2 - 0.003, 0.0, b.floor + H / 2], [L / 2 - 0.02, 0.0, b.floor + H / 2],
+                        [0.0, 0.0, b.floor + H + 0.05], [0.0, 0.0, -5.0]])
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, 3] = (0.6, 0.0, 1.2)
+    T_base_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down
+    P_base = pts_bin @ b.T_base_bin[:3, :3].T + b.T_base_bin[:3, 3]
+    P_cam = (P_base - T_base_cam[:3, 3]) @ T_base_cam[:3, :3]
+    below_table = cell.table is not None
+    want = [True, True, True, False, False, below_table]
+    assert seg.cell_hits(P_cam, T_base_cam, cell).tolist() == want
+    assert seg.cell_hits(P_cam, tests=seg.cell_tests(T_base_cam, cell)).tolist() == want
