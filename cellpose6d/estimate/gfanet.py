@@ -399,7 +399,9 @@ class GFANet(nn.Module):
     """
 
     settings = {"pfa": "the point-wise feature attention on each scale (3.3)",
-                "gfam": "GFAM's pixel-pixel and channel attention (3.4)"}
+                "gfam": "GFAM's pixel-pixel and channel attention (3.4)",
+                "mask_input": "the instance-mask input channel (not in the paper)",
+                "coord_input": "the CoordConv x / y input channels (not in the paper)"}
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), pfa_reduction: int = 4, scale_width: int = 16,
