@@ -205,7 +205,8 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
 
     torch.manual_seed(cfg.seed)
     net_kwargs = {"num_objects": len(models), "num_points": crop.num_points, "crop_size": crop.crop_size,
-                  "in_channels": 3, **default_net_kwargs(cls.network_cls, models), **(net_kwargs or {})}
+                  "in_channels": 3, **declared_settings(cls.network_cls), **default_net_kwargs(cls.network_cls, models),
+                  **(net_kwargs or {})}   # settings explicit: a later change of a default cannot rebuild another net
     net = cls.network_cls(**net_kwargs)
     if init_weights is not None:
         warm_start(net, Path(init_weights), cls.arch_name, modality, names, crop, log)
