@@ -16,6 +16,7 @@ INFERENCE = ("estimate", "refine", "segment", "verify", "collide", "pipeline")
 # profiler and training sit above the pipeline, the command-line apps on top.
 LAYERS = [
     {"errors"},
+    {"yamlio"},
     {"types", "registry", "weights", "config"},
     {"geometry", "cell", "render"},
     {"nn", "objects", "calibrate"},
