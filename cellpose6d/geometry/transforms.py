@@ -62,19 +62,17 @@ def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None 
             valid &= mask
         vs, us = np.nonzero(valid)
         zs = depth[vs, us].astype(np.float64)
-        us, vs = us + u0, vs + v0
-        return np.stack([(us - K.cx) * zs / K.fx, (vs - K.cy) * zs / K.fy, zs], axis=1)
+        return pixel_points(us + u0, vs + v0, zs, K)
     v, u = np.mgrid[0:H, 0:W]
     z = depth.astype(np.float64)
     x = (u - K.cx) * z / K.fx
     y = (v - K.cy) * z / K.fy
-    P = np.stack([x, y, z], axis=-1)
-    if organised:
-        return P
-    valid = z > 0
-    if mask is not None:
-        valid &= mask.astype(bool)
-    return P[valid]
+    return np.stack([x, y, z], axis=-1)
+
+
+def pixel_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """(n, 3) camera-frame points (m) of pixels (u, v) (n,) with depths z (n,) m (float64)."""
+    return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)
 
 
 def instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray) -> np.ndarray:

@@ -52,7 +52,7 @@ from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
-from ..geometry.transforms import invert, project, transform_points
+from ..geometry.transforms import invert, pixel_points, project, transform_points
 from ..nn.encdec import EncoderDecoder
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
@@ -526,7 +526,7 @@ class CenterVoteSegmenter(Segmenter):
                 has = z > 0
                 t, z = todo[has], z[has]
                 v, u = np.divmod(t, W)
-                pts = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)  # as geometry.backproject
+                pts = pixel_points(u, v, z, K)
                 known[t] = np.where(self._background.cell_hits(pts, tests=tests), 2, 1)
                 known[todo[~has]] = 1
             return known[idx] == 1
