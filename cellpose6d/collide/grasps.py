@@ -513,7 +513,6 @@ class _GripperBoxes:
         self._objs: dict[tuple[int, int, float], fcl.CollisionObject] = {}
         self._bounds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._size: dict[tuple[int, float], tuple[float, float, float]] = {}
-        self._sep: dict[tuple[float, int], np.ndarray] = {}
 
     def prepare(self, rows: np.ndarray) -> None:
         """Compute the quaternions of grasps ``rows`` (one scipy call for all of them)."""
