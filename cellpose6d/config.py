@@ -84,6 +84,10 @@ class CollisionConfig(_Strict):
 class GraspConfig(_Strict):
     enabled: bool = True
     max_grasps: int = Field(5, ge=1, le=1000)
+    # Lazy grasp check: stop checking a part's ranked grasps once its best
+    # min(max_grasps, max_free_grasps) feasible ones are certain, and report those (exactly the
+    # first of the full ranked list; grasp-ready is unchanged). None = check every grasp.
+    max_free_grasps: int | None = Field(None, ge=1, le=1000)
     params: dict[str, Any] = Field(default_factory=dict)
 
 

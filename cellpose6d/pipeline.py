@@ -128,6 +128,7 @@ class Pipeline:
 
             self.grasp_filter = registry.build("collision/grasps", GraspFilter, dict(
                 penetration_tol=config.collision.penetration_tol, max_grasps=config.grasps.max_grasps,
+                max_free_grasps=config.grasps.max_free_grasps,
                 check_grasps=config.grasps.enabled, check_plausibility=config.collision.enabled,
                 min_verify_score=config.verify.min_score, **{**config.collision.params, **config.grasps.params}))
         self.last_timings_ms: dict[str, float] = {}

@@ -281,3 +281,51 @@ def test_broad_phase_keeps_every_touching_pair_and_the_nearest_distance():
     exact = _gripper_fcl_batch(g, T_world_tcp, openings)
     for gr in ranked:
         assert gr.clearance == pytest.approx(nearest([o for _, o in exact[gr.grasp_index]]), abs=1e-9)
+
+
+def test_lazy_check_returns_exactly_the_first_of_the_full_ranking():
+    # max_free: grasps are checked in the ranking's order in growing batches until the best
+    # few are certain; those must be the first of the full ranked list, bit for bit, with
+    # grasps left unchecked, and a part with too few feasible grasps is checked in full.
+    from cellpose6d.cell import GripperGeometry
+    from cellpose6d.collide import grasps as G
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    n = 160
+    R = Rotation.from_rotvec(rng.normal(0, 0.5, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])  # ~top-down
+    p = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.04, 0.04, n), rng.uniform(0.0, 0.06, n)], 1)
+    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
+    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
+    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
+                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    g = GripperGeometry(max_approach_angle=float(np.pi / 3))
+    frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01)])
+    gf = GraspFilter(gripper=g)
+    scene, names = gf.build_scene(frame, hyps, ObjectLibrary([block]), CELL, insts)
+    full_feas, full, full_rej = gf.filter_grasps(scene, names[0], g, top_k=None)
+    assert 10 < full_feas.sum() < n - 2 * G.LAZY_FIRST_BATCH
+
+    def sig(grasps):
+        return [(x.grasp_index, x.score, x.clearance, x.T_cam_tcp.tobytes(), x.width) for x in grasps]
+    unchecked = []
+    for k in (1, 3, 5, 12):
+        feas, got, rej = gf.filter_grasps(scene, names[0], g, top_k=5, max_free=k)
+        assert sig(got) == sig(full[:min(k, 5)])
+        assert not (feas & ~full_feas).any()                  # nothing checked comes out otherwise
+        assert rej["width"] == full_rej["width"] and rej["cone"] == full_rej["cone"]
+        assert all(rej[r] <= full_rej[r] for r in G.REASONS)
+        unchecked.append(n - int(feas.sum()) - sum(rej.values()))
+    assert unchecked[0] > 0 and unchecked == sorted(unchecked, reverse=True)
+    feas, got, rej = gf.filter_grasps(scene, names[0], g, top_k=None, max_free=int(full_feas.sum()) + 1)
+    assert sig(got) == sig(full) and feas.tolist() == full_feas.tolist() and rej == full_rej  # checked in full
+    assert sig(gf.filter_grasps(scene, names[0], g, top_k=5)[1]) == sig(full[:5])
+
+    # through check(): the same reports but for the unchecked grasps
+    off = GraspFilter(gripper=g, max_grasps=3).check(frame, hyps, ObjectLibrary([block]), CELL, insts)
+    on = GraspFilter(gripper=g, max_grasps=3, max_free_grasps=3).check(frame, hyps, ObjectLibrary([block]), CELL,
+                                                                       insts)
+    assert [sig(r.grasps) for r in on] == [sig(r.grasps) for r in off]
+    assert [r.plausible for r in on] == [r.plausible for r in off] and on[0].n_unchecked > 0
+    assert on[0].n_unchecked + on[0].n_feasible + sum(on[0].rejected.values()) == n == off[0].n_grasps
+

@@ -70,6 +70,9 @@ def test_bin_boxes_enclose_inner_volume():
     ({"grasps": {"max_grasps": "five"}}, "config.grasps.max_grasps"),
     ({"grasps": {"max_grasps": 0}}, "config.grasps.max_grasps"),
     ({"grasps": {"max_grasp": 3}}, "config.grasps.max_grasp"),
+    ({"grasps": {"max_free_grasps": 0}}, "config.grasps.max_free_grasps"),
+    ({"grasps": {"max_free_grasps": 2.0}}, "config.grasps.max_free_grasps"),
+    ({"grasps": {"max_free_grasp": 2}}, "config.grasps.max_free_grasp"),
     ({"collision": {"penetration_tol": -0.001}}, "config.collision.penetration_tol"),
     ({"num_threads": "2.5"}, "config.num_threads"),
     ({"num_threads": 2.5}, "config.num_threads"),
@@ -95,6 +98,23 @@ def test_config_direct_construction_and_replace_are_validated():
         PipelineConfig().replace(grasps={"max_grasps": "five"})
     with pytest.raises(ConfigError, match="name"):
         StageConfig("")
+
+
+def test_max_free_grasps_goes_from_yaml_to_the_grasp_filter(tmp_path):
+    import cellpose6d as cp
+    from cellpose6d.collide.grasps import GraspFilter
+
+    assert PipelineConfig().grasps.max_free_grasps is None  # off: every grasp checked
+    (tmp_path / "c.yaml").write_text("estimator: fpfh\nrefiner: icp-p2l\nsegmenter: classical\n"
+                                     "fallback_estimator: null\nfallback_max_violation: null\n"
+                                     "grasps: {max_grasps: 4, max_free_grasps: 2}\n")
+    cfg = PipelineConfig.from_yaml(tmp_path / "c.yaml")
+    assert (cfg.grasps.max_grasps, cfg.grasps.max_free_grasps) == (4, 2)
+    with cp.Pipeline(["hex_nut"], config=cfg) as p:
+        assert (p.grasp_filter.max_grasps, p.grasp_filter.max_free_grasps) == (4, 2)
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ConfigError, match="max_free_grasps"):
+            GraspFilter(max_free_grasps=bad)
 
 
 def test_default_config_is_the_product_default_and_the_pipeline_uses_it():

@@ -21,7 +21,8 @@ closing), ``T_cam_tcp = T_cam_obj @ T_obj_grasp`` and the jaw opening is
 
 The rest are ranked by ``w_clearance * min(clearance, cap) / cap + w_angle * (1 - angle /
 max_angle) + w_score * grasp score``, clearance = fcl distance of the gripper to the scene
-without the target (capped at ``clearance_cap``).
+without the target (capped at ``clearance_cap``). With ``max_free_grasps`` the tests 3-6 run
+lazily, in the ranking's order, until the best few are certain (``filter_grasps``).
 
 **Grasp-ready decision** (:func:`grasp_ready_decision`): a part is grasp-ready when its
 pose is plausible (no penetration beyond tolerance, see ``collide.scene``), its
@@ -46,6 +47,10 @@ from .scene import (CollisionScene, FclPool, Plausibility, ScenePart, box_object
                     rotations_valid)
 
 REASONS = ("width", "cone", "collision", "target", "inside", "occluded")
+# The lazy check (``max_free_grasps``) tests this many grasps first, then, when their best are
+# not yet certain, all the others at once: the tests are vectorised over a batch and cost
+# mostly per batch, so more, smaller batches cost more than the grasps they leave unchecked.
+LAZY_FIRST_BATCH = 12
 
 
 @dataclass
@@ -54,6 +59,8 @@ class GraspReport:
 
     grasps: the best ``max_grasps`` feasible grasps, best first. feasible: (G,) bool per
     grasp of the part's grasp set (the filter's decision). rejected: reason -> count.
+    n_unchecked: grasps the lazy check (``max_free_grasps``) left unchecked (not feasible,
+    not in ``rejected``).
     """
 
     name: str
@@ -65,6 +72,7 @@ class GraspReport:
     grasps: list[Grasp] = field(default_factory=list)
     n_grasps: int = 0
     n_feasible: int = 0
+    n_unchecked: int = 0
     feasible: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     rejected: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
@@ -120,6 +128,10 @@ class GraspFilter:
         w_clearance, w_angle, w_score: ranking weights.
         penetration_tol / part_penetration_tol: plausibility tolerances (m), see scene.
         max_grasps: grasps reported per part.
+        max_free_grasps: check lazily (see ``filter_grasps``' ``max_free``): stop checking a
+            part's ranked grasps once its best ``min(max_grasps, max_free_grasps)`` feasible
+            ones are certain and report those (exactly the first of the full ranked list).
+            None: check every grasp.
         check_grasps / check_plausibility: switch the two checks.
         min_verify_score: verification threshold of the grasp-ready decision.
         occupancy_spacing_m: spacing of the points sampled on gripper boxes for the
@@ -130,8 +142,8 @@ class GraspFilter:
     def __init__(self, gripper: GripperGeometry | None = None, *, margin: float = 0.01,
                  clearance_cap: float = 0.02, w_clearance: float = 0.4, w_angle: float = 0.3,
                  w_score: float = 0.3, penetration_tol: float = 0.005, part_penetration_tol: float | None = None,
-                 max_grasps: int = 5, check_grasps: bool = True, check_plausibility: bool = True,
-                 min_verify_score: float = 0.75, occupancy_spacing_m: float = 0.005,
+                 max_grasps: int = 5, max_free_grasps: int | None = None, check_grasps: bool = True,
+                 check_plausibility: bool = True, min_verify_score: float = 0.75, occupancy_spacing_m: float = 0.005,
                  occupancy_min_points: int = 3, safety_margin_m: float = 0.002,
                  target_margin_m: float | None = None, **scene_kw) -> None:
         unknown = set(scene_kw) - _SCENE_KW
@@ -147,6 +159,10 @@ class GraspFilter:
         self.penetration_tol = float(penetration_tol)
         self.part_penetration_tol = part_penetration_tol
         self.max_grasps = int(max_grasps)
+        if max_free_grasps is not None and (isinstance(max_free_grasps, bool) or not isinstance(
+                max_free_grasps, (int, np.integer)) or max_free_grasps < 1):
+            raise ConfigError(f"GraspFilter: max_free_grasps is a count >= 1 or None, got {max_free_grasps!r}")
+        self.max_free_grasps = None if max_free_grasps is None else int(max_free_grasps)
         self.check_grasps = bool(check_grasps)
         self.check_plausibility = bool(check_plausibility)
         self.min_verify_score = float(min_verify_score)
@@ -212,9 +228,11 @@ class GraspFilter:
             rep.plausibility, rep.plausible, rep.penetration_m = pl, pl.plausible, pl.penetration_m
             rep.notes += pl.notes
         if self.check_grasps:
-            feas, grasps, rejected = self.filter_grasps(scene, name, g, top_k=self.max_grasps)
+            feas, grasps, rejected = self.filter_grasps(scene, name, g, top_k=self.max_grasps,
+                                                        max_free=self.max_free_grasps)
             rep.feasible, rep.rejected = feas, rejected
             rep.n_grasps, rep.n_feasible = int(len(feas)), int(feas.sum())
+            rep.n_unchecked = rep.n_grasps - rep.n_feasible - sum(rejected.values())
             rep.grasps = grasps
             if rep.n_grasps == 0:
                 rep.notes.append(f"object {part.model.name!r} has no grasps in its grasp set")
@@ -244,10 +262,19 @@ class GraspFilter:
         centres = _box_centres(g, T[None], np.array([opening]))[0]
         return bool(scene.inside_parts(centres, exclude=exclude).any())
 
-    def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry, top_k: int | None = None
-                      ) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:
+    def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry, top_k: int | None = None,
+                      max_free: int | None = None) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:
         """(feasible (G,) bool, the ``top_k`` best feasible Grasps ranked best first (all when
-        None), rejection counts by reason) for part ``name``."""
+        None), rejection counts by reason) for part ``name``.
+
+        ``max_free``: check lazily, returning the best ``min(top_k, max_free)`` feasible grasps,
+        exactly the first of the full ranked list. The grasps past the cone test are checked in
+        the ranking's visiting order (score with clearance at its cap), the first
+        ``LAZY_FIRST_BATCH`` of them, then the rest unless no unchecked grasp can rank among them; the
+        unchecked ones are False in ``feasible`` and in no rejection count. A part with fewer
+        feasible grasps than that is checked in full. (Rotations of mixed validity, see
+        ``quat_wxyz``, are checked in one batch as without ``max_free``: a batch's quaternions
+        depend on its validity test.)"""
         part = scene.parts[name]
         gs = part.model.grasps
         G = len(gs)
@@ -268,8 +295,6 @@ class GraspFilter:
         drop(angle > g.max_approach_angle, "cone")
         openings = np.minimum(widths + self.margin, g.max_opening)
 
-        # 3. the scene without the target, boxes grown by the safety margin: fcl's narrow phase
-        #    on the (box, scene object) pairs whose world bounds overlap
         req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
         # A scene built by ``check`` takes pooled gripper boxes (used only within this call).
         pool = self._grip_pool if scene.pool is self._scene_pool else None
@@ -277,67 +302,111 @@ class GraspFilter:
             pool.reset()
         T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
         quats = _Quats(T_world_tcp[:, :3, :3])
-        idx = np.nonzero(alive)[0]
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
-        boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
         sobjs, slo, shi = scene.world_bounds(exclude=name)
         obbs = scene.world_obbs(exclude=name)
-        sm = self.safety_margin_m
-        near = _overlapping(*boxes.bounds(sm), slo, shi)  # (n, boxes, objects)
-        # Oriented boxes settle most pairs without fcl: separated beyond the pad (no contact),
-        # or, for a static box, overlapping beyond it on every axis (a box-box intersection).
-        sep = boxes.separation(sm, *obbs[:3], near)
-        near &= sep <= BROAD_PHASE_PAD_M
-        sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
-        hit = np.zeros(G, bool)
-        hit[idx[sure]] = True
-        todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
-        boxes.prepare(todo)
-        for k in todo:
-            for b, m in zip(*np.nonzero(near[k])):
-                res = fcl.CollisionResult()
-                fcl.collide(sobjs[m], boxes.obj(k, b, sm), req, res)
-                if res.is_collision and res.contacts:
-                    hit[idx[k]] = True
+
+        def check(idx: np.ndarray) -> "_RankedBoxes":
+            """Tests 3-6 on the grasps ``idx`` (ascending, alive); the survivors stay alive."""
+            # 3. the scene without the target, boxes grown by the safety margin: fcl's narrow
+            #    phase on the (box, scene object) pairs whose world bounds overlap
+            boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
+            boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
+            sm = self.safety_margin_m
+            near = _overlapping(*boxes.bounds(sm), slo, shi)  # (n, boxes, objects)
+            # Oriented boxes settle most pairs without fcl: separated beyond the pad (no contact),
+            # or, for a static box, overlapping beyond it on every axis (a box-box intersection).
+            sep = boxes.separation(sm, *obbs[:3], near)
+            near &= sep <= BROAD_PHASE_PAD_M
+            sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
+            hit = np.zeros(G, bool)
+            hit[idx[sure]] = True
+            todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
+            boxes.prepare(todo)
+            for k in todo:
+                for b, m in zip(*np.nonzero(near[k])):
+                    res = fcl.CollisionResult()
+                    fcl.collide(sobjs[m], boxes.obj(k, b, sm), req, res)
+                    if res.is_collision and res.contacts:
+                        hit[idx[k]] = True
+                        break
+            drop(hit, "collision")
+            # 4. the target's own mesh, boxes grown by the target margin (a palm that only just
+            #    clears the part at the estimated pose lands on it when the pose is a little off)
+            idx = idx[alive[idx]]
+            boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
+            tgt = scene.part_objs[name]
+            t_lo, t_hi = scene.part_world_bounds(name)
+            inflate_t = max(self.target_margin_m, 0.0)
+            near_t = _overlapping(*boxes.bounds(inflate_t), t_lo[None], t_hi[None])[..., 0]  # (n, boxes)
+            t_c, t_R, t_h = scene.part_world_obb(name)
+            near_t &= boxes.separation(inflate_t, t_c[None], t_R[None], t_h[None], near_t[..., None])[..., 0] \
+                <= BROAD_PHASE_PAD_M
+            bad = np.zeros(G, bool)
+            todo = np.nonzero(near_t.any(axis=1))[0]
+            boxes.prepare(todo)
+            for k in todo:
+                bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
+                                  for b in np.nonzero(near_t[k])[0])
+            drop(bad, "target")
+            ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi, obbs[:3])
+            # 5. box centres inside any part mesh
+            idx = idx[alive[idx]]
+            if idx.size:
+                centres = _box_centres(g, T_cam_tcp[idx], openings[idx])  # (n, 3 boxes, 3) camera frame
+                inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
+                bad = np.zeros(G, bool)
+                bad[idx[inside]] = True
+                drop(bad, "inside")
+            # 6. camera-occluded space
+            idx = idx[alive[idx]]
+            if idx.size and scene.frame is not None:
+                P = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=self.safety_margin_m)
+                n_behind = (scene.behind_observed(P, exclude=name) > 0).sum(axis=1)
+                bad = np.zeros(G, bool)
+                bad[idx[n_behind >= self.occupancy_min_points]] = True
+                drop(bad, "occluded")
+            return ranked
+
+        cand = np.nonzero(alive)[0]
+        ok = quats.ok[cand]
+        if max_free is None or cand.size <= LAZY_FIRST_BATCH or not (ok.all() or not ok.any()):
+            ranked = check(cand)
+            feasible = alive.copy()
+            return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, ranked, feasible, top_k), rejected
+
+        k = max(1, int(max_free)) if top_k is None else max(1, min(int(top_k), int(max_free)))
+        cap = self.clearance_cap
+        base, upper = self._bounds(gs, g, angle, cand)
+        order = np.argsort(-upper, kind="stable")      # positions in cand, visiting order
+        checked = np.zeros(G, bool)
+        done: list[tuple[float, int, float]] = []     # (rank score, grasp index, clearance)
+        start, size, settled = 0, LAZY_FIRST_BATCH, False
+        while start < order.size and not settled:
+            if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[order[start]]:
+                break  # no unchecked grasp can enter the top k
+            batch = order[start:start + size]
+            rows = np.sort(cand[batch])
+            ranked = check(rows)
+            checked[rows] = True
+            for j in batch:  # the branch and bound of ``_rank``, over this batch's feasible grasps
+                i = int(cand[j])
+                if not alive[i]:
+                    continue
+                if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[j]:
+                    settled = True
                     break
-        drop(hit, "collision")
-        # 4. the target's own mesh, boxes grown by the target margin (a palm that only just clears
-        #    the part at the estimated pose lands on it when the pose is a little off)
-        idx = np.nonzero(alive)[0]
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
-        tgt = scene.part_objs[name]
-        t_lo, t_hi = scene.part_world_bounds(name)
-        inflate_t = max(self.target_margin_m, 0.0)
-        near_t = _overlapping(*boxes.bounds(inflate_t), t_lo[None], t_hi[None])[..., 0]  # (n, boxes)
-        t_c, t_R, t_h = scene.part_world_obb(name)
-        near_t &= boxes.separation(inflate_t, t_c[None], t_R[None], t_h[None], near_t[..., None])[..., 0] \
-            <= BROAD_PHASE_PAD_M
-        bad = np.zeros(G, bool)
-        todo = np.nonzero(near_t.any(axis=1))[0]
-        boxes.prepare(todo)
-        for k in todo:
-            bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
-                              for b in np.nonzero(near_t[k])[0])
-        drop(bad, "target")
-        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi, obbs[:3])
-        # 5. box centres inside any part mesh
-        idx = np.nonzero(alive)[0]
-        if idx.size:
-            centres = _box_centres(g, T_cam_tcp[idx], openings[idx])  # (n, 3 boxes, 3) camera frame
-            inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
-            bad = np.zeros(G, bool)
-            bad[idx[inside]] = True
-            drop(bad, "inside")
-        # 6. camera-occluded space
-        idx = np.nonzero(alive)[0]
-        if idx.size and scene.frame is not None:
-            P = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=self.safety_margin_m)
-            n_behind = (scene.behind_observed(P, exclude=name) > 0).sum(axis=1)
-            bad = np.zeros(G, bool)
-            bad[idx[n_behind >= self.occupancy_min_points]] = True
-            drop(bad, "occluded")
-        feasible = alive.copy()
-        return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, ranked, feasible, top_k), rejected
+                c = ranked.clearance(i, cap)
+                done.append((float(base[j] + self.w[0] * c / cap), i, c))
+            start, size = start + size, order.size
+        feasible = alive & checked
+        return feasible, self._grasps(scene, T_cam_tcp, openings, angle, done, k), rejected
+
+    def _bounds(self, gs, g: GripperGeometry, angle: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rank score without the clearance term, its upper bound with clearance at its cap),
+        (len(idx),) each, of grasps ``idx``."""
+        sc = np.asarray(gs.scores, float)[idx] if len(gs.scores) else np.zeros(idx.size)
+        base = self.w[1] * (1.0 - angle[idx] / max(g.max_approach_angle, 1e-9)) + self.w[2] * sc
+        return base, base + self.w[0]
 
     def _rank(self, scene: CollisionScene, name: str, g: GripperGeometry, T_cam_tcp: np.ndarray,
               openings: np.ndarray, angle: np.ndarray, boxes: "_RankedBoxes",
@@ -351,16 +420,21 @@ class GraspFilter:
             return []
         k = idx.size if top_k is None else max(1, int(top_k))
         cap = self.clearance_cap
-        sc = np.asarray(gs.scores, float)[idx] if len(gs.scores) else np.zeros(idx.size)
-        base = self.w[1] * (1.0 - angle[idx] / max(g.max_approach_angle, 1e-9)) + self.w[2] * sc
-        upper = base + self.w[0]
+        base, upper = self._bounds(gs, g, angle, idx)
         done: list[tuple[float, int, float]] = []   # (rank score, grasp index, clearance)
         for j in np.argsort(-upper, kind="stable"):
             if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[j]:
                 break
             c = boxes.clearance(int(idx[j]), cap)
             done.append((float(base[j] + self.w[0] * c / cap), int(idx[j]), c))
-        done.sort(key=lambda x: -x[0])
+        return self._grasps(scene, T_cam_tcp, openings, angle, done, k)
+
+    @staticmethod
+    def _grasps(scene: CollisionScene, T_cam_tcp: np.ndarray, openings: np.ndarray, angle: np.ndarray,
+                done: list[tuple[float, int, float]], k: int) -> list[Grasp]:
+        """The best ``k`` of the visited (rank score, grasp index, clearance), best first (ties
+        in visiting order)."""
+        done = sorted(done, key=lambda x: -x[0])
         out = []
         for rank, i, c in done[:k]:
             T_base_tcp = None if scene.T_base_cam is None else scene.T_base_cam @ T_cam_tcp[i]
