@@ -638,8 +638,20 @@ class _RankedBoxes:
                  obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
         self.obbs = obbs
-        self._sep: np.ndarray | None = None
+        self._lower: np.ndarray | None = None  # (n, boxes x objects) lower bounds, less the pad
+        self._order: np.ndarray | None = None  # each row's (box, object) pairs, nearest bounds first
         self.req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
+
+    def _bounds(self) -> None:
+        """The lower bounds of every grasp of the batch at once (one vectorised pass)."""
+        lo, hi = self.boxes.bounds(0.0)
+        gap = np.maximum(np.maximum(self.lo[None, None] - hi[:, :, None], lo[:, :, None] - self.hi[None, None]), 0.0)
+        lower = np.sqrt((gap ** 2).sum(axis=3))  # (n, boxes, objects)
+        if self.obbs is not None:
+            lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs))
+            self.boxes.prepare(np.arange(len(self.boxes.R)))
+        self._lower = (lower - BROAD_PHASE_PAD_M).reshape(len(lower), -1)
+        self._order = np.argsort(self._lower, axis=1, kind="stable")
 
     def clearance(self, grasp: int, cap: float) -> float:
         """Smallest fcl distance (m) of grasp ``grasp``'s boxes to the scene, capped at ``cap``.
@@ -649,18 +661,12 @@ class _RankedBoxes:
         if not self.objs:
             return cap
         k = self.pos[grasp]
-        lo, hi = self.boxes.bounds(0.0)
-        gap = np.maximum(np.maximum(self.lo[None] - hi[k][:, None], lo[k][:, None] - self.hi[None]), 0.0)
-        lower = np.sqrt((gap ** 2).sum(axis=2))  # (boxes, objects)
-        if self.obbs is not None:
-            if self._sep is None:  # every grasp of the batch at once: one vectorised test
-                self._sep = self.boxes.separation(0.0, *self.obbs)
-                self.boxes.prepare(np.arange(len(self.boxes.R)))
-            lower = np.maximum(lower, self._sep[k])
-        lower = (lower - BROAD_PHASE_PAD_M).ravel()  # (boxes x objects,)
+        if self._lower is None:
+            self._bounds()
+        lower = self._lower[k]
         n_obj = len(self.objs)
         best = cap
-        for j in np.argsort(lower, kind="stable"):
+        for j in self._order[k]:
             if lower[j] >= best:
                 break
             b, m = divmod(int(j), n_obj)
