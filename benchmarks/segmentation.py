@@ -88,6 +88,10 @@ def _overlay(rgb, masks, labels):
     return out
 
 
+def _stage(spec):
+    return {"name": spec} if isinstance(spec, str) else spec
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--segmenter", default="centervote-rgbd")
@@ -106,6 +110,9 @@ def main() -> int:
                     help="frame sets of the segmentation figures")
     ap.add_argument("--pipeline-look", default="default", choices=["randomised", "heldout", "default", "distractors"],
                     help="look of the end-to-end frames")
+    ap.add_argument("--refiner", default='"icp-multiscale"',
+                    help='end-to-end part: the refiner as JSON, a name or {"name": ..., "params": {...}}, '
+                         'e.g. \'{"name": "icp-p2l", "params": {"max_iterations": 8}}\'')
     ap.add_argument("--json", default=None)
     ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
     args = ap.parse_args()
@@ -185,7 +192,8 @@ def main() -> int:
         samples = list(iter_synth_frames(lib, args.pipeline_frames, seed=args.seed + 3, config=configs[args.pipeline_look],
                                          progress=True))
         common = dict(estimator=StageConfig("pixelfusion-rgbd", {"num_threads": args.threads}),
-                      refiner=StageConfig("icp-multiscale"), collision=CollisionConfig(enabled=False),
+                      refiner=StageConfig.model_validate(_stage(json.loads(args.refiner))),
+                      collision=CollisionConfig(enabled=False),
                       grasps=GraspConfig(enabled=False), num_threads=args.threads)
         rows = {}
         modes = ["gt masks", f"{args.segmenter} masks"] + (["classical masks"] if args.classical else [])

@@ -132,7 +132,7 @@ def _stack(items: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 
 def _synth_worker(args: tuple) -> str:
-    lib_spec, n, seed, cfg_dict, cell_dict, names, input_size, path = args
+    lib_spec, n, seed, cfg_dict, cell_dict, names, input_size, path, progress = args
     from ..data.synth.generator import iter_synth_frames
     from ..objects.library import load_library
     from .toy import toy_library
@@ -142,7 +142,7 @@ def _synth_worker(args: tuple) -> str:
     cfg = SynthConfig.from_dict(cfg_dict)
     cell = None if cell_dict is None else Cell.from_dict(cell_dict)
     items = [sample_targets(s, names, id_to_name, input_size)
-             for s in iter_synth_frames(library, n, seed=seed, config=cfg, cell=cell, progress=seed % 1000 == 0)]
+             for s in iter_synth_frames(library, n, seed=seed, config=cfg, cell=cell, progress=progress)]
     np.savez(path, **_stack(items))
     return path
 
@@ -166,7 +166,7 @@ def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synt
         paths.append(p)
         if n and not p.is_file():
             jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), cell_dict, names, input_size,
-                         str(p)))
+                         str(p), not jobs))  # the first worker rendering shows the progress bar
     if jobs:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
             list(pool.map(_synth_worker, jobs))
