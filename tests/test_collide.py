@@ -329,3 +329,20 @@ def test_lazy_check_returns_exactly_the_first_of_the_full_ranking():
     assert [r.plausible for r in on] == [r.plausible for r in off] and on[0].n_unchecked > 0
     assert on[0].n_unchecked + on[0].n_feasible + sum(on[0].rejected.values()) == n == off[0].n_grasps
 
+
+
+def test_surface_stride_is_the_rounded_ratio_to_the_full_median():
+    # The surface grid's stride is confirmed by counts around a subsample's median: it must be
+    # round(c / median) of all valid depths, also where the median sits at a rounding boundary.
+    from cellpose6d.collide.scene import surface_stride
+
+    rng = np.random.default_rng(3)
+    for i in range(60):
+        D = rng.uniform(0.3, 1.5, (48, 64)).astype(np.float32)
+        D[rng.random(D.shape) < rng.uniform(0, 0.6)] = 0
+        if i % 3 == 0:  # a far background on a part of the frame: the subsample's median is off
+            D[:, : rng.integers(10, 40)] = 3.0
+        med = float(np.median(D[D > 0]))
+        for c in (0.006 * 600, 2.5 * med, 3.5 * med * (1 + 1e-9), 1.5 * med, 0.5, 1e-3):
+            assert surface_stride(D, c) == max(1, int(round(c / med))), (i, c)
+    assert surface_stride(np.zeros((8, 8), np.float32), 3.6) is None

@@ -293,6 +293,33 @@ def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, 
         own[v0 + a:v1, u0 + b:u1] |= blocks[a:v1 - v0, b:u1 - u0]
 
 
+def surface_stride(depth: np.ndarray, c: float) -> int | None:
+    """``max(1, round(c / median))`` of the valid (> 0) pixels of ``depth`` (H, W) m, exactly
+    as ``np.median`` gives it (None without valid pixels), where c = spacing (m) x fx (px).
+
+    The stride changes only where the median crosses ``c / (s +- 0.5)``: a candidate from the
+    median of a 1/16 subsample is confirmed by counting the pixels on either side of that
+    interval (a few comparisons over the frame instead of a selection of all its depths);
+    when the count cannot confirm it, the full median decides."""
+    valid = depth > 0
+    n = int(np.count_nonzero(valid))
+    if n == 0:
+        return None
+    sub = depth[::4, ::4]
+    sub = sub[sub > 0]
+    if sub.size and c > 0:
+        s = max(1, int(round(c / float(np.median(sub)))))
+        # the interval of medians rounding to s, shrunk by 1e-6 (relative): far wider than
+        # the float32 mean of the two middle depths and the float64 division
+        lo = c / (s + 0.5) * (1 + 1e-6)
+        hi = np.inf if s == 1 else c / (s - 0.5) * (1 - 1e-6)
+        lo_idx, hi_idx = (n - 1) // 2, n // 2        # the middle order statistics
+        if (int(np.count_nonzero(valid & (depth <= lo))) <= lo_idx
+                and int(np.count_nonzero(valid & (depth < hi))) >= hi_idx + 1):
+            return s
+    return max(1, int(round(c / float(np.median(depth[valid])))))
+
+
 def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     if px <= 0 or not mask.any():
         return mask
@@ -453,12 +480,14 @@ class CollisionScene:
             self.own_pixels[p.name] = own
             removed |= own
         self.removed_pixels = removed
-        valid = D[D > 0]
-        if valid.size == 0:
+        if stride is None:
+            stride = surface_stride(D, spacing_m * K.fx)
+            if stride is None:
+                self.notes.append("depth has no valid pixels: no observed surface")
+                return
+        elif not (D > 0).any():
             self.notes.append("depth has no valid pixels: no observed surface")
             return
-        if stride is None:
-            stride = max(1, int(round(spacing_m * K.fx / float(np.median(valid)))))
         self.surface_stride = int(stride)
         keep = ~removed
         if self.static:
