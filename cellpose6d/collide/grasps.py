@@ -301,7 +301,8 @@ class GraspFilter:
         if pool is not None:
             pool.reset()
         T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
-        quats = _Quats(T_world_tcp[:, :3, :3])
+        cand = np.nonzero(alive)[0]
+        quats = _Quats(T_world_tcp[:, :3, :3], cand)  # the width and cone tests' survivors
         sobjs, slo, shi = scene.world_bounds(exclude=name)
         obbs = scene.world_obbs(exclude=name)
 
@@ -367,7 +368,6 @@ class GraspFilter:
                 drop(bad, "occluded")
             return ranked
 
-        cand = np.nonzero(alive)[0]
         ok = quats.ok[cand]
         if max_free is None or cand.size <= LAZY_FIRST_BATCH or not (ok.all() or not ok.any()):
             ranked = check(cand)
@@ -542,11 +542,16 @@ def obb_separation(ca: np.ndarray, Ra: np.ndarray, ha: np.ndarray,
 class _Quats:
     """Quaternions of G rotations ``R`` (G, 3, 3) as ``quat_wxyz`` gives them in batches of
     some of them (a row's quaternion depends only on the batch's validity test), each
-    computed once per (row, test outcome), when first asked for."""
+    computed once per (row, test outcome), when first asked for. ``rows``: the only rows
+    batches will take (default all); the validity test runs on those alone (row by row)."""
 
-    def __init__(self, R: np.ndarray) -> None:
+    def __init__(self, R: np.ndarray, rows: np.ndarray | None = None) -> None:
         self.R = R
-        self.ok = rotations_valid(R)
+        if rows is None:
+            self.ok = rotations_valid(R)
+        else:
+            self.ok = np.zeros(len(R), bool)
+            self.ok[rows] = rotations_valid(R[rows])
         self.q = {flag: np.zeros((len(R), 4)) for flag in (True, False)}
         self.has = {flag: np.zeros(len(R), bool) for flag in (True, False)}
 
