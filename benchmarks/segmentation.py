@@ -166,6 +166,7 @@ def main() -> int:
                                  [f"{p.obj_ids[0]} {p.obj_probs[0]:.2f}" for p in pred])], axis=1))
             r = tot.summary()
             r["per_object_recall"] = {k: v[1] / v[0] for k, v in sorted(tot.per_object.items()) if v[0]}
+            r["per_object_class_accuracy"] = {k: v[2] / v[1] for k, v in sorted(tot.per_object.items()) if v[1]}
             if n_dis:
                 r |= {"distractors": n_dis, "pred_on_distractors": on_dis}
             out["segmentation"][f"{name} / {look}"] = r | {"seed": seed}
@@ -181,7 +182,9 @@ def main() -> int:
             print(f"{k}: {r['pred_on_distractors']} of {r['n_pred']} predicted instances lie mostly on distractors "
                   f"({r['distractors']} distractors in the frames)")
     for k, r in out["segmentation"].items():
-        print(f"recall per object, {k}: " + " ".join(f"{o} {v:.2f}" for o, v in r["per_object_recall"].items()))
+        print(f"recall / class accuracy per object, {k}: " + ", ".join(
+            f"{o} {v:.2f} / {r['per_object_class_accuracy'].get(o, float('nan')):.2f}"
+            for o, v in r["per_object_recall"].items()))
 
     if args.pipeline_frames > 0:
         from cellpose6d import Pipeline
