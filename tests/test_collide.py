@@ -346,3 +346,33 @@ def test_surface_stride_is_the_rounded_ratio_to_the_full_median():
         for c in (0.006 * 600, 2.5 * med, 3.5 * med * (1 + 1e-9), 1.5 * med, 0.5, 1e-3):
             assert surface_stride(D, c) == max(1, int(round(c / med))), (i, c)
     assert surface_stride(np.zeros((8, 8), np.float32), 3.6) is None
+
+
+def test_all_parts_in_one_batch_give_each_parts_own_results():
+    # check() tests the grasps of every part in one vectorised batch (filter_parts): each part's
+    # feasibility, rejection counts and ranked grasps must be bitwise those of its own batch.
+    from cellpose6d.cell import GripperGeometry
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(2)
+    n = 120
+    R = Rotation.from_rotvec(rng.normal(0, 0.6, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+    p = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.04, 0.04, n), rng.uniform(0.0, 0.06, n)], 1)
+    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
+    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
+    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
+                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    g = GripperGeometry(max_approach_angle=float(np.pi / 2.5))
+    frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01), _T(-0.07, -0.03), _T(0.15, 0.1)])
+    for h in hyps[:2]:  # float32-born poses: not orthonormal to 1e-9 (scipy's other quaternion path)
+        h.T_cam_obj = h.T_cam_obj.astype(np.float32).astype(np.float64)
+    gf = GraspFilter(gripper=g)
+    scene, names = gf.build_scene(frame, hyps, ObjectLibrary([block]), CELL, insts, pool=gf._scene_pool)
+    both = gf.filter_parts(scene, names, g, top_k=4)
+    one = {nm: gf.filter_grasps(scene, nm, g, top_k=4) for nm in names}
+
+    def sig(res):
+        feas, grasps, rej = res
+        return (feas.tolist(), rej, [(x.grasp_index, x.score, x.clearance, x.T_cam_tcp.tobytes()) for x in grasps])
+    assert [sig(both[nm]) for nm in names] == [sig(one[nm]) for nm in names]
+    assert sum(len(both[nm][1]) for nm in names) >= 4 and all(sum(both[nm][2].values()) > 0 for nm in names)

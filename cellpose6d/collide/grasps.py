@@ -203,11 +203,16 @@ class GraspFilter:
         scene, names = self.build_scene(frame, hypotheses, library, cell, instances, pool=self._scene_pool)
         t_scene = (time.perf_counter() - t0) * 1e3 / max(1, len(names))
         gripper = self._gripper(cell)
+        filtered, t_filter = None, 0.0
+        if self.check_grasps and self.max_free_grasps is None:  # every part's grasps in one batch
+            t1 = time.perf_counter()
+            filtered = self.filter_parts(scene, names, gripper, top_k=self.max_grasps)
+            t_filter = (time.perf_counter() - t1) * 1e3 / max(1, len(names))
         out = []
         for h, n in zip(hypotheses, names):
-            rep = self.evaluate(scene, n, gripper)
+            rep = self.evaluate(scene, n, gripper, None if filtered is None else filtered[n])
             rep.obj_id, rep.instance_id = h.obj_id, h.instance_id
-            rep.time_ms += t_scene
+            rep.time_ms += t_scene + t_filter
             out.append(rep)
         return out
 
@@ -217,8 +222,10 @@ class GraspFilter:
         return cell.gripper if cell is not None else GripperGeometry()
 
     # -- one part ------------------------------------------------------------------------------
-    def evaluate(self, scene: CollisionScene, name: str, gripper: GripperGeometry | None = None) -> GraspReport:
-        """Plausibility and filtered, ranked grasps of scene part ``name``."""
+    def evaluate(self, scene: CollisionScene, name: str, gripper: GripperGeometry | None = None,
+                 filtered: tuple[np.ndarray, list[Grasp], dict[str, int]] | None = None) -> GraspReport:
+        """Plausibility and filtered, ranked grasps of scene part ``name`` (``filtered``: its
+        ``filter_grasps`` result when already computed, e.g. by ``filter_parts``)."""
         t0 = time.perf_counter()
         g = gripper or self._gripper(scene.cell)
         part = scene.parts[name]
@@ -228,8 +235,8 @@ class GraspFilter:
             rep.plausibility, rep.plausible, rep.penetration_m = pl, pl.plausible, pl.penetration_m
             rep.notes += pl.notes
         if self.check_grasps:
-            feas, grasps, rejected = self.filter_grasps(scene, name, g, top_k=self.max_grasps,
-                                                        max_free=self.max_free_grasps)
+            feas, grasps, rejected = filtered if filtered is not None else self.filter_grasps(
+                scene, name, g, top_k=self.max_grasps, max_free=self.max_free_grasps)
             rep.feasible, rep.rejected = feas, rejected
             rep.n_grasps, rep.n_feasible = int(len(feas)), int(feas.sum())
             rep.n_unchecked = rep.n_grasps - rep.n_feasible - sum(rejected.values())
@@ -400,6 +407,139 @@ class GraspFilter:
             start, size = start + size, order.size
         feasible = alive & checked
         return feasible, self._grasps(scene, T_cam_tcp, openings, angle, done, k), rejected
+
+    def filter_parts(self, scene: CollisionScene, names: list[str], g: GripperGeometry, top_k: int | None = None
+                     ) -> dict[str, tuple[np.ndarray, list[Grasp], dict[str, int]]]:
+        """``filter_grasps(scene, name, g, top_k)`` of every part in ``names``, the same results,
+        with the tests vectorised over the grasps of all the parts at once: their cost is
+        mostly per batch (numpy calls, one scipy quaternion call per validity outcome), so one
+        batch per frame instead of one per part. Each grasp is tested against the scene objects
+        but its own part (the target's column masked out), its own target and its own part's
+        pixels; each part's quaternions take its own batch's validity test."""
+        out: dict[str, tuple[np.ndarray, list[Grasp], dict[str, int]]] = {}
+        rejected = {n: {r: 0 for r in REASONS} for n in names}
+        segs: list[tuple[str, int, int]] = []   # (name, offset, G) of the parts with grasps
+        Tc, ws, angs, alive_l = [], [], [], []
+        off = 0
+        for n in names:
+            gs = self._part_grasps(scene, n)
+            G = len(gs)
+            if G == 0:
+                out[n] = (np.zeros(0, bool), [], rejected[n])
+                continue
+            T_cam_tcp = np.einsum("ij,gjk->gik", scene.parts[n].T_cam_obj, np.asarray(gs.T_obj_grasp, float))
+            widths = np.asarray(gs.widths, float)
+            a = np.ones(G, bool)
+            bad = (widths > g.max_opening) | (widths < g.min_opening)
+            rejected[n]["width"] += int((a & bad).sum())
+            a[bad] = False
+            angle = self._approach_angles(T_cam_tcp, scene.T_base_cam, g)
+            bad = angle > g.max_approach_angle
+            rejected[n]["cone"] += int((a & bad).sum())
+            a[bad] = False
+            segs.append((n, off, G))
+            Tc.append(T_cam_tcp), ws.append(widths), angs.append(angle), alive_l.append(a)
+            off += G
+        if not segs:
+            return out
+        T_cam_tcp, widths, angle, alive = (np.concatenate(x) for x in (Tc, ws, angs, alive_l))
+        owner = np.concatenate([np.full(G, p) for p, (_, _, G) in enumerate(segs)])  # part of each row
+        openings = np.minimum(widths + self.margin, g.max_opening)
+        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        pool = self._grip_pool if scene.pool is self._scene_pool else None
+        if pool is not None:
+            pool.reset()
+        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
+        idx = np.nonzero(alive)[0]
+        quats = _Quats(T_world_tcp[:, :3, :3], idx)
+        P = len(segs)
+
+        def flags(rows: np.ndarray) -> np.ndarray:
+            """Per row, the validity test of its part's batch among ``rows``."""
+            f = np.ones(P, bool)
+            np.logical_and.at(f, owner[rows], quats.ok[rows])
+            return f[owner[rows]]
+
+        def drop(mask: np.ndarray, reason: str) -> None:
+            hit = alive & mask
+            for p, c in enumerate(np.bincount(owner[hit], minlength=P)):
+                rejected[segs[p][0]][reason] += int(c)
+            alive[mask] = False
+
+        objs, lo_all, hi_all = scene.world_bounds()
+        obbs = scene.world_obbs()
+        col = {n: k for k, n in enumerate(scene.world_owners()) if n is not None}
+        tcol = np.array([col[n] for n, _, _ in segs])  # each part's own column in the objects
+        sm = self.safety_margin_m
+        # 3. the scene without the target
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, (quats, idx, flags(idx)))
+        boxes.prepare(np.arange(idx.size))
+        near = _overlapping(*boxes.bounds(sm), lo_all, hi_all)  # (n, boxes, objects)
+        near[np.arange(idx.size), :, tcol[owner[idx]]] = False
+        sep = boxes.separation(sm, *obbs[:3], near)
+        near &= sep <= BROAD_PHASE_PAD_M
+        sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
+        hit = np.zeros(len(alive), bool)
+        hit[idx[sure]] = True
+        todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
+        boxes.prepare(todo)
+        for k in todo:
+            for b, m in zip(*np.nonzero(near[k])):
+                res = fcl.CollisionResult()
+                fcl.collide(objs[m], boxes.obj(k, b, sm), req, res)
+                if res.is_collision and res.contacts:
+                    hit[idx[k]] = True
+                    break
+        drop(hit, "collision")
+        # 4. the target's own mesh
+        idx = idx[alive[idx]]
+        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, (quats, idx, flags(idx)))
+        inflate_t = max(self.target_margin_m, 0.0)
+        t_lo, t_hi = (np.stack(x) for x in zip(*(scene.part_world_bounds(n) for n, _, _ in segs)))
+        t_c, t_R, t_h = (np.stack(x) for x in zip(*(scene.part_world_obb(n) for n, _, _ in segs)))
+        own = owner[idx]
+        lo, hi = boxes.bounds(inflate_t)
+        p_ = BROAD_PHASE_PAD_M
+        near_t = np.all((lo <= t_hi[own][:, None] + p_) & (hi >= t_lo[own][:, None] - p_), axis=-1)  # (n, boxes)
+        pairs = np.zeros(near_t.shape + (P,), bool)
+        pairs[np.arange(idx.size), :, own] = near_t
+        near_t &= boxes.separation(inflate_t, t_c, t_R, t_h, pairs)[np.arange(idx.size), :, own] <= p_
+        bad = np.zeros(len(alive), bool)
+        todo = np.nonzero(near_t.any(axis=1))[0]
+        boxes.prepare(todo)
+        for k in todo:
+            tgt = scene.part_objs[segs[own[k]][0]]
+            bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
+                              for b in np.nonzero(near_t[k])[0])
+        drop(bad, "target")
+        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, objs, lo_all, hi_all, obbs[:3],
+                              skip=tcol[own])
+        # 5. box centres inside any part mesh
+        idx = idx[alive[idx]]
+        if idx.size:
+            centres = _box_centres(g, T_cam_tcp[idx], openings[idx])
+            inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
+            bad = np.zeros(len(alive), bool)
+            bad[idx[inside]] = True
+            drop(bad, "inside")
+        # 6. camera-occluded space, behind the observed depth but the target's own pixels
+        idx = idx[alive[idx]]
+        if idx.size and scene.frame is not None:
+            Pts = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=sm)
+            n_behind = (scene.behind_observed_rows(Pts, [segs[p][0] for p in owner[idx]]) > 0).sum(axis=1)
+            bad = np.zeros(len(alive), bool)
+            bad[idx[n_behind >= self.occupancy_min_points]] = True
+            drop(bad, "occluded")
+        for n, o, G in segs:
+            sl = slice(o, o + G)
+            feasible = alive[sl].copy()
+            out[n] = (feasible, self._rank(scene, n, g, T_cam_tcp[sl], openings[sl], angle[sl],
+                                           _Offset(ranked, o), feasible, top_k), rejected[n])
+        return out
+
+    @staticmethod
+    def _part_grasps(scene: CollisionScene, name: str):
+        return scene.parts[name].model.grasps
 
     def _bounds(self, gs, g: GripperGeometry, angle: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rank score without the clearance term, its upper bound with clearance at its cap),
@@ -573,7 +713,7 @@ class _GripperBoxes:
     their axis-aligned bounds, and their fcl objects made on demand (from ``pool`` when
     given), the same objects ``_gripper_fcl_batch`` makes for the batch. ``quats``: (a
     ``_Quats`` of the grasps' rotations, the rows of this batch in it, the batch's validity
-    test), the quaternions ``quat_wxyz`` gives the batch, computed on ``prepare`` or for the
+    test, or (n,) bool: each row's own), the quaternions ``quat_wxyz`` gives the batch, computed on ``prepare`` or for the
     first fcl object of a grasp (default: from ``T_ref_tcp``)."""
 
     def __init__(self, g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray,
@@ -594,11 +734,18 @@ class _GripperBoxes:
         self._size: dict[tuple[int, float], tuple[float, float, float]] = {}
 
     def prepare(self, rows: np.ndarray) -> None:
-        """Compute the quaternions of grasps ``rows`` (one scipy call for all of them)."""
+        """Compute the quaternions of grasps ``rows`` (one scipy call for all of them, one per
+        validity outcome when the rows carry their own)."""
         rows = np.asarray(rows, int)
         rows = rows[~self._has_q[rows]]
         if rows.size:
-            self.quats[rows] = self._q.get(self._rows[rows], self.valid)
+            if isinstance(self.valid, np.ndarray):
+                for flag in (True, False):
+                    r = rows[self.valid[rows] == flag]
+                    if r.size:
+                        self.quats[r] = self._q.get(self._rows[r], flag)
+            else:
+                self.quats[rows] = self._q.get(self._rows[rows], self.valid)
             self._has_q[rows] = True
 
     def bounds(self, inflate: float) -> tuple[np.ndarray, np.ndarray]:
@@ -634,15 +781,27 @@ class _GripperBoxes:
         return o
 
 
+class _Offset:
+    """A part's view of the rows of a ``_RankedBoxes`` of several parts: its grasp i is row
+    ``offset + i``."""
+
+    def __init__(self, ranked: "_RankedBoxes", offset: int) -> None:
+        self.ranked, self.offset = ranked, int(offset)
+
+    def clearance(self, grasp: int, cap: float) -> float:
+        return self.ranked.clearance(self.offset + int(grasp), cap)
+
+
 class _RankedBoxes:
     """Clearances of the exact gripper boxes of the grasps in ``boxes`` (``pos``: grasp index
     -> row) to the scene objects ``objs`` with world bounds ``lo``, ``hi`` (M, 3) and oriented
     bounding boxes ``obbs`` (centres, rotations, half sizes: ``CollisionScene.world_obbs``)."""
 
     def __init__(self, boxes: _GripperBoxes, pos: dict[int, int], objs: list, lo: np.ndarray, hi: np.ndarray,
-                 obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+                 obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, skip: np.ndarray | None = None) -> None:
         self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
         self.obbs = obbs
+        self.skip = skip  # (n,) per row, an object it is not measured against (its own part)
         self._lower: np.ndarray | None = None  # (n, boxes x objects) lower bounds, less the pad
         self._order: np.ndarray | None = None  # each row's (box, object) pairs, nearest bounds first
         self.req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
@@ -655,6 +814,8 @@ class _RankedBoxes:
         if self.obbs is not None:
             lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs))
             self.boxes.prepare(np.arange(len(self.boxes.R)))
+        if self.skip is not None:  # never visited (last in each row's order, beyond any cap)
+            lower[np.arange(len(lower)), :, self.skip] = np.inf
         self._lower = (lower - BROAD_PHASE_PAD_M).reshape(len(lower), -1)
         self._order = np.argsort(self._lower, axis=1, kind="stable")
 

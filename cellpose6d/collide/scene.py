@@ -595,6 +595,11 @@ class CollisionScene:
         keep = self._keep_rows(exclude)
         return c[keep], R[keep], h[keep], exact[keep]
 
+    def world_owners(self) -> list[str | None]:
+        """The part owning each object of ``world_bounds()`` (None: static box or surface)."""
+        self._build_bounds()
+        return list(self._bounds[1])  # type: ignore[index]
+
     def _keep_rows(self, exclude: str | None) -> list[int]:
         owner = self._bounds[1]  # type: ignore[index]
         return [k for k, n in enumerate(owner) if n is None or n != exclude]
@@ -678,6 +683,33 @@ class CollisionScene:
         if exclude is not None and exclude in self.own_pixels:
             own = self.own_pixels[exclude]
             ok[ok] &= ~own[v[ok], u[ok]]
+        b = np.zeros(P.shape[0])
+        b[ok] = z[ok] - d[ok] - self.noise_tol(d[ok])
+        return np.maximum(b, 0.0).reshape(shp)
+
+    def behind_observed_rows(self, points: np.ndarray, excludes: list[str | None]) -> np.ndarray:
+        """``behind_observed(points[i], excludes[i])`` for each row i of ``points`` (n, P, 3),
+        in one pass: (n, P) m."""
+        shp = points.shape[:-1]
+        if self.frame is None or self.frame.depth is None:
+            return np.zeros(shp)
+        D, K = self.frame.depth, self.frame.intrinsics
+        P = points.reshape(-1, 3)
+        z = P[:, 2]
+        front = z > 1e-6
+        zs = np.where(front, z, 1.0)
+        u = np.round(K.fx * P[:, 0] / zs + K.cx).astype(np.int64)
+        v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
+        ok = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        d = np.zeros(P.shape[0])
+        d[ok] = D[v[ok], u[ok]]
+        ok &= d > 0
+        per_row = int(np.prod(shp[1:], dtype=int))
+        for name in dict.fromkeys(excludes):
+            if name is None or name not in self.own_pixels:
+                continue
+            sel = ok & np.repeat(np.array([e == name for e in excludes]), per_row)
+            ok[sel] = ~self.own_pixels[name][v[sel], u[sel]]
         b = np.zeros(P.shape[0])
         b[ok] = z[ok] - d[ok] - self.noise_tol(d[ok])
         return np.maximum(b, 0.0).reshape(shp)
