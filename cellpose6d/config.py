@@ -86,7 +86,9 @@ class GraspConfig(_Strict):
     max_grasps: int = Field(5, ge=1, le=1000)
     # Lazy grasp check: stop checking a part's ranked grasps once its best
     # min(max_grasps, max_free_grasps) feasible ones are certain, and report those (exactly the
-    # first of the full ranked list; grasp-ready is unchanged). None = check every grasp.
+    # first of the full ranked list; grasp-ready is unchanged). None = check every grasp, all
+    # parts in one batch: on crowded bins (most parts with 0-3 feasible grasps) the faster
+    # setting, so neither the product default nor fast sets it (docs/runtime.md).
     max_free_grasps: int | None = Field(None, ge=1, le=1000)
     params: dict[str, Any] = Field(default_factory=dict)
 

@@ -376,3 +376,21 @@ def test_all_parts_in_one_batch_give_each_parts_own_results():
         return (feas.tolist(), rej, [(x.grasp_index, x.score, x.clearance, x.T_cam_tcp.tobytes()) for x in grasps])
     assert [sig(both[nm]) for nm in names] == [sig(one[nm]) for nm in names]
     assert sum(len(both[nm][1]) for nm in names) >= 4 and all(sum(both[nm][2].values()) > 0 for nm in names)
+
+
+def test_windowed_dilation_is_the_whole_image_dilation():
+    import cv2
+
+    from cellpose6d.collide.scene import _dilate
+
+    rng = np.random.default_rng(4)
+    for i in range(40):
+        m = np.zeros((60, 80), bool)
+        v, u = rng.integers(0, 60), rng.integers(0, 80)   # blobs anywhere, image edges included
+        dv, du = rng.integers(0, 9, 2)
+        m[max(v - dv, 0):v + rng.integers(1, 9), max(u - du, 0):u + rng.integers(1, 9)] = True
+        m |= rng.random(m.shape) < (0.002 if i % 2 else 0.0)
+        for px in (1, 2, 3):
+            full = cv2.dilate(m.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+            assert np.array_equal(_dilate(m, px), full), (i, px)
+    assert not _dilate(np.zeros((5, 5), bool), 2).any()

@@ -130,8 +130,9 @@ class GraspFilter:
         max_grasps: grasps reported per part.
         max_free_grasps: check lazily (see ``filter_grasps``' ``max_free``): stop checking a
             part's ranked grasps once its best ``min(max_grasps, max_free_grasps)`` feasible
-            ones are certain and report those (exactly the first of the full ranked list).
-            None: check every grasp.
+            ones are certain and report those (exactly the first of the full ranked list),
+            part by part. None: check every grasp, every part's in one batch (``filter_parts``;
+            faster on crowded bins, where most parts have few feasible grasps).
         check_grasps / check_plausibility: switch the two checks.
         min_verify_score: verification threshold of the grasp-ready decision.
         occupancy_spacing_m: spacing of the points sampled on gripper boxes for the
@@ -713,8 +714,9 @@ class _GripperBoxes:
     their axis-aligned bounds, and their fcl objects made on demand (from ``pool`` when
     given), the same objects ``_gripper_fcl_batch`` makes for the batch. ``quats``: (a
     ``_Quats`` of the grasps' rotations, the rows of this batch in it, the batch's validity
-    test, or (n,) bool: each row's own), the quaternions ``quat_wxyz`` gives the batch, computed on ``prepare`` or for the
-    first fcl object of a grasp (default: from ``T_ref_tcp``)."""
+    test, or (n,) bool: each row's own), the quaternions ``quat_wxyz`` gives the batch,
+    computed on ``prepare`` or for the first fcl object of a grasp (default: from
+    ``T_ref_tcp``)."""
 
     def __init__(self, g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.ndarray,
                  pool: FclPool | None, quats: tuple["_Quats", np.ndarray, bool] | None = None) -> None:

@@ -62,6 +62,7 @@ from ..errors import InputError
 from ..geometry.transforms import invert, transform_points
 from ..objects.model import ObjectModel
 from ..types import CameraIntrinsics, Frame
+from ..types import mask_box as pixel_box
 from ..render.model_crop import grid_slices, mesh_bounds, mesh_scene, render_model_crop
 
 # --------------------------------------------------------------------------------------
@@ -321,10 +322,20 @@ def surface_stride(depth: np.ndarray, c: float) -> int | None:
 
 
 def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
-    if px <= 0 or not mask.any():
+    """``mask`` (H, W) bool dilated by a (2 px + 1)^2 square. Only the window of its True
+    pixels' box grown by ``px`` can change (beyond it every neighbour is False, like the
+    image border, which dilation ignores): the same pixels as dilating the whole image."""
+    if px <= 0:
         return mask
+    u0, v0, u1, v1 = pixel_box(mask)
+    if u1 == 0:
+        return mask
+    H, W = mask.shape
+    win = (slice(max(v0 - px, 0), min(v1 + px, H)), slice(max(u0 - px, 0), min(u1 + px, W)))
+    out = np.zeros((H, W), bool)
     k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
-    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+    out[win] = cv2.dilate(mask[win].astype(np.uint8), k).astype(bool)
+    return out
 
 
 # --------------------------------------------------------------------------------------
