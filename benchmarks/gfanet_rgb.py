@@ -12,7 +12,11 @@ time, and the median of the process's CPU time (a loaded machine inflates the wa
 
     python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --json out.json
     python benchmarks/gfanet_rgb.py --dataset ../shared/data/lmo --objects ../shared/data/lmo/models \\
-        --weights out/train/gfa-lmo/gfanet-rgbd.pt
+        --weights out/train/gfa-lmo/gfanet-rgbd.pt --render-masks
+
+``--render-masks``, for a dataset without ``mask_visib/``: each GT instance's visible mask is
+ray-cast from the annotated models at their GT poses (one id image per frame), so it is
+occluded by the other annotated objects only, not by unannotated clutter.
 """
 from __future__ import annotations
 
@@ -27,6 +31,21 @@ import torch
 from tqdm import tqdm
 
 
+def render_visible_masks(sample, lib) -> None:
+    """Fill each GT instance's ``mask_visib`` ((H, W) bool) of ``sample`` in place: the pixels
+    where its model, at its GT pose, is the nearest of the frame's annotated models in
+    ``lib`` (instances of other objects keep None)."""
+    from cellpose6d.render.raycast import Renderer
+
+    gts = [g for g in sample.gt if g.obj_id in lib]
+    if not gts:
+        return
+    ids = Renderer([lib[g.obj_id].mesh for g in gts], nthreads=1).render(
+        [g.T_cam_obj for g in gts], sample.frame.intrinsics).ids
+    for k, g in enumerate(gts):
+        g.mask_visib = ids == k
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", default=None, help="gfanet-rgbd checkpoint (default: the shipped one)")
@@ -38,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--parts", type=int, default=5, help="parts per estimate() call in the latency figure")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--render-masks", action="store_true",
+                    help="dataset without mask_visib/: ray-cast the visible masks of the annotated models at "
+                         "their GT poses (occluded by each other only)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -53,6 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.dataset:
         ds = BopDataset(args.dataset, load_depth=False)
         samples = [ds[i] for i in range(min(len(ds), args.frames))]
+        if args.render_masks:
+            for s in samples:
+                render_visible_masks(s, lib)
+        elif any(g.mask_visib is None for s in samples for g in s.gt):
+            raise SystemExit(f"{args.dataset}: GT instances without a visible mask (no mask_visib/); "
+                             "--render-masks ray-casts them from the models at the GT poses")
         source = f"BOP dataset {args.dataset} (real RGB, {len(samples)} frames)"
     else:
         from cellpose6d.data.synth.config import SynthConfig
