@@ -322,22 +322,8 @@ class GraspFilter:
             boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
             sm = self.safety_margin_m
             near = _overlapping(*boxes.bounds(sm), slo, shi)  # (n, boxes, objects)
-            # Oriented boxes settle most pairs without fcl: separated beyond the pad (no contact),
-            # or, for a static box, overlapping beyond it on every axis (a box-box intersection).
-            sep = boxes.separation(sm, *obbs[:3], near)
-            near &= sep <= BROAD_PHASE_PAD_M
-            sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
             hit = np.zeros(G, bool)
-            hit[idx[sure]] = True
-            todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
-            boxes.prepare(todo)
-            for k in todo:
-                for b, m in zip(*np.nonzero(near[k])):
-                    res = fcl.CollisionResult()
-                    fcl.collide(sobjs[m], boxes.obj(k, b, sm), req, res)
-                    if res.is_collision and res.contacts:
-                        hit[idx[k]] = True
-                        break
+            hit[idx[_scene_hits(boxes, near, obbs, sobjs, sm, req)]] = True
             drop(hit, "collision")
             # 4. the target's own mesh, boxes grown by the target margin (a palm that only just
             #    clears the part at the estimated pose lands on it when the pose is a little off)
@@ -477,20 +463,8 @@ class GraspFilter:
         boxes.prepare(np.arange(idx.size))
         near = _overlapping(*boxes.bounds(sm), lo_all, hi_all)  # (n, boxes, objects)
         near[np.arange(idx.size), :, tcol[owner[idx]]] = False
-        sep = boxes.separation(sm, *obbs[:3], near)
-        near &= sep <= BROAD_PHASE_PAD_M
-        sure = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
         hit = np.zeros(len(alive), bool)
-        hit[idx[sure]] = True
-        todo = np.nonzero(near.any(axis=(1, 2)) & ~sure)[0]
-        boxes.prepare(todo)
-        for k in todo:
-            for b, m in zip(*np.nonzero(near[k])):
-                res = fcl.CollisionResult()
-                fcl.collide(objs[m], boxes.obj(k, b, sm), req, res)
-                if res.is_collision and res.contacts:
-                    hit[idx[k]] = True
-                    break
+        hit[idx[_scene_hits(boxes, near, obbs, objs, sm, req)]] = True
         drop(hit, "collision")
         # 4. the target's own mesh
         idx = idx[alive[idx]]
@@ -643,6 +617,28 @@ def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.n
 # Slack (m) of the vectorised broad phases: far wider than fcl's narrow-phase tolerances, so
 # no pair fcl would find touching (or nearer than the running clearance) is left out.
 BROAD_PHASE_PAD_M = 1e-4
+
+
+def _scene_hits(boxes: "_GripperBoxes", near: np.ndarray, obbs: tuple, objs: list, sm: float,
+                req: "fcl.CollisionRequest") -> np.ndarray:
+    """(n,) bool: which of the n grasps of ``boxes`` (grown by ``sm`` m) hit a scene object.
+    ``near`` (n, boxes, objects) are the pairs whose world bounds overlap; oriented boxes
+    (``obbs``: centres, rotations, half-sizes, static flags) settle most of them without fcl:
+    separated beyond the pad (no contact) or, for a static object, overlapping beyond it on
+    every axis (a box-box intersection); fcl's narrow phase decides the rest."""
+    sep = boxes.separation(sm, *obbs[:3], near)
+    near &= sep <= BROAD_PHASE_PAD_M
+    hit = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
+    todo = np.nonzero(near.any(axis=(1, 2)) & ~hit)[0]
+    boxes.prepare(todo)
+    for k in todo:
+        for b, m in zip(*np.nonzero(near[k])):
+            res = fcl.CollisionResult()
+            fcl.collide(objs[m], boxes.obj(k, b, sm), req, res)
+            if res.is_collision and res.contacts:
+                hit[k] = True
+                break
+    return hit
 
 
 def _overlapping(lo: np.ndarray, hi: np.ndarray, o_lo: np.ndarray, o_hi: np.ndarray) -> np.ndarray:

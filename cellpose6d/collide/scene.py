@@ -676,27 +676,7 @@ class CollisionScene:
         """Depth (m) by which camera-frame ``points`` (..., 3) lie behind the observed surface,
         minus the noise tolerance (> 0 = in camera-occluded space); 0 outside the image, at
         missing depth and behind ``exclude``'s own pixels. All zeros without an observation."""
-        shp = points.shape[:-1]
-        out = np.zeros(shp)
-        if self.frame is None or self.frame.depth is None:
-            return out
-        D, K = self.frame.depth, self.frame.intrinsics
-        P = points.reshape(-1, 3)
-        z = P[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        u = np.round(K.fx * P[:, 0] / zs + K.cx).astype(np.int64)
-        v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
-        ok = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        d = np.zeros(P.shape[0])
-        d[ok] = D[v[ok], u[ok]]
-        ok &= d > 0
-        if exclude is not None and exclude in self.own_pixels:
-            own = self.own_pixels[exclude]
-            ok[ok] &= ~own[v[ok], u[ok]]
-        b = np.zeros(P.shape[0])
-        b[ok] = z[ok] - d[ok] - self.noise_tol(d[ok])
-        return np.maximum(b, 0.0).reshape(shp)
+        return self.behind_observed_rows(points[None], [exclude])[0]
 
     def behind_observed_rows(self, points: np.ndarray, excludes: list[str | None]) -> np.ndarray:
         """``behind_observed(points[i], excludes[i])`` for each row i of ``points`` (n, P, 3),
