@@ -41,6 +41,22 @@ def _T(x, y, z=Z_REST):
     return invert(T_BC) @ make_pose(np.eye(3), [0.6 + x, y, z])
 
 
+def _block_with_grasps(seed, n, rot_sd, half_x, half_y, z_max):
+    """(block model, (n, 4, 4) T_obj_grasp): n random near-top-down grasps (rotation vectors of
+    std ``rot_sd`` rad about a top-down approach, TCPs uniform in +-half_x, +-half_y, 0..z_max m),
+    random widths 1-6 cm and scores."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    R = Rotation.from_rotvec(rng.normal(0, rot_sd, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+    p = np.stack([rng.uniform(-half_x, half_x, n), rng.uniform(-half_y, half_y, n), rng.uniform(0.0, z_max, n)], 1)
+    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
+    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
+    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
+                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    return block, T_obj_grasp
+
+
 def _frame(poses, T_base_cam=T_BC, noise=0.001, seed=0):
     out = Renderer([BLOCK.mesh] * len(poses)).render(poses, K, extra_static=static_meshes(CELL, T_BC))
     d = out.depth + np.random.default_rng(seed).normal(0, noise, out.depth.shape).astype(np.float32)
@@ -234,16 +250,9 @@ def test_broad_phase_keeps_every_touching_pair_and_the_nearest_distance():
 
     from cellpose6d.cell import GripperGeometry
     from cellpose6d.collide.grasps import _gripper_fcl_batch
-    from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(5)
     n = 200
-    R = Rotation.from_rotvec(rng.normal(0, 0.6, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])  # ~top-down
-    p = np.stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-0.05, 0.05, n), rng.uniform(0.0, 0.07, n)], 1)
-    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
-    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
-    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
-                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    block, T_obj_grasp = _block_with_grasps(5, n, 0.6, 0.06, 0.05, 0.07)
     g = GripperGeometry(max_approach_angle=float(np.pi))
     frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01)])
     gf = GraspFilter(gripper=g)
@@ -289,16 +298,9 @@ def test_lazy_check_returns_exactly_the_first_of_the_full_ranking():
     # grasps left unchecked, and a part with too few feasible grasps is checked in full.
     from cellpose6d.cell import GripperGeometry
     from cellpose6d.collide import grasps as G
-    from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(11)
     n = 160
-    R = Rotation.from_rotvec(rng.normal(0, 0.5, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])  # ~top-down
-    p = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.04, 0.04, n), rng.uniform(0.0, 0.06, n)], 1)
-    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
-    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
-    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
-                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    block, _ = _block_with_grasps(11, n, 0.5, 0.05, 0.04, 0.06)
     g = GripperGeometry(max_approach_angle=float(np.pi / 3))
     frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01)])
     gf = GraspFilter(gripper=g)
@@ -352,16 +354,9 @@ def test_all_parts_in_one_batch_give_each_parts_own_results():
     # check() tests the grasps of every part in one vectorised batch (filter_parts): each part's
     # feasibility, rejection counts and ranked grasps must be bitwise those of its own batch.
     from cellpose6d.cell import GripperGeometry
-    from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(2)
     n = 120
-    R = Rotation.from_rotvec(rng.normal(0, 0.6, (n, 3))).as_matrix() @ np.diag([1.0, -1.0, -1.0])
-    p = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.04, 0.04, n), rng.uniform(0.0, 0.06, n)], 1)
-    T_obj_grasp = np.tile(np.eye(4), (n, 1, 1))
-    T_obj_grasp[:, :3, :3], T_obj_grasp[:, :3, 3] = R, p
-    block = build_model("block", 1, trimesh.creation.box(EXT), n_points=600,
-                        grasps=GraspSet(T_obj_grasp, rng.uniform(0.01, 0.06, n), rng.uniform(0, 1, n)))
+    block, _ = _block_with_grasps(2, n, 0.6, 0.05, 0.04, 0.06)
     g = GripperGeometry(max_approach_angle=float(np.pi / 2.5))
     frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.075, 0.01), _T(-0.07, -0.03), _T(0.15, 0.1)])
     for h in hyps[:2]:  # float32-born poses: not orthonormal to 1e-9 (scipy's other quaternion path)
