@@ -48,3 +48,5 @@ def test_network_parameters_reach_the_network_segmenter(lib):
     assert net.predict_maps(_frame(True))["probs"].shape[1:] == (96, 128)  # half the input
     with pytest.raises(ConfigError):
         AutoSegmenter(network={"threads": 2})
+    with pytest.raises(ConfigError, match="mirorr"):  # a misspelt key, refused when configured
+        AutoSegmenter(network={"mirorr": False})

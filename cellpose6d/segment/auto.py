@@ -9,6 +9,7 @@ weights do not fit.
 """
 from __future__ import annotations
 
+from .. import registry
 from ..errors import CheckpointError, ConfigError
 from ..nn.onnx_backend import check_backend
 from ..objects.model import ObjectLibrary
@@ -16,6 +17,10 @@ from ..types import Frame, Instance
 from .base import Segmenter
 from .centervote import CenterVoteSegmenter, default_weights
 from .classical import ClassicalSegmenter
+
+
+# network parameters the auto segmenter sets itself
+_OWN = ("modality", "threads", "backend", "weights")
 
 
 class AutoSegmenter(Segmenter):
@@ -34,11 +39,16 @@ class AutoSegmenter(Segmenter):
         self.backend = check_backend(backend, "auto segmenter")
         self.classical = ClassicalSegmenter(**(classical or {}))
         self.network = dict(network or {})
-        for k in ("modality", "threads", "backend", "weights"):
+        for k in _OWN:
             if k in self.network:
                 raise ConfigError(f"auto segmenter: network parameter {k!r} is not settable here "
                                   "(the modality follows the frame, threads and backend are the auto segmenter's own, "
                                   "the weights are the shipped ones)")
+        # checked here, not when the network is first built inside a call
+        settable = (registry.accepted_params(CenterVoteSegmenter) or set()) - set(_OWN)
+        unknown = sorted(set(self.network) - settable)
+        if unknown:
+            raise ConfigError(f"auto segmenter: unknown network parameter(s) {unknown}; accepted: {sorted(settable)}")
         # modality -> the network segmenter of the shipped weights (None: none readable),
         # loaded on first use; whether it fits a library is a check of its object names.
         self._nets: dict[str, CenterVoteSegmenter | None] = {}
