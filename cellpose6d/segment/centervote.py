@@ -300,11 +300,6 @@ def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max
     return M, lab
 
 
-def votes_to_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
-    """Back-project image points (u, v) px with depth z m (1-D arrays) to (N, 3) camera points."""
-    return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)
-
-
 def rank_classes(probs: np.ndarray, names: list[str], top_k: int, min_prob: float,
                  cum_prob: float) -> tuple[list[str], list[float]]:
     """Ranked (names, probabilities) of a class distribution ``probs`` (n,): the best one, then
@@ -641,7 +636,7 @@ class CenterVoteSegmenter(Segmenter):
         zg = cv2.resize(zf, (w, h), interpolation=cv2.INTER_NEAREST)[iy, ix].astype(np.float64)
         uc, vc = u + off[0, iy, ix], v + off[1, iy, ix]
         zc = np.maximum(zg + off[2, iy, ix], 0.05)
-        pts = votes_to_points(uc, vc, zc, K)
+        pts = pixel_points(uc, vc, zc, K)  # the votes as camera points
         H, W = full_shape
         px_per_cell = (H / h) * (W / w)
         modes, lab = cluster_votes(pts, self.bandwidth_m, min_votes=max(3, int(np.ceil(self.min_pixels / px_per_cell / 2))))
