@@ -11,7 +11,7 @@ Example YAML (every key optional; a stage is a name or ``{name, params}``)::
     estimator: {name: fpfh, params: {voxel_frac: 0.05}}
     refiner: {name: icp-p2l, params: {max_iterations: 30}}
     fallback_estimator: null
-    verify: {enabled: true, min_score: 0.6}
+    verify: {enabled: true, min_score: 0.6}   # or {sensor: kinect}: that sensor's calibration
     collision: {enabled: true, penetration_tol: 0.005}
     grasps: {enabled: true, max_grasps: 5}
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
 from .yamlio import read_yaml
@@ -64,14 +64,61 @@ class StageConfig(_Strict):
         super().__init__(**kw)
 
 
+class VerifyTolerances(_Strict):
+    """The depth verifier's per-pixel tolerance (``verify/depth.py``), metres:
+    ``tau(z) = max(tau_min_m, tau_diam_frac * diameter, noise_k * sigma_1m * z**2)``."""
+
+    tau_min_m: float = Field(0.005, gt=0.0, le=0.1)
+    tau_diam_frac: float = Field(0.02, ge=0.0, le=0.5)
+    # Depth noise std at 1 m (m) of a z^2 model; per sensor: python -m cellpose6d.eval.verify_calibration.
+    sigma_1m: float = Field(0.0015, ge=0.0, le=0.05)
+    noise_k: float = Field(3.0, ge=0.0, le=20.0)
+
+
+# Per depth-sensor model: (tolerances, min_score) calibrated on generated held-out frames of
+# that model of docs/sensors.md (benchmarks/verify_calibration.py, docs/real_sensor.md): sigma_1m
+# covers 90 % of the GT-pose residuals, min_score accepts <= 1 % of the ADD-S-wrong hypotheses.
+VERIFY_SENSORS: dict[str, tuple[dict[str, float], float]] = {}
+
+
 class VerifyConfig(_Strict):
+    """``sensor``: a depth-sensor model of :data:`VERIFY_SENSORS`, whose calibrated
+    ``tolerances`` and ``min_score`` are taken where they are not given; None: the defaults.
+    A cell's own calibration (its frames with GT poses) gives both explicitly."""
+
     enabled: bool = True
+    sensor: str | None = None
     # Below this verification score a part is reported but never grasp-ready. 0.75 is calibrated
     # on held-out generated scenes with randomised looks (benchmarks/grasp_filter.py --poses
     # pipeline, docs/benchmarks.md): with the pipeline's own segmentation, grasp-ready parts
     # scoring 0.60-0.75 include wrong classes and flipped poses; above 0.75 none failed.
     min_score: float = Field(0.75, ge=0.0, le=1.0)
+    tolerances: VerifyTolerances = Field(default_factory=VerifyTolerances)
     params: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_sensor(cls, data: Any) -> Any:
+        # A named sensor fills what is not stated; stated values win (dump -> load round-trips).
+        if not isinstance(data, dict) or data.get("sensor") is None:
+            return data
+        name = data["sensor"]
+        if name not in VERIFY_SENSORS:
+            raise ValueError(f"sensor must be one of {sorted(VERIFY_SENSORS)} or null, got {name!r}")
+        tol, min_score = VERIFY_SENSORS[name]
+        return {"min_score": min_score, "tolerances": dict(tol), **data}
+
+    @field_validator("params")
+    @classmethod
+    def _no_tolerances_in_params(cls, v: dict[str, Any]) -> dict[str, Any]:
+        both = sorted(set(v) & set(VerifyTolerances.model_fields))
+        if both:
+            raise ValueError(f"{', '.join(both)}: state the tolerances in verify.tolerances, not in params")
+        return v
+
+    def verifier_params(self) -> dict[str, Any]:
+        """The DepthVerifier's keyword arguments: the tolerances and ``params``."""
+        return {**self.tolerances.model_dump(), **self.params}
 
 
 class CollisionConfig(_Strict):
@@ -249,6 +296,6 @@ def _explain(e: ValidationError, where: str) -> str:
 
 # Nested validation must not go through the converting __init__ above (it would wrap inner
 # errors and lose the outer field path): only direct construction converts errors.
-for _m in (StageConfig, VerifyConfig, CollisionConfig, GraspConfig, PipelineConfig):
+for _m in (StageConfig, VerifyTolerances, VerifyConfig, CollisionConfig, GraspConfig, PipelineConfig):
     _m.__pydantic_custom_init__ = False
     _m.model_rebuild(force=True)

@@ -121,7 +121,7 @@ class Pipeline:
         if config.verify.enabled:
             from .verify.depth import DepthVerifier
 
-            self.verifier = registry.build("verify", DepthVerifier, dict(config.verify.params))
+            self.verifier = registry.build("verify", DepthVerifier, config.verify.verifier_params())
         self.grasp_filter = None
         if config.collision.enabled or config.grasps.enabled:
             from .collide.grasps import GraspFilter

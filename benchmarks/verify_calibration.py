@@ -1,0 +1,149 @@
+"""Depth-verifier calibration per sensor model (cellpose6d.eval.verify_calibration), and the
+calibrations checked on frames they were not fitted on.
+
+Generated frames (built-in parts, ``SynthConfig(sensor=S)``, GT masks, ``fpfh`` + ``icp-p2l``
+hypotheses): for each sensor model, calibrate on ``--frames`` frames of seed ``--seed`` and
+check on as many frames of seed ``--test-seed`` (neither trained on). Real frames (the BOP
+dataset at ``--data``, checking only): the default (0.75, default tolerances), the ``kinect``
+model's calibration from generated frames, and a per-cell calibration fitted on one scene's
+frames and checked on the other's (what a user does on their own cell, both ways round).
+
+    python benchmarks/verify_calibration.py [--frames 15] [--sensors basic,kinect,stereo,tof]
+        [--data ../shared/data/ycbv] [--max-fpr 0.01] [--json docs/figures/verify_calibration.json]
+
+Writes the JSON, a PNG of the ROCs next to it and each sensor model's ``verify.yaml`` snippet
+under ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cellpose6d.config import VerifyTolerances
+from cellpose6d.data.bop import BopDataset
+from cellpose6d.data.synth.config import SynthConfig
+from cellpose6d.data.synth.generator import iter_synth_frames
+from cellpose6d.eval import verify_calibration as V
+from cellpose6d.eval.plots import _plt, _save
+from cellpose6d.objects.library import load_library
+from cellpose6d.verify import calibrate as C
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+
+
+def _strip(d: dict) -> dict:
+    return {k: v for k, v in d.items() if not k.startswith("_")}
+
+
+def _panel(ax, curves: dict, title: str) -> None:
+    for (lbl, (s, c, t)), col in zip(curves.items(), ("tab:grey", "tab:blue", "tab:orange", "tab:green")):
+        if c.all() or not c.any():
+            continue
+        _, tpr, fpr = C.roc_curve(s, c)
+        ax.plot(fpr, tpr, color=col, lw=1.2, label=f"{lbl} (AUC {C.roc_auc(s, c):.3f})")
+        tp, fp = C.rates_at(s, c, t)
+        ax.plot([fp], [tp], "o", color=col, ms=5)
+    ax.set_xscale("symlog", linthresh=0.01)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6, loc="lower right")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=15)
+    ap.add_argument("--seed", type=int, default=6100)
+    ap.add_argument("--test-seed", type=int, default=6200)
+    ap.add_argument("--sensors", default="basic,kinect,stereo,tof")
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--max-real-frames", type=int, default=40)
+    ap.add_argument("--max-fpr", type=float, default=V.DEFAULT_MAX_FPR)
+    ap.add_argument("--json", type=Path, default=Path("/tmp/verify_calibration.json"))
+    ap.add_argument("--out", type=Path, default=Path("/tmp/verify_calibration"))
+    a = ap.parse_args(argv)
+    cmd = "python benchmarks/verify_calibration.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    print("command:", cmd)
+    c0, w0 = time.process_time(), time.perf_counter()
+    out: dict = {"command": cmd, "max_fpr": a.max_fpr, "sensors": {}, "real": {}}
+    panels: list[tuple[dict, str]] = []
+
+    lib = load_library("builtin", with_grasps=False)
+    pipe = V.hypothesis_pipeline(lib)
+    kinect = None
+    for sensor in [s for s in a.sensors.split(",") if s]:
+        frames = lambda seed: iter_synth_frames(lib, a.frames, seed=seed, config=SynthConfig(sensor=sensor))  # noqa: E731
+        cal = V.calibrate(V.collect(frames(a.seed), lib, pipe), lib, a.max_fpr)
+        V.write_outputs(cal, a.out / sensor, f"generated frames, sensor {sensor}, seed {a.seed}")
+        tol = VerifyTolerances(**cal["tolerances"])
+        test = V.collect(frames(a.test_seed), lib, pipe)
+        before = V.evaluate(test, lib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)
+        after = V.evaluate(test, lib, tol, cal["min_score"])
+        out["sensors"][sensor] = {"calibration": _strip(cal), "test_default": _strip(before), "test_calibrated": _strip(after)}
+        panels.append(({"default, 0.75": before["_curve"], f"{sensor} calibration, {cal['min_score']:.3f}": after["_curve"]},
+                       f"generated {sensor}, held-out seed {a.test_seed}"))
+        if sensor == "kinect":
+            kinect = (tol, cal["min_score"])
+        print(f"{sensor}: {json.dumps({k: out['sensors'][sensor][k] for k in ('test_default', 'test_calibrated')})}")
+
+    if (a.data / "models").is_dir():
+        rlib = load_library(str(a.data / "models"), with_grasps=False)
+        ds = BopDataset(a.data / "test", load_rgb=False)
+        n = min(a.max_real_frames, len(ds)) if a.max_real_frames else len(ds)
+        recs = V.collect((ds[i] for i in range(n)), rlib, V.hypothesis_pipeline(rlib))
+        ev = V.evaluate(recs, rlib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)
+        real = {"frames": len(recs), "default": _strip(ev)}
+        curves = {"default, 0.75": ev["_curve"]}
+        if kinect is not None:
+            ev = V.evaluate(recs, rlib, *kinect)
+            real["kinect_model_calibration"] = _strip(ev)
+            curves[f"generated-kinect calibration, {kinect[1]:.3f}"] = ev["_curve"]
+        scenes = sorted({r.scene_id for r in recs})
+        real["per_cell"] = {}
+        for sc in scenes:  # fit on the other scenes, check on this one
+            fit = [r for r in recs if r.scene_id != sc]
+            chk = [r for r in recs if r.scene_id == sc]
+            if not fit or not chk:
+                continue
+            cal = V.calibrate(fit, rlib, a.max_fpr)
+            tol = VerifyTolerances(**cal["tolerances"])
+            real["per_cell"][f"check scene {sc}"] = {
+                "calibration": _strip(cal), "check_default": _strip(V.evaluate(chk, rlib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)),
+                "check_calibrated": _strip(V.evaluate(chk, rlib, tol, cal["min_score"]))}
+        full = V.calibrate(recs, rlib, a.max_fpr)  # all real frames: the snippet a user of this cell would get
+        V.write_outputs(full, a.out / "real", f"{a.data.name} test, {len(recs)} frames")
+        real["all_frames_calibration"] = _strip(full)
+        curves[f"per-cell (all frames), {full['min_score']:.3f}"] = full["_curves"]["after"]
+        panels.append((curves, f"real {a.data.name} frames ({len(recs)}), in-sample per-cell curve"))
+        out["real"] = real
+        print(f"real: {json.dumps({k: v for k, v in real.items() if k != 'per_cell'})[:2000]}")
+        print(f"real per cell: {json.dumps(real['per_cell'])[:3000]}")
+
+    out["cpu_s"], out["wall_s"] = time.process_time() - c0, time.perf_counter() - w0
+    plt = _plt()
+    cols = 3
+    rows = int(np.ceil(len(panels) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.6 * rows), squeeze=False)
+    for ax, (curves, title) in zip(axes.ravel(), panels):
+        _panel(ax, curves, title)
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("TPR (ADD-S-correct accepted)", fontsize=7)
+    for ax in axes[-1, :]:
+        ax.set_xlabel("FPR (ADD-S-wrong accepted, symlog)", fontsize=7)
+    png = _save(fig, a.json.with_suffix(".png"))
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(out, indent=1))
+    print(f"wrote {a.json}, {png}, snippets under {a.out} ({out['cpu_s']:.0f} s CPU, {out['wall_s']:.0f} s wall)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,296 @@
+"""Calibrate the depth verifier on held-out frames of one sensor (``verify.tolerances`` and
+``verify.min_score`` of a pipeline config, :mod:`cellpose6d.verify.calibrate`).
+
+On frames with ground-truth poses and masks (a BOP dataset recorded on the cell, or generated
+frames of one sensor model), the pipeline's estimator and refiner produce their pose
+hypotheses for every part from its GT mask. Each hypothesis is labelled correct when its
+ADD(-S) error is < 0.1 d (ADD-S for the library's ADD-S objects) and, as depth alone can
+judge it, ADD-S-correct when its ADD-S error is < 0.1 d. Then:
+
+1. ``sigma_1m`` of the verifier's z^2 noise term from the residuals at the GT poses
+   (:func:`~cellpose6d.verify.calibrate.fit_sigma_1m`; the other tolerances are kept);
+2. every hypothesis scored with those tolerances, and ``min_score`` = the smallest threshold
+   accepting at most ``--max-fpr`` of the ADD-S-wrong hypotheses.
+
+Writes ``verify.yaml`` (the ``verify`` section to put in the pipeline config),
+``roc.png`` (ROC before / after, the two thresholds marked) and ``calibration.json``::
+
+    python -m cellpose6d.eval.verify_calibration --data DATASET_DIR --out OUT_DIR [--max-fpr 0.01]
+    python -m cellpose6d.eval.verify_calibration --synth 15 --sensor kinect --seed 6100 --out OUT_DIR
+
+``--config PIPELINE_YAML``: the estimator and refiner whose hypotheses are scored (default:
+``fpfh`` + ``icp-p2l``, the classical path; the segmenter is always the GT masks).
+The frames must not be the ones the estimator was trained on.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from ..config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig, VerifyTolerances
+from ..data.bop import BopSample, gt_instances
+from ..errors import InputError
+from ..objects.model import ObjectLibrary
+from ..types import Frame, Instance
+from ..verify import calibrate as C
+from ..verify.depth import DepthVerifier
+from . import metrics as M
+
+DEFAULT_MAX_FPR = 0.01
+DEFAULT_MIN_SCORE = 0.75  # VerifyConfig's default, the "before" of the report
+
+
+@dataclass
+class FrameHypotheses:
+    """One frame's GT instances and the refined pose hypotheses of them.
+
+    ``inst_index`` (N,) int: which instance each hypothesis belongs to; ``poses`` (N, 4, 4)
+    T_cam_obj in m; ``err`` (N,) ADD(-S) and ``err_s`` (N,) ADD-S errors in m; ``diam`` (N,) m."""
+
+    frame: Frame
+    instances: list[Instance]
+    gt_poses: list[np.ndarray]
+    obj_ids: list[int]
+    scene_id: int = 0
+    inst_index: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    err: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    err_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    diam: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def hypothesis_pipeline(library: ObjectLibrary, config: PipelineConfig | None = None):
+    """The Pipeline producing the hypotheses: ``config``'s estimator and refiner (default
+    ``fpfh`` + ``icp-p2l``) on GT masks, one thread, no second opinion, collision and grasps off."""
+    from ..pipeline import Pipeline
+
+    base = config or PipelineConfig.classical()
+    cfg = base.replace(segmenter=StageConfig("gt"), fallback_estimator=None, fallback_max_violation=None,
+                       flip_challenge=False, collision=CollisionConfig(enabled=False),
+                       grasps=GraspConfig(enabled=False), num_threads=1)
+    return Pipeline(library, None, cfg)
+
+
+def collect(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min_visib: float = 0.3
+            ) -> list[FrameHypotheses]:
+    """Every refined hypothesis of every GT instance (``visib_fract >= min_visib``) of
+    ``samples``, with its ADD(-S) and ADD-S errors against the ground truth."""
+    out = []
+    for smp in samples:
+        insts, gts = gt_instances(smp, library, min_visib)
+        if not insts:
+            continue
+        frame = smp.frame
+        seg = pipe.segment(frame, insts)
+        hyps = pipe.refine(frame, seg, pipe.estimate(frame, seg))
+        pos = {inst.instance_id: k for k, inst in enumerate(insts)}
+        rec = FrameHypotheses(frame, insts, [g.T_cam_obj for g in gts], [g.obj_id for g in gts], smp.scene_id)
+        idx, poses, err, err_s, diam = [], [], [], [], []
+        for h in hyps:
+            k = pos[h.instance_id]
+            m = library[rec.obj_ids[k]]
+            T, G = h.T_cam_obj, rec.gt_poses[k]
+            idx.append(k), poses.append(T), diam.append(m.diameter)
+            err.append(M.add_or_adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points, m.adds_symmetric))
+            err_s.append(M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points))
+        rec.inst_index = np.asarray(idx, int)
+        rec.poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+        rec.err, rec.err_s, rec.diam = (np.asarray(v, np.float64) for v in (err, err_s, diam))
+        out.append(rec)
+    return out
+
+
+def labels(records: list[FrameHypotheses]) -> tuple[np.ndarray, np.ndarray]:
+    """(ADD(-S) correct (N,) bool, ADD-S correct (N,) bool) over all hypotheses, 0.1 d."""
+    e = np.concatenate([r.err / r.diam for r in records]) if records else np.zeros(0)
+    s = np.concatenate([r.err_s / r.diam for r in records]) if records else np.zeros(0)
+    return e < 0.1, s < 0.1
+
+
+def score_all(records: list[FrameHypotheses], library: ObjectLibrary, verifier: DepthVerifier
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(score (N,) of every hypothesis, chosen (N,) bool: the best-scored hypothesis of its
+    instance, first on ties), in the order of :func:`labels`."""
+    scores, chosen = [], []
+    for r in records:
+        s = np.array([verifier.score_pose(r.frame.depth, r.frame.intrinsics, library[r.obj_ids[k]], T,
+                                          r.instances[k].mask).score for k, T in zip(r.inst_index, r.poses)])
+        ch = np.zeros(len(s), bool)
+        for k in np.unique(r.inst_index):
+            j = np.flatnonzero(r.inst_index == k)
+            ch[j[int(np.argmax(s[j]))]] = True
+        scores.append(s), chosen.append(ch)
+    return (np.concatenate(scores) if scores else np.zeros(0)), (np.concatenate(chosen) if chosen else np.zeros(0, bool))
+
+
+def residuals(records: list[FrameHypotheses], library: ObjectLibrary, edge_px: int = 1
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(z (P,) m, observed - rendered depth (P,) m) over the instances' pixels at their GT poses."""
+    zs, rs = [], []
+    for r in records:
+        for inst, T, oid in zip(r.instances, r.gt_poses, r.obj_ids):
+            z, d = C.gt_residuals(r.frame.depth, r.frame.intrinsics, library[oid], T, inst.mask, edge_px)
+            zs.append(z), rs.append(d)
+    return np.concatenate(zs), np.concatenate(rs)
+
+
+def _verifier(tol: VerifyTolerances) -> DepthVerifier:
+    return DepthVerifier(**tol.model_dump())
+
+
+def _summary(scores: np.ndarray, ok: np.ndarray, ok_s: np.ndarray, chosen: np.ndarray, t: float) -> dict:
+    tpr, fpr = C.rates_at(scores, ok_s, t)
+    tpr_a, fpr_a = C.rates_at(scores, ok, t)
+    tpr_c, fpr_c = C.rates_at(scores[chosen], ok[chosen], t)
+    nan = lambda x: None if x != x else round(x, 4)  # noqa: E731 (JSON has no NaN)
+    return {"threshold": t, "adds": {"tpr": nan(tpr), "fpr": nan(fpr)}, "add(s)": {"tpr": nan(tpr_a), "fpr": nan(fpr_a)},
+            "chosen_add(s)": {"tpr": nan(tpr_c), "fpr": nan(fpr_c)}}
+
+
+def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances: VerifyTolerances,
+             min_score: float) -> dict:
+    """TPR / FPR of ``min_score`` with ``tolerances`` on ``records`` (frames not calibrated on),
+    the ROC AUCs; ``_curve`` holds (scores, ADD-S correct, min_score) for :func:`roc_png`."""
+    ok, ok_s = labels(records)
+    s, ch = score_all(records, library, _verifier(tolerances))
+    auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
+    return {**_summary(s, ok, ok_s, ch, min_score), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
+            "hypotheses": int(len(ok)), "adds_wrong": int((~ok_s).sum()), "_curve": (s, ok_s, min_score)}
+
+
+def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: float = DEFAULT_MAX_FPR,
+              base: VerifyTolerances | None = None, fit_noise: bool = True, quantile: float = 0.9,
+              default_min_score: float = DEFAULT_MIN_SCORE) -> dict:
+    """Fit the tolerances (``fit_noise``: ``sigma_1m`` from GT residuals, else ``base``) and the
+    threshold; ROC and rates before (``base`` tolerances at ``default_min_score``) and after.
+    Returns a JSON-able dict; ``_curves`` holds the arrays for :func:`roc_png`."""
+    base = base or VerifyTolerances()
+    if not records:
+        raise InputError("no frames with GT instances to calibrate on")
+    ok, ok_s = labels(records)
+    tol = base
+    fitted = None
+    if fit_noise:
+        z, d = residuals(records, library, DepthVerifier().edge_px)
+        fitted = C.fit_sigma_1m(z, d, base.noise_k, quantile)
+        tol = base.model_copy(update={"sigma_1m": round(max(fitted, base.sigma_1m), 6)})
+    s0, ch0 = score_all(records, library, _verifier(base))
+    s1, ch1 = score_all(records, library, _verifier(tol)) if tol != base else (s0, ch0)
+    t = C.threshold_at_fpr(s1, ok_s, max_fpr)
+    t_base = C.threshold_at_fpr(s0, ok_s, max_fpr)
+    auc = lambda s, c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
+    return {"frames": len(records), "instances": int(sum(len(r.instances) for r in records)),
+            "hypotheses": int(len(ok)), "add(s)_correct": int(ok.sum()), "adds_wrong": int((~ok_s).sum()),
+            "max_fpr": max_fpr, "noise_quantile": quantile if fit_noise else None,
+            "sigma_1m_fitted": fitted, "tolerances_before": base.model_dump(), "tolerances": tol.model_dump(),
+            "auc_adds": {"before": auc(s0, ok_s), "after": auc(s1, ok_s)},
+            "auc_add(s)": {"before": auc(s0, ok), "after": auc(s1, ok)},
+            "min_score": t, "min_score_base_tolerances": t_base,
+            "before": _summary(s0, ok, ok_s, ch0, default_min_score),
+            "threshold_only": _summary(s0, ok, ok_s, ch0, t_base),
+            "after": _summary(s1, ok, ok_s, ch1, t),
+            "_curves": {"before": (s0, ok_s, default_min_score), "after": (s1, ok_s, t)}}
+
+
+def roc_png(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], path: Path, title: str) -> Path:
+    """ROC (ADD-S labels) per entry ``label: (scores, correct, threshold)``, the threshold marked."""
+    from .plots import _plt, _save
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    for (lbl, (s, c, t)), col in zip(curves.items(), ("tab:grey", "tab:blue", "tab:orange", "tab:green")):
+        if c.all() or not c.any():
+            continue
+        _, tpr, fpr = C.roc_curve(s, c)
+        ax.plot(fpr, tpr, color=col, label=f"{lbl} (AUC {C.roc_auc(s, c):.3f})")
+        tp, fp = C.rates_at(s, c, t)
+        ax.plot([fp], [tp], "o", color=col, ms=6)
+        ax.annotate(f"{t:.3f}", (fp, tp), textcoords="offset points", xytext=(6, -10), fontsize=7, color=col)
+    ax.set_xscale("symlog", linthresh=0.01)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("FPR: ADD-S-wrong hypotheses accepted (symlog)")
+    ax.set_ylabel("TPR: ADD-S-correct hypotheses accepted")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7, loc="lower right")
+    return Path(_save(fig, Path(path)))
+
+
+def write_outputs(res: dict, out: Path, source: str) -> None:
+    """``verify.yaml``, ``roc.png`` and ``calibration.json`` of one calibration in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    a = res["after"]
+    note = (f"Depth-verifier calibration on {source}: {res['frames']} frames, {res['hypotheses']} hypotheses,\n"
+            f"{res['adds_wrong']} of them ADD-S-wrong; min_score accepts <= {res['max_fpr']:g} of those "
+            f"(measured FPR {a['adds']['fpr']}, TPR {a['adds']['tpr']}).")
+    (out / "verify.yaml").write_text(C.snippet(res["min_score"], res["tolerances"], note))
+    c = res["_curves"]
+    roc_png({f"before: default tolerances, {c['before'][2]:.2f}": c["before"],
+             f"after: calibrated, {c['after'][2]:.3f}": c["after"]}, out / "roc.png",
+            f"verification ROC, {source}")
+    (out / "calibration.json").write_text(json.dumps({k: v for k, v in res.items() if k != "_curves"}, indent=1))
+
+
+def _samples(a: argparse.Namespace) -> tuple[ObjectLibrary, Iterable[BopSample], str]:
+    from ..objects.library import load_library
+
+    if a.synth:
+        from ..data.synth.config import SynthConfig
+        from ..data.synth.generator import iter_synth_frames
+
+        lib = load_library(a.objects, with_grasps=False)
+        cfg = SynthConfig(sensor=a.sensor)
+        return lib, iter_synth_frames(lib, a.synth, seed=a.seed, config=cfg), \
+            f"generated frames, sensor {a.sensor}, seed {a.seed}"
+    if a.data is None:
+        raise InputError("give --data DATASET_DIR (BOP format with models/) or --synth N")
+    from ..data.bop import BopDataset
+
+    lib = load_library(str(a.data / "models"), with_grasps=False)
+    ds = BopDataset(a.data, a.split, load_rgb=False)
+    n = len(ds) if not a.max_frames else min(a.max_frames, len(ds))
+    return lib, (ds[i] for i in range(n)), f"{a.data.name} ({a.split or 'first split'}, {n} frames)"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=None, help="BOP dataset dir with models/ (frames with GT poses)")
+    ap.add_argument("--split", default=None, help="BOP split dir inside --data (default: the first present)")
+    ap.add_argument("--max-frames", type=int, default=0, help="0 = all")
+    ap.add_argument("--synth", type=int, default=0, help="N generated frames instead of --data")
+    ap.add_argument("--sensor", default="kinect", help="--synth sensor model (basic, kinect, stereo, tof)")
+    ap.add_argument("--seed", type=int, default=6100, help="--synth seed (never one trained on)")
+    ap.add_argument("--objects", default="builtin", help="--synth object library")
+    ap.add_argument("--config", type=Path, default=None, help="pipeline config YAML: estimator and refiner")
+    ap.add_argument("--min-visib", type=float, default=0.3)
+    ap.add_argument("--max-fpr", type=float, default=DEFAULT_MAX_FPR)
+    ap.add_argument("--no-fit-noise", action="store_true", help="keep the tolerances, calibrate min_score only")
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    lib, samples, source = _samples(a)
+    cfg = PipelineConfig.from_yaml(a.config) if a.config else None
+    base = cfg.verify.tolerances if cfg is not None else VerifyTolerances()
+    c0, w0 = time.process_time(), time.perf_counter()
+    recs = collect(samples, lib, hypothesis_pipeline(lib, cfg), a.min_visib)
+    res = calibrate(recs, lib, a.max_fpr, base, not a.no_fit_noise)
+    res["command"] = "python -m cellpose6d.eval.verify_calibration " + " ".join(sys.argv[1:] if argv is None else argv)
+    res["source"], res["cpu_s"], res["wall_s"] = source, time.process_time() - c0, time.perf_counter() - w0
+    write_outputs(res, a.out, source)
+    print((a.out / "verify.yaml").read_text())
+    for k in ("before", "threshold_only", "after"):
+        r = res[k]
+        print(f"{k:<15} min_score {r['threshold']:.3f}  ADD-S TPR {r['adds']['tpr']} FPR {r['adds']['fpr']}  "
+              f"ADD(-S) TPR {r['add(s)']['tpr']} FPR {r['add(s)']['fpr']}")
+    print(f"wrote {a.out}/verify.yaml, roc.png, calibration.json ({res['cpu_s']:.0f} s CPU, {res['wall_s']:.0f} s wall)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
