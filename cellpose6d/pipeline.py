@@ -158,6 +158,9 @@ class Pipeline:
             key = next((k for k in ("num_threads", "threads") if k in accepted), None)
             if key is not None and not params.get(key):
                 params[key] = self.config.num_threads
+        if kind == "refiner" and "workers" not in params and \
+                "workers" in (registry.accepted_params(registry.resolve(kind, stage.name)) or set()):
+            params["workers"] = self.config.num_threads  # per-part refinement on the pipeline's threads
         return registry.create(kind, stage.name, default_device=self.config.device, **params)
 
     @staticmethod

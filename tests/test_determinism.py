@@ -181,3 +181,28 @@ def test_another_process_gives_the_same_bits(runs):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == hashlib.sha256(repr(sigs[0][0]).encode()).hexdigest()
+
+
+def test_refinement_on_two_workers_gives_the_one_worker_bits(lib, cell, sample):
+    """num_threads=2 refines a frame's hypotheses on two threads (Open3D ICP releases the GIL);
+    the results are those of the serial loop, bit for bit."""
+    base = PipelineConfig.product_default()
+    serial = base.replace(refiner=StageConfig(base.refiner.name, {**base.refiner.params, "workers": 1}))
+    two = cp.Pipeline(lib, cell, base)
+    one = cp.Pipeline(lib, cell, serial)
+    assert (two.refiner.workers, one.refiner.workers) == (2, 1)
+    assert signature(two(sample.frame)) == signature(one(sample.frame))
+
+
+def test_map_pinned_keeps_order_and_refuses_what_would_deadlock():
+    from cellpose6d.geometry.clouds import map_pinned, open3d_threads
+
+    assert map_pinned(lambda x: x * x, range(7), workers=3) == [x * x for x in range(7)]
+
+    def seeded(_):
+        with open3d_threads(1, seed=3):  # the caller holds the lock: refused, not a hang
+            return 0
+
+    with pytest.raises(RuntimeError, match="map_pinned"):
+        map_pinned(seeded, [1, 2], workers=2)
+    assert map_pinned(seeded, [1], workers=2) == [0]  # one item: serial, in the caller's thread

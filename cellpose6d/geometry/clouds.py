@@ -3,8 +3,9 @@ subsampling, and pinning Open3D's thread count and seed (for run-to-run determin
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator, Sequence, TypeVar
 
 import numpy as np
 
@@ -47,6 +48,10 @@ def voxel_subsample(points: np.ndarray, voxel: float, max_points: int | None = N
 # Open3D's thread count and random generator are process-global; every block that sets
 # them holds this lock, so two pipelines in two threads cannot change each other's settings.
 _OPEN3D_LOCK = threading.RLock()
+# Worker threads of :func:`map_pinned` run inside their caller's block: .pinned = its thread count.
+_WORKER = threading.local()
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 
 @contextmanager
@@ -60,6 +65,14 @@ def open3d_threads(n: int | None = 1, seed: int | None = None) -> Iterator[None]
     right before the call is what makes them repeatable. ``n=None`` keeps the thread count."""
     import open3d as o3d
 
+    pinned = getattr(_WORKER, "pinned", None)
+    if pinned is not None:
+        # the caller's block holds the lock for this worker; anything else would deadlock
+        if seed is not None or (n is not None and int(n) != pinned):
+            raise RuntimeError(f"open3d_threads(n={n}, seed={seed}) inside map_pinned's workers (pinned to "
+                               f"{pinned} thread): only unseeded calls with that thread count may run there")
+        yield
+        return
     with _OPEN3D_LOCK:
         prev = o3d.utility.get_max_threads()
         change = n is not None and int(n) != prev  # nested blocks: set once, at the outermost
@@ -72,3 +85,31 @@ def open3d_threads(n: int | None = 1, seed: int | None = None) -> Iterator[None]
         finally:
             if change:
                 o3d.utility.set_max_threads(int(prev))
+
+
+def map_pinned(fn: Callable[[_T], _R], items: Sequence[_T], workers: int) -> list[_R]:
+    """``[fn(x) for x in items]`` on up to ``workers`` threads, results in input order.
+
+    For per-part work that spends its time in Open3D calls, which release the GIL: the block
+    runs with Open3D pinned to one thread (holding the lock of :func:`open3d_threads`, which
+    the workers' own unseeded one-thread blocks then pass through) and the caller's call memo
+    shared with the workers. Each item's result is what the serial loop gives, bitwise.
+    ``workers <= 1`` or fewer than 2 items: the serial loop in this thread.
+    """
+    items = list(items)
+    if int(workers) <= 1 or len(items) < 2:
+        return [fn(x) for x in items]
+    from .memo import current_memo, joined_memo
+
+    memo = current_memo()
+
+    def run(x: _T) -> _R:
+        _WORKER.pinned = 1
+        try:
+            with joined_memo(memo):
+                return fn(x)
+        finally:
+            _WORKER.pinned = None
+
+    with open3d_threads(1), ThreadPoolExecutor(max_workers=min(int(workers), len(items))) as ex:
+        return list(ex.map(run, items))

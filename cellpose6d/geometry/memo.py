@@ -35,6 +35,22 @@ def memo_open() -> bool:
     return getattr(_LOCAL, "memo", None) is not None
 
 
+def current_memo() -> dict | None:
+    """This thread's open memo (None outside a :func:`call_memo` block), to share with workers."""
+    return getattr(_LOCAL, "memo", None)
+
+
+@contextmanager
+def joined_memo(memo: dict | None) -> Iterator[None]:
+    """Use ``memo`` (another thread's :func:`current_memo`) as this thread's memo for the block."""
+    prev = getattr(_LOCAL, "memo", None)
+    _LOCAL.memo = memo
+    try:
+        yield
+    finally:
+        _LOCAL.memo = prev
+
+
 def memoised(key: tuple, pins: tuple, fn: Callable[[], Any]) -> Any:
     """``fn()``, computed once per ``key`` within the open memo (every call without one).
     ``pins``: the objects whose ``id`` is in ``key``."""

@@ -16,6 +16,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from ..geometry.clouds import map_pinned
 from ..geometry.transforms import instance_points
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
@@ -38,23 +39,26 @@ class PointRefiner(Refiner):
 
     # Fewer observed points than this and the refiner leaves the pose as it is (with a note).
     min_points: int = 20
+    # Threads refining a frame's hypotheses at once (:func:`~cellpose6d.geometry.clouds.map_pinned`);
+    # only for refiners whose ``refine_points`` is safe to run so (Open3D ICP sets it).
+    workers: int = 1
 
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
         by_id = {inst.instance_id: inst for inst in instances}
         # An instance of unknown class has one hypothesis per candidate object: back-project once.
         observed: dict[int, np.ndarray] = {}
-        out = []
         for h in hypotheses:
+            if h.instance_id not in observed:
+                inst = by_id.get(h.instance_id)
+                observed[h.instance_id] = (instance_points(frame.depth, frame.intrinsics, inst.mask)
+                                           if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+
+        def one(h: Hypothesis) -> Hypothesis:
             h = copy.copy(h)
             h.notes = list(h.notes)
             t0 = time.perf_counter()
-            pts = observed.get(h.instance_id)
-            if pts is None:
-                inst = by_id.get(h.instance_id)
-                pts = (instance_points(frame.depth, frame.intrinsics, inst.mask)
-                       if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
-                observed[h.instance_id] = pts
+            pts = observed[h.instance_id]
             if len(pts) < self.min_points:
                 h.fit = RefineFit(refiner=self.name, time_ms=(time.perf_counter() - t0) * 1e3)
                 h.notes.append(f"{self.name}: only {len(pts)} observed points (< {self.min_points}); pose not refined")
@@ -63,8 +67,9 @@ class PointRefiner(Refiner):
                 fit.time_ms = (time.perf_counter() - t0) * 1e3
                 fit.refiner = self.name
                 h.T_cam_obj, h.fit = T, fit
-            out.append(h)
-        return out
+            return h
+
+        return map_pinned(one, hypotheses, self.workers)
 
     @abstractmethod
     def refine_points(self, observed: np.ndarray, model: ObjectModel, T_init: np.ndarray

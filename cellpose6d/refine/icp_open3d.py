@@ -75,6 +75,9 @@ class Open3DICPRefiner(PointRefiner):
         threads: Open3D threads per ICP call (1 = bitwise repeatable: Open3D's multi-threaded
             reductions sum in a run-dependent order; None = Open3D's current count). Each call
             holds the process-wide Open3D lock while its thread count is pinned.
+        workers: with ``threads=1``, a frame's hypotheses are refined on this many threads
+            (Open3D's ICP releases the GIL; each result is bitwise the serial one). The
+            Pipeline sets it to its ``num_threads`` unless the stage's params do.
     """
 
     name = "icp"
@@ -87,7 +90,8 @@ class Open3DICPRefiner(PointRefiner):
                  direction: str = "scene_to_model", visible_only: bool = True,
                  visibility_rounds: int = 2, cull_first_stage: bool = False, model_points_n: int | None = None,
                  api: str = "legacy", fit_inlier_m: float = 0.005, min_points: int = 20,
-                 seed: int = 0, threads: int | None = 1, name: str | None = None) -> None:
+                 seed: int = 0, threads: int | None = 1, workers: int = 1,
+                 name: str | None = None) -> None:
         if method not in METHODS:
             raise ConfigError(f"icp method {method!r}; expected one of {METHODS}")
         if direction not in DIRECTIONS:
@@ -122,6 +126,9 @@ class Open3DICPRefiner(PointRefiner):
         self.visibility_rounds = max(1, int(visibility_rounds))
         self.cull_first_stage = bool(cull_first_stage)
         self.threads = None if threads is None else max(1, int(threads))
+        if int(workers) < 1:
+            raise ConfigError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers) if self.threads == 1 else 1
         if name is not None:
             self.name = name
 
