@@ -149,9 +149,12 @@ def _summary(scores: np.ndarray, ok: np.ndarray, ok_s: np.ndarray, chosen: np.nd
     tpr, fpr = C.rates_at(scores, ok_s, t)
     tpr_a, fpr_a = C.rates_at(scores, ok, t)
     tpr_c, fpr_c = C.rates_at(scores[chosen], ok[chosen], t)
+    tpr_cs, fpr_cs = C.rates_at(scores[chosen], ok_s[chosen], t)
     nan = lambda x: None if x != x else round(x, 4)  # noqa: E731 (JSON has no NaN)
-    return {"threshold": t, "adds": {"tpr": nan(tpr), "fpr": nan(fpr)}, "add(s)": {"tpr": nan(tpr_a), "fpr": nan(fpr_a)},
-            "chosen_add(s)": {"tpr": nan(tpr_c), "fpr": nan(fpr_c)}}
+    n_wrong = int((~ok_s).sum())
+    bound = C.fpr_upper_bound(int((scores[~ok_s] >= t).sum()), n_wrong) if n_wrong else None
+    return {"threshold": t, "adds": {"tpr": nan(tpr), "fpr": nan(fpr), "fpr_upper_95": nan(bound) if bound else None}, "add(s)": {"tpr": nan(tpr_a), "fpr": nan(fpr_a)},
+            "chosen_add(s)": {"tpr": nan(tpr_c), "fpr": nan(fpr_c)}, "chosen_adds": {"tpr": nan(tpr_cs), "fpr": nan(fpr_cs)}}
 
 
 def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances: VerifyTolerances,
@@ -161,7 +164,11 @@ def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances:
     ok, ok_s = labels(records)
     s, ch = score_all(records, library, _verifier(tolerances))
     auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
+    e_s = np.concatenate([r.err_s / r.diam for r in records])
+    med = lambda sel: round(float(np.median(e_s[sel])), 4) if sel.any() else None  # noqa: E731
     return {**_summary(s, ok, ok_s, ch, min_score), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
+            # how far off (ADD-S / d) the ADD-S-correct hypotheses are that the threshold accepts / rejects
+            "adds_d_median_correct": {"accepted": med(ok_s & (s >= min_score)), "rejected": med(ok_s & (s < min_score))},
             "hypotheses": int(len(ok)), "adds_wrong": int((~ok_s).sum()), "_curve": (s, ok_s, min_score)}
 
 
@@ -229,7 +236,8 @@ def write_outputs(res: dict, out: Path, source: str) -> None:
     a = res["after"]
     note = (f"Depth-verifier calibration on {source}: {res['frames']} frames, {res['hypotheses']} hypotheses,\n"
             f"{res['adds_wrong']} of them ADD-S-wrong; min_score accepts <= {res['max_fpr']:g} of those "
-            f"(measured FPR {a['adds']['fpr']}, TPR {a['adds']['tpr']}).")
+            f"(measured FPR {a['adds']['fpr']}, TPR {a['adds']['tpr']};\n"
+            f"95 % upper bound on the FPR from {res['adds_wrong']} wrong hypotheses: {a['adds']['fpr_upper_95']}).")
     (out / "verify.yaml").write_text(C.snippet(res["min_score"], res["tolerances"], note))
     c = res["_curves"]
     roc_png({f"before: default tolerances, {c['before'][2]:.2f}": c["before"],

@@ -96,6 +96,19 @@ def threshold_at_fpr(scores, correct, max_fpr: float, decimals: int = 3) -> floa
     return float(t)
 
 
+def fpr_upper_bound(n_accepted: int, n_wrong: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson upper bound on the false-positive rate when ``n_accepted`` of
+    ``n_wrong`` wrong hypotheses were accepted: with none accepted of n it is
+    ``1 - (1 - confidence)**(1 / n)`` (300 wrong hypotheses bound it by 1 % at 95 %)."""
+    from scipy.stats import beta
+
+    if n_wrong <= 0 or not 0 <= n_accepted <= n_wrong:
+        raise InputError(f"expected 0 <= n_accepted <= n_wrong, n_wrong > 0; got {n_accepted}, {n_wrong}")
+    if n_accepted == n_wrong:
+        return 1.0
+    return float(beta.ppf(confidence, n_accepted + 1, n_wrong - n_accepted))
+
+
 def gt_residuals(depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel, T_cam_obj: np.ndarray,
                  mask: np.ndarray, edge_px: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(z (N,) m, D - R (N,) m) over the pixels of ``mask`` (H, W) bool, eroded by ``edge_px``,
