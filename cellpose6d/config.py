@@ -75,10 +75,17 @@ class VerifyTolerances(_Strict):
     noise_k: float = Field(3.0, ge=0.0, le=20.0)
 
 
-# Per depth-sensor model: (tolerances, min_score) calibrated on generated held-out frames of
-# that model of docs/sensors.md (benchmarks/verify_calibration.py, docs/real_sensor.md): sigma_1m
-# covers 90 % of the GT-pose residuals, min_score accepts <= 1 % of the ADD-S-wrong hypotheses.
-VERIFY_SENSORS: dict[str, tuple[dict[str, float], float]] = {}
+# Per depth-sensor model: (tolerances, min_score) calibrated on 20 generated frames of that
+# model of docs/sensors.md, seed 6100, never trained on (benchmarks/verify_calibration.py,
+# docs/real_sensor.md): sigma_1m covers 90 % of the GT-pose residuals, min_score accepts none of
+# the 38-75 ADD-S-wrong fpfh + icp-p2l hypotheses (too few to bound a 1 % rate: see the docs).
+_TOL = {"tau_min_m": 0.005, "tau_diam_frac": 0.02, "noise_k": 3.0}
+VERIFY_SENSORS: dict[str, tuple[dict[str, float], float]] = {
+    "basic": ({**_TOL, "sigma_1m": 0.002242}, 0.596),
+    "kinect": ({**_TOL, "sigma_1m": 0.003634}, 0.689),
+    "stereo": ({**_TOL, "sigma_1m": 0.001685}, 0.752),
+    "tof": ({**_TOL, "sigma_1m": 0.00309}, 0.746),
+}
 
 
 class VerifyConfig(_Strict):

@@ -114,3 +114,15 @@ def test_fpr_upper_bound_says_how_many_wrong_hypotheses_a_rate_needs():
     assert C.fpr_upper_bound(5, 100) > 0.05 and C.fpr_upper_bound(10, 10) == 1.0
     with pytest.raises(InputError):
         C.fpr_upper_bound(3, 2)
+
+
+def test_the_pipelines_verifier_gets_the_sensors_tolerances(box_scene):
+    from cellpose6d.pipeline import Pipeline
+
+    lib = box_scene[0]
+    cfg = PipelineConfig.classical().replace(verify={"sensor": "kinect"}, collision={"enabled": False},
+                                             grasps={"enabled": False})
+    pipe = Pipeline(lib, None, cfg)
+    tol, min_score = VERIFY_SENSORS["kinect"]
+    assert pipe.verifier.sigma_1m == tol["sigma_1m"] != VerifyConfig().tolerances.sigma_1m
+    assert cfg.verify.min_score == min_score

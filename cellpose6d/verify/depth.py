@@ -7,7 +7,9 @@ depth ``R`` (both camera z, metres), with a tolerance
 
     tau(z) = max(tau_min_m, tau_diam_frac * diameter, noise_k * sigma_1m * z**2)
 
-(the last term follows a structured-light/ToF noise model sigma(z) = sigma_1m * z^2).
+(the last term follows a structured-light/ToF noise model sigma(z) = sigma_1m * z^2). In a
+pipeline config these four are ``verify.tolerances``, set per depth sensor with ``min_score``
+(``verify.sensor``, or a cell's own calibration: :mod:`cellpose6d.eval.verify_calibration`).
 
 Per rendered pixel with an observed depth:
 
