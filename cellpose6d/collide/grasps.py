@@ -273,7 +273,8 @@ class GraspFilter:
     def filter_grasps(self, scene: CollisionScene, name: str, g: GripperGeometry, top_k: int | None = None,
                       max_free: int | None = None) -> tuple[np.ndarray, list[Grasp], dict[str, int]]:
         """(feasible (G,) bool, the ``top_k`` best feasible Grasps ranked best first (all when
-        None), rejection counts by reason) for part ``name``.
+        None), rejection counts by reason) for part ``name``: the tests of ``filter_parts`` on
+        a batch of this part's grasps alone.
 
         ``max_free``: check lazily, returning the best ``min(top_k, max_free)`` feasible grasps,
         exactly the first of the full ranked list. The grasps past the cone test are checked in
@@ -283,108 +284,29 @@ class GraspFilter:
         feasible grasps than that is checked in full. (Rotations of mixed validity, see
         ``quat_wxyz``, are checked in one batch as without ``max_free``: a batch's quaternions
         depend on its validity test.)"""
-        part = scene.parts[name]
-        gs = part.model.grasps
-        G = len(gs)
-        rejected = {r: 0 for r in REASONS}
-        feasible = np.zeros(G, bool)
-        if G == 0:
-            return feasible, [], rejected
-        T_cam_tcp = np.einsum("ij,gjk->gik", part.T_cam_obj, np.asarray(gs.T_obj_grasp, float))
-        widths = np.asarray(gs.widths, float)
-        alive = np.ones(G, bool)
+        rows = _GraspRows(self, scene, [name], g)
+        cand = rows.cand
+        if max_free is None or cand.size <= LAZY_FIRST_BATCH or not rows.uniform(cand):
+            return rows.results(rows.check(cand), top_k)[name]
 
-        def drop(mask: np.ndarray, reason: str) -> None:
-            rejected[reason] += int((alive & mask).sum())
-            alive[mask] = False
-
-        drop((widths > g.max_opening) | (widths < g.min_opening), "width")
-        angle = self._approach_angles(T_cam_tcp, scene.T_base_cam, g)
-        drop(angle > g.max_approach_angle, "cone")
-        openings = np.minimum(widths + self.margin, g.max_opening)
-
-        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
-        # A scene built by ``check`` takes pooled gripper boxes (used only within this call).
-        pool = self._grip_pool if scene.pool is self._scene_pool else None
-        if pool is not None:
-            pool.reset()
-        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
-        cand = np.nonzero(alive)[0]
-        quats = _Quats(T_world_tcp[:, :3, :3], cand)  # the width and cone tests' survivors
-        sobjs, slo, shi = scene.world_bounds(exclude=name)
-        obbs = scene.world_obbs(exclude=name)
-
-        def check(idx: np.ndarray) -> "_RankedBoxes":
-            """Tests 3-6 on the grasps ``idx`` (ascending, alive); the survivors stay alive."""
-            # 3. the scene without the target, boxes grown by the safety margin: fcl's narrow
-            #    phase on the (box, scene object) pairs whose world bounds overlap
-            boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
-            boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
-            sm = self.safety_margin_m
-            near = _overlapping(*boxes.bounds(sm), slo, shi)  # (n, boxes, objects)
-            hit = np.zeros(G, bool)
-            hit[idx[_scene_hits(boxes, near, obbs, sobjs, sm, req)]] = True
-            drop(hit, "collision")
-            # 4. the target's own mesh, boxes grown by the target margin (a palm that only just
-            #    clears the part at the estimated pose lands on it when the pose is a little off)
-            idx = idx[alive[idx]]
-            boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, quats.batch(idx))
-            tgt = scene.part_objs[name]
-            t_lo, t_hi = scene.part_world_bounds(name)
-            inflate_t = max(self.target_margin_m, 0.0)
-            near_t = _overlapping(*boxes.bounds(inflate_t), t_lo[None], t_hi[None])[..., 0]  # (n, boxes)
-            t_c, t_R, t_h = scene.part_world_obb(name)
-            near_t &= boxes.separation(inflate_t, t_c[None], t_R[None], t_h[None], near_t[..., None])[..., 0] \
-                <= BROAD_PHASE_PAD_M
-            bad = np.zeros(G, bool)
-            todo = np.nonzero(near_t.any(axis=1))[0]
-            boxes.prepare(todo)
-            for k in todo:
-                bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
-                                  for b in np.nonzero(near_t[k])[0])
-            drop(bad, "target")
-            ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, sobjs, slo, shi, obbs[:3])
-            # 5. box centres inside any part mesh
-            idx = idx[alive[idx]]
-            if idx.size:
-                centres = _box_centres(g, T_cam_tcp[idx], openings[idx])  # (n, 3 boxes, 3) camera frame
-                inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
-                bad = np.zeros(G, bool)
-                bad[idx[inside]] = True
-                drop(bad, "inside")
-            # 6. camera-occluded space
-            idx = idx[alive[idx]]
-            if idx.size and scene.frame is not None:
-                P = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=self.safety_margin_m)
-                n_behind = (scene.behind_observed(P, exclude=name) > 0).sum(axis=1)
-                bad = np.zeros(G, bool)
-                bad[idx[n_behind >= self.occupancy_min_points]] = True
-                drop(bad, "occluded")
-            return ranked
-
-        ok = quats.ok[cand]
-        if max_free is None or cand.size <= LAZY_FIRST_BATCH or not (ok.all() or not ok.any()):
-            ranked = check(cand)
-            feasible = alive.copy()
-            return feasible, self._rank(scene, name, g, T_cam_tcp, openings, angle, ranked, feasible, top_k), rejected
-
+        # one part, at offset 0: its rows are its grasp indices
         k = max(1, int(max_free)) if top_k is None else max(1, min(int(top_k), int(max_free)))
         cap = self.clearance_cap
-        base, upper = self._bounds(gs, g, angle, cand)
+        base, upper = self._bounds(scene.parts[name].model.grasps, g, rows.angle, cand)
         order = np.argsort(-upper, kind="stable")      # positions in cand, visiting order
-        checked = np.zeros(G, bool)
+        checked = np.zeros(len(rows.alive), bool)
         done: list[tuple[float, int, float]] = []     # (rank score, grasp index, clearance)
         start, size, settled = 0, LAZY_FIRST_BATCH, False
         while start < order.size and not settled:
             if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[order[start]]:
                 break  # no unchecked grasp can enter the top k
             batch = order[start:start + size]
-            rows = np.sort(cand[batch])
-            ranked = check(rows)
-            checked[rows] = True
+            idx = np.sort(cand[batch])
+            ranked = rows.check(idx)
+            checked[idx] = True
             for j in batch:  # the branch and bound of ``_rank``, over this batch's feasible grasps
                 i = int(cand[j])
-                if not alive[i]:
+                if not rows.alive[i]:
                     continue
                 if len(done) >= k and sorted(s for s, _, _ in done)[-k] >= upper[j]:
                     settled = True
@@ -392,129 +314,16 @@ class GraspFilter:
                 c = ranked.clearance(i, cap)
                 done.append((float(base[j] + self.w[0] * c / cap), i, c))
             start, size = start + size, order.size
-        feasible = alive & checked
-        return feasible, self._grasps(scene, T_cam_tcp, openings, angle, done, k), rejected
+        feasible = rows.alive & checked
+        return feasible, self._grasps(scene, rows.T_cam_tcp, rows.openings, rows.angle, done, k), rows.rejected[name]
 
     def filter_parts(self, scene: CollisionScene, names: list[str], g: GripperGeometry, top_k: int | None = None
                      ) -> dict[str, tuple[np.ndarray, list[Grasp], dict[str, int]]]:
         """``filter_grasps(scene, name, g, top_k)`` of every part in ``names``, the same results,
-        with the tests vectorised over the grasps of all the parts at once: their cost is
-        mostly per batch (numpy calls, one scipy quaternion call per validity outcome), so one
-        batch per frame instead of one per part. Each grasp is tested against the scene objects
-        but its own part (the target's column masked out), its own target and its own part's
-        pixels; each part's quaternions take its own batch's validity test."""
-        out: dict[str, tuple[np.ndarray, list[Grasp], dict[str, int]]] = {}
-        rejected = {n: {r: 0 for r in REASONS} for n in names}
-        segs: list[tuple[str, int, int]] = []   # (name, offset, G) of the parts with grasps
-        Tc, ws, angs, alive_l = [], [], [], []
-        off = 0
-        for n in names:
-            gs = self._part_grasps(scene, n)
-            G = len(gs)
-            if G == 0:
-                out[n] = (np.zeros(0, bool), [], rejected[n])
-                continue
-            T_cam_tcp = np.einsum("ij,gjk->gik", scene.parts[n].T_cam_obj, np.asarray(gs.T_obj_grasp, float))
-            widths = np.asarray(gs.widths, float)
-            a = np.ones(G, bool)
-            bad = (widths > g.max_opening) | (widths < g.min_opening)
-            rejected[n]["width"] += int((a & bad).sum())
-            a[bad] = False
-            angle = self._approach_angles(T_cam_tcp, scene.T_base_cam, g)
-            bad = angle > g.max_approach_angle
-            rejected[n]["cone"] += int((a & bad).sum())
-            a[bad] = False
-            segs.append((n, off, G))
-            Tc.append(T_cam_tcp), ws.append(widths), angs.append(angle), alive_l.append(a)
-            off += G
-        if not segs:
-            return out
-        T_cam_tcp, widths, angle, alive = (np.concatenate(x) for x in (Tc, ws, angs, alive_l))
-        owner = np.concatenate([np.full(G, p) for p, (_, _, G) in enumerate(segs)])  # part of each row
-        openings = np.minimum(widths + self.margin, g.max_opening)
-        req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
-        pool = self._grip_pool if scene.pool is self._scene_pool else None
-        if pool is not None:
-            pool.reset()
-        T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, T_cam_tcp)
-        idx = np.nonzero(alive)[0]
-        quats = _Quats(T_world_tcp[:, :3, :3], idx)
-        P = len(segs)
-
-        def flags(rows: np.ndarray) -> np.ndarray:
-            """Per row, the validity test of its part's batch among ``rows``."""
-            f = np.ones(P, bool)
-            np.logical_and.at(f, owner[rows], quats.ok[rows])
-            return f[owner[rows]]
-
-        def drop(mask: np.ndarray, reason: str) -> None:
-            hit = alive & mask
-            for p, c in enumerate(np.bincount(owner[hit], minlength=P)):
-                rejected[segs[p][0]][reason] += int(c)
-            alive[mask] = False
-
-        objs, lo_all, hi_all = scene.world_bounds()
-        obbs = scene.world_obbs()
-        col = {n: k for k, n in enumerate(scene.world_owners()) if n is not None}
-        tcol = np.array([col[n] for n, _, _ in segs])  # each part's own column in the objects
-        sm = self.safety_margin_m
-        # 3. the scene without the target
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, (quats, idx, flags(idx)))
-        boxes.prepare(np.arange(idx.size))
-        near = _overlapping(*boxes.bounds(sm), lo_all, hi_all)  # (n, boxes, objects)
-        near[np.arange(idx.size), :, tcol[owner[idx]]] = False
-        hit = np.zeros(len(alive), bool)
-        hit[idx[_scene_hits(boxes, near, obbs, objs, sm, req)]] = True
-        drop(hit, "collision")
-        # 4. the target's own mesh
-        idx = idx[alive[idx]]
-        boxes = _GripperBoxes(g, T_world_tcp[idx], openings[idx], pool, (quats, idx, flags(idx)))
-        inflate_t = max(self.target_margin_m, 0.0)
-        t_lo, t_hi = (np.stack(x) for x in zip(*(scene.part_world_bounds(n) for n, _, _ in segs)))
-        t_c, t_R, t_h = (np.stack(x) for x in zip(*(scene.part_world_obb(n) for n, _, _ in segs)))
-        own = owner[idx]
-        lo, hi = boxes.bounds(inflate_t)
-        p_ = BROAD_PHASE_PAD_M
-        near_t = np.all((lo <= t_hi[own][:, None] + p_) & (hi >= t_lo[own][:, None] - p_), axis=-1)  # (n, boxes)
-        pairs = np.zeros(near_t.shape + (P,), bool)
-        pairs[np.arange(idx.size), :, own] = near_t
-        near_t &= boxes.separation(inflate_t, t_c, t_R, t_h, pairs)[np.arange(idx.size), :, own] <= p_
-        bad = np.zeros(len(alive), bool)
-        todo = np.nonzero(near_t.any(axis=1))[0]
-        boxes.prepare(todo)
-        for k in todo:
-            tgt = scene.part_objs[segs[own[k]][0]]
-            bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), req, fcl.CollisionResult()) > 0
-                              for b in np.nonzero(near_t[k])[0])
-        drop(bad, "target")
-        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, objs, lo_all, hi_all, obbs[:3],
-                              skip=tcol[own])
-        # 5. box centres inside any part mesh
-        idx = idx[alive[idx]]
-        if idx.size:
-            centres = _box_centres(g, T_cam_tcp[idx], openings[idx])
-            inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
-            bad = np.zeros(len(alive), bool)
-            bad[idx[inside]] = True
-            drop(bad, "inside")
-        # 6. camera-occluded space, behind the observed depth but the target's own pixels
-        idx = idx[alive[idx]]
-        if idx.size and scene.frame is not None:
-            Pts = self._gripper_points(g, T_cam_tcp[idx], openings[idx], inflate=sm)
-            n_behind = (scene.behind_observed_rows(Pts, [segs[p][0] for p in owner[idx]]) > 0).sum(axis=1)
-            bad = np.zeros(len(alive), bool)
-            bad[idx[n_behind >= self.occupancy_min_points]] = True
-            drop(bad, "occluded")
-        for n, o, G in segs:
-            sl = slice(o, o + G)
-            feasible = alive[sl].copy()
-            out[n] = (feasible, self._rank(scene, n, g, T_cam_tcp[sl], openings[sl], angle[sl],
-                                           _Offset(ranked, o), feasible, top_k), rejected[n])
-        return out
-
-    @staticmethod
-    def _part_grasps(scene: CollisionScene, name: str):
-        return scene.parts[name].model.grasps
+        with the tests vectorised over the grasps of all the parts at once (see ``_GraspRows``):
+        one batch per frame instead of one per part."""
+        rows = _GraspRows(self, scene, names, g)
+        return rows.results(rows.check(rows.cand), top_k)
 
     def _bounds(self, gs, g: GripperGeometry, angle: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(rank score without the clearance term, its upper bound with clearance at its cap),
@@ -809,11 +618,14 @@ class _RankedBoxes:
         lo, hi = self.boxes.bounds(0.0)
         gap = np.maximum(np.maximum(self.lo[None, None] - hi[:, :, None], lo[:, :, None] - self.hi[None, None]), 0.0)
         lower = np.sqrt((gap ** 2).sum(axis=3))  # (n, boxes, objects)
-        if self.obbs is not None:
-            lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs))
-            self.boxes.prepare(np.arange(len(self.boxes.R)))
+        rows = np.arange(len(lower))
+        bound = np.ones(lower.shape, bool)  # the (row, box, object) pairs measured
         if self.skip is not None:  # never visited (last in each row's order, beyond any cap)
-            lower[np.arange(len(lower)), :, self.skip] = np.inf
+            bound[rows, :, self.skip] = False
+            lower[~bound] = np.inf
+        if self.obbs is not None:
+            lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs, bound))
+            self.boxes.prepare(rows)
         self._lower = (lower - BROAD_PHASE_PAD_M).reshape(len(lower), -1)
         self._order = np.argsort(self._lower, axis=1, kind="stable")
 
@@ -840,3 +652,149 @@ class _RankedBoxes:
                 if best <= 0.0:
                     return 0.0
         return float(best)
+
+
+class _GraspRows:
+    """The grasps of parts ``names`` of ``scene`` as the rows of one batch (part after part,
+    each part's grasps in order), for the tests of a ``GraspFilter`` with gripper ``g``: 1-2
+    (width, cone) on all rows when made, 3-6 on any ascending subset of the surviving rows
+    by ``check``. The tests cost mostly per batch (numpy calls, one scipy quaternion call
+    per validity outcome), so ``filter_parts`` tests a frame's grasps in one. A grasp is
+    tested against the scene objects but its own part (its part's column masked out), its
+    own target and behind the observed depth but its own part's pixels; each part's
+    quaternions take the validity test of its own rows in a batch.
+
+    alive (N,) bool: not (yet) rejected; rejected: part -> reason -> count; cand: the rows
+    past the width and cone tests; T_cam_tcp (N, 4, 4), openings (N,) m, angle (N,) rad."""
+
+    def __init__(self, filt: GraspFilter, scene: CollisionScene, names: list[str], g: GripperGeometry) -> None:
+        self.filt, self.scene, self.g, self.names = filt, scene, g, list(names)
+        self.rejected = {n: {r: 0 for r in REASONS} for n in names}
+        self.segs: list[tuple[str, int, int]] = []   # (name, offset, G) of the parts with grasps
+        Tc, ws, angs = [], [], []
+        off = 0
+        for n in names:
+            gs = scene.parts[n].model.grasps
+            G = len(gs)
+            if G == 0:
+                continue
+            T_cam_tcp = np.einsum("ij,gjk->gik", scene.parts[n].T_cam_obj, np.asarray(gs.T_obj_grasp, float))
+            Tc.append(T_cam_tcp), ws.append(np.asarray(gs.widths, float))
+            angs.append(filt._approach_angles(T_cam_tcp, scene.T_base_cam, g))
+            self.segs.append((n, off, G))
+            off += G
+        self.alive = np.zeros(off, bool)
+        self.cand = np.zeros(0, int)
+        if not self.segs:
+            return
+        self.T_cam_tcp, widths, self.angle = (np.concatenate(x) for x in (Tc, ws, angs))
+        self.owner = np.concatenate([np.full(G, p) for p, (_, _, G) in enumerate(self.segs)])  # part of each row
+        self.alive[:] = True
+        # 1. width, 2. cone
+        self.drop((widths > g.max_opening) | (widths < g.min_opening), "width")
+        self.drop(self.angle > g.max_approach_angle, "cone")
+        self.openings = np.minimum(widths + filt.margin, g.max_opening)
+        self.req = fcl.CollisionRequest(num_max_contacts=1, enable_contact=False)
+        # A scene built by ``check`` takes pooled gripper boxes (used only within this call).
+        self.pool = filt._grip_pool if scene.pool is filt._scene_pool else None
+        if self.pool is not None:
+            self.pool.reset()
+        self.T_world_tcp = np.einsum("ij,gjk->gik", scene.T_world_cam, self.T_cam_tcp)
+        self.cand = np.nonzero(self.alive)[0]
+        self.quats = _Quats(self.T_world_tcp[:, :3, :3], self.cand)
+        self.objs, self.lo, self.hi = scene.world_bounds()
+        self.obbs = scene.world_obbs()
+        col = {n: k for k, n in enumerate(scene.world_owners()) if n is not None}
+        self.tcol = np.array([col[n] for n, _, _ in self.segs])  # each part's own column in the objects
+        self.t_lo, self.t_hi = self.lo[self.tcol], self.hi[self.tcol]  # (P, 3) the targets' bounds
+        self.t_obb = tuple(x[self.tcol] for x in self.obbs[:3])
+
+    def drop(self, mask: np.ndarray, reason: str) -> None:
+        """Reject the rows of ``mask`` (N,) bool, counting those still alive under ``reason``."""
+        hit = self.alive & mask
+        if hit.any():
+            for p, c in enumerate(np.bincount(self.owner[hit], minlength=len(self.segs))):
+                self.rejected[self.segs[p][0]][reason] += int(c)
+            self.alive[mask] = False
+
+    def uniform(self, rows: np.ndarray) -> bool:
+        """Whether the rotations of ``rows`` are all valid or all not (see ``quat_wxyz``)."""
+        ok = self.quats.ok[rows]
+        return bool(ok.all() or not ok.any())
+
+    def _flags(self, rows: np.ndarray) -> np.ndarray:
+        """Per row, the validity test of its part's batch among ``rows``."""
+        own = self.owner[rows]
+        f = np.ones(len(self.segs), bool)
+        f[own[~self.quats.ok[rows]]] = False
+        return f[own]
+
+    def check(self, idx: np.ndarray) -> _RankedBoxes | None:
+        """Tests 3-6 on rows ``idx`` (ascending, alive); the survivors stay alive. Returns the
+        clearances of the rows past test 4 for the ranking (None when no part has grasps)."""
+        if not self.segs:
+            return None
+        scene, g, f, alive = self.scene, self.g, self.filt, self.alive
+        sm = f.safety_margin_m
+        # 3. the scene without the target, boxes grown by the safety margin: fcl's narrow
+        #    phase on the (box, scene object) pairs whose world bounds overlap
+        boxes = _GripperBoxes(g, self.T_world_tcp[idx], self.openings[idx], self.pool,
+                              (self.quats, idx, self._flags(idx)))
+        boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
+        near = _overlapping(*boxes.bounds(sm), self.lo, self.hi)  # (n, boxes, objects)
+        near[np.arange(idx.size), :, self.tcol[self.owner[idx]]] = False
+        hit = np.zeros(len(alive), bool)
+        hit[idx[_scene_hits(boxes, near, self.obbs, self.objs, sm, self.req)]] = True
+        self.drop(hit, "collision")
+        # 4. the target's own mesh, boxes grown by the target margin (a palm that only just
+        #    clears the part at the estimated pose lands on it when the pose is a little off)
+        idx = idx[alive[idx]]
+        boxes = _GripperBoxes(g, self.T_world_tcp[idx], self.openings[idx], self.pool,
+                              (self.quats, idx, self._flags(idx)))
+        inflate_t = max(f.target_margin_m, 0.0)
+        own = self.owner[idx]
+        lo, hi = boxes.bounds(inflate_t)
+        p_ = BROAD_PHASE_PAD_M
+        near_t = np.all((lo <= self.t_hi[own][:, None] + p_) & (hi >= self.t_lo[own][:, None] - p_), axis=-1)
+        pairs = np.zeros(near_t.shape + (len(self.segs),), bool)  # (n, boxes, parts): each row's own
+        pairs[np.arange(idx.size), :, own] = near_t
+        near_t &= boxes.separation(inflate_t, *self.t_obb, pairs)[np.arange(idx.size), :, own] <= p_
+        bad = np.zeros(len(alive), bool)
+        todo = np.nonzero(near_t.any(axis=1))[0]
+        boxes.prepare(todo)
+        for k in todo:
+            tgt = scene.part_objs[self.segs[own[k]][0]]
+            bad[idx[k]] = any(fcl.collide(tgt, boxes.obj(k, b, inflate_t), self.req, fcl.CollisionResult()) > 0
+                              for b in np.nonzero(near_t[k])[0])
+        self.drop(bad, "target")
+        ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, self.objs, self.lo, self.hi,
+                              self.obbs[:3], skip=self.tcol[own])
+        # 5. box centres inside any part mesh
+        idx = idx[alive[idx]]
+        if idx.size:
+            centres = _box_centres(g, self.T_cam_tcp[idx], self.openings[idx])  # (n, 3 boxes, 3) camera frame
+            inside = scene.inside_parts(centres.reshape(-1, 3)).reshape(len(idx), -1).any(axis=1)
+            bad = np.zeros(len(alive), bool)
+            bad[idx[inside]] = True
+            self.drop(bad, "inside")
+        # 6. camera-occluded space, behind the observed depth but the target's own pixels
+        idx = idx[alive[idx]]
+        if idx.size and scene.frame is not None:
+            pts = f._gripper_points(g, self.T_cam_tcp[idx], self.openings[idx], inflate=sm)
+            n_behind = (scene.behind_observed_rows(pts, [self.segs[p][0] for p in self.owner[idx]]) > 0).sum(axis=1)
+            bad = np.zeros(len(alive), bool)
+            bad[idx[n_behind >= f.occupancy_min_points]] = True
+            self.drop(bad, "occluded")
+        return ranked
+
+    def results(self, ranked: _RankedBoxes | None, top_k: int | None
+                ) -> dict[str, tuple[np.ndarray, list[Grasp], dict[str, int]]]:
+        """Per part: (feasible (G,) bool, its ``top_k`` best feasible grasps ranked best first,
+        rejection counts), every row checked (``ranked``: ``check`` of all of ``cand``)."""
+        out = {n: (np.zeros(0, bool), [], self.rejected[n]) for n in self.names}
+        for n, o, G in self.segs:
+            sl = slice(o, o + G)
+            feasible = self.alive[sl].copy()
+            out[n] = (feasible, self.filt._rank(self.scene, n, self.g, self.T_cam_tcp[sl], self.openings[sl],
+                                                self.angle[sl], _Offset(ranked, o), feasible, top_k), self.rejected[n])
+        return out
