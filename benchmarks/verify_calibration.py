@@ -78,15 +78,18 @@ def main(argv: list[str] | None = None) -> int:
     pipe = V.hypothesis_pipeline(lib)
     kinect = None
     for sensor in [s for s in a.sensors.split(",") if s]:
-        frames = lambda seed: iter_synth_frames(lib, a.frames, seed=seed, config=SynthConfig(sensor=sensor))  # noqa: E731
+        cfg = SynthConfig(sensor=sensor)
+        frames = lambda seed: iter_synth_frames(lib, a.frames, seed=seed, config=cfg)  # noqa: E731
         cal = V.calibrate(V.collect(frames(a.seed), lib, pipe), lib, a.max_fpr)
         V.write_outputs(cal, a.out / sensor, f"generated frames, sensor {sensor}, seed {a.seed}")
         tol = VerifyTolerances(**cal["tolerances"])
         test = V.collect(frames(a.test_seed), lib, pipe)
         before = V.evaluate(test, lib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)
         after = V.evaluate(test, lib, tol, cal["min_score"])
-        out["sensors"][sensor] = {"calibration": _strip(cal), "test_default": _strip(before), "test_calibrated": _strip(after)}
-        panels.append(({"default, 0.75": before["_curve"], f"{sensor} calibration, {cal['min_score']:.3f}": after["_curve"]},
+        out["sensors"][sensor] = {"calibration": _strip(cal), "test_default": _strip(before),
+                                  "test_calibrated": _strip(after)}
+        panels.append(({"default, 0.75": before["_curve"],
+                        f"{sensor} calibration, {cal['min_score']:.3f}": after["_curve"]},
                        f"generated {sensor}, held-out seed {a.test_seed}"))
         if sensor == "kinect":
             kinect = (tol, cal["min_score"])
@@ -114,10 +117,11 @@ def main(argv: list[str] | None = None) -> int:
             cal = V.calibrate(fit, rlib, a.max_fpr)
             tol = VerifyTolerances(**cal["tolerances"])
             real["per_cell"][f"check scene {sc}"] = {
-                "calibration": _strip(cal), "check_default": _strip(V.evaluate(chk, rlib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)),
+                "calibration": _strip(cal),
+                "check_default": _strip(V.evaluate(chk, rlib, VerifyTolerances(), V.DEFAULT_MIN_SCORE)),
                 "check_calibrated": _strip(V.evaluate(chk, rlib, tol, cal["min_score"]))}
         full = V.calibrate(recs, rlib, a.max_fpr)  # all real frames: the snippet a user of this cell would get
-        V.write_outputs(full, a.out / "real", f"{a.data.name} test, {len(recs)} frames")
+        V.write_outputs(full, a.out / "real", f"{a.data.name} test")
         real["all_frames_calibration"] = _strip(full)
         curves[f"per-cell (all frames), {full['min_score']:.3f}"] = full["_curves"]["after"]
         panels.append((curves, f"real {a.data.name} frames ({len(recs)}), in-sample per-cell curve"))

@@ -83,7 +83,7 @@ def test_calibration_of_a_hand_built_frame_gives_a_loadable_snippet(box_scene, t
                             np.abs(shifts), np.abs(shifts), np.full(6, m.diameter))
     ok, ok_s = V.labels([rec])
     assert ok_s.tolist() == [True] * 3 + [False] * 3
-    res = V.calibrate([rec], lib, max_fpr=0.0)
+    res = V.calibrate([rec], lib, max_fpr=0.01)
     assert res["tolerances"]["sigma_1m"] > 0.0015  # 3 mm noise at 1 m: wider than the default 1.5 mm
     assert res["after"]["adds"]["tpr"] == 1.0 and res["after"]["adds"]["fpr"] == 0.0
     assert res["after"]["adds"]["fpr_upper_95"] == pytest.approx(1 - 0.05 ** (1 / 3), abs=1e-4)  # 3 wrong ones
@@ -91,6 +91,7 @@ def test_calibration_of_a_hand_built_frame_gives_a_loadable_snippet(box_scene, t
     cfg = PipelineConfig.from_dict(yaml.safe_load((tmp_path / "verify.yaml").read_text()))
     assert cfg.verify.min_score == res["min_score"]
     assert cfg.verify.verifier_params()["sigma_1m"] == res["tolerances"]["sigma_1m"]
+    assert "too few wrong hypotheses to hold FPR <= 0.01: about 299" in (tmp_path / "verify.yaml").read_text()
     assert (tmp_path / "roc.png").stat().st_size > 1000
 
 
@@ -126,3 +127,8 @@ def test_the_pipelines_verifier_gets_the_sensors_tolerances(box_scene):
     tol, min_score = VERIFY_SENSORS["kinect"]
     assert pipe.verifier.sigma_1m == tol["sigma_1m"] != VerifyConfig().tolerances.sigma_1m
     assert cfg.verify.min_score == min_score
+
+
+def test_wrong_needed_matches_the_bound():
+    n = C.wrong_needed(0.01)
+    assert n == 299 and C.fpr_upper_bound(0, n) <= 0.01 < C.fpr_upper_bound(0, n - 1)

@@ -127,7 +127,9 @@ def score_all(records: list[FrameHypotheses], library: ObjectLibrary, verifier: 
             j = np.flatnonzero(r.inst_index == k)
             ch[j[int(np.argmax(s[j]))]] = True
         scores.append(s), chosen.append(ch)
-    return (np.concatenate(scores) if scores else np.zeros(0)), (np.concatenate(chosen) if chosen else np.zeros(0, bool))
+    if not scores:
+        return np.zeros(0), np.zeros(0, bool)
+    return np.concatenate(scores), np.concatenate(chosen)
 
 
 def residuals(records: list[FrameHypotheses], library: ObjectLibrary, edge_px: int = 1
@@ -145,16 +147,23 @@ def _verifier(tol: VerifyTolerances) -> DepthVerifier:
     return DepthVerifier(**tol.model_dump())
 
 
+def _num(x: float | None) -> float | None:
+    return None if x is None or x != x else round(float(x), 4)  # JSON has no NaN: undefined is null
+
+
+def _rates(scores: np.ndarray, correct: np.ndarray, t: float) -> dict:
+    tpr, fpr = C.rates_at(scores, correct, t)
+    return {"tpr": _num(tpr), "fpr": _num(fpr)}
+
+
 def _summary(scores: np.ndarray, ok: np.ndarray, ok_s: np.ndarray, chosen: np.ndarray, t: float) -> dict:
-    tpr, fpr = C.rates_at(scores, ok_s, t)
-    tpr_a, fpr_a = C.rates_at(scores, ok, t)
-    tpr_c, fpr_c = C.rates_at(scores[chosen], ok[chosen], t)
-    tpr_cs, fpr_cs = C.rates_at(scores[chosen], ok_s[chosen], t)
-    nan = lambda x: None if x != x else round(x, 4)  # noqa: E731 (JSON has no NaN)
+    """Rates of ``score >= t``: every hypothesis under ADD-S labels (with the FPR bound) and
+    ADD(-S) labels, and the chosen hypothesis per instance under both."""
     n_wrong = int((~ok_s).sum())
     bound = C.fpr_upper_bound(int((scores[~ok_s] >= t).sum()), n_wrong) if n_wrong else None
-    return {"threshold": t, "adds": {"tpr": nan(tpr), "fpr": nan(fpr), "fpr_upper_95": nan(bound) if bound else None}, "add(s)": {"tpr": nan(tpr_a), "fpr": nan(fpr_a)},
-            "chosen_add(s)": {"tpr": nan(tpr_c), "fpr": nan(fpr_c)}, "chosen_adds": {"tpr": nan(tpr_cs), "fpr": nan(fpr_cs)}}
+    return {"threshold": t, "adds": {**_rates(scores, ok_s, t), "fpr_upper_95": _num(bound)},
+            "add(s)": _rates(scores, ok, t), "chosen_add(s)": _rates(scores[chosen], ok[chosen], t),
+            "chosen_adds": _rates(scores[chosen], ok_s[chosen], t)}
 
 
 def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances: VerifyTolerances,
@@ -165,10 +174,11 @@ def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances:
     s, ch = score_all(records, library, _verifier(tolerances))
     auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
     e_s = np.concatenate([r.err_s / r.diam for r in records])
-    med = lambda sel: round(float(np.median(e_s[sel])), 4) if sel.any() else None  # noqa: E731
+    med = lambda sel: _num(np.median(e_s[sel])) if sel.any() else None  # noqa: E731
+    acc = s >= min_score
     return {**_summary(s, ok, ok_s, ch, min_score), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
             # how far off (ADD-S / d) the ADD-S-correct hypotheses are that the threshold accepts / rejects
-            "adds_d_median_correct": {"accepted": med(ok_s & (s >= min_score)), "rejected": med(ok_s & (s < min_score))},
+            "adds_d_median_correct": {"accepted": med(ok_s & acc), "rejected": med(ok_s & ~acc)},
             "hypotheses": int(len(ok)), "adds_wrong": int((~ok_s).sum()), "_curve": (s, ok_s, min_score)}
 
 
@@ -200,6 +210,7 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
             "auc_adds": {"before": auc(s0, ok_s), "after": auc(s1, ok_s)},
             "auc_add(s)": {"before": auc(s0, ok), "after": auc(s1, ok)},
             "min_score": t, "min_score_base_tolerances": t_base,
+            "wrong_needed": C.wrong_needed(max_fpr) if max_fpr > 0 else None,
             "before": _summary(s0, ok, ok_s, ch0, default_min_score),
             "threshold_only": _summary(s0, ok, ok_s, ch0, t_base),
             "after": _summary(s1, ok, ok_s, ch1, t),
@@ -238,6 +249,11 @@ def write_outputs(res: dict, out: Path, source: str) -> None:
             f"{res['adds_wrong']} of them ADD-S-wrong; min_score accepts <= {res['max_fpr']:g} of those "
             f"(measured FPR {a['adds']['fpr']}, TPR {a['adds']['tpr']};\n"
             f"95 % upper bound on the FPR from {res['adds_wrong']} wrong hypotheses: {a['adds']['fpr_upper_95']}).")
+    bound = a["adds"]["fpr_upper_95"]
+    if bound is not None and bound > res["max_fpr"]:
+        need = f"about {res['wrong_needed']} are needed" if res["wrong_needed"] else "no number bounds a rate of 0"
+        note += (f"\nWARNING: too few wrong hypotheses to hold FPR <= {res['max_fpr']:g}: {need};\n"
+                 "calibrate on more frames before relying on this min_score.")
     (out / "verify.yaml").write_text(C.snippet(res["min_score"], res["tolerances"], note))
     c = res["_curves"]
     roc_png({f"before: default tolerances, {c['before'][2]:.2f}": c["before"],
@@ -264,7 +280,7 @@ def _samples(a: argparse.Namespace) -> tuple[ObjectLibrary, Iterable[BopSample],
     lib = load_library(str(a.data / "models"), with_grasps=False)
     ds = BopDataset(a.data, a.split, load_rgb=False)
     n = len(ds) if not a.max_frames else min(a.max_frames, len(ds))
-    return lib, (ds[i] for i in range(n)), f"{a.data.name} ({a.split or 'first split'}, {n} frames)"
+    return lib, (ds[i] for i in range(n)), f"{a.data.name} ({a.split or 'first split'})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -291,12 +307,13 @@ def main(argv: list[str] | None = None) -> int:
     res["command"] = "python -m cellpose6d.eval.verify_calibration " + " ".join(sys.argv[1:] if argv is None else argv)
     res["source"], res["cpu_s"], res["wall_s"] = source, time.process_time() - c0, time.perf_counter() - w0
     write_outputs(res, a.out, source)
-    print((a.out / "verify.yaml").read_text())
+    print((a.out / "verify.yaml").read_text())  # with the WARNING line where the frames are too few
     for k in ("before", "threshold_only", "after"):
         r = res[k]
         print(f"{k:<15} min_score {r['threshold']:.3f}  ADD-S TPR {r['adds']['tpr']} FPR {r['adds']['fpr']}  "
               f"ADD(-S) TPR {r['add(s)']['tpr']} FPR {r['add(s)']['fpr']}")
-    print(f"wrote {a.out}/verify.yaml, roc.png, calibration.json ({res['cpu_s']:.0f} s CPU, {res['wall_s']:.0f} s wall)")
+    print(f"wrote {a.out}/verify.yaml, roc.png, calibration.json "
+          f"({res['cpu_s']:.0f} s CPU, {res['wall_s']:.0f} s wall)")
     return 0
 
 

@@ -109,6 +109,14 @@ def fpr_upper_bound(n_accepted: int, n_wrong: int, confidence: float = 0.95) -> 
     return float(beta.ppf(confidence, n_accepted + 1, n_wrong - n_accepted))
 
 
+def wrong_needed(max_fpr: float, confidence: float = 0.95) -> int:
+    """The fewest wrong hypotheses that, none accepted, bound the false-positive rate by
+    ``max_fpr`` (0..1) at ``confidence`` (:func:`fpr_upper_bound`): 299 for 1 % at 95 %."""
+    if not 0.0 < max_fpr < 1.0 or not 0.0 < confidence < 1.0:
+        raise InputError(f"max_fpr and confidence must be in (0, 1), got {max_fpr}, {confidence}")
+    return int(math.ceil(math.log(1.0 - confidence) / math.log(1.0 - max_fpr) - 1e-9))
+
+
 def gt_residuals(depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel, T_cam_obj: np.ndarray,
                  mask: np.ndarray, edge_px: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(z (N,) m, D - R (N,) m) over the pixels of ``mask`` (H, W) bool, eroded by ``edge_px``,
