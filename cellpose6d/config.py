@@ -91,6 +91,8 @@ VERIFY_SENSORS: dict[str, tuple[dict[str, float], float]] = {
 class VerifyConfig(_Strict):
     """``sensor``: a depth-sensor model of :data:`VERIFY_SENSORS`, whose calibrated
     ``tolerances`` and ``min_score`` are taken where they are not given; None: the defaults.
+    The sensor is applied when the section is built (YAML, constructor,
+    ``cfg.replace(verify={"sensor": "tof"})``); assigning ``sensor`` afterwards keeps the values.
     A cell's own calibration (its frames with GT poses) gives both explicitly."""
 
     enabled: bool = True
