@@ -197,7 +197,21 @@ def test_verify_guard_keeps_a_step_that_explains_the_depth_better_and_rejects_a_
         assert any("iteration 1 explained the depth worse" in n for n in b.notes)
 
 
-@pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth"])
+_CHECK_FRAMES: dict[tuple, list] = {}
+
+
+def _check_frames(lib, look: str, min_visib: float, frames: int) -> list:
+    """The manifests' check frames (seed CHECK_SEED), rendered once for every shipped refiner
+    that was checked on the same ones (the frames are only read)."""
+    from cellpose6d.train.run import DataSpec, check_samples
+
+    key = (look, min_visib, frames)
+    if key not in _CHECK_FRAMES:
+        _CHECK_FRAMES[key] = check_samples(DataSpec(synth=1, look=look, min_visib=min_visib), lib, frames)
+    return _CHECK_FRAMES[key]
+
+
+@pytest.mark.parametrize("name", ["pixelfusion-rgbd", "pixelfusion-depth", "cgaf-rgbd", "cgaf-depth", "dmg6d-depth"])
 def test_shipped_global_refiner_reproduces_its_manifest(name):
     """The shipped global-head refiner loads by its registry name for its estimator and gives
     its manifest's check figure again (the same fresh frames, seed CHECK_SEED)."""
@@ -205,7 +219,6 @@ def test_shipped_global_refiner_reproduces_its_manifest(name):
 
     from cellpose6d.estimate.crops import repo_weights_dir
     from cellpose6d.objects.library import load_builtin
-    from cellpose6d.train.run import DataSpec, check_samples
     from cellpose6d.train.validate import evaluate_frames
     from cellpose6d.weights import fingerprint
 
@@ -221,8 +234,8 @@ def test_shipped_global_refiner_reproduces_its_manifest(name):
     ref = registry.create("refiner", "learned-global", base=name, num_threads=None)
     assert ref.net.head_type == "global" and ref.name == "learned-global"
     chk = man["check"]
-    spec = DataSpec(synth=1, look=chk["look"], min_visib=chk["min_visib"])
-    again = evaluate_frames(est, {ref.name: ref}, lib, check_samples(spec, lib, chk["frames"]), chk["min_visib"])
+    frames = _check_frames(lib, chk["look"], chk["min_visib"], chk["frames"])
+    again = evaluate_frames(est, {ref.name: ref}, lib, frames, chk["min_visib"])
     for stage, v in chk["results"].items():
         assert abs(again[stage]["add(s)_0.1d"] - v["add(s)_0.1d"]) <= 0.03, (stage, again[stage], v)
 
