@@ -151,15 +151,14 @@ class Pipeline:
     def _create(self, kind: str, stage: StageConfig):
         # Stages declaring ``uses_device`` take the pipeline config's device unless set per stage.
         params = dict(stage.params)
+        accepted = registry.accepted_params(registry.resolve(kind, stage.name)) or set()
         if params.get("backend") == "onnx":
             # an onnxruntime session's thread count is fixed when it is made: the pipeline's,
             # unless the stage sets one (estimators, learned refiner: num_threads; segmenters: threads)
-            accepted = registry.accepted_params(registry.resolve(kind, stage.name)) or set()
             key = next((k for k in ("num_threads", "threads") if k in accepted), None)
             if key is not None and not params.get(key):
                 params[key] = self.config.num_threads
-        if kind == "refiner" and "workers" not in params and \
-                "workers" in (registry.accepted_params(registry.resolve(kind, stage.name)) or set()):
+        if kind == "refiner" and "workers" in accepted and "workers" not in params:
             params["workers"] = self.config.num_threads  # per-part refinement on the pipeline's threads
         return registry.create(kind, stage.name, default_device=self.config.device, **params)
 

@@ -30,14 +30,14 @@ def call_memo() -> Iterator[None]:
         _LOCAL.memo = None
 
 
-def memo_open() -> bool:
-    """True inside a :func:`call_memo` block on this thread."""
-    return getattr(_LOCAL, "memo", None) is not None
-
-
 def current_memo() -> dict | None:
     """This thread's open memo (None outside a :func:`call_memo` block), to share with workers."""
     return getattr(_LOCAL, "memo", None)
+
+
+def memo_open() -> bool:
+    """True inside a :func:`call_memo` block on this thread."""
+    return current_memo() is not None
 
 
 @contextmanager
