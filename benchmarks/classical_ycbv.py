@@ -45,6 +45,7 @@ from cellpose6d.eval.metrics import add_or_adds, adds, auc, recall_at
 from cellpose6d.geometry.clouds import open3d_threads
 from cellpose6d.geometry.transforms import backproject
 from cellpose6d.objects.library import load_library
+from cellpose6d.verify import calibrate as vcal
 from cellpose6d.verify.depth import DepthVerifier
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
@@ -129,20 +130,13 @@ def roc(scores: list[float], correct: list[bool]) -> dict:
     """ROC of a score separating correct (True) from wrong: AUC (probability that a correct
     pose outscores a wrong one, ties half) and TPR / FPR at fixed thresholds."""
     s, c = np.asarray(scores, dtype=np.float64), np.asarray(correct, dtype=bool)
-    pos, neg = s[c], s[~c]
-    if len(pos) == 0 or len(neg) == 0:
-        auc_roc = float("nan")
-    else:
-        gt = (pos[:, None] > neg[None, :]).mean()
-        eq = (pos[:, None] == neg[None, :]).mean()
-        auc_roc = float(gt + 0.5 * eq)
-    rows = [{"threshold": t, "tpr": float(np.mean(pos >= t)) if len(pos) else float("nan"),
-             "fpr": float(np.mean(neg >= t)) if len(neg) else float("nan")} for t in THRESHOLDS]
+    auc_roc = vcal.roc_auc(s, c) if c.any() and not c.all() else float("nan")
+    rows = [dict(zip(("threshold", "tpr", "fpr"), (t, *vcal.rates_at(s, c, t)))) for t in THRESHOLDS]
     def num(x: float) -> float | None:  # JSON has no NaN: undefined (no correct / no wrong poses) is null
         return None if np.isnan(x) else x
 
     rows = [{k: num(v) for k, v in r.items()} for r in rows]
-    return {"n_correct": int(len(pos)), "n_wrong": int(len(neg)), "auc": num(auc_roc), "at": rows,
+    return {"n_correct": int(c.sum()), "n_wrong": int((~c).sum()), "auc": num(auc_roc), "at": rows,
             "_s": s.tolist(), "_c": c.tolist()}
 
 
@@ -157,8 +151,8 @@ def roc_png(rocs: dict[str, dict], path: Path) -> None:
         s, c = np.asarray(r["_s"]), np.asarray(r["_c"], dtype=bool)
         if c.all() or not c.any():
             continue
-        ts = np.unique(np.concatenate([[np.inf], s]))[::-1]
-        ax.plot([np.mean(s[~c] >= t) for t in ts], [np.mean(s[c] >= t) for t in ts], label=f"{lbl} (AUC {_f(r['auc'], 3)})")
+        _, tpr, fpr = vcal.roc_curve(s, c)
+        ax.plot(fpr, tpr, label=f"{lbl} (AUC {_f(r['auc'], 3)})")
     ax.plot([0, 1], [0, 1], "k:", lw=0.8)
     ax.set_xlabel("false-positive rate (wrong poses accepted)")
     ax.set_ylabel("true-positive rate (correct poses accepted)")

@@ -31,7 +31,6 @@ from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.eval import verify_calibration as V
 from cellpose6d.eval.plots import _plt, _save
 from cellpose6d.objects.library import load_library
-from cellpose6d.verify import calibrate as C
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
 
@@ -41,16 +40,7 @@ def _strip(d: dict) -> dict:
 
 
 def _panel(ax, curves: dict, title: str) -> None:
-    for (lbl, (s, c, t)), col in zip(curves.items(), ("tab:grey", "tab:blue", "tab:orange", "tab:green")):
-        if c.all() or not c.any():
-            continue
-        _, tpr, fpr = C.roc_curve(s, c)
-        ax.plot(fpr, tpr, color=col, lw=1.2, label=f"{lbl} (AUC {C.roc_auc(s, c):.3f})")
-        tp, fp = C.rates_at(s, c, t)
-        ax.plot([fp], [tp], "o", color=col, ms=5)
-    ax.set_xscale("symlog", linthresh=0.01)
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
+    V.plot_roc(ax, curves, lw=1.2, ms=5, annotate=False)
     ax.set_title(title, fontsize=8)
     ax.tick_params(labelsize=7)
     ax.legend(fontsize=6, loc="lower right")

@@ -217,23 +217,31 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
             "_curves": {"before": (s0, ok_s, default_min_score), "after": (s1, ok_s, t)}}
 
 
+def plot_roc(ax, curves: dict[str, tuple[np.ndarray, np.ndarray, float]], lw: float = 1.5, ms: float = 6,
+             annotate: bool = True) -> None:
+    """Onto matplotlib axes ``ax``: the ROC of each ``label: (scores, correct, threshold)`` (an
+    entry without both classes is left out) with its threshold marked, FPR on a symlog axis."""
+    for (lbl, (s, c, t)), col in zip(curves.items(), ("tab:grey", "tab:blue", "tab:orange", "tab:green")):
+        if c.all() or not c.any():
+            continue
+        _, tpr, fpr = C.roc_curve(s, c)
+        ax.plot(fpr, tpr, color=col, lw=lw, label=f"{lbl} (AUC {C.roc_auc(s, c):.3f})")
+        tp, fp = C.rates_at(s, c, t)
+        ax.plot([fp], [tp], "o", color=col, ms=ms)
+        if annotate:
+            ax.annotate(f"{t:.3f}", (fp, tp), textcoords="offset points", xytext=(6, -10), fontsize=7, color=col)
+    ax.set_xscale("symlog", linthresh=0.01)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+
+
 def roc_png(curves: dict[str, tuple[np.ndarray, np.ndarray, float]], path: Path, title: str) -> Path:
     """ROC (ADD-S labels) per entry ``label: (scores, correct, threshold)``, the threshold marked."""
     from .plots import _plt, _save
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.6, 4.2))
-    for (lbl, (s, c, t)), col in zip(curves.items(), ("tab:grey", "tab:blue", "tab:orange", "tab:green")):
-        if c.all() or not c.any():
-            continue
-        _, tpr, fpr = C.roc_curve(s, c)
-        ax.plot(fpr, tpr, color=col, label=f"{lbl} (AUC {C.roc_auc(s, c):.3f})")
-        tp, fp = C.rates_at(s, c, t)
-        ax.plot([fp], [tp], "o", color=col, ms=6)
-        ax.annotate(f"{t:.3f}", (fp, tp), textcoords="offset points", xytext=(6, -10), fontsize=7, color=col)
-    ax.set_xscale("symlog", linthresh=0.01)
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
+    plot_roc(ax, curves)
     ax.set_xlabel("FPR: ADD-S-wrong hypotheses accepted (symlog)")
     ax.set_ylabel("TPR: ADD-S-correct hypotheses accepted")
     ax.set_title(title, fontsize=8)
