@@ -19,7 +19,7 @@ hypothesis; the curve is written as PNG next to the JSON.
 
     python benchmarks/classical_ycbv.py [--data DATASET_DIR] [--max-frames 40] [--min-visib 0.3]
         [--rows tutorial,project] [--fpfh '{"hypotheses": 1}'] [--refiner icp-p2l]
-        [--json /tmp/classical_ycbv.json]
+        [--json out/classical_ycbv.json]
 
 ``--synth N --seed S``: N generated bin-scene frames of the built-in parts instead (the same
 rows), to check that a change for real frames keeps the generated-scene accuracy.
@@ -48,7 +48,7 @@ from cellpose6d.objects.library import load_library
 from cellpose6d.verify import calibrate as vcal
 from cellpose6d.verify.depth import DepthVerifier
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 _reg = o3d.pipelines.registration
 THRESHOLDS = (0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9)
 
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--refiner-params", default="{}", help="refiner parameters (JSON)")
     ap.add_argument("--synth", type=int, default=0, help="N generated frames of the built-in parts instead")
     ap.add_argument("--seed", type=int, default=777, help="--synth scene seed")
-    ap.add_argument("--json", type=Path, default=Path("/tmp/classical_ycbv.json"))
+    ap.add_argument("--json", type=Path, default=Path("out/classical_ycbv.json"))
     a = ap.parse_args(argv)
     print("command: python benchmarks/classical_ycbv.py " + " ".join(argv if argv is not None else sys.argv[1:]))
     rows = [r for r in a.rows.split(",") if r]

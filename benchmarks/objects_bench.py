@@ -13,7 +13,7 @@ from pathlib import Path
 from cellpose6d.cell import GripperGeometry
 from cellpose6d.objects import load_bop_models, load_builtin, sample_antipodal_grasps
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+from _data import SHARED_DATA as SHARED  # noqa: E402
 
 
 def median_time(fn, runs: int) -> tuple[float, object]:

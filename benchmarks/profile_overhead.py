@@ -28,8 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve()
-DEFAULT_DATA = HERE.parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 
 
 def bare_loop(stages, ds, frames: list[int]) -> float:

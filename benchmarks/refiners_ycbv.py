@@ -7,7 +7,7 @@ started from the ground-truth pose (the accuracy the sensor allows). Prints ADD(
 0.1 d (ADD-S for the objects in adds_symmetric_obj_ids.json), ADD-S AUC and ms per part.
 
     .venv/bin/python benchmarks/refiners_ycbv.py [--max-frames 40] [--erode 0]
-        [--refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss] [--cache /tmp/fpfh_init.npz]
+        [--refiners none,icp-p2p,icp-p2l,icp-multiscale,kiss] [--cache out/fpfh_init.npz]
         [--fpfh '{"voxel_frac": 0.05}'] [--params '{"icp-p2l": {"kernel": "tukey"}}']
 
 ``--synth N --seed S`` runs on N generated bin-scene frames of the built-in parts instead
@@ -36,7 +36,7 @@ from cellpose6d.objects.library import load_bop_models
 from cellpose6d.segment.masks import GivenMasksSegmenter
 from cellpose6d.types import Hypothesis
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

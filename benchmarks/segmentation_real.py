@@ -38,7 +38,7 @@ import torch
 
 from segmentation import _overlay, _score_results  # benchmarks/segmentation.py, beside this file
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 
 
 def _stats(v: list[float]) -> dict[str, float]:

@@ -36,7 +36,7 @@ from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.objects.library import load_library
 from cellpose6d.render.raycast import Renderer
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 Q_BANDS = (0.6, 0.8, 1.0, 1.2, 1.5)
 EDGE_BINS = 10
 

@@ -32,7 +32,7 @@ from cellpose6d.eval import verify_calibration as V
 from cellpose6d.eval.plots import _plt, _save
 from cellpose6d.objects.library import load_library
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv"
+from _data import YCBV as DEFAULT_DATA  # noqa: E402
 
 
 def _strip(d: dict) -> dict:
@@ -55,8 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--max-real-frames", type=int, default=40)
     ap.add_argument("--max-fpr", type=float, default=V.DEFAULT_MAX_FPR)
-    ap.add_argument("--json", type=Path, default=Path("/tmp/verify_calibration.json"))
-    ap.add_argument("--out", type=Path, default=Path("/tmp/verify_calibration"))
+    ap.add_argument("--json", type=Path, default=Path("out/verify_calibration.json"))
+    ap.add_argument("--out", type=Path, default=Path("out/verify_calibration"))
     a = ap.parse_args(argv)
     cmd = "python benchmarks/verify_calibration.py " + " ".join(sys.argv[1:] if argv is None else argv)
     print("command:", cmd)
