@@ -88,6 +88,116 @@ def _overlay(rgb, masks, labels):
     return out
 
 
+CAUSES_MISS = ("no foreground", "foreground, no instance", "merged with a neighbour", "split into fragments",
+               "mask too small (thin / occluded part)", "mask spills off the part", "wrong class, right mask")
+CAUSES_FP = ("fragment of a found part", "fragment of a missed part", "spans several parts", "off the parts (bin, floor)",
+             "on a barely visible part")
+
+
+def _fg_full(maps, roi, shape):
+    """(H, W) bool: the network's foreground (p(background) < 0.5) at the frame's resolution."""
+    import cv2
+
+    H, W = shape
+    u0, v0, u1, v1 = roi if roi is not None else (0, 0, W, H)
+    out = np.zeros((H, W), bool)
+    out[v0:v1, u0:u1] = cv2.resize(np.ascontiguousarray(maps["probs"][0]), (u1 - u0, v1 - v0),
+                                   interpolation=cv2.INTER_LINEAR) < 0.5
+    return out
+
+
+def _causes(pred, gts, fg, min_visib, iou_thr=0.5):
+    """Why each required part is not matched with its class, and why each unmatched prediction is there.
+
+    A required part g: matched with the right class, else the first that holds of
+    - wrong class, right mask: matched (IoU >= iou_thr), top class wrong;
+    - split into fragments: two or more predictions each cover >= 15 % of g;
+    - merged with a neighbour: the prediction covering most of g (>= 10 %) also covers >= 30 % of
+      another part, or has more of its pixels on other parts than on g;
+    - mask too small: that prediction lies mostly (>= 70 %) on g but covers too little of it;
+    - mask spills off the part: that prediction's pixels are mostly off every part;
+    - foreground, no instance / no foreground: no prediction covers 10 % of g; the network's
+      foreground covers >= 30 % of g or not (the clustering or the checks dropped it).
+    An unmatched prediction p (not on an unrequired part): fragment of a found / a missed part
+    (>= 50 % of its pixels on one part), spans several parts (>= 20 % on each of two), off the
+    parts (>= 50 % of its pixels on no part), on a barely visible part.
+    Returns (list of (class, cause or "ok"), list of (top class, cause))."""
+    from cellpose6d.eval.segmentation import mask_iou_matrix
+
+    iou = mask_iou_matrix([p.mask for p in pred], [g.mask for g in gts])
+    pairs = sorted(((iou[i, j], i, j) for i in range(len(pred)) for j in range(len(gts)) if iou[i, j] >= iou_thr),
+                   key=lambda t: (-t[0], t[1], t[2]))
+    used_p, used_g, match = set(), set(), {}
+    for _, i, j in pairs:
+        if i not in used_p and j not in used_g:
+            used_p.add(i); used_g.add(j); match[j] = i
+    if pred and gts:
+        P = np.stack([p.mask.reshape(-1) for p in pred]).astype(np.float32)
+        G = np.stack([g.mask.reshape(-1) for g in gts]).astype(np.float32)
+        inter = P @ G.T  # (P, G) pixels
+        psize, gsize = P.sum(1), G.sum(1)
+        anyg = G.max(0)
+        on_parts = P @ anyg
+    else:
+        inter = np.zeros((len(pred), len(gts))); psize = np.array([p.mask.sum() for p in pred], float)
+        gsize = np.array([g.mask.sum() for g in gts], float); on_parts = np.zeros(len(pred))
+    miss = []
+    for j, g in enumerate(gts):
+        if g.visib_fract < min_visib:
+            continue
+        i = match.get(j)
+        if i is not None:
+            miss.append((g.obj_name, "ok" if pred[i].obj_ids[0] == g.obj_name else "wrong class, right mask"))
+            continue
+        cover = inter[:, j] / max(gsize[j], 1) if len(pred) else np.zeros(0)
+        if (cover >= 0.15).sum() >= 2:
+            cause = "split into fragments"
+        elif cover.size and cover.max() >= 0.10:
+            i = int(np.argmax(cover))
+            others = np.delete(inter[i] / np.maximum(gsize, 1), j)
+            other_px = on_parts[i] - inter[i, j]
+            if (others.size and others.max() >= 0.3) or other_px > inter[i, j]:
+                cause = "merged with a neighbour"
+            elif inter[i, j] >= 0.7 * psize[i]:
+                cause = "mask too small (thin / occluded part)"
+            else:
+                cause = "mask spills off the part"
+        else:
+            cause = "foreground, no instance" if (fg & g.mask).sum() >= 0.3 * gsize[j] else "no foreground"
+        miss.append((g.obj_name, cause))
+    fp = []
+    for i, p in enumerate(pred):
+        if i in used_p:
+            continue
+        frac = inter[i] / max(psize[i], 1) if len(gts) else np.zeros(0)
+        jb = int(np.argmax(frac)) if frac.size else -1
+        # a prediction matching an unrequired part is not counted by the metric
+        if jb >= 0 and iou[i, jb] >= iou_thr and gts[jb].visib_fract < min_visib:
+            continue
+        if jb >= 0 and (frac >= 0.2).sum() >= 2:
+            cause = "spans several parts"
+        elif jb >= 0 and frac[jb] >= 0.5:
+            cause = ("on a barely visible part" if gts[jb].visib_fract < min_visib else
+                     "fragment of a found part" if jb in match else "fragment of a missed part")
+        else:
+            cause = "off the parts (bin, floor)"
+        fp.append((p.obj_ids[0], cause))
+    return miss, fp
+
+
+def _print_causes(look, miss, fp, names):
+    short = {n: n[:9] for n in names}
+    print(f"\ncauses, {look}: {len(miss)} required parts, {sum(c == 'ok' for _, c in miss)} matched with the right class")
+    print(f"{'cause':42s} {'all':>4s} " + " ".join(f"{short[n]:>9s}" for n in names))
+    for cause in ("ok",) + CAUSES_MISS:
+        row = [sum(1 for o, c in miss if c == cause and o == n) for n in names]
+        print(f"{cause:42s} {sum(row):4d} " + " ".join(f"{v:9d}" for v in row))
+    print(f"false positives, {look}: {len(fp)} (by the top class reported)")
+    for cause in CAUSES_FP:
+        row = [sum(1 for o, c in fp if c == cause and o == n) for n in names]
+        print(f"{cause:42s} {sum(row):4d} " + " ".join(f"{v:9d}" for v in row))
+
+
 def _stage(spec):
     return {"name": spec} if isinstance(spec, str) else spec
 
@@ -113,6 +223,8 @@ def main() -> int:
     ap.add_argument("--refiner", default='"icp-multiscale"',
                     help='end-to-end part: the refiner as JSON, a name or {"name": ..., "params": {...}}, '
                          'e.g. \'{"name": "icp-p2l", "params": {"max_iterations": 8}}\'')
+    ap.add_argument("--causes", action="store_true",
+                    help="also break the misses and false positives down by cause and class (_causes)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--overlay", default=None, help="PNG: ground truth | prediction, the first frame of each look")
     args = ap.parse_args()
@@ -151,12 +263,24 @@ def main() -> int:
             tot = SegCounts()
             on_dis = n_dis = 0
             sg.segment(samples[0].frame, lib, cell)  # warm-up
+            miss_all, fp_all, seen = [], [], {}
+            if args.causes and hasattr(sg, "predict_maps"):
+                inner = sg.predict_maps
+
+                def _keep(frame, roi=None, _inner=inner):
+                    seen["maps"], seen["roi"] = _inner(frame, roi), roi
+                    return seen["maps"]
+                sg.predict_maps = _keep
             for s in tqdm(samples, desc=f"{name} / {look}"[:40], unit="frame"):
                 t0 = time.perf_counter()
                 pred = sg.segment(s.frame, lib, cell)
                 ms = (time.perf_counter() - t0) * 1e3
                 tot.add(match_frame(pred, gt_masks(s, idn), min_visib=args.min_visib, ms=ms))
                 on_dis += _on_distractors(pred, s.extras.get("distractor_labels"))
+                if args.causes and "maps" in seen:
+                    m, f = _causes(pred, gt_masks(s, idn), _fg_full(seen["maps"], seen["roi"], s.frame.shape),
+                                   args.min_visib)
+                    miss_all += m; fp_all += f
                 n_dis += len(s.extras.get("distractors", []))
                 if args.overlay and name == args.segmenter and s is samples[0]:
                     g = gt_masks(s, idn)
@@ -164,6 +288,8 @@ def main() -> int:
                         _overlay(s.frame.rgb, [x.mask for x in g], [x.obj_name for x in g]),
                         _overlay(s.frame.rgb, [p.mask for p in pred],
                                  [f"{p.obj_ids[0]} {p.obj_probs[0]:.2f}" for p in pred])], axis=1))
+            if miss_all or fp_all:
+                _print_causes(f"{name} / {look}", miss_all, fp_all, [m.name for m in lib])
             r = tot.summary()
             r["per_object_recall"] = {k: v[1] / v[0] for k, v in sorted(tot.per_object.items()) if v[0]}
             r["per_object_class_accuracy"] = {k: v[2] / v[1] for k, v in sorted(tot.per_object.items()) if v[1]}

@@ -9,7 +9,9 @@ instance centre: mean pixel of the visible mask, median measured depth), cached 
 with seed ``synth_seed + w`` (so the data depend on the worker count, deterministically).
 
 Loss: pixel-weighted cross-entropy (foreground pixels weighted so that small parts count) +
-smooth-L1 of the centre offsets on foreground pixels. Adam, cosine learning rate.
+a cross-entropy over the object classes on part pixels (optionally class-balanced:
+``class_balance``) + smooth-L1 of the centre offsets on foreground pixels. Adam, cosine
+learning rate.
 Validation: frames of unseen seeds with the training look, and with a look outside its
 ranges (:func:`heldout_look_config`), scored with :mod:`cellpose6d.eval.segmentation`.
 """
@@ -57,6 +59,8 @@ class SegTrainConfig:
     max_steps_per_epoch: int = 0
     progress: bool = True
     augment: bool = True  # photometric jitter of the RGB channels (augment_rgb), rgbd only
+    # exponent of the object-class term's per-class weights (class_pixel_weights); 0 = unweighted
+    class_balance: float = 0.0
 
 
 def heldout_look_config() -> SynthConfig:
@@ -188,8 +192,54 @@ def bop_cache(samples: Iterable[BopSample], library: ObjectLibrary, path: Path,
 
 
 def load_cache(paths: list[Path]) -> dict[str, np.ndarray]:
-    parts = [dict(np.load(p)) for p in paths]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    """The arrays of the caches ``paths`` concatenated along frames. Each array is read once into
+    its place in the result: the memory peak is the result plus one file's array, not twice the
+    result (the caches are ~1 MB per frame)."""
+    files = [np.load(p) for p in paths]
+    try:
+        keys = list(files[0].files)
+        n = []
+        for f, p in zip(files, paths):
+            if set(f.files) != set(keys):
+                raise InputError(f"{p}: cache arrays {sorted(f.files)}, expected {sorted(keys)}")
+            n.append(int(f[keys[0]].shape[0]) if keys else 0)
+        out = {}
+        for k in keys:
+            first = files[0][k]
+            arr = np.empty((sum(n),) + first.shape[1:], first.dtype)
+            at = 0
+            for f, m in zip(files, n):
+                a = first if f is files[0] else f[k]
+                if a.shape[1:] != first.shape[1:] or a.dtype != first.dtype or a.shape[0] != m:
+                    raise InputError(f"cache array {k!r}: {a.shape} {a.dtype} does not stack with {first.shape} {first.dtype}")
+                arr[at:at + m] = a
+                at += m
+                del a
+            out[k] = arr
+            del first
+        return out
+    finally:
+        for f in files:
+            f.close()
+
+
+def class_pixel_weights(cls: np.ndarray, n_objects: int, alpha: float, clip: tuple[float, float] = (0.25, 4.0)) -> np.ndarray:
+    """(n_objects,) float64 weights of the object-class term from the classes' pixel frequencies
+    ``f_c`` in the targets ``cls`` (any shape, 0 = background, 1 + object index): ``w_c ~ f_c ** -alpha``,
+    clipped to ``clip`` times the mean and scaled so a part pixel weighs 1 on average
+    (``sum_c f_c w_c = 1``). Small parts (a nut's few pixels against a housing's) then count
+    more per pixel; alpha = 0.5 weighs each class by the square root of its rarity. A class
+    absent from ``cls`` gets the largest weight."""
+    if alpha < 0 or n_objects < 1:
+        raise InputError(f"need alpha >= 0 and n_objects >= 1, got {alpha}, {n_objects}")
+    counts = np.bincount(np.asarray(cls).reshape(-1), minlength=n_objects + 1)[1:n_objects + 1].astype(np.float64)
+    if counts.sum() == 0:
+        return np.ones(n_objects)
+    f = counts / counts.sum()
+    w = np.where(f > 0, np.maximum(f, 1e-12) ** -alpha, np.inf)
+    finite = w[np.isfinite(w)]
+    w = np.clip(w, clip[0] * finite.mean(), clip[1] * finite.mean())
+    return w / float((f * w).sum())
 
 
 # ------------------------------------------------------------------------------ training
@@ -234,17 +284,19 @@ def augment_rgb(rgb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
 
 
 def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
-                   wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+                   wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0,
+                   obj_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Weighted CE over background + classes (background pixels weight 1, foreground 1 + 2 wpix)
     + class_weight x CE over the object classes alone on foreground pixels (the few part pixels
-    would otherwise teach little beyond foreground/background) + offset_weight x smooth-L1 of the
-    offsets over foreground pixels (weights wpix)."""
+    would otherwise teach little beyond foreground/background; ``obj_weights`` (n_objects,):
+    per-class weights of that CE, its weighted mean, :func:`class_pixel_weights`; None =
+    unweighted) + offset_weight x smooth-L1 of the offsets over foreground pixels (weights wpix)."""
     fgb = cls > 0
     fg = fgb.float()
     wce = 1.0 + fg * 2.0 * torch.clamp(wpix, min=0.3)
     ce = (F.cross_entropy(logits, cls, reduction="none") * wce).sum() / wce.sum()
     if fgb.any():
-        obj = F.cross_entropy(logits[:, 1:].permute(0, 2, 3, 1)[fgb], cls[fgb] - 1)
+        obj = F.cross_entropy(logits[:, 1:].permute(0, 2, 3, 1)[fgb], cls[fgb] - 1, weight=obj_weights)
     else:
         obj = logits.sum() * 0.0
     l1 = F.smooth_l1_loss(off, off_t, reduction="none", beta=0.05).sum(1)
@@ -277,6 +329,11 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
     total = steps_per_epoch * cfg.epochs
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.05)
+    obj_w = None
+    if cfg.class_balance > 0:
+        cw = class_pixel_weights(data["cls"], len(names), cfg.class_balance)
+        obj_w = torch.from_numpy(cw.astype(np.float32))
+        meta_extra = (meta_extra or {}) | {"class_weights": dict(zip(names, [round(float(v), 4) for v in cw]))}
     rng = np.random.default_rng(cfg.seed)
     aug_rng = np.random.default_rng([cfg.seed, 1])  # its own stream: the batch order is the same with augment off
     history: list[dict[str, float]] = []
@@ -292,7 +349,7 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
             if cfg.augment and modality == "rgbd":
                 x = torch.cat([augment_rgb(x[:, :3], aug_rng), x[:, 3:]], 1)
             logits, off = net(x)
-            loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight)
+            loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight, obj_weights=obj_w)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -372,6 +429,8 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     name = args.segmenter
     if name not in ("centervote-rgbd", "centervote-depth"):
         raise ConfigError(f"--segmenter {name!r}: trainable segmenters are centervote-rgbd, centervote-depth")
+    if float(getattr(args, "seg_class_balance", 0.0) or 0.0) < 0:
+        raise ConfigError(f"--seg-class-balance must be >= 0, got {args.seg_class_balance}")
     extra = [Path(c) for c in getattr(args, "cache", None) or []]
     for c in extra:  # before any rendering
         if not c.is_file():
@@ -408,7 +467,8 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     data = load_cache(paths + extra)
     cfg = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          threads=args.threads, input_size=size, max_steps_per_epoch=args.max_steps,
-                         progress=not args.no_progress, augment=not args.no_seg_augment)
+                         progress=not args.no_progress, augment=not args.no_seg_augment,
+                         class_balance=float(getattr(args, "seg_class_balance", 0.0) or 0.0))
     net_kwargs = {"widths": [8, 8, 16, 16], "dec_widths": [16, 8, 8, 8], "ppm_bins": [1]} if args.tiny else None
     t0 = time.perf_counter()
     w = train_segmenter(name, library, data, out, cfg, net_kwargs,
