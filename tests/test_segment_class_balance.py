@@ -132,3 +132,19 @@ def test_load_cache_concatenates_the_files_in_order(tmp_path):
     np.savez(tmp_path / "c.npz", cls=a["cls"])
     with pytest.raises(InputError):
         load_cache([tmp_path / "a.npz", tmp_path / "c.npz"])
+
+
+def test_train_cli_takes_the_class_balance_and_refuses_a_negative_one(tmp_path, capsys):
+    from cellpose6d.cli import main as cli_main
+    from cellpose6d.train.cli import add_arguments
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--segmenter", "centervote-rgbd", "--objects", "toy", "--synth", "2", "--out", "x",
+                         "--seg-class-balance", "0.5"])
+    assert args.seg_class_balance == 0.5
+    rc = cli_main(["train", "--segmenter", "centervote-rgbd", "--objects", "toy", "--synth", "2",
+                   "--seg-class-balance", "-1", "--out", str(tmp_path / "run")])
+    assert rc != 0 and "--seg-class-balance must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # refused before rendering

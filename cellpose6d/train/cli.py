@@ -91,6 +91,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-seg-augment", action="store_true",
                    help="--segmenter: no photometric jitter of the RGB input (hue, gains, contrast, gamma, noise)")
     p.add_argument("--seg-height", type=int, default=240, help="--segmenter: network input height (px)")
+    p.add_argument("--seg-class-balance", type=float, default=0.0, metavar="ALPHA",
+                   help="--segmenter: weigh the object-class loss per class by its pixel frequency to the power "
+                        "-ALPHA (0.5: the square root of its rarity; 0 = unweighted, the default)")
     p.add_argument("--synth-config", default=None, metavar="YAML",
                    help="--segmenter --synth: SynthConfig fields on top of the randomised look (e.g. a dataset's camera)")
     p.add_argument("--synth-cell", default=None, metavar="YAML",
