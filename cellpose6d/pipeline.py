@@ -10,6 +10,7 @@ from cell-controller code; ``estimate_and_refine`` is the one-shot form.
 from __future__ import annotations
 
 import functools
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -164,8 +165,6 @@ class Pipeline:
 
     @staticmethod
     def _set_threads(n: int) -> None:
-        import sys
-
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(max(1, int(n)))
 
@@ -243,7 +242,8 @@ class Pipeline:
                              f"{type(instances).__name__}{getattr(instances, 'shape', '')}; a (K, H, W) stack is "
                              "not taken as K masks: pass list(stack)")
         with _timer(timings, "segment"):
-            insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
+            with _glue_threads(self.segmenter):
+                insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
         for i, inst in enumerate(insts):
             if inst.mask.shape != frame.shape:
                 raise InputError(f"instance {i} mask is {inst.mask.shape}, frame is {frame.shape}")
@@ -255,7 +255,8 @@ class Pipeline:
         for instances it could not handle, at most ``max_candidates`` per instance."""
         with _timer(timings, "estimate"):
             self._check_modalities(self.estimator, frame)
-            hyps = self.estimator.estimate(frame, instances, self.library)
+            with _glue_threads(self.estimator):
+                hyps = self.estimator.estimate(frame, instances, self.library)
             hyps = self._fallback(frame, instances, hyps)
             return top_candidates(hyps, self.config.max_candidates)
 
@@ -704,6 +705,25 @@ def top_candidates(hyps: list[Hypothesis], k: int, key=None) -> list[Hypothesis]
     for idx in by_inst.values():
         keep.update(sorted(idx, key=key)[:k])
     return [h for i, h in enumerate(hyps) if i in keep]
+
+
+@contextmanager
+def _glue_threads(stage) -> Iterator[None]:
+    """torch on one thread (this thread's setting; restored after) around a stage whose
+    network runs in onnxruntime (``backend == "onnx"``, its own fixed thread count): torch is
+    left with the small tensor ops around the graph (crop batches, farthest point sampling,
+    k-NN searches, pose fits), for which waking a second OpenMP thread per op costs more than
+    it saves. Each of those ops gives the same result on any thread count."""
+    torch = sys.modules.get("torch")
+    if torch is None or getattr(stage, "backend", None) != "onnx" or torch.get_num_threads() == 1:
+        yield
+        return
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
 
 
 @contextmanager

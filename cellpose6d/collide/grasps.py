@@ -385,13 +385,17 @@ class GraspFilter:
         tpl = [_box_face_points_cached(tuple(float(x) + 2 * inflate for x in s), self.occupancy_spacing_m)
                for _, s, _ in boxes]
         n = len(T_cam_tcp)
-        chunks = []
+        Ptcp = np.empty((n, sum(len(P) for P in tpl), 3))
+        o = 0
         for (bname, _, c), P in zip(boxes, tpl):
-            C = np.broadcast_to(c, (n, 3)).copy()
+            sl = Ptcp[:, o:o + len(P)]
             if bname.startswith("finger"):
+                C = np.broadcast_to(c, (n, 3)).copy()
                 C[:, 0] = np.sign(c[0]) * (openings / 2 + g.finger_size[0] / 2)
-            chunks.append(P[None] + C[:, None, :])
-        Ptcp = np.concatenate(chunks, axis=1)
+                np.add(P[None], C[:, None, :], out=sl)
+            else:  # the palm does not move with the opening: the same points in every grasp
+                sl[:] = P + c
+            o += len(P)
         return Ptcp @ np.swapaxes(T_cam_tcp[:, :3, :3], 1, 2) + T_cam_tcp[:, None, :3, 3]
 
 

@@ -466,6 +466,7 @@ class CollisionScene:
             self._build_surface(frame, surface_spacing_m, surface_stride)
         self._managers: dict[str | None, fcl.DynamicAABBTreeCollisionManager] = {}
         self._points: dict[str, np.ndarray] = {}
+        self._points_lohi: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pair_depths: dict[tuple[str, str], float] = {}
         self._bounds: tuple[list[fcl.CollisionObject], list[str | None], np.ndarray, np.ndarray] | None = None
 
@@ -668,6 +669,14 @@ class CollisionScene:
             self._points[name] = P
         return P
 
+    def _points_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (3,), hi (3,)) of ``part_points(name)``, once per scene."""
+        b = self._points_lohi.get(name)
+        if b is None:
+            P = self.part_points(name)
+            b = self._points_lohi[name] = (P.min(0), P.max(0))
+        return b
+
     # -- queries -----------------------------------------------------------------------------
     def noise_tol(self, z: np.ndarray) -> np.ndarray:
         return np.maximum(self.occupancy_tol_m, 3.0 * self.sigma_1m * np.asarray(z, float) ** 2)
@@ -691,18 +700,23 @@ class CollisionScene:
         zs = np.where(front, z, 1.0)
         u = np.round(K.fx * P[:, 0] / zs + K.cx).astype(np.int64)
         v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
-        ok = front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        d = np.zeros(P.shape[0])
-        d[ok] = D[v[ok], u[ok]]
-        ok &= d > 0
+        # the points projecting into the image, compressed once: every later step (depth,
+        # own pixels, the depth test) works on them alone
+        i = np.flatnonzero(front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height))
+        vi, ui = v[i], u[i]
+        d = D[vi, ui].astype(np.float64)
+        keep = d > 0
         per_row = int(np.prod(shp[1:], dtype=int))
-        for name in dict.fromkeys(excludes):
-            if name is None or name not in self.own_pixels:
-                continue
-            sel = ok & np.repeat(np.array([e == name for e in excludes]), per_row)
-            ok[sel] = ~self.own_pixels[name][v[sel], u[sel]]
+        names = [n for n in dict.fromkeys(excludes) if n is not None and n in self.own_pixels]
+        if names and per_row > 0:
+            code = {n: k for k, n in enumerate(names)}
+            row_code = np.array([code.get(e, -1) for e in excludes])[i // per_row]
+            for k, name in enumerate(names):
+                m = keep & (row_code == k)
+                keep[m] = ~self.own_pixels[name][vi[m], ui[m]]
+        i, d = i[keep], d[keep]
         b = np.zeros(P.shape[0])
-        b[ok] = z[ok] - d[ok] - self.noise_tol(d[ok])
+        b[i] = z[i] - d - self.noise_tol(d)
         return np.maximum(b, 0.0).reshape(shp)
 
     def inside_parts(self, points: np.ndarray, exclude: str | None = None) -> np.ndarray:
@@ -754,13 +768,14 @@ class CollisionScene:
         """Largest mutual penetration (m) of part ``name`` with any other posed part, and which."""
         p = self.parts[name]
         A = self.part_points(name)
-        lo_a, hi_a = A.min(0), A.max(0)
+        lo_a, hi_a = self._points_bounds(name)
         best, who = 0.0, ""
         for n, q in self.parts.items():
             if n == name:
                 continue
             B = self.part_points(n)
-            if np.any(B.min(0) > hi_a) or np.any(B.max(0) < lo_a):
+            lo_b, hi_b = self._points_bounds(n)
+            if (lo_b > hi_a).any() or (hi_b < lo_a).any():
                 continue
             d1 = self._pair_depth(name, n, A, q)
             d2 = self._pair_depth(n, name, B, p)
