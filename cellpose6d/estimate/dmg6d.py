@@ -72,6 +72,8 @@ error at 20 epochs). "dis" for the log is the fitted pose's ADD(-S) in metres.
 """
 from __future__ import annotations
 
+import copy
+import math
 from typing import Sequence
 
 import torch
@@ -84,11 +86,22 @@ from ..nn.crop_net import check_crop_inputs
 from ..nn.heads import PerObjectLinear
 from ..nn.pointnet import index_points, knn_indices
 from ..nn.psp import PyramidPooling
-from ..nn.resnet import ResNet18Trunk
+from ..nn.resnet import ResNet18Trunk, bn_fuser, fuse_trunk_
 from .crops import CropPoseEstimator
 
 
 # ------------------------------------------------------------------------------ depth stream
+
+def box_sum(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Sums (B, C, H, W) over the k x k window (k odd) centred on each pixel, zero outside the
+    image: a prefix sum along each axis, O(1) per pixel whatever k (exact for integer
+    counts; use float64 for other values)."""
+    r = int(k) // 2
+    c = F.pad(x, (r + 1, r, 0, 0)).cumsum(-1)
+    x = c[..., k:] - c[..., :-k]
+    c = F.pad(x, (0, 0, r + 1, r)).cumsum(-2)
+    return c[..., k:, :] - c[..., :-k, :]
+
 
 def depth_image_from_points(points: torch.Tensor, choose: torch.Tensor, S: int, point_scale: float = 10.0,
                             fill_sizes: Sequence[int] = (3, 5, 9, 17)) -> torch.Tensor:
@@ -110,10 +123,11 @@ def depth_image_from_points(points: torch.Tensor, choose: torch.Tensor, S: int, 
         have = sampled.view(B, 1, S, S).clone()
         for k in fill_sizes:
             k = int(k) | 1
-            num = F.avg_pool2d(val * have, k, stride=1, padding=k // 2, count_include_pad=False)
-            den = F.avg_pool2d(have, k, stride=1, padding=k // 2, count_include_pad=False)
-            new = (den > 0) & (have == 0)
-            val = torch.where(new, num / den.clamp_min(1e-12), val)
+            # the window mean of the filled pixels: the ratio of two window sums
+            nd = box_sum(torch.cat([val * have, have], dim=1).double(), k)
+            num, den = nd[:, :1], nd[:, 1:]
+            new = (den > 0.5) & (have == 0)
+            val = torch.where(new, (num / den.clamp_min(1.0)).to(val.dtype), val)
             have = torch.where(new, torch.ones_like(have), have)
         return torch.cat([val * have, have, sampled.view(B, 1, S, S)], dim=1)
 
@@ -124,6 +138,52 @@ def point_grid(choose: torch.Tensor, S: int) -> torch.Tensor:
     u = (choose % S).float()
     v = torch.div(choose, S, rounding_mode="floor").float()
     return torch.stack([(u + 0.5) / S * 2 - 1, (v + 0.5) / S * 2 - 1], dim=-1)
+
+
+def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Tensor:
+    """(B, h * w, k) indices of the k points nearest each pixel centre of an h x w map
+    (image-plane distance, nearest first, ties to the lower point index); the points are the
+    crop pixels ``choose`` (B, n) of an S x S crop, all in the normalised coordinates of
+    :func:`point_grid` / :func:`map_grid`.
+
+    The same neighbours as sorting :func:`knn_indices`' distances (stable), computed on the
+    integer lattice both grids lie on: a map pixel's x offset from a point is
+    ``((2j + 1) S - (2u + 1) w) / (S w)``, so the squared distance in lattice units times n
+    plus the point index is an exact integer key, unique per point, and the k smallest keys
+    (k passes of a minimum, each above the last) give the neighbours without a sort or top-k."""
+    B, n = choose.shape
+    k = min(int(k), n)
+    S, h, w = int(S), int(h), int(w)
+    gx, gy = math.gcd(S, w), math.gcd(S, h)
+    # x offset = ax / (S w / gx), y offset = ay / (S h / gy) with integers ax, ay: the squared
+    # distance times a common factor is ax^2 wx + ay^2 wy (wx = wy = 1 on a square map)
+    cx, cy = S * h // gy, S * w // gx
+    c = math.gcd(cx, cy)
+    wx, wy = (cx // c) ** 2, (cy // c) ** 2
+    bound = ((4 * S * w // gx) ** 2 * wx + (4 * S * h // gy) ** 2 * wy) * n + n
+    dtype = torch.int32 if bound < 2 ** 30 else torch.int64
+    u = (choose % S).to(dtype)
+    v = torch.div(choose, S, rounding_mode="floor").to(dtype)
+    cols = torch.arange(w, device=choose.device, dtype=dtype).view(1, w, 1)
+    rows = torch.arange(h, device=choose.device, dtype=dtype).view(1, h, 1)
+    ax = (2 * cols + 1) * (S // gx) - (2 * u.unsqueeze(1) + 1) * (w // gx)          # (B, w, n)
+    ay = (2 * rows + 1) * (S // gy) - (2 * v.unsqueeze(1) + 1) * (h // gy)          # (B, h, n)
+    idx = torch.arange(n, device=choose.device, dtype=dtype)
+    key = (ay.square() * (wy * n)).unsqueeze(2) + (ax.square() * (wx * n) + idx).unsqueeze(1)   # (B, h, w, n)
+    key = key.view(B, h * w, n)
+    out = torch.empty(B, h * w, k, dtype=dtype, device=choose.device)
+    m = key.amin(-1, keepdim=True)
+    out[..., :1] = m
+    if k > 1:
+        top = torch.iinfo(dtype).max
+        buf = torch.empty_like(key)
+        for i in range(1, k):
+            m1 = m + 1
+            # keys <= m wrap to large positive values: the minimum is the next key above m
+            torch.sub(key, m1, out=buf).bitwise_and_(top)
+            m = buf.amin(-1, keepdim=True).add_(m1)
+            out[..., i:i + 1] = m
+    return (out % n).long()
 
 
 def sample_map(feat: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -246,8 +306,10 @@ class PointUp(nn.Module):
 
     @staticmethod
     def nearest(xyz: torch.Tensor, coarse_xyz: torch.Tensor) -> torch.Tensor:
-        """(B, n) index of each fine point's (B, n, 3) nearest coarse point (B, m, 3)."""
-        return knn_indices(xyz, coarse_xyz, 1)[1][..., 0]
+        """(B, n) index of each fine point's (B, n, 3) nearest coarse point (B, m, 3) (the
+        first of equally near ones)."""
+        with torch.no_grad():
+            return torch.cdist(xyz, coarse_xyz, compute_mode="donot_use_mm_for_euclid_dist").argmin(-1)
 
     def forward(self, coarse: torch.Tensor, skip: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat([index_points(coarse, idx), skip], dim=-1))
@@ -282,19 +344,21 @@ class GlobalFeatureFusion(nn.Module):
         self.fuse_dpt = conv_bn_relu(c_global + c_img, c_img)
         self.fuse_nv = conv_bn_relu(c_global + c_img, c_img) if normal_angle else None
 
-    def neighbours(self, grid: torch.Tensor, h: int, w: int) -> torch.Tensor:
-        """(B, hw, k) indices of the k points (grid (B, n, 2)) nearest each pixel of an h x w map
-        (image-plane distance)."""
-        pix = map_grid(h, w, grid.device).unsqueeze(0).expand(grid.shape[0], -1, -1)
-        return knn_indices(pix, grid, self.k)[1]
+    def neighbours(self, choose: torch.Tensor, S: int, h: int, w: int) -> torch.Tensor:
+        """(B, hw, k) indices of the k points (crop pixels ``choose`` (B, n) of an S x S crop)
+        nearest each pixel of an h x w map (image-plane distance, :func:`pixel_knn`)."""
+        return pixel_knn(choose, S, h, w, self.k)
 
     def forward(self, dpt: torch.Tensor, nv: torch.Tensor | None, pts: torch.Tensor, grid: torch.Tensor,
                 idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         h, w = dpt.shape[-2:]
-        pix = map_grid(h, w, dpt.device)[None, :, None]                          # (1, hw, 1, 2)
-        rel = (index_points(grid, idx) - pix) * torch.tensor([w / 2, h / 2], device=dpt.device)
-        e = index_points(self.p2g_feat(pts), idx) + self.p2g_rel(rel)            # (B, hw, k, C_g)
-        p2g = F.relu(e).amax(dim=2).transpose(1, 2).unflatten(2, (h, w))          # eq. 2
+        scale = torch.tensor([w / 2, h / 2], device=dpt.device)
+        # eq. 2 is one linear layer + ReLU, max over the k neighbours j of pixel p:
+        # W_f f_j + W_r (g_j - p) = (W_f f_j + W_r g_j) - W_r p, and the ReLU commutes with the
+        # max, so the max is taken over per-point rows (B, n, C_g) gathered once
+        a = self.p2g_feat(pts) + self.p2g_rel(grid * scale)                       # (B, n, C_g)
+        b = self.p2g_rel(map_grid(h, w, dpt.device) * scale)                      # (hw, C_g)
+        p2g = F.relu(index_points(a, idx).amax(dim=2) - b).transpose(1, 2).unflatten(2, (h, w))   # eq. 2
         glob = self.fuse_global(torch.cat([p2g, dpt] + ([nv] if nv is not None else []), dim=1))   # eq. 3
         pts = pts + self.fuse_pts(torch.cat([sample_map(glob, grid), pts], dim=-1))   # eq. 4
         dpt = dpt + self.fuse_dpt(torch.cat([glob, dpt], dim=1))                  # eq. 5
@@ -445,6 +509,7 @@ class DMG6DNet(nn.Module):
         self.pose_weight = float(pose_weight)
         self.gff, self.normal_angle = bool(gff), bool(normal_angle)
         self.fill_sizes = (3, 5, 9, 17)
+        self.channels_last = False   # set by fused_for_inference(): oneDNN convolutions are faster so
         kp, ctr = self._keypoint_tensors(keypoints, keypoint_centres, num_objects)
         self.register_buffer("model_keypoints", kp, persistent=False)        # (K_obj, Kp, 3) m
         self.register_buffer("model_centres", ctr, persistent=False)         # (K_obj, 3) m
@@ -492,6 +557,24 @@ class DMG6DNet(nn.Module):
             if len(ctr) != num_objects:
                 raise InputError(f"DMG6DNet: need one keypoint centre per object ({num_objects}), got {len(ctr)}")
         return kp, ctr
+
+    def fused_for_inference(self) -> "DMG6DNet":
+        """A copy for CPU inference (eval mode, every BatchNorm folded into its convolution,
+        channels-last image maps): the same outputs to float rounding. Keep the original for
+        training and checkpoints (the copy's state dict has the folded layout)."""
+        fuse = bn_fuser()
+        net = copy.deepcopy(self).eval()
+        with torch.no_grad():
+            fuse_trunk_(net.image.trunk)
+            net.decoder.ppm_out = fuse(net.decoder.ppm_out)
+            net.decoder.ups = nn.ModuleList(fuse(m) for m in net.decoder.ups)
+            for f in net.fusion or ():
+                f.fuse_global, f.fuse_dpt = fuse(f.fuse_global), fuse(f.fuse_dpt)
+                if f.fuse_nv is not None:
+                    f.fuse_nv = fuse(f.fuse_nv)
+        net.to(memory_format=torch.channels_last)
+        net.channels_last = True
+        return net
 
     @staticmethod
     def tiny_kwargs() -> dict:
@@ -560,10 +643,16 @@ class DMG6DNet(nn.Module):
         knn = [layer.neighbours(xyz[i]) for i, layer in enumerate(self.point_down)]
         knn += [PointUp.nearest(xyz[lvl], xyz[lvl + 1]) for lvl in (3, 2, 1, 0)]
         if self.fusion is not None:
-            sizes = self.image.stage_sizes(self.crop_size)
-            # encoder fusion i: stage i's map and point level i + 1; decoder fusion 4 + i: level 3 - i
-            at = [(sizes[i], grids[i + 1]) for i in range(4)] + [(sizes[2 - i], grids[3 - i]) for i in range(3)]
-            knn += [f.neighbours(g, n, n) for f, (n, g) in zip(self.fusion, at)]
+            S, sizes = self.crop_size, self.image.stage_sizes(self.crop_size)
+            # encoder fusion i: stage i's map and point level i + 1; decoder fusion 4 + i: stage
+            # 2 - i's map size and level 3 - i, the same pairs as encoder fusions 2, 1, 0
+            levels = [choose]
+            for layer in self.point_down:
+                levels.append(levels[-1][:, ::layer.ratio])
+            enc = [f.neighbours(levels[i + 1], S, sizes[i], sizes[i]) for i, f in enumerate(self.fusion[:4])]
+            knn += enc + [enc[2 - i] if self.fusion[4 + i].k == self.fusion[2 - i].k else
+                          self.fusion[4 + i].neighbours(levels[3 - i], S, sizes[2 - i], sizes[2 - i])
+                          for i in range(3)]
         return dict(zip(self.graph_inputs, (img, points, choose, obj_idx, *knn)))
 
     def graph(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
@@ -577,6 +666,8 @@ class DMG6DNet(nn.Module):
         feats = [self.point_in(xyz[0])]
         n_img = 2 if self.normal_angle else 1
         x = torch.cat([dimg, img], dim=0) if self.normal_angle else dimg     # depth | angle, shared encoder
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         skips = []
         for i in range(4):
             x = self.image.stage(i, x)
@@ -679,7 +770,20 @@ class DMG6DNet(nn.Module):
 class DMG6DEstimator(CropPoseEstimator):
     """Registry ``dmg6d-depth``: :class:`DMG6DNet` behind the generic crop estimator (the pose
     is the network's voted + least-squares keypoint fit, see :meth:`DMG6DNet.select_poses`).
-    Depth-only by design: use the ``.depth`` factory."""
+    Depth-only by design: use the ``.depth`` factory.
+
+    Extra argument ``fuse``: run a :meth:`DMG6DNet.fused_for_inference` copy (BatchNorms
+    folded; same outputs to float rounding, faster on the CPU). None (default) fuses when the
+    network comes from a weights file and leaves a caller-supplied ``net`` (training,
+    validation during training) as it is.
+    """
 
     network_cls = DMG6DNet
     arch_name = "dmg6d"
+
+    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
+        from_weights = kw.get("net") is None
+        super().__init__(*args, **kw)
+        if fuse or (fuse is None and from_weights):
+            self.net = self.net.fused_for_inference().to(self.device)
+        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame

@@ -55,10 +55,12 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
 
 def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Gather along the point axis: x (B, N, C), idx (B, ...) -> (B, ..., C)."""
-    B, _, C = x.shape
-    flat = idx.reshape(B, -1)
-    out = x.gather(1, flat.unsqueeze(-1).expand(B, flat.shape[1], C))
-    return out.reshape(*idx.shape, C)
+    B, N, C = x.shape
+    # index_select on the flattened batch: the same values as gather with an expanded index,
+    # several times faster on the CPU
+    offset = (torch.arange(B, device=idx.device) * N).view(B, *([1] * (idx.ndim - 1)))
+    out = x.reshape(B * N, C).index_select(0, (idx + offset).reshape(-1))
+    return out.view(*idx.shape, C)
 
 
 def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
