@@ -8,6 +8,10 @@ targets were in the wrong frame, or misaligned with the sampled pixels, would no
 
     python benchmarks/gfanet_overfit.py --patches out/train/gfa/patches.npz --steps 300
     python benchmarks/gfanet_overfit.py --patches ... --net '{"mask_input": false, "coord_input": false}' --no-boxes
+    python benchmarks/gfanet_overfit.py --patches ... --net '{"dense_head": true}'
+
+The dense head trains on every mask pixel of its map; both columns are measured at the
+sampled pixels, so the figures compare with the sampled head's.
 """
 from __future__ import annotations
 
@@ -40,11 +44,14 @@ def main(argv: list[str] | None = None) -> int:
 
     models = list(load_builtin(with_grasps=False))
     crop = CropConfig(depth_window_m=float(max(m.diameter for m in models)))
-    ds = CropDataset(load_patches(args.patches)[:args.crops], crop, "rgbd", None)
+    net_kw = json.loads(args.net)
+    # the dense head's loss needs the crops' depth and mask maps
+    ds = CropDataset(load_patches(args.patches)[:args.crops], crop, "rgbd", None,
+                     dense_targets=bool(net_kw.get("dense_head", False)))
     objs = ObjectTensors.from_models(models)
     kw = {} if args.no_boxes else default_net_kwargs(GFANet, models)
     torch.manual_seed(args.seed)
-    net = GFANet(len(models), crop.num_points, crop.crop_size, **kw, **json.loads(args.net))
+    net = GFANet(len(models), crop.num_points, crop.crop_size, **kw, **net_kw)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     batches = []
     for i in range(0, len(ds) - 15, 16):

@@ -8,11 +8,19 @@ read). Reported: ADD(-S) < 0.1 d (ADD-S for the parts scored with ADD-S), mean 2
 projection error of the model points < 5 px (minimum over the symmetric GT poses), per
 object; and ms per part of ``estimate()`` (network + PnP) on calls of exactly --parts parts
 (the first --parts instances of the frames that have as many), median and p95 of the wall
-time, and the median of the process's CPU time (a loaded machine inflates the wall time).
+time, and the median of the process's CPU time (a loaded machine inflates the wall time),
+and the median wall time of the weighted PnP alone (``select_poses``).
 
     python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --json out.json
     python benchmarks/gfanet_rgb.py --dataset ../shared/data/lmo --objects ../shared/data/lmo/models \\
         --weights out/train/gfa-lmo/gfanet-rgbd.pt --render-masks
+
+Several ``--weights`` and several ``--pnp`` settings (weighted-PnP overrides, e.g.
+``top_k=64,refine_passes=1,ransac_iters=30``; ``default`` = the checkpoint's own) are scored
+on the same frames, each pair in turn (one record each, a list in the JSON):
+
+    python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --threads 1 --weights old.pt new.pt \
+        --pnp default top_k=64,refine_passes=1
 
 ``--render-masks``, for a dataset without ``mask_visib/``: each GT instance's visible mask is
 ray-cast from the annotated models at their GT poses (one id image per frame), so it is
@@ -48,7 +56,10 @@ def render_visible_masks(sample, lib) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--weights", default=None, help="gfanet-rgbd checkpoint (default: the shipped one)")
+    ap.add_argument("--weights", nargs="+", default=[None], help="gfanet-rgbd checkpoints (default: the shipped one)")
+    ap.add_argument("--pnp", nargs="+", default=["default"],
+                    help="weighted-PnP overrides KEY=VALUE[,KEY=VALUE] (top_k, refine_passes, ransac_iters, "
+                         "ransac_px, refine_iters), or 'default'")
     ap.add_argument("--objects", default="builtin", help="object library: 'builtin' or a BOP models dir")
     ap.add_argument("--dataset", default=None, help="BOP dataset folder (real RGB; default: generated frames)")
     ap.add_argument("--frames", type=int, default=60, help="generated frames, or at most this many dataset frames")
@@ -71,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     from cellpose6d.objects.library import load_library
 
     lib = load_library(args.objects, with_grasps=False)
-    est = GFANetEstimator.rgbd(weights=args.weights, num_threads=args.threads)
+    pnp_over = [parse_pnp(x) for x in args.pnp]
     if args.dataset:
         ds = BopDataset(args.dataset, load_depth=False)
         samples = [ds[i] for i in range(min(len(ds), args.frames))]
@@ -90,8 +101,47 @@ def main(argv: list[str] | None = None) -> int:
         samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, progress=True))
         source = f"{args.frames} generated frames (seed {args.seed}, {args.look} look)"
     syms = {m.name: symmetry_transforms(m) for m in lib}
-    rows, ms_part, cpu_part = [], [], []
-    for s in tqdm(samples, desc="frames"):
+    results = []
+    for w in args.weights:
+        est = GFANetEstimator.rgbd(weights=w, num_threads=args.threads)
+        base = dict(est.net.pnp)
+        for over in pnp_over:
+            est.net.pnp = {**base, **over}
+            res = score(est, samples, lib, syms, args, add_or_adds, proj_2d, gt_instances)
+            results.append({"command": "python " + " ".join(sys.argv), "source": source,
+                            "weights": str(est.weights_path), "pnp": est.net.pnp, **res})
+            print(json.dumps(results[-1], indent=2), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results[0] if len(results) == 1 else results, f, indent=2)
+    return 0
+
+
+def parse_pnp(spec: str) -> dict:
+    """'default' -> {}; 'top_k=64,refine_passes=1' -> {'top_k': 64, 'refine_passes': 1}."""
+    if spec == "default":
+        return {}
+    out = {}
+    for item in filter(None, spec.split(",")):
+        k, _, v = item.partition("=")
+        if k not in ("top_k", "refine_passes", "ransac_iters", "ransac_px", "refine_iters"):
+            raise SystemExit(f"--pnp: unknown key {k!r}")
+        out[k] = float(v) if k == "ransac_px" else int(v)
+    return out
+
+
+def score(est, samples, lib, syms, args, add_or_adds, proj_2d, gt_instances) -> dict:
+    """ADD(-S), projection and latency figures of ``est`` on ``samples`` (RGB only)."""
+    rows, ms_part, cpu_part, pnp_part = [], [], [], []
+    pnp = est.net.select_poses
+
+    def timed_pnp(out, batch):   # the PnP share of the latency call
+        t = time.perf_counter()
+        r = pnp(out, batch)
+        pnp_part.append((time.perf_counter() - t) * 1e3 / args.parts)
+        return r
+
+    for s in tqdm(samples, desc="frames", disable=True):
         insts, gts = gt_instances(s, lib, args.min_visib)
         if not insts:
             continue
@@ -99,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
         hyps = est.estimate(frame, insts, lib)
         if len(insts) >= args.parts:
             t0, c0 = time.perf_counter(), time.process_time()
+            est.net.select_poses = timed_pnp
             est.estimate(frame, insts[:args.parts], lib)
+            del est.net.select_poses
             ms_part.append((time.perf_counter() - t0) * 1e3 / args.parts)
             cpu_part.append((time.process_time() - c0) * 1e3 / args.parts)
         K = frame.intrinsics.K
@@ -118,8 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     rel = np.array([r[1] for r in rows])
     px = np.array([r[2] for r in rows])
     obj = np.array([r[0] for r in rows])
-    res = {
-        "command": "python " + " ".join(sys.argv), "source": source, "weights": str(est.weights_path),
+    return {
         "n": len(rows), "add(s)_0.1d": float(np.mean(rel < 0.1)), "proj_5px": float(np.mean(px < 5.0)),
         "median_add(s)_rel_d": float(np.median(rel)), "median_proj_px": float(np.median(px)),
         "per_object": {n: {"n": int((obj == n).sum()), "add(s)_0.1d": float(np.mean(rel[obj == n] < 0.1)),
@@ -128,13 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         "ms_per_part_median": float(np.median(ms_part)) if ms_part else None,
         "ms_per_part_p95": float(np.percentile(ms_part, 95)) if ms_part else None,
         "cpu_ms_per_part_median": float(np.median(cpu_part)) if cpu_part else None,
+        "pnp_ms_per_part_median": float(np.median(pnp_part)) if pnp_part else None,
         "threads": args.threads,
     }
-    print(json.dumps(res, indent=2))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0
 
 
 if __name__ == "__main__":

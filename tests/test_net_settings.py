@@ -44,7 +44,8 @@ def _dmg(**kw) -> DMG6DNet:
 def test_declared_settings_and_parsing():
     assert declared_settings(DMG6DNet) == {"gff": True, "normal_angle": True}
     assert declared_settings(CGAFNet) == {"graph_attention": True}
-    assert declared_settings(GFANet) == {"pfa": True, "gfam": True, "mask_input": True, "coord_input": True}
+    assert declared_settings(GFANet) == {"pfa": True, "gfam": True, "mask_input": True, "coord_input": True,
+                                         "dense_head": False, "pnp_points": 0, "pnp_refine_passes": 2}
     assert declared_settings(PixelFusionNet) == {}
     assert parse_net_settings(DMG6DNet, "gff=false, normal_angle=OFF") == {"gff": False, "normal_angle": False}
     assert parse_net_settings(GFANet, "pfa=0,gfam=yes") == {"pfa": False, "gfam": True}

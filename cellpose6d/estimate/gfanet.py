@@ -240,6 +240,39 @@ class CoordinateWeightHead(nn.Module):
         return o[..., :3], o[..., 3], emb
 
 
+class DenseCoordinateHead(CoordinateWeightHead):
+    """The coordinate/weight head as a dense map (GDR-Net / CDPN style): the per-pixel
+    feature of :class:`CoordinateWeightHead` upsampled bilinearly to the S x S crop, the same
+    per-pixel MLP and per-object layer on every pixel (3 coordinates + 1 weight logit), plus
+    a per-object visible-mask logit. The values at the ``choose`` pixels equal the sampled
+    head's for the same weights (bilinear sampling at pixel centres = bilinear upsampling),
+    so its layers warm-start from a sampled head's (only ``mask_out`` is new).
+    maps(f_out, stem, S, obj_idx) -> (coords (B,3,S,S) units, logit (B,S,S), mask_logit
+    (B,S,S), feat (B,width,S,S)); forward(...) as the sampled head's, at the ``choose`` pixels,
+    plus the mask logit there: (coords (B,N,3), logit (B,N), emb (B,N,width), mask_logit (B,N))."""
+
+    def __init__(self, num_objects: int, c_in: int, stem_width: int, width: int = 32, hidden: int = 64) -> None:
+        super().__init__(num_objects, c_in, stem_width, width, hidden)
+        self.mask_out = PerObjectLinear(num_objects, hidden, 1)
+
+    def maps(self, f_out: torch.Tensor, stem: torch.Tensor, S: int, obj_idx: torch.Tensor):
+        x = F.interpolate(f_out, size=stem.shape[-2:], mode="bilinear", align_corners=False) + self.skip(stem)
+        x = F.interpolate(self.conv(x), size=(S, S), mode="bilinear", align_corners=False)   # (B, width, S, S)
+        B = x.shape[0]
+        h = self.mlp(x.flatten(2).transpose(1, 2))                                        # (B, S*S, hidden)
+        o = self.out(h, obj_idx).transpose(1, 2).reshape(B, 4, S, S)
+        m = self.mask_out(h, obj_idx).reshape(B, S, S)
+        return o[:, :3], o[:, 3], m, x
+
+    def forward(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int, obj_idx: torch.Tensor):
+        c, logit, m, x = self.maps(f_out, stem, S, obj_idx)
+        idx = choose.unsqueeze(1)
+        coords = c.flatten(2).gather(2, idx.expand(-1, 3, -1)).transpose(1, 2)             # (B, N, 3)
+        emb = x.flatten(2).gather(2, idx.expand(-1, x.shape[1], -1)).transpose(1, 2)      # (B, N, width)
+        return (coords, logit.flatten(1).gather(1, choose), emb, m.flatten(1).gather(1, choose),
+                (c, logit, m))
+
+
 # ------------------------------------------------------------------------------ weighted PnP
 
 def _skew(a: np.ndarray) -> np.ndarray:
@@ -316,15 +349,20 @@ def weighted_gauss_newton(obj: np.ndarray, img: np.ndarray, weights: np.ndarray,
 
 def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.ndarray, ransac_px: float = 2.0,
                  ransac_iters: int = 100, refine_iters: int = 10, min_points: int = PNP_MIN_POINTS,
-                 ransac: bool = True) -> tuple[np.ndarray, np.ndarray, float, str]:
+                 ransac: bool = True, top_k: int = 0, refine_passes: int = 2
+                 ) -> tuple[np.ndarray, np.ndarray, float, str]:
     """Pose from weighted 2D-3D correspondences.
 
     obj (n, 3) m object frame, img (n, 2) px, weights (n,) in [0, 1], K (fx, fy, cx, cy) px.
     ``cv2.solvePnPRansac`` (EPnP, threshold ``ransac_px``) on the correspondences with positive
     weight, then :func:`weighted_gauss_newton` on its inliers, then once more on the
     inliers of the refined pose. ``ransac=False``: EPnP on all of them, no inlier selection.
+    ``top_k`` > 0: only the ``top_k`` correspondences of highest weight enter (fewer, better
+    ones: RANSAC's cost grows with their number); ``refine_passes`` 1: the refinement on
+    RANSAC's inliers only (no second inlier selection).
     Returns (R (3, 3), t (3,) m camera frame, score, reason): score = sum of the final
-    inliers' weights / n (in [0, 1]); a failed solve gives (I, 0, 0.0, reason).
+    inliers' weights / n (``top_k``: / the correspondences used; in [0, 1]); a failed solve
+    gives (I, 0, 0.0, reason).
     """
     obj = np.asarray(obj, np.float64)
     img = np.asarray(img, np.float64)
@@ -340,6 +378,8 @@ def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.nd
     if n_pix < min_points:
         return (*fail, f"PnP needs {min_points} distinct weighted pixels, got {n_pix}")
     idx = np.nonzero(ok)[0]
+    if 0 < top_k < len(idx):
+        idx = np.sort(idx[np.argsort(-w[idx], kind="stable")[:int(top_k)]])
     Km = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
     try:
         if ransac:
@@ -356,7 +396,7 @@ def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.nd
         return (*fail, f"PnP RANSAC found {0 if inl is None else len(inl)} inliers (< {min_points})")
     R, t = cv2.Rodrigues(rvec)[0], tvec.ravel().astype(np.float64)
     R, t = weighted_gauss_newton(obj[inl], img[inl], w[inl], K, R, t, refine_iters)
-    if ransac:
+    if ransac and refine_passes > 1:
         res = np.linalg.norm(reprojection_residuals(obj[idx], img[idx], K, R, t), axis=1)
         inl2 = idx[res < ransac_px]
         if len(inl2) >= min_points:
@@ -364,7 +404,7 @@ def weighted_pnp(obj: np.ndarray, img: np.ndarray, weights: np.ndarray, K: np.nd
             R, t = weighted_gauss_newton(obj[inl], img[inl], w[inl], K, R, t, refine_iters)
     if not (np.isfinite(R).all() and np.isfinite(t).all()) or t[2] <= 0:
         return (*fail, "PnP gave a pose behind the camera or non-finite")
-    return R, t, float(w[inl].sum() / n), ""
+    return R, t, float(w[inl].sum() / (len(idx) if top_k else n)), ""
 
 
 # ------------------------------------------------------------------------------ network
@@ -401,14 +441,19 @@ class GFANet(nn.Module):
     settings = {"pfa": "the point-wise feature attention on each scale (3.3)",
                 "gfam": "GFAM's pixel-pixel and channel attention (3.4)",
                 "mask_input": "the instance-mask input channel (not in the paper)",
-                "coord_input": "the CoordConv x / y input channels (not in the paper)"}
+                "coord_input": "the CoordConv x / y input channels (not in the paper)",
+                "dense_head": "the dense coordinate-map head: coordinates, weight and visible-mask logit on every "
+                              "crop pixel, trained on every mask pixel (GDR-Net / CDPN; not in the paper)",
+                "pnp_points": "PnP on this many highest-weight correspondences (0: all N)",
+                "pnp_refine_passes": "weighted refinements after RANSAC: 2 (again on the refined pose's inliers) or 1"}
 
     def __init__(self, num_objects: int, num_points: int, crop_size: int, in_channels: int = 3, *,
                  trunk_widths: Sequence[int] = (16, 32, 64, 128), pfa_reduction: int = 4, scale_width: int = 16,
                  gfam_channels: int = 64, head_width: int = 32, head_hidden: int = 64, coord_scale: float = 0.05,
                  pnp_ransac_px: float = 2.0, pnp_ransac_iters: int = 100, pnp_refine_iters: int = 10,
                  pfa: bool = True, gfam: bool = True, mask_input: bool = True, coord_input: bool = True,
-                 coord_boxes: Sequence | None = None) -> None:
+                 coord_boxes: Sequence | None = None, dense_head: bool = False, pnp_points: int = 0,
+                 pnp_refine_passes: int = 2, mask_loss_weight: float = 1.0) -> None:
         super().__init__()
         if num_objects < 1:
             raise InputError(f"GFANet: num_objects must be >= 1, got {num_objects}")
@@ -430,13 +475,19 @@ class GFANet(nn.Module):
         self.register_buffer("coord_centre", centre)
         self.register_buffer("coord_half", half)
         n_in = int(in_channels) + int(self.mask_input) + 2 * int(self.coord_input)
+        if pnp_points < 0 or (0 < pnp_points < PNP_MIN_POINTS) or pnp_refine_passes not in (1, 2):
+            raise InputError(f"GFANet: pnp_points must be 0 or >= {PNP_MIN_POINTS} and pnp_refine_passes 1 or 2, got "
+                             f"{pnp_points}, {pnp_refine_passes}")
         self.pnp = dict(ransac_px=float(pnp_ransac_px), ransac_iters=int(pnp_ransac_iters),
-                        refine_iters=int(pnp_refine_iters))
+                        refine_iters=int(pnp_refine_iters), top_k=int(pnp_points),
+                        refine_passes=int(pnp_refine_passes))
+        self.dense_head, self.mask_loss_weight = bool(dense_head), float(mask_loss_weight)
         self.features = FeatureExtractor(n_in, trunk_widths)
         self.pfa = (nn.ModuleList(PointwiseFeatureAttention(w, pfa_reduction) for w in self.features.widths)
                     if pfa else None)
         self.gfam = GeometryFeatureAggregation(self.features.widths, scale_width, gfam_channels, attention=gfam)
-        self.head = CoordinateWeightHead(num_objects, gfam_channels, self.features.widths[0], head_width, head_hidden)
+        head_cls = DenseCoordinateHead if self.dense_head else CoordinateWeightHead
+        self.head = head_cls(num_objects, gfam_channels, self.features.widths[0], head_width, head_hidden)
         self.emb_dim = int(head_width)
 
     @staticmethod
@@ -458,14 +509,32 @@ class GFANet(nn.Module):
     def graph(self, img: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor, return_attention: bool = False
               ) -> tuple[torch.Tensor, ...]:
         """The layers: coords (B, N, 3) m, conf (B, N), emb (B, N, D) (+ GFAM's w last)."""
+        r = self.layers(img, choose, obj_idx, return_attention)
+        return (r["coords"], r["conf"], r["emb"]) + ((r["attention"],) if return_attention else ())
+
+    def layers(self, img: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor, return_attention: bool = False,
+               return_maps: bool = False) -> dict[str, torch.Tensor]:
+        """The layers' outputs by name: coords (B, N, 3) m, conf (B, N) (the dense head: its
+        weight times its visible-mask probability, so pixels it places off the part weigh
+        little), emb (B, N, D), [attention]; ``return_maps`` (dense head): also coord_map
+        (B, 3, S, S) m, conf_logit_map and mask_logit_map (B, S, S)."""
         stem, feats = self.features(self.network_input(img, choose))
         if self.pfa is not None:
             feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
         g = self.gfam(feats, return_attention=return_attention)
         f_out, att = g if return_attention else (g, None)
-        coords, logit, emb = self.head(f_out, stem, choose, self.crop_size, obj_idx)
-        coords = self.coord_centre[obj_idx].unsqueeze(1) + coords * self.coord_half[obj_idx].unsqueeze(1)
-        return (coords, torch.sigmoid(logit), emb) + (() if att is None else (att,))
+        h = self.head(f_out, stem, choose, self.crop_size, obj_idx)
+        centre, half = self.coord_centre[obj_idx], self.coord_half[obj_idx]
+        coords = centre.unsqueeze(1) + h[0] * half.unsqueeze(1)
+        conf = torch.sigmoid(h[1]) * torch.sigmoid(h[3]) if self.dense_head else torch.sigmoid(h[1])
+        r = {"coords": coords, "conf": conf, "emb": h[2]}
+        if att is not None:
+            r["attention"] = att
+        if return_maps and self.dense_head:
+            c, logit, m = h[4]
+            r.update(coord_map=centre[..., None, None] + c * half[..., None, None], conf_logit_map=logit,
+                     mask_logit_map=m)
+        return r
 
     def network_input(self, img: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
         """The trunk's input (B, 3 [+1] [+2], S, S): the RGB crop, then (``mask_input``) the
@@ -493,16 +562,17 @@ class GFANet(nn.Module):
         out = {"coords": coords, "conf": raw["conf"], "emb": raw["emb"],
                "R": torch.full((B, N, 3, 3), nan, dtype=coords.dtype, device=coords.device),
                "trans": torch.full((B, N, 3), nan, dtype=coords.dtype, device=coords.device)}
-        if "attention" in raw:
-            out["attention"] = raw["attention"]
+        for k in ("attention", "coord_map", "conf_logit_map", "mask_logit_map"):
+            if k in raw:
+                out[k] = raw[k]
         return out
 
     def forward(self, img: torch.Tensor, points: torch.Tensor, choose: torch.Tensor, obj_idx: torch.Tensor,
                 return_attention: bool = False) -> dict[str, torch.Tensor]:
         check_crop_inputs(img, points, choose, obj_idx, self.num_objects, self.crop_size, self.in_channels, "GFANet")
-        raw = self.graph(*self.prepare(img, points, choose, obj_idx).values(), return_attention=return_attention)
-        names = self.graph_outputs + (("attention",) if return_attention else ())
-        return self.finish(dict(zip(names, raw)), points, obj_idx)
+        raw = self.layers(*self.prepare(img, points, choose, obj_idx).values(), return_attention=return_attention,
+                          return_maps=self.training)
+        return self.finish(raw, points, obj_idx)
 
     # -- pose ------------------------------------------------------------------------------
     def select_poses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
@@ -563,12 +633,61 @@ class GFANet(nn.Module):
         ``model_pts`` and ``discrete_sym_loss`` are unused (the loss is on coordinates, always
         the minimum over the symmetries)."""
         oi = batch["obj_idx"]
+        if "coord_map" in out:
+            return self.dense_loss(out, batch, objs, conf_weight)
         e, k = self.coordinate_errors(out["coords"], batch, objs.sym_T[oi.cpu()].to(out["coords"].device))
         d = objs.diameters[oi.cpu()].to(e).unsqueeze(1)
         e_rel = e / d
         c = out["conf"].clamp(1e-6, 1.0)
         loss = e_rel.mean() + (e_rel.detach() * c - float(conf_weight) * torch.log(c)).mean()
         return loss, {"dis": e.detach(), "sym_k": k}
+
+    def dense_loss(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], objs, conf_weight: float
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The dense head's loss (GDR-Net / CDPN style), on the whole S x S crop map:
+        L1 coordinate error / diameter averaged over every GT visible-mask pixel with depth,
+        the weight term of :meth:`training_loss` on the same pixels, and ``mask_loss_weight``
+        x BCE of the visible-mask logit on all pixels. Targets from the batch's
+        ``depth_map`` (B, S, S) m and ``mask_map`` (B, S, S) bool (un-augmented, cut with the
+        crop's box: :class:`cellpose6d.train.data.CropDataset` with ``dense_targets``), back-
+        projected with ``K_crop``: ``R_gt^T (X_cam - t_cam)``; the symmetry k per sample is
+        the one minimising the mean error at the ``choose`` pixels (chosen without gradient). Returns (loss, {"dis":
+        (B, N) L1 error at the ``choose`` pixels in m, as the sampled loss logs, "sym_k"})."""
+        if "depth_map" not in batch or "mask_map" not in batch:
+            raise InputError("GFANet.dense_loss: the batch needs depth_map and mask_map (B, S, S) (a CropDataset with "
+                             "dense_targets=True)")
+        cmap = out["coord_map"]
+        B, _, S, _ = cmap.shape
+        z = batch["depth_map"].to(cmap).reshape(B, -1)                       # (B, S*S) m
+        K = batch["K_crop"].to(cmap)
+        r = torch.arange(S, dtype=cmap.dtype, device=cmap.device)
+        u, v = r.repeat(S), r.repeat_interleave(S)                             # row-major crop pixels
+        cam = torch.stack([(u - K[:, 2:3]) * z / K[:, 0:1], (v - K[:, 3:4]) * z / K[:, 1:2], z], -1)
+        T = batch["T_cam_obj"].to(cmap)
+        gt = torch.einsum("bji,bnj->bni", T[:, :3, :3], cam - T[:, None, :3, 3])   # (B, S*S, 3) object frame
+        gm = batch["mask_map"].reshape(B, -1)
+        valid = (gm & (z > 0)).to(cmap)
+        n_valid = valid.sum(1).clamp_min(1.0)
+        pred = cmap.flatten(2).transpose(1, 2)                                # (B, S*S, 3)
+        oi = batch["obj_idx"].cpu()
+        sym = objs.sym_T[oi].to(cmap)
+        Rk, tk = sym[..., :3, :3], sym[..., :3, 3]
+        with torch.no_grad():   # k from the N sampled pixels (all on the mask): 16x cheaper than the map
+            ch = batch["choose"].unsqueeze(-1).expand(-1, -1, 3)
+            gc, pc, vc = gt.gather(1, ch), pred.gather(1, ch), valid.gather(1, batch["choose"])
+            gk = torch.einsum("bkji,bknj->bkni", Rk, gc.unsqueeze(1) - tk.unsqueeze(2))
+            k = (((pc.unsqueeze(1) - gk).abs().sum(-1) * vc.unsqueeze(1)).sum(-1)).argmin(1)
+        ar = torch.arange(B, device=cmap.device)
+        g = torch.einsum("bji,bnj->bni", Rk[ar, k], gt - tk[ar, k].unsqueeze(1))
+        d = objs.diameters[oi].to(cmap).unsqueeze(1)
+        e_rel = (pred - g).abs().sum(-1) / d                                    # (B, S*S)
+        c = torch.sigmoid(out["conf_logit_map"].reshape(B, -1)).clamp(1e-6, 1.0)
+        coord = ((e_rel * valid).sum(1) / n_valid).mean()
+        conf = (((e_rel.detach() * c - float(conf_weight) * torch.log(c)) * valid).sum(1) / n_valid).mean()
+        mask = F.binary_cross_entropy_with_logits(out["mask_logit_map"].reshape(B, -1), gm.to(cmap))
+        with torch.no_grad():
+            dis = (pred - g).abs().sum(-1).gather(1, batch["choose"])
+        return coord + conf + self.mask_loss_weight * mask, {"dis": dis, "sym_k": k}
 
 
 def rgb_crop(rgb: np.ndarray, fx: float, fy: float, cx: float, cy: float, mask: np.ndarray, box: np.ndarray,

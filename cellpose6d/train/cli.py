@@ -83,7 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tiny", action="store_true", help="very narrow networks (smoke runs and tests only)")
     p.add_argument("--net", default="", metavar="KEY=VALUE[,KEY=VALUE]",
                    help="network settings, the papers' ablation switches: dmg6d-depth gff=false, normal_angle=false; "
-                        "cgaf-rgbd/-depth graph_attention=false; gfanet-rgbd pfa=false, gfam=false (kept in the "
+                        "cgaf-rgbd/-depth graph_attention=false; gfanet-rgbd pfa=false, gfam=false, and its dense "
+                        "coordinate-map head dense_head=true with pnp_points=K, pnp_refine_passes=1|2 (kept in the "
                         "checkpoint: the estimator rebuilds the same network)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (log lines only)")
     p.add_argument("--workers", type=int, default=2, help="--segmenter: processes rendering the synthetic frames")

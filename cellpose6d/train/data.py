@@ -234,15 +234,19 @@ class CropDataset(torch.utils.data.Dataset):
     Item: dict of tensors img (C, S, S), points (N, 3), choose (N,), obj_idx (), centroid (3,)
     float64, K_crop (4,) float64 crop intrinsics fx, fy, cx, cy (px), R_gt (3, 3), t_gt (3,)
     (object origin in the centred camera frame), T_cam_obj (4, 4) float64, index ().
+    ``dense_targets`` (GFA-Net's dense head): also depth_map (S, S) float32 m and mask_map
+    (S, S) bool, the un-augmented patch depth and GT visible mask cut with the crop's own
+    (jittered) box, nearest-neighbour, so crop pixel (u, v) back-projects with K_crop.
     """
 
     def __init__(self, patches: list[InstancePatch], cfg: CropConfig, modality: str,
-                 augment: AugmentConfig | None = None, seed: int = 0) -> None:
+                 augment: AugmentConfig | None = None, seed: int = 0, dense_targets: bool = False) -> None:
         if not patches:
             raise DatasetError("no training instances: the data has no GT instance of the chosen objects with "
                                "enough visible depth")
         self.patches, self.cfg, self.modality = patches, cfg, modality
         self.augment, self.seed, self.epoch = augment, int(seed), 0
+        self.dense_targets = bool(dense_targets)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -253,7 +257,7 @@ class CropDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         p = self.patches[i]
         depth = p.depth.astype(np.float32) * np.float32(DEPTH_UNIT_M)
-        crop = None
+        crop, box = None, p.box
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, int(i)])
             a = self.augment
@@ -263,11 +267,17 @@ class CropDataset(torch.utils.data.Dataset):
             box = jitter_box(p.box, rng, a.shift, a.scale)
             crop = build_crop(d, *p.K, m, box, self.cfg, self.modality, rgb=rgb, rng=rng)
         if crop is None or isinstance(crop, str):  # no augmentation, or it removed too many points
+            box = p.box
             crop = build_crop(depth, *p.K, p.mask, p.box, self.cfg, self.modality, rgb=p.rgb, rng=None)
         if isinstance(crop, str):
             raise DatasetError(f"patch {i}: {crop}")
         T = p.T_cam_obj
-        return {"img": torch.from_numpy(crop.img), "points": torch.from_numpy(crop.points),
+        extra = {}
+        if self.dense_targets:
+            S = self.cfg.crop_size
+            extra = {"depth_map": torch.from_numpy(warp(depth, box, S, nearest=True)),
+                     "mask_map": torch.from_numpy(warp(p.mask.astype(np.uint8), box, S, nearest=True) > 0)}
+        return extra | {"img": torch.from_numpy(crop.img), "points": torch.from_numpy(crop.points),
                 "choose": torch.from_numpy(crop.choose), "obj_idx": torch.tensor(p.obj_index, dtype=torch.long),
                 "centroid": torch.from_numpy(crop.centroid), "K_crop": torch.from_numpy(crop.K_crop),
                 "R_gt": torch.from_numpy(T[:3, :3].astype(np.float32)),

@@ -208,6 +208,8 @@ def run_training(estimator: str, library: ObjectLibrary, data: DataSpec, out_dir
                   "in_channels": 3, **declared_settings(cls.network_cls), **default_net_kwargs(cls.network_cls, models),
                   **(net_kwargs or {})}   # settings explicit: a later change of a default cannot rebuild another net
     net = cls.network_cls(**net_kwargs)
+    # a dense-map head (GFA-Net's) trains on every mask pixel: the crops carry the depth and mask maps
+    train_ds.dense_targets = bool(getattr(net, "dense_head", False))
     if init_weights is not None:
         warm_start(net, Path(init_weights), cls.arch_name, modality, names, crop, log)
     meta = {"format": FORMAT_ESTIMATOR, "architecture": cls.arch_name, "network_class": cls.network_cls.__name__,
