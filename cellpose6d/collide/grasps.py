@@ -615,10 +615,14 @@ class _RankedBoxes:
         self.skip = skip  # (n,) per row, an object it is not measured against (its own part)
         self._lower: np.ndarray | None = None  # (n, boxes x objects) lower bounds, less the pad
         self._order: np.ndarray | None = None  # each row's (box, object) pairs, nearest bounds first
+        self._cap = 0.0  # the cap of the bounds made
         self.req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)  # ~10x faster box-box
 
-    def _bounds(self) -> None:
-        """The lower bounds of every grasp of the batch at once (one vectorised pass)."""
+    def _bounds(self, cap: float) -> None:
+        """The lower bounds of every grasp of the batch at once (one vectorised pass), for
+        clearances capped at ``cap``: the oriented boxes' gap is measured only for the pairs
+        whose axis-aligned gap is under the cap (the others come after every pair a capped
+        search visits, whichever bound they hold)."""
         lo, hi = self.boxes.bounds(0.0)
         gap = np.maximum(np.maximum(self.lo[None, None] - hi[:, :, None], lo[:, :, None] - self.hi[None, None]), 0.0)
         lower = np.sqrt((gap ** 2).sum(axis=3))  # (n, boxes, objects)
@@ -628,10 +632,12 @@ class _RankedBoxes:
             bound[rows, :, self.skip] = False
             lower[~bound] = np.inf
         if self.obbs is not None:
-            lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs, bound))
+            near = bound & (lower - BROAD_PHASE_PAD_M < cap)
+            lower = np.maximum(lower, self.boxes.separation(0.0, *self.obbs, near))
             self.boxes.prepare(rows)
         self._lower = (lower - BROAD_PHASE_PAD_M).reshape(len(lower), -1)
         self._order = np.argsort(self._lower, axis=1, kind="stable")
+        self._cap = float(cap)
 
     def clearance(self, grasp: int, cap: float) -> float:
         """Smallest fcl distance (m) of grasp ``grasp``'s boxes to the scene, capped at ``cap``.
@@ -641,8 +647,8 @@ class _RankedBoxes:
         if not self.objs:
             return cap
         k = self.pos[grasp]
-        if self._lower is None:
-            self._bounds()
+        if self._lower is None or cap > self._cap:
+            self._bounds(cap)
         lower = self._lower[k]
         n_obj = len(self.objs)
         best = cap
