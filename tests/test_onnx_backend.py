@@ -239,9 +239,10 @@ def test_pipeline_gives_its_thread_count_to_the_onnx_sessions(onnx_cache):
         torch.set_num_threads(before)
 
 
-def tiny_estimator(arch: str, lib, backend: str, settings: dict | None = None):
+def tiny_estimator(arch: str, lib, backend: str, settings: dict | None = None, **est_kw):
     """An untrained tiny network of ``arch`` ("dmg6d" or "gfanet") for ``lib`` behind its crop
-    estimator (32 px crops, 64 points); the same weights for every call (seed 0)."""
+    estimator (32 px crops, 64 points); the same weights for every call (seed 0). ``est_kw``
+    go to the estimator (e.g. ``fuse``)."""
     from cellpose6d.estimate.crops import CropConfig
     from cellpose6d.estimate.dmg6d import DMG6DEstimator, DMG6DNet
     from cellpose6d.estimate.gfanet import GFANet, GFANetEstimator
@@ -256,7 +257,7 @@ def tiny_estimator(arch: str, lib, backend: str, settings: dict | None = None):
     torch.manual_seed(0)
     net = net_cls(**kw)
     return est_cls(modality=modality, net=net, meta=crop_net_meta(net_cls, arch, modality, lib, kw, crop),
-                   num_threads=None, backend=backend)
+                   num_threads=None, backend=backend, **est_kw)
 
 
 def crop_batch(est, frame, given):
@@ -269,10 +270,14 @@ def crop_batch(est, frame, given):
 
 
 @needs_ort
-@pytest.mark.parametrize("settings", [{}, {"gff": False, "normal_angle": False}], ids=["full", "no-gff-no-angle"])
-def test_dmg6d_onnx_matches_torch(settings, scene, onnx_cache):
+@pytest.mark.parametrize("settings,fuse", [({}, True), ({"gff": False, "normal_angle": False}, False)],
+                         ids=["full-fused", "no-gff-no-angle"])
+def test_dmg6d_onnx_matches_torch(settings, fuse, scene, onnx_cache):
+    """fuse: both backends run the BatchNorm-folded channels-last copy (what the estimator
+    loads from a weights file)."""
     lib, frame, given = scene
-    est_t, est_o = (tiny_estimator("dmg6d", lib, b, settings) for b in ("torch", "onnx"))
+    est_t, est_o = (tiny_estimator("dmg6d", lib, b, settings, fuse=fuse) for b in ("torch", "onnx"))
+    assert est_t.net.channels_last == fuse
     batch = crop_batch(est_t, frame, given)
     a, b = est_t.run_network(batch), est_o.run_network(batch)   # 6 crops: another batch size than exported
     assert set(a) == set(b)

@@ -150,8 +150,13 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
     integer lattice both grids lie on: a map pixel's x offset from a point is
     ``((2j + 1) S - (2u + 1) w) / (S w)``, so the squared distance in lattice units times n
     plus the point index is an exact integer key, unique per point, and the k smallest keys
-    (k passes of a minimum, each above the last) give the neighbours without a sort or top-k."""
+    (k passes of a minimum, each above the last) give the neighbours without a sort or top-k.
+    Batch elements go in chunks of at most ~2^18 keys (1 MB), which stay in the CPU cache
+    over the k passes."""
     B, n = choose.shape
+    chunk = max(1, (1 << 18) // max(1, int(h) * int(w) * n))
+    if B > chunk:
+        return torch.cat([pixel_knn(choose[i:i + chunk], S, h, w, k) for i in range(0, B, chunk)])
     k = min(int(k), n)
     S, h, w = int(S), int(h), int(w)
     gx, gy = math.gcd(S, w), math.gcd(S, h)
@@ -639,9 +644,17 @@ class DMG6DNet(nn.Module):
         """The graph's inputs: the contract's four, each encoder layer's k-NN (B, n_l+1, k) among
         the previous level, each decoder layer's nearest coarser point (B, n_l) (levels 3, 2,
         1, 0) and each fusion's k points nearest every map pixel (B, hw, k)."""
-        xyz, grids = self.point_levels(points, choose)
-        knn = [layer.neighbours(xyz[i]) for i, layer in enumerate(self.point_down)]
-        knn += [PointUp.nearest(xyz[lvl], xyz[lvl + 1]) for lvl in (3, 2, 1, 0)]
+        xyz, _ = self.point_levels(points, choose)
+        down, up = [], []
+        with torch.no_grad():
+            for i, layer in enumerate(self.point_down):
+                # one distance matrix per level pair: the kept points' k nearest previous points
+                # (PointDown.neighbours) and, down its columns, each previous point's nearest kept
+                # point (PointUp.nearest; exact differences, so the same values either way round)
+                d = torch.cdist(xyz[i + 1], xyz[i], compute_mode="donot_use_mm_for_euclid_dist")
+                down.append(d.topk(min(layer.k, d.shape[-1]), dim=-1, largest=False, sorted=True).indices)
+                up.append(d.argmin(1))
+        knn = down + [up[lvl] for lvl in (3, 2, 1, 0)]
         if self.fusion is not None:
             S, sizes = self.crop_size, self.image.stage_sizes(self.crop_size)
             # encoder fusion i: stage i's map and point level i + 1; decoder fusion 4 + i: stage
