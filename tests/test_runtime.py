@@ -101,3 +101,36 @@ def test_warmup_fills_every_models_caches():
     for m in pipe.library:
         keys = {k[0] if isinstance(k, tuple) else k for k in model_cache(m)}
         assert {"fpfh", "tree"} <= keys, (m.name, keys)  # FPFH features and the fit KD-tree
+
+
+def test_glue_threads_one_torch_thread_around_onnx_stages_only():
+    """Around a stage whose network runs in onnxruntime torch runs on one thread (and gets its
+    count back after, also on error); other stages keep the pipeline's thread count."""
+    import threading
+
+    import torch
+
+    from cellpose6d.pipeline import _glue_threads
+
+    class Stage:
+        def __init__(self, backend):
+            self.backend = backend
+
+    seen = {}
+
+    def work():
+        torch.set_num_threads(2)
+        with _glue_threads(Stage("onnx")):
+            seen["onnx"] = torch.get_num_threads()
+        seen["after"] = torch.get_num_threads()
+        with _glue_threads(Stage("torch")):
+            seen["torch"] = torch.get_num_threads()
+        with pytest.raises(RuntimeError):
+            with _glue_threads(Stage("onnx")):
+                raise RuntimeError("stage failed")
+        seen["after_error"] = torch.get_num_threads()
+
+    t = threading.Thread(target=work)  # a thread's own setting: the test runner's is left alone
+    t.start()
+    t.join()
+    assert seen == {"onnx": 1, "after": 2, "torch": 2, "after_error": 2}
