@@ -22,6 +22,9 @@ on the same frames, each pair in turn (one record each, a list in the JSON):
     python benchmarks/gfanet_rgb.py --frames 60 --seed 777 --threads 1 --weights old.pt new.pt \
         --pnp default top_k=64,refine_passes=1
 
+``--frames-cache F.npz`` renders the generated frames once and reads them back in later runs
+(the same figures; a latency run on an idle machine then spends no time rendering).
+
 ``--render-masks``, for a dataset without ``mask_visib/``: each GT instance's visible mask is
 ray-cast from the annotated models at their GT poses (one id image per frame), so it is
 occluded by the other annotated objects only, not by unannotated clutter.
@@ -33,6 +36,7 @@ import dataclasses
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render-masks", action="store_true",
                     help="dataset without mask_visib/: ray-cast the visible masks of the annotated models at "
                          "their GT poses (occluded by each other only)")
+    ap.add_argument("--frames-cache", default=None, metavar="NPZ",
+                    help="generated frames: load them from this file if it exists, else render and save them there "
+                         "(RGB, intrinsics and GT only)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -98,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         from cellpose6d.data.synth.generator import iter_synth_frames
 
         cfg = SynthConfig.randomised() if args.look == "randomised" else None
-        samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, progress=True))
+        if args.frames_cache and Path(args.frames_cache).is_file():
+            samples = load_frames(args.frames_cache, (args.frames, args.seed, args.look))
+        else:
+            samples = list(iter_synth_frames(lib, args.frames, seed=args.seed, config=cfg, progress=True))
+            if args.frames_cache:
+                save_frames(args.frames_cache, samples, (args.frames, args.seed, args.look))
         source = f"{args.frames} generated frames (seed {args.seed}, {args.look} look)"
     syms = {m.name: symmetry_transforms(m) for m in lib}
     results = []
@@ -115,6 +127,40 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as f:
             json.dump(results[0] if len(results) == 1 else results, f, indent=2)
     return 0
+
+
+def save_frames(path: str, samples: list, key: tuple) -> None:
+    """The RGB images, intrinsics and GT (poses, visible masks, visib_fract) of ``samples``."""
+    g = [(i, x) for i, s in enumerate(samples) for x in s.gt if x.mask_visib is not None]
+    K = [s.frame.intrinsics for s in samples]
+    if any(k.dist is not None for k in K):
+        raise SystemExit("--frames-cache: frames with lens distortion are not cached")
+    np.savez_compressed(path, key=np.array([str(k) for k in key]), rgb=np.stack([s.frame.rgb for s in samples]),
+                        K=np.array([[k.fx, k.fy, k.cx, k.cy, k.width, k.height] for k in K]),
+                        ids=np.array([[s.scene_id, s.im_id] for s in samples]),
+                        g_frame=np.array([i for i, _ in g]), g_obj=np.array([x.obj_id for _, x in g]),
+                        g_T=np.array([x.T_cam_obj for _, x in g]), g_vf=np.array([x.visib_fract for _, x in g]),
+                        g_index=np.array([x.gt_index for _, x in g]),
+                        g_mask=np.packbits(np.array([x.mask_visib for _, x in g]), axis=-1))
+
+
+def load_frames(path: str, key: tuple) -> list:
+    """The samples :func:`save_frames` wrote (RGB only: no depth), checked against (frames, seed, look)."""
+    from cellpose6d.data.bop import BopSample, GTInstance
+    from cellpose6d.types import CameraIntrinsics, Frame
+
+    with np.load(path, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    if list(a["key"]) != [str(k) for k in key]:
+        raise SystemExit(f"--frames-cache {path} holds frames {list(a['key'])}, not {[str(k) for k in key]}")
+    out = []
+    for i, (k, ids) in enumerate(zip(a["K"], a["ids"])):
+        W, H = int(k[4]), int(k[5])
+        intr = CameraIntrinsics(fx=float(k[0]), fy=float(k[1]), cx=float(k[2]), cy=float(k[3]), width=W, height=H)
+        gts = [GTInstance(int(a["g_obj"][j]), a["g_T"][j], np.unpackbits(a["g_mask"][j], axis=-1, count=W).astype(bool),
+                          float(a["g_vf"][j]), int(a["g_index"][j])) for j in np.nonzero(a["g_frame"] == i)[0]]
+        out.append(BopSample(int(ids[0]), int(ids[1]), Frame(depth=None, intrinsics=intr, rgb=a["rgb"][i]), gts))
+    return out
 
 
 def parse_pnp(spec: str) -> dict:
