@@ -48,11 +48,11 @@ def test_pixel_knn_equals_sorted_distances(S, h, w, n):
 
 
 def test_pixel_knn_chunks_and_small_k():
-    choose = torch.randint(0, 64 * 64, (7, 128), generator=torch.Generator().manual_seed(1))
-    whole = torch.cat([pixel_knn(choose[i:i + 1], 64, 32, 32, 4) for i in range(7)])
+    choose = torch.randint(0, 64 * 64, (9, 128), generator=torch.Generator().manual_seed(1))   # 2 chunks
+    whole = torch.cat([pixel_knn(choose[i:i + 1], 64, 32, 32, 4) for i in range(9)])
     assert torch.equal(pixel_knn(choose, 64, 32, 32, 4), whole)
     assert torch.equal(pixel_knn(choose, 64, 32, 32, 1), whole[..., :1])
-    assert pixel_knn(choose[:, :3], 64, 8, 8, 5).shape == (7, 64, 3)      # k capped at the points
+    assert pixel_knn(choose[:, :3], 64, 8, 8, 5).shape == (9, 64, 3)      # k capped at the points
 
 
 def test_box_sum_equals_window_sum():

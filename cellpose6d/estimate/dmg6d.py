@@ -150,11 +150,11 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
     integer lattice both grids lie on: a map pixel's x offset from a point is
     ``((2j + 1) S - (2u + 1) w) / (S w)``, so the squared distance in lattice units times n
     plus the point index is an exact integer key, unique per point, and the k smallest keys
-    (k passes of a minimum, each above the last) give the neighbours without a sort or top-k.
-    Batch elements go in chunks of at most ~2^18 keys (1 MB), which stay in the CPU cache
-    over the k passes."""
+    (k passes of a minimum, each taking the found key out) give the neighbours without a sort
+    or top-k.
+    Batch elements go in chunks of at most ~2^20 keys (4 MB of scratch memory)."""
     B, n = choose.shape
-    chunk = max(1, (1 << 18) // max(1, int(h) * int(w) * n))
+    chunk = max(1, (1 << 20) // max(1, int(h) * int(w) * n))
     if B > chunk:
         return torch.cat([pixel_knn(choose[i:i + chunk], S, h, w, k) for i in range(0, B, chunk)])
     k = min(int(k), n)
@@ -177,17 +177,12 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
     key = (ay.square() * (wy * n)).unsqueeze(2) + (ax.square() * (wx * n) + idx).unsqueeze(1)   # (B, h, w, n)
     key = key.view(B, h * w, n)
     out = torch.empty(B, h * w, k, dtype=dtype, device=choose.device)
-    m = key.amin(-1, keepdim=True)
-    out[..., :1] = m
-    if k > 1:
-        top = torch.iinfo(dtype).max
-        buf = torch.empty_like(key)
-        for i in range(1, k):
-            m1 = m + 1
-            # keys <= m wrap to large positive values: the minimum is the next key above m
-            torch.sub(key, m1, out=buf).bitwise_and_(top)
-            m = buf.amin(-1, keepdim=True).add_(m1)
-            out[..., i:i + 1] = m
+    top = torch.iinfo(dtype).max
+    for i in range(k):
+        m = key.amin(-1, keepdim=True)
+        out[..., i:i + 1] = m
+        if i + 1 < k:   # the key's own column (its index part) is taken out of the next passes
+            key.scatter_(-1, (m % n).long(), top)
     return (out % n).long()
 
 
