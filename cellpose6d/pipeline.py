@@ -242,8 +242,7 @@ class Pipeline:
                              f"{type(instances).__name__}{getattr(instances, 'shape', '')}; a (K, H, W) stack is "
                              "not taken as K masks: pass list(stack)")
         with _timer(timings, "segment"):
-            with _glue_threads(self.segmenter):
-                insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
+            insts = self.segmenter.segment(frame, self.library, self.cell, given=instances)
         for i, inst in enumerate(insts):
             if inst.mask.shape != frame.shape:
                 raise InputError(f"instance {i} mask is {inst.mask.shape}, frame is {frame.shape}")
@@ -709,11 +708,12 @@ def top_candidates(hyps: list[Hypothesis], k: int, key=None) -> list[Hypothesis]
 
 @contextmanager
 def _glue_threads(stage) -> Iterator[None]:
-    """torch on one thread (this thread's setting; restored after) around a stage whose
+    """torch on one thread (this thread's setting; restored after) around an estimator whose
     network runs in onnxruntime (``backend == "onnx"``, its own fixed thread count): torch is
     left with the small tensor ops around the graph (crop batches, farthest point sampling,
     k-NN searches, pose fits), for which waking a second OpenMP thread per op costs more than
-    it saves. Each of those ops gives the same result on any thread count."""
+    it saves, most of all when another process holds a core. Each of those ops gives the same
+    result on any thread count. (The segmenters set their own torch thread count.)"""
     torch = sys.modules.get("torch")
     if torch is None or getattr(stage, "backend", None) != "onnx" or torch.get_num_threads() == 1:
         yield
