@@ -163,6 +163,23 @@ def test_occluded_space_behind_observed_surface():
     assert scene.behind_observed(top[None], exclude=names[1])[0] == 0.0  # not behind its own pixels
 
 
+def test_behind_observed_rows_is_each_rows_own_test_in_any_order():
+    """The batched test equals ``behind_observed`` row by row, whatever order the rows'
+    excluded parts come in (runs of equal ones, alternating, None), points off-image included."""
+    frame, insts, hyps = _frame([_T(0.0, 0.0), _T(0.1, 0.0)])
+    scene, names = GraspFilter().build_scene(frame, hyps, LIB, CELL, insts)
+    rng = np.random.default_rng(3)
+    c = np.mean([_T(0.0, 0.0)[:3, 3], _T(0.1, 0.0)[:3, 3]], axis=0)
+    pts = c + rng.uniform(-0.3, 0.3, (7, 50, 3))  # some behind, some in front, some off the image
+    pts[0, :5, 2] = -0.1                          # behind the camera
+    for ex in ([names[0]] * 3 + [names[1]] * 4, [names[0], names[1]] * 3 + [None],
+               [None, names[1], names[1], names[0], None, names[0], names[1]]):
+        got = scene.behind_observed_rows(pts, ex)
+        want = np.stack([scene.behind_observed(p, exclude=e) for p, e in zip(pts, ex)])
+        assert (got > 0).any() and (got == 0).any()
+        np.testing.assert_array_equal(got, want)
+
+
 def test_no_hand_eye_skips_static_geometry_with_note():
     frame, insts, hyps = _frame([_T(0.2 - 0.03 - 0.004, 0.0)], T_base_cam=None)
     cell = CELL.with_camera(K, None)

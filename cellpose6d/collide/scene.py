@@ -321,6 +321,12 @@ def surface_stride(depth: np.ndarray, c: float) -> int | None:
     return max(1, int(round(c / float(np.median(depth[valid])))))
 
 
+def _flat(a: np.ndarray) -> np.ndarray:
+    """``a`` as a flat view (a copy only when it is not contiguous): pixel (v, u) of an
+    (H, W) image is element v * W + u."""
+    return a.reshape(-1)
+
+
 def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     """``mask`` (H, W) bool dilated by a (2 px + 1)^2 square. Only the window of its True
     pixels' box grown by ``px`` can change (beyond it every neighbour is False, like the
@@ -694,26 +700,33 @@ class CollisionScene:
         if self.frame is None or self.frame.depth is None:
             return np.zeros(shp)
         D, K = self.frame.depth, self.frame.intrinsics
+        H, W = D.shape
         P = points.reshape(-1, 3)
         z = P[:, 2]
         front = z > 1e-6
         zs = np.where(front, z, 1.0)
         u = np.round(K.fx * P[:, 0] / zs + K.cx).astype(np.int64)
         v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
-        # the points projecting into the image, compressed once: every later step (depth,
-        # own pixels, the depth test) works on them alone
-        i = np.flatnonzero(front & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height))
-        vi, ui = v[i], u[i]
-        d = D[vi, ui].astype(np.float64)
+        # the points projecting into the image, compressed once (ascending): every later step
+        # (depth, own pixels, the depth test) works on them alone, by flat pixel index
+        i = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
+        lin = v[i] * W + u[i]
+        d = _flat(D)[lin].astype(np.float64)
         keep = d > 0
         per_row = int(np.prod(shp[1:], dtype=int))
-        names = [n for n in dict.fromkeys(excludes) if n is not None and n in self.own_pixels]
-        if names and per_row > 0:
-            code = {n: k for k, n in enumerate(names)}
-            row_code = np.array([code.get(e, -1) for e in excludes])[i // per_row]
-            for k, name in enumerate(names):
-                m = keep & (row_code == k)
-                keep[m] = ~self.own_pixels[name][vi[m], ui[m]]
+        if per_row > 0:
+            # rows excluding the same part come in runs (a part's grasps are consecutive): the
+            # run's points are one slice of the compressed points
+            r0 = 0
+            for r1 in range(1, len(excludes) + 1):
+                if r1 < len(excludes) and excludes[r1] == excludes[r0]:
+                    continue
+                own = self.own_pixels.get(excludes[r0]) if excludes[r0] is not None else None
+                if own is not None:
+                    a, b = np.searchsorted(i, (r0 * per_row, r1 * per_row))
+                    if b > a:
+                        keep[a:b] &= ~_flat(own)[lin[a:b]]
+                r0 = r1
         i, d = i[keep], d[keep]
         b = np.zeros(P.shape[0])
         b[i] = z[i] - d - self.noise_tol(d)
