@@ -66,6 +66,16 @@ def test_dense_head_equals_the_sampled_head_at_the_sampled_pixels_and_maps_only_
     # the map at the choose pixels is the sampled output
     flat = t["coord_map"].flatten(2).transpose(1, 2)
     assert torch.allclose(flat.gather(1, b["choose"].unsqueeze(-1).expand(-1, -1, 3)), t["coords"], atol=1e-6)
+    # inference evaluates the head at the choose pixels only: the same values as the maps there
+    new.eval()
+    with torch.no_grad():
+        stem, feats = new.features(new.network_input(b["img"], b["choose"]))
+        f_out = new.gfam([p(f) for p, f in zip(new.pfa, feats)])
+        pt = new.head(f_out, stem, b["choose"], 32, b["obj_idx"])
+        mp = new.head(f_out, stem, b["choose"], 32, b["obj_idx"], maps=True)
+    assert pt[4] is None and mp[4][0].shape == (2, 3, 32, 32)
+    for i in range(4):
+        assert torch.allclose(pt[i], mp[i], atol=1e-5), i
 
 
 def test_dense_targets_line_up_with_the_sampled_points(toy):

@@ -228,6 +228,12 @@ class CoordinateWeightHead(nn.Module):
         self.width = int(width)
 
     def forward(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int, obj_idx: torch.Tensor):
+        emb = self.point_features(f_out, stem, choose, S)
+        o = self.out(self.mlp(emb), obj_idx)
+        return o[..., :3], o[..., 3], emb
+
+    def point_features(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int) -> torch.Tensor:
+        """The per-pixel feature at the ``choose`` pixel centres, (B, N, width)."""
         x = F.interpolate(f_out, size=stem.shape[-2:], mode="bilinear", align_corners=False) + self.skip(stem)
         x = self.conv(x)
         u = (choose % S).to(x.dtype)
@@ -235,9 +241,7 @@ class CoordinateWeightHead(nn.Module):
         # crop pixel centres in normalised coordinates (align_corners=False, like F.interpolate)
         grid = torch.stack([(u + 0.5) / S * 2 - 1, (v + 0.5) / S * 2 - 1], dim=-1).unsqueeze(1)
         emb = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        emb = emb.squeeze(2).transpose(1, 2)                                   # (B, N, width)
-        o = self.out(self.mlp(emb), obj_idx)
-        return o[..., :3], o[..., 3], emb
+        return emb.squeeze(2).transpose(1, 2)                                  # (B, N, width)
 
 
 class DenseCoordinateHead(CoordinateWeightHead):
@@ -246,10 +250,13 @@ class DenseCoordinateHead(CoordinateWeightHead):
     per-pixel MLP and per-object layer on every pixel (3 coordinates + 1 weight logit), plus
     a per-object visible-mask logit. The values at the ``choose`` pixels equal the sampled
     head's for the same weights (bilinear sampling at pixel centres = bilinear upsampling),
-    so its layers warm-start from a sampled head's (only ``mask_out`` is new).
+    so its layers warm-start from a sampled head's (only ``mask_out`` is new), and inference,
+    which needs the ``choose`` pixels only, evaluates the MLP there only (the maps are for
+    the training loss).
     maps(f_out, stem, S, obj_idx) -> (coords (B,3,S,S) units, logit (B,S,S), mask_logit
-    (B,S,S), feat (B,width,S,S)); forward(...) as the sampled head's, at the ``choose`` pixels,
-    plus the mask logit there: (coords (B,N,3), logit (B,N), emb (B,N,width), mask_logit (B,N))."""
+    (B,S,S), feat (B,width,S,S)); forward(..., maps=False) as the sampled head's, at the
+    ``choose`` pixels, plus the mask logit there: (coords (B,N,3), logit (B,N), emb (B,N,width),
+    mask_logit (B,N), the maps' first three when ``maps`` else None)."""
 
     def __init__(self, num_objects: int, c_in: int, stem_width: int, width: int = 32, hidden: int = 64) -> None:
         super().__init__(num_objects, c_in, stem_width, width, hidden)
@@ -264,7 +271,13 @@ class DenseCoordinateHead(CoordinateWeightHead):
         m = self.mask_out(h, obj_idx).reshape(B, S, S)
         return o[:, :3], o[:, 3], m, x
 
-    def forward(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int, obj_idx: torch.Tensor):
+    def forward(self, f_out: torch.Tensor, stem: torch.Tensor, choose: torch.Tensor, S: int, obj_idx: torch.Tensor,
+                maps: bool = False):
+        if not maps:
+            emb = self.point_features(f_out, stem, choose, S)
+            h = self.mlp(emb)
+            o = self.out(h, obj_idx)
+            return o[..., :3], o[..., 3], emb, self.mask_out(h, obj_idx)[..., 0], None
         c, logit, m, x = self.maps(f_out, stem, S, obj_idx)
         idx = choose.unsqueeze(1)
         coords = c.flatten(2).gather(2, idx.expand(-1, 3, -1)).transpose(1, 2)             # (B, N, 3)
@@ -523,7 +536,8 @@ class GFANet(nn.Module):
             feats = [pfa(f) for pfa, f in zip(self.pfa, feats)]
         g = self.gfam(feats, return_attention=return_attention)
         f_out, att = g if return_attention else (g, None)
-        h = self.head(f_out, stem, choose, self.crop_size, obj_idx)
+        h = self.head(f_out, stem, choose, self.crop_size, obj_idx, maps=return_maps) if self.dense_head else \
+            self.head(f_out, stem, choose, self.crop_size, obj_idx)
         centre, half = self.coord_centre[obj_idx], self.coord_half[obj_idx]
         coords = centre.unsqueeze(1) + h[0] * half.unsqueeze(1)
         conf = torch.sigmoid(h[1]) * torch.sigmoid(h[3]) if self.dense_head else torch.sigmoid(h[1])
