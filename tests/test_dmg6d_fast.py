@@ -126,3 +126,19 @@ def test_fused_copy_matches_training_form():
     for k in ("conf", "emb", "keypoints", "R", "trans"):
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=2e-4, msg=k)
     assert float(a["emb"].std()) > 1e-3
+
+
+def test_sample_map_gather_form_equals_grid_sample(monkeypatch):
+    """The gather of 4 neighbours that an ONNX export of sample_map holds, against grid_sample
+    (border padding: points outside the map included)."""
+    from cellpose6d.estimate.dmg6d import sample_map
+
+    g = torch.Generator().manual_seed(5)
+    feat = torch.randn(3, 8, 5, 7, generator=g)
+    grid = torch.rand(3, 11, 2, generator=g) * 2.4 - 1.2
+    ref = sample_map(feat, grid)
+    monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+    out = sample_map(feat, grid)
+    assert out.shape == (3, 11, 8)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+    assert float(ref.std()) > 0.1

@@ -187,7 +187,22 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
 
 
 def sample_map(feat: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of a map (B, C, h, w) at normalised points (B, n, 2) -> (B, n, C)."""
+    """Bilinear samples of a map (B, C, h, w) at normalised points (B, n, 2) -> (B, n, C)
+    (``grid_sample``, border padding, ``align_corners=False``). In an ONNX export the same
+    samples as a gather of the 4 neighbouring pixels: onnxruntime's GridSample takes about
+    twice as long on the CPU, torch's grid_sample less than the gather."""
+    if torch.onnx.is_in_onnx_export():
+        C, h, w = feat.shape[1:]
+        x = (((grid[..., 0] + 1) * w - 1) / 2).clamp(0, w - 1)          # border padding: clamp
+        y = (((grid[..., 1] + 1) * h - 1) / 2).clamp(0, h - 1)
+        x0, y0 = x.floor(), y.floor()
+        wx, wy = (x - x0).to(feat.dtype), (y - y0).to(feat.dtype)
+        x0, y0 = x0.long(), y0.long()
+        x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+        idx = torch.cat([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1], dim=1)             # (B, 4n)
+        wts = torch.cat([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], dim=1)
+        f = feat.flatten(2).gather(2, idx.unsqueeze(1).expand(-1, C, -1)) * wts.unsqueeze(1)   # (B, C, 4n)
+        return f.unflatten(2, (4, -1)).sum(2).transpose(1, 2)
     f = F.grid_sample(feat, grid.unsqueeze(1).to(feat.dtype), mode="bilinear", padding_mode="border",
                       align_corners=False)
     return f.squeeze(2).transpose(1, 2)
