@@ -84,6 +84,41 @@ def test_region_normals_match_full_image_normals(toy):
     assert np.median(np.sum(a[both] * b[both], -1)) > 0.999
 
 
+def _region_normals_stacked(z, fx, fy, cx, cy, r, max_jump_rel=0.02):
+    """The plain form: stacked camera points, np.cross, boolean-mask updates."""
+    z = z.astype(np.float64)
+    h, w = z.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    P = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1)
+    n = np.zeros_like(P)
+    if h <= 2 * r or w <= 2 * r:
+        return n.astype(np.float32)
+    c = (slice(r, h - r), slice(r, w - r))
+    zc = z[c]
+    nb = [z[r:h - r, :w - 2 * r], z[r:h - r, 2 * r:], z[:h - 2 * r, r:w - r], z[2 * r:, r:w - r]]
+    ok = (zc > 0) & np.all([(x > 0) & (np.abs(x - zc) <= max_jump_rel * zc) for x in nb], axis=0)
+    nc = np.cross(P[r:h - r, 2 * r:] - P[r:h - r, :w - 2 * r], P[2 * r:, r:w - r] - P[:h - 2 * r, r:w - r])
+    norm = np.linalg.norm(nc, axis=-1)
+    ok &= norm > 1e-15
+    nc = np.where(ok[..., None], nc / np.maximum(norm, 1e-15)[..., None], 0.0)
+    nc[np.sum(nc * P[c], axis=-1) > 0] *= -1.0
+    n[c] = nc
+    return n.astype(np.float32)
+
+
+def test_region_normals_bitwise_equal_to_the_stacked_form():
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        h, w = (int(x) for x in rng.integers(1, 120, 2))
+        z = (0.3 + rng.random((h, w)) * (0.005 if trial % 3 == 0 else 0.6)).astype(np.float32)
+        z[rng.random((h, w)) < 0.05] = 0
+        args = (z, rng.uniform(300, 1200), rng.uniform(300, 1200), rng.uniform(-300, 400), rng.uniform(-300, 400),
+                int(rng.integers(1, 5)))
+        a, b = region_normals(*args), _region_normals_stacked(*args)
+        assert a.dtype == np.float32 and a.shape == (h, w, 3)
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32)), trial
+
+
 def test_sample_indices_deterministic_and_padded():
     assert np.array_equal(sample_indices(10, 5, None), [0, 2, 4, 6, 8])
     assert len(sample_indices(3, 8, None)) == 8 and set(sample_indices(3, 8, None)) == {0, 1, 2}

@@ -124,29 +124,35 @@ def region_normals(z: np.ndarray, fx: float, fy: float, cx: float, cy: float, st
     """
     z = z.astype(np.float64)
     h, w = z.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    P = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1)
     r = int(step)
-    n = np.zeros_like(P)
+    n = np.zeros((h, w, 3), np.float32)
     if h <= 2 * r or w <= 2 * r:
-        return n.astype(np.float32)
+        return n
+    # Camera points per coordinate and the cross product written out per component: the same
+    # float64 operations as a stacked (h, w, 3) array and np.cross, at half the time.
+    X = (np.arange(w, dtype=np.float64) - cx)[None, :] * z / fx
+    Y = (np.arange(h, dtype=np.float64) - cy)[:, None] * z / fy
     c = (slice(r, h - r), slice(r, w - r))
-    zc = z[c]
-    zl, zr = z[r:h - r, :w - 2 * r], z[r:h - r, 2 * r:]
-    zu, zd = z[:h - 2 * r, r:w - r], z[2 * r:, r:w - r]
+    L, R = (slice(r, h - r), slice(0, w - 2 * r)), (slice(r, h - r), slice(2 * r, w))
+    U, D = (slice(0, h - 2 * r), slice(r, w - r)), (slice(2 * r, h), slice(r, w - r))
+    zc, zl, zr, zu, zd = z[c], z[L], z[R], z[U], z[D]
     ok = (zc > 0) & (zl > 0) & (zr > 0) & (zu > 0) & (zd > 0)
     tol = max_jump_rel * zc
     ok &= (np.abs(zl - zc) <= tol) & (np.abs(zr - zc) <= tol) & (np.abs(zu - zc) <= tol) & (np.abs(zd - zc) <= tol)
-    tu = P[r:h - r, 2 * r:] - P[r:h - r, :w - 2 * r]
-    tv = P[2 * r:, r:w - r] - P[:h - 2 * r, r:w - r]
-    nc = np.cross(tu, tv)
-    norm = np.linalg.norm(nc, axis=-1)
+    a0, a1, a2 = X[R] - X[L], Y[R] - Y[L], zr - zl  # tangent along u
+    b0, b1, b2 = X[D] - X[U], Y[D] - Y[U], zd - zu  # tangent along v
+    c0 = a1 * b2 - a2 * b1
+    c1 = a2 * b0 - a0 * b2
+    c2 = a0 * b1 - a1 * b0
+    norm = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
     ok &= norm > 1e-15
-    nc = np.where(ok[..., None], nc / np.maximum(norm, 1e-15)[..., None], 0.0)
-    flip = np.sum(nc * P[c], axis=-1) > 0
-    nc[flip] *= -1.0
-    n[c] = nc
-    return n.astype(np.float32)
+    inv = np.maximum(norm, 1e-15)
+    n0 = np.where(ok, c0 / inv, 0.0)
+    n1 = np.where(ok, c1 / inv, 0.0)
+    n2 = np.where(ok, c2 / inv, 0.0)
+    sign = np.where((n0 * X[c] + n1 * Y[c]) + n2 * zc > 0, -1.0, 1.0)  # face the camera
+    n[c] = np.stack([n0 * sign, n1 * sign, n2 * sign], -1)
+    return n
 
 
 def normal_angle_crop(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, box: np.ndarray,
