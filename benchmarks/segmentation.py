@@ -20,6 +20,10 @@ object that fits it best (ADD(-S)); a part without one counts as a miss. Also th
 ``--cell`` gives the segmenters (and the pipeline) the generator's cell, as a calibrated grasp
 cell would: its bin, table and hand-eye calibration.
 
+``--causes`` also puts every required part not matched with its class, and every unmatched
+prediction, down to one cause per class (``_causes``: wrong class, merged, split, mask too
+small or spilling, no instance, no foreground; fragments, spans, off the parts).
+
     python benchmarks/segmentation.py --segmenter centervote-rgbd --frames 40 --pipeline-frames 30 --threads 2
 """
 from __future__ import annotations
