@@ -60,6 +60,7 @@ def test_weighted_object_term_is_the_weighted_mean_and_no_weights_is_the_unweigh
 
 
 def test_class_balanced_loss_falls_on_a_tiny_batch():
+    torch.set_num_threads(1)  # two OpenMP threads on a shared 2-core machine run many times slower
     torch.manual_seed(0)
     net = CenterVoteNet(9, 4, **TINY)
     x = torch.rand(2, 9, 32, 48)
