@@ -46,19 +46,25 @@ class PointRefiner(Refiner):
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
         by_id = {inst.instance_id: inst for inst in instances}
-        # An instance of unknown class has one hypothesis per candidate object: back-project once.
+        # An instance of unknown class has one hypothesis per candidate object: back-project
+        # once per instance, in the workers (beside the other parts' ICP, not before it). Two
+        # workers racing on one instance compute the same points; the first stored is kept.
         observed: dict[int, np.ndarray] = {}
-        for h in hypotheses:
-            if h.instance_id not in observed:
-                inst = by_id.get(h.instance_id)
-                observed[h.instance_id] = (instance_points(frame.depth, frame.intrinsics, inst.mask)
-                                           if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+
+        def points_of(iid: int) -> np.ndarray:
+            pts = observed.get(iid)
+            if pts is None:
+                inst = by_id.get(iid)
+                pts = (instance_points(frame.depth, frame.intrinsics, inst.mask)
+                       if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
+                pts = observed.setdefault(iid, pts)
+            return pts
 
         def one(h: Hypothesis) -> Hypothesis:
             h = copy.copy(h)
             h.notes = list(h.notes)
+            pts = points_of(h.instance_id)
             t0 = time.perf_counter()
-            pts = observed[h.instance_id]
             if len(pts) < self.min_points:
                 h.fit = RefineFit(refiner=self.name, time_ms=(time.perf_counter() - t0) * 1e3)
                 h.notes.append(f"{self.name}: only {len(pts)} observed points (< {self.min_points}); pose not refined")
