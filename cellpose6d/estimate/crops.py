@@ -31,6 +31,7 @@ from .. import registry
 from ..errors import CheckpointError, ConfigError, StageError, UnknownObjectError
 from ..geometry.normals import normal_angle_image
 from ..geometry.kabsch import kabsch_torch
+from ..geometry.transforms import mask_pixels, memo_mask_box
 from ..nn.crop_net import CropNetwork
 from ..nn.onnx_backend import OnnxCropNet, check_backend, lazy_runner
 from ..objects.model import ObjectLibrary
@@ -83,7 +84,7 @@ class Crop:
 
 def mask_box(mask: np.ndarray, margin: float) -> np.ndarray | None:
     """(cu, cv, side) square box around a (H, W) bool mask (pixel-edge extent), None if empty."""
-    pu0, pv0, pu1, pv1 = pixel_box(mask)
+    pu0, pv0, pu1, pv1 = memo_mask_box(mask)
     if pu1 == 0:
         return None
     u0, u1, v0, v1 = pu0 - 0.5, pu1 - 0.5, pv0 - 0.5, pv1 - 0.5
@@ -204,10 +205,14 @@ def build_crop(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, ma
     S, N = cfg.crop_size, cfg.num_points
     s, bu, bv = box_affine(box, S)
     cu, cv, side = box
-    # only the mask's bounding box is searched (same pixels, same row-major order as the whole frame)
-    u0, v0, u1, v1 = pixel_box(mask)
-    vs, us = np.nonzero(mask[v0:v1, u0:u1] & (depth[v0:v1, u0:u1] > 0))
-    vs, us = vs + v0, us + u0
+    if mask.dtype == bool:
+        # the instance points' pixels (shared with the refiners within a call memo)
+        us, vs = mask_pixels(depth, mask)
+    else:
+        # only the mask's bounding box is searched (same pixels, same row-major order as the whole frame)
+        u0, v0, u1, v1 = pixel_box(mask)
+        vs, us = np.nonzero(mask[v0:v1, u0:u1] & (depth[v0:v1, u0:u1] > 0))
+        vs, us = vs + v0, us + u0
     inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
     us, vs = us[inside], vs[inside]
     if cfg.depth_window_m > 0 and us.size:

@@ -51,23 +51,40 @@ def backproject(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None 
     H, W = depth.shape
     if not organised:
         # Only the selected pixels: a small instance mask costs microseconds, not a full-image grid.
-        u0 = v0 = 0
         if mask is not None:
-            # Only the mask's box is scanned (np.nonzero of a whole frame costs ~2 ms).
-            mask = np.asarray(mask).astype(bool, copy=False)
-            u0, v0, u1, v1 = mask_box(mask)
-            depth, mask = depth[v0:v1, u0:u1], mask[v0:v1, u0:u1]
-        valid = depth > 0
-        if mask is not None:
-            valid &= mask
-        vs, us = np.nonzero(valid)
-        zs = depth[vs, us].astype(np.float64)
-        return pixel_points(us + u0, vs + v0, zs, K)
+            us, vs = mask_pixels(depth, mask)
+            return pixel_points(us, vs, depth[vs, us].astype(np.float64), K)
+        vs, us = np.nonzero(depth > 0)
+        return pixel_points(us, vs, depth[vs, us].astype(np.float64), K)
     v, u = np.mgrid[0:H, 0:W]
     z = depth.astype(np.float64)
     x = (u - K.cx) * z / K.fx
     y = (v - K.cy) * z / K.fy
     return np.stack([x, y, z], axis=-1)
+
+
+def memo_mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """:func:`~cellpose6d.types.mask_box` of a (H, W) mask, once per mask within a ``call_memo``
+    (the crops, the back-projection and their callers ask for the same masks' boxes)."""
+    from .memo import memoised
+
+    return memoised(("mask_box", id(mask)), (mask,), lambda: mask_box(mask))
+
+
+def mask_pixels(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(us, vs) int64 (n,) pixel coordinates of the pixels of ``mask`` (H, W) with depth > 0,
+    in row-major order; once per (depth, mask) within a ``call_memo`` (the crops and the
+    instance points take the same pixels; callers must not write into them)."""
+    from .memo import memoised
+
+    def pixels() -> tuple[np.ndarray, np.ndarray]:
+        # Only the mask's box is scanned (np.nonzero of a whole frame costs ~2 ms).
+        m = np.asarray(mask).astype(bool, copy=False)
+        u0, v0, u1, v1 = memo_mask_box(m)
+        vs, us = np.nonzero((depth[v0:v1, u0:u1] > 0) & m[v0:v1, u0:u1])
+        return us + u0, vs + v0
+
+    return memoised(("mask_pixels", id(depth), id(mask)), (depth, mask), pixels)
 
 
 def pixel_points(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
