@@ -213,12 +213,17 @@ def build_crop(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, ma
         u0, v0, u1, v1 = pixel_box(mask)
         vs, us = np.nonzero(mask[v0:v1, u0:u1] & (depth[v0:v1, u0:u1] > 0))
         vs, us = vs + v0, us + u0
-    inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
-    us, vs = us[inside], vs[inside]
+    # The test is monotone in u and v: when the mask's box lies inside the crop's (inference
+    # boxes are the mask's box plus a margin) every pixel passes and the selection is skipped.
+    mu0, mv0, mu1, mv1 = memo_mask_box(mask)
+    if not (mu0 >= cu - side / 2 and mu1 - 1 < cu + side / 2 and mv0 >= cv - side / 2 and mv1 - 1 < cv + side / 2):
+        inside = (us >= cu - side / 2) & (us < cu + side / 2) & (vs >= cv - side / 2) & (vs < cv + side / 2)
+        us, vs = us[inside], vs[inside]
     if cfg.depth_window_m > 0 and us.size:
         z = depth[vs, us]
         keep = np.abs(z - np.median(z)) <= cfg.depth_window_m
-        us, vs = us[keep], vs[keep]
+        if not keep.all():
+            us, vs = us[keep], vs[keep]
     n_valid = int(us.size)
     if n_valid < cfg.min_points:
         return (f"only {n_valid} mask pixels with valid depth (< {cfg.min_points} needed by the network)")
