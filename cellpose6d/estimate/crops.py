@@ -473,9 +473,19 @@ class CropPoseEstimator(Estimator):
         t0 = time.perf_counter()
         slots: list[Hypothesis | None] = []
         jobs: list[tuple[int, Instance, str, Crop]] = []
-        for inst in instances:
-            cands = list(inst.obj_ids) or [m.name for m in library if m.name in self.obj_index]
-            crop: Crop | str | None = None
+        known = [m.name for m in library if m.name in self.obj_index]
+        cand_lists = [list(inst.obj_ids) or known for inst in instances]
+        # The crops of the instances the network will see, on the estimator's threads (numpy
+        # and OpenCV release the GIL; each crop is a pure function of its instance: the same
+        # crops as one by one).
+        from ..geometry.clouds import map_pinned
+
+        need = [i for i, cands in enumerate(cand_lists) if any(o in self.obj_index for o in cands)]
+        built = dict(zip(need, map_pinned(lambda i: self.crop_instance(frame, instances[i]), need,
+                                          int(self.num_threads or 1))))
+        for i, inst in enumerate(instances):
+            cands = cand_lists[i]
+            crop: Crop | str | None = built.get(i)
             for obj in cands:
                 library[obj]  # unknown to the library -> UnknownObjectError
                 if obj not in self.obj_index:
