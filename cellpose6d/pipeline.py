@@ -522,9 +522,21 @@ class Pipeline:
             return self.depth_range_m
         if self.cell is not None:
             cell = self.cell
-            if frame is not None and frame.T_base_cam is not None:
-                cell = cell.with_camera(cell.intrinsics, frame.T_base_cam)
-            r = cell.plausible_depth_range()
+            T = None if frame is None or frame.T_base_cam is None else np.asarray(frame.T_base_cam, dtype=np.float64)
+            # A fixed camera sends the same pose every frame: the range is computed once per
+            # (cell, pose) (~1 ms of re-posing the cell otherwise).
+            own = cell.T_base_cam
+            key = (cell, cell.bin, cell.table, None if own is None else np.asarray(own).tobytes(),
+                   None if cell.bin is None else np.asarray(cell.bin.T_base_bin).tobytes(),
+                   None if T is None else T.tobytes())
+            hit = getattr(self, "_depth_range_cache", None)
+            if hit is not None and all(a is b for a, b in zip(hit[0][:3], key[:3])) and hit[0][3:] == key[3:]:
+                r = hit[1]
+            else:
+                if T is not None:
+                    cell = cell.with_camera(cell.intrinsics, frame.T_base_cam)
+                r = cell.plausible_depth_range()
+                self._depth_range_cache = (key, r)
             if r is not None:
                 return r
         return DEFAULT_DEPTH_RANGE_M
