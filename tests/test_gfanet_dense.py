@@ -117,7 +117,7 @@ def test_dense_loss_falls_on_a_few_crops(toy):
         opt.step()
         losses.append(float(loss.detach()))
         bce.append(float(torch.nn.functional.binary_cross_entropy_with_logits(
-            out["mask_logit_map"], b["mask_map"].float())))
+            out["mask_logit_map"].detach(), b["mask_map"].float())))
     assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:2]), losses
     assert np.mean(bce[-4:]) < 0.65 * np.mean(bce[:2]), bce
 
