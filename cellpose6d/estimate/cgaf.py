@@ -30,7 +30,7 @@ from ..nn.edgeconv import EdgeConvGeometry, knn_graph
 from ..nn.gat import GraphAttentionLayer
 from ..nn.heads import PoseHeads
 from ..nn.resnet import ResNet18Trunk, fuse_trunk_
-from .crops import CropPoseEstimator, coord_object_mask, correspondence_poses
+from .crops import FusedCropEstimator, coord_object_mask, correspondence_poses
 
 
 class UpsampleBlock(nn.Module):
@@ -289,21 +289,11 @@ class CGAFNet(PerPointPoseNet, nn.Module):
         return self.finish(dict(zip(names, raw)), points, obj_idx)
 
 
-class CGAFEstimator(CropPoseEstimator):
-    """Registry ``cgaf-rgbd`` / ``cgaf-depth``: the generic crop estimator with :class:`CGAFNet`.
-
-    Extra argument ``fuse``: run a :meth:`CGAFNet.fused_for_inference` copy (BatchNorm folded,
-    channels-last image branch; same outputs, faster on the CPU). None (default) fuses when
-    the network comes from a weights file and leaves a caller-supplied ``net`` (training,
-    validation during training) as it is, so later training steps stay visible.
-    """
+class CGAFEstimator(FusedCropEstimator):
+    """Registry ``cgaf-rgbd`` / ``cgaf-depth``: the generic crop estimator with :class:`CGAFNet`
+    (``fuse``: :meth:`CGAFNet.fused_for_inference`, BatchNorm folded and a channels-last image
+    branch)."""
 
     network_cls = CGAFNet
     arch_name = "cgaf"
 
-    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
-        from_weights = kw.get("net") is None
-        super().__init__(*args, **kw)
-        if fuse or (fuse is None and from_weights):
-            self.net = self.net.fused_for_inference().to(self.device)
-        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame

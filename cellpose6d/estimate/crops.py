@@ -523,6 +523,22 @@ class CropPoseEstimator(Estimator):
         return [h for h in slots if h is not None]
 
 
+class FusedCropEstimator(CropPoseEstimator):
+    """A crop estimator whose network has ``fused_for_inference()`` (BatchNorms folded; the same
+    outputs to float rounding, faster on the CPU).
+
+    Extra argument ``fuse``: run the fused copy. None (default) fuses when the network comes
+    from a weights file and leaves a caller-supplied ``net`` (training, validation during
+    training) as it is, so later training steps stay visible.
+    """
+
+    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
+        from_weights = kw.get("net") is None
+        super().__init__(*args, **kw)
+        if fuse or (fuse is None and from_weights):
+            self.net = self.net.fused_for_inference().to(self.device)
+        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame
+
 def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
     """(estimator class, modality) of a registered learned crop estimator name (a ``.rgbd`` /
     ``.depth`` factory of a trainable :class:`CropPoseEstimator`); ConfigError lists them."""

@@ -87,7 +87,7 @@ from ..nn.heads import PerObjectLinear
 from ..nn.pointnet import index_points, knn_indices
 from ..nn.psp import PyramidPooling
 from ..nn.resnet import ResNet18Trunk, bn_fuser, fuse_trunk_
-from .crops import CropPoseEstimator
+from .crops import FusedCropEstimator
 
 
 # ------------------------------------------------------------------------------ depth stream
@@ -790,23 +790,12 @@ class DMG6DNet(nn.Module):
         return loss, {"dis": dis.detach(), "kp": kp_loss.detach(), "seg": seg.detach()}
 
 
-class DMG6DEstimator(CropPoseEstimator):
+class DMG6DEstimator(FusedCropEstimator):
     """Registry ``dmg6d-depth``: :class:`DMG6DNet` behind the generic crop estimator (the pose
     is the network's voted + least-squares keypoint fit, see :meth:`DMG6DNet.select_poses`).
-    Depth-only by design: use the ``.depth`` factory.
-
-    Extra argument ``fuse``: run a :meth:`DMG6DNet.fused_for_inference` copy (BatchNorms
-    folded; same outputs to float rounding, faster on the CPU). None (default) fuses when the
-    network comes from a weights file and leaves a caller-supplied ``net`` (training,
-    validation during training) as it is.
+    Depth-only by design: use the ``.depth`` factory. ``fuse``: :meth:`DMG6DNet.fused_for_inference`.
     """
 
     network_cls = DMG6DNet
     arch_name = "dmg6d"
 
-    def __init__(self, *args, fuse: bool | None = None, **kw) -> None:
-        from_weights = kw.get("net") is None
-        super().__init__(*args, **kw)
-        if fuse or (fuse is None and from_weights):
-            self.net = self.net.fused_for_inference().to(self.device)
-        self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame
