@@ -126,15 +126,10 @@ def _causes(pred, gts, fg, min_visib, iou_thr=0.5):
     (>= 50 % of its pixels on one part), spans several parts (>= 20 % on each of two), off the
     parts (>= 50 % of its pixels on no part), on a barely visible part.
     Returns (list of (class, cause or "ok"), list of (top class, cause))."""
-    from cellpose6d.eval.segmentation import mask_iou_matrix
+    from cellpose6d.eval.segmentation import greedy_match, mask_iou_matrix
 
     iou = mask_iou_matrix([p.mask for p in pred], [g.mask for g in gts])
-    pairs = sorted(((iou[i, j], i, j) for i in range(len(pred)) for j in range(len(gts)) if iou[i, j] >= iou_thr),
-                   key=lambda t: (-t[0], t[1], t[2]))
-    used_p, used_g, match = set(), set(), {}
-    for _, i, j in pairs:
-        if i not in used_p and j not in used_g:
-            used_p.add(i); used_g.add(j); match[j] = i
+    match = greedy_match(iou, iou_thr)
     if pred and gts:
         P = np.stack([p.mask.reshape(-1) for p in pred]).astype(np.float32)
         G = np.stack([g.mask.reshape(-1) for g in gts]).astype(np.float32)

@@ -93,18 +93,25 @@ def mask_iou_matrix(pred: Sequence[np.ndarray], gt: Sequence[np.ndarray]) -> np.
     return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
 
 
+def greedy_match(iou: np.ndarray, iou_thr: float) -> dict[int, int]:
+    """One-to-one matches {gt index j: prediction index i} of an IoU matrix (n_pred, n_gt):
+    pairs with IoU >= ``iou_thr`` taken greedily by descending IoU (ties: lower i, then j)."""
+    pairs = sorted(((iou[i, j], i, j) for i in range(iou.shape[0]) for j in range(iou.shape[1])
+                    if iou[i, j] >= iou_thr), key=lambda t: (-t[0], t[1], t[2]))
+    used_p, used_g, match = set(), set(), {}
+    for _, i, j in pairs:
+        if i not in used_p and j not in used_g:
+            used_p.add(i); used_g.add(j); match[j] = i
+    return match
+
+
 def match_frame(pred: Sequence[Instance], gt: Sequence[GTMask], iou_thr: float = 0.5, min_visib: float = 0.3,
                 ms: float | None = None) -> SegCounts:
     """Counts of one frame (see the module docstring)."""
     if not 0 < iou_thr <= 1:
         raise InputError(f"iou_thr must be in (0, 1], got {iou_thr}")
     iou = mask_iou_matrix([p.mask for p in pred], [g.mask for g in gt])
-    pairs = sorted(((iou[i, j], i, j) for i in range(len(pred)) for j in range(len(gt)) if iou[i, j] >= iou_thr),
-                   key=lambda t: (-t[0], t[1], t[2]))
-    used_p, used_g, match = set(), set(), {}
-    for _, i, j in pairs:
-        if i not in used_p and j not in used_g:
-            used_p.add(i); used_g.add(j); match[j] = i
+    match = greedy_match(iou, iou_thr)
     c = SegCounts(n_pred=len(pred))
     if ms is not None:
         c.ms.append(float(ms))
