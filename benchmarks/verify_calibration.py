@@ -13,6 +13,22 @@ frames and checked on the other's (what a user does on their own cell, both ways
 
 Writes the JSON, a PNG of the ROCs next to it and each sensor model's ``verify.yaml`` snippet
 under ``--out``.
+
+A pipeline configuration's own hypotheses at the frame counts a stated false-positive rate
+needs (>= 299 wrong ones for 1 % at 95 %), in two steps so that the long part can be stopped
+and resumed from what it saved:
+
+    python benchmarks/verify_calibration.py --collect STORE --config product --masks auto --choose \
+        --frames 240 --seed 8100 --test-seed 8200 --look both --sensor mixed
+    python benchmarks/verify_calibration.py --report STORE [STORE ...] --json OUT.json
+
+``--collect`` generates the calibration frames (seed, and seed + 1 for the held-out look of
+``--look both``) and as many check frames (test seed, test seed + 1) alternately, runs the
+config's segmenter (``--masks auto``) or the GT masks, estimator, refiner and with ``--choose``
+its choice, and saves every 10 frames' labelled hypotheses under ``STORE/cal`` and
+``STORE/check`` (a rerun skips the saved chunks). ``--report`` calibrates on the ``cal`` frames
+and checks on the ``check`` frames: the default 0.75, the threshold alone calibrated (the
+config's tolerances) and tolerances + threshold calibrated; JSON and one ROC panel per store.
 """
 from __future__ import annotations
 
@@ -46,8 +62,103 @@ def _panel(ax, curves: dict, title: str) -> None:
     ax.legend(fontsize=6, loc="lower right")
 
 
+CHUNK = 10  # frames per saved chunk
+
+
+def collect_store(a: argparse.Namespace) -> int:
+    """``--collect``: the calibration and check frames' records, saved chunk by chunk."""
+    import torch
+
+    torch.set_num_threads(1)
+    store = a.collect
+    lib = load_library("builtin", with_grasps=False)
+    cfg = V.pipeline_config(a.config)
+    pipe = V.hypothesis_pipeline(lib, cfg, a.masks, a.choose)
+    meta = {"command": "python benchmarks/verify_calibration.py " + " ".join(sys.argv[1:]), "config": a.config,
+            "masks": a.masks, "choose": a.choose, "look": a.look, "sensor": a.sensor, "frames": a.frames,
+            "seeds": {"cal": a.seed, "check": a.test_seed}, "pipeline": pipe.config.model_dump(mode="json")}
+    store.mkdir(parents=True, exist_ok=True)
+    (store / "meta.json").write_text(json.dumps(meta, indent=1))
+    roles = {"cal": a.seed, "check": a.test_seed}
+    gens = {r: V.synth_frames(lib, a.frames, sd, a.look, a.sensor) for r, sd in roles.items()}
+    c0, w0 = time.process_time(), time.perf_counter()
+    for start in range(0, a.frames, CHUNK):
+        for role in roles:  # alternately, so that a stopped run leaves both sets of similar size
+            path = store / role / f"chunk-{start:05d}.pkl.gz"
+            n = min(CHUNK, a.frames - start)
+            frames = [next(gens[role]) for _ in range(n)]
+            if path.exists():
+                continue
+            recs = list(V.iter_records(frames, lib, pipe, a.min_visib, a.masks, a.choose))
+            V.save_records(recs, path)
+            ok, ok_s = V.labels(recs)
+            print(f"{role} frames {start}-{start + n - 1}: {len(ok)} hypotheses, {int((~ok_s).sum())} ADD-S-wrong "
+                  f"({time.process_time() - c0:.0f} s CPU, {time.perf_counter() - w0:.0f} s wall)", flush=True)
+    return 0
+
+
+def _counts_line(name: str, ev: dict) -> str:
+    a = ev["adds"]
+    return (f"{name}: t {ev['threshold']:.3f} ADD-S TPR {a['tpr']} FPR {a['fpr']} (95 % bound {a['fpr_upper_95']}); "
+            f"ADD(-S) TPR {ev['add(s)']['tpr']} FPR {ev['add(s)']['fpr']}; chosen {ev.get('chosen_counts')}")
+
+
+def report_stores(a: argparse.Namespace) -> int:
+    """``--report``: calibrate on each store's ``cal`` records, check on its ``check`` records."""
+    c0, w0 = time.process_time(), time.perf_counter()
+    lib = load_library("builtin", with_grasps=False)
+    out: dict = {"command": "python benchmarks/verify_calibration.py " + " ".join(sys.argv[1:]),
+                 "max_fpr": a.max_fpr, "stores": {}}
+    panels = []
+    for store in a.report:
+        meta = json.loads((store / "meta.json").read_text())
+        cal = V.load_records(sorted((store / "cal").glob("chunk-*.pkl.gz")))
+        chk = V.load_records(sorted((store / "check").glob("chunk-*.pkl.gz")))
+        base = VerifyTolerances(**meta["pipeline"]["verify"]["tolerances"])
+        res = V.calibrate(cal, lib, a.max_fpr, base)
+        tol = VerifyTolerances(**res["tolerances"])
+        default = V.evaluate(chk, lib, base, V.DEFAULT_MIN_SCORE)
+        thr = V.evaluate(chk, lib, base, res["min_score_base_tolerances"])
+        both = V.evaluate(chk, lib, tol, res["min_score"])
+        name = f"{meta['config']}, {meta['masks']} masks"
+        out["stores"][str(store.name)] = {"meta": {k: v for k, v in meta.items() if k != "pipeline"},
+                                          "pipeline": {k: meta["pipeline"][k] for k in
+                                                       ("segmenter", "estimator", "refiner", "fallback_estimator",
+                                                        "fallback_max_violation", "flip_challenge", "verify")},
+                                          "check_frames": len(chk), "calibration": _strip(res),
+                                          "check_default": _strip(default), "check_threshold_only": _strip(thr),
+                                          "check_calibrated": _strip(both)}
+        for k, ev in (("default", default), ("threshold only", thr), ("calibrated", both)):
+            print(f"{name} check, {_counts_line(k, ev)}")
+        panels.append(({"calibration frames, 0.75": res["_curves"]["before"],
+                        "check frames, 0.75": default["_curve"],
+                        f"check frames, threshold {thr['threshold']:.3f}": thr["_curve"],
+                        f"check frames, calibrated, {both['threshold']:.3f}": both["_curve"]},
+                       f"{name}: {len(cal)} + {len(chk)} frames"))
+    out["cpu_s"], out["wall_s"] = time.process_time() - c0, time.perf_counter() - w0
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.0), squeeze=False)
+    for ax, (curves, title) in zip(axes[0], panels):
+        _panel(ax, curves, title)
+        ax.set_xlabel("FPR (ADD-S-wrong accepted, symlog)", fontsize=7)
+    axes[0, 0].set_ylabel("TPR (ADD-S-correct accepted)", fontsize=7)
+    png = _save(fig, a.json.with_suffix(".png"))
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(out, indent=1))
+    print(f"wrote {a.json}, {png} ({out['cpu_s']:.0f} s CPU, {out['wall_s']:.0f} s wall)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--collect", type=Path, default=None, help="STORE: collect a config's records (doc)")
+    ap.add_argument("--report", type=Path, nargs="+", default=None, help="STOREs to calibrate and check (doc)")
+    ap.add_argument("--config", default="product", help="--collect: pipeline config name or YAML")
+    ap.add_argument("--masks", default="auto", choices=V.MASKS)
+    ap.add_argument("--choose", action="store_true")
+    ap.add_argument("--look", default="both", choices=V.LOOKS)
+    ap.add_argument("--sensor", default=None, help="--collect: mixed (default); else the per-sensor list below")
+    ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--frames", type=int, default=15)
     ap.add_argument("--seed", type=int, default=6100)
     ap.add_argument("--test-seed", type=int, default=6200)
@@ -58,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=Path("out/verify_calibration.json"))
     ap.add_argument("--out", type=Path, default=Path("out/verify_calibration"))
     a = ap.parse_args(argv)
+    if a.collect is not None:
+        a.sensor = a.sensor or "mixed"
+        return collect_store(a)
+    if a.report is not None:
+        return report_stores(a)
     cmd = "python benchmarks/verify_calibration.py " + " ".join(sys.argv[1:] if argv is None else argv)
     print("command:", cmd)
     c0, w0 = time.process_time(), time.perf_counter()

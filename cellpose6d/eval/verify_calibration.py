@@ -3,9 +3,17 @@
 
 On frames with ground-truth poses and masks (a BOP dataset recorded on the cell, or generated
 frames of one sensor model), the pipeline's estimator and refiner produce their pose
-hypotheses for every part from its GT mask. Each hypothesis is labelled correct when its
-ADD(-S) error is < 0.1 d (ADD-S for the library's ADD-S objects) and, as depth alone can
-judge it, ADD-S-correct when its ADD-S error is < 0.1 d. Then:
+hypotheses for every part from its GT mask (``--masks gt``) or for every segment of the
+config's own segmenter (``--masks auto``: a learned segmenter's top-k classes per segment give
+hypotheses of wrong classes too). Each hypothesis is labelled correct when its ADD(-S) error is
+< 0.1 d (ADD-S for the library's ADD-S objects) and, as depth alone can judge it,
+ADD-S-correct when its ADD-S error is < 0.1 d. With ``--masks auto`` the error is the smallest
+against the GT parts of the hypothesis's class (a pose of a part that is not there, or of the
+wrong class, is wrong); each hypothesis is also marked by what its segment is: ``pose`` (matched
+one-to-one to a GT part of its class, IoU >= 0.5), ``class`` (matched to a part of another
+class) or ``unmatched``. ``--choose`` runs the config's own choice as well (flip challenge,
+verified fallback); its chosen pose per segment, and the flips and fallback poses it chose,
+are among the hypotheses. Then:
 
 1. ``sigma_1m`` of the verifier's z^2 noise term from the residuals at the GT poses
    (:func:`~cellpose6d.verify.calibrate.fit_sigma_1m`; the other tolerances are kept);
@@ -17,10 +25,14 @@ Writes ``verify.yaml`` (the ``verify`` section to put in the pipeline config),
 
     python -m cellpose6d.eval.verify_calibration --data DATASET_DIR --out OUT_DIR [--max-fpr 0.01]
     python -m cellpose6d.eval.verify_calibration --synth 15 --sensor kinect --seed 6100 --out OUT_DIR
+    python -m cellpose6d.eval.verify_calibration --synth 60 --look both --sensor mixed --seed 8100 \
+        --config product --masks auto --choose --out OUT_DIR
 
-``--config PIPELINE_YAML``: the estimator and refiner whose hypotheses are scored (default:
-``fpfh`` + ``icp-p2l``, the classical path; the segmenter is always the GT masks).
-The frames must not be the ones the estimator was trained on.
+``--config``: a pipeline config YAML or a named one (``product``, ``fast``, ``classical``): the
+estimator and refiner whose hypotheses are scored, and with ``--masks auto`` its segmenter
+(default: ``fpfh`` + ``icp-p2l``, the classical path, on GT masks). ``--look``: the generated
+frames' look (``both``: the randomised look of seed S and the held-out look of seed S + 1,
+alternating). The frames must not be the ones the estimator or segmenter was trained on.
 """
 from __future__ import annotations
 
@@ -30,7 +42,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -51,8 +63,13 @@ DEFAULT_MIN_SCORE = 0.75  # VerifyConfig's default, the "before" of the report
 class FrameHypotheses:
     """One frame's GT instances and the refined pose hypotheses of them.
 
-    ``inst_index`` (N,) int: which instance each hypothesis belongs to; ``poses`` (N, 4, 4)
-    T_cam_obj in m; ``err`` (N,) ADD(-S) and ``err_s`` (N,) ADD-S errors in m; ``diam`` (N,) m."""
+    ``instances``, ``gt_poses``, ``obj_ids``: the GT parts (GT masks; the residual fit uses
+    them). ``inst_index`` (N,) int: which of ``segments`` (None: ``instances``) each hypothesis
+    was made on; ``poses`` (N, 4, 4) T_cam_obj in m; ``err`` (N,) ADD(-S) and ``err_s`` (N,)
+    ADD-S errors in m (inf: no GT part of its class); ``diam`` (N,) m. ``hyp_obj`` (N,) the
+    hypotheses' objects (None: their instance's GT object); ``kind`` (N,) ``pose`` / ``class``
+    / ``unmatched`` (module doc; None: all ``pose``); ``chosen`` (N,) bool, the pipeline's
+    choice per segment (None: the best-scored hypothesis of each)."""
 
     frame: Frame
     instances: list[Instance]
@@ -64,46 +81,153 @@ class FrameHypotheses:
     err: np.ndarray = field(default_factory=lambda: np.zeros(0))
     err_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     diam: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    hyp_obj: list | None = None
+    segments: list[Instance] | None = None
+    kind: np.ndarray | None = None
+    chosen: np.ndarray | None = None
+
+    def models(self) -> list:
+        """The object (name or id) of each hypothesis."""
+        return list(self.hyp_obj) if self.hyp_obj is not None else [self.obj_ids[k] for k in self.inst_index]
+
+    def masks(self) -> list[np.ndarray]:
+        """The mask (H, W) bool each hypothesis was made on."""
+        segs = self.segments if self.segments is not None else self.instances
+        return [segs[k].mask for k in self.inst_index]
+
+    def kinds(self) -> np.ndarray:
+        return self.kind if self.kind is not None else np.full(len(self.inst_index), "pose")
 
 
-def hypothesis_pipeline(library: ObjectLibrary, config: PipelineConfig | None = None):
+MASKS = ("gt", "auto")
+KINDS = ("pose", "class", "unmatched")
+SEGMENT_IOU = 0.5  # a segment is a GT part's when their masks overlap this much (one-to-one)
+
+
+def hypothesis_pipeline(library: ObjectLibrary, config: PipelineConfig | None = None, masks: str = "gt",
+                        choose: bool = False):
     """The Pipeline producing the hypotheses: ``config``'s estimator and refiner (default
-    ``fpfh`` + ``icp-p2l``) on GT masks, one thread, no second opinion, collision and grasps off."""
+    ``fpfh`` + ``icp-p2l``) on GT masks (``masks="auto"``: on the config's own segmenter's),
+    one thread, collision and grasps off; without ``choose`` no flip challenge and no second
+    opinion (the refined hypotheses alone)."""
     from ..pipeline import Pipeline
 
+    if masks not in MASKS:
+        raise InputError(f"masks must be one of {MASKS}, got {masks!r}")
     base = config or PipelineConfig.classical()
-    cfg = base.replace(segmenter=StageConfig("gt"), fallback_estimator=None, fallback_max_violation=None,
-                       flip_challenge=False, collision=CollisionConfig(enabled=False),
-                       grasps=GraspConfig(enabled=False), num_threads=1)
-    return Pipeline(library, None, cfg)
+    upd: dict = dict(collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False), num_threads=1)
+    if masks == "gt":
+        upd["segmenter"] = StageConfig("gt")
+    if not choose:
+        upd.update(fallback_estimator=None, fallback_max_violation=None, flip_challenge=False)
+    return Pipeline(library, None, base.replace(**upd))
 
 
-def collect(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min_visib: float = 0.3
-            ) -> list[FrameHypotheses]:
+def _errors(library: ObjectLibrary, name, T: np.ndarray, gts: list) -> tuple[float, float]:
+    """(ADD(-S), ADD-S) m of pose ``T`` of object ``name``: the smallest against the GT parts
+    ``gts`` (GTInstance) of that object; inf without one."""
+    m = library[name]
+    e = es = float("inf")
+    for g in gts:
+        if library[g.obj_id].name != m.name:
+            continue
+        G = g.T_cam_obj
+        es_g = M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points)
+        e = min(e, es_g if m.adds_symmetric else M.add(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points))
+        es = min(es, es_g)
+    return e, es
+
+
+def collect(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min_visib: float = 0.3,
+            masks: str = "gt", choose: bool = False) -> list[FrameHypotheses]:
+    """The records of :func:`iter_records`, as a list."""
+    return list(iter_records(samples, library, pipe, min_visib, masks, choose))
+
+
+def iter_records(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min_visib: float = 0.3,
+                 masks: str = "gt", choose: bool = False) -> Iterator[FrameHypotheses]:
     """Every refined hypothesis of every GT instance (``visib_fract >= min_visib``) of
-    ``samples``, with its ADD(-S) and ADD-S errors against the ground truth."""
-    out = []
+    ``samples``, or with ``masks="auto"`` of every segment of ``pipe``'s segmenter, with its
+    ADD(-S) and ADD-S errors against the ground truth (module doc); one record per frame, as
+    they come. ``choose``: the pipeline's choice per segment is run and marked (module doc)."""
+    from .segmentation import greedy_match, mask_iou_matrix
+
+    if masks not in MASKS:
+        raise InputError(f"masks must be one of {MASKS}, got {masks!r}")
     for smp in samples:
         insts, gts = gt_instances(smp, library, min_visib)
-        if not insts:
-            continue
         frame = smp.frame
-        seg = pipe.segment(frame, insts)
-        hyps = pipe.refine(frame, seg, pipe.estimate(frame, seg))
-        pos = {inst.instance_id: k for k, inst in enumerate(insts)}
-        rec = FrameHypotheses(frame, insts, [g.T_cam_obj for g in gts], [g.obj_id for g in gts], smp.scene_id)
-        idx, poses, err, err_s, diam = [], [], [], [], []
+        if masks == "gt":
+            if not insts:
+                continue
+            seg = pipe.segment(frame, insts)
+        else:
+            seg = pipe.segment(frame)
+            _, every_gt = gt_instances(smp, library, 0.0)  # a segment may be of any GT part
+        hyps = pipe.refine(frame, seg, pipe.estimate(frame, seg)) if seg else []
+        picked: set[int] = set()
+        if choose and hyps:
+            ch = pipe.verify_and_choose(frame, seg, hyps)
+            have = {id(h) for h in hyps}
+            hyps = hyps + [h for h, _ in ch if id(h) not in have]  # the flips / fallback poses it chose
+            picked = {id(h) for h, _ in ch}
+        pos = {inst.instance_id: k for k, inst in enumerate(seg)}
+        rec = FrameHypotheses(frame.__class__(frame.depth, frame.intrinsics, None, frame.T_base_cam, frame.frame_id),
+                              insts, [g.T_cam_obj for g in gts], [g.obj_id for g in gts], smp.scene_id)
+        idx, poses, err, err_s, diam, objs, kind = [], [], [], [], [], [], []
+        if masks == "auto":
+            match = greedy_match(mask_iou_matrix([i.mask for i in seg], [g.mask_visib for g in every_gt]),
+                                 SEGMENT_IOU) if seg and every_gt else {}
+            seg_gt = {i: j for j, i in match.items()}
         for h in hyps:
             k = pos[h.instance_id]
-            m = library[rec.obj_ids[k]]
-            T, G = h.T_cam_obj, rec.gt_poses[k]
-            idx.append(k), poses.append(T), diam.append(m.diameter)
-            err.append(M.add_or_adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points, m.adds_symmetric))
-            err_s.append(M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points))
+            T = h.T_cam_obj
+            if masks == "gt":
+                m = library[rec.obj_ids[k]]
+                G = rec.gt_poses[k]
+                e = M.add_or_adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points, m.adds_symmetric)
+                es = M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points)
+                kd = "pose"
+            else:
+                m = library[h.obj_id]
+                e, es = _errors(library, h.obj_id, T, every_gt)
+                j = seg_gt.get(k)
+                kd = "unmatched" if j is None else ("pose" if library[every_gt[j].obj_id].name == m.name else "class")
+            idx.append(k), poses.append(T), diam.append(m.diameter), err.append(e), err_s.append(es)
+            objs.append(m.name), kind.append(kd)
         rec.inst_index = np.asarray(idx, int)
         rec.poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
         rec.err, rec.err_s, rec.diam = (np.asarray(v, np.float64) for v in (err, err_s, diam))
-        out.append(rec)
+        if masks == "auto":
+            rec.hyp_obj, rec.segments, rec.kind = objs, seg, np.asarray(kind, dtype="<U9")
+        if choose:
+            rec.chosen = np.array([id(h) in picked for h in hyps], bool)
+        yield rec
+
+
+def save_records(records: list[FrameHypotheses], path: Path) -> Path:
+    """``records`` (frames without RGB) as one gzip pickle at ``path``; :func:`load_records`."""
+    import gzip
+    import pickle
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with gzip.open(tmp, "wb", compresslevel=1) as f:
+        pickle.dump(records, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)  # a killed run leaves no half-written chunk
+    return path
+
+
+def load_records(paths: Iterable[Path]) -> list[FrameHypotheses]:
+    """The records of :func:`save_records` files (only files this tool wrote: they are pickles)."""
+    import gzip
+    import pickle
+
+    out: list[FrameHypotheses] = []
+    for p in paths:
+        with gzip.open(p, "rb") as f:
+            out += pickle.load(f)
     return out
 
 
@@ -116,16 +240,19 @@ def labels(records: list[FrameHypotheses]) -> tuple[np.ndarray, np.ndarray]:
 
 def score_all(records: list[FrameHypotheses], library: ObjectLibrary, verifier: DepthVerifier
               ) -> tuple[np.ndarray, np.ndarray]:
-    """(score (N,) of every hypothesis, chosen (N,) bool: the best-scored hypothesis of its
-    instance, first on ties), in the order of :func:`labels`."""
+    """(score (N,) of every hypothesis, chosen (N,) bool: the pipeline's choice where recorded,
+    else the best-scored hypothesis of its instance, first on ties), in the order of :func:`labels`."""
     scores, chosen = [], []
     for r in records:
-        s = np.array([verifier.score_pose(r.frame.depth, r.frame.intrinsics, library[r.obj_ids[k]], T,
-                                          r.instances[k].mask).score for k, T in zip(r.inst_index, r.poses)])
-        ch = np.zeros(len(s), bool)
-        for k in np.unique(r.inst_index):
-            j = np.flatnonzero(r.inst_index == k)
-            ch[j[int(np.argmax(s[j]))]] = True
+        s = np.array([verifier.score_pose(r.frame.depth, r.frame.intrinsics, library[o], T, mk).score
+                      for o, T, mk in zip(r.models(), r.poses, r.masks())])
+        if r.chosen is not None:
+            ch = r.chosen.copy()
+        else:
+            ch = np.zeros(len(s), bool)
+            for k in np.unique(r.inst_index):
+                j = np.flatnonzero(r.inst_index == k)
+                ch[j[int(np.argmax(s[j]))]] = True
         scores.append(s), chosen.append(ch)
     if not scores:
         return np.zeros(0), np.zeros(0, bool)
@@ -156,14 +283,41 @@ def _rates(scores: np.ndarray, correct: np.ndarray, t: float) -> dict:
     return {"tpr": _num(tpr), "fpr": _num(fpr)}
 
 
-def _summary(scores: np.ndarray, ok: np.ndarray, ok_s: np.ndarray, chosen: np.ndarray, t: float) -> dict:
+def _bound(scores: np.ndarray, wrong: np.ndarray, t: float) -> dict:
+    n, a = int(wrong.sum()), int((scores[wrong] >= t).sum())
+    return {"wrong": n, "accepted": a, "fpr": _num(a / n) if n else None,
+            "fpr_upper_95": _num(C.fpr_upper_bound(a, n)) if n else None}
+
+
+def _summary(scores: np.ndarray, ok: np.ndarray, ok_s: np.ndarray, chosen: np.ndarray, t: float,
+             kinds: np.ndarray | None = None) -> dict:
     """Rates of ``score >= t``: every hypothesis under ADD-S labels (with the FPR bound) and
-    ADD(-S) labels, and the chosen hypothesis per instance under both."""
+    ADD(-S) labels, and the chosen hypothesis per instance under both; with ``kinds`` the
+    wrong ones' counts per kind and the chosen poses' counts (``chosen_counts``: accepted =
+    grasp-ready, of them wrong)."""
     n_wrong = int((~ok_s).sum())
     bound = C.fpr_upper_bound(int((scores[~ok_s] >= t).sum()), n_wrong) if n_wrong else None
-    return {"threshold": t, "adds": {**_rates(scores, ok_s, t), "fpr_upper_95": _num(bound)},
-            "add(s)": _rates(scores, ok, t), "chosen_add(s)": _rates(scores[chosen], ok[chosen], t),
-            "chosen_adds": _rates(scores[chosen], ok_s[chosen], t)}
+    out = {"threshold": t, "adds": {**_rates(scores, ok_s, t), "fpr_upper_95": _num(bound)},
+           "add(s)": _rates(scores, ok, t), "chosen_add(s)": _rates(scores[chosen], ok[chosen], t),
+           "chosen_adds": _rates(scores[chosen], ok_s[chosen], t)}
+    if kinds is not None:
+        out["adds_wrong_by_kind"] = {k: _bound(scores, ~ok_s & (kinds == k), t) for k in KINDS}
+        out["add(s)_wrong_by_kind"] = {k: _bound(scores, ~ok & (kinds == k), t) for k in KINDS}
+        acc = chosen & (scores >= t)
+        out["chosen_counts"] = {"chosen": int(chosen.sum()), "accepted": int(acc.sum()),
+                                "accepted_adds_wrong": int((acc & ~ok_s).sum()),
+                                "accepted_add(s)_wrong": int((acc & ~ok).sum()),
+                                "accepted_class_or_unmatched": int((acc & (kinds != "pose")).sum()),
+                                "chosen_adds_correct": int((chosen & ok_s).sum()),
+                                "chosen_add(s)_correct": int((chosen & ok).sum())}
+        out["chosen_adds_wrong"] = _bound(scores[chosen], ~ok_s[chosen], t)
+        out["chosen_add(s)_wrong"] = _bound(scores[chosen], ~ok[chosen], t)
+    return out
+
+
+def kinds_of(records: list[FrameHypotheses]) -> np.ndarray:
+    """(N,) the kind of every hypothesis (module doc), in the order of :func:`labels`."""
+    return np.concatenate([r.kinds() for r in records]) if records else np.zeros(0, "<U9")
 
 
 def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances: VerifyTolerances,
@@ -174,9 +328,10 @@ def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances:
     s, ch = score_all(records, library, _verifier(tolerances))
     auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
     e_s = np.concatenate([r.err_s / r.diam for r in records])
-    med = lambda sel: _num(np.median(e_s[sel])) if sel.any() else None  # noqa: E731
+    e_s = np.where(np.isfinite(e_s), e_s, np.nan)
+    med = lambda sel: _num(np.nanmedian(e_s[sel])) if sel.any() else None  # noqa: E731
     acc = s >= min_score
-    return {**_summary(s, ok, ok_s, ch, min_score), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
+    return {**_summary(s, ok, ok_s, ch, min_score, kinds_of(records)), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
             # how far off (ADD-S / d) the ADD-S-correct hypotheses are that the threshold accepts / rejects
             "adds_d_median_correct": {"accepted": med(ok_s & acc), "rejected": med(ok_s & ~acc)},
             "hypotheses": int(len(ok)), "adds_wrong": int((~ok_s).sum()), "_curve": (s, ok_s, min_score)}
@@ -192,6 +347,7 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
     if not records:
         raise InputError("no frames with GT instances to calibrate on")
     ok, ok_s = labels(records)
+    kinds = kinds_of(records)
     tol = base
     fitted = None
     if fit_noise:
@@ -211,9 +367,9 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
             "auc_add(s)": {"before": auc(s0, ok), "after": auc(s1, ok)},
             "min_score": t, "min_score_base_tolerances": t_base,
             "wrong_needed": C.wrong_needed(max_fpr) if max_fpr > 0 else None,
-            "before": _summary(s0, ok, ok_s, ch0, default_min_score),
-            "threshold_only": _summary(s0, ok, ok_s, ch0, t_base),
-            "after": _summary(s1, ok, ok_s, ch1, t),
+            "before": _summary(s0, ok, ok_s, ch0, default_min_score, kinds),
+            "threshold_only": _summary(s0, ok, ok_s, ch0, t_base, kinds),
+            "after": _summary(s1, ok, ok_s, ch1, t, kinds),
             "_curves": {"before": (s0, ok_s, default_min_score), "after": (s1, ok_s, t)}}
 
 
@@ -270,17 +426,58 @@ def write_outputs(res: dict, out: Path, source: str) -> None:
     (out / "calibration.json").write_text(json.dumps({k: v for k, v in res.items() if k != "_curves"}, indent=1))
 
 
+LOOKS = ("default", "randomised", "heldout", "both")
+
+
+def look_config(look: str, sensor: str):
+    """The SynthConfig of a generated look: ``default`` (SynthConfig), ``randomised``
+    (the segmenter's training ranges, :meth:`SynthConfig.randomised`) or ``heldout`` (outside
+    them, :func:`cellpose6d.train.segmenter.heldout_look_config`), with depth sensor ``sensor``."""
+    import dataclasses
+
+    from ..data.synth.config import SynthConfig
+
+    if look == "default":
+        return SynthConfig(sensor=sensor).validate()
+    if look == "randomised":
+        return SynthConfig.randomised(sensor=sensor)
+    if look == "heldout":
+        from ..train.segmenter import heldout_look_config
+
+        return dataclasses.replace(heldout_look_config(), sensor=sensor).validate()
+    raise InputError(f"look must be one of {LOOKS[:3]} here, got {look!r}")
+
+
+def synth_frames(library: ObjectLibrary, n: int, seed: int, look: str, sensor: str) -> Iterator[BopSample]:
+    """``n`` generated frames of ``look`` (:data:`LOOKS`); ``both``: the randomised look of
+    ``seed`` and the held-out look of ``seed + 1``, alternating (randomised first)."""
+    from ..data.synth.generator import iter_synth_frames
+
+    if look != "both":
+        yield from iter_synth_frames(library, n, seed=seed, config=look_config(look, sensor))
+        return
+    a = iter_synth_frames(library, (n + 1) // 2, seed=seed, config=look_config("randomised", sensor))
+    b = iter_synth_frames(library, n // 2, seed=seed + 1, config=look_config("heldout", sensor))
+    for i in range(n):
+        yield next(a if i % 2 == 0 else b)
+
+
+def pipeline_config(spec: str | Path | None) -> PipelineConfig | None:
+    """A named config (``product``, ``fast``, ``classical``), a YAML file's, or None."""
+    if spec is None:
+        return None
+    if str(spec) in ("product", "fast", "classical"):
+        return PipelineConfig.named(str(spec))
+    return PipelineConfig.from_yaml(spec)
+
+
 def _samples(a: argparse.Namespace) -> tuple[ObjectLibrary, Iterable[BopSample], str]:
     from ..objects.library import load_library
 
     if a.synth:
-        from ..data.synth.config import SynthConfig
-        from ..data.synth.generator import iter_synth_frames
-
         lib = load_library(a.objects, with_grasps=False)
-        cfg = SynthConfig(sensor=a.sensor)
-        return lib, iter_synth_frames(lib, a.synth, seed=a.seed, config=cfg), \
-            f"generated frames, sensor {a.sensor}, seed {a.seed}"
+        return lib, synth_frames(lib, a.synth, a.seed, a.look, a.sensor), \
+            f"generated frames, {a.look} look, sensor {a.sensor}, seed {a.seed}"
     if a.data is None:
         raise InputError("give --data DATASET_DIR (BOP format with models/) or --synth N")
     from ..data.bop import BopDataset
@@ -297,20 +494,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", default=None, help="BOP split dir inside --data (default: the first present)")
     ap.add_argument("--max-frames", type=int, default=0, help="0 = all")
     ap.add_argument("--synth", type=int, default=0, help="N generated frames instead of --data")
-    ap.add_argument("--sensor", default="kinect", help="--synth sensor model (basic, kinect, stereo, tof)")
+    ap.add_argument("--sensor", default="kinect", help="--synth sensor model (basic, kinect, stereo, tof, mixed)")
+    ap.add_argument("--look", default="default", choices=LOOKS, help="--synth look (module doc)")
     ap.add_argument("--seed", type=int, default=6100, help="--synth seed (never one trained on)")
     ap.add_argument("--objects", default="builtin", help="--synth object library")
-    ap.add_argument("--config", type=Path, default=None, help="pipeline config YAML: estimator and refiner")
+    ap.add_argument("--config", default=None, help="pipeline config YAML or product / fast / classical")
+    ap.add_argument("--masks", default="gt", choices=MASKS, help="GT masks, or the config's segmenter's")
+    ap.add_argument("--choose", action="store_true", help="run the config's choice too (flips, second opinion)")
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--max-fpr", type=float, default=DEFAULT_MAX_FPR)
     ap.add_argument("--no-fit-noise", action="store_true", help="keep the tolerances, calibrate min_score only")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     lib, samples, source = _samples(a)
-    cfg = PipelineConfig.from_yaml(a.config) if a.config else None
+    cfg = pipeline_config(a.config)
     base = cfg.verify.tolerances if cfg is not None else VerifyTolerances()
     c0, w0 = time.process_time(), time.perf_counter()
-    recs = collect(samples, lib, hypothesis_pipeline(lib, cfg), a.min_visib)
+    recs = collect(samples, lib, hypothesis_pipeline(lib, cfg, a.masks, a.choose), a.min_visib, a.masks, a.choose)
     res = calibrate(recs, lib, a.max_fpr, base, not a.no_fit_noise)
     res["command"] = "python -m cellpose6d.eval.verify_calibration " + " ".join(sys.argv[1:] if argv is None else argv)
     res["source"], res["cpu_s"], res["wall_s"] = source, time.process_time() - c0, time.perf_counter() - w0
