@@ -5,7 +5,8 @@ max-pool: stage outputs at strides 4, 8, 16, 32) plus PSPNet's pyramid pooling o
 deepest map (``nn/psp.py``). Decoder: U-Net-style x2 steps, each a bilinear upsampling to
 the skip's size, concatenation with the skip and two 3x3 conv-BN-ReLU layers, down to the
 stem's stride-2 map. Output: (B, out_channels, H/2, W/2) features for any H, W (odd sizes
-are handled by resizing to each skip).
+are handled by resizing to each skip). :class:`InputSkipUp` takes a decoder's output on to
+the input's resolution (stride 1).
 """
 from __future__ import annotations
 
@@ -33,6 +34,23 @@ class UpBlock(nn.Module):
     def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
         return self.conv(torch.cat([x, skip], dim=1))
+
+
+class InputSkipUp(nn.Module):
+    """One more decoder step to the input's full resolution, for thin structures the stride-2
+    map loses: ``x`` (B, c_in, h, w) features upsampled to the input image's size and joined
+    with a light 3x3 conv-BN-ReLU of the image itself (the skip U-Net takes from its first
+    level), then an :class:`UpBlock`'s two convs. Few channels: it runs on every input pixel.
+    (B, c_in, h, w), image (B, c_img, H, W) -> (B, c_out, H, W)."""
+
+    def __init__(self, c_in: int, c_img: int, c_skip: int = 8, c_out: int = 8) -> None:
+        super().__init__()
+        self.skip = conv_bn_relu(c_img, c_skip)
+        self.up = UpBlock(c_in, c_skip, c_out)
+        self.out_channels = c_out
+
+    def forward(self, x: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        return self.up(x, self.skip(image))
 
 
 class EncoderDecoder(nn.Module):

@@ -53,7 +53,7 @@ from torch import nn
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
 from ..geometry.transforms import invert, pixel_points, project, transform_points
-from ..nn.encdec import EncoderDecoder
+from ..nn.encdec import EncoderDecoder, InputSkipUp
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
 from ..objects.model import ObjectLibrary
@@ -81,20 +81,48 @@ def in_channels(modality: str) -> int:
 
 class CenterVoteNet(nn.Module):
     """Encoder-decoder + a 3x3 conv and 1x1 heads: (B, C_in, H, W) -> logits (B, n_classes, H/2, W/2)
-    and offsets (B, 3, H/2, W/2) (du, dv in units of OFFSET_SCALE_PX input pixels, dz in DZ_SCALE_M)."""
+    and offsets (B, 3, H/2, W/2) (du, dv in units of OFFSET_SCALE_PX input pixels, dz in DZ_SCALE_M).
+
+    ``out_stride`` 1: the class logits at the input's resolution, (B, n_classes, H, W): the
+    stride-2 logits upsampled bilinearly plus a correction from one more decoder step
+    (:class:`InputSkipUp`, ``fine_width`` channels, its skip a conv of the input image), for
+    the parts whose walls are a pixel or two wide. The correction's 1x1 head starts at zero,
+    so untrained it gives the stride-2 network's upsampled logits. The offsets stay at stride
+    2 (the votes are clustered there). ``out_stride`` 2 builds exactly the stride-2 network."""
 
     def __init__(self, in_channels: int, n_classes: int, widths=(16, 32, 48, 64), dec_widths=(48, 32, 24, 16),
-                 ppm_bins=(1, 2, 4)) -> None:
+                 ppm_bins=(1, 2, 4), out_stride: int = 2, fine_width: int = 8) -> None:
         super().__init__()
+        if out_stride not in (1, 2) or fine_width < 1:
+            raise InputError(f"out_stride must be 1 or 2 and fine_width >= 1, got {out_stride}, {fine_width}")
         self.body = EncoderDecoder(in_channels, widths, dec_widths, ppm_bins)
         c = self.body.out_channels
         self.mix = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True))
         self.cls = nn.Conv2d(c, int(n_classes), 1)
         self.off = nn.Conv2d(c, 3, 1)
+        self.out_stride = int(out_stride)
+        if self.out_stride == 1:
+            self.fine = InputSkipUp(c, in_channels, int(fine_width), int(fine_width))
+            self.fine_cls = nn.Conv2d(int(fine_width), int(n_classes), 1)
+            nn.init.zeros_(self.fine_cls.weight)
+            nn.init.zeros_(self.fine_cls.bias)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, c, H/2, W/2) features the heads read."""
+        return self.mix(self.body(x))
+
+    def fine_logits(self, f: torch.Tensor, logits: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Stride-1 logits (B, n_classes, H, W) from the features ``f``, the stride-2 ``logits``
+        and the input ``x`` (``out_stride`` 1 only)."""
+        up = F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return up + self.fine_cls(self.fine(f, x))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        f = self.mix(self.body(x))
-        return self.cls(f), self.off(f)
+        f = self.features(x)
+        logits, off = self.cls(f), self.off(f)
+        if self.out_stride == 1:
+            logits = self.fine_logits(f, logits, x)
+        return logits, off
 
 
 # ------------------------------------------------------------------------------ input
@@ -325,6 +353,22 @@ def class_geometry(library: ObjectLibrary, names: list[str]) -> tuple[np.ndarray
     return diam, area
 
 
+def stride2_probs(probs: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
+    """A stride-1 softmax ``probs`` (C, H, W) (class 0 = background) as the stride-2 map the
+    votes are clustered on, (C, h, w) = ``size``: a cell's background probability is the least
+    of its 2 x 2 pixels' (a cell with any part pixel votes, so a wall one pixel wide keeps
+    its votes), its part classes the mean over the pixels, scaled to the rest of the mass.
+    Also returns the stride-1 background probability (H, W) float32 for the masks."""
+    p = probs[None]
+    bg = -F.max_pool2d(-p[:, :1], 2, ceil_mode=True)
+    obj = F.avg_pool2d(p[:, 1:], 2, ceil_mode=True)
+    if bg.shape[-2:] != tuple(size):
+        bg = F.interpolate(bg, size=size, mode="nearest")
+        obj = F.interpolate(obj, size=size, mode="nearest")
+    obj = obj * ((1.0 - bg) / obj.sum(1, keepdim=True).clamp(min=1e-12))
+    return torch.cat([bg, obj], 1)[0], np.ascontiguousarray(probs[0].numpy(), dtype=np.float32)
+
+
 def _embed(crop: np.ndarray, shape: tuple[int, int], roi: tuple[int, int, int, int]) -> np.ndarray:
     """(H, W) bool ``shape`` frame holding the bool ``crop`` at ``roi`` = (u0, v0, u1, v1)."""
     out = np.zeros(shape, bool)
@@ -462,7 +506,9 @@ class CenterVoteSegmenter(Segmenter):
     def predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None = None) -> dict[str, Any]:
         """Network outputs at half the input resolution for the frame or its pixels ``roi``
         (u0, v0, u1, v1): ``probs`` (n_classes, h, w) softmax, ``offsets`` (3, h, w) (du, dv
-        input px; dz m), the resized depth ``depth_filled`` and the input's camera ``K``."""
+        input px; dz m), the resized depth ``depth_filled`` and the input's camera ``K``; with a
+        stride-1 class head ``probs`` is pooled to stride 2 (:func:`stride2_probs`) and
+        ``bg_fine`` (H_in, W_in) is the background probability at the input's resolution."""
         rgb, depth, K = resize_frame(frame, self.input_size, roi)
         x, zf = network_input(rgb, depth, K, self.modality)
         if self.threads > 0:
@@ -482,11 +528,17 @@ class CenterVoteSegmenter(Segmenter):
             om = off[1].flip(-1)
             om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
             off = 0.5 * (off[0] + om)
+        fine = None
+        if probs.shape[-2:] != off.shape[-2:]:  # a stride-1 class head: votes still at stride 2
+            probs, fine = stride2_probs(probs, tuple(off.shape[-2:]))
         probs = probs.numpy()
         off = off.numpy().astype(np.float64)
         off[:2] *= OFFSET_SCALE_PX
         off[2] *= DZ_SCALE_M
-        return {"probs": probs, "offsets": off, "depth_filled": zf, "K": K}
+        maps = {"probs": probs, "offsets": off, "depth_filled": zf, "K": K}
+        if fine is not None:
+            maps["bg_fine"] = fine
+        return maps
 
     def segment(self, frame: Frame, library: ObjectLibrary, cell=None,
                 given: list[Instance] | None = None) -> list[Instance]:
@@ -643,7 +695,7 @@ class CenterVoteSegmenter(Segmenter):
         label_map = np.full((h, w), -1, np.int32)
         label_map[iy, ix] = lab
         full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
-        full[cv2.resize(np.ascontiguousarray(probs[0]), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
+        full[cv2.resize(np.ascontiguousarray(maps.get("bg_fine", probs[0])), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
         fv, fu = np.nonzero(full >= 0)  # all labelled full-resolution pixels once, not one frame scan per cluster
         n_lab = int(lab.max(initial=-1)) + 1
         flab = full[fv, fu]

@@ -95,6 +95,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seg-class-balance", type=float, default=0.0, metavar="ALPHA",
                    help="--segmenter: weigh the object-class loss per class by its pixel frequency to the power "
                         "-ALPHA (0.5: the square root of its rarity; 0 = unweighted, the default)")
+    p.add_argument("--seg-out-stride", type=int, default=2, choices=(1, 2),
+                   help="--segmenter: 1 = class logits at the input's resolution (one more decoder step; stride-1 "
+                        "targets, caches cache-*-t1.npz), 2 = at half of it (the shipped network)")
+    p.add_argument("--seg-fine-only", action="store_true",
+                   help="--segmenter --seg-out-stride 1 --init W: train only the stride-1 branch (W's network unchanged)")
     p.add_argument("--synth-config", default=None, metavar="YAML",
                    help="--segmenter --synth: SynthConfig fields on top of the randomised look (e.g. a dataset's camera)")
     p.add_argument("--synth-cell", default=None, metavar="YAML",

@@ -61,6 +61,10 @@ class SegTrainConfig:
     augment: bool = True  # photometric jitter of the RGB channels (augment_rgb), rgbd only
     # exponent of the object-class term's per-class weights (class_pixel_weights); 0 = unweighted
     class_balance: float = 0.0
+    # a stride-1 network (out_stride 1): weight of its stride-1 class terms, and whether only its
+    # stride-1 branch learns (the stride-2 network then stays exactly the initial weights')
+    fine_weight: float = 1.0
+    fine_only: bool = False
 
 
 def heldout_look_config() -> SynthConfig:
@@ -77,11 +81,16 @@ def heldout_look_config() -> SynthConfig:
 # ------------------------------------------------------------------------------ samples
 
 def sample_targets(sample: BopSample, names: list[str], id_to_name: dict[int, str],
-                   input_size: tuple[int, int]) -> dict[str, np.ndarray]:
+                   input_size: tuple[int, int], target_stride: int = 2) -> dict[str, np.ndarray]:
     """Cached training arrays of one frame: ``img8`` (6, h, w) uint8 (RGB, normal-angle), ``img16``
     (3, h, w) float16 (relative depth, validity, scale), ``cls`` (h/2, w/2) uint8 (0 = background,
     1 + index in ``names``), ``off`` (3, h/2, w/2) float16 (normalised du, dv, dz; 0 off parts),
-    ``wpix`` (h/2, w/2) float16 (foreground pixel weight, 0 = no offset target)."""
+    ``wpix`` (h/2, w/2) float16 (foreground pixel weight, 0 = no offset target).
+    ``target_stride`` 1 adds the classes at the input's resolution for a stride-1 class head
+    (``CenterVoteNet(out_stride=1)``): ``cls1`` (h, w) uint8 and ``wpix1`` (h, w) float16
+    (the stride-2 weights' scale: a part of n stride-1 pixels weighs as one of n / 4 at stride 2)."""
+    if target_stride not in (1, 2):
+        raise InputError(f"target_stride must be 1 or 2, got {target_stride}")
     frame = sample.frame
     rgb, depth, K = resize_frame(frame, input_size)
     if rgb is None:
@@ -127,8 +136,28 @@ def sample_targets(sample: BopSample, names: list[str], id_to_name: dict[int, st
         off[2][sel] = (c[2] - zg[sel]) / DZ_SCALE_M
         wpix[sel] = float(np.clip(np.sqrt(100.0 / n), 0.3, 3.0))
     img8 = np.clip(np.rint(x[:6] * 255.0), 0, 255).astype(np.uint8)
-    return {"img8": img8, "img16": x[6:].astype(np.float16), "cls": cls, "off": off.astype(np.float16),
-            "wpix": wpix.astype(np.float16)}
+    out = {"img8": img8, "img16": x[6:].astype(np.float16), "cls": cls, "off": off.astype(np.float16),
+           "wpix": wpix.astype(np.float16)}
+    if target_stride == 1:
+        out |= _stride1_classes(label, sample, names, id_to_name, (w, h))
+    return out
+
+
+def _stride1_classes(label: np.ndarray, sample: BopSample, names: list[str], id_to_name: dict[int, str],
+                     size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """``cls1`` (h, w) uint8 and ``wpix1`` (h, w) float16 of the frame's instance labels
+    ``label`` (H, W) int32 (-1 = background) at ``size = (w, h)`` (nearest, as the input's depth)."""
+    w, h = size
+    lab1 = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
+    cls1 = np.zeros((h, w), np.uint8)
+    wpix1 = np.zeros((h, w), np.float32)
+    for k, g in enumerate(sample.gt):
+        sel = lab1 == k
+        n = int(sel.sum())
+        if n:
+            cls1[sel] = 1 + names.index(id_to_name[int(g.obj_id)])
+            wpix1[sel] = float(np.clip(np.sqrt(400.0 / n), 0.3, 3.0))
+    return {"cls1": cls1, "wpix1": wpix1.astype(np.float16)}
 
 
 def _stack(items: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -136,7 +165,7 @@ def _stack(items: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 
 def _synth_worker(args: tuple) -> str:
-    lib_spec, n, seed, cfg_dict, cell_dict, names, input_size, path, progress = args
+    lib_spec, n, seed, cfg_dict, cell_dict, names, input_size, path, progress, target_stride = args
     from ..data.synth.generator import iter_synth_frames
     from ..objects.library import load_library
     from .toy import toy_library
@@ -145,7 +174,7 @@ def _synth_worker(args: tuple) -> str:
     id_to_name = {int(m.obj_id): m.name for m in library}
     cfg = SynthConfig.from_dict(cfg_dict)
     cell = None if cell_dict is None else Cell.from_dict(cell_dict)
-    items = [sample_targets(s, names, id_to_name, input_size)
+    items = [sample_targets(s, names, id_to_name, input_size, target_stride)
              for s in iter_synth_frames(library, n, seed=seed, config=cfg, cell=cell, progress=progress)]
     np.savez(path, **_stack(items))
     return path
@@ -153,10 +182,11 @@ def _synth_worker(args: tuple) -> str:
 
 def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synth_seed: int, out_dir: Path,
                       input_size: tuple[int, int], workers: int = 2, config: SynthConfig | None = None,
-                      cell: Cell | None = None) -> list[Path]:
+                      cell: Cell | None = None, target_stride: int = 2) -> list[Path]:
     """Render ``n_frames`` frames of ``config`` (default: the randomised look) in ``cell`` (default:
-    the built-in one) into ``out_dir/cache-s{seed}-n{n}[-{hash}].npz``, reused when present; the
-    hash of the config and cell names every cache that is not the default's."""
+    the built-in one) into ``out_dir/cache-s{seed}-n{n}[-{hash}][-t1].npz``, reused when present; the
+    hash of the config and cell names every cache that is not the default's, ``-t1`` the caches
+    with stride-1 class targets (``target_stride`` 1, :func:`sample_targets`)."""
     cfg = config or SynthConfig.randomised()
     cell_dict = None if cell is None else json.loads(json.dumps(cell.to_dict()))
     key = json.dumps([cfg.to_dict(), cell_dict], sort_keys=True, default=str)
@@ -166,11 +196,11 @@ def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synt
     per = [n_frames // workers + (1 if w < n_frames % workers else 0) for w in range(workers)]
     jobs, paths = [], []
     for w, n in enumerate(per):
-        p = out_dir / f"cache-s{synth_seed + w}-n{n}{tag}.npz"
+        p = out_dir / f"cache-s{synth_seed + w}-n{n}{tag}{'-t1' if target_stride == 1 else ''}.npz"
         paths.append(p)
         if n and not p.is_file():
             jobs.append((lib_spec, n, synth_seed + w, json.loads(json.dumps(cfg.to_dict())), cell_dict, names, input_size,
-                         str(p), not jobs))  # the first worker rendering shows the progress bar
+                         str(p), not jobs, target_stride))  # the first worker rendering shows the progress bar
     if jobs:
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
             list(pool.map(_synth_worker, jobs))
@@ -178,13 +208,13 @@ def build_synth_cache(lib_spec: str, library: ObjectLibrary, n_frames: int, synt
 
 
 def bop_cache(samples: Iterable[BopSample], library: ObjectLibrary, path: Path,
-              input_size: tuple[int, int]) -> Path:
+              input_size: tuple[int, int], target_stride: int = 2) -> Path:
     names = [m.name for m in library]
     id_to_name = {int(m.obj_id): m.name for m in library}
     items = []
     for s in tqdm(samples, desc="bop frames", unit="frame"):
         s.gt = [g for g in s.gt if int(g.obj_id) in id_to_name]
-        items.append(sample_targets(s, names, id_to_name, input_size))
+        items.append(sample_targets(s, names, id_to_name, input_size, target_stride))
     if not items:
         raise InputError("the BOP dataset has no frames to train on")
     np.savez(path, **_stack(items))
@@ -245,11 +275,16 @@ def class_pixel_weights(cls: np.ndarray, n_objects: int, alpha: float, clip: tup
 # ------------------------------------------------------------------------------ training
 
 def batch_tensors(data: dict[str, np.ndarray], idx: np.ndarray, modality: str) -> tuple[torch.Tensor, ...]:
+    """(x, cls, off, wpix) of the frames ``idx``; with stride-1 targets in ``data`` also
+    (cls1, wpix1)."""
     img8 = torch.from_numpy(data["img8"][idx]).float() / 255.0
     img16 = torch.from_numpy(data["img16"][idx].astype(np.float32))
     x = torch.cat([img8, img16], 1) if modality == "rgbd" else torch.cat([img8[:, 3:], img16], 1)
-    return (x, torch.from_numpy(data["cls"][idx].astype(np.int64)), torch.from_numpy(data["off"][idx].astype(np.float32)),
-            torch.from_numpy(data["wpix"][idx].astype(np.float32)))
+    out = (x, torch.from_numpy(data["cls"][idx].astype(np.int64)), torch.from_numpy(data["off"][idx].astype(np.float32)),
+           torch.from_numpy(data["wpix"][idx].astype(np.float32)))
+    if "cls1" in data:
+        out += (torch.from_numpy(data["cls1"][idx].astype(np.int64)), torch.from_numpy(data["wpix1"][idx].astype(np.float32)))
+    return out
 
 
 def augment_rgb(rgb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
@@ -283,14 +318,11 @@ def augment_rgb(rgb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
     return torch.stack(out)
 
 
-def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
-                   wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0,
-                   obj_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """Weighted CE over background + classes (background pixels weight 1, foreground 1 + 2 wpix)
-    + class_weight x CE over the object classes alone on foreground pixels (the few part pixels
-    would otherwise teach little beyond foreground/background; ``obj_weights`` (n_objects,):
-    per-class weights of that CE, its weighted mean, :func:`class_pixel_weights`; None =
-    unweighted) + offset_weight x smooth-L1 of the offsets over foreground pixels (weights wpix)."""
+def class_terms(logits: torch.Tensor, cls: torch.Tensor, wpix: torch.Tensor,
+                obj_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weighted CE over background + classes, CE over the object classes on part pixels) of
+    ``logits`` (B, C, h, w) against ``cls`` (B, h, w) with pixel weights ``wpix`` (B, h, w):
+    the class part of :func:`segmenter_loss`, at whatever stride the targets are."""
     fgb = cls > 0
     fg = fgb.float()
     wce = 1.0 + fg * 2.0 * torch.clamp(wpix, min=0.3)
@@ -299,6 +331,36 @@ def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, o
         obj = F.cross_entropy(logits[:, 1:].permute(0, 2, 3, 1)[fgb], cls[fgb] - 1, weight=obj_weights)
     else:
         obj = logits.sum() * 0.0
+    return ce, obj
+
+
+def load_init(net: CenterVoteNet, state: dict[str, torch.Tensor], where: str) -> list[str]:
+    """Load ``state`` into ``net``; a stride-1 network takes a stride-2 network's weights with
+    its stride-1 branch (``fine*``) left as built. Returns the parameter names not loaded;
+    CheckpointError for any other mismatch."""
+    if net.out_stride == 1 and not any(k.startswith("fine") for k in state):
+        try:
+            missing, unexpected = net.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # shapes differ
+            raise CheckpointError(f"{where}: weights do not fit the network ({str(e).splitlines()[-1].strip()}); "
+                                  "the checkpoint is for another architecture or other sizes") from e
+        if unexpected or any(not k.startswith("fine") for k in missing):
+            raise CheckpointError(f"{where}: weights do not fit the network (missing {missing[:3]}, "
+                                  f"unexpected {unexpected[:3]}); the checkpoint is for another architecture or other sizes")
+        return list(missing)
+    load_state_strict(net, state, where)
+    return []
+
+
+def segmenter_loss(logits: torch.Tensor, off: torch.Tensor, cls: torch.Tensor, off_t: torch.Tensor,
+                   wpix: torch.Tensor, offset_weight: float, class_weight: float = 1.0,
+                   obj_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted CE over background + classes (background pixels weight 1, foreground 1 + 2 wpix)
+    + class_weight x CE over the object classes alone on foreground pixels (the few part pixels
+    would otherwise teach little beyond foreground/background; ``obj_weights`` (n_objects,):
+    per-class weights of that CE, its weighted mean, :func:`class_pixel_weights`; None =
+    unweighted) + offset_weight x smooth-L1 of the offsets over foreground pixels (weights wpix)."""
+    ce, obj = class_terms(logits, cls, wpix, obj_weights)
     l1 = F.smooth_l1_loss(off, off_t, reduction="none", beta=0.05).sum(1)
     lo = (l1 * wpix).sum() / wpix.sum().clamp(min=1.0)
     return ce + class_weight * obj + offset_weight * lo, {"ce": float(ce.detach()), "class": float(obj.detach()),
@@ -321,13 +383,24 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
         blob = load_checkpoint(init, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)
         if blob["meta"]["objects"] != names:
             raise CheckpointError(f"{init}: weights for the objects {blob['meta']['objects']}, training {names}")
-        load_state_strict(net, blob["state_dict"], str(init))
+        fresh = load_init(net, blob["state_dict"], str(init))
+        if fresh:
+            meta_extra = (meta_extra or {}) | {"fresh_layers": sorted({k.rsplit(".", 1)[0] for k in fresh})}
+    fine = net.out_stride == 1
+    if fine and "cls1" not in data:
+        raise InputError("a stride-1 network (out_stride 1) trains on stride-1 targets: caches built with "
+                         "--seg-out-stride 1 (cache-*-t1.npz)")
+    if cfg.fine_only and not fine:
+        raise InputError("fine_only trains the stride-1 branch of an out_stride 1 network")
+    if cfg.fine_only:
+        for name_, p in net.named_parameters():
+            p.requires_grad_(name_.startswith("fine"))
     n = len(data["cls"])
     steps_per_epoch = max(1, n // cfg.batch_size)
     if cfg.max_steps_per_epoch:
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
     total = steps_per_epoch * cfg.epochs
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total, 1), pct_start=0.05)
     obj_w = None
     if cfg.class_balance > 0:
@@ -340,16 +413,29 @@ def train_segmenter(name: str, library: ObjectLibrary, data: dict[str, np.ndarra
     bar = tqdm(total=total, desc=f"train {name}", unit="step", disable=not cfg.progress)
     t0 = time.perf_counter()
     net.train()
+    if cfg.fine_only:  # the stride-2 network as loaded: its BatchNorm statistics too
+        for m in (net.body, net.mix):
+            m.eval()
     for epoch in range(cfg.epochs):
         perm = rng.permutation(n)
-        acc = {"loss": 0.0, "ce": 0.0, "class": 0.0, "offset": 0.0}
+        acc = {"loss": 0.0, "ce": 0.0, "class": 0.0, "offset": 0.0} | ({"fine_ce": 0.0, "fine_class": 0.0} if fine else {})
         for s in range(steps_per_epoch):
             idx = np.sort(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size])
-            x, cls, off_t, wpix = batch_tensors(data, idx, modality)
+            x, cls, off_t, wpix, *t1 = batch_tensors(data, idx, modality)
             if cfg.augment and modality == "rgbd":
                 x = torch.cat([augment_rgb(x[:, :3], aug_rng), x[:, 3:]], 1)
-            logits, off = net(x)
-            loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight, obj_weights=obj_w)
+            if not fine:
+                logits, off = net(x)
+                loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight, obj_weights=obj_w)
+            else:
+                with torch.set_grad_enabled(not cfg.fine_only):
+                    f = net.features(x)
+                    logits, off = net.cls(f), net.off(f)
+                    loss, parts = segmenter_loss(logits, off, cls, off_t, wpix, cfg.offset_weight, obj_weights=obj_w)
+                ce1, obj1 = class_terms(net.fine_logits(f, logits, x), t1[0], t1[1], obj_w)
+                fine_loss = cfg.fine_weight * (ce1 + obj1)
+                loss = fine_loss if cfg.fine_only else loss + fine_loss
+                parts |= {"fine_ce": float(ce1.detach()), "fine_class": float(obj1.detach())}
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -438,6 +524,11 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     size = (int(args.seg_width), int(args.seg_height))
+    stride = int(getattr(args, "seg_out_stride", 2) or 2)
+    if stride not in (1, 2):
+        raise ConfigError(f"--seg-out-stride must be 1 or 2, got {stride}")
+    if getattr(args, "seg_fine_only", False) and stride != 1:
+        raise ConfigError("--seg-fine-only trains the stride-1 branch: it needs --seg-out-stride 1")
     if args.synth:
         synth, desc = SynthConfig.randomised(), "SynthConfig.randomised()"
         if getattr(args, "synth_config", None):
@@ -450,15 +541,15 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
         if cell is not None:
             desc += f", cell {args.synth_cell}"
         paths = build_synth_cache(args.objects, library, int(args.synth), int(args.synth_seed), out, size,
-                                  workers=int(args.workers), config=synth.validate(), cell=cell)
+                                  workers=int(args.workers), config=synth.validate(), cell=cell, target_stride=stride)
         data_desc = {"synth_frames": int(args.synth), "synth_seeds": [int(args.synth_seed) + w for w in range(int(args.workers))],
                      "synth_config": desc}
     elif args.data:
         from ..data.bop import BopDataset
 
-        p = out / "cache-bop.npz"
+        p = out / ("cache-bop-t1.npz" if stride == 1 else "cache-bop.npz")
         if not p.is_file():
-            bop_cache(BopDataset(args.data).samples(), library, p, size)
+            bop_cache(BopDataset(args.data).samples(), library, p, size, stride)
         paths, data_desc = [p], {"bop_dir": str(args.data)}
     else:
         raise ConfigError("--segmenter trains on --synth N or --data BOP_DIR")
@@ -468,8 +559,11 @@ def run_cli(args, library: ObjectLibrary, command: str) -> int:
     cfg = SegTrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                          threads=args.threads, input_size=size, max_steps_per_epoch=args.max_steps,
                          progress=not args.no_progress, augment=not args.no_seg_augment,
-                         class_balance=float(getattr(args, "seg_class_balance", 0.0) or 0.0))
+                         class_balance=float(getattr(args, "seg_class_balance", 0.0) or 0.0),
+                         fine_only=bool(getattr(args, "seg_fine_only", False)))
     net_kwargs = {"widths": [8, 8, 16, 16], "dec_widths": [16, 8, 8, 8], "ppm_bins": [1]} if args.tiny else None
+    if stride == 1:
+        net_kwargs = (net_kwargs or {}) | {"out_stride": 1}
     t0 = time.perf_counter()
     w = train_segmenter(name, library, data, out, cfg, net_kwargs,
                         meta_extra={"command": command, "data": data_desc}, init=args.init)
