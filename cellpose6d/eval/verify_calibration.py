@@ -138,6 +138,27 @@ def _errors(library: ObjectLibrary, name, T: np.ndarray, gts: list) -> tuple[flo
     return e, es
 
 
+def label_hypotheses(library: ObjectLibrary, segments: list[Instance], hyps: list, gts: list
+                     ) -> tuple[list[float], list[float], list[str]]:
+    """(ADD(-S) (N,) m, ADD-S (N,) m, kind (N,)) of hypotheses ``hyps`` made on ``segments``
+    against the GT parts ``gts`` (GTInstance, visible masks): the errors the smallest against
+    the GT parts of each hypothesis's class (inf without one); kind ``pose`` / ``class`` /
+    ``unmatched`` by the one-to-one matching of segments to GT parts (IoU >= SEGMENT_IOU)."""
+    from .segmentation import greedy_match, mask_iou_matrix
+
+    match = greedy_match(mask_iou_matrix([i.mask for i in segments], [g.mask_visib for g in gts]),
+                         SEGMENT_IOU) if segments and gts else {}
+    seg_gt = {segments[i].instance_id: j for j, i in match.items()}
+    err, err_s, kind = [], [], []
+    for h in hyps:
+        e, es = _errors(library, h.obj_id, h.T_cam_obj, gts)
+        j = seg_gt.get(h.instance_id)
+        err.append(e), err_s.append(es)
+        kind.append("unmatched" if j is None else
+                    "pose" if library[gts[j].obj_id].name == library[h.obj_id].name else "class")
+    return err, err_s, kind
+
+
 def collect(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min_visib: float = 0.3,
             masks: str = "gt", choose: bool = False) -> list[FrameHypotheses]:
     """The records of :func:`iter_records`, as a list."""
@@ -150,8 +171,6 @@ def iter_records(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min
     ``samples``, or with ``masks="auto"`` of every segment of ``pipe``'s segmenter, with its
     ADD(-S) and ADD-S errors against the ground truth (module doc); one record per frame, as
     they come. ``choose``: the pipeline's choice per segment is run and marked (module doc)."""
-    from .segmentation import greedy_match, mask_iou_matrix
-
     if masks not in MASKS:
         raise InputError(f"masks must be one of {MASKS}, got {masks!r}")
     for smp in samples:
@@ -174,27 +193,20 @@ def iter_records(samples: Iterable[BopSample], library: ObjectLibrary, pipe, min
         pos = {inst.instance_id: k for k, inst in enumerate(seg)}
         rec = FrameHypotheses(frame.__class__(frame.depth, frame.intrinsics, None, frame.T_base_cam, frame.frame_id),
                               insts, [g.T_cam_obj for g in gts], [g.obj_id for g in gts], smp.scene_id)
-        idx, poses, err, err_s, diam, objs, kind = [], [], [], [], [], [], []
-        if masks == "auto":
-            match = greedy_match(mask_iou_matrix([i.mask for i in seg], [g.mask_visib for g in every_gt]),
-                                 SEGMENT_IOU) if seg and every_gt else {}
-            seg_gt = {i: j for j, i in match.items()}
-        for h in hyps:
-            k = pos[h.instance_id]
-            T = h.T_cam_obj
-            if masks == "gt":
-                m = library[rec.obj_ids[k]]
-                G = rec.gt_poses[k]
-                e = M.add_or_adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points, m.adds_symmetric)
-                es = M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points)
-                kd = "pose"
-            else:
-                m = library[h.obj_id]
-                e, es = _errors(library, h.obj_id, T, every_gt)
-                j = seg_gt.get(k)
-                kd = "unmatched" if j is None else ("pose" if library[every_gt[j].obj_id].name == m.name else "class")
-            idx.append(k), poses.append(T), diam.append(m.diameter), err.append(e), err_s.append(es)
-            objs.append(m.name), kind.append(kd)
+        if masks == "gt":
+            err, err_s, kind = [], [], []
+            for h in hyps:
+                k = pos[h.instance_id]
+                m, G, T = library[rec.obj_ids[k]], rec.gt_poses[k], h.T_cam_obj
+                err.append(M.add_or_adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points, m.adds_symmetric))
+                err_s.append(M.adds(T[:3, :3], T[:3, 3], G[:3, :3], G[:3, 3], m.points))
+            kind = ["pose"] * len(hyps)
+        else:
+            err, err_s, kind = label_hypotheses(library, seg, hyps, every_gt)
+        idx = [pos[h.instance_id] for h in hyps]
+        poses = [h.T_cam_obj for h in hyps]
+        diam = [library[h.obj_id].diameter for h in hyps]
+        objs = [library[h.obj_id].name for h in hyps]
         rec.inst_index = np.asarray(idx, int)
         rec.poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
         rec.err, rec.err_s, rec.diam = (np.asarray(v, np.float64) for v in (err, err_s, diam))
