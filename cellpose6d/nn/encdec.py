@@ -38,19 +38,24 @@ class UpBlock(nn.Module):
 
 class InputSkipUp(nn.Module):
     """One more decoder step to the input's full resolution, for thin structures the stride-2
-    map loses: ``x`` (B, c_in, h, w) features upsampled to the input image's size and joined
-    with a light 3x3 conv-BN-ReLU of the image itself (the skip U-Net takes from its first
-    level), then an :class:`UpBlock`'s two convs. Few channels: it runs on every input pixel.
+    map loses: features ``x`` (B, c_in, h, w) and the input image, joined as a U-Net joins a
+    skip, then one 3x3 conv-BN-ReLU. The join is the sum of the features' 1x1 projection,
+    upsampled bilinearly, and a 3x3 conv of the image (BN on both, then ReLU): a concatenation
+    followed by a conv, with the features' part computed at their own, coarser resolution
+    (projection and bilinear upsampling commute) so that only ``c_out`` channels are upsampled.
+    Few channels: it runs on every input pixel.
     (B, c_in, h, w), image (B, c_img, H, W) -> (B, c_out, H, W)."""
 
-    def __init__(self, c_in: int, c_img: int, c_skip: int = 8, c_out: int = 8) -> None:
+    def __init__(self, c_in: int, c_img: int, c_out: int = 8) -> None:
         super().__init__()
-        self.skip = conv_bn_relu(c_img, c_skip)
-        self.up = UpBlock(c_in, c_skip, c_out)
+        self.proj = nn.Sequential(nn.Conv2d(c_in, c_out, 1, bias=False), nn.BatchNorm2d(c_out))
+        self.skip = nn.Sequential(nn.Conv2d(c_img, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out))
+        self.conv = conv_bn_relu(c_out, c_out)
         self.out_channels = c_out
 
     def forward(self, x: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        return self.up(x, self.skip(image))
+        y = F.interpolate(self.proj(x), size=image.shape[-2:], mode="bilinear", align_corners=False)
+        return self.conv(F.relu(y + self.skip(image)))
 
 
 class EncoderDecoder(nn.Module):

@@ -102,7 +102,7 @@ class CenterVoteNet(nn.Module):
         self.off = nn.Conv2d(c, 3, 1)
         self.out_stride = int(out_stride)
         if self.out_stride == 1:
-            self.fine = InputSkipUp(c, in_channels, int(fine_width), int(fine_width))
+            self.fine = InputSkipUp(c, in_channels, int(fine_width))
             self.fine_cls = nn.Conv2d(int(fine_width), int(n_classes), 1)
             nn.init.zeros_(self.fine_cls.weight)
             nn.init.zeros_(self.fine_cls.bias)
