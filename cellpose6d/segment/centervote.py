@@ -38,7 +38,6 @@ is resized to ``input_size``.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -298,16 +297,27 @@ def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max
         return d <= b2
 
     QQ = (Q * Q).sum(1)
-    for _ in range(max_iter):
-        Wm = within(seeds, Q, QQ)
-        n = Wm.sum(1).astype(np.float64)
-        new = np.where(n[:, None] > 0, (Wm.astype(np.float64) @ Q) / np.maximum(n, 1)[:, None], seeds)
+    # A seed that did not move is a fixed point: its row of the distance test would come out
+    # the same, so only the rows of the seeds that moved are tested again. The mean's product
+    # is still taken over all seeds: BLAS may split a product of another shape over threads
+    # and sum it in another order.
+    Wm = within(seeds, Q, QQ)
+    n = np.count_nonzero(Wm, axis=1).astype(np.float64)
+    Wm = Wm.astype(np.float64)
+    for it in range(max_iter):
+        if it:
+            rows = _gemm_rows(np.flatnonzero(moved), len(seeds))
+            Wr = within(seeds[rows], Q, QQ)
+            Wm[rows] = Wr
+            n[rows] = np.count_nonzero(Wr, axis=1)
+        new = np.where(n[:, None] > 0, (Wm @ Q) / np.maximum(n, 1)[:, None], seeds)
         shift = np.abs(new - seeds).max()
+        moved = (new != seeds).any(1)
         seeds = new
         if shift < 1e-4 * bandwidth:
             break
     PP = (P * P).sum(1)
-    support = within(seeds, P, PP).sum(1)
+    support = np.count_nonzero(within(seeds, P, PP), axis=1)
     # greedy in support order: a mode is kept unless within the bandwidth of a kept one
     ranked = np.lexsort((np.arange(len(seeds)), -support))
     ranked = ranked[support[ranked] >= min_votes]
@@ -326,6 +336,15 @@ def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max
     lab = np.argmin(d2, axis=0)
     lab[d2[lab, np.arange(N)] > 4.0 * b2] = -1
     return M, lab
+
+
+def _gemm_rows(active: np.ndarray, n_seeds: int) -> np.ndarray:
+    """The seed rows (sorted, int) to test again: ``active``, with one more row where it holds
+    a single seed of several, so that the product stays matrix-matrix (BLAS computes a one-row
+    product as matrix-vector, with other rounding than the rows of the all-seed first pass)."""
+    if active.size != 1 or n_seeds == 1:
+        return active
+    return np.sort(np.r_[active, 1 if active[0] == 0 else 0])
 
 
 def rank_classes(probs: np.ndarray, names: list[str], top_k: int, min_prob: float,
@@ -369,11 +388,11 @@ def stride2_probs(probs: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Ten
     return torch.cat([bg, obj], 1)[0], np.ascontiguousarray(probs[0].numpy(), dtype=np.float32)
 
 
-def _embed(crop: np.ndarray, shape: tuple[int, int], roi: tuple[int, int, int, int]) -> np.ndarray:
-    """(H, W) bool ``shape`` frame holding the bool ``crop`` at ``roi`` = (u0, v0, u1, v1)."""
-    out = np.zeros(shape, bool)
-    out[roi[1]:roi[3], roi[0]:roi[2]] = crop
-    return out
+def _nearest_source(n_src: int, n_dst: int) -> np.ndarray:
+    """(n_dst,) int: the source index of each destination row (column) of OpenCV's
+    nearest-neighbour resize from ``n_src`` to ``n_dst``, read from OpenCV itself (a one-row
+    resize of the indices: its column mapping depends on the two widths only)."""
+    return cv2.resize(np.arange(n_src, dtype=np.int32)[None], (n_dst, 1), interpolation=cv2.INTER_NEAREST)[0].astype(np.int64)
 
 
 # ------------------------------------------------------------------------------ segmenter
@@ -579,19 +598,21 @@ class CenterVoteSegmenter(Segmenter):
             return known[idx] == 1
 
         if roi is None:
-            out = self.instances_from_maps(maps, frame.shape, lambda vs, us: free_of_cell(vs * W + us))
-        else:  # clusters of the crop, their masks placed back into the frame
+            out, pix = self._instances_and_pixels(maps, frame.shape, lambda vs, us: free_of_cell(vs * W + us))
+        else:  # clusters of the crop, their masks placed into the frame
             u0, v0, u1, v1 = roi
-            out = self.instances_from_maps(maps, (v1 - v0, u1 - u0),
-                                           lambda vs, us: free_of_cell((vs + v0) * W + (us + u0)), (u0, v0))
-            out = [dataclasses.replace(inst, mask=_embed(inst.mask, frame.shape, roi)) for inst in out]
+            out, pix = self._instances_and_pixels(maps, (v1 - v0, u1 - u0),
+                                                  lambda vs, us: free_of_cell((vs + v0) * W + (us + u0)), (u0, v0),
+                                                  frame.shape)
         if self.grow_px > 0 and out:
-            out = self._grow(frame, free_of_cell, out)
+            out = self._grow(frame, free_of_cell, out, pix)
         return out
 
-    def _grow(self, frame: Frame, free_of_cell, found: list[Instance]) -> list[Instance]:
+    def _grow(self, frame: Frame, free_of_cell, found: list[Instance],
+              pixels: list[np.ndarray] | None = None) -> list[Instance]:
         """``found`` with masks grown into depth-continuous free foreground (module doc);
-        ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry.
+        ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry;
+        ``pixels``: each mask's flat pixel indices, ascending (None: read from the masks).
 
         Ring by ring, a free pixel (valid depth, in no mask, off the cell) takes the label of
         its first labelled 4-neighbour (right, left, down, up; labels as before the ring) whose
@@ -614,7 +635,7 @@ class CenterVoteSegmenter(Segmenter):
         centre = np.zeros((len(found), 3))
         reach2 = np.zeros(len(found))
         for k, inst in enumerate(found):
-            idx = np.flatnonzero(inst.mask.reshape(-1))
+            idx = np.flatnonzero(inst.mask.reshape(-1)) if pixels is None else pixels[k]
             lab[idx[lab[idx] < 0]] = k
             idx = idx[depth32[idx] > 0]
             centre[k] = np.median(points(idx), 0) if idx.size else np.inf
@@ -676,11 +697,19 @@ class CenterVoteSegmenter(Segmenter):
         candidate pixels' rows and columns ((n,) int each, at ``full_shape``) giving the (n,) bool
         pixels allowed in a mask; ``origin``: the (u, v) in the frame of the crop's pixel (0, 0)
         (for the notes)."""
+        return self._instances_and_pixels(maps, full_shape, keep, origin)[0]
+
+    def _instances_and_pixels(self, maps: dict[str, Any], full_shape: tuple[int, int], keep=None,
+                              origin: tuple[int, int] = (0, 0), mask_shape: tuple[int, int] | None = None
+                              ) -> tuple[list[Instance], list[np.ndarray]]:
+        """:meth:`instances_from_maps`, with the masks at ``mask_shape`` (the frame's; None:
+        ``full_shape``), the crop's pixel (0, 0) at ``origin`` in them, and each mask's flat
+        pixel indices (ascending, at ``mask_shape``) beside the instances."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
         if not fg.any():
-            return []
+            return [], []
         iy, ix = np.nonzero(fg)
         sx, sy = K.width / w, K.height / h  # output grid -> input pixels
         u = (ix + 0.5) * sx - 0.5
@@ -694,13 +723,26 @@ class CenterVoteSegmenter(Segmenter):
         modes, lab = cluster_votes(pts, self.bandwidth_m, min_votes=max(3, int(np.ceil(self.min_pixels / px_per_cell / 2))))
         label_map = np.full((h, w), -1, np.int32)
         label_map[iy, ix] = lab
-        full = cv2.resize(label_map, (W, H), interpolation=cv2.INTER_NEAREST)
-        full[cv2.resize(np.ascontiguousarray(maps.get("bg_fine", probs[0])), (W, H), interpolation=cv2.INTER_LINEAR) >= 0.5] = -1
-        fv, fu = np.nonzero(full >= 0)  # all labelled full-resolution pixels once, not one frame scan per cluster
+        # the nearest-neighbour upsampling (OpenCV's source row / column of each full-resolution
+        # one) inside the labelled cells' box only; all labelled pixels once, in frame order
+        ys, xs = _nearest_source(h, H), _nearest_source(w, W)
         n_lab = int(lab.max(initial=-1)) + 1
-        flab = full[fv, fu]
+        if n_lab:
+            cy_, cx_ = iy[lab >= 0], ix[lab >= 0]
+            r0, r1 = np.searchsorted(ys, cy_.min()), np.searchsorted(ys, cy_.max(), side="right")
+            c0, c1 = np.searchsorted(xs, cx_.min()), np.searchsorted(xs, cx_.max(), side="right")
+        else:
+            r0 = r1 = c0 = c1 = 0
+        box = label_map[ys[r0:r1, None], xs[None, c0:c1]]
+        bg = cv2.resize(np.ascontiguousarray(maps.get("bg_fine", probs[0])), (W, H), interpolation=cv2.INTER_LINEAR)
+        box[bg[r0:r1, c0:c1] >= 0.5] = -1
+        fv, fu = np.nonzero(box >= 0)
+        flab = box[fv, fu]
         # camera of the full-resolution pixels (the network's hole-filled depth) for the reach test
-        zfull = cv2.resize(zf, (W, H), interpolation=cv2.INTER_NEAREST)
+        zsrc_v, zsrc_u = _nearest_source(zf.shape[0], H), _nearest_source(zf.shape[1], W)
+        fz = zf[zsrc_v[fv + r0], zsrc_u[fu + c0]]
+        fv += r0
+        fu += c0
         fx, fy = K.fx * W / K.width, K.fy * H / K.height
         cx, cy = (K.cx + 0.5) * W / K.width - 0.5, (K.cy + 0.5) * H / K.height - 0.5
         diam, area = self._geometry if self._geometry is not None else (None, None)
@@ -721,7 +763,7 @@ class CenterVoteSegmenter(Segmenter):
                 reach2[k] = (self.sphere_factor * diam[c] + 0.003) ** 2
         # the reach test on every labelled pixel, then the cell test on those within reach only
         if diam is not None and self.sphere_factor > 0 and fv.size:
-            z = zfull[fv, fu]
+            z = fz
             m = modes[flab]
             d2 = ((fu - cx) * z / fx - m[:, 0]) ** 2 + ((fv - cy) * z / fy - m[:, 1]) ** 2 + (z - m[:, 2]) ** 2
             ok = d2 <= reach2[flab]
@@ -732,7 +774,9 @@ class CenterVoteSegmenter(Segmenter):
         order = np.argsort(flab.astype(np.int16 if n_lab < 2 ** 15 else np.int64), kind="stable")  # 16 bits: a radix sort
         fv, fu, flab = fv[order], fu[order], flab[order]
         starts = np.searchsorted(flab, np.arange(n_lab + 1))
+        MH, MW = full_shape if mask_shape is None else mask_shape
         out: list[Instance] = []
+        pixels: list[np.ndarray] = []
         for k in range(n_lab):
             if k not in cls:
                 continue
@@ -757,9 +801,11 @@ class CenterVoteSegmenter(Segmenter):
                 self.last_notes.append(note)
                 log.info(note)
                 continue
-            mask = np.zeros((H, W), bool)
-            mask[vs, us] = True
+            mask = np.zeros((MH, MW), bool)
+            idx = (vs + (origin[1] if mask_shape is not None else 0)) * MW + (us + (origin[0] if mask_shape is not None else 0))
+            mask.reshape(-1)[idx] = True
+            pixels.append(idx)
             names, ps = rank_classes(p, self.obj_names, self.top_k, self.min_prob, self.cum_prob)
             out.append(Instance(mask=mask, obj_ids=names, obj_probs=ps, score=float(ps[0] * fg_p),
                                 source=self.name, instance_id=len(out)))
-        return out
+        return out, pixels
