@@ -175,6 +175,41 @@ def test_weights_down_weight_planted_outliers():
     assert 0.5 < sw < su <= 0.9   # the score sums inlier weights: gross outliers and low weights lower it
 
 
+def test_weighted_pnp_does_not_depend_on_earlier_ransac_calls_or_the_thread():
+    """RANSAC draws its minimal sets from a generator seeded per call, not from OpenCV's
+    thread-local global RNG: the same inputs give bitwise the same pose after other RANSAC
+    calls and re-seeds of that RNG in the thread, and on another thread."""
+    import threading
+
+    import cv2
+
+    rng = np.random.default_rng(5)
+    n = 120
+    X = rng.uniform(-0.03, 0.03, (n, 3))
+    R, t = _pose(4)
+    uv = _project(X, R, t) + rng.normal(0, 0.7, (n, 2))
+    uv[:50] = rng.uniform(0, 32, (50, 2))             # 42 % gross outliers: the drawn sets matter
+    w = rng.uniform(0.2, 1.0, n)
+
+    def solve():
+        Re, te, s, why = weighted_pnp(X, uv, w, K_CROP, ransac_iters=20)
+        return np.concatenate([Re.ravel(), te, [s]]), why
+
+    ref, why = solve()
+    assert why == "" and np.linalg.norm(ref[9:12] - t) < 0.005
+    for seed in (1, 2):
+        cv2.setRNGSeed(seed)
+        cv2.solvePnPRansac(X[::-1].copy(), uv, np.array([[300.0, 0, 15.5], [0, 300.0, 15.5], [0, 0, 1]]), None,
+                           iterationsCount=37)
+        cv2.randu(np.zeros(100), 0.0, 1.0)
+        assert np.array_equal(solve()[0], ref)
+    out = []
+    th = threading.Thread(target=lambda: out.append(solve()[0]))
+    th.start()
+    th.join()
+    assert np.array_equal(out[0], ref)
+
+
 def test_too_few_pixels_give_score_zero_with_reason():
     X = np.random.default_rng(0).uniform(-0.03, 0.03, (40, 3))
     uv = np.tile([[10.0, 12.0], [11.0, 12.0], [12.0, 13.0]], (14, 1))[:40]   # 3 distinct pixels
