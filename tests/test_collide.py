@@ -406,3 +406,58 @@ def test_windowed_dilation_is_the_whole_image_dilation():
             full = cv2.dilate(m.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
             assert np.array_equal(_dilate(m, px), full), (i, px)
     assert not _dilate(np.zeros((5, 5), bool), 2).any()
+
+
+def test_dilation_within_given_boxes_is_the_whole_image_dilation():
+    import cv2
+
+    from cellpose6d.collide.scene import _dilate_within
+    from cellpose6d.types import mask_box
+
+    rng = np.random.default_rng(7)
+    for i in range(30):
+        m = np.zeros((60, 80), bool)
+        v, u = rng.integers(0, 60), rng.integers(0, 80)
+        m[max(v - 4, 0):v + rng.integers(1, 9), max(u - 3, 0):u + rng.integers(1, 9)] = True
+        u0, v0, u1, v1 = mask_box(m)
+        # a second box holding no pixel and boxes reaching past the image: the window only grows
+        extra = (int(rng.integers(0, 70)), int(rng.integers(0, 50)), 85, 65)
+        for px in (0, 1, 2, 3):
+            full = (cv2.dilate(m.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+                    if px else m)
+            got = m.copy()
+            win = _dilate_within(got, [(u0, v0, u1, v1), extra], px)
+            assert np.array_equal(got, full), (i, px)
+            assert not full[~np.pad(np.ones(got[win].shape, bool), ((win[0].start, 60 - win[0].stop),
+                                                                   (win[1].start, 80 - win[1].stop)))].any()
+    assert _dilate_within(np.zeros((5, 5), bool), [], 2) is None
+
+
+def test_convex_hull_distance_bounds_the_mesh_distance_from_below():
+    import fcl
+
+    from cellpose6d.collide.scene import HULL_MAX_VERTICES, mesh_bvh, mesh_hull
+    from cellpose6d.objects.library import load_builtin
+
+    rng = np.random.default_rng(3)
+    req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)
+    n_far = 0
+    n_hulls = 0
+    for m in load_builtin():
+        hull, bvh = mesh_hull(m.mesh), mesh_bvh(m.mesh)
+        if hull is None:  # more vertices than fcl scans exhaustively
+            assert len(m.mesh.convex_hull.vertices) > HULL_MAX_VERTICES
+            continue
+        n_hulls += 1
+        part = fcl.CollisionObject(bvh, fcl.Transform())
+        conv = fcl.CollisionObject(hull, fcl.Transform())
+        for _ in range(25):
+            q = rng.normal(size=4)
+            box = fcl.CollisionObject(fcl.Box(*rng.uniform(0.005, 0.04, 3)),
+                                      fcl.Transform(q / np.linalg.norm(q), rng.uniform(-1, 1, 3) * m.diameter))
+            d = fcl.distance(part, box, req, fcl.DistanceResult())
+            dh = fcl.distance(conv, box, req, fcl.DistanceResult())
+            if d > 0:  # within GJK's tolerance the bound never exceeds the distance
+                assert dh - 1e-6 <= d, (m.name, dh, d)
+                n_far += dh > 0
+    assert n_hulls >= 2 and n_far > 20  # the bound is not trivially zero

@@ -427,6 +427,9 @@ def _gripper_fcl_batch(g: GripperGeometry, T_ref_tcp: np.ndarray, openings: np.n
     return out
 
 
+# python-fcl copies the nearest points and objects into the result it is given when the
+# distance is below the result's; one whose minimum is -inf is never written to.
+_NO_RESULT = fcl.DistanceResult(-np.inf)
 # Slack (m) of the vectorised broad phases: far wider than fcl's narrow-phase tolerances, so
 # no pair fcl would find touching (or nearer than the running clearance) is left out.
 BROAD_PHASE_PAD_M = 1e-4
@@ -443,7 +446,9 @@ def _scene_hits(boxes: "_GripperBoxes", near: np.ndarray, obbs: tuple, objs: lis
     near &= sep <= BROAD_PHASE_PAD_M
     hit = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
     todo = np.nonzero(near.any(axis=(1, 2)) & ~hit)[0]
-    boxes.prepare(todo)
+    # one scipy call for the grasps this and the later stages may make fcl boxes of: those
+    # not already hit (the SVD of scipy's orthogonalisation costs ~6 us per rotation)
+    boxes.prepare(np.nonzero(~hit)[0])
     for k in todo:
         for b, m in zip(*np.nonzero(near[k])):
             res = fcl.CollisionResult()
@@ -609,8 +614,10 @@ class _RankedBoxes:
     bounding boxes ``obbs`` (centres, rotations, half sizes: ``CollisionScene.world_obbs``)."""
 
     def __init__(self, boxes: _GripperBoxes, pos: dict[int, int], objs: list, lo: np.ndarray, hi: np.ndarray,
-                 obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, skip: np.ndarray | None = None) -> None:
+                 obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, skip: np.ndarray | None = None,
+                 hulls: list | None = None) -> None:
         self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
+        self.hulls = hulls  # per object, the fcl object of its convex hull (None: none, or not a mesh)
         self.obbs = obbs
         self.skip = skip  # (n,) per row, an object it is not measured against (its own part)
         self._lower: np.ndarray | None = None  # (n, boxes x objects) lower bounds, less the pad
@@ -651,12 +658,19 @@ class _RankedBoxes:
             self._bounds(cap)
         lower = self._lower[k]
         n_obj = len(self.objs)
+        hulls = self.hulls
         best = cap
         for j in self._order[k]:
             if lower[j] >= best:
                 break
             b, m = divmod(int(j), n_obj)
-            d = fcl.distance(self.objs[m], self.boxes.obj(k, b, 0.0), self.req, fcl.DistanceResult())
+            box = self.boxes.obj(k, b, 0.0)
+            if hulls is not None and hulls[m] is not None:
+                # the distance to a part's convex hull (GJK on its vertices, ~25 us) bounds the
+                # distance to its mesh (a BVH traversal, ~150 us) from below
+                if fcl.distance(hulls[m], box, self.req, _NO_RESULT) - BROAD_PHASE_PAD_M >= best:
+                    continue
+            d = fcl.distance(self.objs[m], box, self.req, _NO_RESULT)
             if d < best:
                 best = max(d, 0.0)  # BVH pairs in contact report 0 or -1
                 if best <= 0.0:
@@ -719,6 +733,10 @@ class _GraspRows:
         self.t_lo, self.t_hi = self.lo[self.tcol], self.hi[self.tcol]  # (P, 3) the targets' bounds
         self.t_obb = tuple(x[self.tcol] for x in self.obbs[:3])
 
+    def hulls(self) -> list:
+        """Per object of ``objs``, its convex hull's fcl object when it is a part (else None)."""
+        return [None if n is None else self.scene.hull_obj(n) for n in self.scene.world_owners()]
+
     def drop(self, mask: np.ndarray, reason: str) -> None:
         """Reject the rows of ``mask`` (N,) bool, counting those still alive under ``reason``."""
         hit = self.alive & mask
@@ -750,7 +768,6 @@ class _GraspRows:
         #    phase on the (box, scene object) pairs whose world bounds overlap
         boxes = _GripperBoxes(g, self.T_world_tcp[idx], self.openings[idx], self.pool,
                               (self.quats, idx, self._flags(idx)))
-        boxes.prepare(np.arange(idx.size))  # one scipy call for every grasp the stages below may need
         near = _overlapping(*boxes.bounds(sm), self.lo, self.hi)  # (n, boxes, objects)
         near[np.arange(idx.size), :, self.tcol[self.owner[idx]]] = False
         hit = np.zeros(len(alive), bool)
@@ -778,7 +795,7 @@ class _GraspRows:
                               for b in np.nonzero(near_t[k])[0])
         self.drop(bad, "target")
         ranked = _RankedBoxes(boxes, {int(i): k for k, i in enumerate(idx)}, self.objs, self.lo, self.hi,
-                              self.obbs[:3], skip=self.tcol[own])
+                              self.obbs[:3], skip=self.tcol[own], hulls=self.hulls())
         # 5. box centres inside any part mesh
         idx = idx[alive[idx]]
         if idx.size:

@@ -59,7 +59,7 @@ from scipy.spatial.transform import Rotation
 
 from ..cell import Cell
 from ..errors import InputError
-from ..geometry.transforms import invert, transform_points
+from ..geometry.transforms import invert, memo_mask_box, transform_points
 from ..objects.model import ObjectModel
 from ..types import CameraIntrinsics, Frame
 from ..types import mask_box as pixel_box
@@ -124,6 +124,37 @@ def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
         _BVH_CACHE.clear()
     _BVH_CACHE[id(mesh)] = (mesh, b)
     return b
+
+
+_HULL_CACHE: dict[int, tuple[trimesh.Trimesh, "fcl.Convex | None"]] = {}
+
+
+# fcl scans every vertex of a Convex for its support point up to this many vertices, above
+# it walks the edges, which on hulls with coplanar facets can stop short of the extreme vertex:
+# box-to-hull distances up to 0.2 mm longer than the box-to-mesh distance were measured on the
+# built-in parts' hulls of 192-576 vertices (at most 4e-8 m on those of 8 and 10).
+HULL_MAX_VERTICES = 32
+
+
+def mesh_hull(mesh: trimesh.Trimesh) -> "fcl.Convex | None":
+    """fcl Convex of ``mesh``'s convex hull (object frame; its vertices are mesh vertices),
+    built once per mesh and shared like ``mesh_bvh``; None when no hull can be built (a flat
+    or degenerate mesh) or it has more than ``HULL_MAX_VERTICES`` vertices. Its GJK distance
+    to a box (within 1e-6 m) bounds the mesh's from below: the surface lies in the hull."""
+    hit = _HULL_CACHE.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    try:
+        h = mesh.convex_hull
+        V, F = np.asarray(h.vertices, dtype=np.float64), np.asarray(h.faces, dtype=np.int64)
+        c = (fcl.Convex(V, len(F), np.hstack([np.full((len(F), 1), 3), F]).ravel())
+             if len(F) >= 4 and 4 <= len(V) <= HULL_MAX_VERTICES else None)
+    except (ValueError, RuntimeError, IndexError):  # qhull on a flat or degenerate mesh
+        c = None
+    if len(_HULL_CACHE) > 256:
+        _HULL_CACHE.clear()
+    _HULL_CACHE[id(mesh)] = (mesh, c)
+    return c
 
 
 def rotations_valid(R: np.ndarray) -> np.ndarray:
@@ -227,6 +258,11 @@ class FclPool:
         self._pinned[id(mesh)] = mesh
         return self.take(("mesh", id(mesh)), lambda: mesh_bvh(mesh), tf)
 
+    def hull(self, mesh: trimesh.Trimesh, tf: fcl.Transform) -> tuple["fcl.Convex", fcl.CollisionObject]:
+        """(``mesh_hull(mesh)``, its object at ``tf``); the mesh must have a hull."""
+        self._pinned[id(mesh)] = mesh
+        return self.take(("hull", id(mesh)), lambda: mesh_hull(mesh), tf)
+
 
 def box_object(size, tf: fcl.Transform, pool: FclPool | None = None) -> tuple[fcl.Box, fcl.CollisionObject]:
     """(fcl.Box of ``size`` (3,) m, its object at ``tf``): from ``pool`` when given, else new."""
@@ -276,22 +312,27 @@ def grid_surface_mesh(depth: np.ndarray, K: CameraIntrinsics, keep: np.ndarray, 
     return V, F
 
 
-def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, int], stride: int) -> None:
+def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, int], stride: int
+                      ) -> tuple[int, int, int, int] | None:
     """Set the pixels of ``own`` (H, W) bool where the render ``R`` of ``box`` (on the
     ``stride`` grid, see ``render_model_crop``) hits: with a stride, each hit sample's
-    stride x stride block centred on it."""
+    stride x stride block centred on it. Returns the (u0, v0, u1, v1) box of the pixels it
+    may have set (clipped to the image; None when none)."""
+    H, W = own.shape
     if stride == 1:
         u0, v0, u1, v1 = box
         own[v0:v1, u0:u1] |= R > 0
-        return
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+        return (u0, v0, u1, v1) if u1 > u0 and v1 > v0 else None
     rows, cols = grid_slices(box, stride)
     blocks = np.repeat(np.repeat(R > 0, stride, axis=0), stride, axis=1)
     v0, u0 = rows.start - stride // 2, cols.start - stride // 2  # the first block's corner
-    H, W = own.shape
     a, b = max(0, -v0), max(0, -u0)
     v1, u1 = min(H, v0 + blocks.shape[0]), min(W, u0 + blocks.shape[1])
     if v1 > v0 + a and u1 > u0 + b:
         own[v0 + a:v1, u0 + b:u1] |= blocks[a:v1 - v0, b:u1 - u0]
+        return (u0 + b, v0 + a, u1, v1)
+    return None
 
 
 def surface_stride(depth: np.ndarray, c: float) -> int | None:
@@ -342,6 +383,23 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
     out[win] = cv2.dilate(mask[win].astype(np.uint8), k).astype(bool)
     return out
+
+
+def _dilate_within(mask: np.ndarray, boxes: list[tuple[int, int, int, int]], px: int) -> tuple[slice, slice] | None:
+    """``mask`` (H, W) bool dilated as ``_dilate(mask, px)`` does, in place, given ``boxes``
+    (u0, v0, u1, v1) that hold all its True pixels: any window holding their box grown by
+    ``px`` gives the same pixels (every neighbour outside it is False), so no scan of the
+    image is needed. Returns the window (rows, columns; None when ``boxes`` is empty)."""
+    if not boxes:
+        return None
+    H, W = mask.shape
+    p = max(int(px), 0)
+    win = (slice(max(min(b[1] for b in boxes) - p, 0), min(max(b[3] for b in boxes) + p, H)),
+           slice(max(min(b[0] for b in boxes) - p, 0), min(max(b[2] for b in boxes) + p, W)))
+    if p > 0:
+        k = np.ones((2 * p + 1, 2 * p + 1), np.uint8)
+        mask[win] = cv2.dilate(mask[win].astype(np.uint8), k).astype(bool)
+    return win
 
 
 # --------------------------------------------------------------------------------------
@@ -452,10 +510,13 @@ class CollisionScene:
 
         # posed parts
         self.part_objs: dict[str, fcl.CollisionObject] = {}
+        self._part_tf: dict[str, fcl.Transform] = {}
+        self._hull_objs: dict[str, fcl.CollisionObject | None] = {}
         T_world_parts = [self.T_world_cam @ p.T_cam_obj for p in parts]
         q_parts = quat_wxyz_each(np.reshape([T[:3, :3] for T in T_world_parts], (-1, 3, 3)))
         for p, T, q in zip(parts, T_world_parts, q_parts):
             tf = fcl_transform(T, q)
+            self._part_tf[p.name] = tf
             if pool is not None:
                 g, self.part_objs[p.name] = pool.mesh(p.model.mesh, tf)
             else:
@@ -474,6 +535,8 @@ class CollisionScene:
         self._points: dict[str, np.ndarray] = {}
         self._points_lohi: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pair_depths: dict[tuple[str, str], float] = {}
+        self._inv: dict[str, np.ndarray] = {}
+        self._T_bin_cam: np.ndarray | None = None
         self._bounds: tuple[list[fcl.CollisionObject], list[str | None], np.ndarray, np.ndarray] | None = None
 
     def _name(self, geom, name: str) -> None:
@@ -486,17 +549,26 @@ class CollisionScene:
         H, W = D.shape
         removed = np.zeros((H, W), bool)
         for p in self.parts.values():
+            # each part's pixels are set, dilated and removed within the window of its mask's
+            # and silhouette's boxes (full-image passes cost ~0.1 ms each)
             own = np.zeros((H, W), bool)
+            boxes = []
             if p.mask is not None:
                 if p.mask.shape != (H, W):
                     raise InputError(f"part {p.name}: mask is {p.mask.shape}, depth is {(H, W)}")
-                own |= p.mask
+                u0, v0, u1, v1 = memo_mask_box(p.mask)
+                if u1 > u0:
+                    own[v0:v1, u0:u1] = p.mask[v0:v1, u0:u1]
+                    boxes.append((u0, v0, u1, v1))
             r = render_model_crop(p.model.mesh, p.T_cam_obj, K, stride=self.render_stride)
             if r is not None:
-                _stamp_silhouette(own, *r, self.render_stride)
-            own = _dilate(own, self.mask_dilate_px)
+                b = _stamp_silhouette(own, *r, self.render_stride)
+                if b is not None:
+                    boxes.append(b)
+            win = _dilate_within(own, boxes, self.mask_dilate_px)
             self.own_pixels[p.name] = own
-            removed |= own
+            if win is not None:
+                removed[win] |= own[win]
         self.removed_pixels = removed
         if stride is None:
             stride = surface_stride(D, spacing_m * K.fx)
@@ -592,6 +664,19 @@ class CollisionScene:
             m.setup()
             self._managers[exclude] = m
         return m
+
+    def hull_obj(self, name: str) -> fcl.CollisionObject | None:
+        """fcl object of the convex hull of part ``name``'s mesh at its pose (see ``mesh_hull``;
+        made on first use, from the scene's pool when it has one); None without a hull."""
+        if name in self._hull_objs:
+            return self._hull_objs[name]
+        p, tf = self.parts[name], self._part_tf[name]
+        o = None
+        if mesh_hull(p.model.mesh) is not None:
+            o = (self.pool.hull(p.model.mesh, tf)[1] if self.pool is not None
+                 else fcl.CollisionObject(mesh_hull(p.model.mesh), tf))
+        self._hull_objs[name] = o
+        return o
 
     def world_bounds(self, exclude: str | None = None
                      ) -> tuple[list[fcl.CollisionObject], np.ndarray, np.ndarray]:
@@ -740,7 +825,7 @@ class CollisionScene:
         for n, p in self.parts.items():
             if n == exclude:
                 continue
-            q = transform_points(invert(p.T_cam_obj), points)
+            q = transform_points(self._T_obj_cam(n), points)
             lo, hi = mesh_bounds(p.model.mesh)
             cand = np.all((q >= lo) & (q <= hi), axis=1)
             if not cand.any():
@@ -760,7 +845,9 @@ class CollisionScene:
             pen = max(pen, float(np.max(self.cell.table.height - Pb[:, 2])))
         b = self.cell.bin
         if b is not None:
-            T_bin_cam = invert(b.T_base_bin) @ self.T_base_cam
+            if self._T_bin_cam is None:  # once per scene
+                self._T_bin_cam = invert(b.T_base_bin) @ self.T_base_cam
+            T_bin_cam = self._T_bin_cam
             P = transform_points(T_bin_cam, points_cam)
             c = transform_points(T_bin_cam, centre_cam[None])[0]
             L, Wd, Hh = b.inner_size
@@ -803,12 +890,19 @@ class CollisionScene:
         key = (of, into)
         d = self._pair_depths.get(key)
         if d is None:
-            d = self._pair_depths[key] = self._depth_inside(points_cam, part)
+            d = self._pair_depths[key] = self._depth_inside(points_cam, part, self._T_obj_cam(into))
         return d
 
+    def _T_obj_cam(self, name: str) -> np.ndarray:
+        """``invert(T_cam_obj)`` of part ``name``, once per scene."""
+        T = self._inv.get(name)
+        if T is None:
+            T = self._inv[name] = invert(self.parts[name].T_cam_obj)
+        return T
+
     @staticmethod
-    def _depth_inside(points_cam: np.ndarray, part: ScenePart) -> float:
-        q = transform_points(invert(part.T_cam_obj), points_cam)
+    def _depth_inside(points_cam: np.ndarray, part: ScenePart, T_obj_cam: np.ndarray | None = None) -> float:
+        q = transform_points(invert(part.T_cam_obj) if T_obj_cam is None else T_obj_cam, points_cam)
         lo, hi = mesh_bounds(part.model.mesh)
         cand = np.all((q >= lo) & (q <= hi), axis=1)
         if not cand.any():
