@@ -97,6 +97,26 @@ def collect_store(a: argparse.Namespace) -> int:
     return 0
 
 
+def _look_of(rec) -> str:
+    """The generated look of a record of ``--look both``: the held-out look's focal lengths
+    are 740-800 px, the randomised look's 480-720 px."""
+    return "heldout" if rec.frame.intrinsics.fx >= 740.0 else "randomised"
+
+
+def _accepted_wrong(records, scores, chosen, t: float) -> list[dict]:
+    """The ADD-S-wrong hypotheses scoring >= ``t``: object, kind, look, chosen, score, ADD-S / d."""
+    _, ok_s = V.labels(records)
+    rows, i = [], 0
+    for r in records:
+        for o, kd, es, d in zip(r.models(), r.kinds(), r.err_s, r.diam):
+            if not ok_s[i] and scores[i] >= t:
+                rows.append({"frame": r.frame.frame_id, "object": str(o), "kind": str(kd), "look": _look_of(r),
+                             "chosen": bool(chosen[i]), "score": round(float(scores[i]), 3),
+                             "adds_d": None if not np.isfinite(es) else round(float(es / d), 3)})
+            i += 1
+    return rows
+
+
 def _counts_line(name: str, ev: dict) -> str:
     a = ev["adds"]
     return (f"{name}: t {ev['threshold']:.3f} ADD-S TPR {a['tpr']} FPR {a['fpr']} (95 % bound {a['fpr_upper_95']}); "
@@ -117,9 +137,18 @@ def report_stores(a: argparse.Namespace) -> int:
         base = VerifyTolerances(**meta["pipeline"]["verify"]["tolerances"])
         res = V.calibrate(cal, lib, a.max_fpr, base)
         tol = VerifyTolerances(**res["tolerances"])
-        default = V.evaluate(chk, lib, base, V.DEFAULT_MIN_SCORE)
-        thr = V.evaluate(chk, lib, base, res["min_score_base_tolerances"])
-        both = V.evaluate(chk, lib, tol, res["min_score"])
+        sb = V.score_all(chk, lib, V._verifier(base))  # scored once per tolerances, thresholds applied below
+        sc = V.score_all(chk, lib, V._verifier(tol))
+        default = V.evaluate(chk, lib, base, V.DEFAULT_MIN_SCORE, sb)
+        thr = V.evaluate(chk, lib, base, res["min_score_base_tolerances"], sb)
+        bnd = V.evaluate(chk, lib, base, res["min_score_bound_base_tolerances"], sb)
+        both = V.evaluate(chk, lib, tol, res["min_score"], sc)
+        looks = np.concatenate([np.full(len(r.inst_index), _look_of(r)) for r in chk])
+        by_look = {lk: {"frames": sum(_look_of(r) == lk for r in chk),
+                        **{k: _strip(V.evaluate(chk, lib, base, t, sb, looks == lk))
+                           for k, t in (("default", V.DEFAULT_MIN_SCORE),
+                                        ("threshold_bound", res["min_score_bound_base_tolerances"]))}}
+                   for lk in ("randomised", "heldout")}
         name = f"{meta['config']}, {meta['masks']} masks"
         out["stores"][str(store.name)] = {"meta": {k: v for k, v in meta.items() if k != "pipeline"},
                                           "pipeline": {k: meta["pipeline"][k] for k in
@@ -127,12 +156,16 @@ def report_stores(a: argparse.Namespace) -> int:
                                                         "fallback_max_violation", "flip_challenge", "verify")},
                                           "check_frames": len(chk), "calibration": _strip(res),
                                           "check_default": _strip(default), "check_threshold_only": _strip(thr),
-                                          "check_calibrated": _strip(both)}
-        for k, ev in (("default", default), ("threshold only", thr), ("calibrated", both)):
+                                          "check_threshold_bound": _strip(bnd), "check_calibrated": _strip(both),
+                                          "check_by_look": by_look,
+                                          "check_default_accepted_wrong": _accepted_wrong(chk, sb[0], sb[1],
+                                                                                          V.DEFAULT_MIN_SCORE)}
+        for k, ev in (("default", default), ("threshold only", thr), ("threshold, bound", bnd),
+                      ("calibrated", both)):
             print(f"{name} check, {_counts_line(k, ev)}")
         panels.append(({"calibration frames, 0.75": res["_curves"]["before"],
                         "check frames, 0.75": default["_curve"],
-                        f"check frames, threshold {thr['threshold']:.3f}": thr["_curve"],
+                        f"check frames, threshold (bound) {bnd['threshold']:.3f}": bnd["_curve"],
                         f"check frames, calibrated, {both['threshold']:.3f}": both["_curve"]},
                        f"{name}: {len(cal)} + {len(chk)} frames"))
     out["cpu_s"], out["wall_s"] = time.process_time() - c0, time.perf_counter() - w0

@@ -78,3 +78,17 @@ def test_looks_and_masks_are_checked():
         V.look_config("both", "mixed")  # "both" alternates two looks; it is not one config
     with pytest.raises(InputError):
         V.hypothesis_pipeline(ObjectLibrary([]), None, masks="segments")
+
+
+def test_threshold_at_the_bound_keeps_the_clopper_pearson_bound_under_the_rate():
+    from cellpose6d.verify import calibrate as C
+
+    rng = np.random.default_rng(1)
+    neg = np.sort(rng.uniform(0.0, 0.9, 1000))[::-1]
+    s, c = np.concatenate([neg, rng.uniform(0.5, 1.0, 300)]), np.r_[np.zeros(1000, bool), np.ones(300, bool)]
+    t_rate = C.threshold_at_fpr(s, c, 0.01)  # 10 of 1000 wrong may pass: bound 1.7 %
+    t, held = C.threshold_at_fpr_bound(s, c, 0.01)
+    k = int((neg >= t).sum())
+    assert held and t > t_rate and C.fpr_upper_bound(k, 1000) <= 0.01 < C.fpr_upper_bound(k + 1, 1000)
+    t_few, held_few = C.threshold_at_fpr_bound(s[:200], c[:200], 0.01)  # 200 wrong: no k bounds 1 %
+    assert not held_few and t_few > neg[0]

@@ -333,17 +333,23 @@ def kinds_of(records: list[FrameHypotheses]) -> np.ndarray:
 
 
 def evaluate(records: list[FrameHypotheses], library: ObjectLibrary, tolerances: VerifyTolerances,
-             min_score: float) -> dict:
+             min_score: float, scored: tuple[np.ndarray, np.ndarray] | None = None,
+             select: np.ndarray | None = None) -> dict:
     """TPR / FPR of ``min_score`` with ``tolerances`` on ``records`` (frames not calibrated on),
-    the ROC AUCs; ``_curve`` holds (scores, ADD-S correct, min_score) for :func:`roc_png`."""
+    the ROC AUCs; ``_curve`` holds (scores, ADD-S correct, min_score) for :func:`roc_png`.
+    ``scored``: :func:`score_all`'s (scores, chosen) of these records with these tolerances,
+    when already computed; ``select`` (N,) bool: only these hypotheses."""
     ok, ok_s = labels(records)
-    s, ch = score_all(records, library, _verifier(tolerances))
-    auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
+    s, ch = scored if scored is not None else score_all(records, library, _verifier(tolerances))
+    kinds = kinds_of(records)
     e_s = np.concatenate([r.err_s / r.diam for r in records])
+    if select is not None:
+        ok, ok_s, s, ch, kinds, e_s = (v[select] for v in (ok, ok_s, s, ch, kinds, e_s))
+    auc = lambda c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
     e_s = np.where(np.isfinite(e_s), e_s, np.nan)
     med = lambda sel: _num(np.nanmedian(e_s[sel])) if sel.any() else None  # noqa: E731
     acc = s >= min_score
-    return {**_summary(s, ok, ok_s, ch, min_score, kinds_of(records)), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
+    return {**_summary(s, ok, ok_s, ch, min_score, kinds), "auc_adds": auc(ok_s), "auc_add(s)": auc(ok),
             # how far off (ADD-S / d) the ADD-S-correct hypotheses are that the threshold accepts / rejects
             "adds_d_median_correct": {"accepted": med(ok_s & acc), "rejected": med(ok_s & ~acc)},
             "hypotheses": int(len(ok)), "adds_wrong": int((~ok_s).sum()), "_curve": (s, ok_s, min_score)}
@@ -370,6 +376,7 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
     s1, ch1 = score_all(records, library, _verifier(tol)) if tol != base else (s0, ch0)
     t = C.threshold_at_fpr(s1, ok_s, max_fpr)
     t_base = C.threshold_at_fpr(s0, ok_s, max_fpr)
+    t_bound, held = C.threshold_at_fpr_bound(s0, ok_s, max_fpr) if max_fpr > 0 else (t_base, False)
     auc = lambda s, c: round(C.roc_auc(s, c), 4) if c.any() and not c.all() else None  # noqa: E731
     return {"frames": len(records), "instances": int(sum(len(r.instances) for r in records)),
             "hypotheses": int(len(ok)), "add(s)_correct": int(ok.sum()), "adds_wrong": int((~ok_s).sum()),
@@ -378,11 +385,15 @@ def calibrate(records: list[FrameHypotheses], library: ObjectLibrary, max_fpr: f
             "auc_adds": {"before": auc(s0, ok_s), "after": auc(s1, ok_s)},
             "auc_add(s)": {"before": auc(s0, ok), "after": auc(s1, ok)},
             "min_score": t, "min_score_base_tolerances": t_base,
+            # base tolerances, the threshold keeping the 95 % bound (not just the rate) <= max_fpr
+            "min_score_bound_base_tolerances": t_bound, "bound_held": held,
             "wrong_needed": C.wrong_needed(max_fpr) if max_fpr > 0 else None,
             "before": _summary(s0, ok, ok_s, ch0, default_min_score, kinds),
             "threshold_only": _summary(s0, ok, ok_s, ch0, t_base, kinds),
+            "threshold_bound": _summary(s0, ok, ok_s, ch0, t_bound, kinds),
             "after": _summary(s1, ok, ok_s, ch1, t, kinds),
-            "_curves": {"before": (s0, ok_s, default_min_score), "after": (s1, ok_s, t)}}
+            "_curves": {"before": (s0, ok_s, default_min_score), "after": (s1, ok_s, t)},
+            "_scored": {"before": (s0, ch0), "after": (s1, ch1)}}
 
 
 def plot_roc(ax, curves: dict[str, tuple[np.ndarray, np.ndarray, float]], lw: float = 1.5, ms: float = 6,
@@ -435,7 +446,8 @@ def write_outputs(res: dict, out: Path, source: str) -> None:
     roc_png({f"before: default tolerances, {c['before'][2]:.2f}": c["before"],
              f"after: calibrated, {c['after'][2]:.3f}": c["after"]}, out / "roc.png",
             f"verification ROC, {source}")
-    (out / "calibration.json").write_text(json.dumps({k: v for k, v in res.items() if k != "_curves"}, indent=1))
+    (out / "calibration.json").write_text(json.dumps({k: v for k, v in res.items() if not k.startswith("_")},
+                                                     indent=1))
 
 
 LOOKS = ("default", "randomised", "heldout", "both")
@@ -528,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
     res["source"], res["cpu_s"], res["wall_s"] = source, time.process_time() - c0, time.perf_counter() - w0
     write_outputs(res, a.out, source)
     print((a.out / "verify.yaml").read_text())  # with the WARNING line where the frames are too few
-    for k in ("before", "threshold_only", "after"):
+    for k in ("before", "threshold_only", "threshold_bound", "after"):
         r = res[k]
         print(f"{k:<15} min_score {r['threshold']:.3f}  ADD-S TPR {r['adds']['tpr']} FPR {r['adds']['fpr']}  "
               f"ADD(-S) TPR {r['add(s)']['tpr']} FPR {r['add(s)']['fpr']}")

@@ -84,6 +84,12 @@ def threshold_at_fpr(scores, correct, max_fpr: float, decimals: int = 3) -> floa
     if len(neg) == 0:
         raise InputError("no wrong hypotheses: the false-positive rate cannot be measured")
     k = int(math.floor(max_fpr * len(neg) + 1e-9))  # wrong ones that may be accepted
+    return _threshold_above(neg, k, max_fpr, decimals)
+
+
+def _threshold_above(neg: np.ndarray, k: int, max_fpr: float, decimals: int) -> float:
+    """The grid point just above the (k+1)-th highest of the wrong scores ``neg`` (sorted,
+    highest first): at most k of them accepted; 0 when there are no more than k."""
     if k >= len(neg):
         return 0.0
     step = 10.0 ** -decimals
@@ -94,6 +100,26 @@ def threshold_at_fpr(scores, correct, max_fpr: float, decimals: int = 3) -> floa
         raise InputError(f"{k + 1} wrong hypotheses score {neg[k]:.3f} or more: no threshold <= 1 accepts at "
                          f"most {max_fpr:g} of the {len(neg)} wrong ones")
     return float(t)
+
+
+def threshold_at_fpr_bound(scores, correct, max_fpr: float, confidence: float = 0.95,
+                           decimals: int = 3) -> tuple[float, bool]:
+    """(threshold, held): the smallest threshold (grid ``10**-decimals``) whose accepted wrong
+    hypotheses, k of n, keep the one-sided Clopper-Pearson bound (:func:`fpr_upper_bound`) at
+    ``confidence`` <= ``max_fpr``: the rate then holds beyond these frames with that
+    confidence, not just on them. With too few wrong hypotheses for any k (n <
+    :func:`wrong_needed`) it is the threshold above every wrong score and ``held`` is False."""
+    if not 0.0 < max_fpr < 1.0:
+        raise InputError(f"max_fpr must be in (0, 1), got {max_fpr}")
+    s, c = _scores_labels(scores, correct)
+    neg = np.sort(s[~c])[::-1]
+    if len(neg) == 0:
+        raise InputError("no wrong hypotheses: the false-positive rate cannot be measured")
+    k = int(math.floor(max_fpr * len(neg) + 1e-9))
+    while k > 0 and fpr_upper_bound(k, len(neg), confidence) > max_fpr:
+        k -= 1
+    held = fpr_upper_bound(k, len(neg), confidence) <= max_fpr
+    return _threshold_above(neg, k, max_fpr, decimals), held
 
 
 def fpr_upper_bound(n_accepted: int, n_wrong: int, confidence: float = 0.95) -> float:
