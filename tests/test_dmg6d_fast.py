@@ -142,3 +142,18 @@ def test_sample_map_gather_form_equals_grid_sample(monkeypatch):
     assert out.shape == (3, 11, 8)
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
     assert float(ref.std()) > 0.1
+
+
+def test_pixel_knn_numpy_and_torch_steps_give_the_same_indices():
+    """The CPU path (numpy) and the torch path compute the same integer keys: bitwise the same
+    neighbours, repeated pixels, non-square maps and chunking included."""
+    g = torch.Generator().manual_seed(11)
+    for S, h, w, n, B in [(64, 32, 32, 128, 5), (64, 16, 16, 64, 3), (48, 12, 6, 50, 2), (32, 5, 7, 9, 4),
+                          (64, 32, 32, 128, 70)]:
+        choose = torch.randint(0, S * S, (B, n), generator=g)
+        choose[:, 1] = choose[:, 0]
+        for k in (1, 4):
+            a = pixel_knn(choose, S, h, w, k, use_numpy=True)
+            b = pixel_knn(choose, S, h, w, k, use_numpy=False)
+            assert a.dtype == b.dtype == torch.int64 and a.shape == (B, h * w, min(k, n))
+            assert torch.equal(a, b), (S, h, w, n, B, k)

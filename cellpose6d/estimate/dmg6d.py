@@ -76,6 +76,7 @@ import copy
 import math
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -140,7 +141,7 @@ def point_grid(choose: torch.Tensor, S: int) -> torch.Tensor:
     return torch.stack([(u + 0.5) / S * 2 - 1, (v + 0.5) / S * 2 - 1], dim=-1)
 
 
-def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Tensor:
+def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int, use_numpy: bool | None = None) -> torch.Tensor:
     """(B, h * w, k) indices of the k points nearest each pixel centre of an h x w map
     (image-plane distance, nearest first, ties to the lower point index); the points are the
     crop pixels ``choose`` (B, n) of an S x S crop, all in the normalised coordinates of
@@ -152,11 +153,15 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
     plus the point index is an exact integer key, unique per point, and the k smallest keys
     (k passes of a minimum, each taking the found key out) give the neighbours without a sort
     or top-k.
+    ``use_numpy`` (None: for CPU tensors) runs the same integer steps in numpy on the calling
+    thread: faster than torch's ops with one thread, and free of torch's 2-thread parallel
+    regions, which wait for a core whenever other processes hold one. The integers, and so
+    the result, are the same either way.
     Batch elements go in chunks of at most ~2^20 keys (4 MB of scratch memory)."""
     B, n = choose.shape
     chunk = max(1, (1 << 20) // max(1, int(h) * int(w) * n))
     if B > chunk:
-        return torch.cat([pixel_knn(choose[i:i + chunk], S, h, w, k) for i in range(0, B, chunk)])
+        return torch.cat([pixel_knn(choose[i:i + chunk], S, h, w, k, use_numpy) for i in range(0, B, chunk)])
     k = min(int(k), n)
     S, h, w = int(S), int(h), int(w)
     gx, gy = math.gcd(S, w), math.gcd(S, h)
@@ -166,6 +171,24 @@ def pixel_knn(choose: torch.Tensor, S: int, h: int, w: int, k: int) -> torch.Ten
     c = math.gcd(cx, cy)
     wx, wy = (cx // c) ** 2, (cy // c) ** 2
     bound = ((4 * S * w // gx) ** 2 * wx + (4 * S * h // gy) ** 2 * wy) * n + n
+    if use_numpy is None:
+        use_numpy = choose.device.type == "cpu"
+    if use_numpy:
+        dt = np.int32 if bound < 2 ** 30 else np.int64
+        ch = choose.detach().numpy()
+        u, v = (ch % S).astype(dt), (ch // S).astype(dt)
+        ax = (2 * np.arange(w, dtype=dt)[None, :, None] + 1) * (S // gx) - (2 * u[:, None] + 1) * (w // gx)
+        ay = (2 * np.arange(h, dtype=dt)[None, :, None] + 1) * (S // gy) - (2 * v[:, None] + 1) * (h // gy)
+        key = ((ay * ay * (wy * n))[:, :, None] + (ax * ax * (wx * n) + np.arange(n, dtype=dt))[:, None])
+        key = key.reshape(B * h * w, n)
+        flat, base = key.reshape(-1), np.arange(B * h * w, dtype=np.int64) * n
+        found = np.empty((B * h * w, k), dt)
+        for i in range(k):
+            m = key.min(1)
+            found[:, i] = m
+            if i + 1 < k:   # the key's own column (its index part) is taken out of the next passes
+                flat[base + m % n] = np.iinfo(dt).max
+        return torch.from_numpy((found % n).astype(np.int64).reshape(B, h * w, k))
     dtype = torch.int32 if bound < 2 ** 30 else torch.int64
     u = (choose % S).to(dtype)
     v = torch.div(choose, S, rounding_mode="floor").to(dtype)
