@@ -178,6 +178,10 @@ def test_behind_observed_rows_is_each_rows_own_test_in_any_order():
         want = np.stack([scene.behind_observed(p, exclude=e) for p, e in zip(pts, ex)])
         assert (got > 0).any() and (got == 0).any()
         np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(scene.count_behind_rows(pts, ex), (want > 0).sum(axis=1))
+    inside = c + rng.uniform(-0.05, 0.05, (3, 40, 3))  # every point in the image (no gathers)
+    np.testing.assert_array_equal(scene.count_behind_rows(inside, names[:1] * 3),
+                                  (scene.behind_observed_rows(inside, names[:1] * 3) > 0).sum(axis=1))
 
 
 def test_no_hand_eye_skips_static_geometry_with_note():

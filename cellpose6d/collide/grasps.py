@@ -617,7 +617,7 @@ class _RankedBoxes:
                  obbs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, skip: np.ndarray | None = None,
                  hulls: list | None = None) -> None:
         self.boxes, self.pos, self.objs, self.lo, self.hi = boxes, pos, objs, lo, hi
-        self.hulls = hulls  # per object, the fcl object of its convex hull (None: none, or not a mesh)
+        self.hulls = hulls  # per object, (its enclosing planes, its hull's fcl object) (None: not a part)
         self.obbs = obbs
         self.skip = skip  # (n,) per row, an object it is not measured against (its own part)
         self._lower: np.ndarray | None = None  # (n, boxes x objects) lower bounds, less the pad
@@ -664,11 +664,18 @@ class _RankedBoxes:
             if lower[j] >= best:
                 break
             b, m = divmod(int(j), n_obj)
+            hull = None if hulls is None else hulls[m]
+            if hull is not None and hull[0] is not None:
+                # the box's gap to the planes enclosing a part (its hull's faces) bounds its
+                # distance to the mesh (a BVH traversal, ~150 us) from below, in ~15 us
+                N, off = hull[0]
+                gap = N @ self.boxes.centres[k, b] - np.abs(N @ self.boxes.R[k]) @ (self.boxes.sizes[b] / 2) - off
+                if float(gap.max()) - BROAD_PHASE_PAD_M >= best:
+                    continue
             box = self.boxes.obj(k, b, 0.0)
-            if hulls is not None and hulls[m] is not None:
-                # the distance to a part's convex hull (GJK on its vertices, ~25 us) bounds the
-                # distance to its mesh (a BVH traversal, ~150 us) from below
-                if fcl.distance(hulls[m], box, self.req, _NO_RESULT) - BROAD_PHASE_PAD_M >= best:
+            if hull is not None and hull[1] is not None:
+                # so does the distance to its convex hull (GJK on its vertices, ~25 us)
+                if fcl.distance(hull[1], box, self.req, _NO_RESULT) - BROAD_PHASE_PAD_M >= best:
                     continue
             d = fcl.distance(self.objs[m], box, self.req, _NO_RESULT)
             if d < best:
@@ -734,8 +741,10 @@ class _GraspRows:
         self.t_obb = tuple(x[self.tcol] for x in self.obbs[:3])
 
     def hulls(self) -> list:
-        """Per object of ``objs``, its convex hull's fcl object when it is a part (else None)."""
-        return [None if n is None else self.scene.hull_obj(n) for n in self.scene.world_owners()]
+        """Per object of ``objs``, (its enclosing planes, its convex hull's fcl object) when it
+        is a part (see ``CollisionScene.support_planes`` and ``hull_obj``), else None."""
+        return [None if n is None else (self.scene.support_planes(n), self.scene.hull_obj(n))
+                for n in self.scene.world_owners()]
 
     def drop(self, mask: np.ndarray, reason: str) -> None:
         """Reject the rows of ``mask`` (N,) bool, counting those still alive under ``reason``."""
@@ -808,7 +817,7 @@ class _GraspRows:
         idx = idx[alive[idx]]
         if idx.size and scene.frame is not None:
             pts = f._gripper_points(g, self.T_cam_tcp[idx], self.openings[idx], inflate=sm)
-            n_behind = (scene.behind_observed_rows(pts, [self.segs[p][0] for p in self.owner[idx]]) > 0).sum(axis=1)
+            n_behind = scene.count_behind_rows(pts, [self.segs[p][0] for p in self.owner[idx]])
             bad = np.zeros(len(alive), bool)
             bad[idx[n_behind >= f.occupancy_min_points]] = True
             self.drop(bad, "occluded")

@@ -157,6 +157,29 @@ def mesh_hull(mesh: trimesh.Trimesh) -> "fcl.Convex | None":
     return c
 
 
+_PLANES_CACHE: dict[int, tuple[trimesh.Trimesh, "tuple[np.ndarray, np.ndarray] | None"]] = {}
+
+
+def mesh_support_planes(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """Planes enclosing ``mesh`` (object frame): (unit normals (F, 3) of its convex hull's
+    faces, coplanar faces once; offsets (F,) m, the largest ``n . v`` over the mesh's
+    vertices), so every point x of the mesh has ``n . x <= offset``; cached per mesh like
+    ``mesh_bvh``. None when no hull can be built."""
+    hit = _PLANES_CACHE.get(id(mesh))
+    if hit is not None and hit[0] is mesh:
+        return hit[1]
+    try:
+        N = np.unique(np.round(np.asarray(mesh.convex_hull.face_normals, dtype=np.float64), 6), axis=0)
+        N = N / np.linalg.norm(N, axis=1, keepdims=True)
+        planes = (N, (np.asarray(mesh.vertices, dtype=np.float64) @ N.T).max(axis=0)) if len(N) >= 4 else None
+    except (ValueError, RuntimeError, IndexError):  # qhull on a flat or degenerate mesh
+        planes = None
+    if len(_PLANES_CACHE) > 256:
+        _PLANES_CACHE.clear()
+    _PLANES_CACHE[id(mesh)] = (mesh, planes)
+    return planes
+
+
 def rotations_valid(R: np.ndarray) -> np.ndarray:
     """(n,) bool per rotation matrix of ``R`` (n, 3, 3): orthonormal within 1e-9 and right-handed
     (the test ``quat_wxyz`` applies to its whole batch)."""
@@ -512,6 +535,7 @@ class CollisionScene:
         self.part_objs: dict[str, fcl.CollisionObject] = {}
         self._part_tf: dict[str, fcl.Transform] = {}
         self._hull_objs: dict[str, fcl.CollisionObject | None] = {}
+        self._planes: dict[str, tuple[np.ndarray, np.ndarray] | None] = {}
         T_world_parts = [self.T_world_cam @ p.T_cam_obj for p in parts]
         q_parts = quat_wxyz_each(np.reshape([T[:3, :3] for T in T_world_parts], (-1, 3, 3)))
         for p, T, q in zip(parts, T_world_parts, q_parts):
@@ -678,6 +702,19 @@ class CollisionScene:
         self._hull_objs[name] = o
         return o
 
+    def support_planes(self, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """``mesh_support_planes`` of part ``name`` in the world frame (normals (F, 3), offsets
+        (F,) m), once per scene; None without them."""
+        if name in self._planes:
+            return self._planes[name]
+        pl = mesh_support_planes(self.parts[name].model.mesh)
+        if pl is not None:
+            T = self.T_world_cam @ self.parts[name].T_cam_obj
+            N = pl[0] @ T[:3, :3].T
+            pl = (N, pl[1] + N @ T[:3, 3])
+        self._planes[name] = pl
+        return pl
+
     def world_bounds(self, exclude: str | None = None
                      ) -> tuple[list[fcl.CollisionObject], np.ndarray, np.ndarray]:
         """The objects of ``manager(exclude)`` (static boxes, surface, parts but ``exclude``)
@@ -784,9 +821,32 @@ class CollisionScene:
         shp = points.shape[:-1]
         if self.frame is None or self.frame.depth is None:
             return np.zeros(shp)
-        D, K = self.frame.depth, self.frame.intrinsics
-        H, W = D.shape
         P = points.reshape(-1, 3)
+        z = P[:, 2]
+        i, d = self._behind_candidates(P, shp, excludes)
+        b = np.zeros(P.shape[0])
+        b[i] = z[i] - d - self.noise_tol(d)
+        return np.maximum(b, 0.0).reshape(shp)
+
+    def count_behind_rows(self, points: np.ndarray, excludes: list[str | None]) -> np.ndarray:
+        """(n,) int: per row i of ``points`` (n, P, 3), how many of its points
+        ``behind_observed_rows`` puts behind the observed surface (> 0), without the (n, P)
+        depths."""
+        n = points.shape[0]
+        if self.frame is None or self.frame.depth is None or points.size == 0:
+            return np.zeros(n, np.int64)
+        P = points.reshape(-1, 3)
+        i, d = self._behind_candidates(P, points.shape[:-1], excludes)
+        behind = i[P[i, 2] - d - self.noise_tol(d) > 0]
+        return np.bincount(behind // points.shape[1], minlength=n)
+
+    def _behind_candidates(self, P: np.ndarray, shp: tuple, excludes: list[str | None]
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """(flat indices into ``P`` (N, 3) of the points that project into the image onto a
+        valid depth not behind their row's excluded part's own pixels, ascending; those
+        depths (float64) m). ``shp``: (n, ...) the rows' shape, ``excludes`` per row."""
+        D, K = self.frame.depth, self.frame.intrinsics  # type: ignore[union-attr]
+        H, W = D.shape
         z = P[:, 2]
         front = z > 1e-6
         zs = np.where(front, z, 1.0)
@@ -794,8 +854,9 @@ class CollisionScene:
         v = np.round(K.fy * P[:, 1] / zs + K.cy).astype(np.int64)
         # the points projecting into the image, compressed once (ascending): every later step
         # (depth, own pixels, the depth test) works on them alone, by flat pixel index
-        i = np.flatnonzero(front & (u >= 0) & (u < W) & (v >= 0) & (v < H))
-        lin = v[i] * W + u[i]
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        i = np.flatnonzero(inside)
+        lin = v * W + u if i.size == len(P) else v[i] * W + u[i]  # all inside: no gathers
         d = _flat(D)[lin].astype(np.float64)
         keep = d > 0
         per_row = int(np.prod(shp[1:], dtype=int))
@@ -812,10 +873,7 @@ class CollisionScene:
                     if b > a:
                         keep[a:b] &= ~_flat(own)[lin[a:b]]
                 r0 = r1
-        i, d = i[keep], d[keep]
-        b = np.zeros(P.shape[0])
-        b[i] = z[i] - d - self.noise_tol(d)
-        return np.maximum(b, 0.0).reshape(shp)
+        return i[keep], d[keep]
 
     def inside_parts(self, points: np.ndarray, exclude: str | None = None) -> np.ndarray:
         """(N,) bool: camera-frame points lying inside a posed part's mesh (signed distance < 0),
