@@ -95,3 +95,13 @@ def test_crop_masks_are_placed_in_the_frame_with_their_pixels():
         want[origin[1]:origin[1] + crop[0], origin[0]:origin[0] + crop[1]] = a.mask
         assert np.array_equal(b.mask, want) and np.array_equal(idx, np.flatnonzero(want))
         assert b.obj_ids == a.obj_ids and b.obj_probs == a.obj_probs and b.score == a.score
+
+
+def test_median_columns_is_numpys_median():
+    from cellpose6d.segment.centervote import _median_columns
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 10, 1001, 4000):
+        P = rng.normal(0, 0.1, (n, 3)) + [0.0, 0.0, 0.8]
+        P[: n // 3, 2] = 0.8  # ties
+        assert np.array_equal(_median_columns(P), np.median(P, 0))

@@ -388,6 +388,22 @@ def stride2_probs(probs: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Ten
     return torch.cat([bg, obj], 1)[0], np.ascontiguousarray(probs[0].numpy(), dtype=np.float32)
 
 
+def _median_columns(P: np.ndarray) -> np.ndarray:
+    """``np.median(P, 0)`` of (n, 3) points, n >= 1, by a partition of each contiguous column:
+    the same order statistics and the same mean of the two middle ones."""
+    n = P.shape[0]
+    m = n // 2
+    out = np.empty(P.shape[1])
+    for j in range(P.shape[1]):
+        col = np.ascontiguousarray(P[:, j])
+        if n % 2:
+            out[j] = np.partition(col, m)[m]
+        else:
+            q = np.partition(col, (m - 1, m))
+            out[j] = (q[m - 1] + q[m]) / 2.0
+    return out
+
+
 def _nearest_source(n_src: int, n_dst: int) -> np.ndarray:
     """(n_dst,) int: the source index of each destination row (column) of OpenCV's
     nearest-neighbour resize from ``n_src`` to ``n_dst``, read from OpenCV itself (a one-row
@@ -471,8 +487,9 @@ class CenterVoteSegmenter(Segmenter):
         load_state_strict(self.net, blob["state_dict"], str(path))
         self.net = bn_fuser()(self.net.eval())  # BatchNorms folded into the convs: same outputs, faster
         w, h = self.input_size
+        # with mirroring the graph takes both images as one batch of two: one session run
         self.onnx = None if backend == "torch" else OnnxImageNet(
-            self.net, (1, in_channels(modality), h, w), ("logits", "offsets"), self.name,
+            self.net, (2 if mirror else 1, in_channels(modality), h, w), ("logits", "offsets"), self.name,
             {"meta": meta.get("net_kwargs", {}), "n_classes": len(self.obj_names) + 1}, threads or None)
         if bandwidth_m <= 0 or min_pixels < 1 or not 0 <= min_class_prob <= 1:
             raise InputError(f"need bandwidth_m > 0, min_pixels >= 1, 0 <= min_class_prob <= 1; got "
@@ -527,22 +544,43 @@ class CenterVoteSegmenter(Segmenter):
         (u0, v0, u1, v1): ``probs`` (n_classes, h, w) softmax, ``offsets`` (3, h, w) (du, dv
         input px; dz m), the resized depth ``depth_filled`` and the input's camera ``K``; with a
         stride-1 class head ``probs`` is pooled to stride 2 (:func:`stride2_probs`) and
-        ``bg_fine`` (H_in, W_in) is the background probability at the input's resolution."""
-        rgb, depth, K = resize_frame(frame, self.input_size, roi)
-        x, zf = network_input(rgb, depth, K, self.modality)
+        ``bg_fine`` (H_in, W_in) is the background probability at the input's resolution.
+
+        The torch network runs on ``threads`` (else torch's count); the element-wise torch
+        work around it (mirroring, softmax, flips) on one thread: a second OpenMP thread
+        saves little there and, waiting between those small operations, takes the CPU from
+        the network's threads. torch's count is as set before when it returns."""
         if self.threads > 0:
             torch.set_num_threads(self.threads)
+        n = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._predict_maps(frame, roi, n)
+        finally:
+            torch.set_num_threads(n)
+
+    def _forward(self, x: torch.Tensor, threads: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, offsets) of the batch ``x``; the torch network on ``threads`` torch threads
+        (an onnxruntime session has its own)."""
+        if self.onnx is not None:
+            return self.onnx(x)
+        torch.set_num_threads(threads)
+        try:
+            return self.net(x)
+        finally:
+            torch.set_num_threads(1)
+
+    def _predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None, threads: int) -> dict[str, Any]:
+        """:meth:`predict_maps`, the network on ``threads`` torch threads, the rest on torch's current count."""
+        rgb, depth, K = resize_frame(frame, self.input_size, roi)
+        x, zf = network_input(rgb, depth, K, self.modality)
         xt = torch.from_numpy(x)[None]
         if not self.mirror:
-            logits, off = (self.net if self.onnx is None else self.onnx)(xt)
+            logits, off = self._forward(xt, threads)
             probs, off = torch.softmax(logits[0], 0), off[0]
         else:
             xm = mirrored_input(xt, self.modality)
-            if self.onnx is None:
-                logits, off = self.net(torch.cat([xt, xm]))
-            else:  # the exported graph takes one image
-                (la, oa), (lb, ob) = self.onnx(xt), self.onnx(xm)
-                logits, off = torch.cat([la, lb]), torch.cat([oa, ob])
+            logits, off = self._forward(torch.cat([xt, xm]), threads)
             probs = 0.5 * (torch.softmax(logits[0], 0) + torch.softmax(logits[1], 0).flip(-1))
             om = off[1].flip(-1)
             om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
@@ -638,7 +676,7 @@ class CenterVoteSegmenter(Segmenter):
             idx = np.flatnonzero(inst.mask.reshape(-1)) if pixels is None else pixels[k]
             lab[idx[lab[idx] < 0]] = k
             idx = idx[depth32[idx] > 0]
-            centre[k] = np.median(points(idx), 0) if idx.size else np.inf
+            centre[k] = _median_columns(points(idx)) if idx.size else np.inf
             reach2[k] = (self.sphere_factor * diam[self.obj_names.index(inst.obj_ids[0])] + 0.003) ** 2
         free = (lab < 0) & (depth32 > 0)  # (H * W,) off the cell too where tested (``tested``)
         tested = np.zeros(H * W, bool)
