@@ -106,6 +106,8 @@ def _net_and_batch():
 
 def test_prepare_equals_layer_searches():
     net, (img, pts, choose, oi) = _net_and_batch()
+    pts = pts.clone()
+    pts[:, 2] = pts[:, 0]     # two kept points at the same place: equally near ones, the first wins
     with torch.no_grad():
         p = net.prepare(img, pts, choose, oi)
         xyz, _ = net.point_levels(pts, choose)

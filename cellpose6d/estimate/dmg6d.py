@@ -686,7 +686,9 @@ class DMG6DNet(nn.Module):
                 # point (PointUp.nearest; exact differences, so the same values either way round)
                 d = torch.cdist(xyz[i + 1], xyz[i], compute_mode="donot_use_mm_for_euclid_dist")
                 down.append(d.topk(min(layer.k, d.shape[-1]), dim=-1, largest=False, sorted=True).indices)
-                up.append(d.argmin(1))
+                # the first of equally near ones in both; numpy's is several times faster on the
+                # CPU (a reduction over the middle axis, no parallel region)
+                up.append(torch.from_numpy(d.numpy().argmin(1)) if d.device.type == "cpu" else d.argmin(1))
         knn = down + [up[lvl] for lvl in (3, 2, 1, 0)]
         if self.fusion is not None:
             S, sizes = self.crop_size, self.image.stage_sizes(self.crop_size)
