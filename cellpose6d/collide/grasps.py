@@ -442,9 +442,13 @@ def _scene_hits(boxes: "_GripperBoxes", near: np.ndarray, obbs: tuple, objs: lis
     (``obbs``: centres, rotations, half-sizes, static flags) settle most of them without fcl:
     separated beyond the pad (no contact) or, for a static object, overlapping beyond it on
     every axis (a box-box intersection); fcl's narrow phase decides the rest."""
-    sep = boxes.separation(sm, *obbs[:3], near)
+    # the static boxes first: the grasps they hit need no test against anything else
+    exact = near & obbs[3][None, None]
+    sep = boxes.separation(sm, *obbs[:3], exact)
+    hit = (exact & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
+    rest = near & ~obbs[3][None, None] & ~hit[:, None, None]
+    sep = np.where(exact, sep, boxes.separation(sm, *obbs[:3], rest))
     near &= sep <= BROAD_PHASE_PAD_M
-    hit = (near & obbs[3][None, None] & (sep < -BROAD_PHASE_PAD_M)).any(axis=(1, 2))
     todo = np.nonzero(near.any(axis=(1, 2)) & ~hit)[0]
     # one scipy call for the grasps this and the later stages may make fcl boxes of: those
     # not already hit (the SVD of scipy's orthogonalisation costs ~6 us per rotation)
