@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from ..geometry.clouds import map_pinned
+from ..geometry.clouds import map_pinned, open3d_threads
 from ..geometry.transforms import instance_points
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
@@ -75,6 +75,11 @@ class PointRefiner(Refiner):
                 h.T_cam_obj, h.fit = T, fit
             return h
 
+        if self.workers <= 1 and getattr(self, "threads", None) == 1 and len(hypotheses) > 1:
+            # one block pinning Open3D to one thread for the frame, as the workers run in, not one
+            # per hypothesis: restoring the thread count was measured at up to 6 ms a time
+            with open3d_threads(1):
+                return map_pinned(one, hypotheses, 1)
         return map_pinned(one, hypotheses, self.workers)
 
     @abstractmethod
