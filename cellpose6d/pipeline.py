@@ -116,8 +116,6 @@ class Pipeline:
         self.fallback = (self._create("estimator", config.fallback_estimator)
                          if config.fallback_estimator is not None else None)
         self.refiner = self._create("refiner", config.refiner)
-        # Learned stages set torch's (process-global) thread count when built: the config wins.
-        self._set_threads(config.num_threads)
         self.verifier = None
         if config.verify.enabled:
             from .verify.depth import DepthVerifier
@@ -157,8 +155,10 @@ class Pipeline:
             # an onnxruntime session's thread count is fixed when it is made: the pipeline's,
             # unless the stage sets one (estimators, learned refiner: num_threads; segmenters: threads)
             key = next((k for k in ("num_threads", "threads") if k in accepted), None)
-            if key is not None and not params.get(key):
-                params[key] = self.config.num_threads
+        else:  # a torch network's thread count within the stage's calls (estimators, learned refiner)
+            key = "num_threads" if "num_threads" in accepted else None
+        if key is not None and not params.get(key):
+            params[key] = self.config.num_threads
         if kind == "refiner" and "workers" in accepted and "workers" not in params:
             params["workers"] = self.config.num_threads  # per-part refinement on the pipeline's threads
         return registry.create(kind, stage.name, default_device=self.config.device, **params)

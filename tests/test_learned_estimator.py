@@ -233,3 +233,23 @@ def test_box_affine_is_consistent():
     # the box's left edge (u = 40 - 0.5 ... pixel edges) maps to crop x' = -0.5, right edge to 31.5
     assert np.isclose(s * 40.0 + bu, -0.5) and np.isclose(s * 60.0 + bu, 31.5)
     assert np.isclose(s * 30.0 + bv, -0.5)
+
+
+def test_thread_count_is_the_estimators_own_and_restored(toy, tmp_path):
+    """Building an estimator (or failing to) leaves torch's thread count alone; estimate() runs
+    the network on ``num_threads`` and restores the caller's count."""
+    lib, samples = toy
+    before = torch.get_num_threads()
+    assert before == 1
+    with pytest.raises(CheckpointError):
+        PixelFusionEstimator.rgbd(weights=tmp_path / "missing.pt", num_threads=3)
+    est = PixelFusionEstimator(weights=_save(tmp_path / "w.pt", lib), modality="rgbd", num_threads=3)
+    assert torch.get_num_threads() == 1
+    seen = []
+    run = est.run_network
+    est.run_network = lambda batch: (seen.append(torch.get_num_threads()), run(batch))[1]
+    hyps = est.estimate(samples[0].frame, _instances(samples[0], lib), lib)
+    assert seen == [3] and torch.get_num_threads() == 1 and len(hyps) == len(samples[0].gt)
+    est.num_threads = None   # None: the caller's count
+    est.estimate(samples[0].frame, _instances(samples[0], lib), lib)
+    assert seen == [3, 1]

@@ -184,3 +184,21 @@ def test_refine_iterations_composes_residuals():
     ang = math.atan2(float(R[0, 1, 0]), float(R[0, 0, 0]))
     assert math.isclose(ang, 0.3, abs_tol=1e-4)        # 3 x 0.1 rad about z
     assert 0.002 < float(t.norm()) < 0.0031      # 3 x 1 mm (0.01 / point_scale), rotated along
+
+
+def test_thread_count_is_the_refiners_own_and_restored(setup, tmp_path):
+    """Building the refiner (or failing to) leaves torch's thread count alone; refine() runs on
+    ``num_threads`` and restores the caller's count."""
+    lib = setup["lib"]
+    before = torch.get_num_threads()
+    with pytest.raises(CheckpointError):
+        LearnedRefiner(weights=tmp_path / "nope.pt", num_threads=3)
+    ref = LearnedRefiner(weights=setup["d"] / "ref.pt", num_threads=3)
+    assert torch.get_num_threads() == before
+    seen = []
+    run = ref.refine_tensors
+    ref.refine_tensors = lambda *a, **k: (seen.append(torch.get_num_threads()), run(*a, **k))[1]
+    s = setup["samples"][0]
+    insts, hyps = _hyps(s, lib, np.random.default_rng(0))
+    ref.refine(s.frame, insts, hyps, lib)
+    assert seen and set(seen) == {3} and torch.get_num_threads() == before

@@ -30,21 +30,18 @@ def test_shipped_weights_reproduce_manifest(name):
     lib = load_builtin(with_grasps=False)
     chk = man.get("check")
     # The check at the torch thread count it was made with (the check's own, else the training's):
-    # the network's outputs differ with it at float rounding, which RANSAC / argmax can amplify,
-    # and the process's count is whatever earlier code set.
+    # the network's outputs differ with it at float rounding, which RANSAC / argmax can amplify.
     threads = int((chk or {}).get("threads") or man.get("train_config", {}).get("threads") or 1)
     before = torch.get_num_threads()
-    try:
-        est = registry.create("estimator", name, weights=w, objects=man["objects"], num_threads=threads)
-        assert est.key == man["estimator_sha256_16"] and torch.get_num_threads() == threads
-        ref = LearnedRefiner(weights=r, num_threads=None) if r.is_file() else None
-        if chk is None:
-            pytest.skip(f"{name}: manifest has no check figure")
-        toy = chk["source"] == "toy"
-        spec = DataSpec(synth=0 if toy else 1, toy=1 if toy else 0, min_visib=chk["min_visib"],
-                        look=chk.get("look", "default"))
-        again = run_check(est, ref, lib, spec, chk["frames"])
-    finally:
-        torch.set_num_threads(before)
+    est = registry.create("estimator", name, weights=w, objects=man["objects"], num_threads=threads)
+    assert est.key == man["estimator_sha256_16"] and torch.get_num_threads() == before
+    ref = LearnedRefiner(weights=r, num_threads=threads) if r.is_file() else None
+    if chk is None:
+        pytest.skip(f"{name}: manifest has no check figure")
+    toy = chk["source"] == "toy"
+    spec = DataSpec(synth=0 if toy else 1, toy=1 if toy else 0, min_visib=chk["min_visib"],
+                    look=chk.get("look", "default"))
+    again = run_check(est, ref, lib, spec, chk["frames"])
+    assert torch.get_num_threads() == before
     for stage, v in chk["results"].items():
         assert abs(again["results"][stage]["add(s)_0.1d"] - v["add(s)_0.1d"]) <= 0.03, (stage, again, chk)

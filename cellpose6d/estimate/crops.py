@@ -34,6 +34,7 @@ from ..geometry.kabsch import kabsch_torch
 from ..geometry.transforms import mask_pixels, memo_mask_box
 from ..nn.crop_net import CropNetwork
 from ..nn.onnx_backend import OnnxCropNet, check_backend, lazy_runner
+from ..nn.threads import torch_threads
 from ..objects.model import ObjectLibrary
 from ..types import CropFeatures, Frame, Hypothesis, Instance
 from ..types import mask_box as pixel_box
@@ -344,9 +345,7 @@ class CropPoseEstimator(Estimator):
         self.backend = check_backend(backend, self.name)
         if backend == "onnx" and self.device.type != "cpu":
             raise ConfigError(f"{self.name}: backend 'onnx' runs on the CPU; use device='cpu' or backend='torch'")
-        self.num_threads = num_threads
-        if num_threads:
-            torch.set_num_threads(int(num_threads))
+        self.num_threads = num_threads  # applied within estimate() (torch) or to the onnxruntime session
         self.strict_objects = bool(strict_objects)
         self.batch_size = max(1, int(batch_size))
         if net is None:
@@ -462,7 +461,12 @@ class CropPoseEstimator(Estimator):
 
     def estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
         """One hypothesis per (instance, candidate object), in input order. Score = the
-        winning point's confidence; 0 with a note when the instance cannot be handled."""
+        winning point's confidence; 0 with a note when the instance cannot be handled. A torch
+        network runs on ``num_threads`` torch threads, restored after."""
+        with torch_threads(self.num_threads if self.backend == "torch" else None):
+            return self._estimate(frame, instances, library)
+
+    def _estimate(self, frame: Frame, instances: list[Instance], library: ObjectLibrary) -> list[Hypothesis]:
         if self.needs_depth and frame.depth is None:
             raise StageError(f"{self.name} needs depth but the frame has none")
         if self.needs_rgb and frame.rgb is None:

@@ -35,6 +35,7 @@ from ..geometry.kabsch import kabsch_torch
 from ..geometry.rotations import quat_to_matrix_torch
 from ..nn.onnx_backend import OnnxRefineNet, check_backend, lazy_runner
 from ..nn.pointnet import shared_mlp1d
+from ..nn.threads import torch_threads
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
 from ..verify.depth import DepthVerifier
@@ -263,9 +264,7 @@ class LearnedRefiner(Refiner):
         self.backend = check_backend(backend, "learned refiner")
         if backend == "onnx" and self.device.type != "cpu":
             raise ConfigError("learned refiner: backend 'onnx' runs on the CPU; use device='cpu' or backend='torch'")
-        self.num_threads = num_threads
-        if num_threads:
-            torch.set_num_threads(int(num_threads))
+        self.num_threads = num_threads  # applied within refine() (torch) or to the onnxruntime sessions
         self.inlier_dist = float(inlier_dist)
         self.keep_better_fit = bool(keep_better_fit)
         self.verifier = DepthVerifier() if verify_guard else None
@@ -309,7 +308,7 @@ class LearnedRefiner(Refiner):
         blob = load_checkpoint(path, fmt=FORMAT_REFINER, architecture="pose-refine-net")
         meta = blob["meta"]
         est_path = Path(estimator_weights) if estimator_weights is not None else path.parent / meta["base_weights"]
-        # the estimator's onnxruntime session takes the refiner's thread count (torch's is already set)
+        # the estimator takes the refiner's thread count
         est = registry.create("estimator", meta["base_estimator"], weights=est_path, device=device,
                               num_threads=num_threads, backend=backend)
         if est.key != meta["base_key"]:
@@ -379,7 +378,12 @@ class LearnedRefiner(Refiner):
                library: ObjectLibrary) -> list[Hypothesis]:
         """Refined copies of the hypotheses (batched over the frame). A hypothesis the refiner
         cannot handle (unknown object, too few points, no instance) is returned unchanged
-        with a note."""
+        with a note. A torch network runs on ``num_threads`` torch threads, restored after."""
+        with torch_threads(self.num_threads if self.backend == "torch" else None):
+            return self._refine(frame, instances, hypotheses, library)
+
+    def _refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
+                library: ObjectLibrary) -> list[Hypothesis]:
         t0 = time.perf_counter()
         by_id = {inst.instance_id: inst for inst in instances}
         out: list[Hypothesis] = []
