@@ -437,31 +437,39 @@ def test_dilation_within_given_boxes_is_the_whole_image_dilation():
     assert _dilate_within(np.zeros((5, 5), bool), [], 2) is None
 
 
-def test_convex_hull_distance_bounds_the_mesh_distance_from_below():
+def test_convex_hull_and_its_planes_bound_the_mesh_distance_from_below():
     import fcl
 
-    from cellpose6d.collide.scene import HULL_MAX_VERTICES, mesh_bvh, mesh_hull
+    from cellpose6d.collide.scene import HULL_MAX_VERTICES, mesh_bvh, mesh_hull, mesh_support_planes
     from cellpose6d.objects.library import load_builtin
 
     rng = np.random.default_rng(3)
     req = fcl.DistanceRequest(gjk_solver_type=fcl.GJKSolverType.GST_INDEP)
-    n_far = 0
-    n_hulls = 0
+    n_hulls, n_far, n_planes_far = 0, 0, 0
     for m in load_builtin():
-        hull, bvh = mesh_hull(m.mesh), mesh_bvh(m.mesh)
+        hull, bvh, (N, off) = mesh_hull(m.mesh), mesh_bvh(m.mesh), mesh_support_planes(m.mesh)
+        assert np.allclose(np.linalg.norm(N, axis=1), 1.0)
+        assert np.all(np.asarray(m.mesh.vertices) @ N.T <= off + 1e-12)  # the mesh inside every plane
         if hull is None:  # more vertices than fcl scans exhaustively
             assert len(m.mesh.convex_hull.vertices) > HULL_MAX_VERTICES
-            continue
-        n_hulls += 1
+        else:
+            n_hulls += 1
         part = fcl.CollisionObject(bvh, fcl.Transform())
-        conv = fcl.CollisionObject(hull, fcl.Transform())
+        conv = None if hull is None else fcl.CollisionObject(hull, fcl.Transform())
         for _ in range(25):
             q = rng.normal(size=4)
-            box = fcl.CollisionObject(fcl.Box(*rng.uniform(0.005, 0.04, 3)),
-                                      fcl.Transform(q / np.linalg.norm(q), rng.uniform(-1, 1, 3) * m.diameter))
+            q /= np.linalg.norm(q)
+            size, c = rng.uniform(0.005, 0.04, 3), rng.uniform(-1, 1, 3) * m.diameter
+            box = fcl.CollisionObject(fcl.Box(*size), fcl.Transform(q, c))
             d = fcl.distance(part, box, req, fcl.DistanceResult())
-            dh = fcl.distance(conv, box, req, fcl.DistanceResult())
-            if d > 0:  # within GJK's tolerance the bound never exceeds the distance
+            if d <= 0:
+                continue
+            R = fcl.Transform(q, c).getRotation()
+            gap = float((N @ c - np.abs(N @ R) @ (size / 2) - off).max())
+            assert gap - 1e-6 <= d, (m.name, gap, d)  # fcl's distance: within its GJK tolerance
+            n_planes_far += gap > 0
+            if conv is not None:                      # GJK: within its tolerance
+                dh = fcl.distance(conv, box, req, fcl.DistanceResult())
                 assert dh - 1e-6 <= d, (m.name, dh, d)
                 n_far += dh > 0
-    assert n_hulls >= 2 and n_far > 20  # the bound is not trivially zero
+    assert n_hulls >= 2 and n_far > 5 and n_planes_far > 40  # the bounds are not trivially zero

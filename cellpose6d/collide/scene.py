@@ -170,7 +170,8 @@ def mesh_support_planes(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray] 
         return hit[1]
     try:
         N = np.unique(np.round(np.asarray(mesh.convex_hull.face_normals, dtype=np.float64), 6), axis=0)
-        N = N / np.linalg.norm(N, axis=1, keepdims=True)
+        n = np.linalg.norm(N, axis=1, keepdims=True)
+        N = N[n[:, 0] > 0.5] / n[n[:, 0] > 0.5]  # degenerate faces' zero normals left out
         planes = (N, (np.asarray(mesh.vertices, dtype=np.float64) @ N.T).max(axis=0)) if len(N) >= 4 else None
     except (ValueError, RuntimeError, IndexError):  # qhull on a flat or degenerate mesh
         planes = None
