@@ -104,13 +104,15 @@ def _look_of(rec) -> str:
 
 
 def _accepted_wrong(records, scores, chosen, t: float) -> list[dict]:
-    """The ADD-S-wrong hypotheses scoring >= ``t``: object, kind, look, chosen, score, ADD-S / d."""
+    """The ADD-S-wrong hypotheses scoring >= ``t``: frame, segment (index in the frame's
+    segments or GT instances), object, kind, look, chosen, score, ADD-S / d."""
     _, ok_s = V.labels(records)
     rows, i = [], 0
     for r in records:
-        for o, kd, es, d in zip(r.models(), r.kinds(), r.err_s, r.diam):
+        for o, kd, es, d, k in zip(r.models(), r.kinds(), r.err_s, r.diam, r.inst_index):
             if not ok_s[i] and scores[i] >= t:
-                rows.append({"frame": r.frame.frame_id, "object": str(o), "kind": str(kd), "look": _look_of(r),
+                rows.append({"frame": r.frame.frame_id, "segment": int(k), "object": str(o), "kind": str(kd),
+                             "look": _look_of(r),
                              "chosen": bool(chosen[i]), "score": round(float(scores[i]), 3),
                              "adds_d": None if not np.isfinite(es) else round(float(es / d), 3)})
             i += 1
