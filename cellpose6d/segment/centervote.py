@@ -487,9 +487,8 @@ class CenterVoteSegmenter(Segmenter):
         load_state_strict(self.net, blob["state_dict"], str(path))
         self.net = bn_fuser()(self.net.eval())  # BatchNorms folded into the convs: same outputs, faster
         w, h = self.input_size
-        # with mirroring the graph takes both images as one batch of two: one session run
         self.onnx = None if backend == "torch" else OnnxImageNet(
-            self.net, (2 if mirror else 1, in_channels(modality), h, w), ("logits", "offsets"), self.name,
+            self.net, (1, in_channels(modality), h, w), ("logits", "offsets"), self.name,
             {"meta": meta.get("net_kwargs", {}), "n_classes": len(self.obj_names) + 1}, threads or None)
         if bandwidth_m <= 0 or min_pixels < 1 or not 0 <= min_class_prob <= 1:
             raise InputError(f"need bandwidth_m > 0, min_pixels >= 1, 0 <= min_class_prob <= 1; got "
@@ -580,7 +579,11 @@ class CenterVoteSegmenter(Segmenter):
             probs, off = torch.softmax(logits[0], 0), off[0]
         else:
             xm = mirrored_input(xt, self.modality)
-            logits, off = self._forward(torch.cat([xt, xm]), threads)
+            if self.onnx is None:
+                logits, off = self._forward(torch.cat([xt, xm]), threads)
+            else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
+                (la, oa), (lb, ob) = self.onnx(xt), self.onnx(xm)
+                logits, off = torch.cat([la, lb]), torch.cat([oa, ob])
             probs = 0.5 * (torch.softmax(logits[0], 0) + torch.softmax(logits[1], 0).flip(-1))
             om = off[1].flip(-1)
             om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
