@@ -359,30 +359,47 @@ def _stamp_silhouette(own: np.ndarray, R: np.ndarray, box: tuple[int, int, int, 
     return None
 
 
+# The last stride ``surface_stride`` confirmed per c: a fixed camera over the same bin gives the
+# same stride frame after frame, and a confirmed candidate is exact whatever it came from.
+_LAST_STRIDE: dict[float, int] = {}
+
+
 def surface_stride(depth: np.ndarray, c: float) -> int | None:
     """``max(1, round(c / median))`` of the valid (> 0) pixels of ``depth`` (H, W) m, exactly
     as ``np.median`` gives it (None without valid pixels), where c = spacing (m) x fx (px).
 
-    The stride changes only where the median crosses ``c / (s +- 0.5)``: a candidate from the
-    median of a 1/16 subsample is confirmed by counting the pixels on either side of that
-    interval (a few comparisons over the frame instead of a selection of all its depths);
-    when the count cannot confirm it, the full median decides."""
+    The stride changes only where the median crosses ``c / (s +- 0.5)``: a candidate is
+    confirmed by counting the pixels on either side of that interval (a few comparisons over
+    the frame instead of a selection of all its depths). Candidates: the last stride confirmed
+    for this c, then the one from the median of a 1/16 subsample; when the counts confirm
+    neither, the full median decides."""
     valid = depth > 0
     n = int(np.count_nonzero(valid))
     if n == 0:
         return None
-    sub = depth[::4, ::4]
-    sub = sub[sub > 0]
-    if sub.size and c > 0:
-        s = max(1, int(round(c / float(np.median(sub)))))
+    lo_idx, hi_idx = (n - 1) // 2, n // 2        # the middle order statistics
+
+    def confirmed(s: int) -> bool:
         # the interval of medians rounding to s, shrunk by 1e-6 (relative): far wider than
         # the float32 mean of the two middle depths and the float64 division
         lo = c / (s + 0.5) * (1 + 1e-6)
         hi = np.inf if s == 1 else c / (s - 0.5) * (1 - 1e-6)
-        lo_idx, hi_idx = (n - 1) // 2, n // 2        # the middle order statistics
-        if (int(np.count_nonzero(valid & (depth <= lo))) <= lo_idx
-                and int(np.count_nonzero(valid & (depth < hi))) >= hi_idx + 1):
-            return s
+        return (int(np.count_nonzero(valid & (depth <= lo))) <= lo_idx
+                and int(np.count_nonzero(valid & (depth < hi))) >= hi_idx + 1)
+
+    if c > 0:
+        last = _LAST_STRIDE.get(c)
+        if last is not None and confirmed(last):
+            return last
+        sub = depth[::4, ::4]
+        sub = sub[sub > 0]
+        if sub.size:
+            s = max(1, int(round(c / float(np.median(sub)))))
+            if s != last and confirmed(s):
+                if len(_LAST_STRIDE) > 64:
+                    _LAST_STRIDE.clear()
+                _LAST_STRIDE[c] = s
+                return s
     return max(1, int(round(c / float(np.median(depth[valid])))))
 
 
