@@ -436,6 +436,10 @@ def write_outputs(res: dict, out: Path, source: str) -> None:
             f"{res['adds_wrong']} of them ADD-S-wrong; min_score accepts <= {res['max_fpr']:g} of those "
             f"(measured FPR {a['adds']['fpr']}, TPR {a['adds']['tpr']};\n"
             f"95 % upper bound on the FPR from {res['adds_wrong']} wrong hypotheses: {a['adds']['fpr_upper_95']}).")
+    if "min_score_bound_base_tolerances" in res:
+        note += (f"\nWith the base tolerances, the threshold keeping that bound <= {res['max_fpr']:g}: "
+                 f"{res['min_score_bound_base_tolerances']:.3f}"
+                 f"{'' if res['bound_held'] else ' (not held: above every wrong score, too few of them)'}.")
     bound = a["adds"]["fpr_upper_95"]
     if bound is not None and bound > res["max_fpr"]:
         need = f"about {res['wrong_needed']} are needed" if res["wrong_needed"] else "no number bounds a rate of 0"
