@@ -165,6 +165,20 @@ def test_frame_of_another_size_is_resized_and_masks_come_back_at_its_resolution(
     assert match_frame(pred, gts).n_matched_required >= 2
 
 
+def test_segment_runs_the_network_on_its_threads_and_restores_the_callers(toy_weights):
+    import torch
+
+    lib = toy_library()
+    s = _toy_sample(np.random.default_rng(7))
+    before = torch.get_num_threads()
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, threads=before + 1)
+    seen = []
+    net = seg.net
+    seg.net = lambda x: (seen.append(torch.get_num_threads()), net(x))[1]
+    assert seg.segment(s.frame, lib) and torch.get_num_threads() == before
+    assert seen and set(seen) == {before + 1}
+
+
 def test_empty_bin_gives_no_instances_and_other_library_raises(toy_weights):
     lib = toy_library()
     seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights)

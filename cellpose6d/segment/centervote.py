@@ -55,6 +55,7 @@ from ..geometry.transforms import invert, pixel_points, project, transform_point
 from ..nn.encdec import EncoderDecoder, InputSkipUp
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
+from ..nn.threads import torch_threads
 from ..objects.model import ObjectLibrary
 from ..types import CameraIntrinsics, Frame, Instance
 from ..weights import load_checkpoint, load_state_strict
@@ -549,25 +550,17 @@ class CenterVoteSegmenter(Segmenter):
         work around it (mirroring, softmax, flips) on one thread: a second OpenMP thread
         saves little there and, waiting between those small operations, takes the CPU from
         the network's threads. torch's count is as set before when it returns."""
-        if self.threads > 0:
-            torch.set_num_threads(self.threads)
-        n = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        n = self.threads if self.threads > 0 else torch.get_num_threads()
+        with torch_threads(1):
             return self._predict_maps(frame, roi, n)
-        finally:
-            torch.set_num_threads(n)
 
     def _forward(self, x: torch.Tensor, threads: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(logits, offsets) of the batch ``x``; the torch network on ``threads`` torch threads
         (an onnxruntime session has its own)."""
         if self.onnx is not None:
             return self.onnx(x)
-        torch.set_num_threads(threads)
-        try:
+        with torch_threads(threads):
             return self.net(x)
-        finally:
-            torch.set_num_threads(1)
 
     def _predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None, threads: int) -> dict[str, Any]:
         """:meth:`predict_maps`, the network on ``threads`` torch threads, the rest on torch's current count."""
