@@ -146,3 +146,20 @@ def test_stride1_segmenter_runs_end_to_end_on_a_toy_frame(stride1_run):
     bg = maps["bg_fine"]
     for inst in out:
         assert (bg[inst.mask] < 0.5).all()
+
+
+def test_train_cli_stride1_caches_and_refusals(tmp_path, capsys):
+    from cellpose6d.cli import main as cli_main
+
+    base = ["train", "--segmenter", "centervote-rgbd", "--objects", "toy", "--synth", "2", "--workers", "1",
+            "--seg-width", "64", "--seg-height", "48", "--tiny", "--epochs", "1", "--batch-size", "2",
+            "--check-frames", "0", "--no-progress"]
+    rc = cli_main(base + ["--seg-fine-only", "--out", str(tmp_path / "bad")])
+    assert rc != 0 and "--seg-fine-only" in capsys.readouterr().err
+    assert cli_main(base + ["--seg-out-stride", "1", "--out", str(tmp_path / "s1")]) == 0
+    caches = sorted(p.name for p in (tmp_path / "s1").glob("cache-*.npz"))
+    assert caches == ["cache-s1000-n2-t1.npz"]  # never the name of a stride-2 cache
+    with np.load(tmp_path / "s1" / caches[0]) as z:
+        assert z["cls1"].shape == (2, 48, 64) and z["cls"].shape == (2, 24, 32)
+    meta = load_checkpoint(tmp_path / "s1" / "centervote-rgbd.pt")["meta"]
+    assert meta["net_kwargs"]["out_stride"] == 1
