@@ -130,9 +130,9 @@ _HULL_CACHE: dict[int, tuple[trimesh.Trimesh, "fcl.Convex | None"]] = {}
 
 
 # fcl scans every vertex of a Convex for its support point up to this many vertices, above
-# it walks the edges, which on hulls with coplanar facets can stop short of the extreme vertex:
-# box-to-hull distances up to 0.2 mm longer than the box-to-mesh distance were measured on the
-# built-in parts' hulls of 192-576 vertices (at most 4e-8 m on those of 8 and 10).
+# it walks the edges: on the built-in parts' hulls of 192-576 vertices box-to-hull distances
+# came out up to 0.2 mm longer than the box-to-mesh distance (at most 4e-8 m on those of 8
+# and 10 vertices), too much for a lower bound.
 HULL_MAX_VERTICES = 32
 
 
