@@ -165,6 +165,7 @@ def _causes(pred, gts, fg, min_visib, iou_thr=0.5):
             cause = "foreground, no instance" if (fg & g.mask).sum() >= 0.3 * gsize[j] else "no foreground"
         miss.append((g.obj_name, cause))
     fp = []
+    used_p = set(match.values())
     for i, p in enumerate(pred):
         if i in used_p:
             continue
