@@ -446,6 +446,10 @@ class CropPoseEstimator(Estimator):
                 sl = slice(i, i + self.batch_size)
                 outs.append(net(batch["img"][sl], batch["points"][sl], batch["choose"][sl],
                                      batch["obj_idx"][sl]))
+        if len(outs) == 1:
+            # one chunk (a frame's crops fit one batch): its tensors as they are, not copied by
+            # a one-tensor cat (the per-point features alone are ~3 MB per 6-crop frame)
+            return outs[0]
         return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 
     def _failed(self, inst: Instance, obj: str, reason: str, frame: Frame) -> Hypothesis:
@@ -479,14 +483,16 @@ class CropPoseEstimator(Estimator):
         jobs: list[tuple[int, Instance, str, Crop]] = []
         known = [m.name for m in library if m.name in self.obj_index]
         cand_lists = [list(inst.obj_ids) or known for inst in instances]
-        # The crops of the instances the network will see, on the estimator's threads (numpy
-        # and OpenCV release the GIL; each crop is a pure function of its instance: the same
-        # crops as one by one).
+        # The crops of the instances the network will see (each crop is a pure function of its
+        # instance: the same crops as one by one). An RGB crop is ~1 ms of small numpy / OpenCV
+        # calls that mostly hold the GIL: on two threads a 6-part frame's crops took longer
+        # than in this thread (docs/runtime.md), so they are built here. Depth crops (normals
+        # over the box, ~5 ms each) stay on the estimator's threads.
         from ..geometry.clouds import map_pinned
 
         need = [i for i, cands in enumerate(cand_lists) if any(o in self.obj_index for o in cands)]
-        built = dict(zip(need, map_pinned(lambda i: self.crop_instance(frame, instances[i]), need,
-                                          int(self.num_threads or 1))))
+        workers = int(self.num_threads or 1) if self.modality == "depth" else 1
+        built = dict(zip(need, map_pinned(lambda i: self.crop_instance(frame, instances[i]), need, workers)))
         for i, inst in enumerate(instances):
             cands = cand_lists[i]
             crop: Crop | str | None = built.get(i)
