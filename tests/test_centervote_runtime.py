@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cellpose6d.segment.centervote import CenterVoteSegmenter, Pinhole, _nearest_source, cluster_votes
+from cellpose6d.segment.centervote import CenterVoteSegmenter, Pinhole, _nearest_source, cluster_votes, vote_seeds
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "objects" / "weights" / "centervote-rgbd.pt"
 
@@ -18,15 +18,7 @@ def _mean_shift_all_seeds(P: np.ndarray, bandwidth: float, max_iter: int = 10, m
                           max_points: int = 4000) -> np.ndarray:
     """The seeds after the flat-kernel iteration that moves every seed in every pass (the
     seeding and products of :func:`cluster_votes`)."""
-    keys = np.floor(P / bandwidth).astype(np.int64)
-    kmin = keys.min(0)
-    span = keys.max(0) - kmin + 1
-    code = ((keys[:, 0] - kmin[0]) * span[1] + (keys[:, 1] - kmin[1])) * span[2] + (keys[:, 2] - kmin[2])
-    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    sums = np.stack([np.bincount(inv, P[:, j], len(counts)) for j in range(3)], 1)
-    order = np.lexsort((np.arange(len(counts)), -counts))[:max_seeds]
-    seeds = sums[order] / counts[order, None]
+    seeds = vote_seeds(P, bandwidth, max_seeds)
     Q = P[:: max(1, int(np.ceil(len(P) / max_points)))]
     QQ = (Q * Q).sum(1)
     for _ in range(max_iter):

@@ -114,16 +114,22 @@ _STATIC_SCENE_CACHE: dict[tuple, o3d.t.geometry.RaycastingScene] = {}
 _STATIC_DEPTH_CACHE: dict[tuple, np.ndarray] = {}
 
 
-def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
-    """BVH of ``mesh`` (object frame), built once per mesh object and shared."""
-    hit = _BVH_CACHE.get(id(mesh))
+def _per_mesh(cache: dict, mesh: trimesh.Trimesh, build):
+    """``build(mesh)`` once per mesh object: keyed by its id, with the mesh kept beside the value
+    so that a recycled id is not a hit; the cache is emptied past 256 meshes."""
+    hit = cache.get(id(mesh))
     if hit is not None and hit[0] is mesh:
         return hit[1]
-    b = bvh_model(np.asarray(mesh.vertices), np.asarray(mesh.faces))
-    if len(_BVH_CACHE) > 256:
-        _BVH_CACHE.clear()
-    _BVH_CACHE[id(mesh)] = (mesh, b)
-    return b
+    value = build(mesh)
+    if len(cache) > 256:
+        cache.clear()
+    cache[id(mesh)] = (mesh, value)
+    return value
+
+
+def mesh_bvh(mesh: trimesh.Trimesh) -> fcl.BVHModel:
+    """BVH of ``mesh`` (object frame), built once per mesh object and shared."""
+    return _per_mesh(_BVH_CACHE, mesh, lambda m: bvh_model(np.asarray(m.vertices), np.asarray(m.faces)))
 
 
 _HULL_CACHE: dict[int, tuple[trimesh.Trimesh, "fcl.Convex | None"]] = {}
@@ -141,20 +147,17 @@ def mesh_hull(mesh: trimesh.Trimesh) -> "fcl.Convex | None":
     built once per mesh and shared like ``mesh_bvh``; None when no hull can be built (a flat
     or degenerate mesh) or it has more than ``HULL_MAX_VERTICES`` vertices. Its GJK distance
     to a box (within 1e-6 m) bounds the mesh's from below: the surface lies in the hull."""
-    hit = _HULL_CACHE.get(id(mesh))
-    if hit is not None and hit[0] is mesh:
-        return hit[1]
+    return _per_mesh(_HULL_CACHE, mesh, _build_hull)
+
+
+def _build_hull(mesh: trimesh.Trimesh) -> "fcl.Convex | None":
     try:
         h = mesh.convex_hull
         V, F = np.asarray(h.vertices, dtype=np.float64), np.asarray(h.faces, dtype=np.int64)
-        c = (fcl.Convex(V, len(F), np.hstack([np.full((len(F), 1), 3), F]).ravel())
-             if len(F) >= 4 and 4 <= len(V) <= HULL_MAX_VERTICES else None)
+        return (fcl.Convex(V, len(F), np.hstack([np.full((len(F), 1), 3), F]).ravel())
+                if len(F) >= 4 and 4 <= len(V) <= HULL_MAX_VERTICES else None)
     except (ValueError, RuntimeError, IndexError):  # qhull on a flat or degenerate mesh
-        c = None
-    if len(_HULL_CACHE) > 256:
-        _HULL_CACHE.clear()
-    _HULL_CACHE[id(mesh)] = (mesh, c)
-    return c
+        return None
 
 
 _PLANES_CACHE: dict[int, tuple[trimesh.Trimesh, "tuple[np.ndarray, np.ndarray] | None"]] = {}
@@ -165,20 +168,17 @@ def mesh_support_planes(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray] 
     faces, coplanar faces once; offsets (F,) m, the largest ``n . v`` over the mesh's
     vertices), so every point x of the mesh has ``n . x <= offset``; cached per mesh like
     ``mesh_bvh``. None when no hull can be built."""
-    hit = _PLANES_CACHE.get(id(mesh))
-    if hit is not None and hit[0] is mesh:
-        return hit[1]
+    return _per_mesh(_PLANES_CACHE, mesh, _build_planes)
+
+
+def _build_planes(mesh: trimesh.Trimesh) -> "tuple[np.ndarray, np.ndarray] | None":
     try:
         N = np.unique(np.round(np.asarray(mesh.convex_hull.face_normals, dtype=np.float64), 6), axis=0)
         n = np.linalg.norm(N, axis=1, keepdims=True)
         N = N[n[:, 0] > 0.5] / n[n[:, 0] > 0.5]  # degenerate faces' zero normals left out
-        planes = (N, (np.asarray(mesh.vertices, dtype=np.float64) @ N.T).max(axis=0)) if len(N) >= 4 else None
+        return (N, (np.asarray(mesh.vertices, dtype=np.float64) @ N.T).max(axis=0)) if len(N) >= 4 else None
     except (ValueError, RuntimeError, IndexError):  # qhull on a flat or degenerate mesh
-        planes = None
-    if len(_PLANES_CACHE) > 256:
-        _PLANES_CACHE.clear()
-    _PLANES_CACHE[id(mesh)] = (mesh, planes)
-    return planes
+        return None
 
 
 def rotations_valid(R: np.ndarray) -> np.ndarray:

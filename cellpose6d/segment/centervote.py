@@ -253,6 +253,23 @@ def mirrored_input(x: torch.Tensor, modality: str) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ clustering
 
+def vote_seeds(P: np.ndarray, bandwidth: float, max_seeds: int) -> np.ndarray:
+    """(S, 3) mean shift seeds of the votes ``P`` (N >= 1, 3) (m): the mean vote of every
+    occupied cube of side ``bandwidth``, at most ``max_seeds``, most populated first, ties in
+    cube order."""
+    keys = np.floor(P / bandwidth).astype(np.int64)
+    # one int64 code per cube, ordered as its (x, y, z) cube indices lexicographically
+    kmin = keys.min(0)
+    span = keys.max(0) - kmin + 1
+    code = ((keys[:, 0] - kmin[0]) * span[1] + (keys[:, 1] - kmin[1])) * span[2] + (keys[:, 2] - kmin[2])
+    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    n_cubes = len(counts)
+    sums = np.stack([np.bincount(inv, P[:, j], n_cubes) for j in range(3)], 1)
+    order = np.lexsort((np.arange(n_cubes), -counts))[:max_seeds]
+    return sums[order] / counts[order, None]
+
+
 def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max_iter: int = 10,
                   max_seeds: int = 100, max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic flat-kernel mean shift of votes ``points`` (N, 3) (m).
@@ -275,17 +292,7 @@ def cluster_votes(points: np.ndarray, bandwidth: float, min_votes: int = 10, max
     N = P.shape[0]
     if N == 0:
         return np.zeros((0, 3)), np.zeros(0, int)
-    keys = np.floor(P / bandwidth).astype(np.int64)
-    # one int64 code per cube, ordered as its (x, y, z) cube indices lexicographically
-    kmin = keys.min(0)
-    span = keys.max(0) - kmin + 1
-    code = ((keys[:, 0] - kmin[0]) * span[1] + (keys[:, 1] - kmin[1])) * span[2] + (keys[:, 2] - kmin[2])
-    _, inv, counts = np.unique(code, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    n_cubes = len(counts)
-    sums = np.stack([np.bincount(inv, P[:, j], n_cubes) for j in range(3)], 1)
-    order = np.lexsort((np.arange(n_cubes), -counts))[:max_seeds]
-    seeds = sums[order] / counts[order, None]
+    seeds = vote_seeds(P, bandwidth, max_seeds)
     Q = P[:: max(1, int(np.ceil(N / max_points)))]
     b2 = bandwidth * bandwidth
 
