@@ -460,7 +460,7 @@ LOOKS = ("default", "randomised", "heldout", "both")
 def look_config(look: str, sensor: str):
     """The SynthConfig of a generated look: ``default`` (SynthConfig), ``randomised``
     (the segmenter's training ranges, :meth:`SynthConfig.randomised`) or ``heldout`` (outside
-    them, :func:`cellpose6d.train.segmenter.heldout_look_config`), with depth sensor ``sensor``."""
+    them, :func:`cellpose6d.data.synth.config.heldout_look_config`), with depth sensor ``sensor``."""
     import dataclasses
 
     from ..data.synth.config import SynthConfig
@@ -470,7 +470,7 @@ def look_config(look: str, sensor: str):
     if look == "randomised":
         return SynthConfig.randomised(sensor=sensor)
     if look == "heldout":
-        from ..train.segmenter import heldout_look_config
+        from ..data.synth.config import heldout_look_config
 
         return dataclasses.replace(heldout_look_config(), sensor=sensor).validate()
     raise InputError(f"look must be one of {LOOKS[:3]} here, got {look!r}")

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from ..cell import Cell
 from ..data.bop import BopSample
-from ..data.synth.config import CameraConfig, LookConfig, SynthConfig
+from ..data.synth.config import SynthConfig, heldout_look_config
 from ..errors import CheckpointError, ConfigError, InputError
 from ..eval.segmentation import GTMask, SegCounts, match_frame
 from ..objects.model import ObjectLibrary
@@ -65,17 +65,6 @@ class SegTrainConfig:
     # stride-1 branch learns (the stride-2 network then stays exactly the initial weights')
     fine_weight: float = 1.0
     fine_only: bool = False
-
-
-def heldout_look_config() -> SynthConfig:
-    """A look outside the training ranges: longer focal lengths (740-800 px), a farther
-    camera (1.3-1.5 m) tilted up to 35 deg, stronger sensor noise (axial x2.5-3.5) and more
-    dropouts (x3-5), brighter light with stronger highlights, more pixel noise."""
-    cam = CameraConfig(fx_range=(740.0, 800.0), distance_m=(1.3, 1.5), max_tilt_deg=35.0, pp_jitter_px=12.0)
-    look = LookConfig(enabled=True, p_random_part_color=1.0, specular=(0.6, 0.9), shininess=(60.0, 120.0),
-                      ambient=(0.6, 0.8), diffuse=(0.9, 1.2), noise_std=(8.0, 12.0),
-                      depth_noise_scale=(2.5, 3.5), dropout_scale=(3.0, 5.0), edge_p=(0.9, 1.0), texture=0.35)
-    return SynthConfig(camera=cam, look=look, max_parts=12).validate()
 
 
 # ------------------------------------------------------------------------------ samples

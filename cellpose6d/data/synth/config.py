@@ -513,3 +513,15 @@ class SynthConfig:
                 v = subs[k](**{kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in (v or {}).items()})
             kw[k] = v
         return cls(**kw).validate()
+
+
+def heldout_look_config() -> SynthConfig:
+    """A look outside the ranges of :meth:`SynthConfig.randomised` (the learned stages'
+    training looks), for held-out checks: longer focal lengths (740-800 px), a farther
+    camera (1.3-1.5 m) tilted up to 35 deg, stronger sensor noise (axial x2.5-3.5) and more
+    dropouts (x3-5), brighter light with stronger highlights, more pixel noise."""
+    cam = CameraConfig(fx_range=(740.0, 800.0), distance_m=(1.3, 1.5), max_tilt_deg=35.0, pp_jitter_px=12.0)
+    look = LookConfig(enabled=True, p_random_part_color=1.0, specular=(0.6, 0.9), shininess=(60.0, 120.0),
+                      ambient=(0.6, 0.8), diffuse=(0.9, 1.2), noise_std=(8.0, 12.0),
+                      depth_noise_scale=(2.5, 3.5), dropout_scale=(3.0, 5.0), edge_p=(0.9, 1.0), texture=0.35)
+    return SynthConfig(camera=cam, look=look, max_parts=12).validate()
