@@ -181,6 +181,17 @@ def _build_planes(mesh: trimesh.Trimesh) -> "tuple[np.ndarray, np.ndarray] | Non
         return None
 
 
+def _signed_distance_in_bounds(mesh: trimesh.Trimesh, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(indices of the object-frame points ``q`` (N, 3) within ``mesh``'s bounding box, their
+    signed distances (m, float32, < 0 inside) to the mesh); the points outside the box cannot
+    be inside, so only those within are ray-cast."""
+    lo, hi = mesh_bounds(mesh)
+    cand = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    if cand.size == 0:
+        return cand, np.zeros(0, np.float32)
+    return cand, mesh_scene(mesh).compute_signed_distance(o3c.Tensor(q[cand].astype(np.float32))).numpy()
+
+
 def rotations_valid(R: np.ndarray) -> np.ndarray:
     """(n,) bool per rotation matrix of ``R`` (n, 3, 3): orthonormal within 1e-9 and right-handed
     (the test ``quat_wxyz`` applies to its whole batch)."""
@@ -712,11 +723,11 @@ class CollisionScene:
         made on first use, from the scene's pool when it has one); None without a hull."""
         if name in self._hull_objs:
             return self._hull_objs[name]
-        p, tf = self.parts[name], self._part_tf[name]
+        mesh, tf = self.parts[name].model.mesh, self._part_tf[name]
+        hull = mesh_hull(mesh)
         o = None
-        if mesh_hull(p.model.mesh) is not None:
-            o = (self.pool.hull(p.model.mesh, tf)[1] if self.pool is not None
-                 else fcl.CollisionObject(mesh_hull(p.model.mesh), tf))
+        if hull is not None:
+            o = self.pool.hull(mesh, tf)[1] if self.pool is not None else fcl.CollisionObject(hull, tf)
         self._hull_objs[name] = o
         return o
 
@@ -901,14 +912,8 @@ class CollisionScene:
         for n, p in self.parts.items():
             if n == exclude:
                 continue
-            q = transform_points(self._T_obj_cam(n), points)
-            lo, hi = mesh_bounds(p.model.mesh)
-            cand = np.all((q >= lo) & (q <= hi), axis=1)
-            if not cand.any():
-                continue
-            sd = mesh_scene(p.model.mesh).compute_signed_distance(
-                o3c.Tensor(q[cand].astype(np.float32))).numpy()
-            hit[np.nonzero(cand)[0][sd < 0]] = True
+            cand, sd = _signed_distance_in_bounds(p.model.mesh, transform_points(self._T_obj_cam(n), points))
+            hit[cand[sd < 0]] = True
         return hit
 
     def static_penetration(self, points_cam: np.ndarray, centre_cam: np.ndarray) -> float:
@@ -977,14 +982,9 @@ class CollisionScene:
         return T
 
     @staticmethod
-    def _depth_inside(points_cam: np.ndarray, part: ScenePart, T_obj_cam: np.ndarray | None = None) -> float:
-        q = transform_points(invert(part.T_cam_obj) if T_obj_cam is None else T_obj_cam, points_cam)
-        lo, hi = mesh_bounds(part.model.mesh)
-        cand = np.all((q >= lo) & (q <= hi), axis=1)
-        if not cand.any():
-            return 0.0
-        sd = mesh_scene(part.model.mesh).compute_signed_distance(o3c.Tensor(q[cand].astype(np.float32))).numpy()
-        return float(max(0.0, -sd.min()))
+    def _depth_inside(points_cam: np.ndarray, part: ScenePart, T_obj_cam: np.ndarray) -> float:
+        _, sd = _signed_distance_in_bounds(part.model.mesh, transform_points(T_obj_cam, points_cam))
+        return float(max(0.0, -sd.min())) if sd.size else 0.0
 
     def plausibility(self, name: str, tol: float = 0.005, part_tol: float | None = None) -> Plausibility:
         """Penetration estimate of part ``name`` and the plausible/implausible decision."""
