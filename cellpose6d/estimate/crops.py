@@ -37,7 +37,6 @@ from ..nn.onnx_backend import OnnxCropNet, check_backend, lazy_runner
 from ..nn.threads import torch_threads
 from ..objects.model import ObjectLibrary
 from ..types import CropFeatures, Frame, Hypothesis, Instance
-from ..types import mask_box as pixel_box
 from .base import Estimator
 
 # The image branch sees RGB and the normal-angle image normalised the same way.
@@ -206,14 +205,7 @@ def build_crop(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float, ma
     S, N = cfg.crop_size, cfg.num_points
     s, bu, bv = box_affine(box, S)
     cu, cv, side = box
-    if mask.dtype == bool:
-        # the instance points' pixels (shared with the refiners within a call memo)
-        us, vs = mask_pixels(depth, mask)
-    else:
-        # only the mask's bounding box is searched (same pixels, same row-major order as the whole frame)
-        u0, v0, u1, v1 = pixel_box(mask)
-        vs, us = np.nonzero(mask[v0:v1, u0:u1] & (depth[v0:v1, u0:u1] > 0))
-        vs, us = vs + v0, us + u0
+    us, vs = mask_pixels(depth, mask)  # the instance points' pixels (shared with the refiners within a call memo)
     # The test is monotone in u and v: when the mask's box lies inside the crop's (inference
     # boxes are the mask's box plus a margin) every pixel passes and the selection is skipped.
     mu0, mv0, mu1, mv1 = memo_mask_box(mask)
@@ -548,6 +540,7 @@ class FusedCropEstimator(CropPoseEstimator):
         if fuse or (fuse is None and from_weights):
             self.net = self.net.fused_for_inference().to(self.device)
         self.backend_net()  # an onnx backend exports (or loads) its graph now, not on the first frame
+
 
 def estimator_class(name: str) -> tuple[type[CropPoseEstimator], str]:
     """(estimator class, modality) of a registered learned crop estimator name (a ``.rgbd`` /
