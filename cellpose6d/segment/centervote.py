@@ -804,8 +804,7 @@ class CenterVoteSegmenter(Segmenter):
                 reach2[k] = (self.sphere_factor * diam[c] + 0.003) ** 2
         # the reach test on every labelled pixel, then the cell test on those within reach only
         if diam is not None and self.sphere_factor > 0 and fv.size:
-            z = fz
-            m = modes[flab]
+            z, m = fz, modes[flab]
             d2 = ((fu - cx) * z / fx - m[:, 0]) ** 2 + ((fv - cy) * z / fy - m[:, 1]) ** 2 + (z - m[:, 2]) ** 2
             ok = d2 <= reach2[flab]
             fv, fu, flab = fv[ok], fu[ok], flab[ok]
@@ -816,6 +815,7 @@ class CenterVoteSegmenter(Segmenter):
         fv, fu, flab = fv[order], fu[order], flab[order]
         starts = np.searchsorted(flab, np.arange(n_lab + 1))
         MH, MW = full_shape if mask_shape is None else mask_shape
+        ou, ov = (0, 0) if mask_shape is None else origin  # the crop's pixel (0, 0) in the masks
         out: list[Instance] = []
         pixels: list[np.ndarray] = []
         for k in range(n_lab):
@@ -843,7 +843,7 @@ class CenterVoteSegmenter(Segmenter):
                 log.info(note)
                 continue
             mask = np.zeros((MH, MW), bool)
-            idx = (vs + (origin[1] if mask_shape is not None else 0)) * MW + (us + (origin[0] if mask_shape is not None else 0))
+            idx = (vs + ov) * MW + (us + ou)
             mask.reshape(-1)[idx] = True
             pixels.append(idx)
             names, ps = rank_classes(p, self.obj_names, self.top_k, self.min_prob, self.cum_prob)
