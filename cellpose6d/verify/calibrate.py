@@ -71,6 +71,15 @@ def roc_auc(scores, correct) -> float:
     return float((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
 
 
+def _wrong_scores(scores, correct) -> np.ndarray:
+    """The wrong hypotheses' scores, highest first; InputError when there are none."""
+    s, c = _scores_labels(scores, correct)
+    neg = np.sort(s[~c])[::-1]
+    if len(neg) == 0:
+        raise InputError("no wrong hypotheses: the false-positive rate cannot be measured")
+    return neg
+
+
 def threshold_at_fpr(scores, correct, max_fpr: float, decimals: int = 3) -> float:
     """The smallest threshold, on a grid of ``10**-decimals``, whose ``score >= threshold``
     accepts at most ``max_fpr`` (0..1) of the wrong hypotheses: just above the
@@ -79,10 +88,7 @@ def threshold_at_fpr(scores, correct, max_fpr: float, decimals: int = 3) -> floa
     no threshold <= 1 is high enough."""
     if not 0.0 <= max_fpr < 1.0:
         raise InputError(f"max_fpr must be in [0, 1), got {max_fpr}")
-    s, c = _scores_labels(scores, correct)
-    neg = np.sort(s[~c])[::-1]
-    if len(neg) == 0:
-        raise InputError("no wrong hypotheses: the false-positive rate cannot be measured")
+    neg = _wrong_scores(scores, correct)
     k = int(math.floor(max_fpr * len(neg) + 1e-9))  # wrong ones that may be accepted
     return _threshold_above(neg, k, max_fpr, decimals)
 
@@ -111,10 +117,7 @@ def threshold_at_fpr_bound(scores, correct, max_fpr: float, confidence: float = 
     :func:`wrong_needed`) it is the threshold above every wrong score and ``held`` is False."""
     if not 0.0 < max_fpr < 1.0:
         raise InputError(f"max_fpr must be in (0, 1), got {max_fpr}")
-    s, c = _scores_labels(scores, correct)
-    neg = np.sort(s[~c])[::-1]
-    if len(neg) == 0:
-        raise InputError("no wrong hypotheses: the false-positive rate cannot be measured")
+    neg = _wrong_scores(scores, correct)
     k = int(math.floor(max_fpr * len(neg) + 1e-9))
     while k > 0 and fpr_upper_bound(k, len(neg), confidence) > max_fpr:
         k -= 1
