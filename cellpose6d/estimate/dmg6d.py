@@ -85,7 +85,7 @@ from ..errors import InputError
 from ..geometry.kabsch import kabsch_torch
 from ..nn.crop_net import check_crop_inputs
 from ..nn.heads import PerObjectLinear
-from ..nn.pointnet import index_points, knn_indices
+from ..nn.pointnet import index_points, knn_indices, smallest_k
 from ..nn.psp import PyramidPooling
 from ..nn.resnet import ResNet18Trunk, bn_fuser, fuse_trunk_
 from .crops import FusedCropEstimator
@@ -685,7 +685,7 @@ class DMG6DNet(nn.Module):
                 # (PointDown.neighbours) and, down its columns, each previous point's nearest kept
                 # point (PointUp.nearest; exact differences, so the same values either way round)
                 d = torch.cdist(xyz[i + 1], xyz[i], compute_mode="donot_use_mm_for_euclid_dist")
-                down.append(d.topk(min(layer.k, d.shape[-1]), dim=-1, largest=False, sorted=True).indices)
+                down.append(smallest_k(d, layer.k))
                 # the first of equally near ones in both; numpy's is several times faster on the
                 # CPU (a reduction over the middle axis, no parallel region)
                 up.append(torch.from_numpy(d.numpy().argmin(1)) if d.device.type == "cpu" else d.argmin(1))

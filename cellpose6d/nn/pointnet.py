@@ -63,14 +63,44 @@ def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return out.view(*idx.shape, C)
 
 
+def smallest_k(d: torch.Tensor, k: int) -> torch.Tensor:
+    """(..., k) int64 indices of the ``k`` smallest entries along the last axis of ``d``: the
+    index set of ``d.topk(k, largest=False)``, smallest first.
+
+    On the CPU, ``k`` passes of numpy's row-wise argmin, each taking the found entry out: for
+    the k <= 16 of these layers several times faster than torch's top-k. Where values tie
+    across the k-th place, which of them a top-k keeps is up to its selection algorithm; those
+    rows (rare on real points) are taken from torch's top-k itself, so the neighbour sets are
+    exactly the ones the networks were trained and measured with."""
+    k = min(int(k), d.shape[-1])
+    if d.device.type != "cpu":
+        return d.topk(k, dim=-1, largest=False, sorted=True).indices
+    M = d.shape[-1]
+    work = np.array(d.detach().numpy(), copy=True, order="C").reshape(-1, M)
+    rows = np.arange(work.shape[0])
+    out = np.empty((work.shape[0], k), np.int64)
+    for i in range(k):
+        j = work.argmin(1)
+        out[:, i] = j
+        if i + 1 < k or k < M:
+            last = work[rows, j]
+            work[rows, j] = np.inf
+    if k < M:
+        tied = np.flatnonzero(work.min(1) == last)
+        if len(tied):
+            flat = d.detach().reshape(-1, M)
+            out[tied] = flat[torch.from_numpy(tied)].topk(k, dim=-1, largest=False, sorted=True).indices.numpy()
+    return torch.from_numpy(out.reshape(*d.shape[:-1], k))
+
+
 def knn_indices(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """k nearest ``ref`` points (B, M, 3) of each ``query`` point (B, Q, 3): (dist (B,Q,k), idx (B,Q,k))."""
-    k = min(int(k), ref.shape[1])
+    """k nearest ``ref`` points (B, M, 3) of each ``query`` point (B, Q, 3): (dist (B,Q,k), idx (B,Q,k)),
+    nearest first (the neighbours of a top-k, :func:`smallest_k`)."""
     with torch.no_grad():
         # Exact differences (not the matrix-product form): the self-distance must be 0.
         d = torch.cdist(query, ref, compute_mode="donot_use_mm_for_euclid_dist")
-        dist, idx = d.topk(k, dim=-1, largest=False, sorted=True)
-    return dist, idx
+        idx = smallest_k(d, k)
+        return d.gather(-1, idx), idx
 
 
 def shared_mlp1d(widths: Sequence[int]) -> nn.Sequential:
@@ -122,11 +152,17 @@ class SetAbstraction(nn.Module):
 def propagation_weights(xyz: torch.Tensor, centres: torch.Tensor, k: int = 3) -> torch.Tensor:
     """(B, N, m) inverse-distance weights of the ``k`` nearest centres (B, m, 3) of each point
     (B, N, 3), each row summing to 1 (a sparse matrix, dense here: m is small)."""
-    dist, idx = knn_indices(xyz, centres, k)
-    w = 1.0 / (dist + 1e-8)
+    with torch.no_grad():
+        d = torch.cdist(xyz, centres, compute_mode="donot_use_mm_for_euclid_dist")
+    return _inverse_distance_weights(d, k)
+
+
+def _inverse_distance_weights(d: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`propagation_weights` from the (B, N, m) point-to-centre distances."""
+    idx = smallest_k(d, k)
+    w = 1.0 / (d.gather(-1, idx) + 1e-8)
     w = w / w.sum(-1, keepdim=True)                                   # (B, N, k)
-    W = torch.zeros(xyz.shape[0], xyz.shape[1], centres.shape[1], device=xyz.device, dtype=xyz.dtype)
-    return W.scatter_(2, idx, w)
+    return torch.zeros(d.shape, dtype=d.dtype, device=d.device).scatter_(2, idx, w)
 
 
 def propagate(xyz: torch.Tensor, centres: torch.Tensor, feats: torch.Tensor, k: int = 3) -> torch.Tensor:
@@ -167,10 +203,17 @@ class PointNetGeometry(nn.Module):
         depend on the coordinates alone, so they run before the layers (and outside an
         exported graph)."""
         xyz, out = points, []
-        for sa in self.sa:
-            cidx, gidx = sa.group(xyz)
-            xyz = index_points(xyz, cidx)
-            out.append((cidx, gidx, propagation_weights(points, xyz)))
+        with torch.no_grad():
+            for sa in self.sa:
+                cidx = farthest_point_sample(xyz, sa.n_centres)
+                centres = index_points(xyz, cidx)
+                d = torch.cdist(centres, xyz, compute_mode="donot_use_mm_for_euclid_dist")   # (B, m, n)
+                # the first level groups the input points themselves: its point-to-centre
+                # distances are the transpose (exact differences, the same values either way)
+                dp = d.transpose(1, 2) if xyz is points else torch.cdist(
+                    points, centres, compute_mode="donot_use_mm_for_euclid_dist")
+                out.append((cidx, smallest_k(d, sa.k), _inverse_distance_weights(dp, 3)))
+                xyz = centres
         return out
 
     def forward(self, points: torch.Tensor, plan: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None
