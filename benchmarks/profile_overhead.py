@@ -13,8 +13,7 @@ every variant once, in turn) of:
 
 Printed per N: profiler wall vs bare wall, the instrumentation share = rest / frames wall, and
 the non-pipeline share = (profiler wall - recorded stages) / profiler wall with profiler wall
-= frames + loading + waiting for metric workers (summary.json ``overhead.overhead_frac``; the
-issue-5 target is < 10 %).
+= frames + loading + waiting for metric workers (summary.json ``overhead.overhead_frac``).
 
     python benchmarks/profile_overhead.py --dataset ../shared/data/ycbv --max-frames 6 --metric-workers 0,1
 """
