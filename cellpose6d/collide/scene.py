@@ -800,21 +800,6 @@ class CollisionScene:
         self._obbs = (np.reshape(oc, (-1, 3)), np.reshape(oR, (-1, 3, 3)), np.reshape(oh, (-1, 3)),
                       np.asarray(exact, bool))
 
-    def part_world_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """Tight axis-aligned bounds (lo (3,), hi (3,)) m of part ``name``'s mesh in the world frame."""
-        self._build_bounds()
-        _, owner, lo, hi = self._bounds  # type: ignore[misc]
-        k = owner.index(name)
-        return lo[k], hi[k]
-
-    def part_world_obb(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(centre (3,), rotation (3, 3), half sizes (3,)) of part ``name``'s mesh bounding box
-        in the world frame (see ``world_obbs``)."""
-        self._build_bounds()
-        k = self._bounds[1].index(name)  # type: ignore[index]
-        c, R, h, _ = self._obbs  # type: ignore[misc]
-        return c[k], R[k], h[k]
-
     def part_points(self, name: str) -> np.ndarray:
         """(n_part_points, 3) surface samples of part ``name`` in the camera frame."""
         P = self._points.get(name)
