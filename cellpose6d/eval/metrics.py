@@ -403,11 +403,6 @@ def _ray_scale(shape: tuple[int, int], K) -> np.ndarray:
     return np.sqrt(x[None, :] * x[None, :] + y[:, None] * y[:, None] + 1.0)
 
 
-def depth_to_distance(depth: np.ndarray, K) -> np.ndarray:
-    """(H, W) z-depth -> (H, W) distance along each pixel's ray from the camera centre (same unit)."""
-    return depth * _ray_scale(depth.shape, K)
-
-
 def _check_img(a, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 2:

@@ -60,16 +60,6 @@ def _mesh_arrays(m: trimesh.Trimesh, what: str) -> tuple[np.ndarray, np.ndarray]
     return v, f
 
 
-def pixel_rays_cam(K: CameraIntrinsics) -> np.ndarray:
-    """(H, W, 3) float64 camera-frame ray directions with z = 1 (pixel-centre convention)."""
-    xu, yv = pixel_xy(K)
-    d = np.empty((K.height, K.width, 3))
-    d[..., 0] = xu[None, :]
-    d[..., 1] = yv[:, None]
-    d[..., 2] = 1.0
-    return d
-
-
 def pixel_xy(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Separable ray coordinates: x(u) = (u - cx) / fx  (W,), y(v) = (v - cy) / fy  (H,)."""
     return (np.arange(K.width) - K.cx) / K.fx, (np.arange(K.height) - K.cy) / K.fy
