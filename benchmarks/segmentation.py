@@ -2,7 +2,7 @@
 
 Part 1, segmentation (``cellpose6d.eval.segmentation``): per-part recall and precision at mask
 IoU >= 0.5 (parts with visib_fract >= 0.3 required), class accuracy of matched parts, mean IoU,
-ms per frame (median, p95) of ``segment()`` on 640x480 frames, on frame sets whose
+mask detection AP (COCO / BOP style: AP over IoU 0.50:0.95, AP50, class-agnostic AP50), ms per frame (median, p95) of ``segment()`` on 640x480 frames, on frame sets whose
 seeds were never trained on: the randomised training look (``SynthConfig.randomised()``),
 a look outside its ranges (``train.segmenter.heldout_look_config()``), the generator's
 default look, and (``--looks distractors``) the randomised look with 1-4 objects outside the
@@ -299,10 +299,11 @@ def main() -> int:
     if args.overlay and rows_img:
         cv2.imwrite(args.overlay, np.concatenate(rows_img, axis=0)[..., ::-1])
     print(f"\n{'segmenter / frames':62s} {'parts':>5s} {'recall':>6s} {'prec.':>6s} {'class':>6s} {'mIoU':>6s} "
-          f"{'ms med':>6s} {'p95':>6s}")
+          f"{'AP':>6s} {'AP50':>6s} {'AP50 a':>6s} {'ms med':>6s} {'p95':>6s}")
     for k, r in out["segmentation"].items():
         print(f"{k:62s} {r['n_required']:5d} {r['recall']:6.3f} {r['precision']:6.3f} {r['class_accuracy']:6.3f} "
-              f"{r['mean_iou']:6.3f} {r['ms_median']:6.1f} {r['ms_p95']:6.1f}")
+              f"{r['mean_iou']:6.3f} {r['ap']:6.3f} {r['ap50']:6.3f} {r['ap50_agnostic']:6.3f} "
+              f"{r['ms_median']:6.1f} {r['ms_p95']:6.1f}")
     for k, r in out["segmentation"].items():
         if "distractors" in r:
             print(f"{k}: {r['pred_on_distractors']} of {r['n_pred']} predicted instances lie mostly on distractors "

@@ -1,10 +1,10 @@
-"""Run the docstring examples of the network-block, loss and refiner-helper modules."""
+"""Run the docstring examples of the network-block, loss, refiner-helper and segmentation-metric modules."""
 import doctest
 import importlib
 
 import pytest
 
-MODULES = ["cellpose6d.nn.losses", "cellpose6d.nn.crop_net", "cellpose6d.refine.common"]
+MODULES = ["cellpose6d.nn.losses", "cellpose6d.nn.crop_net", "cellpose6d.refine.common", "cellpose6d.eval.segmentation"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -23,8 +23,8 @@ Top level::
     peak_rss_mb                   max over worker processes (getrusage ru_maxrss)
     segmentation                  masks "auto" only (else null): the segment stage against the GT visible
                                   masks, cellpose6d.eval.segmentation: {recall, precision,
-                                  class_accuracy, mean_iou, ms_median, ms_p95, n_required, n_matched,
-                                  n_pred, n_pred_ignored}
+                                  class_accuracy, mean_iou, ap, ap50, ap50_agnostic, ms_median, ms_p95,
+                                  n_required, n_matched, n_pred, n_pred_ignored}
     files                         {summary, per_instance, report, bop_csv: {key: path}, plots: {name: path}}
     study                         only for --study refine-basin (see cellpose6d.eval.study)
 
@@ -478,6 +478,8 @@ def write_html(summary: dict, plots: dict[str, str], path: Path, extra_sections:
             "<h2>Segmentation</h2><p>Segment stage vs GT visible masks (IoU &ge; 0.5, parts with visib_fract "
             f"&ge; 0.3 required): recall {_fmt(sg['recall'], True)} %, precision {_fmt(sg['precision'], True)} %, "
             f"class accuracy {_fmt(sg['class_accuracy'], True)} %, mean IoU {_fmt(sg['mean_iou'], nd=3)}, "
+            f"mask AP {_fmt(sg.get('ap'), True)} (AP50 {_fmt(sg.get('ap50'), True)}, class-agnostic "
+            f"{_fmt(sg.get('ap50_agnostic'), True)}), "
             f"{_fmt(sg['ms_median'])} ms per frame (median) over {sg['n_required']} required parts.</p>")
     for title, body in extra_sections:
         parts.append(f"<h2>{html.escape(title)}</h2>{body}")
