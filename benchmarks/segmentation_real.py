@@ -2,7 +2,8 @@
 
 Part 1, segmentation (``cellpose6d.eval.segmentation``): per-part recall and precision at mask
 IoU >= 0.5 (parts with visib_fract >= ``--min-visib`` required), class accuracy of the matched
-parts (the classical segmenter is class-agnostic: no class figure), mean IoU, wall and CPU
+parts (the classical segmenter is class-agnostic: no class figure), mean IoU, mask detection AP
+(IoU 0.50:0.95; class-agnostic AP50 for every segmenter), wall and CPU
 (``time.process_time``) ms per frame of ``segment()`` (median, p95), for the learned segmenter
 (``--segmenter`` with ``--weights``) and the ``--baselines`` on the same frames. No cell is
 given: a BOP dataset carries no bin, table or hand-eye calibration.
@@ -155,12 +156,12 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\n{out['data']}: {n} frames, parts with visib_fract >= {a.min_visib} required, mask IoU >= 0.5")
     print(f"{'segmenter':<20} {'parts':>5} {'preds':>5} {'recall':>6} {'prec.':>6} {'class':>6} {'mIoU':>6} "
-          f"{'ms med':>7} {'p95':>6} {'CPU med':>7} {'p95':>6}")
+          f"{'AP':>6} {'AP50 a':>6} {'ms med':>7} {'p95':>6} {'CPU med':>7} {'p95':>6}")
     for k, r in out["segmentation"].items():
-        cls = "-" if r["class_agnostic"] else f"{r['class_accuracy']:.3f}"
+        cls, ap = ("-", "-") if r["class_agnostic"] else (f"{r['class_accuracy']:.3f}", f"{r['ap']:.3f}")
         print(f"{k:<20} {r['n_required']:5d} {r['n_pred']:5d} {r['recall']:6.3f} {r['precision']:6.3f} {cls:>6} "
-              f"{r['mean_iou']:6.3f} {r['ms_median']:7.1f} {r['ms_p95']:6.1f} {r['cpu_ms']['median']:7.1f} "
-              f"{r['cpu_ms']['p95']:6.1f}")
+              f"{r['mean_iou']:6.3f} {ap:>6} {r['ap50_agnostic']:6.3f} {r['ms_median']:7.1f} {r['ms_p95']:6.1f} "
+              f"{r['cpu_ms']['median']:7.1f} {r['cpu_ms']['p95']:6.1f}")
     for k, r in out["segmentation"].items():
         print(f"matched / required per object, {k}: "
               + " ".join(f"{o} {v['matched']}/{v['required']}" for o, v in r["per_object"].items()))
