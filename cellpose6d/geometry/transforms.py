@@ -7,6 +7,7 @@ array([[0.1, 0. , 0. ]])
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..types import CameraIntrinsics, mask_box
@@ -99,6 +100,40 @@ def instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray) ->
 
     return memoised(("instance_points", id(depth), id(mask), K.fx, K.fy, K.cx, K.cy), (depth, mask),
                     lambda: backproject(depth, K, mask))
+
+
+def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray, radius_px: int
+                             ) -> np.ndarray:
+    """The instance's points (:func:`instance_points`: the pixels of ``mask`` with depth > 0,
+    row-major) with each depth replaced by the mean depth of the instance's valid pixels in
+    the (2 radius_px + 1)^2 window around it. Averaging n independent per-pixel depth errors
+    divides their spread by sqrt(n) (3 for a 3 x 3 window), which ICP needs where the sensor's
+    noise is a sizeable fraction of the part; only the instance's own pixels are averaged,
+    so its edges do not take the background's depth. ``radius_px`` 0: the plain points.
+    Once per (depth, mask, radius) within a ``call_memo``."""
+    r = int(radius_px)
+    if r <= 0:
+        return instance_points(depth, K, mask)
+    from .memo import memoised
+
+    def points() -> np.ndarray:
+        us, vs = mask_pixels(depth, mask)
+        if us.size == 0:
+            return np.zeros((0, 3))
+        H, W = depth.shape
+        u0, v0 = max(int(us.min()) - r, 0), max(int(vs.min()) - r, 0)
+        u1, v1 = min(int(us.max()) + r + 1, W), min(int(vs.max()) + r + 1, H)
+        valid = np.zeros((v1 - v0, u1 - u0), np.float64)
+        valid[vs - v0, us - u0] = 1.0
+        z = valid * depth[v0:v1, u0:u1]
+        k = (2 * r + 1, 2 * r + 1)
+        num = cv2.boxFilter(z, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        zs = num[vs - v0, us - u0] / den[vs - v0, us - u0]   # den >= 1: the pixel itself
+        return pixel_points(us, vs, zs, K)
+
+    return memoised(("smoothed_instance_points", id(depth), id(mask), r, K.fx, K.fy, K.cx, K.cy),
+                    (depth, mask), points)
 
 
 def project(K: CameraIntrinsics, pts: np.ndarray) -> np.ndarray:

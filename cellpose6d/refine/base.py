@@ -17,7 +17,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from ..geometry.clouds import map_pinned, open3d_threads
-from ..geometry.transforms import instance_points
+from ..geometry.transforms import smoothed_instance_points
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..types import Frame, Hypothesis, Instance, RefineFit
 
@@ -42,6 +42,9 @@ class PointRefiner(Refiner):
     # Threads refining a frame's hypotheses at once (:func:`~cellpose6d.geometry.clouds.map_pinned`);
     # only for refiners whose ``refine_points`` is safe to run so (Open3D ICP sets it).
     workers: int = 1
+    # The observed depth is averaged over the instance's pixels in a (2 r + 1)^2 window before
+    # back-projection (``geometry.transforms.smoothed_instance_points``); 0 = as measured.
+    smooth_px: int = 0
 
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
@@ -55,7 +58,7 @@ class PointRefiner(Refiner):
             pts = observed.get(iid)
             if pts is None:
                 inst = by_id.get(iid)
-                pts = (instance_points(frame.depth, frame.intrinsics, inst.mask)
+                pts = (smoothed_instance_points(frame.depth, frame.intrinsics, inst.mask, self.smooth_px)
                        if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
                 pts = observed.setdefault(iid, pts)
             return pts

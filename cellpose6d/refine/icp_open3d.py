@@ -72,6 +72,10 @@ class Open3DICPRefiner(PointRefiner):
         fit_inlier_m: inlier distance (m) of the reported fitness / RMSE (all refiners use 5 mm).
         min_points: fewer observed points than this -> pose returned unchanged with a note.
         seed: subsampling seed.
+        smooth_px: the observed depth is averaged over the instance's own pixels in a
+            (2 smooth_px + 1)^2 window before back-projection (0 = as measured, 1 = 3 x 3):
+            per-pixel sensor noise down by the window's side, edges kept (see
+            ``PointRefiner.smooth_px``).
         threads: Open3D threads per ICP call (1 = bitwise repeatable: Open3D's multi-threaded
             reductions sum in a run-dependent order; None = Open3D's current count). Each call
             holds the process-wide Open3D lock while its thread count is pinned.
@@ -90,7 +94,7 @@ class Open3DICPRefiner(PointRefiner):
                  direction: str = "scene_to_model", visible_only: bool = True,
                  visibility_rounds: int = 2, cull_first_stage: bool = False, model_points_n: int | None = None,
                  api: str = "legacy", fit_inlier_m: float = 0.005, min_points: int = 20,
-                 seed: int = 0, threads: int | None = 1, workers: int = 1,
+                 seed: int = 0, threads: int | None = 1, workers: int = 1, smooth_px: int = 0,
                  name: str | None = None) -> None:
         if method not in METHODS:
             raise ConfigError(f"icp method {method!r}; expected one of {METHODS}")
@@ -128,6 +132,9 @@ class Open3DICPRefiner(PointRefiner):
         self.threads = None if threads is None else max(1, int(threads))
         if int(workers) < 1:
             raise ConfigError(f"workers must be >= 1, got {workers}")
+        if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
+            raise ConfigError(f"smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
+        self.smooth_px = int(smooth_px)
         self.workers = int(workers) if self.threads == 1 else 1
         if name is not None:
             self.name = name
