@@ -14,7 +14,8 @@ instances), with its ratio to the first configuration's (the FPFH pipeline in th
 ``--configs`` runs named configurations (``PipelineConfig.named``) instead, with GT masks and
 collision and grasps off, each with its own stages and second opinion. ``--layout upright``
 renders the frames with ``SynthConfig.tabletop()`` (parts standing apart in stable poses,
-oblique table-top cameras) instead of the default piles; ``--cell`` and ``--synth-config`` give
+oblique table-top cameras) instead of the default piles; ``--look randomised`` / ``heldout``
+renders the piles with the randomised training look or the look outside its ranges; ``--cell`` and ``--synth-config`` give
 the cell and SynthConfig fields on top:
 
     python benchmarks/hybrid_accuracy.py --frames 20 --seed 777 --configs product --threads 1 \
@@ -49,6 +50,8 @@ def main() -> int:
                     help="pile: SynthConfig() (default); upright: SynthConfig.tabletop()")
     ap.add_argument("--cell", default=None, help="cell YAML to render in (default: the built-in cell)")
     ap.add_argument("--synth-config", default=None, help="YAML of SynthConfig fields on top of the layout's config")
+    ap.add_argument("--look", choices=("default", "randomised", "heldout"), default="default",
+                    help="pile look: the generator's default, SynthConfig.randomised(), or heldout_look_config()")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -66,7 +69,10 @@ def main() -> int:
 
     lib = load_library("builtin", with_grasps=False)
     print(f"command: python {' '.join(sys.argv)}")
-    synth = SynthConfig.tabletop() if args.layout == "upright" else None
+    from cellpose6d.data.synth.config import heldout_look_config
+
+    synth = (SynthConfig.tabletop() if args.layout == "upright" else
+             {"default": None, "randomised": SynthConfig.randomised(), "heldout": heldout_look_config()}[args.look])
     if args.synth_config:
         synth = (synth or SynthConfig()).updated_from_yaml(args.synth_config)
     cell = Cell.from_yaml(args.cell) if args.cell else None

@@ -155,9 +155,14 @@ class Open3DICPRefiner(PointRefiner):
 
     @classmethod
     def multi_scale(cls, **kw) -> "Open3DICPRefiner":
+        """Point-to-plane at 0.1, 0.05 and 0.025 d, 10 iterations each, on the observed depth
+        averaged over 3 x 3 pixels of the instance (``smooth_px=1``: the same or better
+        ADD(-S) on every generated look measured, most under strong sensor noise; neutral on
+        real Kinect frames; docs/sensors.md, "Observed depth averaged before ICP")."""
         kw.setdefault("method", "point_to_plane")
         kw.setdefault("scales", [0.1, 0.05, 0.025])
         kw.setdefault("iterations_per_scale", [10, 10, 10])
+        kw.setdefault("smooth_px", 1)
         kw.setdefault("name", "icp-multiscale")
         return cls(**kw)
 
