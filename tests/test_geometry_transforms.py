@@ -5,7 +5,7 @@ import numpy as np
 
 from cellpose6d.geometry.memo import call_memo
 from cellpose6d.geometry.transforms import (backproject, instance_points, mask_pixels, memo_mask_box,
-                                             smoothed_instance_points)
+                                             smoothed_instance_points, window_noise)
 from cellpose6d.types import CameraIntrinsics, mask_box
 
 
@@ -79,3 +79,22 @@ def test_smoothed_points_average_the_instance_pixels_only():
     vv, uu = np.nonzero(mask)
     inner = (uu > 10) & (uu < 39) & (vv > 10) & (vv < 29)
     assert 0.25 < sm[inner].std() / 0.004 < 0.42
+
+
+def test_noise_estimate_and_the_noise_floor_of_smoothing():
+    K = CameraIntrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+    mask = np.zeros((48, 64), bool)
+    mask[5:45, 5:60] = True
+    rng = np.random.default_rng(1)
+    depth = np.zeros((48, 64), np.float32)
+    depth[mask] = 0.8 + rng.normal(0.0, 0.004, int(mask.sum())).astype(np.float32)
+    plain = instance_points(depth, K, mask)
+    z = plain[:, 2]
+    sm = smoothed_instance_points(depth, K, mask, 1)[:, 2]
+    vv, uu = np.nonzero(mask)
+    full = (uu > 5) & (uu < 59) & (vv > 5) & (vv < 44)
+    assert abs(window_noise(z - sm, full, 9) - 0.004) < 0.0004      # the 4 mm put in
+    assert window_noise(z - sm, np.zeros_like(full), 9) == 0.0
+    # below the floor the points are the plain ones, above it the averaged ones
+    assert np.array_equal(smoothed_instance_points(depth, K, mask, 1, min_noise_m=0.005), plain)
+    assert np.array_equal(smoothed_instance_points(depth, K, mask, 1, min_noise_m=0.003)[:, 2], sm)

@@ -102,15 +102,17 @@ def instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray) ->
                     lambda: backproject(depth, K, mask))
 
 
-def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray, radius_px: int
-                             ) -> np.ndarray:
+def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray, radius_px: int,
+                             min_noise_m: float = 0.0) -> np.ndarray:
     """The instance's points (:func:`instance_points`: the pixels of ``mask`` with depth > 0,
     row-major) with each depth replaced by the mean depth of the instance's valid pixels in
     the (2 radius_px + 1)^2 window around it. Averaging n independent per-pixel depth errors
     divides their spread by sqrt(n) (3 for a 3 x 3 window), which ICP needs where the sensor's
     noise is a sizeable fraction of the part; only the instance's own pixels are averaged,
     so its edges do not take the background's depth. ``radius_px`` 0: the plain points.
-    Once per (depth, mask, radius) within a ``call_memo``."""
+    ``min_noise_m`` > 0: the plain points unless the instance's depth noise, estimated from
+    its pixels' differences to their window means (:func:`window_noise`), is at least that.
+    Once per (depth, mask, radius, min_noise_m) within a ``call_memo``."""
     r = int(radius_px)
     if r <= 0:
         return instance_points(depth, K, mask)
@@ -129,11 +131,27 @@ def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.nd
         k = (2 * r + 1, 2 * r + 1)
         num = cv2.boxFilter(z, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
         den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        zs = num[vs - v0, us - u0] / den[vs - v0, us - u0]   # den >= 1: the pixel itself
+        n = den[vs - v0, us - u0]
+        zs = num[vs - v0, us - u0] / n   # n >= 1: the pixel itself
+        z = depth[vs, us].astype(np.float64)
+        if min_noise_m > 0 and window_noise(z - zs, n == (2 * r + 1) ** 2, (2 * r + 1) ** 2) < min_noise_m:
+            return instance_points(depth, K, mask)
         return pixel_points(us, vs, zs, K)
 
-    return memoised(("smoothed_instance_points", id(depth), id(mask), r, K.fx, K.fy, K.cx, K.cy),
-                    (depth, mask), points)
+    return memoised(("smoothed_instance_points", id(depth), id(mask), r, float(min_noise_m),
+                     K.fx, K.fy, K.cx, K.cy), (depth, mask), points)
+
+
+def window_noise(residual: np.ndarray, full: np.ndarray, n_window: int) -> float:
+    """Per-pixel depth noise (m, a standard deviation) from the differences ``residual`` (n,)
+    of depths to the mean of their windows of ``n_window`` pixels, over the pixels whose
+    window is ``full`` (n,) bool: the median absolute difference x 1.4826 (a Gaussian's sigma
+    from its MAD), divided by sqrt(1 - 1 / n_window) (the pixel is in its own mean; sqrt(8/9)
+    for 3 x 3). Robust to the few windows that straddle a crease. 0 without full windows."""
+    r = np.abs(residual[full])
+    if r.size == 0:
+        return 0.0
+    return float(1.4826 * np.median(r) / np.sqrt(1.0 - 1.0 / int(n_window)))
 
 
 def project(K: CameraIntrinsics, pts: np.ndarray) -> np.ndarray:

@@ -45,6 +45,8 @@ class PointRefiner(Refiner):
     # The observed depth is averaged over the instance's pixels in a (2 r + 1)^2 window before
     # back-projection (``geometry.transforms.smoothed_instance_points``); 0 = as measured.
     smooth_px: int = 0
+    # ... only for instances whose estimated per-pixel depth noise is at least this (m).
+    smooth_min_noise_m: float = 0.0
 
     def refine(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                library: ObjectLibrary) -> list[Hypothesis]:
@@ -58,7 +60,8 @@ class PointRefiner(Refiner):
             pts = observed.get(iid)
             if pts is None:
                 inst = by_id.get(iid)
-                pts = (smoothed_instance_points(frame.depth, frame.intrinsics, inst.mask, self.smooth_px)
+                pts = (smoothed_instance_points(frame.depth, frame.intrinsics, inst.mask, self.smooth_px,
+                                                self.smooth_min_noise_m)
                        if (inst is not None and frame.depth is not None) else np.zeros((0, 3)))
                 pts = observed.setdefault(iid, pts)
             return pts

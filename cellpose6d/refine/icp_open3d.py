@@ -76,6 +76,8 @@ class Open3DICPRefiner(PointRefiner):
             (2 smooth_px + 1)^2 window before back-projection (0 = as measured, 1 = 3 x 3):
             per-pixel sensor noise down by the window's side, edges kept (see
             ``PointRefiner.smooth_px``).
+        smooth_min_noise_m: with ``smooth_px``, average only the instances whose per-pixel
+            depth noise, estimated from their own pixels, is at least this (m; 0 = always).
         threads: Open3D threads per ICP call (1 = bitwise repeatable: Open3D's multi-threaded
             reductions sum in a run-dependent order; None = Open3D's current count). Each call
             holds the process-wide Open3D lock while its thread count is pinned.
@@ -95,6 +97,7 @@ class Open3DICPRefiner(PointRefiner):
                  visibility_rounds: int = 2, cull_first_stage: bool = False, model_points_n: int | None = None,
                  api: str = "legacy", fit_inlier_m: float = 0.005, min_points: int = 20,
                  seed: int = 0, threads: int | None = 1, workers: int = 1, smooth_px: int = 0,
+                 smooth_min_noise_m: float = 0.0,
                  name: str | None = None) -> None:
         if method not in METHODS:
             raise ConfigError(f"icp method {method!r}; expected one of {METHODS}")
@@ -135,6 +138,10 @@ class Open3DICPRefiner(PointRefiner):
         if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
             raise ConfigError(f"smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
         self.smooth_px = int(smooth_px)
+        if isinstance(smooth_min_noise_m, bool) or not isinstance(smooth_min_noise_m, (int, float, np.number)) \
+                or not 0.0 <= float(smooth_min_noise_m) <= 0.05:
+            raise ConfigError(f"smooth_min_noise_m must be in [0, 0.05] m, got {smooth_min_noise_m}")
+        self.smooth_min_noise_m = float(smooth_min_noise_m)
         self.workers = int(workers) if self.threads == 1 else 1
         if name is not None:
             self.name = name
@@ -155,14 +162,16 @@ class Open3DICPRefiner(PointRefiner):
 
     @classmethod
     def multi_scale(cls, **kw) -> "Open3DICPRefiner":
-        """Point-to-plane at 0.1, 0.05 and 0.025 d, 10 iterations each, on the observed depth
-        averaged over 3 x 3 pixels of the instance (``smooth_px=1``: the same or better
-        ADD(-S) on every generated look measured, most under strong sensor noise; neutral on
-        real Kinect frames; docs/sensors.md, "Observed depth averaged before ICP")."""
+        """Point-to-plane at 0.1, 0.05 and 0.025 d, 10 iterations each; an instance whose
+        per-pixel depth noise is 2.5 mm or more is fitted on its depth averaged over 3 x 3
+        of its pixels (``smooth_px=1, smooth_min_noise_m=0.0025``: large gains under strong
+        sensor noise, the low-noise default look untouched; neutral on real Kinect frames;
+        docs/sensors.md, "Observed depth averaged before ICP")."""
         kw.setdefault("method", "point_to_plane")
         kw.setdefault("scales", [0.1, 0.05, 0.025])
         kw.setdefault("iterations_per_scale", [10, 10, 10])
         kw.setdefault("smooth_px", 1)
+        kw.setdefault("smooth_min_noise_m", 0.0025)
         kw.setdefault("name", "icp-multiscale")
         return cls(**kw)
 
