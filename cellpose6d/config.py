@@ -229,7 +229,8 @@ class PipelineConfig(_Strict):
         """The learned path made cheaper per frame: the product default's segmenter (``auto``)
         and pixel-wise fusion network, both on onnxruntime (``backend: onnx``), refined by
         single-scale point-to-plane ICP (8 iterations in 2 visibility rounds, <= 250 observed
-        points on a 4 mm voxel grid), verification and the collision scene's part silhouettes
+        points on a 4 mm voxel grid; the depth of parts with >= 2.5 mm of per-pixel noise
+        averaged over 3 x 3 pixels first, as the product default's ICP does), verification and the collision scene's part silhouettes
         ray-cast on every second pixel row and column (a quarter of the rays), and a second
         opinion of half-turn flips only (no FPFH + RANSAC) for parts whose pose sees through
         the model on > 30 % of its pixels. The grasp filter is the product default's. Needs the
@@ -240,7 +241,8 @@ class PipelineConfig(_Strict):
                               "expected them there (or use PipelineConfig.classical())")
         return cls(segmenter=StageConfig(DEFAULT_SEGMENTER, {"backend": "onnx"}),
                    estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
-                   refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004}),
+                   refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004,
+                                                   "smooth_px": 1, "smooth_min_noise_m": 0.0025}),
                    fallback_max_violation=0.3, second_opinion_fallback=False,
                    verify=VerifyConfig(params={"ray_stride": 2}),
                    collision=CollisionConfig(params={"render_stride": 2}))
