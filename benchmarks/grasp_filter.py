@@ -38,6 +38,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -70,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
     ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
                     "instead of the product's segmenter")
-    ap.add_argument("--look", choices=["default", "randomised"], default="default",
-                    help="pipeline mode: the generator's default look or randomised looks")
+    ap.add_argument("--look", choices=["default", "randomised", "heldout"], default="default",
+                    help="pipeline mode: the generator's default look, randomised looks, or the look "
+                         "outside the training ranges (heldout_look_config(), at the cell camera's focal length)")
+    ap.add_argument("--verify-params", default="",
+                    help="pipeline mode: JSON of DepthVerifier params set on top of the config's")
     ap.add_argument("--threads", type=int, default=1, help="pipeline mode: CPU threads")
     ap.add_argument("--flip-challenge", choices=["config", "on", "off"], default="config",
                     help="pipeline mode: the config's flip_challenge, or set it")
@@ -183,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
 def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
     from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig
-    from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig
+    from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig, heldout_look_config
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.metrics import add_or_adds
     from cellpose6d.geometry.symmetry import symmetric_pose_distance
@@ -202,11 +206,18 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
         pcfg = pcfg.replace(flip_challenge=args.flip_challenge == "on")
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
     cam = CameraConfig(fx_range=(580.0, 620.0))
-    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
-                      look=LookConfig(enabled=args.look == "randomised")).with_distractors(tuple(args.distractors))
+    if args.look == "heldout":
+        held = heldout_look_config()
+        cfg = dataclasses.replace(held, min_parts=args.min_parts, max_parts=args.max_parts,
+                                  camera=dataclasses.replace(held.camera, fx_range=cam.fx_range))
+        cfg = cfg.with_distractors(tuple(args.distractors)).validate()
+    else:
+        cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
+                          look=LookConfig(enabled=args.look == "randomised")).with_distractors(tuple(args.distractors))
     # the pipeline runs with no score threshold; grasp-ready at threshold t = ready at 0 and score >= t,
     # so one run gives the whole precision/recall curve of the verification threshold
-    pcfg = pcfg.replace(verify=VerifyConfig(min_score=0.0))
+    vparams = {**pcfg.verify.params, **(json.loads(args.verify_params) if args.verify_params else {})}
+    pcfg = pcfg.replace(verify=pcfg.verify.model_copy(update={"min_score": 0.0, "params": vparams}))
     # (score, collision-free, where reported, true part, turned round, top grasp hits a distractor,
     #  reported where a distractor is seen)
     cands: list[tuple[float, bool, bool, str, bool, bool, bool]] = []
@@ -259,7 +270,7 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
 
     sweep = sorted({float(x) for x in args.sweep.split(",")} | {args.min_score})
     return {
-        "mode": "pipeline", "config": args.config, "masks": args.masks, "look": args.look,
+        "mode": "pipeline", "config": args.config, "masks": args.masks, "look": args.look, "verify_params": vparams,
         "distractors": list(args.distractors),
         "frames": args.frames, "seed": args.seed, "safety_mm": args.safety_mm,
         "reported_parts": n_reported, "reported_on_distractor": n_on_dis, "gt_graspable_parts": gt_pos, **at(args.min_score),

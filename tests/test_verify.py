@@ -5,6 +5,7 @@ import trimesh
 
 from cellpose6d.cell import default_cell
 from cellpose6d.collide.scene import static_meshes
+from cellpose6d.errors import InputError
 from cellpose6d.geometry.transforms import invert, make_pose
 from cellpose6d.objects.library import build_model
 from cellpose6d.objects.model import ObjectLibrary
@@ -133,3 +134,28 @@ def test_class_prior_lets_the_segmenters_belief_and_the_fit_decide_together():
     assert [h.obj_id for h, _ in chosen] == ["a", "b"] and chosen[0][1].score == 0.60  # the reported score is the fit's
     assert [h.obj_id for h, _ in best_per_instance(hyps, scores)] == ["b", "b"]  # the fit alone
     assert class_prior([open_cls], hyps[:2], 0.0) is None and class_prior([gt_cls], hyps[2:], 0.2) is None
+
+
+def test_noisy_instances_are_scored_on_their_averaged_depth(scene):
+    frame, insts, lib, poses = scene
+    rng = np.random.default_rng(1)
+    noisy = frame.depth + rng.normal(0, 0.008, frame.depth.shape).astype(np.float32)  # 8 mm: 2.7x the tolerance's sigma
+    noisy[frame.depth == 0] = 0
+    nframe = Frame(depth=noisy.astype(np.float32), intrinsics=K, T_base_cam=T_BC)
+    plain = DepthVerifier(smooth_px=0)
+    smooth = DepthVerifier()  # the default: 3 x 3 at >= 2.5 mm
+    h = [Hypothesis("block", poses[0], 1.0, 0)]
+    raw, avg = plain.verify(nframe, insts, h, lib)[0], smooth.verify(nframe, insts, h, lib)[0]
+    # 3 x 3 means cut the 8 mm to about 2.7 mm, inside the ~6.5 mm tolerance at this depth
+    assert raw.inlier_fraction < 0.75 and avg.inlier_fraction > 0.9 and avg.score > raw.score + 0.15
+    # a 2 cm shift stays well below the correct pose on the averaged depth
+    shifted = smooth.verify(nframe, insts, [Hypothesis("block", poses[0] @ make_pose(np.eye(3), [0.02, 0, 0]), 1.0, 0)],
+                            lib)[0]
+    assert shifted.score < avg.score - 0.2
+    # only the noisy instance's own pixels change; below the floor the frame's depth is used as it is
+    vd = smooth.verification_depth(nframe, insts)
+    outside = ~(insts[0].mask | insts[1].mask)
+    assert np.array_equal(vd[outside], noisy[outside]) and not np.array_equal(vd[insts[0].mask], noisy[insts[0].mask])
+    assert smooth.verification_depth(frame, insts) is frame.depth  # 1.5 mm < 2.5 mm
+    with pytest.raises(InputError, match="smooth_px"):
+        DepthVerifier(smooth_px=1.5)

@@ -256,7 +256,8 @@ def score_all(records: list[FrameHypotheses], library: ObjectLibrary, verifier: 
     else the best-scored hypothesis of its instance, first on ties), in the order of :func:`labels`."""
     scores, chosen = [], []
     for r in records:
-        s = np.array([verifier.score_pose(r.frame.depth, r.frame.intrinsics, library[o], T, mk).score
+        depth = verifier.verification_depth(r.frame, r.instances)  # the depth the pipeline scores against
+        s = np.array([verifier.score_pose(depth, r.frame.intrinsics, library[o], T, mk).score
                       for o, T, mk in zip(r.models(), r.poses, r.masks())])
         if r.chosen is not None:
             ch = r.chosen.copy()

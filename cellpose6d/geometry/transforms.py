@@ -102,43 +102,61 @@ def instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray) ->
                     lambda: backproject(depth, K, mask))
 
 
+def instance_depth_smoothing(depth: np.ndarray, mask: np.ndarray, radius_px: int
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The instance's pixels of ``mask`` with depth > 0 (:func:`mask_pixels`: ``us``, ``vs``
+    int64 (n,), row-major), each depth replaced by the mean depth of the instance's valid
+    pixels in the (2 radius_px + 1)^2 window around it (``zs`` (n,) float64, m; only the
+    instance's own pixels are averaged, so its edges do not take the background's depth),
+    and the instance's per-pixel depth noise (m) estimated from the differences to those
+    means (:func:`window_noise`). Once per (depth, mask, radius) within a ``call_memo``: the
+    refiners and the verifier take the same. ``radius_px`` >= 1."""
+    r = int(radius_px)
+    from .memo import memoised
+
+    def smoothing() -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        us, vs = mask_pixels(depth, mask)
+        if us.size == 0:
+            return us, vs, np.zeros(0), 0.0
+        H, W = depth.shape
+        u0, v0 = max(int(us.min()) - r, 0), max(int(vs.min()) - r, 0)
+        u1, v1 = min(int(us.max()) + r + 1, W), min(int(vs.max()) + r + 1, H)
+        crop = np.ascontiguousarray(depth[v0:v1, u0:u1])
+        flat = (vs - v0) * (u1 - u0) + (us - u0)  # crop-flat indices: 1-D takes cost a third of 2-D ones
+        valid = np.zeros(crop.shape, np.float64)
+        valid.ravel()[flat] = 1.0
+        k = (2 * r + 1, 2 * r + 1)
+        num = cv2.boxFilter(valid * crop, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        n = den.ravel()[flat]
+        zs = num.ravel()[flat] / n   # n >= 1: the pixel itself
+        z = crop.ravel()[flat].astype(np.float64)
+        return us, vs, zs, window_noise(z - zs, n == (2 * r + 1) ** 2, (2 * r + 1) ** 2)
+
+    return memoised(("instance_depth_smoothing", id(depth), id(mask), r), (depth, mask), smoothing)
+
+
 def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray, radius_px: int,
                              min_noise_m: float = 0.0) -> np.ndarray:
     """The instance's points (:func:`instance_points`: the pixels of ``mask`` with depth > 0,
-    row-major) with each depth replaced by the mean depth of the instance's valid pixels in
-    the (2 radius_px + 1)^2 window around it. Averaging n independent per-pixel depth errors
-    divides their spread by sqrt(n) (3 for a 3 x 3 window), which ICP needs where the sensor's
-    noise is a sizeable fraction of the part; only the instance's own pixels are averaged,
-    so its edges do not take the background's depth. ``radius_px`` 0: the plain points.
-    ``min_noise_m`` > 0: the plain points unless the instance's depth noise, estimated from
-    its pixels' differences to their window means (:func:`window_noise`), is at least that.
-    Once per (depth, mask, radius, min_noise_m) within a ``call_memo``."""
-    r = int(radius_px)
-    if r <= 0:
+    row-major) with each depth replaced by its window mean (:func:`instance_depth_smoothing`).
+    Averaging n independent per-pixel depth errors divides their spread by sqrt(n) (3 for a
+    3 x 3 window), which ICP needs where the sensor's noise is a sizeable fraction of the
+    part. ``radius_px`` 0: the plain points. ``min_noise_m`` > 0: the plain points unless the
+    instance's estimated per-pixel depth noise is at least that."""
+    if int(radius_px) <= 0:
         return instance_points(depth, K, mask)
     from .memo import memoised
 
     def points() -> np.ndarray:
-        us, vs = mask_pixels(depth, mask)
+        us, vs, zs, noise = instance_depth_smoothing(depth, mask, radius_px)
         if us.size == 0:
             return np.zeros((0, 3))
-        H, W = depth.shape
-        u0, v0 = max(int(us.min()) - r, 0), max(int(vs.min()) - r, 0)
-        u1, v1 = min(int(us.max()) + r + 1, W), min(int(vs.max()) + r + 1, H)
-        valid = np.zeros((v1 - v0, u1 - u0), np.float64)
-        valid[vs - v0, us - u0] = 1.0
-        z = valid * depth[v0:v1, u0:u1]
-        k = (2 * r + 1, 2 * r + 1)
-        num = cv2.boxFilter(z, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(valid, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        n = den[vs - v0, us - u0]
-        zs = num[vs - v0, us - u0] / n   # n >= 1: the pixel itself
-        z = depth[vs, us].astype(np.float64)
-        if min_noise_m > 0 and window_noise(z - zs, n == (2 * r + 1) ** 2, (2 * r + 1) ** 2) < min_noise_m:
+        if min_noise_m > 0 and noise < min_noise_m:
             return instance_points(depth, K, mask)
         return pixel_points(us, vs, zs, K)
 
-    return memoised(("smoothed_instance_points", id(depth), id(mask), r, float(min_noise_m),
+    return memoised(("smoothed_instance_points", id(depth), id(mask), int(radius_px), float(min_noise_m),
                      K.fx, K.fy, K.cx, K.cy), (depth, mask), points)
 
 

@@ -54,6 +54,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transforms import instance_depth_smoothing
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import grid_slices, projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
@@ -66,6 +67,10 @@ EDGE_SEARCH_PX = 6
 # Class prior among a segmented instance's candidate classes (module doc): set on generated
 # frames of three looks, benchmarks/segmentation.py --pipeline-frames, docs/segmentation.md.
 CLASS_PRIOR_WEIGHT = 0.2
+# Instances whose estimated per-pixel depth noise is at least this are scored on their 3 x 3
+# averaged depth (the gate and window of the product's ICP): docs/sensors.md.
+SMOOTH_PX = 1
+SMOOTH_MIN_NOISE_M = 0.0025
 
 # --------------------------------------------------------------------------------------
 # Scoring
@@ -114,6 +119,10 @@ class DepthVerifier:
             over several ``obj_ids``), the hypotheses of its classes are ranked by score +
             this x ln(class probability): the segmenter's belief and the fit decide together
             (0: the fit alone). Instances with one class (GT masks) are unaffected.
+        smooth_px, smooth_min_noise_m: score against the depth averaged over each instance's
+            own pixels in a (2 smooth_px + 1)^2 window where its estimated per-pixel noise is at
+            least smooth_min_noise_m m (:meth:`verification_depth`; default 3 x 3 at >= 2.5 mm,
+            the product ICP's); smooth_px 0: the depth as measured.
     """
 
     name = "depth"
@@ -122,7 +131,8 @@ class DepthVerifier:
                  noise_k: float = 3.0, edge_px: int = 1, min_pixels: int = 20,
                  violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
                  edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0,
-                 ray_stride: int = 1, class_prior_weight: float = CLASS_PRIOR_WEIGHT) -> None:
+                 ray_stride: int = 1, class_prior_weight: float = CLASS_PRIOR_WEIGHT, smooth_px: int = SMOOTH_PX,
+                 smooth_min_noise_m: float = SMOOTH_MIN_NOISE_M) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
         if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
@@ -148,6 +158,13 @@ class DepthVerifier:
         if not 0.0 <= class_prior_weight <= 10.0:
             raise InputError(f"DepthVerifier class_prior_weight must be in [0, 10], got {class_prior_weight}")
         self.class_prior_weight = float(class_prior_weight)
+        if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
+            raise InputError(f"DepthVerifier smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
+        if isinstance(smooth_min_noise_m, bool) or not isinstance(smooth_min_noise_m, (int, float, np.number)) \
+                or not 0.0 <= float(smooth_min_noise_m) <= 0.05:
+            raise InputError(f"DepthVerifier smooth_min_noise_m must be in [0, 0.05] m, got {smooth_min_noise_m}")
+        self.smooth_px = int(smooth_px)
+        self.smooth_min_noise_m = float(smooth_min_noise_m)
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -210,20 +227,42 @@ class DepthVerifier:
         if not isinstance(frame, Frame):
             raise InputError(f"expected a cellpose6d.Frame, got {type(frame).__name__}")
         masks = {inst.instance_id: inst.mask for inst in instances}
+        for iid, m in masks.items():
+            if m.shape != frame.shape:
+                raise InputError(f"instance {iid} mask is {m.shape}, frame is {frame.shape}")
+        depth = self.verification_depth(frame, instances) if hypotheses else None
         out: list[VerifyScores] = []
         for h in hypotheses:
-            if frame.depth is None:
+            if depth is None:
                 h.notes.append("not verified: the frame has no depth")
                 out.append(VerifyScores())
                 continue
             m = masks.get(h.instance_id)
-            if m is not None and m.shape != frame.shape:
-                raise InputError(f"instance {h.instance_id} mask is {m.shape}, frame is {frame.shape}")
-            s = self.score_pose(frame.depth, frame.intrinsics, library[h.obj_id], h.T_cam_obj, m)
+            s = self.score_pose(depth, frame.intrinsics, library[h.obj_id], h.T_cam_obj, m)
             if s.score == 0.0 and s.inlier_fraction == 0.0:
                 h.notes.append("not verifiable: model out of view, fully occluded or no depth under it")
             out.append(s)
         return out
+
+    def verification_depth(self, frame: Frame, instances: list[Instance]) -> np.ndarray | None:
+        """The (H, W) float32 depth (m) the hypotheses are scored against: the frame's, or with
+        ``smooth_px`` > 0 a copy in which each instance whose estimated per-pixel noise is at
+        least ``smooth_min_noise_m`` has its own pixels' depths replaced by their window means
+        (:func:`~cellpose6d.geometry.transforms.instance_depth_smoothing`, the averaging the
+        refiners' ``smooth_px`` does). Where the sensor's noise is comparable to the tolerance,
+        a correct pose's inliers are otherwise a coin toss; the averaged depth keeps the
+        tolerance's meaning. None without depth."""
+        if frame.depth is None or self.smooth_px <= 0:
+            return frame.depth
+        out = None
+        for inst in instances:
+            us, vs, zs, noise = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
+            if us.size == 0 or noise < self.smooth_min_noise_m:
+                continue
+            if out is None:
+                out = frame.depth.copy()
+            out[vs, us] = zs
+        return frame.depth if out is None else out
 
     def choose_best(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                     library: ObjectLibrary, scores: list[VerifyScores] | None = None
