@@ -58,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-parts", type=int, default=8)
     ap.add_argument("--min-score", type=float, default=VerifyConfig().min_score,
                     help="verification score of grasp-ready (default: the product's)")
+    ap.add_argument("--min-score-averaged", type=float, default=VerifyConfig().min_score_averaged,
+                    help="pipeline mode: threshold of parts scored on averaged depth (default: the product's)")
+    ap.add_argument("--scene-params", default="", help="JSON of CollisionScene keywords for the filter (GT-pose mode)")
     ap.add_argument("--pose-noise-mm", type=float, default=0.0,
                     help="perturb the observed poses (translation std per axis, mm) to mimic estimation error")
     ap.add_argument("--pose-noise-deg", type=float, default=0.0, help="rotation perturbation std (deg)")
@@ -72,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
                     "instead of the product's segmenter")
     ap.add_argument("--look", choices=["default", "randomised", "heldout"], default="default",
-                    help="pipeline mode: the generator's default look, randomised looks, or the look "
-                         "outside the training ranges (heldout_look_config(), at the cell camera's focal length)")
+                    help="the generator's default look, randomised looks, or the look "
+                         "outside the training ranges (heldout_look_config() through the cell camera's intrinsics)")
     ap.add_argument("--verify-params", default="",
                     help="pipeline mode: JSON of DepthVerifier params set on top of the config's")
     ap.add_argument("--threads", type=int, default=1, help="pipeline mode: CPU threads")
@@ -101,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     lib = load_builtin()
     by_id = {m.obj_id: m for m in lib}
     cell = default_cell()
-    cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts).with_distractors(tuple(args.distractors))
-    gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3)
+    cfg = (SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts).with_distractors(tuple(args.distractors))
+           if args.look == "default" else _synth_config(args))
+    gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3,
+                     **(json.loads(args.scene_params) if args.scene_params else {}))
     gt_filter = GraspFilter(safety_margin_m=0.0)  # exact geometry for the ground truth
     ver = DepthVerifier()
 
@@ -187,7 +192,6 @@ def main(argv: list[str] | None = None) -> int:
 def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     """Grasp-ready precision/recall of the full pipeline's output (estimated poses)."""
     from cellpose6d.config import GraspConfig, PipelineConfig, StageConfig
-    from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig, heldout_look_config
     from cellpose6d.data.synth.generator import iter_synth_frames
     from cellpose6d.eval.metrics import add_or_adds
     from cellpose6d.geometry.symmetry import symmetric_pose_distance
@@ -205,19 +209,12 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     if args.flip_challenge != "config":
         pcfg = pcfg.replace(flip_challenge=args.flip_challenge == "on")
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
-    cam = CameraConfig(fx_range=(580.0, 620.0))
-    if args.look == "heldout":
-        held = heldout_look_config()
-        cfg = dataclasses.replace(held, min_parts=args.min_parts, max_parts=args.max_parts,
-                                  camera=dataclasses.replace(held.camera, fx_range=cam.fx_range))
-        cfg = cfg.with_distractors(tuple(args.distractors)).validate()
-    else:
-        cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
-                          look=LookConfig(enabled=args.look == "randomised")).with_distractors(tuple(args.distractors))
+    cfg = _synth_config(args)
     # the pipeline runs with no score threshold; grasp-ready at threshold t = ready at 0 and score >= t,
     # so one run gives the whole precision/recall curve of the verification threshold
     vparams = {**pcfg.verify.params, **(json.loads(args.verify_params) if args.verify_params else {})}
-    pcfg = pcfg.replace(verify=pcfg.verify.model_copy(update={"min_score": 0.0, "params": vparams}))
+    pcfg = pcfg.replace(verify=pcfg.verify.model_copy(update={"min_score": 0.0, "min_score_averaged": 0.0,
+                                                              "params": vparams}))
     # (score, collision-free, where reported, true part, turned round, top grasp hits a distractor,
     #  reported where a distractor is seen)
     cands: list[tuple[float, bool, bool, str, bool, bool, bool]] = []
@@ -255,10 +252,13 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                     r.T_cam_obj, next(g.T_cam_obj for g in s.gt if g.gt_index == hit), m)[0] > np.radians(30.0))
                 score = r.verification.score if r.verification is not None else r.score
                 on_dis = not free and "distractor" in _gt_reason(gt_filter, gt_scene, "", top)
-                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned, on_dis, on_dis_px))
+                averaged = r.verification is not None and r.verification.averaged
+                cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned, on_dis, on_dis_px,
+                              averaged))
 
     def at(t: float) -> dict:
-        ready = [c for c in cands if c[0] >= t]
+        # the pipeline's rule (VerifyConfig.ready_threshold) with min_score t
+        ready = [c for c in cands if c[0] >= (max(t, args.min_score_averaged) if c[7] else t)]
         good = [c for c in ready if c[1] and c[2]]
         return {"min_score": t, "ready_parts": len(ready), "ready_precision": len(good) / max(len(ready), 1),
                 "ready_collision_free": sum(c[1] for c in ready) / max(len(ready), 1),
@@ -273,12 +273,30 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
         "mode": "pipeline", "config": args.config, "masks": args.masks, "look": args.look, "verify_params": vparams,
         "distractors": list(args.distractors),
         "frames": args.frames, "seed": args.seed, "safety_mm": args.safety_mm,
+        "min_score_averaged": args.min_score_averaged, "averaged_ready_candidates": sum(c[7] for c in cands),
         "reported_parts": n_reported, "reported_on_distractor": n_on_dis, "gt_graspable_parts": gt_pos, **at(args.min_score),
         "sweep": [at(t) for t in sweep],
         "flip_challenge": pcfg.flip_challenge,
         "ms_per_frame_median": float(np.median(ms_frame)) if ms_frame else 0.0,
         "ms_per_frame_p95": float(np.percentile(ms_frame, 95)) if ms_frame else 0.0,
     }
+
+
+def _synth_config(args):
+    """The frames' SynthConfig: ``--look`` through the cell camera's intrinsics (the pipeline
+    refuses frames whose intrinsics are > 5 % off the cell's, fx 600 px)."""
+    from cellpose6d.data.synth.config import CameraConfig, LookConfig, SynthConfig, heldout_look_config
+
+    cam = CameraConfig(fx_range=(580.0, 620.0))
+    if args.look == "heldout":
+        held = heldout_look_config()
+        cfg = dataclasses.replace(held, min_parts=args.min_parts, max_parts=args.max_parts,
+                                  camera=dataclasses.replace(held.camera, fx_range=cam.fx_range,
+                                                             pp_jitter_px=cam.pp_jitter_px)).validate()
+    else:
+        cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
+                          look=LookConfig(enabled=args.look == "randomised"))
+    return cfg.with_distractors(tuple(args.distractors))
 
 
 def _true_scene(cell, s, by_id):

@@ -102,6 +102,11 @@ class VerifyConfig(_Strict):
     # pipeline, docs/benchmarks.md): with the pipeline's own segmentation, grasp-ready parts
     # scoring 0.60-0.75 include wrong classes and flipped poses; above 0.75 none failed.
     min_score: float = Field(0.75, ge=0.0, le=1.0)
+    # ... and this for parts scored on their averaged depth (per-pixel noise above the verifier's
+    # floor, ``VerifyScores.averaged``): their scores rest on weaker evidence. 0.85 let no failing
+    # grasp through on held-out-look frames (benchmarks/grasp_filter.py --look heldout,
+    # docs/sensors.md), where 0.75 let 1 in 16 (GT masks) and 2 in 8 (own segmentation) through.
+    min_score_averaged: float = Field(0.85, ge=0.0, le=1.0)
     tolerances: VerifyTolerances = Field(default_factory=VerifyTolerances)
     params: dict[str, Any] = Field(default_factory=dict)
 
@@ -124,6 +129,10 @@ class VerifyConfig(_Strict):
         if both:
             raise ValueError(f"{', '.join(both)}: state the tolerances in verify.tolerances, not in params")
         return v
+
+    def ready_threshold(self, averaged: bool) -> float:
+        """The verification score a part needs to be grasp-ready."""
+        return max(self.min_score, self.min_score_averaged) if averaged else self.min_score
 
     def verifier_params(self) -> dict[str, Any]:
         """The DepthVerifier's keyword arguments: the tolerances and ``params``."""

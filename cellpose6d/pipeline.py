@@ -327,9 +327,12 @@ class Pipeline:
                 instance_id=h.instance_id, estimator=h.estimator, notes=list(h.notes),
                 T_base_obj=None if T_base_cam is None else T_base_cam @ h.T_cam_obj,
             )
-            plausible_score = not unverified and (vs.score >= self.config.verify.min_score or self.verifier is None)
+            need = self.config.verify.ready_threshold(vs.averaged)
+            plausible_score = not unverified and (vs.score >= need or self.verifier is None)
             if not plausible_score and not unverified:
-                r.notes.append(f"verification score {vs.score:.2f} < min_score {self.config.verify.min_score}")
+                r.notes.append(f"verification score {vs.score:.2f} < "
+                               + (f"min_score_averaged {need} (scored on averaged depth)" if vs.averaged
+                                  else f"min_score {need}"))
             if rep is not None:
                 r.collision_free = rep.plausible
                 r.penetration_m = rep.penetration_m

@@ -356,6 +356,8 @@ class VerifyScores:
     score: combined in [0, 1].
     edge: colour-edge agreement in [0, 1] (:mod:`cellpose6d.verify.edges`) where it was
     measured (a hypothesis close to its part's best on a frame with RGB), else None.
+    averaged: scored against the instance's window-averaged depth (its per-pixel noise was
+    above the verifier's floor: ``DepthVerifier.verification_depth``).
     """
 
     inlier_fraction: float = 0.0
@@ -363,6 +365,7 @@ class VerifyScores:
     coverage: float = 0.0
     score: float = 0.0
     edge: float | None = None
+    averaged: bool = False
 
 
 @dataclass

@@ -7,7 +7,7 @@ from cellpose6d.cell import default_cell
 from cellpose6d.collide.grasps import GraspFilter, grasp_ready_decision
 from cellpose6d.collide.scene import (CollisionScene, ScenePart, box_signed_distance, grid_surface_mesh,
                                       static_meshes)
-from cellpose6d.errors import ConfigError
+from cellpose6d.errors import ConfigError, InputError
 from cellpose6d.geometry.transforms import invert, make_pose
 from cellpose6d.objects.library import build_model
 from cellpose6d.objects.model import GraspSet, ObjectLibrary
@@ -473,3 +473,22 @@ def test_convex_hull_and_its_planes_bound_the_mesh_distance_from_below():
                 assert dh - 1e-6 <= d, (m.name, dh, d)
                 n_far += dh > 0
     assert n_hulls >= 2 and n_far > 5 and n_planes_far > 40  # the bounds are not trivially zero
+
+
+def test_static_geometry_explains_a_noisy_floor_within_its_measured_spread():
+    # an empty bin seen with 1 mm and with 8 mm per-pixel noise: the 6 mm tolerance leaves the
+    # noisy floor as spikes in the surface mesh; 3 sigma of the floor's own spread removes them
+    quiet, _, _ = _frame([], noise=0.001)
+    noisy, _, _ = _frame([], noise=0.008)
+    sq = CollisionScene(CELL, [], quiet)
+    assert sq.static_explain_used_m == pytest.approx(0.006)  # 3 x 1 mm < 6 mm: the fixed tolerance
+    fixed = CollisionScene(CELL, [], noisy, static_explain_noise_k=0.0)
+    adaptive = CollisionScene(CELL, [], noisy)
+    # the median absolute residual within 3 cm is taken: 3 x 1.4826 x (a little under 0.674 x 8 mm)
+    assert 0.019 < adaptive.static_explain_used_m < 0.025
+    assert fixed.static_explain_used_m == pytest.approx(0.006)
+    assert fixed.surface_triangles > 20 and adaptive.surface_triangles < fixed.surface_triangles // 4
+    capped = CollisionScene(CELL, [], noisy, static_explain_max_m=0.01)
+    assert capped.static_explain_used_m == pytest.approx(0.01)
+    with pytest.raises(InputError, match="static_explain"):
+        CollisionScene(CELL, [], noisy, static_explain_max_m=0.001)

@@ -148,3 +148,13 @@ def test_yaml_files_are_read_as_mappings_or_refused(tmp_path):
         read_yaml_mapping(tmp_path / "bytes.yaml", "cell file")
     with pytest.raises(InputError, match="depth camera file .* does not exist"):
         read_yaml_mapping(tmp_path / "nope.yaml", "depth camera file", missing=InputError)
+
+
+def test_parts_scored_on_averaged_depth_need_the_higher_threshold():
+    from cellpose6d.config import VerifyConfig
+
+    v = VerifyConfig()
+    assert v.ready_threshold(False) == v.min_score == 0.75 and v.ready_threshold(True) == 0.85
+    assert VerifyConfig(min_score=0.9).ready_threshold(True) == 0.9  # never below min_score
+    with pytest.raises(ValueError):
+        VerifyConfig(min_score_averaged=1.5)

@@ -9,7 +9,8 @@ Contents:
   ``stride`` pixels. Removed before triangulation: the pixels of every part represented by
   a posed mesh (its mask and its rendered silhouette, dilated by ``mask_dilate_px``) and the
   pixels the static geometry explains (observed depth within ``static_explain_tol_m`` of
-  the ray-cast bin/table); quads spanning a depth jump larger than
+  the ray-cast bin/table, or ``static_explain_noise_k`` x the observed floor's own noise
+  where that is larger, up to ``static_explain_max_m``); quads spanning a depth jump larger than
   ``max(jump_abs_m, jump_rel * pixel footprint)`` are skipped. What is left is the
   unexplained clutter (hidden parts, unsegmented things), kept small so the BVH build
   (about 5 us per triangle here) stays cheap.
@@ -501,6 +502,8 @@ class CollisionScene:
         mask_dilate_px: dilation of part pixels removed from the surface / the occupancy test.
         static_explain_tol_m: observed pixels this close to the ray-cast static geometry are
             represented by the static boxes, not the surface mesh.
+        static_explain_noise_k, static_explain_max_m: ... or this many sigmas of the observed
+            static surface's depth noise where that is larger, at most static_explain_max_m (m).
         occupancy_tol_m: a point counts as behind the observed surface when deeper than
             ``max(occupancy_tol_m, 3 sigma_1m z^2)``.
         n_part_points: surface samples per part for the penetration estimate.
@@ -517,7 +520,8 @@ class CollisionScene:
                  surface_stride: int | None = None, mask_dilate_px: int = 2,
                  static_explain_tol_m: float = 0.006, jump_abs_m: float = 0.01, jump_rel: float = 3.0,
                  occupancy_tol_m: float = 0.006, sigma_1m: float = 0.0015, n_part_points: int = 400,
-                 pool: FclPool | None = None, render_stride: int = 1) -> None:
+                 pool: FclPool | None = None, render_stride: int = 1, static_explain_noise_k: float = 3.0,
+                 static_explain_max_m: float = 0.03) -> None:
         names = [p.name for p in parts]
         if len(set(names)) != len(names):
             raise InputError(f"scene part names must be unique, got {names}")
@@ -539,6 +543,12 @@ class CollisionScene:
         self.n_part_points = int(n_part_points)
         self.jump_abs_m, self.jump_rel = float(jump_abs_m), float(jump_rel)
         self.static_explain_tol_m = float(static_explain_tol_m)
+        if not (static_explain_noise_k >= 0 and static_explain_max_m >= static_explain_tol_m):
+            raise InputError(f"static_explain_noise_k must be >= 0 and static_explain_max_m >= static_explain_tol_m "
+                             f"({static_explain_tol_m} m); got {static_explain_noise_k}, {static_explain_max_m} m")
+        self.static_explain_noise_k = float(static_explain_noise_k)
+        self.static_explain_max_m = float(static_explain_max_m)
+        self.static_explain_used_m = self.static_explain_tol_m  # after the surface is built: the tolerance taken
         if int(render_stride) < 1:
             raise InputError(f"render_stride must be an integer >= 1 (pixels), got {render_stride}")
         self.render_stride = int(render_stride)
@@ -640,10 +650,12 @@ class CollisionScene:
             uu, vv = np.meshgrid(us, vs)
             Sg = self._static_depth_grid(uu, vv, H, W, s)
             Dg = D[np.ix_(vs, us)]
-            explained = (Sg > 0) & (np.abs(Dg - Sg) <= self.static_explain_tol_m)
+            kept = keep[np.ix_(vs, us)]
+            tol = self.static_explain_used_m = self._explain_tol(Dg, Sg, kept)
+            explained = (Sg > 0) & (np.abs(Dg - Sg) <= tol)
             # observed points *behind* the static surface are mixed/noisy pixels: drop them too
-            behind = (Sg > 0) & (Dg > Sg + self.static_explain_tol_m)
-            sub = keep[np.ix_(vs, us)] & ~explained & ~behind
+            behind = (Sg > 0) & (Dg > Sg + tol)
+            sub = kept & ~explained & ~behind
             keep = np.zeros_like(keep)
             keep[np.ix_(vs, us)] = sub
         V, F = grid_surface_mesh(D, K, keep, stride, self.jump_abs_m, self.jump_rel)
@@ -655,6 +667,23 @@ class CollisionScene:
         self._name(g, "surface")
         self.surface_obj = fcl.CollisionObject(g, fcl.Transform())
         self._surface_bounds = (Vw.min(axis=0), Vw.max(axis=0))
+
+    def _explain_tol(self, Dg: np.ndarray, Sg: np.ndarray, kept: np.ndarray) -> float:
+        """Tolerance (m) within which observed depth counts as the static geometry:
+        ``static_explain_tol_m``, or ``static_explain_noise_k`` x the spread of the observed
+        floor and walls about the ray-cast boxes where that is larger (1.4826 x the median
+        absolute residual of the kept grid pixels within 3 cm of them, >= 50 of them), at most
+        ``static_explain_max_m``. A noisy sensor's floor would otherwise stay in the surface
+        mesh as spikes of several sigma, on which every low grasp collides."""
+        tol = self.static_explain_tol_m
+        if self.static_explain_noise_k <= 0:
+            return tol
+        r = np.abs(Dg - Sg)[kept & (Sg > 0) & (Dg > 0)]
+        r = r[r <= 0.03]
+        if r.size < 50:
+            return tol
+        return float(min(max(tol, self.static_explain_noise_k * 1.4826 * float(np.median(r))),
+                         self.static_explain_max_m))
 
     def _static_scene(self) -> o3d.t.geometry.RaycastingScene:
         """RaycastingScene of the static boxes in the camera frame (cached per geometry)."""

@@ -231,6 +231,7 @@ class DepthVerifier:
             if m.shape != frame.shape:
                 raise InputError(f"instance {iid} mask is {m.shape}, frame is {frame.shape}")
         depth = self.verification_depth(frame, instances) if hypotheses else None
+        averaged = self._averaged_ids(frame, instances) if depth is not frame.depth else set()
         out: list[VerifyScores] = []
         for h in hypotheses:
             if depth is None:
@@ -241,7 +242,7 @@ class DepthVerifier:
             s = self.score_pose(depth, frame.intrinsics, library[h.obj_id], h.T_cam_obj, m)
             if s.score == 0.0 and s.inlier_fraction == 0.0:
                 h.notes.append("not verifiable: model out of view, fully occluded or no depth under it")
-            out.append(s)
+            out.append(replace(s, averaged=True) if h.instance_id in averaged else s)
         return out
 
     def verification_depth(self, frame: Frame, instances: list[Instance]) -> np.ndarray | None:
@@ -256,13 +257,24 @@ class DepthVerifier:
             return frame.depth
         out = None
         for inst in instances:
-            us, vs, zs, noise = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
-            if us.size == 0 or noise < self.smooth_min_noise_m:
+            if inst.instance_id not in self._averaged_ids(frame, [inst]):
                 continue
+            us, vs, zs, _ = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
             if out is None:
                 out = frame.depth.copy()
             out[vs, us] = zs
         return frame.depth if out is None else out
+
+    def _averaged_ids(self, frame: Frame, instances: list[Instance]) -> set[int]:
+        """Ids of the instances :meth:`verification_depth` averages (memoised per call)."""
+        if frame.depth is None or self.smooth_px <= 0:
+            return set()
+        out = set()
+        for inst in instances:
+            us, _, _, noise = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
+            if us.size and noise >= self.smooth_min_noise_m:
+                out.add(inst.instance_id)
+        return out
 
     def choose_best(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                     library: ObjectLibrary, scores: list[VerifyScores] | None = None
