@@ -136,6 +136,30 @@ def instance_depth_smoothing(depth: np.ndarray, mask: np.ndarray, radius_px: int
     return memoised(("instance_depth_smoothing", id(depth), id(mask), r), (depth, mask), smoothing)
 
 
+def averaged_instance_depth(depth: np.ndarray, mask: np.ndarray, radius_px: int, min_noise_m: float = 0.0
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(us, vs, zs) of :func:`instance_depth_smoothing` where the instance's depth is to be
+    averaged: it has pixels and its estimated per-pixel noise is at least ``min_noise_m`` (m;
+    0 = always). None where it is kept as measured. The one gate the refiners and the
+    verifier share."""
+    us, vs, zs, noise = instance_depth_smoothing(depth, mask, radius_px)
+    if us.size == 0 or noise < min_noise_m:
+        return None
+    return us, vs, zs
+
+
+def check_smoothing(smooth_px, min_noise_m, error: type[Exception], who: str = "") -> tuple[int, float]:
+    """(smooth_px, min_noise_m) as (int, float) when ``smooth_px`` is an integer window radius
+    in [0, 5] px and ``min_noise_m`` a noise floor in [0, 0.05] m; else ``error`` naming
+    ``who``'s parameter and the range expected."""
+    if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
+        raise error(f"{who}smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
+    if isinstance(min_noise_m, bool) or not isinstance(min_noise_m, (int, float, np.number)) \
+            or not 0.0 <= float(min_noise_m) <= 0.05:
+        raise error(f"{who}smooth_min_noise_m must be in [0, 0.05] m, got {min_noise_m}")
+    return int(smooth_px), float(min_noise_m)
+
+
 def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.ndarray, radius_px: int,
                              min_noise_m: float = 0.0) -> np.ndarray:
     """The instance's points (:func:`instance_points`: the pixels of ``mask`` with depth > 0,
@@ -149,12 +173,8 @@ def smoothed_instance_points(depth: np.ndarray, K: CameraIntrinsics, mask: np.nd
     from .memo import memoised
 
     def points() -> np.ndarray:
-        us, vs, zs, noise = instance_depth_smoothing(depth, mask, radius_px)
-        if us.size == 0:
-            return np.zeros((0, 3))
-        if min_noise_m > 0 and noise < min_noise_m:
-            return instance_points(depth, K, mask)
-        return pixel_points(us, vs, zs, K)
+        avg = averaged_instance_depth(depth, mask, radius_px, min_noise_m)
+        return instance_points(depth, K, mask) if avg is None else pixel_points(*avg, K)
 
     return memoised(("smoothed_instance_points", id(depth), id(mask), int(radius_px), float(min_noise_m),
                      K.fx, K.fy, K.cx, K.cy), (depth, mask), points)

@@ -26,7 +26,7 @@ import open3d as o3d
 
 from ..errors import ConfigError
 from ..geometry.clouds import open3d_threads
-from ..geometry.transforms import invert
+from ..geometry.transforms import check_smoothing, invert
 from ..objects.model import ObjectModel
 from ..types import RefineFit
 from .base import PointRefiner
@@ -135,13 +135,7 @@ class Open3DICPRefiner(PointRefiner):
         self.threads = None if threads is None else max(1, int(threads))
         if int(workers) < 1:
             raise ConfigError(f"workers must be >= 1, got {workers}")
-        if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
-            raise ConfigError(f"smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
-        self.smooth_px = int(smooth_px)
-        if isinstance(smooth_min_noise_m, bool) or not isinstance(smooth_min_noise_m, (int, float, np.number)) \
-                or not 0.0 <= float(smooth_min_noise_m) <= 0.05:
-            raise ConfigError(f"smooth_min_noise_m must be in [0, 0.05] m, got {smooth_min_noise_m}")
-        self.smooth_min_noise_m = float(smooth_min_noise_m)
+        self.smooth_px, self.smooth_min_noise_m = check_smoothing(smooth_px, smooth_min_noise_m, ConfigError)
         self.workers = int(workers) if self.threads == 1 else 1
         if name is not None:
             self.name = name

@@ -54,7 +54,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.transforms import instance_depth_smoothing
+from ..geometry.transforms import averaged_instance_depth, check_smoothing
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import grid_slices, projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
@@ -158,13 +158,8 @@ class DepthVerifier:
         if not 0.0 <= class_prior_weight <= 10.0:
             raise InputError(f"DepthVerifier class_prior_weight must be in [0, 10], got {class_prior_weight}")
         self.class_prior_weight = float(class_prior_weight)
-        if isinstance(smooth_px, bool) or not isinstance(smooth_px, (int, np.integer)) or not 0 <= smooth_px <= 5:
-            raise InputError(f"DepthVerifier smooth_px must be an integer in [0, 5] pixels (window radius), got {smooth_px}")
-        if isinstance(smooth_min_noise_m, bool) or not isinstance(smooth_min_noise_m, (int, float, np.number)) \
-                or not 0.0 <= float(smooth_min_noise_m) <= 0.05:
-            raise InputError(f"DepthVerifier smooth_min_noise_m must be in [0, 0.05] m, got {smooth_min_noise_m}")
-        self.smooth_px = int(smooth_px)
-        self.smooth_min_noise_m = float(smooth_min_noise_m)
+        self.smooth_px, self.smooth_min_noise_m = check_smoothing(smooth_px, smooth_min_noise_m, InputError,
+                                                                  "DepthVerifier ")
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -230,8 +225,7 @@ class DepthVerifier:
         for iid, m in masks.items():
             if m.shape != frame.shape:
                 raise InputError(f"instance {iid} mask is {m.shape}, frame is {frame.shape}")
-        depth = self.verification_depth(frame, instances) if hypotheses else None
-        averaged = self._averaged_ids(frame, instances) if depth is not frame.depth else set()
+        depth, averaged = self._verification_depth(frame, instances) if hypotheses else (None, set())
         out: list[VerifyScores] = []
         for h in hypotheses:
             if depth is None:
@@ -249,32 +243,27 @@ class DepthVerifier:
         """The (H, W) float32 depth (m) the hypotheses are scored against: the frame's, or with
         ``smooth_px`` > 0 a copy in which each instance whose estimated per-pixel noise is at
         least ``smooth_min_noise_m`` has its own pixels' depths replaced by their window means
-        (:func:`~cellpose6d.geometry.transforms.instance_depth_smoothing`, the averaging the
-        refiners' ``smooth_px`` does). Where the sensor's noise is comparable to the tolerance,
+        (:func:`~cellpose6d.geometry.transforms.averaged_instance_depth`, the averaging and gate
+        of the refiners' ``smooth_px``). Where the sensor's noise is comparable to the tolerance,
         a correct pose's inliers are otherwise a coin toss; the averaged depth keeps the
         tolerance's meaning. None without depth."""
+        return self._verification_depth(frame, instances)[0]
+
+    def _verification_depth(self, frame: Frame, instances: list[Instance]) -> tuple[np.ndarray | None, set[int]]:
+        """(:meth:`verification_depth`, the ids of the instances averaged in it)."""
         if frame.depth is None or self.smooth_px <= 0:
-            return frame.depth
-        out = None
+            return frame.depth, set()
+        out, ids = None, set()
         for inst in instances:
-            if inst.instance_id not in self._averaged_ids(frame, [inst]):
+            avg = averaged_instance_depth(frame.depth, inst.mask, self.smooth_px, self.smooth_min_noise_m)
+            if avg is None:
                 continue
-            us, vs, zs, _ = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
+            us, vs, zs = avg
             if out is None:
                 out = frame.depth.copy()
             out[vs, us] = zs
-        return frame.depth if out is None else out
-
-    def _averaged_ids(self, frame: Frame, instances: list[Instance]) -> set[int]:
-        """Ids of the instances :meth:`verification_depth` averages (memoised per call)."""
-        if frame.depth is None or self.smooth_px <= 0:
-            return set()
-        out = set()
-        for inst in instances:
-            us, _, _, noise = instance_depth_smoothing(frame.depth, inst.mask, self.smooth_px)
-            if us.size and noise >= self.smooth_min_noise_m:
-                out.add(inst.instance_id)
-        return out
+            ids.add(inst.instance_id)
+        return (frame.depth if out is None else out), ids
 
     def choose_best(self, frame: Frame, instances: list[Instance], hypotheses: list[Hypothesis],
                     library: ObjectLibrary, scores: list[VerifyScores] | None = None
