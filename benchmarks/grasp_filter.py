@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     lib = load_builtin()
     by_id = {m.obj_id: m for m in lib}
     cell = default_cell()
+    # GT poses need no pipeline, so no cell-camera intrinsics: the default look keeps the generator's camera
     cfg = (SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts).with_distractors(tuple(args.distractors))
            if args.look == "default" else _synth_config(args))
     gf = GraspFilter(min_verify_score=args.min_score, safety_margin_m=args.safety_mm * 1e-3,
@@ -257,8 +258,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                               averaged))
 
     def at(t: float) -> dict:
-        # the pipeline's rule (VerifyConfig.ready_threshold) with min_score t
-        ready = [c for c in cands if c[0] >= (max(t, args.min_score_averaged) if c[7] else t)]
+        rule = VerifyConfig(min_score=t, min_score_averaged=args.min_score_averaged)  # the pipeline's, at t
+        ready = [c for c in cands if c[0] >= rule.ready_threshold(c[7])]
         good = [c for c in ready if c[1] and c[2]]
         return {"min_score": t, "ready_parts": len(ready), "ready_precision": len(good) / max(len(ready), 1),
                 "ready_collision_free": sum(c[1] for c in ready) / max(len(ready), 1),

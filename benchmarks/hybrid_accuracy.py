@@ -69,10 +69,9 @@ def main() -> int:
 
     lib = load_library("builtin", with_grasps=False)
     print(f"command: python {' '.join(sys.argv)}")
-    from cellpose6d.data.synth.config import heldout_look_config
+    from cellpose6d.data.synth.config import look_config
 
-    synth = (SynthConfig.tabletop() if args.layout == "upright" else
-             {"default": None, "randomised": SynthConfig.randomised(), "heldout": heldout_look_config()}[args.look])
+    synth = SynthConfig.tabletop() if args.layout == "upright" else look_config(args.look)
     if args.synth_config:
         synth = (synth or SynthConfig()).updated_from_yaml(args.synth_config)
     cell = Cell.from_yaml(args.cell) if args.cell else None

@@ -30,10 +30,9 @@ def look_config(look: str, sensor: str | None):
     """The generator's SynthConfig for a look name, with its sensor model overridden."""
     import dataclasses
 
-    from cellpose6d.data.synth.config import SynthConfig
-    from cellpose6d.train.segmenter import heldout_look_config
+    from cellpose6d.data.synth.config import look_config as named_look
 
-    config = {"default": SynthConfig, "randomised": SynthConfig.randomised, "heldout": heldout_look_config}[look]()
+    config = named_look(look)
     return config if sensor is None else dataclasses.replace(config, sensor=sensor).validate()
 
 

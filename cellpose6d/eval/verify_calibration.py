@@ -459,22 +459,15 @@ LOOKS = ("default", "randomised", "heldout", "both")
 
 
 def look_config(look: str, sensor: str):
-    """The SynthConfig of a generated look: ``default`` (SynthConfig), ``randomised``
-    (the segmenter's training ranges, :meth:`SynthConfig.randomised`) or ``heldout`` (outside
-    them, :func:`cellpose6d.data.synth.config.heldout_look_config`), with depth sensor ``sensor``."""
+    """The SynthConfig of a generated look (:func:`cellpose6d.data.synth.config.look_config`:
+    ``default``, ``randomised`` or ``heldout``) with depth sensor ``sensor``."""
     import dataclasses
 
-    from ..data.synth.config import SynthConfig
+    from ..data.synth.config import look_config as named_look
 
-    if look == "default":
-        return SynthConfig(sensor=sensor).validate()
-    if look == "randomised":
-        return SynthConfig.randomised(sensor=sensor)
-    if look == "heldout":
-        from ..data.synth.config import heldout_look_config
-
-        return dataclasses.replace(heldout_look_config(), sensor=sensor).validate()
-    raise InputError(f"look must be one of {LOOKS[:3]} here, got {look!r}")
+    if look not in LOOKS[:3]:
+        raise InputError(f"look must be one of {LOOKS[:3]} here, got {look!r}")
+    return dataclasses.replace(named_look(look), sensor=sensor).validate()
 
 
 def synth_frames(library: ObjectLibrary, n: int, seed: int, look: str, sensor: str) -> Iterator[BopSample]:

@@ -525,3 +525,13 @@ def heldout_look_config() -> SynthConfig:
                       ambient=(0.6, 0.8), diffuse=(0.9, 1.2), noise_std=(8.0, 12.0),
                       depth_noise_scale=(2.5, 3.5), dropout_scale=(3.0, 5.0), edge_p=(0.9, 1.0), texture=0.35)
     return SynthConfig(camera=cam, look=look, max_parts=12).validate()
+
+
+def look_config(look: str) -> SynthConfig:
+    """The SynthConfig of a named look: ``default`` (``SynthConfig()``), ``randomised``
+    (:meth:`SynthConfig.randomised`, the learned stages' training ranges) or ``heldout``
+    (:func:`heldout_look_config`, outside them)."""
+    makers = {"default": SynthConfig, "randomised": SynthConfig.randomised, "heldout": heldout_look_config}
+    if look not in makers:
+        raise ConfigError(f"look must be one of {sorted(makers)}, got {look!r}")
+    return makers[look]().validate()
