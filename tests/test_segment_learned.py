@@ -362,6 +362,36 @@ def test_masks_grow_into_depth_continuous_free_foreground_within_reach(toy_weigh
         CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=-1)
 
 
+def test_growth_takes_depthless_pixels_only_where_allowed(toy_weights):
+    """A part whose right half has no depth (a dark, specular face): with ``holes`` the mask
+    grows over the allowed hole pixels next to it, and never into a hole it does not touch."""
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, grow_px=280)  # 70 rings at 120 rows
+    seg.check_library(toy_library())
+    H, W, fx = 120, 160, 200.0
+    Kf = CameraIntrinsics(fx, fx, (W - 1) / 2, (H - 1) / 2, W, H)
+    depth = np.full((H, W), 0.30, np.float32)
+    depth[40:80, 40:70] = 0.28  # the part's face with depth
+    depth[40:80, 70:100] = 0.0  # its face without depth
+    depth[5:15, 5:15] = 0.0  # a hole in the floor far from it
+    core = np.zeros((H, W), bool)
+    core[50:70, 50:60] = True
+    holes = (depth == 0).reshape(-1)
+    frame = Frame(depth=depth, intrinsics=Kf)
+    found = [Instance(mask=core, obj_ids=[seg.obj_names[0]])]
+    on_floor = lambda idx: depth.reshape(-1)[idx] < 0.295  # noqa: E731
+    plain = seg._grow(frame, on_floor, found)[0].mask
+    grown = seg._grow(frame, on_floor, found, holes=holes)[0].mask
+    assert plain[40:80, 40:70].mean() > 0.97 and not plain[:, 70:].any()
+    assert grown[40:80, 40:100].mean() > 0.97  # both faces
+    assert not grown[5:15, 5:15].any() and not grown[depth == 0.30].any()
+    allowed = holes.copy()
+    allowed.reshape(H, W)[:, 85:] = False  # the network calls the far half of the dark face background
+    part = seg._grow(frame, on_floor, found, holes=allowed)[0].mask
+    assert part[40:80, 70:85].all() and not part[:, 85:].any()
+    with pytest.raises(InputError):
+        CenterVoteSegmenter(modality="rgbd", weights=toy_weights, hole_bg=1.5)
+
+
 def _grow_by_rings(lab, depth, free, centre, reach2, steps, K):
     """The growth rule of ``CenterVoteSegmenter._grow`` pixel by pixel: each ring, every free
     pixel takes the label of its first labelled, depth-continuous 4-neighbour (right, left,

@@ -29,8 +29,10 @@ Geometric growth (``grow_px``, with such a cell): on looks far from training the
 masks cover only the core of a part. Each mask grows, one pixel ring per step, into free
 foreground pixels (valid depth, not the cell's geometry, no other mask) whose depth is
 continuous with the neighbour it grows from (the classical segmenter's depth-step rule) and
-that lie within the class's reach of the mask's median point. All masks grow one ring per
-step, so touching parts share the free pixels between them.
+that lie within the class's reach of the mask's median point, and into pixels without depth
+(a dark or shiny face the sensor drops) whose background probability is below ``hole_bg``
+(0.7); there is no depth to test those with. All masks grow one ring per step, so
+touching parts share the free pixels between them.
 
 Inputs (channels, at ``input_size``): RGB-D = RGB/255, DMG6D normal-angle image/255,
 relative depth, depth validity, apparent scale; depth-only drops the RGB. A frame of any size
@@ -458,6 +460,8 @@ class CenterVoteSegmenter(Segmenter):
             this distance of the bin's walls and floor or below the table top are removed.
         grow_px: with such a cell, masks grow by up to this many pixels (at 480 rows, scaled)
             into depth-continuous free foreground (module doc; 0 = off).
+        hole_bg: growth also takes pixels without depth whose background probability (the
+            network's, bilinear at the frame's resolution) is below this (0 = none).
         max_zoom: with a cell that has a bin and ``T_base_cam``, the network sees only the part
             of the frame that holds the bin (:func:`cell_roi`), magnified up to this factor
             (1 = always the whole frame).
@@ -474,8 +478,8 @@ class CenterVoteSegmenter(Segmenter):
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
-                 cell_tol_m: float = 0.004, grow_px: int = 12, max_zoom: float = 2.0, mirror: bool = True,
-                 input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
+                 cell_tol_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.7, max_zoom: float = 2.0,
+                 mirror: bool = True, input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -510,6 +514,9 @@ class CenterVoteSegmenter(Segmenter):
         if grow_px < 0:
             raise InputError(f"need grow_px >= 0, got {grow_px}")
         self.grow_px = int(grow_px)
+        if not 0 <= hole_bg <= 1:
+            raise InputError(f"need 0 <= hole_bg <= 1 (a background probability), got {hole_bg}")
+        self.hole_bg = float(hole_bg)
         if not 1.0 <= max_zoom <= 8.0:
             raise InputError(f"need 1 <= max_zoom <= 8, got {max_zoom}")
         self.max_zoom = float(max_zoom)
@@ -646,14 +653,23 @@ class CenterVoteSegmenter(Segmenter):
                                                   lambda vs, us: free_of_cell((vs + v0) * W + (us + u0)), (u0, v0),
                                                   frame.shape)
         if self.grow_px > 0 and out:
-            out = self._grow(frame, free_of_cell, out, pix)
+            holes = None
+            if self.hole_bg > 0:  # pixels without depth the network calls likely foreground
+                u0, v0, u1, v1 = roi if roi is not None else (0, 0, W, H)
+                bg = np.ones((H, W), np.float32)
+                bg[v0:v1, u0:u1] = cv2.resize(np.ascontiguousarray(maps.get("bg_fine", maps["probs"][0])),
+                                              (u1 - u0, v1 - v0), interpolation=cv2.INTER_LINEAR)
+                holes = (depth <= 0) & (bg.reshape(-1) < self.hole_bg)
+            out = self._grow(frame, free_of_cell, out, pix, holes)
         return out
 
     def _grow(self, frame: Frame, free_of_cell, found: list[Instance],
-              pixels: list[np.ndarray] | None = None) -> list[Instance]:
+              pixels: list[np.ndarray] | None = None, holes: np.ndarray | None = None) -> list[Instance]:
         """``found`` with masks grown into depth-continuous free foreground (module doc);
         ``free_of_cell``: (n,) flat pixel indices -> (n,) bool, off the cell's geometry;
-        ``pixels``: each mask's flat pixel indices, ascending (None: read from the masks).
+        ``pixels``: each mask's flat pixel indices, ascending (None: read from the masks);
+        ``holes``: None, or (H * W,) bool pixels without depth that may be grown into from any
+        labelled neighbour (no depth to test continuity or reach with; the rings bound them).
 
         Ring by ring, a free pixel (valid depth, in no mask, off the cell) takes the label of
         its first labelled 4-neighbour (right, left, down, up; labels as before the ring) whose
@@ -681,7 +697,8 @@ class CenterVoteSegmenter(Segmenter):
             idx = idx[depth32[idx] > 0]
             centre[k] = _median_columns(points(idx)) if idx.size else np.inf
             reach2[k] = (self.sphere_factor * diam[self.obj_names.index(inst.obj_ids[0])] + 0.003) ** 2
-        free = (lab < 0) & (depth32 > 0)  # (H * W,) off the cell too where tested (``tested``)
+        valid = depth32 > 0
+        free = (lab < 0) & (valid if holes is None else valid | holes)  # off the cell too where tested
         tested = np.zeros(H * W, bool)
         cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
         beside = cv2.dilate((lab >= 0).reshape(H, W).astype(np.uint8), cross).reshape(-1).astype(bool)
@@ -702,13 +719,13 @@ class CenterVoteSegmenter(Segmenter):
             for off, inside in ((1, col < W - 1), (-1, col > 0), (W, ev < (H - 1) * W), (-W, ev >= W)):
                 nb = np.where(inside, ev + off, ev)
                 src = lab[nb]
-                ok = inside & (take < 0) & (src >= 0) & (np.abs(depth32[nb].astype(np.float64) - dz) < jump)
+                ok = inside & (take < 0) & (src >= 0) & ((np.abs(depth32[nb].astype(np.float64) - dz) < jump) | (dz <= 0))
                 take[ok] = src[ok]
             gi = np.flatnonzero(take >= 0)
             if gi.size == 0:
                 break
             far = ((points(ev[gi]) - centre[take[gi]]) ** 2).sum(1) > reach2[take[gi]]
-            gi = gi[~far]
+            gi = gi[~far | (dz[gi] <= 0)]
             if gi.size == 0:
                 break
             got, got_lab = ev[gi], take[gi]
