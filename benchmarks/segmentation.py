@@ -7,7 +7,9 @@ seeds were never trained on: the randomised training look (``SynthConfig.randomi
 a look outside its ranges (``train.segmenter.heldout_look_config()``), the generator's
 default look, and (``--looks distractors``) the randomised look with 1-4 objects outside the
 library in each pile (``SynthConfig.distractor_look()``): for it also the predicted instances
-lying mostly (> 50 % of their pixels) on distractors, i.e. foreign objects reported as parts.
+lying mostly (> 50 % of their pixels) on distractors, i.e. foreign objects reported as parts;
+``--looks onekind``: the randomised look with every pile of one library part (touching parts
+of one class, ``SynthConfig.same_class_p`` = 1).
 
 Part 2, end to end (``--pipeline-frames N``): ADD(-S)@0.1d of the product pipeline
 (pixelfusion-rgbd + multiscale ICP + the gated FPFH fallback; collision and grasps off) with
@@ -216,9 +218,10 @@ def main() -> int:
     ap.add_argument("--cell", action="store_true",
                     help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
     ap.add_argument("--looks", nargs="+", default=["randomised", "heldout", "default"],
-                    choices=["randomised", "heldout", "default", "distractors"],
+                    choices=["randomised", "heldout", "default", "distractors", "onekind"],
                     help="frame sets of the segmentation figures")
-    ap.add_argument("--pipeline-look", default="default", choices=["randomised", "heldout", "default", "distractors"],
+    ap.add_argument("--pipeline-look", default="default",
+                    choices=["randomised", "heldout", "default", "distractors", "onekind"],
                     help="look of the end-to-end frames")
     ap.add_argument("--refiner", default='"icp-multiscale"',
                     help='end-to-end part: the refiner as JSON, a name or {"name": ..., "params": {...}}, '
@@ -251,10 +254,11 @@ def main() -> int:
     if args.classical:
         segs["classical"] = create("segmenter", "classical")
     configs = {"randomised": SynthConfig.randomised(), "heldout": heldout_look_config(), "default": SynthConfig(),
-               "distractors": SynthConfig.distractor_look()}
+               "distractors": SynthConfig.distractor_look(), "onekind": SynthConfig.randomised(same_class_p=1.0)}
     looks = {title: (args.seed + k, configs[key]) for k, (key, title) in enumerate(
         (("randomised", "randomised (training ranges)"), ("heldout", "held-out look (outside the ranges)"),
-         ("default", "default look"), ("distractors", "randomised + 1-4 distractors"))) if key in args.looks}
+         ("default", "default look"), ("distractors", "randomised + 1-4 distractors"),
+         ("onekind", "randomised, bins of one part"))) if key in args.looks}
     out: dict = {"args": vars(args), "segmentation": {}}
     rows_img = []
     for look, (seed, cfg) in looks.items():

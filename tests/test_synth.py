@@ -187,6 +187,23 @@ def test_piles_rest_in_the_bin_without_interpenetration(lib):
     dropper.close()
 
 
+def test_piles_of_one_part(lib):
+    """same_class_p = 1: every pile holds one library object only, different piles different
+    ones; the default 0 mixes them; outside 0..1 is refused."""
+    cfg = small_cfg(min_parts=4, max_parts=4, views_per_scene=1, rgb_enabled=False)
+    one = dataclasses.replace(cfg, same_class_p=1.0)
+    kinds = []
+    for s in iter_synth_frames(lib, 4, seed=3, config=one):
+        names = {g.obj_id for g in s.gt}
+        assert len(names) == 1 and len(s.gt) >= 2
+        kinds.append(names.pop())
+    assert len(set(kinds)) >= 2
+    mixed = [{g.obj_id for g in s.gt} for s in iter_synth_frames(lib, 4, seed=3, config=cfg)]
+    assert max(len(k) for k in mixed) >= 2
+    with pytest.raises(ConfigError, match="same_class_p"):
+        dataclasses.replace(cfg, same_class_p=1.5).validate()
+
+
 def test_cameras_above_bin_looking_down_with_realistic_intrinsics(lib):
     cfg = small_cfg(views_per_scene=5, rgb_enabled=False)
     cell = default_cell()

@@ -373,7 +373,9 @@ class DistractorConfig:
 class SynthConfig:
     """Whole generator config. ``views_per_scene`` camera views are rendered of each dropped
     pile (one BOP scene folder per pile); parts per pile uniform in [min_parts, max_parts],
-    drawn from the library with replacement. ``depth_scale_mm``: written depth unit.
+    drawn from the library with replacement, or, with probability ``same_class_p``, all of one
+    library object (a bin of one part, the common case in a cell: touching parts of one class).
+    ``depth_scale_mm``: written depth unit.
     ``look``: randomised colours, materials, lights and sensor strength (off by default;
     :meth:`randomised` turns it on together with wider camera ranges). ``sensor``: the depth
     sensor model (``SENSORS``; ``basic`` by default, ``mixed`` in :meth:`randomised`).
@@ -398,6 +400,7 @@ class SynthConfig:
     distractors: DistractorConfig = field(default_factory=DistractorConfig)
     layout: str = "pile"
     upright: UprightConfig = field(default_factory=UprightConfig)
+    same_class_p: float = 0.0
     rgb_enabled: bool = True
     depth_scale_mm: float = 0.1
     split: str = "train_synth"
@@ -407,6 +410,8 @@ class SynthConfig:
     def validate(self) -> "SynthConfig":
         if not 1 <= self.min_parts <= self.max_parts:
             raise ConfigError(f"parts per scene: need 1 <= min_parts <= max_parts, got {self.min_parts}..{self.max_parts}")
+        if not 0.0 <= self.same_class_p <= 1.0:
+            raise ConfigError(f"same_class_p is a probability, need 0 <= same_class_p <= 1, got {self.same_class_p}")
         if self.views_per_scene < 1:
             raise ConfigError(f"views_per_scene must be >= 1, got {self.views_per_scene}")
         c = self.camera

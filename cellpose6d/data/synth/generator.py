@@ -106,7 +106,10 @@ class SceneSampler:
         drop order (:func:`drop_slots`, drawn from ``drng``)."""
         c = self.cfg
         n = int(rng.integers(c.min_parts, c.max_parts + 1))
-        parts = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
+        if c.same_class_p > 0 and rng.random() < c.same_class_p:  # no draw at 0: older seeds keep their piles
+            parts = [self.models[int(rng.integers(0, len(self.models)))]] * n
+        else:
+            parts = [self.models[int(i)] for i in rng.integers(0, len(self.models), n)]
         extra = list(distractors or [])
         if self.placer is not None:
             return self.sample_upright(parts, rng, extra, drng)
