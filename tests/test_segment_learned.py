@@ -568,3 +568,59 @@ def test_train_segmenter_renders_with_a_synth_config_file_and_a_cell(tmp_path):
     assert a != b and load_cache(a)["cls"].shape == (1, 24, 32)  # another cell, another cache
     with pytest.raises(ConfigError):
         SynthConfig.randomised().updated_from_yaml(tmp_path / "missing.yaml")
+
+
+def test_cell_clearance_hand_worked_points():
+    from cellpose6d.cell import default_cell
+    from cellpose6d.segment.classical import cell_clearance
+
+    cell = default_cell()
+    b = cell.bin
+    fz = b.floor_height_base
+    L, Wb, Hb = b.inner_size
+    x0 = b.T_base_bin[0, 3]
+    pts = np.array([[x0, 0.0, fz + 0.01],                        # 1 cm above the floor's middle
+                    [x0, 0.0, fz - 0.005],                       # inside the floor slab
+                    [x0 + L / 2 - 0.02, 0.0, fz + 0.10],         # 2 cm in front of the +x wall
+                    [x0 + L / 2 + b.wall / 2, 0.0, fz + Hb + 0.05],  # 5 cm above that wall's top
+                    [x0 + 1.0, 0.0, cell.table.height - 0.01]])  # below the table top
+    d = cell_clearance(pts, np.eye(4), cell)  # the points given in the base frame
+    np.testing.assert_allclose(d, [0.01, 0.0, 0.02, 0.05, 0.0], atol=1e-9)
+
+
+def test_clusters_on_an_offset_floor_are_not_parts(toy_weights):
+    """A sensor that sees the bin floor 1 cm too near: the network's blob on the floor passes the
+    cell test (its pixels lie 1 cm off the true floor) but not the clearance test, which compares
+    with the measured background; a blob on something 3 cm high stays."""
+    from cellpose6d.cell import default_T_base_cam, default_cell
+
+    cell = default_cell()
+    H, W, fx, h = 240, 320, 300.0, 0.8
+    K = CameraIntrinsics(fx, fx, (W - 1) / 2, (H - 1) / 2, W, H)
+    z_floor = h - cell.bin.floor_height_base - 0.010  # measured 1 cm too near
+    depth = np.full((H, W), z_floor, np.float32)
+    depth[110:130, 180:200] = z_floor - 0.03  # a part 3 cm high
+    frame = Frame(depth=depth, rgb=np.full((H, W, 3), 128, np.uint8), intrinsics=K, T_base_cam=default_T_base_cam(h))
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, max_zoom=1.0, grow_px=0)
+    n_cls = len(seg.obj_names) + 1
+    probs = np.zeros((n_cls, H // 2, W // 2), np.float32)
+    probs[0] = 0.95
+    probs[1] = 0.05
+    off = np.zeros((3, H // 2, W // 2))
+    for (u0, v0) in ((120, 110), (180, 110)):  # two 20 x 20 px blobs, votes at their centres
+        rows, cols = slice(v0 // 2, v0 // 2 + 10), slice(u0 // 2, u0 // 2 + 10)
+        probs[0, rows, cols], probs[1, rows, cols] = 0.05, 0.95
+        gy, gx = np.mgrid[rows, cols]
+        off[0, rows, cols] = (u0 + 9.5) - (2 * gx + 0.5)
+        off[1, rows, cols] = (v0 + 9.5) - (2 * gy + 0.5)
+    maps = {"probs": probs, "offsets": off, "depth_filled": depth.copy(), "K": K}
+    seg.predict_maps = lambda frame, roi=None: maps
+    lib = toy_library()
+    on = seg.segment(frame, lib, cell)
+    assert len(on) == 1 and on[0].mask[110:130, 180:200].mean() > 0.9
+    assert any("lies on the bin or table" in n for n in seg.last_notes)
+    seg.min_clearance_m = 0.0
+    off_ = seg.segment(frame, lib, cell)
+    assert len(off_) == 2 and any(i.mask[110:130, 120:140].mean() > 0.9 for i in off_)
+    with pytest.raises(InputError):
+        CenterVoteSegmenter(modality="rgbd", weights=toy_weights, min_clearance_m=-0.001)

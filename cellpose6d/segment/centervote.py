@@ -62,7 +62,7 @@ from ..objects.model import ObjectLibrary
 from ..types import CameraIntrinsics, Frame, Instance
 from ..weights import load_checkpoint, load_state_strict
 from .base import Segmenter
-from .classical import ClassicalSegmenter
+from .classical import ClassicalSegmenter, cell_clearance
 
 log = logging.getLogger(__name__)
 
@@ -458,6 +458,9 @@ class CenterVoteSegmenter(Segmenter):
             silhouette area at the centre's depth is a fragment and not returned (0 = off).
         cell_tol_m: with a cell describing the bin/table and ``T_base_cam``, pixels within
             this distance of the bin's walls and floor or below the table top are removed.
+        min_clearance_m: with such a cell, a cluster whose pixels with depth lie, by their
+            median, less than this farther from the bin or table than the measured background
+            near them is the cell's geometry and not returned (0 = off).
         grow_px: with such a cell, masks grow by up to this many pixels (at 480 rows, scaled)
             into depth-continuous free foreground (module doc; 0 = off).
         hole_bg: growth also takes pixels without depth whose background probability (the
@@ -478,8 +481,8 @@ class CenterVoteSegmenter(Segmenter):
     def __init__(self, modality: str = "rgbd", weights: str | Path | None = None, bandwidth_m: float = 0.03,
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
-                 cell_tol_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.7, max_zoom: float = 2.0,
-                 mirror: bool = True, input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
+                 cell_tol_m: float = 0.004, min_clearance_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.7,
+                 max_zoom: float = 2.0, mirror: bool = True, input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -511,8 +514,9 @@ class CenterVoteSegmenter(Segmenter):
             raise InputError(f"need sphere_factor >= 0, 0 <= min_area_frac < 1, cell_tol_m >= 0 m; got "
                              f"{sphere_factor}, {min_area_frac}, {cell_tol_m}")
         self.sphere_factor, self.min_area_frac = float(sphere_factor), float(min_area_frac)
-        if grow_px < 0:
-            raise InputError(f"need grow_px >= 0, got {grow_px}")
+        if grow_px < 0 or min_clearance_m < 0:
+            raise InputError(f"need grow_px >= 0 and min_clearance_m >= 0 m, got {grow_px}, {min_clearance_m}")
+        self.min_clearance_m = float(min_clearance_m)
         self.grow_px = int(grow_px)
         if not 0 <= hole_bg <= 1:
             raise InputError(f"need 0 <= hole_bg <= 1 (a background probability), got {hole_bg}")
@@ -645,13 +649,61 @@ class CenterVoteSegmenter(Segmenter):
                 known[todo[~has]] = 1
             return known[idx] == 1
 
+        cu0, cv0 = (0, 0) if roi is None else roi[:2]
+
+        def background_clearance() -> float:
+            """Median clearance (m) of the measured background near the cell's geometry: the
+            pixels of the network's output grid it calls background, with depth, within 3 cm
+            of the bin or table (0 with fewer than 100): a sensor's or calibration's offset
+            of the floor."""
+            bg = maps["probs"][0]
+            gh, gw = bg.shape
+            ru0, rv0, ru1, rv1 = roi if roi is not None else (0, 0, W, H)
+            gy, gx = np.nonzero(bg >= 0.5)
+            v = np.minimum(rv0 + ((gy + 0.5) * (rv1 - rv0) / gh).astype(np.int64), H - 1)
+            u = np.minimum(ru0 + ((gx + 0.5) * (ru1 - ru0) / gw).astype(np.int64), W - 1)
+            z = depth[v * W + u].astype(np.float64)
+            has = z > 0
+            if has.sum() < 100:
+                return 0.0
+            c = cell_clearance(pixel_points(u[has], v[has], z[has], K), T_base_cam, cell)
+            c = c[c < 0.03]
+            return float(np.median(c)) if c.size >= 100 else 0.0
+
+        def lies_on_cell(vs: np.ndarray, us: np.ndarray, lab: np.ndarray, n_lab: int) -> np.ndarray:
+            """(n_lab,) bool: the clusters whose pixels with depth lie, by their median, less
+            than ``min_clearance_m`` farther from the bin or table than the background near it
+            does (:func:`background_clearance`): a noisy or offset floor or wall the network
+            took for a part (the cell test removes only its pixels within ``cell_tol_m`` of the
+            true geometry; a part stands out of the floor whatever the noise)."""
+            out = np.zeros(max(n_lab, 1), bool)
+            if self.min_clearance_m <= 0:
+                return out
+            limit = background_clearance() + self.min_clearance_m
+            idx = (vs + cv0) * W + (us + cu0)
+            z = depth[idx].astype(np.float64)
+            has = z > 0
+            idx, lab = idx[has], lab[has]
+            if not idx.size:
+                return out
+            v, u = np.divmod(idx, W)
+            c = cell_clearance(pixel_points(u, v, z[has], K), T_base_cam, cell)
+            order = np.argsort(lab, kind="stable")
+            lab, c = lab[order], c[order]
+            starts = np.searchsorted(lab, np.arange(n_lab + 1))
+            for k in range(n_lab):
+                if starts[k + 1] > starts[k]:
+                    out[k] = float(np.median(c[starts[k]:starts[k + 1]])) < limit
+            return out
+
         if roi is None:
-            out, pix = self._instances_and_pixels(maps, frame.shape, lambda vs, us: free_of_cell(vs * W + us))
+            out, pix = self._instances_and_pixels(maps, frame.shape, lambda vs, us: free_of_cell(vs * W + us),
+                                                  lies_on_cell=lies_on_cell)
         else:  # clusters of the crop, their masks placed into the frame
             u0, v0, u1, v1 = roi
             out, pix = self._instances_and_pixels(maps, (v1 - v0, u1 - u0),
                                                   lambda vs, us: free_of_cell((vs + v0) * W + (us + u0)), (u0, v0),
-                                                  frame.shape)
+                                                  frame.shape, lies_on_cell)
         if self.grow_px > 0 and out:
             holes = None
             if self.hole_bg > 0:  # pixels without depth the network calls likely foreground
@@ -758,11 +810,14 @@ class CenterVoteSegmenter(Segmenter):
         return self._instances_and_pixels(maps, full_shape, keep, origin)[0]
 
     def _instances_and_pixels(self, maps: dict[str, Any], full_shape: tuple[int, int], keep=None,
-                              origin: tuple[int, int] = (0, 0), mask_shape: tuple[int, int] | None = None
-                              ) -> tuple[list[Instance], list[np.ndarray]]:
+                              origin: tuple[int, int] = (0, 0), mask_shape: tuple[int, int] | None = None,
+                              lies_on_cell=None) -> tuple[list[Instance], list[np.ndarray]]:
         """:meth:`instances_from_maps`, with the masks at ``mask_shape`` (the frame's; None:
         ``full_shape``), the crop's pixel (0, 0) at ``origin`` in them, and each mask's flat
-        pixel indices (ascending, at ``mask_shape``) beside the instances."""
+        pixel indices (ascending, at ``mask_shape``) beside the instances. ``lies_on_cell``:
+        None, or a function of the clusters' pixels within reach (rows, columns at
+        ``full_shape``, labels; before ``keep``) and the cluster count giving the (n_lab,)
+        bool clusters that are the cell's geometry (reported in the notes, not returned)."""
         probs, off, zf, K = maps["probs"], maps["offsets"], maps["depth_filled"], maps["K"]
         C, h, w = probs.shape
         fg = probs[0] < 0.5
@@ -825,6 +880,9 @@ class CenterVoteSegmenter(Segmenter):
             d2 = ((fu - cx) * z / fx - m[:, 0]) ** 2 + ((fv - cy) * z / fy - m[:, 1]) ** 2 + (z - m[:, 2]) ** 2
             ok = d2 <= reach2[flab]
             fv, fu, flab = fv[ok], fu[ok], flab[ok]
+        on_cell = np.zeros(max(n_lab, 1), bool)
+        if lies_on_cell is not None and fv.size:
+            on_cell = lies_on_cell(fv, fu, flab, n_lab)
         if keep is not None:
             ok = keep(fv, fu)
             fv, fu, flab = fv[ok], fu[ok], flab[ok]
@@ -853,6 +911,12 @@ class CenterVoteSegmenter(Segmenter):
                     self.last_notes.append(note)
                     log.info(note)
                     continue
+            if on_cell[k]:
+                note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) lies on the bin or table (its median "
+                        f"clearance within {self.min_clearance_m * 1000:.1f} mm of the background's); not reported")
+                self.last_notes.append(note)
+                log.info(note)
+                continue
             if float(p.max()) < self.min_class_prob:
                 note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) is explained by no library class "
                         f"(best {self.obj_names[int(np.argmax(p))]} p={float(p.max()):.2f} < {self.min_class_prob}); not reported")

@@ -45,6 +45,20 @@ BACKGROUNDS = ("auto", "cell", "plane")
 CLUSTERS = ("components", "dbscan")
 
 
+def cell_clearance(pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
+    """(N,) m: the distance of each camera-frame point ``pc`` (N, 3) m to the nearest of the
+    cell's bin boxes and table box (0 inside one, and below the table top)."""
+    P = transform_points(T_base_cam, np.asarray(pc, np.float64))
+    d = np.full(len(P), np.inf)
+    boxes = (list(cell.bin.boxes()) if cell.bin is not None else []) + ([cell.table.box()] if cell.table is not None else [])
+    for size, T_base_box in boxes:
+        q = transform_points(invert(T_base_box), P)
+        d = np.minimum(d, np.linalg.norm(np.maximum(np.abs(q) - np.asarray(size) / 2, 0.0), axis=1))
+    if cell.table is not None:
+        d[P[:, 2] < cell.table.height] = 0.0
+    return d
+
+
 class ClassicalSegmenter(Segmenter):
     """Args (metres unless noted):
         background: "auto" | "cell" | "plane" (see module doc).
