@@ -27,8 +27,42 @@ def test_network_for_its_library_classical_otherwise(lib):
         want = f"centervote-{modality}" if default_weights(modality).is_file() else "classical"
         assert chosen.name == want
         assert seg.choose(_frame(rgb), lib) is chosen  # built once per library and modality
-    # a subset of the built-in parts is not what the weights were trained on
-    assert seg.choose(_frame(True), lib.subset(["hex_nut", "flange"])).name == "classical"
+    # some of the built-in parts (a bin known to hold those): the network, classing among them
+    some = lib.subset(["hex_nut", "flange"])
+    want = "centervote-rgbd" if default_weights("rgbd").is_file() else "classical"
+    assert seg.choose(_frame(True), some).name == want
+    # a library with an object the weights never saw: the classical segmenter
+    from cellpose6d.objects.model import ObjectLibrary
+    from cellpose6d.train.toy import toy_library
+
+    foreign = ObjectLibrary(list(lib.subset(["hex_nut"])) + [toy_library()["toy_bracket"]])
+    assert seg.choose(_frame(True), foreign).name == "classical"
+
+
+def test_a_library_of_some_parts_gets_only_those_classes(lib):
+    """On a generated pile of all the parts, the network with a two-part library reports only
+    those two (each cluster's distribution restricted to them), and their masks are the same
+    clusters the full library gives."""
+    from cellpose6d.cell import default_cell
+    from cellpose6d.data.synth.config import SynthConfig
+    from cellpose6d.data.synth.generator import iter_synth_frames
+    from cellpose6d.segment.centervote import CenterVoteSegmenter
+
+    if not default_weights("rgbd").is_file():
+        pytest.skip("no shipped centervote-rgbd weights")
+    seg = CenterVoteSegmenter("rgbd", threads=1)
+    s = next(iter(iter_synth_frames(lib, 1, seed=4242, config=SynthConfig(min_parts=8, max_parts=8))))
+    full = seg.segment(s.frame, lib, default_cell())
+    some = lib.subset(["hex_nut", "housing"])
+    part = seg.segment(s.frame, some, default_cell())
+    assert full and part and len(part) <= len(full)
+    assert all(set(i.obj_ids) <= {"hex_nut", "housing"} for i in part)
+    assert all(abs(sum(i.obj_probs) - 1.0) < 1e-6 or len(i.obj_probs) < 2 for i in part)
+    assert {i.obj_ids[0] for i in full} - {"hex_nut", "housing"}  # the pile holds other parts too
+    # back on the full library, the same result as before (no state carried over)
+    again = seg.segment(s.frame, lib, default_cell())
+    assert [i.obj_ids for i in again] == [i.obj_ids for i in full]
+    assert all((a.mask == b.mask).all() for a, b in zip(again, full))
 
 
 def test_empty_bin_gives_no_instances_and_names_the_choice(lib):

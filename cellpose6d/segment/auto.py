@@ -1,8 +1,9 @@
 """The product's segmenter: the centre-voting network when its weights fit, else classical.
 
 Per call it picks ``centervote-rgbd`` (frame has RGB) or ``centervote-depth`` when shipped
-weights were trained on exactly the library's objects, and the classical segmenter otherwise
-(a user's own meshes without trained segmenter weights, a subset of the built-in parts, or no
+weights were trained on every object of the library (all the built-in parts, or some of them:
+a bin known to hold those; the network then classes its clusters among them), and the
+classical segmenter otherwise (a user's own meshes without trained segmenter weights, or no
 weights). The choice is written into ``last_notes`` so a result can be traced to it.
 Naming ``centervote-*`` explicitly instead raises ``CheckpointError`` on a library the
 weights do not fit.

@@ -429,8 +429,8 @@ def default_weights(modality: str) -> Path:
 
 
 def weights_fit_library(library: ObjectLibrary, modality: str = "rgbd", weights: str | Path | None = None) -> bool:
-    """True when the weights exist and were trained on exactly ``library``'s objects (a cheap
-    check for choosing this segmenter over the classical one)."""
+    """True when the weights exist and were trained on every object of ``library`` (a cheap
+    check for choosing this segmenter over the classical one; :meth:`CenterVoteSegmenter.fits`)."""
     path = Path(weights) if weights is not None else default_weights(modality)
     if not path.is_file():
         return False
@@ -438,7 +438,8 @@ def weights_fit_library(library: ObjectLibrary, modality: str = "rgbd", weights:
         meta = load_checkpoint(path, fmt=FORMAT_SEGMENTER, architecture=ARCHITECTURE, modality=modality)["meta"]
     except CheckpointError:
         return False
-    return set(meta.get("objects", [])) == {m.name for m in library}
+    names = {m.name for m in library}
+    return bool(names) and names <= set(meta.get("objects", []))
 
 
 class CenterVoteSegmenter(Segmenter):
@@ -529,7 +530,9 @@ class CenterVoteSegmenter(Segmenter):
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
         self.last_notes: list[str] = []
-        self._checked: set[tuple[str, ...]] = set()
+        # per library (sorted object names): the trained classes it allows (None: all) and their geometry
+        self._libraries: dict[tuple[str, ...], tuple[np.ndarray | None, tuple[np.ndarray, np.ndarray]]] = {}
+        self._allowed: np.ndarray | None = None
 
     @classmethod
     def rgbd(cls, **kw: Any) -> "CenterVoteSegmenter":
@@ -540,21 +543,31 @@ class CenterVoteSegmenter(Segmenter):
         return cls(modality="depth", **kw)
 
     def fits(self, library: ObjectLibrary) -> bool:
-        """True when the weights were trained on exactly ``library``'s objects."""
-        return {m.name for m in library} == set(self.obj_names)
+        """True when every object of ``library`` (at least one) is one the weights were trained
+        on: the library of the training, or some of its objects (a bin known to hold those)."""
+        names = {m.name for m in library}
+        return bool(names) and names <= set(self.obj_names)
 
     def check_library(self, library: ObjectLibrary) -> None:
-        """CheckpointError unless the library holds exactly the objects the weights were trained on."""
+        """CheckpointError unless the weights were trained on every object of the library. With
+        some of the trained objects only, clusters are classed among those (each cluster's
+        class distribution restricted to them; one whose best of them has p < ``min_class_prob``
+        is reported as unexplained)."""
         names = tuple(sorted(m.name for m in library))
-        if names in self._checked:
-            return
-        if not self.fits(library):
-            raise CheckpointError(
-                f"{self.weights_path}: segmenter weights are for the objects {sorted(self.obj_names)}, the library has "
-                f"{list(names)}; train weights for this library with `cellpose6d train --segmenter {self.name} "
-                "--objects LIB --synth N --out DIR` and pass them as weights=DIR/" f"{self.name}.pt")
-        self._checked.add(names)
-        self._geometry = class_geometry(library, self.obj_names)
+        state = self._libraries.get(names)
+        if state is None:
+            if not self.fits(library):
+                raise CheckpointError(
+                    f"{self.weights_path}: segmenter weights are for the objects {sorted(self.obj_names)}, the library "
+                    f"has {list(names)}, not all of them among those; train weights for this library with `cellpose6d "
+                    f"train --segmenter {self.name} --objects LIB --synth N --out DIR` and pass them as "
+                    f"weights=DIR/{self.name}.pt")
+            allowed = np.array([n in names for n in self.obj_names])
+            diam, area = np.full(len(allowed), np.nan), np.full(len(allowed), np.nan)
+            diam[allowed], area[allowed] = class_geometry(library, [n for n in self.obj_names if n in names])
+            state = (None if allowed.all() else allowed, (diam, area))
+            self._libraries[names] = state
+        self._allowed, self._geometry = state
 
     @torch.no_grad()
     def predict_maps(self, frame: Frame, roi: tuple[int, int, int, int] | None = None) -> dict[str, Any]:
@@ -626,7 +639,7 @@ class CenterVoteSegmenter(Segmenter):
         roi = None
         if self.max_zoom > 1.0:
             w, h = self.input_size
-            roi = cell_roi(frame.intrinsics, T_base_cam, cell, float(self._geometry[0].max()), w / h, self.max_zoom)
+            roi = cell_roi(frame.intrinsics, T_base_cam, cell, float(np.nanmax(self._geometry[0])), w / h, self.max_zoom)
         maps = self.predict_maps(frame, roi)
         H, W = frame.shape
         depth = frame.depth.reshape(-1)
@@ -861,7 +874,7 @@ class CenterVoteSegmenter(Segmenter):
         diam, area = self._geometry if self._geometry is not None else (None, None)
         obj_probs = probs[1:]
         # each cluster's class distribution (from its votes) and so its reach, before its pixels
-        cls: dict[int, tuple[np.ndarray, float, int]] = {}
+        cls: dict[int, tuple[np.ndarray, float, int, float]] = {}
         reach2 = np.full(max(n_lab, 1), np.inf)
         for k in range(n_lab):
             sel = lab == k
@@ -870,8 +883,13 @@ class CenterVoteSegmenter(Segmenter):
             p = obj_probs[:, iy[sel], ix[sel]].mean(1)
             fg_p = float(1.0 - probs[0, iy[sel], ix[sel]].mean())
             p = p / max(float(p.sum()), 1e-12)
+            best = float(p.max())  # the best class's probability before any restriction
+            if self._allowed is not None:  # a library of some of the trained objects: only those
+                q = np.where(self._allowed, p, 0.0)
+                best = float(q.max())
+                p = q / max(float(q.sum()), 1e-12)
             c = int(np.argmax(p))
-            cls[k] = (p, fg_p, c)
+            cls[k] = (p, fg_p, c, best)
             if diam is not None and self.sphere_factor > 0:
                 reach2[k] = (self.sphere_factor * diam[c] + 0.003) ** 2
         # the reach test on every labelled pixel, then the cell test on those within reach only
@@ -896,7 +914,7 @@ class CenterVoteSegmenter(Segmenter):
         for k in range(n_lab):
             if k not in cls:
                 continue
-            p, fg_p, c = cls[k]
+            p, fg_p, c, best = cls[k]
             vs, us = fv[starts[k]:starts[k + 1]], fu[starts[k]:starts[k + 1]]
             n_px = int(vs.size)
             if n_px < self.min_pixels:
@@ -917,9 +935,9 @@ class CenterVoteSegmenter(Segmenter):
                 self.last_notes.append(note)
                 log.info(note)
                 continue
-            if float(p.max()) < self.min_class_prob:
+            if best < self.min_class_prob:
                 note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) is explained by no library class "
-                        f"(best {self.obj_names[int(np.argmax(p))]} p={float(p.max()):.2f} < {self.min_class_prob}); not reported")
+                        f"(best {self.obj_names[c]} p={best:.2f} < {self.min_class_prob}); not reported")
                 self.last_notes.append(note)
                 log.info(note)
                 continue
