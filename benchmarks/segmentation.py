@@ -17,7 +17,8 @@ the segmenter's instances vs with the GT masks, on N frames of ``--pipeline-look
 the generator's default look; with ``--cell`` and a look of random cameras each frame gets the
 cell calibrated for its camera, and its first-call time). Each required GT part is scored with the unused result of its
 object that fits it best (ADD(-S)); a part without one counts as a miss. Also the frame time
-(median) of both.
+(median) of both. ``--known-parts``: each frame's pipeline is given the library of that
+frame's parts only, as a cell that knows what its bin holds would be configured.
 
 ``--cell`` gives the segmenters (and the pipeline) the generator's cell, as a calibrated grasp
 cell would: its bin, table and hand-eye calibration.
@@ -223,6 +224,9 @@ def main() -> int:
     ap.add_argument("--pipeline-look", default="default",
                     choices=["randomised", "heldout", "default", "distractors", "onekind"],
                     help="look of the end-to-end frames")
+    ap.add_argument("--known-parts", action="store_true",
+                    help="end-to-end part: each frame's pipeline gets the library of the parts in that frame only "
+                         "(a cell that knows what its bin holds; with --pipeline-look onekind: one part)")
     ap.add_argument("--refiner", default='"icp-multiscale"',
                     help='end-to-end part: the refiner as JSON, a name or {"name": ..., "params": {...}}, '
                          'e.g. \'{"name": "icp-p2l", "params": {"max_iterations": 8}}\'')
@@ -339,10 +343,13 @@ def main() -> int:
             errs, diams, names, ms, n_res = [], [], [], [], 0
             for s in tqdm(samples, desc=mode, unit="frame"):
                 insts, _ = gt_instances(s, lib, 0.0)
-                if cell is not None and s.frame.intrinsics != cell.intrinsics:
+                own_cam = cell is not None and s.frame.intrinsics != cell.intrinsics
+                if own_cam or args.known_parts:
                     # randomised cameras: the cell as calibrated for this frame's camera
-                    pipe = Pipeline(lib, dataclasses.replace(cell, intrinsics=s.frame.intrinsics,
-                                                             T_base_cam=s.frame.T_base_cam), pcfg)
+                    cell_f = dataclasses.replace(cell, intrinsics=s.frame.intrinsics,
+                                                 T_base_cam=s.frame.T_base_cam) if own_cam else cell
+                    lib_f = lib.subset(sorted({lib[int(g.obj_id)].name for g in s.gt})) if args.known_parts else lib
+                    pipe = Pipeline(lib_f, cell_f, pcfg)
                 t0 = time.perf_counter()
                 res = pipe(s.frame, instances=insts if mode == "gt masks" else None)
                 ms.append((time.perf_counter() - t0) * 1e3)
