@@ -72,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pipeline mode: the product default, PipelineConfig.fast or the network-free configuration")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt",
                     help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
+    ap.add_argument("--seg-params", default="", help="--masks auto: centervote-rgbd with these parameters (JSON), "
+                    "e.g. '{\"hole_bg\": 0}'")
     ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
                     "instead of the product's segmenter")
     ap.add_argument("--look", choices=["default", "randomised", "heldout"], default="default",
@@ -205,8 +207,9 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                         grasps=GraspConfig(params={"safety_margin_m": args.safety_mm * 1e-3}))
     if args.masks == "gt":
         pcfg = pcfg.replace(segmenter=StageConfig("gt"))
-    elif args.seg_weights:
-        pcfg = pcfg.replace(segmenter=StageConfig("centervote-rgbd", {"weights": args.seg_weights}))
+    elif args.seg_weights or args.seg_params:
+        params = ({"weights": args.seg_weights} if args.seg_weights else {}) | json.loads(args.seg_params or "{}")
+        pcfg = pcfg.replace(segmenter=StageConfig("centervote-rgbd", params))
     if args.flip_challenge != "config":
         pcfg = pcfg.replace(flip_challenge=args.flip_challenge == "on")
     # the pipeline refuses frames whose intrinsics are > 5 % off the cell's camera (fx 600 px)
@@ -217,8 +220,8 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
     pcfg = pcfg.replace(verify=pcfg.verify.model_copy(update={"min_score": 0.0, "min_score_averaged": 0.0,
                                                               "params": vparams}))
     # (score, collision-free, where reported, true part, turned round, top grasp hits a distractor,
-    #  reported where a distractor is seen)
-    cands: list[tuple[float, bool, bool, str, bool, bool, bool]] = []
+    #  reported where a distractor is seen, scored on averaged depth, reported class)
+    cands: list[tuple[float, bool, bool, str, bool, bool, bool, bool, str]] = []
     gt_pos = n_reported = n_on_dis = 0
     ms_frame: list[float] = []
     with Pipeline(lib, cell, pcfg) as pipe:
@@ -255,7 +258,7 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                 on_dis = not free and "distractor" in _gt_reason(gt_filter, gt_scene, "", top)
                 averaged = r.verification is not None and r.verification.averaged
                 cands.append((float(score), free, placed, f"{s.scene_id}/{s.im_id}/{hit}", turned, on_dis, on_dis_px,
-                              averaged))
+                              averaged, r.obj_id))
 
     def at(t: float) -> dict:
         rule = VerifyConfig(min_score=t, min_score_averaged=args.min_score_averaged)  # the pipeline's, at t
@@ -267,7 +270,10 @@ def _pipeline_mode(args, lib, cell, cfg, gt_filter) -> dict:
                 "ready_turned_round": sum(c[4] for c in ready),
                 "ready_top_grasp_hits_distractor": sum(c[5] for c in ready),
                 "ready_on_distractor": sum(c[6] for c in ready),
-                "ready_recall": len({c[3] for c in good}) / max(gt_pos, 1)}
+                "ready_recall": len({c[3] for c in good}) / max(gt_pos, 1),
+                "ready_failures": [{"scene/image/true part": c[3], "reported": c[8], "score": round(c[0], 3),
+                                    "collision_free": c[1], "where_reported": c[2], "turned_round": c[4]}
+                                   for c in ready if not (c[1] and c[2])]}
 
     sweep = sorted({float(x) for x in args.sweep.split(",")} | {args.min_score})
     return {
