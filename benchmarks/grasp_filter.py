@@ -72,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pipeline mode: the product default, PipelineConfig.fast or the network-free configuration")
     ap.add_argument("--masks", choices=["gt", "auto"], default="gt",
                     help="pipeline mode: ground-truth masks or the pipeline's own segmenter")
+    ap.add_argument("--one-part", action="store_true", help="every pile of one library part (touching parts of "
+                    "one class, SynthConfig.same_class_p = 1)")
     ap.add_argument("--seg-params", default="", help="--masks auto: centervote-rgbd with these parameters (JSON), "
                     "e.g. '{\"hole_bg\": 0}'")
     ap.add_argument("--seg-weights", default="", help="--masks auto: centervote-rgbd with these weights "
@@ -303,6 +305,8 @@ def _synth_config(args):
     else:
         cfg = SynthConfig(min_parts=args.min_parts, max_parts=args.max_parts, camera=cam,
                           look=LookConfig(enabled=args.look == "randomised"))
+    if args.one_part:
+        cfg = dataclasses.replace(cfg, same_class_p=1.0).validate()
     return cfg.with_distractors(tuple(args.distractors))
 
 

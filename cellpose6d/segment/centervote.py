@@ -667,13 +667,14 @@ class CenterVoteSegmenter(Segmenter):
 
         def background_clearance() -> float:
             """Median clearance (m) of the measured background near the cell's geometry: the
-            pixels of the network's output grid it calls background, with depth, within 3 cm
-            of the bin or table (0 with fewer than 100): a sensor's or calibration's offset
-            of the floor."""
+            pixels of every third row and column of the network's output grid it calls
+            background, with depth, within 3 cm of the bin or table (0 with fewer than 100): a
+            sensor's or calibration's offset of the floor."""
             bg = maps["probs"][0]
             gh, gw = bg.shape
             ru0, rv0, ru1, rv1 = roi if roi is not None else (0, 0, W, H)
-            gy, gx = np.nonzero(bg >= 0.5)
+            gy, gx = np.nonzero(bg[::3, ::3] >= 0.5)
+            gy, gx = 3 * gy, 3 * gx
             v = np.minimum(rv0 + ((gy + 0.5) * (rv1 - rv0) / gh).astype(np.int64), H - 1)
             u = np.minimum(ru0 + ((gx + 0.5) * (ru1 - ru0) / gw).astype(np.int64), W - 1)
             z = depth[v * W + u].astype(np.float64)
