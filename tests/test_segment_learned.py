@@ -585,7 +585,7 @@ def test_cell_clearance_hand_worked_points():
                     [x0 + L / 2 + b.wall / 2, 0.0, fz + Hb + 0.05],  # 5 cm above that wall's top
                     [x0 + 1.0, 0.0, cell.table.height - 0.01]])  # below the table top
     d = cell_clearance(pts, np.eye(4), cell)  # the points given in the base frame
-    np.testing.assert_allclose(d, [0.01, 0.0, 0.02, 0.05, 0.0], atol=1e-9)
+    np.testing.assert_allclose(d, [0.01, 0.0, 0.02, 0.05, 0.0], atol=1e-6)
 
 
 def test_clusters_on_an_offset_floor_are_not_parts(toy_weights):

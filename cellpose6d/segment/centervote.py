@@ -695,7 +695,9 @@ class CenterVoteSegmenter(Segmenter):
             if self.min_clearance_m <= 0:
                 return out
             limit = background_clearance() + self.min_clearance_m
-            idx = (vs + cv0) * W + (us + cu0)
+            # every fourth pixel (in raster order: spread over each cluster) is plenty for a median
+            idx = (vs[::4] + cv0) * W + (us[::4] + cu0)
+            lab = lab[::4]
             z = depth[idx].astype(np.float64)
             has = z > 0
             idx, lab = idx[has], lab[has]

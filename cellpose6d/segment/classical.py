@@ -47,15 +47,19 @@ CLUSTERS = ("components", "dbscan")
 
 def cell_clearance(pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
     """(N,) m: the distance of each camera-frame point ``pc`` (N, 3) m to the nearest of the
-    cell's bin boxes and table box (0 inside one, and below the table top)."""
-    P = transform_points(T_base_cam, np.asarray(pc, np.float64))
-    d = np.full(len(P), np.inf)
+    cell's bin boxes and table box (0 inside one, and below the table top); float32 inside
+    (sub-micrometre here)."""
+    P = np.asarray(pc, np.float32)
     boxes = (list(cell.bin.boxes()) if cell.bin is not None else []) + ([cell.table.box()] if cell.table is not None else [])
+    d2 = np.full(len(P), np.inf, np.float32)
     for size, T_base_box in boxes:
-        q = transform_points(invert(T_base_box), P)
-        d = np.minimum(d, np.linalg.norm(np.maximum(np.abs(q) - np.asarray(size) / 2, 0.0), axis=1))
+        T = (invert(T_base_box) @ T_base_cam).astype(np.float32)
+        e = np.maximum(np.abs(P @ T[:3, :3].T + T[:3, 3]) - np.asarray(size, np.float32) / 2, 0.0)
+        d2 = np.minimum(d2, np.einsum("ij,ij->i", e, e))
+    d = np.sqrt(d2).astype(np.float64)
     if cell.table is not None:
-        d[P[:, 2] < cell.table.height] = 0.0
+        Tz = np.asarray(T_base_cam, np.float32)[2]
+        d[P @ Tz[:3] + Tz[3] < cell.table.height] = 0.0
     return d
 
 
