@@ -461,8 +461,8 @@ class CenterVoteSegmenter(Segmenter):
         cell_tol_m: with a cell describing the bin/table and ``T_base_cam``, pixels within
             this distance of the bin's walls and floor or below the table top are removed.
         min_clearance_m: with such a cell, a cluster whose pixels with depth lie, by their
-            median, less than this farther from the bin or table than the measured background
-            near them is the cell's geometry and not returned (0 = off).
+            upper quartile, less than this farther from the bin or table than the measured
+            background near them is the cell's geometry and not returned (0 = off).
         grow_px: with such a cell, masks grow by up to this many pixels (at 480 rows, scaled)
             into depth-continuous free foreground (module doc; 0 = off).
         hole_bg: growth also takes pixels without depth whose background probability (the
@@ -666,10 +666,10 @@ class CenterVoteSegmenter(Segmenter):
         cu0, cv0 = (0, 0) if roi is None else roi[:2]
 
         def background_clearance() -> float:
-            """Median clearance (m) of the measured background near the cell's geometry: the
-            pixels of every third row and column of the network's output grid it calls
-            background, with depth, within 3 cm of the bin or table (0 with fewer than 100): a
-            sensor's or calibration's offset of the floor."""
+            """Upper quartile of the clearance (m) of the measured background near the cell's
+            geometry: the pixels of every third row and column of the network's output grid it
+            calls background, with depth, within 3 cm of the bin or table (0 with fewer than
+            100): a sensor's or calibration's offset of the floor, and its noise."""
             bg = maps["probs"][0]
             gh, gw = bg.shape
             ru0, rv0, ru1, rv1 = roi if roi is not None else (0, 0, W, H)
@@ -683,14 +683,16 @@ class CenterVoteSegmenter(Segmenter):
                 return 0.0
             c = cell_clearance(pixel_points(u[has], v[has], z[has], K), T_base_cam, cell)
             c = c[c < 0.03]
-            return float(np.median(c)) if c.size >= 100 else 0.0
+            return float(np.quantile(c, 0.75)) if c.size >= 100 else 0.0
 
         def lies_on_cell(vs: np.ndarray, us: np.ndarray, lab: np.ndarray, n_lab: int) -> np.ndarray:
-            """(n_lab,) bool: the clusters whose pixels with depth lie, by their median, less
-            than ``min_clearance_m`` farther from the bin or table than the background near it
-            does (:func:`background_clearance`): a noisy or offset floor or wall the network
+            """(n_lab,) bool: the clusters whose pixels with depth lie, by their upper quartile,
+            less than ``min_clearance_m`` farther from the bin or table than the background near
+            it does (:func:`background_clearance`): a noisy or offset floor or wall the network
             took for a part (the cell test removes only its pixels within ``cell_tol_m`` of the
-            true geometry; a part stands out of the floor whatever the noise)."""
+            true geometry). The same quantile on both sides cancels the noise; the upper one
+            keeps a part whose most pixels are a thin plate on the floor (an L bracket's 6 mm
+            base) when a few of them stand higher."""
             out = np.zeros(max(n_lab, 1), bool)
             if self.min_clearance_m <= 0:
                 return out
@@ -710,7 +712,7 @@ class CenterVoteSegmenter(Segmenter):
             starts = np.searchsorted(lab, np.arange(n_lab + 1))
             for k in range(n_lab):
                 if starts[k + 1] > starts[k]:
-                    out[k] = float(np.median(c[starts[k]:starts[k + 1]])) < limit
+                    out[k] = float(np.quantile(c[starts[k]:starts[k + 1]], 0.75)) < limit
             return out
 
         if roi is None:
@@ -934,8 +936,9 @@ class CenterVoteSegmenter(Segmenter):
                     log.info(note)
                     continue
             if on_cell[k]:
-                note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) lies on the bin or table (its median "
-                        f"clearance within {self.min_clearance_m * 1000:.1f} mm of the background's); not reported")
+                note = (f"region of {n_px} px at ({u0}, {v0})-({u1}, {v1}) lies on the bin or table (the upper "
+                        f"quartile of its clearance within {self.min_clearance_m * 1000:.1f} mm of the background's); "
+                        "not reported")
                 self.last_notes.append(note)
                 log.info(note)
                 continue
