@@ -42,6 +42,9 @@ import numpy as np
 import torch
 
 
+LOOKS = ("randomised", "heldout", "default", "distractors", "onekind")  # the frame sets, built in main()
+
+
 def _score_results(results, gts, lib, min_visib):
     """ADD(-S) errors (m) and diameters of the required GT parts, each against the best unused
     result of its object."""
@@ -219,11 +222,8 @@ def main() -> int:
     ap.add_argument("--cell", action="store_true",
                     help="give the segmenters the generator's cell (bin, table, hand-eye) as the pipeline does")
     ap.add_argument("--looks", nargs="+", default=["randomised", "heldout", "default"],
-                    choices=["randomised", "heldout", "default", "distractors", "onekind"],
-                    help="frame sets of the segmentation figures")
-    ap.add_argument("--pipeline-look", default="default",
-                    choices=["randomised", "heldout", "default", "distractors", "onekind"],
-                    help="look of the end-to-end frames")
+                    choices=LOOKS, help="frame sets of the segmentation figures")
+    ap.add_argument("--pipeline-look", default="default", choices=LOOKS, help="look of the end-to-end frames")
     ap.add_argument("--known-parts", action="store_true",
                     help="end-to-end part: each frame's pipeline gets the library of the parts in that frame only "
                          "(a cell that knows what its bin holds; with --pipeline-look onekind: one part)")
@@ -345,7 +345,7 @@ def main() -> int:
                 insts, _ = gt_instances(s, lib, 0.0)
                 own_cam = cell is not None and s.frame.intrinsics != cell.intrinsics
                 if own_cam or args.known_parts:
-                    # randomised cameras: the cell as calibrated for this frame's camera
+                    # randomised cameras: the cell as calibrated for this frame's camera; known parts: their library
                     cell_f = dataclasses.replace(cell, intrinsics=s.frame.intrinsics,
                                                  T_base_cam=s.frame.T_base_cam) if own_cam else cell
                     lib_f = lib.subset(sorted({lib[int(g.obj_id)].name for g in s.gt})) if args.known_parts else lib

@@ -32,8 +32,8 @@ continuous with the neighbour it grows from (the classical segmenter's depth-ste
 that lie within the class's reach of the mask's median point, and into pixels without depth
 (a dark or shiny face the sensor drops) whose background probability is below ``hole_bg``
 (off by default: the masks match the parts better, the poses and grasps do not gain); there
-is no depth to test those with. All masks grow one ring per step, so
-touching parts share the free pixels between them.
+is no depth to test those with. All masks grow one ring per step, so touching parts share the
+free pixels between them.
 
 Inputs (channels, at ``input_size``): RGB-D = RGB/255, DMG6D normal-angle image/255,
 relative depth, depth validity, apparent scale; depth-only drops the RGB. A frame of any size
@@ -484,7 +484,8 @@ class CenterVoteSegmenter(Segmenter):
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
                  cell_tol_m: float = 0.004, min_clearance_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.0,
-                 max_zoom: float = 2.0, mirror: bool = True, input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
+                 max_zoom: float = 2.0, mirror: bool = True, input_size: tuple[int, int] | None = None,
+                 threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
@@ -697,7 +698,7 @@ class CenterVoteSegmenter(Segmenter):
             if self.min_clearance_m <= 0:
                 return out
             limit = background_clearance() + self.min_clearance_m
-            # every fourth pixel (in raster order: spread over each cluster) is plenty for a median
+            # every fourth pixel (in raster order: spread over each cluster) is plenty for a quartile
             idx = (vs[::4] + cv0) * W + (us[::4] + cu0)
             lab = lab[::4]
             z = depth[idx].astype(np.float64)
