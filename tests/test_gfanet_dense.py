@@ -164,6 +164,8 @@ def test_top_k_pnp_uses_only_the_highest_weight_correspondences():
 
 
 def test_dense_head_runs_in_the_onnx_backend():
+    pytest.importorskip("onnxruntime")  # the optional [onnx] extra
+    pytest.importorskip("onnx")
     from cellpose6d.nn.onnx_backend import OnnxCropNet
 
     torch.manual_seed(0)
