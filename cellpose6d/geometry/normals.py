@@ -167,31 +167,35 @@ def fill_depth_holes(depth: np.ndarray, kernel_sizes: tuple[int, ...] = (3, 5, 9
         raise InputError(f"fill_depth_holes: kernel sizes must be odd and >= 1, got {kernel_sizes}")
     if mask is not None and np.shape(mask) != d.shape:
         raise InputError(f"fill_depth_holes: mask shape {np.shape(mask)} != depth shape {d.shape}")
-    out = d.astype(np.float64).copy()
+    keep = d > 0
+    # missing pixels hold 0, so a box sum of ``out`` is the sum over the valid ones
+    out = np.where(keep, d, 0).astype(np.float64)
     allowed = np.ones(d.shape, bool) if mask is None else np.asarray(mask, dtype=bool)
     big = np.finfo(np.float64).max
+    valid = keep.copy()
     for k in sorted(int(k) for k in kernel_sizes):
-        valid = out > 0
         holes = ~valid & allowed
         if not holes.any():
             break
-        if valid.sum() == 0:
+        if not valid.any():
             break
         ker = np.ones((k, k), np.uint8)
-        cnt = cv2.boxFilter(valid.astype(np.float64), -1, (k, k), normalize=False,
+        # window counts are small integers: exact in float32, and 8-bit input halves the pass
+        cnt = cv2.boxFilter(valid.view(np.uint8), cv2.CV_32F, (k, k), normalize=False,
                             borderType=cv2.BORDER_CONSTANT)
+        fill = holes & (cnt > 0.5)
         if mode == "mean":
-            s = cv2.boxFilter(np.where(valid, out, 0.0), -1, (k, k), normalize=False,
-                              borderType=cv2.BORDER_CONSTANT)
-            val = s / np.maximum(cnt, 1.0)
-        elif mode == "nearest":
+            s = cv2.boxFilter(out, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+            out[fill] = s[fill] / cnt[fill]
+            valid |= fill
+            continue
+        if mode == "nearest":
             val = cv2.erode(np.where(valid, out, big), ker, borderType=cv2.BORDER_CONSTANT, borderValue=big)
         else:
-            val = cv2.dilate(np.where(valid, out, 0.0), ker, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
-        fill = holes & (cnt > 0.5)
+            val = cv2.dilate(out, ker, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
         out[fill] = val[fill]
-    res = out.astype(d.dtype)
-    keep = d > 0
+        valid |= fill
+    res = np.where(valid, out, d).astype(d.dtype)
     res[keep] = d[keep]  # exact, no float round trip
     return res
 

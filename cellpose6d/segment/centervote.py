@@ -212,7 +212,8 @@ def normal_angles_fast(zf: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
     norm = np.sqrt(nx * nx + ny * ny + nz * nz)
     flip = np.where(nx * X + ny * Y + nz * zf > 0, np.float32(-1.0), np.float32(1.0)) / np.maximum(norm, np.float32(1e-20))
     n = np.stack([nx * flip, ny * flip, nz * flip])
-    out = np.arccos(np.clip(n, -1.0, 1.0)) * np.float32(1.0 / np.pi)
+    with torch_threads(1):  # torch's vectorised acos is ~5x numpy's; one thread: the same bits at any count
+        out = torch.acos(torch.from_numpy(np.clip(n, -1.0, 1.0))).numpy() * np.float32(1.0 / np.pi)
     out[:, norm <= 1e-20] = 0.0
     return out.astype(np.float32)
 

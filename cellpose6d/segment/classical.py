@@ -45,21 +45,46 @@ BACKGROUNDS = ("auto", "cell", "plane")
 CLUSTERS = ("components", "dbscan")
 
 
+def _rows32(T: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The x, y, z rows (each (N,) float32) of the points ``cols`` (3, N) (one contiguous row
+    per axis) mapped by the 4x4 ``T``: row by row, ~3x faster than an (N, 3) x (3, 3) product
+    at a few thousand points."""
+    T = np.asarray(T, np.float64)
+    return tuple((T[i, 0] * cols[0] + T[i, 1] * cols[1] + T[i, 2] * cols[2] + T[i, 3]).astype(np.float32)
+                 for i in range(3))
+
+
 def cell_clearance(pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
     """(N,) m: the distance of each camera-frame point ``pc`` (N, 3) m to the nearest of the
     cell's bin boxes and table box (0 inside one, and below the table top); float32 inside
     (sub-micrometre here)."""
-    P = np.asarray(pc, np.float32)
-    boxes = (list(cell.bin.boxes()) if cell.bin is not None else []) + ([cell.table.box()] if cell.table is not None else [])
-    d2 = np.full(len(P), np.inf, np.float32)
-    for size, T_base_box in boxes:
-        T = (invert(T_base_box) @ T_base_cam).astype(np.float32)
-        e = np.maximum(np.abs(P @ T[:3, :3].T + T[:3, 3]) - np.asarray(size, np.float32) / 2, 0.0)
-        d2 = np.minimum(d2, np.einsum("ij,ij->i", e, e))
+    cols = np.ascontiguousarray(np.asarray(pc, np.float64).reshape(-1, 3).T)
+    d2 = np.full(cols.shape[1], np.inf, np.float32)
+    groups = []  # (T_frame_cam, [(half size, T_frame_box)]): the bin's boxes in the bin's frame
+    if cell.bin is not None:
+        T_bin_base = invert(cell.bin.T_base_bin)
+        groups.append((T_bin_base @ T_base_cam, [(sz, T_bin_base @ T) for sz, T in cell.bin.boxes()]))
+    if cell.table is not None:
+        groups.append((np.asarray(T_base_cam, np.float64), [cell.table.box()]))
+    eye = np.eye(3)
+    for T_frame_cam, boxes in groups:
+        q = None
+        for size, T_frame_box in boxes:
+            half = np.asarray(size, np.float32) / 2
+            if np.abs(T_frame_box[:3, :3] - eye).max() < 1e-9:  # axis-aligned there: one transform for all
+                if q is None:
+                    q = _rows32(T_frame_cam, cols)
+                c = T_frame_box[:3, 3].astype(np.float32)
+                e = [np.maximum(np.abs(q[i] - c[i]) - half[i], 0.0) for i in range(3)]
+            else:
+                r = _rows32(invert(T_frame_box) @ T_frame_cam, cols)
+                e = [np.maximum(np.abs(r[i]) - half[i], 0.0) for i in range(3)]
+            d2 = np.minimum(d2, e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     d = np.sqrt(d2).astype(np.float64)
     if cell.table is not None:
-        Tz = np.asarray(T_base_cam, np.float32)[2]
-        d[P @ Tz[:3] + Tz[3] < cell.table.height] = 0.0
+        Tz = np.asarray(T_base_cam, np.float64)[2]
+        z = (Tz[0] * cols[0] + Tz[1] * cols[1] + Tz[2] * cols[2] + Tz[3]).astype(np.float32)
+        d[z < cell.table.height] = 0.0
     return d
 
 
@@ -168,7 +193,8 @@ class ClassicalSegmenter(Segmenter):
         """The cell's box tests for camera-frame points, prepared once per camera pose: per
         frame the boxes are axis-aligned in (the bin's, the base for the table), (T_frame_cam
         4x4, the table top + ``cell_tol_m`` in that frame or None, [(half sizes + tol (3,)
-        float32, box centre (3,) float32 or None, T_box_frame 4x4 where the box is rotated)])."""
+        float32, box centre (3,) float32 or None, T_box_frame 4x4 where the box is rotated, the
+        axes thinnest first)])."""
         tol = self.cell_tol_m
         groups: list[tuple[np.ndarray, list, bool]] = []
         if cell.bin is not None:
@@ -182,10 +208,12 @@ class ClassicalSegmenter(Segmenter):
             prepared = []
             for size, T_frame_box in boxes:
                 half = (np.asarray(size) / 2 + tol).astype(np.float32)
-                if np.allclose(T_frame_box[:3, :3], eye):
-                    prepared.append((half, T_frame_box[:3, 3].astype(np.float32), None))
+                # the box's thinnest axis first (a wall's), then the others on the points that pass
+                order = tuple(int(i) for i in np.argsort(half, kind="stable"))
+                if np.abs(T_frame_box[:3, :3] - eye).max() < 1e-9:
+                    prepared.append((half, T_frame_box[:3, 3].astype(np.float32), None, order))
                 else:
-                    prepared.append((half, None, invert(T_frame_box)))
+                    prepared.append((half, None, invert(T_frame_box), order))
             tests.append((invert(T_base_frame) @ T_base_cam, cell.table.height + tol if is_table else None, prepared))
         return tests
 
@@ -197,24 +225,22 @@ class ClassicalSegmenter(Segmenter):
         if tests is None:
             tests = self.cell_tests(T_base_cam, cell)
         hit = np.zeros(len(pc), dtype=bool)
+        cols = np.ascontiguousarray(np.asarray(pc, np.float64).reshape(-1, 3).T)
         # Boxes are tested in the frame they are axis-aligned in (bin boxes in the bin frame,
         # the table in base): one point transform per frame, not one per box; float32 is
         # plenty for a millimetre tolerance and halves the memory traffic.
         for T_frame_cam, below, boxes in tests:
-            q = transform_points(T_frame_cam, pc).astype(np.float32)
-            qx, qy, qz = np.ascontiguousarray(q.T)  # one contiguous row per axis
+            axes = _rows32(T_frame_cam, cols)
             if below is not None:
                 # Anything below the table top (floor, table legs) is not a part.
-                hit |= qz < below
-            axes = (qx, qy, qz)
-            for half, t, T_box_frame in boxes:
+                hit |= axes[2] < below
+            for half, t, T_box_frame, (a, b, c) in boxes:
                 if t is not None:
-                    # The box's thinnest axis first (a wall's), then the others on the points that pass.
-                    a, b, c = np.argsort(half, kind="stable")
                     cand = np.flatnonzero(np.abs(axes[a] - t[a]) <= half[a])
                     cand = cand[np.abs(axes[b][cand] - t[b]) <= half[b]]
                     inside = np.abs(axes[c][cand] - t[c]) <= half[c]
                 else:
+                    q = np.stack(axes, 1)
                     d = transform_points(T_box_frame, q).astype(np.float32)
                     cand = np.flatnonzero(np.abs(d[:, 2]) <= half[2])
                     inside = (np.abs(d[cand, 0]) <= half[0]) & (np.abs(d[cand, 1]) <= half[1])
