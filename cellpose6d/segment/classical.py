@@ -229,11 +229,21 @@ class ClassicalSegmenter(Segmenter):
         # Boxes are tested in the frame they are axis-aligned in (bin boxes in the bin frame,
         # the table in base): one point transform per frame, not one per box; float32 is
         # plenty for a millimetre tolerance and halves the memory traffic.
+        n = cols.shape[1]
         for T_frame_cam, below, boxes in tests:
             axes = _rows32(T_frame_cam, cols)
             if below is not None:
                 # Anything below the table top (floor, table legs) is not a part.
                 hit |= axes[2] < below
+            aligned = [bx for bx in boxes if bx[1] is not None]
+            if len(aligned) > 1 and n * len(aligned) <= 30000:
+                # few points (a growth ring's): all axis-aligned boxes in one broadcast test,
+                # the same comparisons as the per-box cascade below with fewer numpy calls
+                q = np.stack(axes)[None]  # (1, 3, n)
+                t = np.stack([bx[1] for bx in aligned])[:, :, None]
+                half = np.stack([bx[0] for bx in aligned])[:, :, None]
+                hit |= (np.abs(q - t) <= half).all(1).any(0)
+                boxes = [bx for bx in boxes if bx[1] is None]
             for half, t, T_box_frame, (a, b, c) in boxes:
                 if t is not None:
                     cand = np.flatnonzero(np.abs(axes[a] - t[a]) <= half[a])
