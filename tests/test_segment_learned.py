@@ -527,6 +527,36 @@ def test_mirrored_input_is_the_input_of_the_mirrored_frame():
     assert torch.allclose(mirrored_input(mirrored_input(torch.from_numpy(x)[None], "rgbd"), "rgbd")[0], torch.from_numpy(x), atol=1e-6)
 
 
+def test_flipped_inputs_are_the_inputs_of_the_flipped_frames():
+    """Upside down and turned half a turn: the input of the frame flipped so (the principal
+    point at the centre, as a flip about the image centre needs), to 8-bit angle levels and
+    the relative depth's reference."""
+    import torch
+
+    from cellpose6d.segment.centervote import flipped_input
+
+    h, w = 60, 80
+    Kp = CameraIntrinsics(70.0, 70.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    depth = (0.8 + 0.002 * u + 0.001 * v + 0.03 * np.sin(u / 9.0) * np.cos(v / 7.0)).astype(np.float32)
+    rgb = np.random.default_rng(1).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    x, _ = network_input(rgb, depth, Kp, "rgbd")
+    inner = (slice(None), slice(2, -2), slice(2, -2))
+    for fw, fh in ((False, True), (True, True)):
+        sl = (slice(None, None, -1 if fh else 1), slice(None, None, -1 if fw else 1))
+        want, _ = network_input(np.ascontiguousarray(rgb[sl]), np.ascontiguousarray(depth[sl]), Kp, "rgbd")
+        got = flipped_input(torch.from_numpy(x)[None], "rgbd", fw, fh)[0].numpy()
+        d = got[inner] - want[inner]
+        rel = 6  # depth less the median of every third pixel: other pixels once flipped, so a constant apart
+        assert np.abs(np.delete(d, rel, 0)).max() <= 2.0 / 255 + 1e-6
+        assert np.ptp(d[rel]) < 1e-5
+        # the y-angle channel does change (a tilted surface), so the test can fail
+        assert np.abs(got[4] - x[4]).max() > 0.01
+        twice = flipped_input(flipped_input(torch.from_numpy(x)[None], "rgbd", fw, fh), "rgbd", fw, fh)[0]
+        assert torch.allclose(twice, torch.from_numpy(x), atol=1e-6)
+
+
 def test_distractor_frames_are_cached_apart_and_their_pixels_are_background(tmp_path):
     import cv2
 

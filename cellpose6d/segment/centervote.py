@@ -244,15 +244,25 @@ def network_input(rgb: np.ndarray | None, depth: np.ndarray, K: CameraIntrinsics
     return np.concatenate(chans, 0).astype(np.float32, copy=False), zf
 
 
-def mirrored_input(x: torch.Tensor, modality: str) -> torch.Tensor:
-    """The network input (1, C, h, w) of the left-right mirrored image: every channel flipped
-    along w, and the normal's angle to the camera x axis a -> 1 - a (in units of pi), since
-    mirroring negates the normals' x components (0 = undefined stays 0)."""
-    xm = x.flip(-1)
+def flipped_input(x: torch.Tensor, modality: str, flip_w: bool = True, flip_h: bool = False) -> torch.Tensor:
+    """The network input (1, C, h, w) of the image mirrored left-right (``flip_w``) and/or
+    upside down (``flip_h``; both: turned half a turn about the optical axis): every channel
+    flipped, and the normal's angle to each flipped axis a -> 1 - a (in units of pi), since
+    flipping an axis negates the normals' components along it (0 = undefined stays 0)."""
+    dims = [d for d, f in ((-1, flip_w), (-2, flip_h)) if f]
+    xm = x.flip(dims) if dims else x.clone()
     c = 3 if modality == "rgbd" else 0
-    ax = xm[:, c]
-    xm[:, c] = torch.where((xm[:, c:c + 3] == 0).all(1), ax, 1.0 - ax)
+    undefined = (xm[:, c:c + 3] == 0).all(1)
+    for j, f in ((c, flip_w), (c + 1, flip_h)):
+        if f:
+            xm[:, j] = torch.where(undefined, xm[:, j], 1.0 - xm[:, j])
     return xm
+
+
+def mirrored_input(x: torch.Tensor, modality: str) -> torch.Tensor:
+    """The network input (1, C, h, w) of the left-right mirrored image
+    (:func:`flipped_input`)."""
+    return flipped_input(x, modality, True, False)
 
 
 # ------------------------------------------------------------------------------ clustering
@@ -473,6 +483,8 @@ class CenterVoteSegmenter(Segmenter):
             (1 = always the whole frame).
         mirror: the network also sees its input mirrored left-right (:func:`mirrored_input`);
             class probabilities and centre offsets are the mean of both passes.
+        rot180: the network also sees its input turned half a turn (and, with ``mirror``,
+            upside down: four passes); the mean of all passes.
         input_size: (w, h) pixels the network sees, None = the size it was trained at (the
             checkpoint's); a smaller input is faster (the network's cost grows with its
             pixels) and sees the parts smaller (docs/segmentation.md: what it costs).
@@ -485,7 +497,7 @@ class CenterVoteSegmenter(Segmenter):
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
                  cell_tol_m: float = 0.004, min_clearance_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.0,
-                 max_zoom: float = 2.0, mirror: bool = True, input_size: tuple[int, int] | None = None,
+                 max_zoom: float = 2.0, mirror: bool = True, rot180: bool = False, input_size: tuple[int, int] | None = None,
                  threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
@@ -529,6 +541,7 @@ class CenterVoteSegmenter(Segmenter):
             raise InputError(f"need 1 <= max_zoom <= 8, got {max_zoom}")
         self.max_zoom = float(max_zoom)
         self.mirror = bool(mirror)
+        self.rot180 = bool(rot180)
         self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
@@ -601,20 +614,31 @@ class CenterVoteSegmenter(Segmenter):
         rgb, depth, K = resize_frame(frame, self.input_size, roi)
         x, zf = network_input(rgb, depth, K, self.modality)
         xt = torch.from_numpy(x)[None]
-        if not self.mirror:
+        if not self.mirror and not self.rot180:
             logits, off = self._forward(xt, threads)
             probs, off = torch.softmax(logits[0], 0), off[0]
         else:
-            xm = mirrored_input(xt, self.modality)
+            flips = [(False, False)] + [(True, False)] * self.mirror
+            if self.rot180:
+                flips += [(True, True)] + [(False, True)] * self.mirror
+            xs = [xt] + [flipped_input(xt, self.modality, fw, fh) for fw, fh in flips[1:]]
             if self.onnx is None:
-                logits, off = self._forward(torch.cat([xt, xm]), threads)
+                logits, off = self._forward(torch.cat(xs), threads)
             else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
-                (la, oa), (lb, ob) = self.onnx(xt), self.onnx(xm)
-                logits, off = torch.cat([la, lb]), torch.cat([oa, ob])
-            probs = 0.5 * (torch.softmax(logits[0], 0) + torch.softmax(logits[1], 0).flip(-1))
-            om = off[1].flip(-1)
-            om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
-            off = 0.5 * (off[0] + om)
+                runs = [self.onnx(xi) for xi in xs]
+                logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
+            probs, offs = torch.softmax(logits[0], 0), off[0]
+            for k, (fw, fh) in enumerate(flips[1:], 1):
+                dims = [d for d, f in ((-1, fw), (-2, fh)) if f]
+                probs = probs + torch.softmax(logits[k], 0).flip(dims)
+                om = off[k].flip(dims)
+                if fw:
+                    om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
+                if fh:
+                    om[1] = -om[1]  # and an upside-down one's vertical offsets
+                offs = offs + om
+            n = float(len(flips))
+            probs, off = probs / n, offs / n
         fine = None
         if probs.shape[-2:] != off.shape[-2:]:  # a stride-1 class head: votes still at stride 2
             probs, fine = stride2_probs(probs, tuple(off.shape[-2:]))
