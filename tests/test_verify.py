@@ -152,10 +152,41 @@ def test_noisy_instances_are_scored_on_their_averaged_depth(scene):
     shifted = smooth.verify(nframe, insts, [Hypothesis("block", poses[0] @ make_pose(np.eye(3), [0.02, 0, 0]), 1.0, 0)],
                             lib)[0]
     assert shifted.score < avg.score - 0.2
-    # only the noisy instance's own pixels change; below the floor the frame's depth is used as it is
-    vd = smooth.verification_depth(nframe, insts)
+    # without the band only the noisy instance's own pixels change; below the floor the frame's depth is used as it is
+    vd = DepthVerifier(smooth_band_px=0).verification_depth(nframe, insts)
     outside = ~(insts[0].mask | insts[1].mask)
     assert np.array_equal(vd[outside], noisy[outside]) and not np.array_equal(vd[insts[0].mask], noisy[insts[0].mask])
+    # the default band also averages what continues the masks' surfaces, up to 6 px beyond them
+    import cv2
+
+    vb = smooth.verification_depth(nframe, insts)
+    near = cv2.dilate((insts[0].mask | insts[1].mask).astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
+    changed = vb != noisy
+    assert (changed & outside).any() and not (changed & ~near).any()
     assert smooth.verification_depth(frame, insts) is frame.depth  # 1.5 mm < 2.5 mm
     with pytest.raises(InputError, match="smooth_px"):
         DepthVerifier(smooth_px=1.5)
+
+
+def test_continuous_band_grows_across_the_rim_not_onto_a_step_or_a_blocked_pixel():
+    from cellpose6d.verify.depth import continuous_band
+
+    depth = np.full((9, 12), 1.0, np.float32)
+    depth[:, 8:] = 1.05   # a 5 cm step at column 8 (the jump allowed at 1 m is 14 mm)
+    depth[0, 3] = 0.0     # no depth
+    mask = np.zeros((9, 12), bool)
+    mask[3:6, 3:5] = True
+    blocked = np.zeros((9, 12), bool)
+    blocked[4, 2] = True  # another instance's pixel
+    one = continuous_band(depth, mask, blocked, 1)
+    want = mask.copy()
+    want[2, 3:5] = want[6, 3:5] = True   # the 4-neighbours of the mask, one ring
+    want[3, 2] = want[5, 2] = True
+    want[3:6, 5] = True
+    assert np.array_equal(one, want)
+    far = continuous_band(depth, mask, blocked, 20)
+    assert far[:, :8].sum() == 9 * 8 - 1 - 1 and not far[:, 8:].any()  # all of the near plane but the two
+    assert not far[0, 3] and not far[4, 2]
+    assert np.array_equal(continuous_band(depth, mask, blocked, 0), mask)
+    with pytest.raises(InputError, match="smooth_band_px"):
+        DepthVerifier(smooth_band_px=-1)

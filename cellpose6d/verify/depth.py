@@ -54,7 +54,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.transforms import averaged_instance_depth, check_smoothing
+from ..geometry.transforms import averaged_instance_depth, check_smoothing, instance_depth_smoothing
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import grid_slices, projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
@@ -96,6 +96,36 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
 
 
+def continuous_band(depth: np.ndarray, mask: np.ndarray, blocked: np.ndarray, rings: int,
+                    jump_m: float = 0.004, jump_rel: float = 0.01) -> np.ndarray:
+    """(H, W) bool: ``mask`` grown ring by ring, up to ``rings`` times, into the pixels with
+    depth (``depth`` (H, W) m, 0 = none) outside ``blocked`` (H, W) bool whose depth is within
+    ``jump_m + jump_rel * z`` of a 4-neighbour already in: the surface the mask lies on,
+    continued across its rim, not onto a part or floor at another depth."""
+    H, W = depth.shape
+    vs, us = np.nonzero(mask)
+    out = np.array(mask, bool, copy=True)
+    if vs.size == 0 or rings <= 0:
+        return out
+    v0, v1 = max(int(vs.min()) - rings, 0), min(int(vs.max()) + rings + 1, H)
+    u0, u1 = max(int(us.min()) - rings, 0), min(int(us.max()) + rings + 1, W)
+    z = depth[v0:v1, u0:u1].astype(np.float64)
+    reg = out[v0:v1, u0:u1]
+    free = (z > 0) & ~blocked[v0:v1, u0:u1] & ~reg
+    jump = jump_m + jump_rel * z
+    for _ in range(int(rings)):
+        take = np.zeros_like(reg)
+        for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # the neighbour at (v + dv, u + du)
+            a = (slice(max(-dv, 0), reg.shape[0] - max(dv, 0)), slice(max(-du, 0), reg.shape[1] - max(du, 0)))
+            b = (slice(max(dv, 0), reg.shape[0] - max(-dv, 0)), slice(max(du, 0), reg.shape[1] - max(-du, 0)))
+            take[a] |= free[a] & reg[b] & (np.abs(z[a] - z[b]) < jump[a])
+        if not take.any():
+            break
+        reg |= take
+        free &= ~take
+    return out
+
+
 class DepthVerifier:
     """Scores pose hypotheses by depth consistency (see module doc).
 
@@ -123,6 +153,11 @@ class DepthVerifier:
             own pixels in a (2 smooth_px + 1)^2 window where its estimated per-pixel noise is at
             least smooth_min_noise_m m (:meth:`verification_depth`; default 3 x 3 at >= 2.5 mm,
             the product ICP's); smooth_px 0: the depth as measured.
+        smooth_band_px: the averaging also covers the pixels up to this many rings beyond an
+            averaged instance's mask that continue its depth (valid, in no other instance's
+            mask, each within 4 mm + 1 % of depth of a neighbour already taken): a segmenter's
+            mask that misses the rim of its part would otherwise leave a correct pose's
+            silhouette there on the raw, noisy depth (0: the mask's own pixels only).
     """
 
     name = "depth"
@@ -132,7 +167,7 @@ class DepthVerifier:
                  violation_power: float = 1.0, edge_weight: float = EDGE_WEIGHT, edge_margin: float = EDGE_MARGIN,
                  edge_tau_px: float = 4.0, edge_search_px: int = EDGE_SEARCH_PX, edge_crease_deg: float = 30.0,
                  ray_stride: int = 1, class_prior_weight: float = CLASS_PRIOR_WEIGHT, smooth_px: int = SMOOTH_PX,
-                 smooth_min_noise_m: float = SMOOTH_MIN_NOISE_M) -> None:
+                 smooth_min_noise_m: float = SMOOTH_MIN_NOISE_M, smooth_band_px: int = 6) -> None:
         if tau_min_m <= 0 or tau_diam_frac < 0 or sigma_1m < 0 or noise_k < 0:
             raise InputError("DepthVerifier tolerances must be >= 0 (tau_min_m > 0), in metres")
         if not (0.0 <= edge_weight <= 1.0 and 0.0 <= edge_margin <= 1.0 and edge_tau_px > 0
@@ -160,6 +195,10 @@ class DepthVerifier:
         self.class_prior_weight = float(class_prior_weight)
         self.smooth_px, self.smooth_min_noise_m = check_smoothing(smooth_px, smooth_min_noise_m, InputError,
                                                                   "DepthVerifier ")
+        if isinstance(smooth_band_px, bool) or not isinstance(smooth_band_px, (int, np.integer)) \
+                or not 0 <= smooth_band_px <= 32:
+            raise InputError(f"DepthVerifier smooth_band_px must be an integer in [0, 32] pixels, got {smooth_band_px}")
+        self.smooth_band_px = int(smooth_band_px)
 
     # -- one hypothesis -------------------------------------------------------------------
     def score_pose(self, depth: np.ndarray, K: CameraIntrinsics, model: ObjectModel,
@@ -254,11 +293,19 @@ class DepthVerifier:
         if frame.depth is None or self.smooth_px <= 0:
             return frame.depth, set()
         out, ids = None, set()
+        taken = None
         for inst in instances:
             avg = averaged_instance_depth(frame.depth, inst.mask, self.smooth_px, self.smooth_min_noise_m)
             if avg is None:
                 continue
             us, vs, zs = avg
+            if self.smooth_band_px > 0:
+                if taken is None:
+                    taken = np.zeros(frame.depth.shape, np.uint8)
+                    for other in instances:
+                        taken += other.mask.astype(np.uint8)
+                region = continuous_band(frame.depth, inst.mask, taken > inst.mask, self.smooth_band_px)
+                us, vs, zs, _ = instance_depth_smoothing(frame.depth, region, self.smooth_px)
             if out is None:
                 out = frame.depth.copy()
             out[vs, us] = zs
