@@ -236,7 +236,9 @@ class PipelineConfig(_Strict):
     @classmethod
     def fast(cls) -> "PipelineConfig":
         """The learned path made cheaper per frame: the product default's segmenter (``auto``)
-        and pixel-wise fusion network, both on onnxruntime (``backend: onnx``), refined by
+        and pixel-wise fusion network, both on onnxruntime (``backend: onnx``; the segmenter's
+        mirrored pass only where its first pass's mean class confidence is below 0.95:
+        ``tta_below``), refined by
         single-scale point-to-plane ICP (8 iterations in 2 visibility rounds, <= 250 observed
         points on a 4 mm voxel grid; the depth of parts with >= 2.5 mm of per-pixel noise
         averaged over 3 x 3 pixels first, as the product default's ICP does), verification and the collision scene's part silhouettes
@@ -248,7 +250,7 @@ class PipelineConfig(_Strict):
         if not _weights_exist(DEFAULT_ESTIMATOR):
             raise ConfigError(f"the fast configuration needs the {DEFAULT_ESTIMATOR} weights in {WEIGHTS_DIR}; "
                               "expected them there (or use PipelineConfig.classical())")
-        return cls(segmenter=StageConfig(DEFAULT_SEGMENTER, {"backend": "onnx"}),
+        return cls(segmenter=StageConfig(DEFAULT_SEGMENTER, {"backend": "onnx", "network": {"tta_below": 0.95}}),
                    estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004,
                                                    "smooth_px": 1, "smooth_min_noise_m": 0.0025}),

@@ -148,6 +148,30 @@ def test_tiny_training_separates_two_touching_parts_of_one_class(toy_weights):
     assert hits >= 2 and np.mean(recall) >= 0.6
 
 
+def test_confidence_gated_passes_give_the_results_of_the_mode_they_choose(toy_weights):
+    """tta_below 0: one pass (as without mirroring); 1: always both; between: the first pass's
+    mean foreground class probability decides, and the instances are those of the mode chosen."""
+    lib = toy_library()
+
+    def run(**kw):
+        seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, **kw)
+        out = seg.segment(s.frame, lib)
+        return seg.last_passes, [(np.flatnonzero(i.mask).tolist(), i.obj_ids, i.obj_probs, i.score) for i in out]
+
+    s = _toy_sample(np.random.default_rng(7))
+    one, two = run(mirror=False), run()
+    assert one[0] == 1 and two[0] == 2 and one[1] != two[1]  # the mirrored pass changes the result here
+    assert run(tta_below=0.0) == one and run(tta_below=1.0) == two
+    # just above the frame's first-pass confidence: both passes; at it: the first alone
+    seg = CenterVoteSegmenter(modality="rgbd", weights=toy_weights, tta_below=0.999)
+    seg.segment(s.frame, lib)
+    conf = seg.last_confidence
+    assert 0.0 < conf < 0.999 and seg.last_passes == 2
+    assert run(tta_below=min(conf + 1e-6, 1.0)) == two and run(tta_below=conf) == one
+    with pytest.raises(InputError, match="tta_below"):
+        CenterVoteSegmenter(modality="rgbd", weights=toy_weights, tta_below=1.5)
+
+
 def test_frame_of_another_size_is_resized_and_masks_come_back_at_its_resolution(toy_weights):
     import cv2
 

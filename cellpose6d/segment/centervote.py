@@ -485,6 +485,10 @@ class CenterVoteSegmenter(Segmenter):
             class probabilities and centre offsets are the mean of both passes.
         rot180: the network also sees its input turned half a turn (and, with ``mirror``,
             upside down: four passes); the mean of all passes.
+        tta_below: the passes after the first (``mirror``, ``rot180``) run only when the first
+            pass's mean class confidence over its foreground pixels (the top part class's
+            probability among the part classes) is below this (1: always; 0: never).
+            ``last_passes`` and ``last_confidence`` tell what the last frame got.
         input_size: (w, h) pixels the network sees, None = the size it was trained at (the
             checkpoint's); a smaller input is faster (the network's cost grows with its
             pixels) and sees the parts smaller (docs/segmentation.md: what it costs).
@@ -497,7 +501,7 @@ class CenterVoteSegmenter(Segmenter):
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
                  cell_tol_m: float = 0.004, min_clearance_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.0,
-                 max_zoom: float = 2.0, mirror: bool = True, rot180: bool = False, input_size: tuple[int, int] | None = None,
+                 max_zoom: float = 2.0, mirror: bool = True, rot180: bool = False, tta_below: float = 1.0, input_size: tuple[int, int] | None = None,
                  threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
@@ -542,6 +546,11 @@ class CenterVoteSegmenter(Segmenter):
         self.max_zoom = float(max_zoom)
         self.mirror = bool(mirror)
         self.rot180 = bool(rot180)
+        if not 0.0 <= tta_below <= 1.0:
+            raise InputError(f"need 0 <= tta_below <= 1 (a mean class probability), got {tta_below}")
+        self.tta_below = float(tta_below)
+        self.last_passes = 0  # network passes of the last frame
+        self.last_confidence: float | None = None  # the first pass's, where tta_below decided
         self._background = ClassicalSegmenter(background="cell", cell_tol_m=cell_tol_m)
         self._geometry: tuple[np.ndarray, np.ndarray] | None = None
         self.threads = int(threads)
@@ -617,12 +626,28 @@ class CenterVoteSegmenter(Segmenter):
         if not self.mirror and not self.rot180:
             logits, off = self._forward(xt, threads)
             probs, off = torch.softmax(logits[0], 0), off[0]
+            self.last_passes = 1
         else:
             flips = [(False, False)] + [(True, False)] * self.mirror
             if self.rot180:
                 flips += [(True, True)] + [(False, True)] * self.mirror
+            first = None
+            if self.tta_below < 1.0:  # the first pass alone decides whether the others are run
+                first = self._forward(xt, threads)
+                p = torch.softmax(first[0][0], 0)
+                fg = p[0] < 0.5
+                conf = float((p[1:].amax(0)[fg] / (1.0 - p[0][fg])).mean()) if bool(fg.any()) else 1.0
+                self.last_confidence = conf
+                if conf >= self.tta_below:
+                    flips = flips[:1]
+            self.last_passes = len(flips)
             xs = [xt] + [flipped_input(xt, self.modality, fw, fh) for fw, fh in flips[1:]]
-            if self.onnx is None:
+            if first is not None and (len(xs) == 1 or self.onnx is not None):
+                # (torch runs the passes as one batch, as ungated, so that each mode's results
+                # are bitwise its own: the first pass is run again there)
+                runs = [first] + [self._forward(xi, threads) for xi in xs[1:]]
+                logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
+            elif self.onnx is None:
                 logits, off = self._forward(torch.cat(xs), threads)
             else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
                 runs = [self.onnx(xi) for xi in xs]
