@@ -501,8 +501,8 @@ class CenterVoteSegmenter(Segmenter):
                  min_pixels: int = 100, min_class_prob: float = 0.2, top_k: int = 3, min_prob: float = 0.05,
                  cum_prob: float = 0.95, sphere_factor: float = 0.65, min_area_frac: float = 0.12,
                  cell_tol_m: float = 0.004, min_clearance_m: float = 0.004, grow_px: int = 12, hole_bg: float = 0.0,
-                 max_zoom: float = 2.0, mirror: bool = True, rot180: bool = False, tta_below: float = 1.0, input_size: tuple[int, int] | None = None,
-                 threads: int = 0, backend: str = "torch") -> None:
+                 max_zoom: float = 2.0, mirror: bool = True, rot180: bool = False, tta_below: float = 1.0,
+                 input_size: tuple[int, int] | None = None, threads: int = 0, backend: str = "torch") -> None:
         in_channels(modality)
         check_backend(backend, f"centervote-{modality}")
         self.modality = modality
