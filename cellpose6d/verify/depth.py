@@ -281,7 +281,8 @@ class DepthVerifier:
     def verification_depth(self, frame: Frame, instances: list[Instance]) -> np.ndarray | None:
         """The (H, W) float32 depth (m) the hypotheses are scored against: the frame's, or with
         ``smooth_px`` > 0 a copy in which each instance whose estimated per-pixel noise is at
-        least ``smooth_min_noise_m`` has its own pixels' depths replaced by their window means
+        least ``smooth_min_noise_m`` has its own pixels' depths (and, with ``smooth_band_px``,
+        those of :func:`continuous_band` around its mask) replaced by their window means
         (:func:`~cellpose6d.geometry.transforms.averaged_instance_depth`, the averaging and gate
         of the refiners' ``smooth_px``). Where the sensor's noise is comparable to the tolerance,
         a correct pose's inliers are otherwise a coin toss; the averaged depth keeps the
