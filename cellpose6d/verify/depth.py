@@ -302,9 +302,9 @@ class DepthVerifier:
             us, vs, zs = avg
             if self.smooth_band_px > 0:
                 if taken is None:
-                    taken = np.zeros(frame.depth.shape, np.uint8)
+                    taken = np.zeros(frame.depth.shape, np.uint16)
                     for other in instances:
-                        taken += other.mask.astype(np.uint8)
+                        taken += other.mask
                 region = continuous_band(frame.depth, inst.mask, taken > inst.mask, self.smooth_band_px)
                 us, vs, zs, _ = instance_depth_smoothing(frame.depth, region, self.smooth_px)
             if out is None:
