@@ -623,47 +623,43 @@ class CenterVoteSegmenter(Segmenter):
         rgb, depth, K = resize_frame(frame, self.input_size, roi)
         x, zf = network_input(rgb, depth, K, self.modality)
         xt = torch.from_numpy(x)[None]
-        if not self.mirror and not self.rot180:
-            logits, off = self._forward(xt, threads)
-            probs, off = torch.softmax(logits[0], 0), off[0]
-            self.last_passes = 1
-        else:
-            flips = [(False, False)] + [(True, False)] * self.mirror
-            if self.rot180:
-                flips += [(True, True)] + [(False, True)] * self.mirror
-            first = None
-            if self.tta_below < 1.0:  # the first pass alone decides whether the others are run
-                first = self._forward(xt, threads)
-                p = torch.softmax(first[0][0], 0)
-                fg = p[0] < 0.5
-                conf = float((p[1:].amax(0)[fg] / (1.0 - p[0][fg])).mean()) if bool(fg.any()) else 1.0
-                self.last_confidence = conf
-                if conf >= self.tta_below:
-                    flips = flips[:1]
-            self.last_passes = len(flips)
-            xs = [xt] + [flipped_input(xt, self.modality, fw, fh) for fw, fh in flips[1:]]
-            if first is not None and (len(xs) == 1 or self.onnx is not None):
-                # (torch runs the passes as one batch, as ungated, so that each mode's results
-                # are bitwise its own: the first pass is run again there)
-                runs = [first] + [self._forward(xi, threads) for xi in xs[1:]]
-                logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
-            elif self.onnx is None:
-                logits, off = self._forward(torch.cat(xs), threads)
-            else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
-                runs = [self.onnx(xi) for xi in xs]
-                logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
-            probs, offs = torch.softmax(logits[0], 0), off[0]
-            for k, (fw, fh) in enumerate(flips[1:], 1):
-                dims = [d for d, f in ((-1, fw), (-2, fh)) if f]
-                probs = probs + torch.softmax(logits[k], 0).flip(dims)
-                om = off[k].flip(dims)
-                if fw:
-                    om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
-                if fh:
-                    om[1] = -om[1]  # and an upside-down one's vertical offsets
-                offs = offs + om
-            n = float(len(flips))
-            probs, off = probs / n, offs / n
+        flips = [(False, False)] + [(True, False)] * self.mirror
+        if self.rot180:
+            flips += [(True, True)] + [(False, True)] * self.mirror
+        first = None
+        if self.tta_below < 1.0 and len(flips) > 1:  # the first pass alone decides whether the others are run
+            first = self._forward(xt, threads)
+            p = torch.softmax(first[0][0], 0)
+            fg = p[0] < 0.5
+            conf = float((p[1:].amax(0)[fg] / (1.0 - p[0][fg])).mean()) if bool(fg.any()) else 1.0
+            self.last_confidence = conf
+            if conf >= self.tta_below:
+                flips = flips[:1]
+        self.last_passes = len(flips)
+        xs = [xt] + [flipped_input(xt, self.modality, fw, fh) for fw, fh in flips[1:]]
+        if first is not None and (len(xs) == 1 or self.onnx is not None):
+            # (torch runs the passes as one batch, as ungated, so that each mode's results
+            # are bitwise its own: the first pass is run again there)
+            runs = [first] + [self._forward(xi, threads) for xi in xs[1:]]
+            logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
+        elif self.onnx is None:
+            logits, off = self._forward(torch.cat(xs), threads)
+        else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
+            runs = [self.onnx(xi) for xi in xs]
+            logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
+        probs, offs = torch.softmax(logits[0], 0), off[0]
+        for k, (fw, fh) in enumerate(flips[1:], 1):
+            dims = [d for d, f in ((-1, fw), (-2, fh)) if f]
+            probs = probs + torch.softmax(logits[k], 0).flip(dims)
+            om = off[k].flip(dims)
+            if fw:
+                om[0] = -om[0]  # a mirrored image's horizontal offsets point the other way
+            if fh:
+                om[1] = -om[1]  # and an upside-down one's vertical offsets
+            offs = offs + om
+        if len(flips) > 1:
+            probs, offs = probs / float(len(flips)), offs / float(len(flips))
+        off = offs
         fine = None
         if probs.shape[-2:] != off.shape[-2:]:  # a stride-1 class head: votes still at stride 2
             probs, fine = stride2_probs(probs, tuple(off.shape[-2:]))

@@ -54,24 +54,34 @@ def _rows32(T: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
                  for i in range(3))
 
 
+def _box_frames(T_base_cam: np.ndarray, cell) -> list[tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]], bool]]:
+    """The cell's boxes grouped by the frame they are axis-aligned in: [(T_frame_cam 4x4,
+    [(size (3,) m, T_frame_box 4x4)], is the table)], the bin's boxes in the bin's frame and
+    the table's in base, so that points are mapped once per frame, not once per box."""
+    groups = []
+    if cell.bin is not None:
+        T_bin_base = invert(cell.bin.T_base_bin)
+        groups.append((T_bin_base @ T_base_cam, [(sz, T_bin_base @ T) for sz, T in cell.bin.boxes()], False))
+    if cell.table is not None:
+        groups.append((np.asarray(T_base_cam, np.float64), [cell.table.box()], True))
+    return groups
+
+
+def _axis_aligned(T: np.ndarray) -> bool:
+    return bool(np.abs(T[:3, :3] - np.eye(3)).max() < 1e-9)
+
+
 def cell_clearance(pc: np.ndarray, T_base_cam: np.ndarray, cell) -> np.ndarray:
     """(N,) m: the distance of each camera-frame point ``pc`` (N, 3) m to the nearest of the
     cell's bin boxes and table box (0 inside one, and below the table top); float32 inside
     (sub-micrometre here)."""
     cols = np.ascontiguousarray(np.asarray(pc, np.float64).reshape(-1, 3).T)
     d2 = np.full(cols.shape[1], np.inf, np.float32)
-    groups = []  # (T_frame_cam, [(half size, T_frame_box)]): the bin's boxes in the bin's frame
-    if cell.bin is not None:
-        T_bin_base = invert(cell.bin.T_base_bin)
-        groups.append((T_bin_base @ T_base_cam, [(sz, T_bin_base @ T) for sz, T in cell.bin.boxes()]))
-    if cell.table is not None:
-        groups.append((np.asarray(T_base_cam, np.float64), [cell.table.box()]))
-    eye = np.eye(3)
-    for T_frame_cam, boxes in groups:
+    for T_frame_cam, boxes, _ in _box_frames(T_base_cam, cell):
         q = None
         for size, T_frame_box in boxes:
             half = np.asarray(size, np.float32) / 2
-            if np.abs(T_frame_box[:3, :3] - eye).max() < 1e-9:  # axis-aligned there: one transform for all
+            if _axis_aligned(T_frame_box):  # one transform for all the frame's boxes
                 if q is None:
                     q = _rows32(T_frame_cam, cols)
                 c = T_frame_box[:3, 3].astype(np.float32)
@@ -196,25 +206,18 @@ class ClassicalSegmenter(Segmenter):
         float32, box centre (3,) float32 or None, T_box_frame 4x4 where the box is rotated, the
         axes thinnest first)])."""
         tol = self.cell_tol_m
-        groups: list[tuple[np.ndarray, list, bool]] = []
-        if cell.bin is not None:
-            T_bin_base = invert(cell.bin.T_base_bin)
-            groups.append((cell.bin.T_base_bin, [(sz, T_bin_base @ T) for sz, T in cell.bin.boxes()], False))
-        if cell.table is not None:
-            groups.append((np.eye(4), [cell.table.box()], True))
-        eye = np.eye(3)
         tests = []
-        for T_base_frame, boxes, is_table in groups:
+        for T_frame_cam, boxes, is_table in _box_frames(T_base_cam, cell):
             prepared = []
             for size, T_frame_box in boxes:
                 half = (np.asarray(size) / 2 + tol).astype(np.float32)
                 # the box's thinnest axis first (a wall's), then the others on the points that pass
                 order = tuple(int(i) for i in np.argsort(half, kind="stable"))
-                if np.abs(T_frame_box[:3, :3] - eye).max() < 1e-9:
+                if _axis_aligned(T_frame_box):
                     prepared.append((half, T_frame_box[:3, 3].astype(np.float32), None, order))
                 else:
                     prepared.append((half, None, invert(T_frame_box), order))
-            tests.append((invert(T_base_frame) @ T_base_cam, cell.table.height + tol if is_table else None, prepared))
+            tests.append((T_frame_cam, cell.table.height + tol if is_table else None, prepared))
         return tests
 
     def cell_hits(self, pc: np.ndarray, T_base_cam: np.ndarray | None = None, cell=None,
