@@ -213,6 +213,12 @@ class PipelineConfig(_Strict):
     # library object; with max_candidates > 0 only the best few (by estimator score) are refined
     # and verified. 0 = all.
     max_candidates: int = Field(0, ge=0)
+    # Where the segmenter leaves an instance's class open (several ranked classes with their
+    # probabilities), estimate its further classes only where they could still be chosen over
+    # its best class's verified pose (Pipeline._classes_that_can_win: the same choice, less
+    # work); False: every class of every instance. Used where the verifier's choice is its
+    # depth score plus class prior alone (no colour-edge term) and max_candidates is 0.
+    prune_classes: bool = True
     num_threads: int = Field(2, ge=1, le=256)
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
 

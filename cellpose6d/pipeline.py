@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Iterator
 
@@ -53,6 +54,11 @@ def _load_objects(objects: ObjectLibrary | str | Path | list) -> ObjectLibrary:
     if isinstance(objects, (list, tuple)):  # names of built-in parts
         return load_library("builtin").subset(list(objects))
     return load_library(str(objects))
+
+
+def _ranked_classes(inst: Instance) -> bool:
+    """The instance names several classes, each with its probability."""
+    return len(inst.obj_ids) > 1 and len(inst.obj_probs) == len(inst.obj_ids)
 
 
 def _exclusive(method):
@@ -214,9 +220,13 @@ class Pipeline:
             if time_budget_ms is not None:
                 return self._run_within(frame, insts, T, t_start + float(time_budget_ms) / 1e3,
                                         float(time_budget_ms))
-            hyps = self.estimate(frame, insts, timings=T)
-            hyps = self.refine(frame, insts, hyps, timings=T)
-            chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
+            if self._prunes_classes(frame, insts):
+                hyps, scores = self._classes_that_can_win(frame, insts, T)
+                chosen = self.verify_and_choose(frame, insts, hyps, timings=T, scores=scores)
+            else:
+                hyps = self.estimate(frame, insts, timings=T)
+                hyps = self.refine(frame, insts, hyps, timings=T)
+                chosen = self.verify_and_choose(frame, insts, hyps, timings=T)
             return self.collide(frame, insts, chosen, timings=T)
 
     def prepare(self, frame: Frame, instances: list[Instance] | None = None
@@ -266,15 +276,16 @@ class Pipeline:
             return self.refiner.refine(frame, instances, hyps, self.library)
 
     def verify_and_choose(self, frame: Frame, instances: list[Instance], hyps: list[Hypothesis],
-                          timings: dict[str, float] | None = None, deadline: float | None = None
-                          ) -> list[tuple[Hypothesis, VerifyScores]]:
+                          timings: dict[str, float] | None = None, deadline: float | None = None,
+                          scores: list[VerifyScores] | None = None) -> list[tuple[Hypothesis, VerifyScores]]:
         """One (hypothesis, verification) per instance: the best verified one (by estimator
         score without a verifier); with ``flip_challenge`` each chosen pose then contends with
         its flips (timed as ``flips``; see ``_flip_challenge``); instances whose pose sees
         through the model on more than ``fallback_max_violation`` of its pixels get the
         fallback's second opinion (timed as ``fallback``), unless ``time.perf_counter()`` is
         past ``deadline`` by then (those hypotheses get ``extras["second_opinion_skipped"]``;
-        a skipped flip challenge: ``extras["flip_challenge_skipped"]``)."""
+        a skipped flip challenge: ``extras["flip_challenge_skipped"]``). ``scores``: the
+        verifier's scores of ``hyps`` where already taken (not verified again)."""
         from .verify.depth import best_per_instance
 
         if self.verifier is not None and frame.depth is None:  # RGB only: nothing to verify against
@@ -284,8 +295,9 @@ class Pipeline:
                 h.notes.append("verification skipped: the frame has no depth (RGB only); not grasp-ready")
             return chosen
         with _timer(timings, "verify"):
-            scores = (self.verifier.verify(frame, instances, hyps, self.library) if self.verifier is not None
-                      else [VerifyScores(score=h.score) for h in hyps])
+            if scores is None:
+                scores = (self.verifier.verify(frame, instances, hyps, self.library) if self.verifier is not None
+                          else [VerifyScores(score=h.score) for h in hyps])
             chosen = (self.verifier.choose_best(frame, instances, hyps, self.library, scores)
                       if self.verifier is not None else best_per_instance(hyps, scores))
         if self.config.flip_challenge and self.verifier is not None:
@@ -351,6 +363,62 @@ class Pipeline:
             results.append(r)
         results.sort(key=lambda r: (not r.grasp_ready, -r.score))
         return results
+
+    def _prunes_classes(self, frame: Frame, insts: list[Instance]) -> bool:
+        """Whether this call estimates an instance's further classes only where they can still
+        win (``PipelineConfig.prune_classes``; :meth:`_classes_that_can_win`): the choice must
+        be the depth verifier's score plus its class prior alone (no colour-edge term, no
+        estimator-score cut of the candidates) and some instance must name several classes
+        with their probabilities."""
+        v = self.verifier
+        return (self.config.prune_classes and v is not None and frame.depth is not None
+                and self.config.max_candidates == 0 and getattr(v, "class_prior_weight", 0.0) > 0.0
+                and (getattr(v, "edge_weight", 1.0) <= 0.0 or frame.rgb is None)
+                and any(_ranked_classes(i) for i in insts))
+
+    def _classes_that_can_win(self, frame: Frame, insts: list[Instance], T: dict[str, float]
+                              ) -> tuple[list[Hypothesis], list[VerifyScores]]:
+        """(hypotheses, their verifier scores) of ``insts``: each instance's best class is
+        estimated, refined and verified first; its other classes only where they could still
+        be chosen. The verifier picks the hypothesis of highest ``score + w ln p`` (``w`` its
+        ``class_prior_weight``, ``p`` the class's probability, floored at 1e-3; ties by
+        estimator score) and a score is at most 1, so a class whose ``1 + w ln p`` is below the
+        best value reached already cannot win: dropping it leaves the choice, the second
+        opinion's and the flip challenge's as they were (the second opinion and the flips
+        only add hypotheses of the classes already chosen). Saves the estimate, refine and
+        verify work of the unlikely classes of confidently segmented parts."""
+        w = float(self.verifier.class_prior_weight)
+
+        def prior(p: float) -> float:
+            return w * float(np.log(max(p, 1e-3)))
+
+        first = [replace(i, obj_ids=i.obj_ids[:1], obj_probs=i.obj_probs[:1]) if _ranked_classes(i) else i
+                 for i in insts]
+        hyps = self.estimate(frame, first, timings=T)
+        hyps = self.refine(frame, first, hyps, timings=T)
+        with _timer(T, "verify"):
+            scores = self.verifier.verify(frame, insts, hyps, self.library)
+        probs = {i.instance_id: dict(zip(i.obj_ids, i.obj_probs)) for i in insts if _ranked_classes(i)}
+        reached: dict[int, float] = {}
+        for h, s in zip(hyps, scores):
+            if h.instance_id in probs:
+                v = s.score + prior(probs[h.instance_id].get(h.obj_id, 0.0))
+                reached[h.instance_id] = max(reached.get(h.instance_id, -np.inf), v)
+        rest = []
+        for i in insts:
+            if i.instance_id not in probs:
+                continue
+            best = reached.get(i.instance_id, -np.inf)
+            keep = [(c, p) for c, p in zip(i.obj_ids[1:], i.obj_probs[1:]) if 1.0 + prior(p) >= best]
+            if keep:
+                rest.append(replace(i, obj_ids=[c for c, _ in keep], obj_probs=[p for _, p in keep]))
+        if rest:
+            more = self.estimate(frame, rest, timings=T)
+            more = self.refine(frame, rest, more, timings=T)
+            with _timer(T, "verify"):
+                scores = scores + self.verifier.verify(frame, insts, more, self.library)
+            hyps = hyps + more
+        return hyps, scores
 
     def _run_within(self, frame: Frame, insts: list[Instance], T: dict[str, float], deadline: float,
                     budget_ms: float) -> list[PoseResult]:

@@ -284,6 +284,10 @@ class Instance:
         if self.obj_probs and len(self.obj_probs) != len(self.obj_ids):
             raise InputError(f"obj_probs has {len(self.obj_probs)} entries for {len(self.obj_ids)} obj_ids; "
                              "expected one probability per candidate (or none)")
+        if self.obj_probs and not all(isinstance(q, (int, float, np.integer, np.floating)) and 0.0 <= float(q) <= 1.0
+                                      for q in self.obj_probs):
+            raise InputError(f"obj_probs must be probabilities in [0, 1], got {list(self.obj_probs)!r}")
+        self.obj_probs = [float(q) for q in self.obj_probs]
 
     @property
     def bbox(self) -> tuple[int, int, int, int]:

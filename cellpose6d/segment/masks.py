@@ -75,7 +75,8 @@ class GivenMasksSegmenter(Segmenter):
     def _to_instance(self, g, i: int, frame: Frame, library: ObjectLibrary) -> Instance:
         if isinstance(g, Instance):
             inst = Instance(mask=_check_mask(g.mask, frame, i), obj_ids=list(g.obj_ids), score=g.score,
-                            source=g.source or self.source, instance_id=g.instance_id)
+                            source=g.source or self.source, instance_id=g.instance_id,
+                            obj_probs=list(g.obj_probs))  # a detector's class probabilities, as the segmenter's
             for o in inst.obj_ids:
                 library[o]  # unknown names raise UnknownObjectError now, not in a later stage
             return inst
