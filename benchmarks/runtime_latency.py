@@ -7,7 +7,7 @@ printed with the figures; ``cpu`` is the process CPU time per call (all threads)
 
     python benchmarks/runtime_latency.py [--config product|fast|classical] [--masks gt|auto]
         [--parts 6] [--calls 100] [--threads 2] [--budgets 50 100 200] [--profile 25] [--out result.json]
-        [--max-free-grasps N]
+        [--max-free-grasps N] [--set '{"prune_classes": false}']
 """
 from __future__ import annotations
 
@@ -46,6 +46,8 @@ def build(args, library=None):
     if args.masks == "gt":
         cfg = cfg.replace(segmenter="gt")
     cfg = cfg.replace(num_threads=args.threads)
+    if getattr(args, "set", None):
+        cfg = cfg.replace(**json.loads(args.set))
     if getattr(args, "max_free_grasps", None) is not None:
         cfg = cfg.replace(grasps={**cfg.grasps.model_dump(), "max_free_grasps": args.max_free_grasps})
     given, _ = gt_instances(s, lib, min_px=100)
@@ -90,6 +92,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--max-free-grasps", type=int, default=None,
                     help="set the config's grasps.max_free_grasps (the lazy grasp check)")
+    ap.add_argument("--set", default=None, help='further PipelineConfig fields as JSON, e.g. \'{"prune_classes": false}\'')
     ap.add_argument("--profile", type=int, default=0, help="print the top-N functions (cumulative) of the warm calls")
     ap.add_argument("--budgets", type=float, nargs="*", default=[],
                     help="also call with these time_budget_ms: wall time, parts returned, timed_out")

@@ -386,7 +386,9 @@ class Pipeline:
         best value reached already cannot win: dropping it leaves the choice, the second
         opinion's and the flip challenge's as they were (the second opinion and the flips
         only add hypotheses of the classes already chosen). Saves the estimate, refine and
-        verify work of the unlikely classes of confidently segmented parts."""
+        verify work of the unlikely classes of confidently segmented parts. A batched network
+        then sees fewer crops per batch, which may move its outputs in the last bits (still
+        deterministic per setting)."""
         w = float(self.verifier.class_prior_weight)
 
         def prior(p: float) -> float:

@@ -1,6 +1,7 @@
 """An instance's unlikely classes are estimated only where they could still be chosen
-(``PipelineConfig.prune_classes``): the results are bitwise those of estimating every class,
-and a class that cannot win is never estimated."""
+(``PipelineConfig.prune_classes``): the same choices as estimating every class (the poses
+within float rounding: the networks then run on fewer crops per batch), and a class that
+cannot win is never estimated."""
 from __future__ import annotations
 
 import numpy as np
@@ -23,7 +24,7 @@ def _with_classes(inst: Instance, ids: list[str], probs: list[float]) -> Instanc
     return Instance(mask=inst.mask, obj_ids=ids, obj_probs=probs, instance_id=inst.instance_id, source="detector")
 
 
-def test_pruned_classes_give_the_same_results_bitwise():
+def test_pruned_classes_give_the_same_choices():
     lib = load_builtin()
     s = next(iter(iter_synth_frames(lib, n_frames=1, seed=23, config=SynthConfig(min_parts=4, max_parts=4))))
     cell = default_cell().with_camera(s.frame.intrinsics, s.frame.T_base_cam)
@@ -51,9 +52,12 @@ def test_pruned_classes_give_the_same_results_bitwise():
     (pruned, seen_p), (full, seen_f) = runs[True], runs[False]
     assert len(pruned) == len(full) == len(given)
     for a, b in zip(pruned, full):
-        assert (a.instance_id, a.obj_id, a.score, a.grasp_ready) == (b.instance_id, b.obj_id, b.score, b.grasp_ready)
-        assert np.array_equal(a.T_cam_obj, b.T_cam_obj)
-        assert [g.T_cam_tcp.tobytes() for g in a.grasps] == [g.T_cam_tcp.tobytes() for g in b.grasps]
+        assert (a.instance_id, a.obj_id, a.grasp_ready, len(a.grasps)) == (b.instance_id, b.obj_id, b.grasp_ready,
+                                                                             len(b.grasps))
+        assert abs(a.score - b.score) < 1e-6
+        np.testing.assert_allclose(a.T_cam_obj, b.T_cam_obj, atol=1e-6)
+        for g, h in zip(a.grasps, b.grasps):
+            np.testing.assert_allclose(g.T_cam_tcp, h.T_cam_tcp, atol=1e-6)
     by_id = {r.instance_id: r for r in pruned}
     assert by_id[given[0].instance_id].obj_id == true[0] and by_id[given[0].instance_id].score > 0.5
     assert (given[0].instance_id, other[0]) in seen_f and (given[0].instance_id, other[0]) not in seen_p
