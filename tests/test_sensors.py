@@ -152,6 +152,25 @@ def test_stereo_fattens_the_near_surface_into_the_background():
     np.testing.assert_array_equal(fatten_edges(z, 0, 0.01), z)
 
 
+def test_stereo_noise_does_not_fatten_a_flat_surface():
+    # Fattening is decided on the scene's depth edges, not on the noise: a noisy plane keeps its
+    # depth (the noise alone would make a pixel's 5 x 5 neighbourhood hold one 1 cm nearer often)
+    rng = np.random.default_rng(3)
+    plane = np.full((120, 160), 1.1, np.float32)
+    off = DepthNoiseConfig().all_off()
+    cfg = dataclasses.replace(StereoConfig(), disparity_sigma_px=0.3, occlusion=False, textureless=False)
+    grey = np.full(plane.shape, 100.0, np.float32)
+    out = apply_sensor("stereo", plane, FRONT, K, np.ones(plane.shape, np.float32), grey, off, cfg, rng)
+    sigma = 1.1 ** 2 * 0.3 / (500.0 * 0.05)  # m
+    assert abs(float(np.median(out[out > 0])) - 1.1) < 0.1 * sigma
+    # a true edge still fattens: the box grows by fatten_px into the background, at the box's depth
+    z = box_scene()
+    out = apply_sensor("stereo", z, FRONT, K, np.ones(z.shape, np.float32), grey, off,
+                       dataclasses.replace(cfg, disparity_sigma_px=0.0, subpixel=0.0), rng)
+    np.testing.assert_allclose(out[38:82, 48:62], 1.0, atol=1e-6)
+    np.testing.assert_allclose(out[:30], 2.0, atol=1e-6)
+
+
 def test_textureless_holes_need_no_texture_and_no_pattern():
     cfg = StereoConfig(projector_x_m=0.0)
     z = np.full((120, 160), 2.0, np.float32)
@@ -226,7 +245,8 @@ def test_each_model_is_deterministic_per_seed(model):
     assert not np.array_equal(run[0], run[2])
     valid = run[0] > 0
     assert 0.5 < valid.mean() < 1.0  # some artefact removes depth, most survives
-    assert np.abs(run[0][valid] - z[valid]).max() < 1.01  # nothing outside the scene's depth range
+    # nothing outside the scene's depth range, but for the noise
+    assert z.min() - 0.08 < run[0][valid].min() and run[0][valid].max() < z.max() + 0.08
 
 
 def test_mixed_draws_models_by_weight_and_config_errors():

@@ -292,8 +292,11 @@ def apply_stereo(depth: np.ndarray, normals: np.ndarray, K: CameraIntrinsics, al
     """Active stereo: disparity-domain noise and rounding, edge fattening, left-right occlusion
     and textureless holes, the basic model's grazing / holes, range limits. ``grey`` (H, W):
     the image the matcher sees (0..255)."""
-    z = stereo_depth(depth, K, cfg.baseline_m, cfg.disparity_sigma_px, cfg.subpixel, rng)
-    z = fatten_edges(z, cfg.fatten_px, cfg.fatten_jump_m)
+    # Fattening follows the scene's depth edges, so it is decided on the true depth: after the
+    # noise it would fire on the noise itself and pull every noisy surface towards its nearest
+    # neighbours (a centimetre nearer at 1 m with the randomised look's disparity noise).
+    z = fatten_edges(depth, cfg.fatten_px, cfg.fatten_jump_m)
+    z = stereo_depth(z, K, cfg.baseline_m, cfg.disparity_sigma_px, cfg.subpixel, rng)
     drop = _base_dropout(depth, normals, K, base, rng)
     if cfg.occlusion:
         drop |= emitter_shadow(depth, K, cfg.baseline_m)
