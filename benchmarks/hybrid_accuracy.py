@@ -52,6 +52,8 @@ def main() -> int:
     ap.add_argument("--synth-config", default=None, help="YAML of SynthConfig fields on top of the layout's config")
     ap.add_argument("--look", choices=("default", "randomised", "heldout"), default="default",
                     help="pile look: the generator's default, SynthConfig.randomised(), or heldout_look_config()")
+    ap.add_argument("--set", default=None, help='with --configs: further PipelineConfig fields as JSON, e.g. '
+                                                '\'{"second_opinion_turns": 0}\'')
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -93,7 +95,8 @@ def main() -> int:
             fallback_max_violation=tau, **off)
     if args.configs:
         off.pop("refiner")
-        configs = {name: PipelineConfig.named(name).replace(**off) for name in args.configs}
+        extra = json.loads(args.set) if args.set else {}
+        configs = {name: PipelineConfig.named(name).replace(**off, **extra) for name in args.configs}
     table = {}
     for name, cfg in configs.items():
         pipe = Pipeline(lib, None, cfg)

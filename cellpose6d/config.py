@@ -206,6 +206,11 @@ class PipelineConfig(_Strict):
     # half-turn flips do not settle them; False: flips only (those parts stay low-scored,
     # never grasp-ready; the fallback still handles instances the main estimator fails on).
     second_opinion_fallback: bool = True
+    # The second opinion also offers each such part's other look-alike turns (rotations mapping
+    # its principal axes onto each other: quarter turns, half-turns about diagonals;
+    # estimate/hypotheses.lookalike_turns): this many per part, those that verify best before
+    # refinement, are refined beside its half-turn flips. 0: the flips only.
+    second_opinion_turns: int = Field(2, ge=0, le=24)
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     collision: CollisionConfig = Field(default_factory=CollisionConfig)
     grasps: GraspConfig = Field(default_factory=GraspConfig)
@@ -250,7 +255,7 @@ class PipelineConfig(_Strict):
         averaged over 3 x 3 pixels first, as the product default's ICP does), verification and the collision scene's part silhouettes
         ray-cast on every second pixel row and column (a quarter of the rays), and a second
         opinion of half-turn flips only (no FPFH + RANSAC) for parts whose pose sees through
-        the model on > 30 % of its pixels. The grasp filter is the product default's. Needs the
+        the model on > 30 % of its pixels (not its other look-alike turns). The grasp filter is the product default's. Needs the
         estimator's weights (else ConfigError here) and onnxruntime (else ConfigError when the
         Pipeline is built). Latency and accuracy against the product default: docs/runtime.md."""
         if not _weights_exist(DEFAULT_ESTIMATOR):
@@ -260,7 +265,7 @@ class PipelineConfig(_Strict):
                    estimator=StageConfig(DEFAULT_ESTIMATOR, {"backend": "onnx"}),
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004,
                                                    "smooth_px": 1, "smooth_min_noise_m": 0.0025}),
-                   fallback_max_violation=0.3, second_opinion_fallback=False,
+                   fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=0,
                    verify=VerifyConfig(params={"ray_stride": 2}),
                    collision=CollisionConfig(params={"render_stride": 2}))
 

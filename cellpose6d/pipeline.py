@@ -707,7 +707,8 @@ class Pipeline:
         """Second opinion for the instances whose chosen pose violates free space by more
         than ``fallback_max_violation``, cheapest first: the half-turn flips of that pose
         about the part's principal axes (a partial view fits a part turned round almost as
-        well), refined and verified; for the instances still above the threshold, the
+        well) and the ``second_opinion_turns`` of its other look-alike turns that verify best
+        unrefined, refined and verified; for the instances still above the threshold, the
         fallback estimator's hypotheses, verified as they come (polished), the best
         ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
         ends the search for an instance when its violation is at most
@@ -715,20 +716,26 @@ class Pipeline:
         skip straight to the fallback; with ``second_opinion_fallback`` off the flips are the
         whole second opinion). The best verified hypothesis per instance wins
         (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
-        from .estimate.hypotheses import plausible_flips
+        from .estimate.hypotheses import lookalike_turns, plausible_flips
 
         tau = float(self.config.fallback_max_violation)
         bad = {h.instance_id: vs.free_space_violation for h, vs in chosen if vs.free_space_violation > tau}
         if not bad:
             return chosen
         hyps, scores = list(hyps), list(scores)
-        flips = []
+        flips, turns = [], []
         for h, vs in chosen:
             if h.instance_id in bad and not h.extras.get("flips_offered"):
+                note = (f"of the pose that saw through the model on {vs.free_space_violation:.0%} of its pixels "
+                        f"(> {tau:.0%})")
                 for label, F in plausible_flips(self.library[h.obj_id]):
-                    flips.append(flipped(h, F, f"second opinion: {label} of the pose that saw through the model "
-                                               f"on {vs.free_space_violation:.0%} of its pixels (> {tau:.0%})",
-                                         second_opinion=label))
+                    flips.append(flipped(h, F, f"second opinion: {label} {note}", second_opinion=label))
+                if self.config.second_opinion_turns > 0:
+                    for label, F in lookalike_turns(self.library[h.obj_id]):
+                        turns.append(flipped(h, F, f"second opinion: {label} {note}", second_opinion=label))
+        if turns:  # the look-alike turns that verify best as they are (cheap) go on to be refined
+            pre = self.verifier.verify(frame, insts, turns, self.library)
+            flips += top_candidates(turns, self.config.second_opinion_turns, key=lambda k: (-pre[k].score, k))
         if flips:
             flips = self.refiner.refine(frame, insts, flips, self.library)
             hyps += flips

@@ -1,5 +1,6 @@
-"""Alternative pose hypotheses of one part: 180-degree flips about its principal axes and
-the distinct modes of several registrations, for verification to choose between.
+"""Alternative pose hypotheses of one part: 180-degree flips about its principal axes, the
+other look-alike turns that map those axes onto each other, and the distinct modes of several
+registrations, for verification to choose between.
 
 A partial depth view of a box, a can or any elongated part fits almost equally well the
 right way round and turned half a turn about one of its principal axes: the visible surface
@@ -115,6 +116,63 @@ def plausible_flips(model: ObjectModel, max_mismatch: float = 0.1, n_points: int
                     out.append((label, F))
         c[key] = out
     return c[key]
+
+
+def lookalike_turns(model: ObjectModel, max_mismatch: float = 0.1, n_points: int = 4000
+                    ) -> list[tuple[str, np.ndarray]]:
+    """[(name, F 4x4 object-frame turn)] of the rotations that map the model's principal axes
+    onto each other (the 24 of a cube, about its surface centroid) other than the identity and
+    the half-turns about single axes (:func:`plausible_flips`), that look alike (mean mismatch
+    < ``max_mismatch`` x diameter) and are not declared symmetries, most alike first; of turns
+    that differ by a declared symmetry only the first is kept. A part whose two extents are
+    alike (a housing's length and width, an L bracket's legs) fits a partial view turned a
+    quarter about its third axis, or half a turn about a diagonal, almost as well as the right
+    way round. Names: "turn-DEG-AXIS", the axis in principal components (e.g.
+    "turn-180-major+minor"); cached per model."""
+    c = model_cache(model)
+    key = ("lookalike_turns", float(max_mismatch), int(n_points))
+    if key not in c:
+        pts, _ = dense_model_points(model, n_points)
+        centre, axes, _ = principal_axes(pts)
+        found = []
+        for perm in _PERMUTATIONS:
+            for signs in _SIGNS:
+                M = np.zeros((3, 3))
+                M[np.arange(3), perm] = signs
+                if np.linalg.det(M) < 0 or np.trace(M) >= 3 or (perm == (0, 1, 2) and np.trace(M) == -1):
+                    continue  # a reflection, the identity, or a half-turn about one axis
+                F = _about(axes @ M @ axes.T, centre)
+                if is_declared_symmetry(model, F):
+                    continue
+                mm = flip_mismatch(pts, F)
+                if mm < max_mismatch * model.diameter:
+                    found.append((mm, _turn_name(M), F))
+        found.sort(key=lambda x: x[0])
+        out: list[tuple[str, np.ndarray]] = []
+        for _, name, F in found:
+            if not any(is_declared_symmetry(model, np.linalg.inv(G) @ F) for _, G in out):
+                out.append((name, F))
+        c[key] = out
+    return c[key]
+
+
+_PERMUTATIONS = [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+_SIGNS = [(a, b, d) for a in (1, -1) for b in (1, -1) for d in (1, -1)]
+
+
+def _turn_name(M: np.ndarray) -> str:
+    """"turn-DEG-AXIS" of a rotation M (3x3, a signed permutation) in principal coordinates."""
+    deg = int(round(np.degrees(np.arccos(np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0)))))
+    if deg == 180:
+        w, V = np.linalg.eigh(M + M.T)
+        a = V[:, -1]
+    else:
+        a = np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    a = a / np.abs(a).max()
+    if a[np.argmax(np.abs(a) > 0.5)] < 0:  # the axis's first component positive; the angle's sign follows
+        a, deg = -a, (360 - deg) % 360 or 180
+    parts = [("+" if v > 0 else "-") + n for v, n in zip(a, AXIS_NAMES) if abs(v) > 0.5]
+    return f"turn-{deg}-" + "".join(parts).lstrip("+")
 
 
 def pose_distance(model: ObjectModel, Ta: np.ndarray, Tb: np.ndarray) -> float:
