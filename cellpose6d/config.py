@@ -211,6 +211,10 @@ class PipelineConfig(_Strict):
     # estimate/hypotheses.lookalike_turns): this many per part, those that verify best before
     # refinement, are refined beside its half-turn flips. 0: the flips only.
     second_opinion_turns: int = Field(2, ge=0, le=24)
+    # Also give the second opinion to a part whose chosen pose verifies below this score (it
+    # may explain too little of its mask without seeing through the model); None: only by
+    # fallback_max_violation. Figures: docs/benchmarks.md, "Second opinion".
+    second_opinion_below_score: float | None = Field(0.6, ge=0.0, le=1.0)
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     collision: CollisionConfig = Field(default_factory=CollisionConfig)
     grasps: GraspConfig = Field(default_factory=GraspConfig)
@@ -266,6 +270,7 @@ class PipelineConfig(_Strict):
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004,
                                                    "smooth_px": 1, "smooth_min_noise_m": 0.0025}),
                    fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=0,
+                   second_opinion_below_score=None,
                    verify=VerifyConfig(params={"ray_stride": 2}),
                    collision=CollisionConfig(params={"render_stride": 2}))
 

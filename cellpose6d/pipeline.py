@@ -304,12 +304,11 @@ class Pipeline:
             with _timer(timings, "flips"):
                 hyps, scores, chosen = self._flip_challenge(frame, instances, hyps, scores, chosen, deadline)
         if self.fallback is not None and self.config.fallback_max_violation is not None and self.verifier is not None:
-            tau = float(self.config.fallback_max_violation)
-            n_bad = sum(vs.free_space_violation > tau for _, vs in chosen)
+            n_bad = sum(self._doubt(vs) is not None for _, vs in chosen)
             if n_bad and deadline is not None and \
                     time.perf_counter() + n_bad * self._part_s.get("fallback", 0.0) >= deadline:
                 for h, vs in chosen:
-                    if vs.free_space_violation > tau:
+                    if self._doubt(vs) is not None:
                         h.extras["second_opinion_skipped"] = True
                 return chosen
             t0 = time.perf_counter()
@@ -701,6 +700,18 @@ class Pipeline:
         self._part_s["flips"] = (time.perf_counter() - t0) / len(todo)
         return hyps, scores, chosen
 
+    def _doubt(self, vs: VerifyScores) -> str | None:
+        """Why a chosen pose gets the second opinion (None: it does not): it sees through the
+        model on more than ``fallback_max_violation`` of its pixels, or verifies below
+        ``second_opinion_below_score``."""
+        tau = float(self.config.fallback_max_violation)
+        if vs.free_space_violation > tau:
+            return f"saw through the model on {vs.free_space_violation:.0%} of its pixels (> {tau:.0%})"
+        floor = self.config.second_opinion_below_score
+        if floor is not None and vs.score < floor:
+            return f"verified at {vs.score:.2f} (< {floor:.2f})"
+        return None
+
     def _verified_fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
                            scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
                            ) -> list[tuple[Hypothesis, VerifyScores]]:
@@ -718,16 +729,14 @@ class Pipeline:
         (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
         from .estimate.hypotheses import lookalike_turns, plausible_flips
 
-        tau = float(self.config.fallback_max_violation)
-        bad = {h.instance_id: vs.free_space_violation for h, vs in chosen if vs.free_space_violation > tau}
+        bad = {h.instance_id: why for h, vs in chosen if (why := self._doubt(vs)) is not None}
         if not bad:
             return chosen
         hyps, scores = list(hyps), list(scores)
         flips, turns = [], []
         for h, vs in chosen:
             if h.instance_id in bad and not h.extras.get("flips_offered"):
-                note = (f"of the pose that saw through the model on {vs.free_space_violation:.0%} of its pixels "
-                        f"(> {tau:.0%})")
+                note = f"of the pose that {bad[h.instance_id]}"
                 for label, F in plausible_flips(self.library[h.obj_id]):
                     flips.append(flipped(h, F, f"second opinion: {label} {note}", second_opinion=label))
                 if self.config.second_opinion_turns > 0:
@@ -743,8 +752,10 @@ class Pipeline:
             chosen = self.verifier.choose_best(frame, insts, hyps, self.library, scores)
             # A flip ends the search only when it explains the view as a true pose does; a
             # half-right flip (violation between that and tau) still gets the fallback.
+            floor = self.config.second_opinion_below_score
             bad = {h.instance_id: bad[h.instance_id] for h, vs in chosen
-                   if h.instance_id in bad and vs.free_space_violation > SECOND_OPINION_FLIP_MAX_VIOLATION}
+                   if h.instance_id in bad and (vs.free_space_violation > SECOND_OPINION_FLIP_MAX_VIOLATION
+                                                or (floor is not None and vs.score < floor))}
             if not bad:
                 return chosen
         if not self.config.second_opinion_fallback:
@@ -757,8 +768,7 @@ class Pipeline:
         best = top_candidates(extra, SECOND_OPINION_REFINED, key=lambda k: (-pre[k].score, -extra[k].score))
         extra = self.refiner.refine(frame, redo, best, self.library)
         for h in extra:
-            h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose saw through the model on "
-                           f"{bad[h.instance_id]:.0%} of its pixels (> {tau:.0%})")
+            h.notes.append(f"fallback to {self.fallback.name}: {self.estimator.name}'s pose {bad[h.instance_id]}")
         extra_scores = self.verifier.verify(frame, insts, extra, self.library)
         return self.verifier.choose_best(frame, insts, hyps + extra, self.library, scores + extra_scores)
 

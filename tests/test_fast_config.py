@@ -40,6 +40,7 @@ def test_fast_is_the_learned_path_with_its_cheaper_stages():
     assert cfg.estimator.name == "pixelfusion-rgbd" and cfg.estimator.params["backend"] == "onnx"
     assert cfg.segmenter.name == "auto" and cfg.segmenter.params["backend"] == "onnx"
     assert cfg.refiner.name == "icp-p2l" and not cfg.second_opinion_fallback
+    assert cfg.second_opinion_turns == 0 and cfg.second_opinion_below_score is None  # the flips only
     assert cfg.verify.params["ray_stride"] == 2 and cfg.collision.params["render_stride"] == 2
     assert PipelineConfig.named("product") == PipelineConfig.product_default()
     with pytest.raises(ConfigError, match="unknown configuration 'fastest'"):

@@ -63,10 +63,11 @@ class _QuarterTurnedGT(Estimator):
         return out
 
 
-def _errors(lib, sample, insts, gts, turns: int) -> list[float]:
+def _errors(lib, sample, insts, gts, turns: int, below: float | None = None) -> tuple[list[float], list]:
     cfg = PipelineConfig(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh", {"restarts": 1}),
                          refiner=StageConfig("icp-multiscale"), fallback_estimator=StageConfig("fpfh"),
                          fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=turns,
+                         second_opinion_below_score=below,
                          collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False))
     pipe = cp.Pipeline(lib, None, cfg)
     pipe.estimator = _QuarterTurnedGT(sample)
@@ -75,7 +76,7 @@ def _errors(lib, sample, insts, gts, turns: int) -> list[float]:
     for i, g in zip(insts, gts):
         m, T = lib[g.obj_id], res[i.instance_id].T_cam_obj
         out.append(add(T[:3, :3], T[:3, 3], g.T_cam_obj[:3, :3], g.T_cam_obj[:3, 3], m.points) / m.diameter)
-    return out
+    return out, [res[i.instance_id] for i in insts]
 
 
 def test_the_second_opinion_recovers_a_quarter_turned_part():
@@ -86,6 +87,13 @@ def test_the_second_opinion_recovers_a_quarter_turned_part():
     s = next(iter(iter_synth_frames(lib.subset(["l_bracket"]), n_frames=1, seed=2,
                                     config=SynthConfig(min_parts=2, max_parts=2))))
     insts, gts = gt_instances(s, lib, 0.3)
-    flips_only, with_turns = _errors(lib, s, insts, gts, 0), _errors(lib, s, insts, gts, 2)
+    (flips_only, _), (with_turns, _) = _errors(lib, s, insts, gts, 0), _errors(lib, s, insts, gts, 2)
     assert all(b <= a + 1e-6 for a, b in zip(flips_only, with_turns))
     assert any(a > 0.1 and b < 0.02 for a, b in zip(flips_only, with_turns))
+    # the one left turned does not see through its model, but verifies low: by its score it
+    # gets the second opinion as well
+    left = [k for k, b in enumerate(with_turns) if b > 0.1]
+    assert left
+    below, res = _errors(lib, s, insts, gts, 2, below=0.6)
+    assert all(b < 0.02 for b in below)
+    assert all(any("verified at" in n for n in res[k].notes) for k in left)
