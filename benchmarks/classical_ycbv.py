@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fpfh", default="{}", help="fpfh estimator parameters (JSON)")
     ap.add_argument("--refiner", default="icp-p2l")
     ap.add_argument("--refiner-params", default="{}", help="refiner parameters (JSON)")
+    ap.add_argument("--set", default=None, help="further PipelineConfig fields of the project row (JSON)")
     ap.add_argument("--synth", type=int, default=0, help="N generated frames of the built-in parts instead")
     ap.add_argument("--seed", type=int, default=777, help="--synth scene seed")
     ap.add_argument("--json", type=Path, default=Path("out/classical_ycbv.json"))
@@ -210,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
                          refiner=StageConfig(a.refiner, json.loads(a.refiner_params)),
                          fallback_estimator=None, fallback_max_violation=None,
                          collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False), num_threads=1)
+    if a.set:  # e.g. the second opinion: {"fallback_estimator": "fpfh", "fallback_max_violation": 0.3, ...}
+        cfg = cfg.replace(**json.loads(a.set))
     pipe = Pipeline(lib, None, cfg)
     verifier = pipe.verifier if pipe.verifier is not None else DepthVerifier()
     tut = TutorialPipeline(a.tutorial_voxel_frac)

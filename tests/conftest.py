@@ -33,3 +33,25 @@ def shared_path(*parts: str) -> Path:
 def shared_data() -> Path:
     """Path of ../shared/data; skips the test when absent."""
     return shared_path()
+
+
+class TurnedGT:
+    """Test estimator: each instance's GT pose turned by ``turn(model)`` (an object-frame 4x4),
+    the one pose a one-shot estimator would offer (e.g. a housing pocket-down where it lies
+    pocket-up). Needs the generated ``sample`` whose GT it reads."""
+
+    name = "turned-gt"
+    needs_depth, needs_rgb = True, False
+
+    def __init__(self, sample, turn) -> None:
+        self.sample, self.turn = sample, turn
+
+    def estimate(self, frame, instances, library):
+        from cellpose6d.types import Hypothesis
+
+        out = []
+        for inst in instances:
+            m = library[inst.obj_ids[0]]
+            out.append(Hypothesis(m.name, self.sample.gt[inst.instance_id].T_cam_obj @ self.turn(m), 0.9,
+                                  inst.instance_id, estimator=self.name))
+        return out

@@ -5,34 +5,14 @@ import numpy as np
 import pytest
 
 import cellpose6d as cp
+from conftest import TurnedGT
 from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
 from cellpose6d.data.bop import gt_instances
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
-from cellpose6d.estimate.base import Estimator
 from cellpose6d.estimate.hypotheses import plausible_flips
 from cellpose6d.geometry.symmetry import symmetric_pose_distance
 from cellpose6d.objects.library import load_builtin
-
-
-class _TurnedGT(Estimator):
-    """Test estimator: the GT pose turned round by the part's first plausible flip (a housing
-    pocket-down where it lies pocket-up), the one pose a one-shot estimator would offer."""
-
-    name = "turned-gt"
-    needs_depth, needs_rgb = True, False
-
-    def __init__(self, sample):
-        self.sample = sample
-
-    def estimate(self, frame, instances, library):
-        out = []
-        for inst in instances:
-            m = library[inst.obj_ids[0]]
-            F = plausible_flips(m)[0][1]
-            out.append(cp.Hypothesis(m.name, self.sample.gt[inst.instance_id].T_cam_obj @ F, 0.9,
-                                     inst.instance_id, estimator=self.name))
-        return out
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +33,7 @@ def _pipe(lib, sample, on: bool) -> cp.Pipeline:
                          collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False),
                          flip_challenge=on)
     p = cp.Pipeline(lib, None, cfg)
-    p.estimator = _TurnedGT(sample)
+    p.estimator = TurnedGT(sample, lambda m: plausible_flips(m)[0][1])
     return p
 
 

@@ -7,11 +7,11 @@ import pytest
 import trimesh
 
 import cellpose6d as cp
+from conftest import TurnedGT
 from cellpose6d.config import CollisionConfig, GraspConfig, PipelineConfig, StageConfig
 from cellpose6d.data.synth.config import SynthConfig
 from cellpose6d.data.synth.generator import iter_synth_frames
 from cellpose6d.data.bop import gt_instances
-from cellpose6d.estimate.base import Estimator
 from cellpose6d.estimate.hypotheses import lookalike_turns, plausible_flips
 from cellpose6d.eval.metrics import add
 from cellpose6d.objects.library import load_builtin
@@ -44,25 +44,6 @@ def test_only_a_plate_of_like_sides_turns_a_quarter_closely():
     assert lookalike_turns(_box([0.12, 0.06, 0.02]), 0.03) == []
 
 
-class _QuarterTurnedGT(Estimator):
-    """Test estimator: the GT pose turned by the part's first look-alike turn."""
-
-    name = "turned-gt"
-    needs_depth, needs_rgb = True, False
-
-    def __init__(self, sample):
-        self.sample = sample
-
-    def estimate(self, frame, instances, library):
-        out = []
-        for inst in instances:
-            m = library[inst.obj_ids[0]]
-            F = lookalike_turns(m)[0][1]
-            out.append(cp.Hypothesis(m.name, self.sample.gt[inst.instance_id].T_cam_obj @ F, 0.9,
-                                     inst.instance_id, estimator=self.name))
-        return out
-
-
 def _errors(lib, sample, insts, gts, turns: int, below: float | None = None) -> tuple[list[float], list]:
     cfg = PipelineConfig(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh", {"restarts": 1}),
                          refiner=StageConfig("icp-multiscale"), fallback_estimator=StageConfig("fpfh"),
@@ -70,7 +51,7 @@ def _errors(lib, sample, insts, gts, turns: int, below: float | None = None) -> 
                          second_opinion_below_score=below,
                          collision=CollisionConfig(enabled=False), grasps=GraspConfig(enabled=False))
     pipe = cp.Pipeline(lib, None, cfg)
-    pipe.estimator = _QuarterTurnedGT(sample)
+    pipe.estimator = TurnedGT(sample, lambda m: lookalike_turns(m)[0][1])
     res = {r.instance_id: r for r in pipe(sample.frame, instances=insts)}
     out = []
     for i, g in zip(insts, gts):
