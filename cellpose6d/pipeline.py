@@ -383,8 +383,8 @@ class Pipeline:
         ``class_prior_weight``, ``p`` the class's probability, floored at 1e-3; ties by
         estimator score) and a score is at most 1, so a class whose ``1 + w ln p`` is below the
         best value reached already cannot win: dropping it leaves the choice, the second
-        opinion's and the flip challenge's as they were (the second opinion and the flips
-        only add hypotheses of the classes already chosen). Saves the estimate, refine and
+        opinion's and the flip challenge's as they were (those only add hypotheses, and the
+        value that beat the dropped class stays among them). Saves the estimate, refine and
         verify work of the unlikely classes of confidently segmented parts. A batched network
         then sees fewer crops per batch, which may move its outputs in the last bits (still
         deterministic per setting)."""

@@ -164,7 +164,7 @@ def _turn_name(M: np.ndarray) -> str:
     """"turn-DEG-AXIS" of a rotation M (3x3, a signed permutation) in principal coordinates."""
     deg = int(round(np.degrees(np.arccos(np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0)))))
     if deg == 180:
-        w, V = np.linalg.eigh(M + M.T)
+        _, V = np.linalg.eigh(M + M.T)
         a = V[:, -1]
     else:
         a = np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
