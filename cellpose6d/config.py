@@ -155,6 +155,9 @@ class GraspConfig(_Strict):
     # parts in one batch: on crowded bins (most parts with 0-3 feasible grasps) the faster
     # setting, so neither the product default nor fast sets it (docs/runtime.md).
     max_free_grasps: int | None = Field(None, ge=1, le=1000)
+    # Check no grasps of a part whose verification score already rules out grasp-ready (its
+    # result then lists none, with a note; its collision check is made as before).
+    skip_unready: bool = False
     params: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -258,10 +261,12 @@ class PipelineConfig(_Strict):
         points on a 4 mm voxel grid; the depth of parts with >= 2.5 mm of per-pixel noise
         averaged over 3 x 3 pixels first, as the product default's ICP does), verification and the collision scene's part silhouettes
         ray-cast on every second pixel row and column (a quarter of the rays), and a second
-        opinion of half-turn flips only (no FPFH + RANSAC) for parts whose pose sees through
-        the model on > 30 % of its pixels (not its other look-alike turns). The grasp filter is the product default's. Needs the
-        estimator's weights (else ConfigError here) and onnxruntime (else ConfigError when the
-        Pipeline is built). Latency and accuracy against the product default: docs/runtime.md."""
+        opinion of half-turn flips only (no look-alike turns, no FPFH + RANSAC) for parts whose
+        pose sees through the model on > 30 % of its pixels. The grasp filter is the product
+        default's, but checks no grasps of a part whose verification score rules out
+        grasp-ready (``grasps.skip_unready``). Needs the estimator's weights (else ConfigError
+        here) and onnxruntime (else ConfigError when the Pipeline is built). Latency and
+        accuracy against the product default: docs/runtime.md."""
         if not _weights_exist(DEFAULT_ESTIMATOR):
             raise ConfigError(f"the fast configuration needs the {DEFAULT_ESTIMATOR} weights in {WEIGHTS_DIR}; "
                               "expected them there (or use PipelineConfig.classical())")
@@ -272,7 +277,8 @@ class PipelineConfig(_Strict):
                    fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=0,
                    second_opinion_below_score=None,
                    verify=VerifyConfig(params={"ray_stride": 2}),
-                   collision=CollisionConfig(params={"render_stride": 2}))
+                   collision=CollisionConfig(params={"render_stride": 2}),
+                   grasps=GraspConfig(skip_unready=True))
 
     @classmethod
     def named(cls, name: str) -> "PipelineConfig":

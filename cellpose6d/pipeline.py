@@ -324,8 +324,13 @@ class Pipeline:
         then by score. ``timings`` (the frame's stage times so far) also gives each result's
         share in ``timings_ms``. ``check=False`` skips the check (no grasps: not grasp-ready)."""
         T = timings if timings is not None else {}
+        grasp_parts = None
+        if self.config.grasps.skip_unready and self.verifier is not None:  # no grasps where they cannot be used
+            grasp_parts = [not h.extras.get("unverified") and vs.score >= self.config.verify.ready_threshold(vs.averaged)
+                           for h, vs in chosen]
         with _timer(T, "collide"):
-            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, instances)
+            reports = (self.grasp_filter.check(frame, [h for h, _ in chosen], self.library, self.cell, instances,
+                                               grasp_parts=grasp_parts)
                        if self.grasp_filter is not None and check else [None] * len(chosen))
         n = max(1, len(chosen))
         T_base_cam = self._T_base_cam(frame)

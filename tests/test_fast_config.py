@@ -119,3 +119,28 @@ def test_a_strided_silhouette_stamp_is_the_full_silhouette_within_a_pixel(setup,
         _stamp_silhouette(half, *render_model_crop(lib[g.obj_id].mesh, g.T_cam_obj, K, stride=2), 2)
         assert full.sum() > 100 and abs(int(half.sum()) - int(full.sum())) < 0.2 * full.sum()
         assert not (full & ~grow(half)).any() and not (half & ~grow(full)).any()
+
+
+def test_parts_that_cannot_be_grasp_ready_are_not_grasp_checked(setup, lib):
+    """``grasps.skip_unready``: a part whose verification score rules out grasp-ready gets no
+    grasps (a note says why); every other part's grasps and every grasp-ready flag are as
+    with all parts checked."""
+    pipe, frame, given, _ = setup
+    base = PipelineConfig.fast().replace(segmenter="gt", num_threads=1)
+    # a threshold between the parts' scores, so that some are ready and some not
+    scores = sorted(r.score for r in cp.Pipeline(lib, pipe.cell, base)(frame, instances=given))
+    cut = (scores[0] + scores[-1]) / 2
+    assert scores[0] < cut < scores[-1]
+    runs = {}
+    for skip in (False, True):
+        cfg = base.replace(verify={**base.verify.model_dump(), "min_score": cut, "min_score_averaged": cut},
+                           grasps={**base.grasps.model_dump(), "skip_unready": skip})
+        runs[skip] = {r.instance_id: r for r in cp.Pipeline(lib, pipe.cell, cfg)(frame, instances=given)}
+    for i, full in runs[False].items():
+        lean = runs[True][i]
+        assert lean.grasp_ready == full.grasp_ready and lean.collision_free == full.collision_free
+        if full.score >= cut:
+            assert [g.T_cam_tcp.tobytes() for g in lean.grasps] == [g.T_cam_tcp.tobytes() for g in full.grasps]
+        else:
+            assert lean.grasps == [] and any("grasps not checked" in n for n in lean.notes)
+    assert PipelineConfig.fast().grasps.skip_unready and not PipelineConfig().grasps.skip_unready

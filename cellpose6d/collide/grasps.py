@@ -194,9 +194,12 @@ class GraspFilter:
         return CollisionScene(cell, parts, frame, pool=pool, **self.scene_kw), names
 
     def check(self, frame: Frame | None, hypotheses: list[Hypothesis], library: ObjectLibrary,
-              cell: Cell | None, instances: list[Instance] | None = None) -> list[GraspReport]:
+              cell: Cell | None, instances: list[Instance] | None = None,
+              grasp_parts: list[bool] | None = None) -> list[GraspReport]:
         """One GraspReport per hypothesis (one chosen hypothesis per instance expected: every
-        hypothesis is a part in the scene)."""
+        hypothesis is a part in the scene). ``grasp_parts``: per hypothesis, whether its grasps
+        are checked (None: all); a part whose are not gets its collision check only, no
+        grasps and a note (it is every other part's obstacle as before)."""
         if not hypotheses:
             return []
         t0 = time.perf_counter()
@@ -204,14 +207,18 @@ class GraspFilter:
         scene, names = self.build_scene(frame, hypotheses, library, cell, instances, pool=self._scene_pool)
         t_scene = (time.perf_counter() - t0) * 1e3 / max(1, len(names))
         gripper = self._gripper(cell)
+        checked = [True] * len(names) if grasp_parts is None else [bool(c) for c in grasp_parts]
+        if len(checked) != len(names):
+            raise InputError(f"grasp_parts has {len(checked)} entries for {len(names)} hypotheses")
         filtered, t_filter = None, 0.0
         if self.check_grasps and self.max_free_grasps is None:  # every part's grasps in one batch
             t1 = time.perf_counter()
-            filtered = self.filter_parts(scene, names, gripper, top_k=self.max_grasps)
+            filtered = self.filter_parts(scene, [n for n, c in zip(names, checked) if c], gripper,
+                                         top_k=self.max_grasps)
             t_filter = (time.perf_counter() - t1) * 1e3 / max(1, len(names))
         out = []
-        for h, n in zip(hypotheses, names):
-            rep = self.evaluate(scene, n, gripper, None if filtered is None else filtered[n])
+        for h, n, c in zip(hypotheses, names, checked):
+            rep = self.evaluate(scene, n, gripper, None if filtered is None else filtered.get(n), grasps=c)
             rep.obj_id, rep.instance_id = h.obj_id, h.instance_id
             rep.time_ms += t_scene + t_filter
             out.append(rep)
@@ -224,9 +231,11 @@ class GraspFilter:
 
     # -- one part ------------------------------------------------------------------------------
     def evaluate(self, scene: CollisionScene, name: str, gripper: GripperGeometry | None = None,
-                 filtered: tuple[np.ndarray, list[Grasp], dict[str, int]] | None = None) -> GraspReport:
+                 filtered: tuple[np.ndarray, list[Grasp], dict[str, int]] | None = None,
+                 grasps: bool = True) -> GraspReport:
         """Plausibility and filtered, ranked grasps of scene part ``name`` (``filtered``: its
-        ``filter_grasps`` result when already computed, e.g. by ``filter_parts``)."""
+        ``filter_grasps`` result when already computed, e.g. by ``filter_parts``; ``grasps``
+        False: plausibility only, a note instead of grasps)."""
         t0 = time.perf_counter()
         g = gripper or self._gripper(scene.cell)
         part = scene.parts[name]
@@ -235,13 +244,15 @@ class GraspFilter:
             pl = scene.plausibility(name, self.penetration_tol, self.part_penetration_tol)
             rep.plausibility, rep.plausible, rep.penetration_m = pl, pl.plausible, pl.penetration_m
             rep.notes += pl.notes
-        if self.check_grasps:
-            feas, grasps, rejected = filtered if filtered is not None else self.filter_grasps(
+        if self.check_grasps and not grasps:
+            rep.notes.append("grasps not checked: the verification score rules out grasp-ready")
+        elif self.check_grasps:
+            feas, ranked, rejected = filtered if filtered is not None else self.filter_grasps(
                 scene, name, g, top_k=self.max_grasps, max_free=self.max_free_grasps)
             rep.feasible, rep.rejected = feas, rejected
             rep.n_grasps, rep.n_feasible = int(len(feas)), int(feas.sum())
             rep.n_unchecked = rep.n_grasps - rep.n_feasible - sum(rejected.values())
-            rep.grasps = grasps
+            rep.grasps = ranked
             if rep.n_grasps == 0:
                 rep.notes.append(f"object {part.model.name!r} has no grasps in its grasp set")
             elif rep.n_feasible == 0:
