@@ -218,6 +218,11 @@ class PipelineConfig(_Strict):
     # may explain too little of its mask without seeing through the model); None: only by
     # fallback_max_violation. Figures: docs/benchmarks.md, "Second opinion".
     second_opinion_below_score: float | None = Field(0.6, ge=0.0, le=1.0)
+    # The second opinion also asks the main estimator again, on the part's mask seen other ways
+    # (estimate/hypotheses.mask_variants: eroded, dilated, halves): this many of those poses per
+    # part, those that verify best before refinement, are refined beside the flips. 0: none.
+    # Figures: docs/benchmarks.md, "Second opinion".
+    second_opinion_variants: int = Field(2, ge=0, le=8)
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     collision: CollisionConfig = Field(default_factory=CollisionConfig)
     grasps: GraspConfig = Field(default_factory=GraspConfig)
@@ -275,7 +280,7 @@ class PipelineConfig(_Strict):
                    refiner=StageConfig("icp-p2l", {"max_iterations": 8, "max_points": 250, "voxel_m": 0.004,
                                                    "smooth_px": 1, "smooth_min_noise_m": 0.0025}),
                    fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=0,
-                   second_opinion_below_score=None,
+                   second_opinion_below_score=None, second_opinion_variants=0,
                    verify=VerifyConfig(params={"ray_stride": 2}),
                    collision=CollisionConfig(params={"render_stride": 2}),
                    grasps=GraspConfig(skip_unready=True))

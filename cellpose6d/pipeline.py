@@ -717,6 +717,39 @@ class Pipeline:
             return f"verified at {vs.score:.2f} (< {floor:.2f})"
         return None
 
+    def _mask_variant_hypotheses(self, frame: Frame, insts: list[Instance], todo: list[Hypothesis],
+                                 why: dict[int, str]) -> list[Hypothesis]:
+        """The main estimator's poses of each part of ``todo`` (its chosen hypotheses) from its
+        mask seen other ways (:func:`~cellpose6d.estimate.hypotheses.mask_variants`: eroded,
+        dilated, halves), for its class; the ``second_opinion_variants`` that verify best as
+        they are, per part (unrefined; the caller refines them against the whole mask)."""
+        from .estimate.hypotheses import mask_variants
+
+        by_id = {i.instance_id: i for i in insts}
+        var, labels = [], []
+        for h in todo:
+            inst = by_id.get(h.instance_id)
+            if inst is None:
+                continue
+            for label, m in mask_variants(inst.mask):
+                var.append(Instance(mask=m, obj_ids=[h.obj_id], instance_id=inst.instance_id, source=inst.source))
+                labels.append(label)
+        if not var:
+            return []
+        with _glue_threads(self.estimator):
+            got = self.estimator.estimate(frame, var, self.library)
+        out = []
+        for hv, label in zip(got, labels):  # one hypothesis per (variant, its one class), in order
+            if hv.score > 0.0:
+                hv.notes.append(f"second opinion: the pose from the mask's {label}, for the pose that "
+                                f"{why[hv.instance_id]}")
+                hv.extras["second_opinion"] = f"mask {label}"
+                out.append(hv)
+        if not out:
+            return []
+        pre = self.verifier.verify(frame, insts, out, self.library)
+        return top_candidates(out, self.config.second_opinion_variants, key=lambda k: (-pre[k].score, k))
+
     def _verified_fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
                            scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
                            ) -> list[tuple[Hypothesis, VerifyScores]]:
@@ -750,6 +783,8 @@ class Pipeline:
         if turns:  # the look-alike turns that verify best as they are (cheap) go on to be refined
             pre = self.verifier.verify(frame, insts, turns, self.library)
             flips += top_candidates(turns, self.config.second_opinion_turns, key=lambda k: (-pre[k].score, k))
+        if self.config.second_opinion_variants > 0:
+            flips += self._mask_variant_hypotheses(frame, insts, [h for h, _ in chosen if h.instance_id in bad], bad)
         if flips:
             flips = self.refiner.refine(frame, insts, flips, self.library)
             hyps += flips

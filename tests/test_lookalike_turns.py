@@ -78,3 +78,42 @@ def test_the_second_opinion_recovers_a_quarter_turned_part():
     below, res = _errors(lib, s, insts, gts, 2, below=0.6)
     assert all(b < 0.02 for b in below)
     assert all(any("verified at" in n for n in res[k].notes) for k in left)
+
+
+def test_mask_variants_are_the_mask_eroded_dilated_and_halved():
+    from cellpose6d.estimate.hypotheses import mask_variants
+
+    m = np.zeros((40, 60), bool)
+    m[10:30, 10:50] = True  # 20 x 40 px, centroid at row 19, column 29
+    v = dict(mask_variants(m))
+    assert list(v) == ["eroded-1", "eroded-2", "dilated-1", "left half", "right half", "upper half", "lower half"]
+    assert v["eroded-1"].sum() == 18 * 38 and v["eroded-2"].sum() == 16 * 36 and v["dilated-1"].sum() == 22 * 42
+    assert v["left half"].sum() == 20 * 19 and v["right half"].sum() == 20 * 21
+    assert v["upper half"].sum() == 9 * 40 and v["lower half"].sum() == 11 * 40
+    assert all(not (x & ~m).any() for k, x in v.items() if k != "dilated-1")
+    small = np.zeros((40, 60), bool)
+    small[5:12, 5:12] = True  # 49 px: only the dilation keeps 50
+    assert [k for k, _ in mask_variants(small)] == ["dilated-1"]
+    assert mask_variants(np.zeros((4, 4), bool)) == []
+
+
+def test_the_second_opinion_asks_the_estimator_again_on_mask_variants():
+    # the quarter-turned L brackets again: with variants the main estimator is asked on each
+    # doubted part's mask variants, and their best refined poses join the choice
+    lib = load_builtin()
+    s = next(iter(iter_synth_frames(lib.subset(["l_bracket"]), n_frames=1, seed=2,
+                                    config=SynthConfig(min_parts=2, max_parts=2))))
+    insts, gts = gt_instances(s, lib, 0.3)
+    cfg = PipelineConfig(segmenter=StageConfig("gt"), estimator=StageConfig("fpfh", {"restarts": 1}),
+                         refiner=StageConfig("icp-multiscale"), fallback_estimator=StageConfig("fpfh"),
+                         fallback_max_violation=0.3, second_opinion_fallback=False, second_opinion_turns=0,
+                         second_opinion_variants=2, collision=CollisionConfig(enabled=False),
+                         grasps=GraspConfig(enabled=False))
+    pipe = cp.Pipeline(lib, None, cfg)
+    pipe.estimator = TurnedGT(s, lambda m: lookalike_turns(m)[0][1])
+    asked = []
+    est = pipe.estimator.estimate
+    pipe.estimator.estimate = lambda frame, instances, library: asked.append(len(instances)) or est(frame, instances, library)
+    res = pipe(s.frame, instances=insts)
+    assert len(res) == len(insts) and len(asked) == 2 and asked[1] > asked[0]  # the variants, all parts at once
+    assert all(len(r.notes) > 0 for r in res)

@@ -175,6 +175,30 @@ def _turn_name(M: np.ndarray) -> str:
     return f"turn-{deg}-" + "".join(parts).lstrip("+")
 
 
+def mask_variants(mask: np.ndarray, min_pixels: int = 50) -> list[tuple[str, np.ndarray]]:
+    """[(name, (H, W) bool mask)] of an instance mask seen other ways, for a crop network to
+    give other poses of the same part: eroded by 1 and 2 px (a rim of neighbours' or
+    background pixels left out), dilated by 1 px, and its halves left / right / above / below
+    its centroid (a view with one end of the part only). Variants of fewer than ``min_pixels``
+    pixels are left out."""
+    import cv2
+
+    m8 = np.asarray(mask, dtype=np.uint8)
+    if m8.ndim != 2 or not m8.any():
+        return []
+    k = np.ones((3, 3), np.uint8)
+    out = [("eroded-1", cv2.erode(m8, k, iterations=1)), ("eroded-2", cv2.erode(m8, k, iterations=2)),
+           ("dilated-1", cv2.dilate(m8, k, iterations=1))]
+    ys, xs = np.nonzero(m8)
+    cy, cx = int(ys.mean()), int(xs.mean())
+    for name, sl in (("left", np.s_[:, :cx]), ("right", np.s_[:, cx:]), ("upper", np.s_[:cy, :]),
+                     ("lower", np.s_[cy:, :])):
+        h = np.zeros_like(m8)
+        h[sl] = m8[sl]
+        out.append((f"{name} half", h))
+    return [(n, v.astype(bool)) for n, v in out if int(v.sum()) >= min_pixels]
+
+
 def pose_distance(model: ObjectModel, Ta: np.ndarray, Tb: np.ndarray) -> float:
     """Mean distance (m) between the model's samples placed at poses Ta and Tb (4x4): the
     ADD between two hypotheses, which is how far apart they are for every later stage."""
