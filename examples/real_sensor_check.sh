@@ -66,7 +66,8 @@ fi
 
 cat > "$OUT_DIR/pipeline.yaml" <<EOF
 # written by examples/real_sensor_check.sh: the network trained on renders, coarse-to-fine ICP,
-# FPFH + RANSAC re-estimating parts whose refined pose the camera sees through (> 30 % of pixels)
+# the second opinion (flips, look-alike turns, mask variants, then FPFH + RANSAC) for parts whose
+# refined pose the camera sees through (> 30 % of pixels) or that verify below 0.6
 estimator: {name: pixelfusion-depth, params: {weights: $(cd "$(dirname "$WEIGHTS")" && pwd)/pixelfusion-depth.pt}}
 refiner: icp-multiscale
 fallback_estimator: fpfh
