@@ -280,9 +280,10 @@ class Pipeline:
                           scores: list[VerifyScores] | None = None) -> list[tuple[Hypothesis, VerifyScores]]:
         """One (hypothesis, verification) per instance: the best verified one (by estimator
         score without a verifier); with ``flip_challenge`` each chosen pose then contends with
-        its flips (timed as ``flips``; see ``_flip_challenge``); instances whose pose sees
-        through the model on more than ``fallback_max_violation`` of its pixels get the
-        fallback's second opinion (timed as ``fallback``), unless ``time.perf_counter()`` is
+        its flips (timed as ``flips``; see ``_flip_challenge``); instances whose pose is in
+        doubt (``_doubt``: it sees through the model on more than ``fallback_max_violation`` of
+        its pixels, or verifies below ``second_opinion_below_score``) get the second opinion
+        (timed as ``fallback``; ``_verified_fallback``), unless ``time.perf_counter()`` is
         past ``deadline`` by then (those hypotheses get ``extras["second_opinion_skipped"]``;
         a skipped flip challenge: ``extras["flip_challenge_skipped"]``). ``scores``: the
         verifier's scores of ``hyps`` where already taken (not verified again)."""
@@ -393,10 +394,12 @@ class Pipeline:
         verify work of the unlikely classes of confidently segmented parts. A batched network
         then sees fewer crops per batch, which may move its outputs in the last bits (still
         deterministic per setting)."""
+        from .verify.depth import class_prior_term
+
         w = float(self.verifier.class_prior_weight)
 
         def prior(p: float) -> float:
-            return w * float(np.log(max(p, 1e-3)))
+            return class_prior_term(p, w)
 
         first = [replace(i, obj_ids=i.obj_ids[:1], obj_probs=i.obj_probs[:1]) if _ranked_classes(i) else i
                  for i in insts]
@@ -745,25 +748,34 @@ class Pipeline:
                                 f"{why[hv.instance_id]}")
                 hv.extras["second_opinion"] = f"mask {label}"
                 out.append(hv)
-        if not out:
+        return self._best_unrefined(frame, insts, out, self.config.second_opinion_variants)
+
+    def _best_unrefined(self, frame: Frame, insts: list[Instance], cands: list[Hypothesis], k: int
+                        ) -> list[Hypothesis]:
+        """The ``k`` hypotheses of each instance among ``cands`` that verify best as they are
+        (ties: the earlier), order kept: verifying is cheap, refining is not."""
+        if not cands:
             return []
-        pre = self.verifier.verify(frame, insts, out, self.library)
-        return top_candidates(out, self.config.second_opinion_variants, key=lambda k: (-pre[k].score, k))
+        pre = self.verifier.verify(frame, insts, cands, self.library)
+        return top_candidates(cands, k, key=lambda i: (-pre[i].score, i))
 
     def _verified_fallback(self, frame: Frame, insts: list[Instance], hyps: list[Hypothesis],
                            scores: list[VerifyScores], chosen: list[tuple[Hypothesis, VerifyScores]]
                            ) -> list[tuple[Hypothesis, VerifyScores]]:
-        """Second opinion for the instances whose chosen pose violates free space by more
-        than ``fallback_max_violation``, cheapest first: the half-turn flips of that pose
+        """Second opinion for the instances whose chosen pose is in doubt (:meth:`_doubt`: it
+        violates free space by more than ``fallback_max_violation`` or verifies below
+        ``second_opinion_below_score``), cheapest first: the half-turn flips of that pose
         about the part's principal axes (a partial view fits a part turned round almost as
-        well) and the ``second_opinion_turns`` of its other look-alike turns that verify best
-        unrefined, refined and verified; for the instances still above the threshold, the
+        well), the ``second_opinion_turns`` of its other look-alike turns and the
+        ``second_opinion_variants`` of the main estimator's poses from its mask variants that
+        verify best unrefined, all refined and verified; for the instances still in doubt, the
         fallback estimator's hypotheses, verified as they come (polished), the best
-        ``SECOND_OPINION_REFINED`` of each instance refined and verified again (a flip
-        ends the search for an instance when its violation is at most
-        ``SECOND_OPINION_FLIP_MAX_VIOLATION``; parts whose flips the flip challenge offered
-        skip straight to the fallback; with ``second_opinion_fallback`` off the flips are the
-        whole second opinion). The best verified hypothesis per instance wins
+        ``SECOND_OPINION_REFINED`` of each instance refined and verified again (the search
+        ends for an instance once its choice sees through the model on at most
+        ``SECOND_OPINION_FLIP_MAX_VIOLATION`` of its pixels and verifies at
+        ``second_opinion_below_score`` or above; parts whose flips the flip challenge offered
+        get no flips or turns here; with ``second_opinion_fallback`` off the fallback estimator
+        is not asked). The best verified hypothesis per instance wins
         (``DepthVerifier.choose_best``: close ones decided by colour edges where configured)."""
         from .estimate.hypotheses import lookalike_turns, plausible_flips
 
@@ -780,9 +792,7 @@ class Pipeline:
                 if self.config.second_opinion_turns > 0:
                     for label, F in lookalike_turns(self.library[h.obj_id]):
                         turns.append(flipped(h, F, f"second opinion: {label} {note}", second_opinion=label))
-        if turns:  # the look-alike turns that verify best as they are (cheap) go on to be refined
-            pre = self.verifier.verify(frame, insts, turns, self.library)
-            flips += top_candidates(turns, self.config.second_opinion_turns, key=lambda k: (-pre[k].score, k))
+        flips += self._best_unrefined(frame, insts, turns, self.config.second_opinion_turns)
         if self.config.second_opinion_variants > 0:
             flips += self._mask_variant_hypotheses(frame, insts, [h for h, _ in chosen if h.instance_id in bad], bad)
         if flips:

@@ -12,6 +12,12 @@ import numpy as np
 
 from ..types import CameraIntrinsics, mask_box
 
+# Neighbouring pixels lie on one surface when their depths differ by less than
+# DEPTH_STEP_M + DEPTH_STEP_REL * z (z m): the rule the classical segmenter's components, the
+# learned segmenter's mask growth and the verifier's averaging band share.
+DEPTH_STEP_M = 0.004
+DEPTH_STEP_REL = 0.01
+
 
 def make_pose(R: np.ndarray, t) -> np.ndarray:
     """4x4 float64 pose from a 3x3 rotation and a 3-vector translation (metres)."""

@@ -54,7 +54,7 @@ from torch import nn
 
 from ..errors import CheckpointError, InputError
 from ..geometry.normals import fill_depth_holes
-from ..geometry.transforms import invert, pixel_points, project, transform_points
+from ..geometry.transforms import DEPTH_STEP_M, DEPTH_STEP_REL, invert, pixel_points, project, transform_points
 from ..nn.encdec import EncoderDecoder, InputSkipUp
 from ..nn.onnx_backend import OnnxImageNet, check_backend
 from ..nn.resnet import bn_fuser
@@ -626,7 +626,7 @@ class CenterVoteSegmenter(Segmenter):
         flips = [(False, False)] + [(True, False)] * self.mirror
         if self.rot180:
             flips += [(True, True)] + [(False, True)] * self.mirror
-        first = None
+        first, probs = None, None
         if self.tta_below < 1.0 and len(flips) > 1:  # the first pass alone decides whether the others are run
             first = self._forward(xt, threads)
             p = torch.softmax(first[0][0], 0)
@@ -642,12 +642,15 @@ class CenterVoteSegmenter(Segmenter):
             # are bitwise its own: the first pass is run again there)
             runs = [first] + [self._forward(xi, threads) for xi in xs[1:]]
             logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
+            probs = p  # the first pass's softmax, taken already
         elif self.onnx is None:
             logits, off = self._forward(torch.cat(xs), threads)
         else:  # the graph takes one image: two runs were no slower than one batch of two (docs/segmentation.md)
             runs = [self.onnx(xi) for xi in xs]
             logits, off = torch.cat([r[0] for r in runs]), torch.cat([r[1] for r in runs])
-        probs, offs = torch.softmax(logits[0], 0), off[0]
+        if probs is None:
+            probs = torch.softmax(logits[0], 0)
+        offs = off[0]
         for k, (fw, fh) in enumerate(flips[1:], 1):
             dims = [d for d, f in ((-1, fw), (-2, fh)) if f]
             probs = probs + torch.softmax(logits[k], 0).flip(dims)
@@ -832,7 +835,7 @@ class CenterVoteSegmenter(Segmenter):
                 break
             col = ev % W
             dz = depth32[ev].astype(np.float64)
-            jump = 0.004 + 0.01 * dz  # the classical segmenter's depth step between neighbours
+            jump = DEPTH_STEP_M + DEPTH_STEP_REL * dz  # the classical segmenter's depth step between neighbours
             take = np.full(ev.size, -1, np.int32)
             for off, inside in ((1, col < W - 1), (-1, col > 0), (W, ev < (H - 1) * W), (-W, ev >= W)):
                 nb = np.where(inside, ev + off, ev)

@@ -34,7 +34,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..errors import ConfigError
 from ..geometry.clouds import open3d_threads
-from ..geometry.transforms import backproject, invert, transform_points
+from ..geometry.transforms import DEPTH_STEP_M, DEPTH_STEP_REL, backproject, invert, transform_points
 from ..objects.model import ObjectLibrary
 from ..types import Frame, Instance
 from .base import Segmenter
@@ -124,8 +124,8 @@ class ClassicalSegmenter(Segmenter):
     name = "classical"
 
     def __init__(self, background: str = "auto", cell_tol_m: float = 0.004, plane_dist_m: float = 0.005,
-                 ransac_iters: int = 500, cluster: str = "components", depth_jump_m: float = 0.004,
-                 depth_jump_rel: float = 0.01, dbscan_eps_m: float = 0.012, dbscan_min_points: int = 10,
+                 ransac_iters: int = 500, cluster: str = "components", depth_jump_m: float = DEPTH_STEP_M,
+                 depth_jump_rel: float = DEPTH_STEP_REL, dbscan_eps_m: float = 0.012, dbscan_min_points: int = 10,
                  min_pixels: int = 100, max_pixels: int | None = None, min_extent_m: float = 0.005,
                  max_extent_factor: float = 2.5, concave_split_deg: float | None = None,
                  normal_step: int = 2, merge_strips: bool = True, merge_ring_px: int = 3,

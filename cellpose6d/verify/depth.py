@@ -54,7 +54,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.transforms import averaged_instance_depth, check_smoothing, instance_depth_smoothing
+from ..geometry.transforms import (DEPTH_STEP_M, DEPTH_STEP_REL, averaged_instance_depth, check_smoothing,
+                                   instance_depth_smoothing)
 from ..objects.model import ObjectLibrary, ObjectModel
 from ..render.model_crop import grid_slices, projected_box, render_model_crop
 from ..types import CameraIntrinsics, Frame, Hypothesis, Instance, VerifyScores, mask_box
@@ -97,7 +98,7 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
 
 
 def continuous_band(depth: np.ndarray, mask: np.ndarray, blocked: np.ndarray, rings: int,
-                    jump_m: float = 0.004, jump_rel: float = 0.01) -> np.ndarray:
+                    jump_m: float = DEPTH_STEP_M, jump_rel: float = DEPTH_STEP_REL) -> np.ndarray:
     """(H, W) bool: ``mask`` grown ring by ring, up to ``rings`` times, into the pixels with
     depth (``depth`` (H, W) m, 0 = none) outside ``blocked`` (H, W) bool whose depth is within
     ``jump_m + jump_rel * z`` of a 4-neighbour already in: the surface the mask lies on,
@@ -339,16 +340,23 @@ class DepthVerifier:
         return best_per_instance(hypotheses, scores, self.edge_weight, prior)
 
 
+def class_prior_term(p: float, weight: float) -> float:
+    """``weight`` x ln(p), p floored at 1e-3: what a class of probability ``p`` adds to its
+    hypotheses' ranking value (:func:`best_per_instance`)."""
+    return weight * float(np.log(max(p, 1e-3)))
+
+
 def class_prior(instances: list[Instance], hypotheses: list[Hypothesis], weight: float) -> list[float] | None:
-    """Per hypothesis ``weight`` x ln(p) of its class under its instance's ``obj_probs``
-    (p floored at 1e-3), or None where no instance has probabilities over several classes."""
+    """Per hypothesis :func:`class_prior_term` of its class under its instance's ``obj_probs``
+    (a class the instance does not name has p = 0; hypotheses of instances without
+    probabilities get 0), or None where no instance has probabilities over several classes."""
     if weight <= 0.0:
         return None
     probs = {i.instance_id: dict(zip(i.obj_ids, i.obj_probs)) for i in instances
              if len(i.obj_probs) > 1 and len(set(i.obj_ids)) > 1}
     if not probs:
         return None
-    return [weight * float(np.log(max(probs[h.instance_id].get(h.obj_id, 0.0), 1e-3))) if h.instance_id in probs else 0.0
+    return [class_prior_term(probs[h.instance_id].get(h.obj_id, 0.0), weight) if h.instance_id in probs else 0.0
             for h in hypotheses]
 
 
